@@ -1,0 +1,80 @@
+"""Force/torque sensor emulator, as a sans-IO node on its own bus.
+
+It samples at a fixed rate: reads the arm's true joint positions from the plant store, computes the
+tool height with the arm model and the contact force with the world model, adds optional Gaussian
+noise (seeded, so runs stay reproducible), and sends one force frame per sample.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import can
+import numpy as np
+
+from firmware_emu.world import Surface
+from hil.kinematics import ArmModel
+from hil.node import Node
+from hil.plant import PlantState
+from hil.protocol import HB_OPERATIONAL, SensorCodec
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    rate: float = 1000.0  # samples per second
+    noise: float = 0.0  # N, standard deviation
+    heartbeat_period: float = 0.1
+    seed: int = 0
+    phase: float = 0.0  # s, offset of the first sample
+
+
+class SensorNode(Node):
+    name = "ftsensor"
+
+    def __init__(self, config: SensorConfig, codec: SensorCodec, arm: ArmModel, plant: PlantState,
+                 surface: Surface) -> None:
+        super().__init__()
+        self.config = config
+        self.codec = codec
+        self.arm = arm
+        self.plant = plant
+        self.surface = surface
+        self.channels = (codec.channel,)
+        self.rng = np.random.default_rng(config.seed)
+        self.next_sample = math.inf
+        self.next_heartbeat = math.inf
+        self.counter = 0
+
+    def start(self, now: float) -> list[can.Message]:
+        self.t_first = now + self.config.phase + 1.0 / self.config.rate
+        self.next_sample = self.t_first
+        if self.config.heartbeat_period > 0:
+            self.next_heartbeat = now + self.config.heartbeat_period
+        return [self.codec.heartbeat(0)]
+
+    def measure(self, t: float) -> float:
+        tool_z = self.arm.tool_position(self.plant.positions(t))[2]
+        force = self.surface.force(t, tool_z)
+        if self.config.noise > 0:
+            force += self.config.noise * float(self.rng.standard_normal())
+        return force
+
+    def next_wakeup(self) -> float:
+        return min(self.next_sample, self.next_heartbeat)
+
+    def on_frame(self, now: float, frame: can.Message) -> list[can.Message]:
+        self.stats.rx += 1
+        return []
+
+    def on_timer(self, now: float) -> list[can.Message]:
+        out = []
+        if now >= self.next_sample:
+            out.append(self.codec.force(0.0, 0.0, self.measure(now), self.counter))
+            self.counter += 1
+            self.next_sample = self.t_first + self.counter / self.config.rate
+        if now >= self.next_heartbeat:
+            out.append(self.codec.heartbeat(HB_OPERATIONAL))
+            self.next_heartbeat += self.config.heartbeat_period
+        self.stats.tx += len(out)
+        return out

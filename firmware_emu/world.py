@@ -1,0 +1,48 @@
+"""The environment the tool touches: a surface with normal +z and a linear contact spring.
+
+The surface height is z(t) = z0 + step * round(sin(omega t)) (eq. 16 of the paper, read with the
+1 mm amplitude outside the rounding: z = 0.05 + 0.001 round(sin 5t); with the amplitude inside the
+rounding the surface would never move). This puts steps at t = 3.04 s and 3.25 s as in Figs. 5-6.
+The tool presses down on the surface; the contact force on the tool is k * penetration along +z.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+def round_half_away(x: float) -> float:
+    return math.floor(x + 0.5) if x >= 0 else -math.floor(-x + 0.5)
+
+
+@dataclass(frozen=True)
+class Surface:
+    height: float = 0.05  # m
+    step: float = 0.001  # m, amplitude of the step disturbance (0 = flat)
+    omega: float = 5.0  # rad/s of the sine inside the rounding
+    stiffness: float = 10_000.0  # N/m
+
+    def z(self, t: float) -> float:
+        if self.step == 0.0:
+            return self.height
+        return self.height + self.step * round_half_away(math.sin(self.omega * t))
+
+    def force(self, t: float, tool_z: float) -> float:
+        """Normal contact force on the tool (N, >= 0)."""
+        penetration = self.z(t) - tool_z
+        return self.stiffness * penetration if penetration > 0 else 0.0
+
+    def step_times(self, t_end: float) -> list[float]:
+        """Times in [0, t_end] at which the surface height steps."""
+        if self.step == 0.0:
+            return []
+        times = []
+        k = 0
+        while True:
+            base = 2 * math.pi * (k // 4) + (math.pi / 6, 5 * math.pi / 6, 7 * math.pi / 6, 11 * math.pi / 6)[k % 4]
+            t = base / self.omega
+            if t > t_end:
+                return times
+            times.append(t)
+            k += 1

@@ -1,0 +1,140 @@
+"""Build the nodes of an emulated arm from a scenario. Used by every runtime, so they run the same nodes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from firmware_emu.joint import JointConfig, JointNode
+from firmware_emu.sensor import SensorConfig, SensorNode
+from firmware_emu.world import Surface
+from hil.kinematics import ArmModel, KinematicsError
+from hil.plant import PlantState
+from hil.protocol import ArmCodec, ArmMapping, ProtocolError, SensorCodec
+from hil.scenario import Scenario, ScenarioError
+from hil.timing import max_frame_bits
+from master.control import ControlLaw, Gains
+from master.estimator import FrameEstimator, IdealEstimator
+from master.node import MasterConfig, MasterNode
+from master.schedulers import make_scheduler
+from master.tasks import TASKS, Task
+
+
+class RateError(ValueError):
+    """A message rate the bus cannot carry."""
+
+
+def arm_model(s: Scenario) -> ArmModel:
+    return _arm_model(str(s.urdf_path()), s.arm.tool_frame, s.arm.shoulder_frame, s.arm.elbow_frame,
+                      s.arm.wrist_frame, tuple(s.arm.orientation_reference_rpy), tuple(s.arm.elbow_reference))
+
+
+@lru_cache(maxsize=8)
+def _arm_model(urdf, tool, shoulder, elbow, wrist, rpy, elbow_ref) -> ArmModel:
+    return ArmModel(urdf, tool, shoulder, elbow, wrist, rpy, elbow_ref)
+
+
+def make_task(s: Scenario, name: str) -> Task:
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; choose from {', '.join(TASKS)}")
+    t = s.task
+    return Task(name=name, start=tuple(t.start), line_length=t.line_length, line_time=t.line_time,
+                osc_amplitude=t.osc_amplitude if name == "osc" else 0.0, osc_omega=t.osc_omega,
+                force_target=t.force_target if name == "force" else 0.0)
+
+
+def start_configuration(s: Scenario, arm: ArmModel) -> np.ndarray:
+    try:
+        return arm.inverse(np.array(s.task.start), np.array(s.arm.q_seed))
+    except KinematicsError as exc:
+        raise ScenarioError(f"{s.path}: task.start: unreachable from arm.q_seed ({exc})") from exc
+
+
+def surface(s: Scenario) -> Surface:
+    w = s.world
+    return Surface(height=w.surface_height, step=w.step, omega=w.omega, stiffness=w.stiffness)
+
+
+def arm_codec(s: Scenario) -> ArmCodec:
+    base = s.path.parent if s.path else None
+    try:
+        return ArmCodec(s.joints.node_ids, ArmMapping.from_dict(s.protocol), base=base)
+    except ProtocolError as exc:
+        raise ScenarioError(f"{s.path}: protocol: {exc}") from exc
+
+
+def sensor_codec(s: Scenario) -> SensorCodec:
+    return SensorCodec(base=s.path.parent if s.path else None)
+
+
+def bus_capacity(s: Scenario, codec: ArmCodec) -> float:
+    """Highest scheduled command rate (frames/s) the arm bus carries with worst-case bit stuffing:
+    command + turnaround + answer per slot, after the heartbeats' share of the bus."""
+    lengths = codec.frame_lengths()
+    bitrate = s.arm_bus.bitrate
+    slot = max_frame_bits(lengths["command"]) / bitrate
+    if s.joints.respond:
+        slot += s.joints.turnaround + max_frame_bits(lengths["state"]) / bitrate
+    hb_frames_per_s = len(s.joints.node_ids) / s.joints.heartbeat_period + 1 / s.master.heartbeat_period
+    hb_share = hb_frames_per_s * max_frame_bits(1) / bitrate
+    return (1.0 - hb_share) / slot
+
+
+def check_rate(s: Scenario, codec: ArmCodec, rate: float) -> None:
+    if not rate > 0:
+        raise RateError(f"rate must be > 0 msg/s, got {rate}")
+    capacity = bus_capacity(s, codec)
+    if rate > capacity:
+        answers = " + answer + turnaround" if s.joints.respond else ""
+        raise RateError(f"{rate:g} msg/s is more than the arm bus carries: at most {capacity:.0f} msg/s "
+                        f"(command{answers}, worst-case stuffing, at {s.arm_bus.bitrate} bit/s)")
+
+
+@dataclass
+class ArmNodes:
+    joints: list[JointNode]
+    sensor: SensorNode
+    master: MasterNode
+    plant: PlantState
+    arm: ArmModel
+    task: Task
+    surface: Surface
+    codec: ArmCodec
+    sensor_codec: SensorCodec
+
+    @property
+    def all(self):
+        return [self.master, *self.joints, self.sensor]
+
+
+def build_nodes(s: Scenario, task_name: str, scheme: str, rate: float, duration: float | None = None,
+                seed: int | None = None) -> ArmNodes:
+    task = make_task(s, task_name)
+    scheduler = make_scheduler(scheme, len(s.joints.node_ids))
+    codec = arm_codec(s)
+    check_rate(s, codec, rate)
+    scodec = sensor_codec(s)
+    arm = arm_model(s)
+    q0 = start_configuration(s, arm)
+    plant = PlantState(len(q0))
+    j = s.joints
+    joints = [JointNode(JointConfig(node_id=nid, index=i, accel=j.acceleration, max_velocity=j.max_velocity,
+                                    turnaround=j.turnaround, heartbeat_period=j.heartbeat_period,
+                                    watchdog_timeout=j.watchdog_timeout, sync_mode=scheduler.synchronized,
+                                    respond=j.respond, q0=float(q0[i])), codec, plant)
+              for i, nid in enumerate(j.node_ids)]
+    world = surface(s)
+    sensor = SensorNode(SensorConfig(rate=s.sensor.rate, noise=s.sensor.noise,
+                                     heartbeat_period=s.sensor.heartbeat_period,
+                                     seed=s.seed if seed is None else seed), scodec, arm, plant, world)
+    m = s.master
+    law = ControlLaw(arm, task, Gains(a=m.a, kp=m.kp, ki=m.ki, integral_limit=m.integral_limit),
+                     np.full(len(q0), j.max_velocity))
+    estimator = IdealEstimator(plant) if m.state == "ideal" else FrameEstimator(q0, j.acceleration)
+    master = MasterNode(MasterConfig(rate=rate, duration=s.task.duration if duration is None else duration,
+                                     heartbeat_period=m.heartbeat_period, heartbeat_timeout=m.heartbeat_timeout,
+                                     bringup_period=m.bringup_period, stiffness_model=s.world.stiffness),
+                        codec, scheduler, law, estimator, scodec)
+    return ArmNodes(joints, sensor, master, plant, arm, task, world, codec, scodec)

@@ -1,0 +1,95 @@
+"""A CAN bus as a medium: one frame on the wire at a time, lowest identifier wins arbitration.
+
+Sans-IO like the nodes: the runtime tells it the time. Frames submitted while the bus is busy wait;
+when the bus goes idle, the pending frame with the lowest arbitration priority value wins (identifier,
+then, for equal base identifiers, standard before extended); frames of equal priority go in
+submission order. A frame is delivered to every other node at its end-of-frame time, which is also
+its timestamp. Statistics: frames and bits per identifier, busy time, queueing delay.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+
+import can
+
+from hil.timing import frame_bits
+
+
+def priority(frame: can.Message) -> int:
+    """Arbitration order key: lower wins. Compares the 11-bit base id first, as the bus does."""
+    if frame.is_extended_id:
+        return ((frame.arbitration_id >> 18) << 19) | (1 << 18) | (frame.arbitration_id & 0x3FFFF)
+    return frame.arbitration_id << 19
+
+
+@dataclass
+class BusStats:
+    frames: int = 0
+    bits: int = 0
+    busy_time: float = 0.0
+    per_id: Counter = field(default_factory=Counter)
+    max_wait: float = 0.0  # longest time a frame waited for the bus
+    total_wait: float = 0.0
+
+    def load(self, duration: float) -> float:
+        return self.busy_time / duration if duration > 0 else 0.0
+
+
+class Medium:
+    def __init__(self, name: str, bitrate: float) -> None:
+        if bitrate <= 0:
+            raise ValueError("bitrate must be positive")
+        self.name = name
+        self.bitrate = float(bitrate)
+        self.stats = BusStats()
+        self._pending: list[tuple[int, int, float, can.Message, object]] = []
+        self._seq = 0
+        self.current: tuple[float, float, can.Message, object] | None = None  # start, end, frame, sender
+
+    def submit(self, now: float, frame: can.Message, sender: object = None) -> None:
+        heapq.heappush(self._pending, (priority(frame), self._seq, now, frame, sender))
+        self._seq += 1
+
+    @property
+    def idle(self) -> bool:
+        return self.current is None
+
+    @property
+    def queued(self) -> int:
+        return len(self._pending)
+
+    def next_event(self) -> float:
+        """End time of the frame on the wire, else inf (pending frames start at `try_start`)."""
+        return self.current[1] if self.current is not None else math.inf
+
+    def try_start(self, now: float) -> bool:
+        """If the bus is idle and frames are waiting, start the winner of arbitration at `now`."""
+        if self.current is not None or not self._pending:
+            return False
+        _, _, ready, frame, sender = heapq.heappop(self._pending)
+        bits = frame_bits(frame)
+        end = now + bits / self.bitrate
+        self.current = (now, end, frame, sender)
+        wait = now - ready
+        st = self.stats
+        st.frames += 1
+        st.bits += bits
+        st.busy_time += end - now
+        st.per_id[frame.arbitration_id] += 1
+        st.total_wait += wait
+        if wait > st.max_wait:
+            st.max_wait = wait
+        return True
+
+    def finish(self, now: float) -> tuple[can.Message, object] | None:
+        """The frame that ends at or before `now` (timestamped with its end time), else None."""
+        if self.current is None or self.current[1] > now:
+            return None
+        _, end, frame, sender = self.current
+        self.current = None
+        frame.timestamp = end
+        return frame, sender

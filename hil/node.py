@@ -1,0 +1,55 @@
+"""The sans-IO node interface every emulated device and the master implement.
+
+A node is given frames and the time, and returns the frames it wants to send (each tagged with the
+bus it goes on, in ``can.Message.channel``) and when it next wants to be woken. It opens no socket
+and reads no clock: a runtime owns both. The simulator drives nodes in virtual time; the live runtime
+drives the same nodes from python-can buses and the wall clock.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import can
+
+
+@dataclass
+class NodeStats:
+    rx: int = 0
+    tx: int = 0
+    unknown: int = 0  # frames with an identifier the node does not know
+    malformed: int = 0  # frames with a known identifier that could not be decoded
+    errors: list[str] = field(default_factory=list)  # first few malformed-frame messages
+
+    def bad_frame(self, error: Exception) -> None:
+        self.malformed += 1
+        if len(self.errors) < 10:
+            self.errors.append(str(error))
+
+
+class Node:
+    """Base class: override `start`, `on_frame`, `on_timer`, `next_wakeup`."""
+
+    name: str = "node"
+    channels: tuple[str, ...] = ()
+
+    def __init__(self) -> None:
+        self.stats = NodeStats()
+
+    def start(self, now: float) -> list[can.Message]:
+        return []
+
+    def on_frame(self, now: float, frame: can.Message) -> list[can.Message]:
+        return []
+
+    def on_timer(self, now: float) -> list[can.Message]:
+        return []
+
+    def next_wakeup(self) -> float:
+        return math.inf
+
+    @property
+    def finished(self) -> bool:
+        """True when the node has nothing more to do (the master, at the end of its run)."""
+        return False

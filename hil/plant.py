@@ -1,0 +1,67 @@
+"""The physical truth of the emulated arm: each joint's motion as an exact piecewise function of time.
+
+A joint-local velocity controller accelerates with constant acceleration toward its target velocity
+and then holds it. Between two commands its motion is therefore a `Segment`: a constant-acceleration
+phase followed by a constant-velocity phase, evaluated exactly at any time (no integration error).
+
+Each joint emulator owns its joint's segment and publishes it here whenever it changes; the sensor
+emulator reads joint positions from here to compute the contact force. In simulation the store is
+this plain object; the live runtime puts the same numbers in shared memory.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Segment:
+    t0: float
+    q0: float
+    v0: float
+    target: float
+    accel: float  # magnitude, > 0
+
+    @property
+    def t_reach(self) -> float:
+        """Time at which the target velocity is reached."""
+        return self.t0 + abs(self.target - self.v0) / self.accel
+
+    def at(self, t: float) -> tuple[float, float]:
+        """(position, velocity) at time t >= t0."""
+        dt = t - self.t0
+        dv = self.target - self.v0
+        ramp = abs(dv) / self.accel
+        if dt <= ramp:
+            a = self.accel if dv > 0 else -self.accel
+            return self.q0 + self.v0 * dt + 0.5 * a * dt * dt, self.v0 + a * dt
+        q_ramp = self.q0 + 0.5 * (self.v0 + self.target) * ramp
+        return q_ramp + self.target * (dt - ramp), self.target
+
+    def retarget(self, t: float, target: float) -> "Segment":
+        q, v = self.at(t)
+        return Segment(t, q, v, target, self.accel)
+
+
+class PlantState:
+    """Segments of all joints; positions and velocities of the whole arm at any time."""
+
+    def __init__(self, n: int) -> None:
+        self.segments: list[Segment | None] = [None] * n
+
+    def publish(self, index: int, segment: Segment) -> None:
+        self.segments[index] = segment
+
+    def state(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        q = np.empty(len(self.segments))
+        v = np.empty(len(self.segments))
+        for i, seg in enumerate(self.segments):
+            if seg is None:
+                raise RuntimeError(f"joint {i + 1} has published no state")
+            q[i], v[i] = seg.at(t)
+        return q, v
+
+    def positions(self, t: float) -> np.ndarray:
+        return self.state(t)[0]

@@ -1,0 +1,248 @@
+"""Roles to DBC messages: every frame of the arm and sensor buses is encoded and decoded here, by cantools.
+
+A scenario maps roles (command, state, heartbeat, ...) to message and signal names of a DBC file, so
+an arm with another protocol is a new DBC plus a new mapping, not new code. Message names may contain
+``{id}``, replaced by the node id.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import can
+import cantools
+
+from dbc import path as dbc_path
+
+# CANopen NMT commands and states, CiA 402 controlwords
+NMT_START, NMT_STOP, NMT_PREOP, NMT_RESET_NODE, NMT_RESET_COMM = 0x01, 0x02, 0x80, 0x81, 0x82
+HB_BOOTUP, HB_STOPPED, HB_OPERATIONAL, HB_PREOPERATIONAL = 0x00, 0x04, 0x05, 0x7F
+CW_SHUTDOWN, CW_SWITCH_ON, CW_ENABLE_OPERATION, CW_DISABLE_VOLTAGE, CW_FAULT_RESET = 0x06, 0x07, 0x0F, 0x00, 0x80
+
+
+class ProtocolError(ValueError):
+    """A DBC file or role mapping that does not fit."""
+
+
+class FrameError(ValueError):
+    """A frame with a known identifier that cannot be decoded (wrong length, bad content)."""
+
+
+@dataclass(frozen=True)
+class ArmMapping:
+    dbc: str = "arm.dbc"
+    command_message: str = "RPDO1_J{id}"
+    command_control: str = "Controlword"
+    command_velocity: str = "TargetVelocity"
+    state_message: str = "TPDO1_J{id}"
+    state_status: str = "Statusword"
+    state_position: str = "PositionActual"
+    state_velocity: str = "VelocityActual"
+    emcy_message: str = "EMCY_J{id}"
+    heartbeat_message: str = "HB_J{id}"
+    heartbeat_state: str = "NMTState"
+    master_heartbeat_message: str = "HB_Master"
+    sync_message: str = "SYNC"
+    nmt_message: str = "NMT"
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "ArmMapping":
+        names = {f.name for f in fields(cls)}
+        unknown = set(data) - names
+        if unknown:
+            raise ProtocolError(f"unknown protocol key(s): {', '.join(sorted(unknown))}")
+        return cls(**data)
+
+
+@dataclass(frozen=True)
+class SensorMapping:
+    dbc: str = "sensor.dbc"
+    force_message: str = "FT_Force"
+    force_signals: tuple[str, str, str] = ("Fx", "Fy", "Fz")
+    counter_signal: str = "Counter"
+    heartbeat_message: str = "HB_FT"
+
+
+def load_dbc(name: str, base: Path | None = None) -> cantools.database.can.Database:
+    """Load a DBC by path, relative to `base`, or by the name of a shipped file."""
+    candidates = [Path(name)] if Path(name).is_absolute() else (
+        ([base / name] if base else []) + [Path(name), dbc_path(name)])
+    for candidate in candidates:
+        if candidate.is_file():
+            try:
+                return cantools.database.load_file(str(candidate), database_format="dbc")
+            except Exception as exc:  # cantools raises several types for bad files
+                raise ProtocolError(f"{candidate}: not a valid DBC file: {exc}") from exc
+    raise ProtocolError(f"DBC file {name!r} not found")
+
+
+def _message(db, template: str, node_id: int | None = None):
+    name = template.format(id=node_id) if node_id is not None else template
+    try:
+        return db.get_message_by_name(name)
+    except KeyError:
+        raise ProtocolError(f"DBC has no message {name!r}") from None
+
+
+def _check_signals(message, *names: str) -> None:
+    have = {s.name for s in message.signals}
+    for name in names:
+        if name not in have:
+            raise ProtocolError(f"DBC message {message.name!r} has no signal {name!r}")
+
+
+class ArmCodec:
+    """Encode and decode the arm bus frames for joints with the given node ids (index 0..n-1)."""
+
+    def __init__(self, joint_ids, mapping: ArmMapping | None = None, channel: str = "arm",
+                 db=None, base: Path | None = None) -> None:
+        self.mapping = m = mapping or ArmMapping()
+        self.db = db if db is not None else load_dbc(m.dbc, base)
+        self.joint_ids = list(joint_ids)
+        self.channel = channel
+        self._command = [_message(self.db, m.command_message, i) for i in self.joint_ids]
+        self._state = [_message(self.db, m.state_message, i) for i in self.joint_ids]
+        self._emcy = [_message(self.db, m.emcy_message, i) for i in self.joint_ids]
+        self._heartbeat = [_message(self.db, m.heartbeat_message, i) for i in self.joint_ids]
+        self._master_hb = _message(self.db, m.master_heartbeat_message)
+        self._sync = _message(self.db, m.sync_message)
+        self._nmt = _message(self.db, m.nmt_message)
+        for msg in self._command:
+            _check_signals(msg, m.command_control, m.command_velocity)
+        for msg in self._state:
+            _check_signals(msg, m.state_status, m.state_position, m.state_velocity)
+        for msg in [*self._heartbeat, self._master_hb]:
+            _check_signals(msg, m.heartbeat_state)
+        # identifier -> (kind, joint index, cantools message)
+        self._by_id: dict[int, tuple[str, int, object]] = {}
+        for kind, msgs in (("command", self._command), ("state", self._state), ("emcy", self._emcy),
+                           ("heartbeat", self._heartbeat)):
+            for index, msg in enumerate(msgs):
+                self._by_id[msg.frame_id] = (kind, index, msg)
+        self._by_id[self._master_hb.frame_id] = ("master_heartbeat", -1, self._master_hb)
+        self._by_id[self._sync.frame_id] = ("sync", -1, self._sync)
+        self._by_id[self._nmt.frame_id] = ("nmt", -1, self._nmt)
+        vel = self._command[0].get_signal_by_name(m.command_velocity)
+        self.velocity_range = (vel.minimum if vel.minimum is not None else -math.inf,
+                               vel.maximum if vel.maximum is not None else math.inf)
+
+    def _frame(self, msg, values: dict) -> can.Message:
+        return can.Message(arbitration_id=msg.frame_id, data=msg.encode(values), is_extended_id=msg.is_extended_frame,
+                           channel=self.channel)
+
+    def command(self, index: int, controlword: int, velocity: float) -> can.Message:
+        m = self.mapping
+        return self._frame(self._command[index], {m.command_control: controlword, m.command_velocity: velocity})
+
+    def state(self, index: int, status: int, position: float, velocity: float) -> can.Message:
+        m = self.mapping
+        vel_signal = self._state[index].get_signal_by_name(m.state_velocity)
+        lo = vel_signal.minimum if vel_signal.minimum is not None else -math.inf
+        hi = vel_signal.maximum if vel_signal.maximum is not None else math.inf
+        return self._frame(self._state[index], {m.state_status: status, m.state_position: position,
+                                                m.state_velocity: min(max(velocity, lo), hi)})
+
+    def emcy(self, index: int, error_code: int, reason: int, detail: float = 0.0) -> can.Message:
+        msg = self._emcy[index]
+        values = {"ErrorCode": error_code, "ErrorRegister": 0x01 if error_code else 0, "Reason": reason,
+                  "Detail": detail}
+        encoded = {}
+        for sig in msg.signals:
+            value = values.get(sig.name, 0)
+            if sig.minimum is not None and sig.maximum is not None:
+                value = min(max(value, sig.minimum), sig.maximum)
+            encoded[sig.name] = value
+        return self._frame(msg, encoded)
+
+    def kind_of(self, frame_id: int) -> tuple[str, int] | None:
+        """(kind, joint index) of an identifier, None if unknown."""
+        entry = self._by_id.get(frame_id)
+        return None if entry is None else (entry[0], entry[1])
+
+    def heartbeat(self, index: int, state: int) -> can.Message:
+        return self._frame(self._heartbeat[index], {self.mapping.heartbeat_state: state})
+
+    def master_heartbeat(self, state: int) -> can.Message:
+        return self._frame(self._master_hb, {self.mapping.heartbeat_state: state})
+
+    def sync(self) -> can.Message:
+        return self._frame(self._sync, {})
+
+    def nmt(self, command: int, node_id: int = 0) -> can.Message:
+        sigs = self._nmt.signals
+        return self._frame(self._nmt, {sigs[0].name: command, sigs[1].name: node_id})
+
+    def decode(self, frame: can.Message):
+        """(kind, joint index, values) of a frame; None for an identifier this codec does not know.
+
+        Raises FrameError for a known identifier whose frame cannot be decoded."""
+        entry = self._by_id.get(frame.arbitration_id)
+        if entry is None or frame.is_extended_id != entry[2].is_extended_frame:
+            return None
+        kind, index, msg = entry
+        if frame.is_remote_frame or frame.is_error_frame or frame.dlc != msg.length:
+            raise FrameError(f"0x{frame.arbitration_id:03X}: expected {msg.length} data bytes, got {frame.dlc}")
+        try:
+            values = msg.decode(bytes(frame.data), decode_choices=False)
+        except Exception as exc:
+            raise FrameError(f"0x{frame.arbitration_id:03X}: {exc}") from exc
+        return kind, index, values
+
+    def command_fields(self, values: dict) -> tuple[int, float]:
+        m = self.mapping
+        return int(values[m.command_control]), float(values[m.command_velocity])
+
+    def state_fields(self, values: dict) -> tuple[int, float, float]:
+        m = self.mapping
+        return int(values[m.state_status]), float(values[m.state_position]), float(values[m.state_velocity])
+
+    def nmt_fields(self, values: dict) -> tuple[int, int]:
+        sigs = self._nmt.signals
+        return int(values[sigs[0].name]), int(values[sigs[1].name])
+
+    def heartbeat_state(self, values: dict) -> int:
+        return int(values[self.mapping.heartbeat_state])
+
+    def frame_lengths(self) -> dict[str, int]:
+        """Data lengths of the command, state and sync frames (for bus capacity planning)."""
+        return {"command": self._command[0].length, "state": self._state[0].length, "sync": self._sync.length}
+
+
+class SensorCodec:
+    """Encode and decode the F/T sensor bus frames."""
+
+    def __init__(self, mapping: SensorMapping | None = None, channel: str = "sensor", base: Path | None = None):
+        self.mapping = m = mapping or SensorMapping()
+        self.db = load_dbc(m.dbc, base)
+        self.channel = channel
+        self._force = _message(self.db, m.force_message)
+        _check_signals(self._force, *m.force_signals)
+        self._hb = _message(self.db, m.heartbeat_message)
+        self.force_id = self._force.frame_id
+        self.heartbeat_id = self._hb.frame_id
+
+    def force(self, fx: float, fy: float, fz: float, counter: int) -> can.Message:
+        values = dict(zip(self.mapping.force_signals, (fx, fy, fz)))
+        for s in self._force.signals:
+            if s.name in values:
+                values[s.name] = min(max(values[s.name], s.minimum), s.maximum)
+        values.setdefault(self.mapping.counter_signal, counter & 0xFF)
+        for s in self._force.signals:
+            values.setdefault(s.name, 0)
+        return can.Message(arbitration_id=self._force.frame_id, data=self._force.encode(values),
+                           is_extended_id=False, channel=self.channel)
+
+    def heartbeat(self, state: int) -> can.Message:
+        return can.Message(arbitration_id=self._hb.frame_id, data=self._hb.encode({self._hb.signals[0].name: state}),
+                           is_extended_id=False, channel=self.channel)
+
+    def decode_force(self, frame: can.Message) -> tuple[float, float, float] | None:
+        """Force (N) of a force frame; None for other frames. Raises FrameError for a malformed one."""
+        if frame.arbitration_id != self._force.frame_id or frame.is_extended_id:
+            return None
+        if frame.is_remote_frame or frame.dlc != self._force.length:
+            raise FrameError(f"0x{frame.arbitration_id:03X}: expected {self._force.length} data bytes")
+        values = self._force.decode(bytes(frame.data), decode_choices=False)
+        return tuple(float(values[s]) for s in self.mapping.force_signals)

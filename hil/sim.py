@@ -1,0 +1,105 @@
+"""Discrete-event runtime: all nodes in one process, a virtual clock, the timing model as the bus.
+
+Each step advances the clock to the earliest of: a frame ending on a medium, a node's wake-up, a
+probe. At one instant, frames are delivered first (in medium order), then due timers fire (in node
+order), then probes run, then every idle medium starts its arbitration winner. Nothing depends on
+the wall clock or on hash order, so a scenario and seed give bit-identical results.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import can
+
+from hil.medium import Medium
+from hil.node import Node
+
+
+@dataclass
+class Probe:
+    period: float
+    fn: Callable[[float], None]
+    t0: float = 0.0
+    count: int = 0
+
+    @property
+    def next_time(self) -> float:
+        return self.t0 + self.count * self.period
+
+
+class Simulation:
+    def __init__(self, nodes: list[Node], media: list[Medium], t_start: float = 0.0,
+                 t_end: float = math.inf, frame_hook: Callable[[can.Message, object], None] | None = None,
+                 done: Callable[[], bool] | None = None):
+        self.nodes = list(nodes)
+        self.media = {m.name: m for m in media}
+        self.now = t_start
+        self.t_end = t_end
+        self.probes: list[Probe] = []
+        self.frame_hook = frame_hook
+        self.done = done
+        self.subscribers: dict[str, list[Node]] = {name: [] for name in self.media}
+        for node in self.nodes:
+            for channel in node.channels:
+                if channel not in self.media:
+                    raise ValueError(f"node {node.name} is on bus {channel!r}, which does not exist")
+                self.subscribers[channel].append(node)
+        self.events = 0
+
+    def add_probe(self, period: float, fn: Callable[[float], None], t0: float = 0.0) -> None:
+        self.probes.append(Probe(period, fn, t0))
+
+    def _submit(self, node: Node, frames: list[can.Message]) -> None:
+        for frame in frames:
+            channel = frame.channel or node.channels[0]
+            frame.channel = channel
+            self.media[channel].submit(self.now, frame, node)
+
+    def run(self, until: float | None = None) -> None:
+        """Run until `done()` holds and the buses are drained, or until `until` / t_end."""
+        t_stop = self.t_end if until is None else min(until, self.t_end)
+        media = list(self.media.values())
+        nodes = self.nodes
+        if self.events == 0:
+            for node in nodes:
+                self._submit(node, node.start(self.now))
+            for medium in media:
+                medium.try_start(self.now)
+        while True:
+            t_bus = min(m.next_event() for m in media)
+            t_node = min(n.next_wakeup() for n in nodes)
+            t_probe = min((p.next_time for p in self.probes), default=math.inf)
+            t = min(t_bus, t_node, t_probe)
+            if t == math.inf or t > t_stop:
+                if t_stop != math.inf:
+                    self.now = t_stop
+                return
+            if self.done is not None and self.done() and all(m.idle and m.queued == 0 for m in media):
+                return
+            self.now = t
+            self.events += 1
+            if t_bus <= t:
+                for medium in media:
+                    delivered = medium.finish(t)
+                    if delivered is None:
+                        continue
+                    frame, sender = delivered
+                    if self.frame_hook is not None:
+                        self.frame_hook(frame, sender)
+                    for node in self.subscribers[medium.name]:
+                        if node is not sender:
+                            self._submit(node, node.on_frame(t, frame))
+            if t_node <= t:
+                for node in nodes:
+                    if node.next_wakeup() <= t:
+                        self._submit(node, node.on_timer(t))
+            if t_probe <= t:
+                for probe in self.probes:
+                    if probe.next_time <= t:
+                        probe.fn(probe.next_time)
+                        probe.count += 1
+            for medium in media:
+                medium.try_start(t)

@@ -1,0 +1,100 @@
+"""One simulated experiment: build the arm from a scenario, run it in virtual time, compute metrics,
+and write them (``metrics.json``, ``timeseries.csv``, ``choices.csv``)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hil.assemble import ArmNodes, build_nodes
+from hil.medium import Medium
+from hil.metrics import Recorder, rmsd
+from hil.scenario import Scenario
+from hil.sim import Simulation
+
+STARTUP = 0.05  # s of virtual time before t = 0 for boot-up and the CiA 402 enable sequence
+DRAIN = 0.05  # s after the end of the task for the stop sequence
+
+
+@dataclass
+class SimResult:
+    metrics: dict
+    series: dict[str, np.ndarray]
+    choices: list[tuple[float, int, float]]
+    nodes: ArmNodes
+
+
+def simulate(s: Scenario, task: str, scheme: str, rate: float, duration: float | None = None,
+             seed: int | None = None, record: bool = True) -> SimResult:
+    nodes = build_nodes(s, task, scheme, rate, duration, seed)
+    duration = nodes.master.config.duration
+    arm_bus = Medium(nodes.codec.channel, s.arm_bus.bitrate)
+    sensor_bus = Medium(nodes.sensor_codec.channel, s.sensor_bus.bitrate)
+    sim = Simulation(nodes.all, [arm_bus, sensor_bus], t_start=-STARTUP, t_end=duration + DRAIN,
+                     done=lambda: nodes.master.finished)
+    recorder = Recorder(nodes.arm, nodes.plant, nodes.task, nodes.surface)
+    sim.add_probe(s.sample_period, recorder, t0=0.0)
+
+    def snapshot():
+        return arm_bus.stats.busy_time, arm_bus.stats.frames, sensor_bus.stats.frames
+
+    sim.run(until=0.0)
+    b0, f0, s0 = snapshot()
+    sim.run(until=duration - 1e-12)  # samples in [0, duration)
+    b1, f1, s1 = snapshot()
+    sim.probes.clear()
+    sim.run()
+    series = recorder.arrays()
+    master = nodes.master
+    run_choices = [c for c in master.log.choices if 0.0 <= c[0] < duration]
+    counts = [0] * len(nodes.joints)
+    syncs = 0
+    for _, joint, _ in run_choices:
+        if joint < 0:
+            syncs += 1
+        else:
+            counts[joint] += 1
+    metrics = {"task": task, "scheme": scheme.upper(), "rate": rate, "duration": duration,
+               "scenario": s.name, "seed": s.seed if seed is None else seed, **rmsd(nodes.task, series, s.stability.settle)}
+    threshold = getattr(s.stability, task)
+    metrics.update({
+        "stable": bool(master.fault is None and math.isfinite(metrics["rmsd"]) and metrics["rmsd"] <= threshold),
+        "stable_threshold": threshold,
+        "bus_load": (b1 - b0) / duration,
+        "achieved_rate": len(run_choices) / duration,
+        "commands_per_joint": counts,
+        "sync_frames": syncs,
+        "frames": {"arm": f1 - f0, "sensor": s1 - s0},
+        "bus_max_wait_s": arm_bus.stats.max_wait,
+        "fault": master.fault,
+        "events": [f"{t:.6f} {text}" for t, text in master.log.events],
+        "emcy": sum(j.emcy_sent for j in nodes.joints),
+        "malformed_frames": sum(n.stats.malformed for n in nodes.all),
+    })
+    return SimResult(metrics, series, master.log.choices, nodes)
+
+
+def _g(x: float) -> str:
+    return f"{x:.9g}"
+
+
+def write_outputs(result: SimResult, out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(result.metrics, indent=2, sort_keys=True) + "\n")
+    ser = result.series
+    with open(out / "timeseries.csv", "w", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(["t", "x", "y", "z", "alpha", "beta", "gamma", "phi",
+                    "err_x", "err_y", "err_z", "err_alpha", "err_beta", "err_gamma", "err_phi", "force"])
+        for t, p, e, f in zip(ser["t"], ser["p"], ser["err"], ser["force"]):
+            w.writerow([_g(t), *map(_g, p), *map(_g, e), _g(f)])
+    with open(out / "choices.csv", "w", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(["t", "joint", "command"])  # joint 1..n, 0 = SYNC
+        for t, joint, value in result.choices:
+            w.writerow([_g(t), joint + 1, _g(value)])

@@ -1,0 +1,229 @@
+"""The master: control loop and command scheduler, as a sans-IO node on the arm and sensor buses.
+
+Phases:
+1. bring-up: NMT start to all nodes, then the CiA 402 enable sequence (shutdown, switch on, enable
+   operation) to every joint; waits until every joint's statusword says "operation enabled";
+2. run: one scheduled frame per bus slot, at t_k = k / rate from t = 0 to the end of the run;
+3. stop: zero velocity to every joint (plus SYNC in synchronized mode), then done.
+
+It sends its own heartbeat (the joints' watchdogs listen to it) and watches the joints' heartbeats:
+a joint silent for longer than `heartbeat_timeout` stops the arm and ends the run with a fault.
+The master never reads the plant truth for control unless given an `IdealEstimator`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from firmware_emu.cia402 import DriveState, state_of
+from hil.node import Node
+from hil.protocol import (CW_ENABLE_OPERATION, CW_SHUTDOWN, CW_SWITCH_ON, HB_OPERATIONAL, NMT_START,
+                          ArmCodec, FrameError, SensorCodec)
+from master.control import ControlLaw
+from master.schedulers import Action, Scheduler
+
+
+@dataclass(frozen=True)
+class MasterConfig:
+    rate: float  # scheduled frames per second (commands + SYNC)
+    duration: float  # s of task time
+    heartbeat_period: float = 0.1
+    heartbeat_timeout: float = 0.35  # a joint heartbeat older than this stops the arm
+    bringup_period: float = 0.001  # s between bring-up and stop frames
+    enable_timeout: float = 1.0  # s for all joints to reach operation enabled
+    stiffness_model: float = 10_000.0  # N/m, contact model used by scheme D's force predictor
+
+
+@dataclass
+class MasterLog:
+    choices: list[tuple[float, int, float]] = field(default_factory=list)  # (t, joint or -1 SYNC, value)
+    events: list[tuple[float, str]] = field(default_factory=list)
+    forces: list[tuple[float, float]] = field(default_factory=list)  # (t, measured force)
+
+
+class MasterNode(Node):
+    name = "master"
+
+    def __init__(self, config: MasterConfig, codec: ArmCodec, scheduler: Scheduler, law: ControlLaw,
+                 estimator, sensor_codec: SensorCodec | None = None) -> None:
+        super().__init__()
+        self.config = config
+        self.codec = codec
+        self.sensor_codec = sensor_codec
+        self.scheduler = scheduler
+        self.law = law
+        self.estimator = estimator
+        self.n = scheduler.n
+        self.slot_period = 1.0 / config.rate
+        self.channels = (codec.channel,) + ((sensor_codec.channel,) if sensor_codec else ())
+        self.phase = "idle"
+        self.fault: str | None = None
+        self.log = MasterLog()
+        self.u_sent = np.zeros(self.n)
+        self.latched = np.zeros(self.n)
+        self.drive = [DriveState.SWITCH_ON_DISABLED] * self.n
+        self.hb_deadline = np.full(self.n, math.inf)
+        self.force = 0.0
+        self.integral = 0.0
+        self._last_force_t: float | None = None
+        self._queue: list[can.Message] = []  # bring-up / stop frames, one per bringup_period
+        self._next_queued = math.inf
+        self._next_hb = math.inf
+        self._slot = 0
+        self._next_slot = math.inf
+        self._enable_deadline = math.inf
+
+    # -- context for the schedulers ------------------------------------------------------------
+    def control(self, t: float):
+        return self.law(t, self.estimator.positions(t), self.force, self.integral)
+
+    def predicted_control(self, t_apply: float):
+        t_now = self._slot * self.slot_period
+        q_pred = self.estimator.positions(t_apply)
+        force, integral = self.force, self.integral
+        if self.law.task.is_force:
+            z_now = self.law.arm.tool_position(self.estimator.positions(t_now))[2]
+            z_pred = self.law.arm.tool_position(q_pred)[2]
+            force = max(0.0, self.force + self.config.stiffness_model * (z_now - z_pred))
+            integral = self.integral + (self.law.task.force_target - self.force) * (t_apply - t_now)
+        return self.law(t_apply, q_pred, force, integral)
+
+    # -- node interface ------------------------------------------------------------------------
+    def start(self, now: float) -> list[can.Message]:
+        self.phase = "bringup"
+        self.hb_deadline[:] = now + self.config.heartbeat_timeout
+        self._next_hb = now
+        for cw in (CW_SHUTDOWN, CW_SWITCH_ON, CW_ENABLE_OPERATION):
+            self._queue.extend(self.codec.command(i, cw, 0.0) for i in range(self.n))
+        self._next_queued = now + self.config.bringup_period
+        self._enable_deadline = now + self.config.enable_timeout
+        return [self.codec.nmt(NMT_START, 0)]
+
+    @property
+    def finished(self) -> bool:
+        return self.phase == "done"
+
+    def next_wakeup(self) -> float:
+        if self.phase == "done":
+            return math.inf
+        hb = float(self.hb_deadline.min()) if self.phase in ("bringup", "run") else math.inf
+        return min(self._next_hb, self._next_queued, self._next_slot, hb, self._enable_deadline)
+
+    def on_frame(self, now: float, frame: can.Message) -> list[can.Message]:
+        self.stats.rx += 1
+        if self.sensor_codec is not None and frame.channel == self.sensor_codec.channel:
+            self._sensor_frame(now, frame)
+            return []
+        try:
+            decoded = self.codec.decode(frame)
+        except FrameError as exc:
+            self.stats.bad_frame(exc)
+            return []
+        if decoded is None:
+            self.stats.unknown += 1
+            return []
+        kind, index, values = decoded
+        if kind == "state":
+            status, position, velocity = self.codec.state_fields(values)
+            self.estimator.on_state(now, index, position, velocity)
+            self.drive[index] = state_of(status) or self.drive[index]
+            if self.phase == "bringup":
+                self._check_ready(now)
+        elif kind == "heartbeat":
+            self.hb_deadline[index] = now + self.config.heartbeat_timeout
+        elif kind == "emcy":
+            self.log.events.append((now, f"EMCY from joint {self.codec.joint_ids[index]}: "
+                                         f"code 0x{int(values.get('ErrorCode', 0)):04X} "
+                                         f"reason {int(values.get('Reason', 0))}"))
+        return []
+
+    def _sensor_frame(self, now: float, frame: can.Message) -> None:
+        try:
+            force = self.sensor_codec.decode_force(frame)
+        except FrameError as exc:
+            self.stats.bad_frame(exc)
+            return
+        if force is None:
+            return
+        self.force = force[2]
+        if self.phase == "run" and self.law.task.is_force:
+            if self._last_force_t is not None:
+                limit = self.law.gains.integral_limit
+                f_err = self.law.task.force_target - self.force
+                self.integral = min(max(self.integral + f_err * (now - self._last_force_t), -limit), limit)
+            self._last_force_t = now
+        self.log.forces.append((now, self.force))
+
+    def on_timer(self, now: float) -> list[can.Message]:
+        out: list[can.Message] = []
+        if now >= self._next_hb:
+            out.append(self.codec.master_heartbeat(HB_OPERATIONAL))
+            self._next_hb = now + self.config.heartbeat_period if self.phase != "stop" else math.inf
+        if self.phase in ("bringup", "run"):
+            late = np.flatnonzero(self.hb_deadline <= now)
+            if late.size:
+                ids = ", ".join(str(self.codec.joint_ids[i]) for i in late)
+                self._stop(now, f"heartbeat lost from joint(s) {ids}")
+        if self.phase == "bringup" and not self._check_ready(now) and now >= self._enable_deadline:
+            self._stop(now, "joints did not reach operation enabled in time")
+        if self.phase == "run" and now >= self._next_slot:
+            if self._next_slot >= self.config.duration:
+                self._stop(now, None)
+            else:
+                out.append(self._run_slot(self._next_slot))
+                self._slot += 1
+                self._next_slot = self._slot * self.slot_period
+        if self._queue and now >= self._next_queued:
+            out.append(self._queue.pop(0))
+            self._next_queued = now + self.config.bringup_period if self._queue else math.inf
+            if not self._queue and self.phase == "stop":
+                self.phase = "done"
+        self.stats.tx += len(out)
+        return out
+
+    def _check_ready(self, now: float) -> bool:
+        """Enter the run phase once every joint is enabled; the first slot is the next k / rate >= 0."""
+        if self._queue or not all(d is DriveState.OPERATION_ENABLED for d in self.drive):
+            return False
+        self.phase = "run"
+        self._enable_deadline = math.inf
+        self._slot = max(0, math.ceil(now * self.config.rate - 1e-9))
+        self._next_slot = self._slot * self.slot_period
+        return True
+
+    def _run_slot(self, t: float) -> can.Message:
+        action: Action = self.scheduler.next(self, t)
+        self.log.choices.append((t, action.joint, action.value))
+        if action.joint < 0:
+            for i in range(self.n):
+                self.estimator.on_applied(t, i, self.latched[i])
+            return self.codec.sync()
+        value = action.value
+        if not math.isfinite(value):
+            self._stop(t, f"control law produced a non-finite command for joint {action.joint + 1}")
+            value = 0.0
+        self.u_sent[action.joint] = value
+        if self.scheduler.synchronized:
+            self.latched[action.joint] = value
+        else:
+            self.estimator.on_applied(t, action.joint, value)
+        return self.codec.command(action.joint, CW_ENABLE_OPERATION, value)
+
+    def _stop(self, now: float, reason: str | None) -> None:
+        """Command every joint to zero (then SYNC if latched), and finish."""
+        if self.phase in ("stop", "done"):
+            return
+        if reason:
+            self.fault = reason
+            self.log.events.append((now, f"stopping the arm: {reason}"))
+        self.phase = "stop"
+        self._next_slot = math.inf
+        self._enable_deadline = math.inf
+        self._queue = [self.codec.command(i, CW_ENABLE_OPERATION, 0.0) for i in range(self.n)]
+        if self.scheduler.synchronized:
+            self._queue.append(self.codec.sync())
+        self._next_queued = now

@@ -1,0 +1,117 @@
+"""Command ordering schemes: which joint gets the next bus slot, and with what command.
+
+A scheduler is asked once per bus slot. It returns `Action(joint, value)`, or `SYNC` for a SYNC
+broadcast slot. It gets the control law through a context object:
+
+- ``ctx.n``: number of joints; ``ctx.slot_period``: seconds between slots;
+- ``ctx.control(t)``: (u, J) from the current state estimate at time t;
+- ``ctx.predicted_control(t_apply)``: (u, J) for the state and time at which a command will act;
+- ``ctx.u_sent``: the last command sent to each joint (the paper's theta_dot_old).
+
+Schemes (Section IV-A of the paper):
+    A  sequential, same control: u computed once per cycle of n slots, u_1..u_n sent in turn.
+    B  sequential, updated control: u recomputed every slot, joints in turn.
+    C  synchronized: n command slots (joints latch), then one SYNC slot; u recomputed every slot.
+    D  synchronized predictive: as C, each command computed for the state and time of its SYNC.
+    E  optimized ordering: every slot, E = W J diag(u - u_old); send u_k for the column of largest norm.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+
+class Action(NamedTuple):
+    joint: int  # 0-based joint index, -1 for SYNC
+    value: float = 0.0
+
+
+SYNC = Action(-1, 0.0)
+
+
+class Scheduler:
+    name = "?"
+    synchronized = False  # joints latch commands until SYNC
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.slot = 0
+
+    def next(self, ctx, t: float) -> Action:
+        raise NotImplementedError
+
+
+class SequentialSameControl(Scheduler):
+    name = "A"
+
+    def next(self, ctx, t):
+        k = self.slot
+        if k == 0:
+            self.u = ctx.control(t)[0]
+        self.slot = (k + 1) % self.n
+        return Action(k, float(self.u[k]))
+
+
+class SequentialUpdatedControl(Scheduler):
+    name = "B"
+
+    def next(self, ctx, t):
+        k = self.slot
+        self.slot = (k + 1) % self.n
+        return Action(k, float(ctx.control(t)[0][k]))
+
+
+class Synchronized(Scheduler):
+    name = "C"
+    synchronized = True
+
+    def command(self, ctx, t, k):
+        return ctx.control(t)[0][k]
+
+    def next(self, ctx, t):
+        k = self.slot
+        self.slot = (k + 1) % (self.n + 1)
+        if k == self.n:
+            return SYNC
+        return Action(k, float(self.command(ctx, t, k)))
+
+
+class SynchronizedPredictive(Synchronized):
+    name = "D"
+
+    def command(self, ctx, t, k):
+        t_apply = t + (self.n - k) * ctx.slot_period  # the SYNC slot of this cycle
+        return ctx.predicted_control(t_apply)[0][k]
+
+
+class OptimizedOrdering(Scheduler):
+    """Scheme E, eqs. 8-11, with a diagonal weight W (identity in the paper)."""
+
+    name = "E"
+
+    def __init__(self, n: int, weights=None) -> None:
+        super().__init__(n)
+        self.weights = None if weights is None else np.asarray(weights, dtype=float)[:, None]
+
+    def scores(self, u: np.ndarray, jac: np.ndarray, u_old: np.ndarray) -> np.ndarray:
+        """||e_i|| for every joint: column norms of W J diag(u - u_old)."""
+        wj = jac if self.weights is None else self.weights * jac
+        return np.abs(u - u_old) * np.sqrt(np.einsum("ij,ij->j", wj, wj))
+
+    def next(self, ctx, t):
+        u, jac = ctx.control(t)
+        k = int(np.argmax(self.scores(u, jac, ctx.u_sent)))
+        return Action(k, float(u[k]))
+
+
+SCHEMES = {"A": SequentialSameControl, "B": SequentialUpdatedControl, "C": Synchronized,
+           "D": SynchronizedPredictive, "E": OptimizedOrdering}
+
+
+def make_scheduler(name: str, n: int) -> Scheduler:
+    try:
+        return SCHEMES[name.upper()](n)
+    except KeyError:
+        raise ValueError(f"unknown scheme {name!r}; choose from {', '.join(SCHEMES)}") from None
