@@ -34,7 +34,7 @@ class Segment:
         dt = t - self.t0
         dv = self.target - self.v0
         ramp = abs(dv) / self.accel
-        if dt <= ramp:
+        if dt < ramp:
             a = self.accel if dv > 0 else -self.accel
             return self.q0 + self.v0 * dt + 0.5 * a * dt * dt, self.v0 + a * dt
         q_ramp = self.q0 + 0.5 * (self.v0 + self.target) * ramp

@@ -59,7 +59,7 @@ def rpy_of(rot: np.ndarray) -> tuple[float, float, float]:
 
 def _fmt(x: float) -> str:
     value = 0.0 if abs(x) < 1e-12 else x
-    return f"{value:.12g}"
+    return repr(float(value))
 
 
 def urdf_from_dh(name: str, rows, tool_frame: str = "tool") -> str:

@@ -8,7 +8,7 @@
   <joint name="base_mount1_joint" type="fixed">
     <parent link="base"/>
     <child link="base_mount1"/>
-    <origin xyz="0.274 0 0" rpy="0 0 1.57079632679"/>
+    <origin xyz="0.274 0.0 0.0" rpy="0.0 0.0 1.5707963267948966"/>
   </joint>
   <link name="base_mount2">
     <inertial><origin xyz="0 0 0"/><mass value="1.0"/><inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.01"/></inertial>
@@ -16,7 +16,7 @@
   <joint name="base_mount2_joint" type="fixed">
     <parent link="base_mount1"/>
     <child link="base_mount2"/>
-    <origin xyz="0 0 0" rpy="1.57079632679 0 0"/>
+    <origin xyz="0.0 0.0 0.0" rpy="1.5707963267948966 0.0 0.0"/>
   </joint>
   <link name="link1">
     <inertial><origin xyz="0 0 0"/><mass value="1.0"/><inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.01"/></inertial>
@@ -24,9 +24,9 @@
   <joint name="joint1" type="revolute">
     <parent link="base_mount2"/>
     <child link="link1"/>
-    <origin xyz="0 0 0" rpy="0 0 0"/>
+    <origin xyz="0.0 0.0 0.0" rpy="0.0 0.0 0.0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-6.28318530718" upper="6.28318530718" velocity="2" effort="100"/>
+    <limit lower="-6.283185307179586" upper="6.283185307179586" velocity="2.0" effort="100.0"/>
   </joint>
   <link name="link2">
     <inertial><origin xyz="0 0 0"/><mass value="1.0"/><inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.01"/></inertial>
@@ -34,9 +34,9 @@
   <joint name="joint2" type="revolute">
     <parent link="link1"/>
     <child link="link2"/>
-    <origin xyz="0 0 0" rpy="1.57079632679 0 3.14159265359"/>
+    <origin xyz="0.0 0.0 0.0" rpy="1.5707963267948966 0.0 3.141592653589793"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-6.28318530718" upper="6.28318530718" velocity="2" effort="100"/>
+    <limit lower="-6.283185307179586" upper="6.283185307179586" velocity="2.0" effort="100.0"/>
   </joint>
   <link name="link3">
     <inertial><origin xyz="0 0 0"/><mass value="1.0"/><inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.01"/></inertial>
@@ -44,9 +44,9 @@
   <joint name="joint3" type="revolute">
     <parent link="link2"/>
     <child link="link3"/>
-    <origin xyz="0 0.313 0" rpy="1.57079632679 0 3.14159265359"/>
+    <origin xyz="0.0 0.313 0.0" rpy="1.5707963267948966 0.0 3.141592653589793"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-6.28318530718" upper="6.28318530718" velocity="2" effort="100"/>
+    <limit lower="-6.283185307179586" upper="6.283185307179586" velocity="2.0" effort="100.0"/>
   </joint>
   <link name="link4">
     <inertial><origin xyz="0 0 0"/><mass value="1.0"/><inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.01"/></inertial>
@@ -54,9 +54,9 @@
   <joint name="joint4" type="revolute">
     <parent link="link3"/>
     <child link="link4"/>
-    <origin xyz="0 0 0" rpy="1.57079632679 0 3.14159265359"/>
+    <origin xyz="0.0 0.0 0.0" rpy="1.5707963267948966 0.0 3.141592653589793"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-6.28318530718" upper="6.28318530718" velocity="2" effort="100"/>
+    <limit lower="-6.283185307179586" upper="6.283185307179586" velocity="2.0" effort="100.0"/>
   </joint>
   <link name="link5">
     <inertial><origin xyz="0 0 0"/><mass value="1.0"/><inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.01"/></inertial>
@@ -64,9 +64,9 @@
   <joint name="joint5" type="revolute">
     <parent link="link4"/>
     <child link="link5"/>
-    <origin xyz="0 0.2665 0" rpy="1.57079632679 0 3.14159265359"/>
+    <origin xyz="0.0 0.2665 0.0" rpy="1.5707963267948966 0.0 3.141592653589793"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-6.28318530718" upper="6.28318530718" velocity="2" effort="100"/>
+    <limit lower="-6.283185307179586" upper="6.283185307179586" velocity="2.0" effort="100.0"/>
   </joint>
   <link name="link6">
     <inertial><origin xyz="0 0 0"/><mass value="1.0"/><inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.01"/></inertial>
@@ -74,9 +74,9 @@
   <joint name="joint6" type="revolute">
     <parent link="link5"/>
     <child link="link6"/>
-    <origin xyz="0 0 0" rpy="1.57079632679 0 3.14159265359"/>
+    <origin xyz="0.0 0.0 0.0" rpy="1.5707963267948966 0.0 3.141592653589793"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-6.28318530718" upper="6.28318530718" velocity="2" effort="100"/>
+    <limit lower="-6.283185307179586" upper="6.283185307179586" velocity="2.0" effort="100.0"/>
   </joint>
   <link name="link7">
     <inertial><origin xyz="0 0 0"/><mass value="1.0"/><inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.01"/></inertial>
@@ -84,9 +84,9 @@
   <joint name="joint7" type="revolute">
     <parent link="link6"/>
     <child link="link7"/>
-    <origin xyz="0 0 0" rpy="1.57079632679 0 3.14159265359"/>
+    <origin xyz="0.0 0.0 0.0" rpy="1.5707963267948966 0.0 3.141592653589793"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-6.28318530718" upper="6.28318530718" velocity="2" effort="100"/>
+    <limit lower="-6.283185307179586" upper="6.283185307179586" velocity="2.0" effort="100.0"/>
   </joint>
   <link name="tool">
     <inertial><origin xyz="0 0 0"/><mass value="1.0"/><inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.01"/></inertial>
@@ -94,6 +94,6 @@
   <joint name="tool_mount" type="fixed">
     <parent link="link7"/>
     <child link="tool"/>
-    <origin xyz="0 0 0.42" rpy="0 0 0"/>
+    <origin xyz="0.0 0.0 0.42" rpy="0.0 0.0 0.0"/>
   </joint>
 </robot>

@@ -1,0 +1,75 @@
+import numpy as np
+import pytest
+
+from hil import scenario
+from hil.assemble import RateError, build_nodes, bus_capacity
+from hil.medium import Medium
+from hil.protocol import ArmCodec
+from hil.sim import Simulation
+from hil.simrun import STARTUP, simulate
+from master.schedulers import SCHEMES
+from master.tasks import TASKS
+
+SIM = scenario.load("paper-sim")
+
+
+@pytest.mark.parametrize("task", TASKS)
+@pytest.mark.parametrize("scheme", sorted(SCHEMES))
+def test_every_scheme_runs_every_task(task, scheme):
+    m = simulate(SIM, task, scheme, 400, duration=0.35).metrics
+    assert m["fault"] is None and m["malformed_frames"] == 0 and m["emcy"] == 0
+    assert m["achieved_rate"] == pytest.approx(400, rel=0.01)
+    assert np.isfinite(m["rmsd"])
+    expected_sync = 140 // 8 if scheme in "CD" else 0
+    assert m["sync_frames"] == pytest.approx(expected_sync, abs=1)
+    assert sum(m["commands_per_joint"]) + m["sync_frames"] == 140
+
+
+def test_same_scenario_and_seed_give_identical_results():
+    a = simulate(SIM, "force", "E", 300, duration=0.5)
+    b = simulate(SIM, "force", "E", 300, duration=0.5)
+    assert a.metrics == b.metrics
+    assert a.choices == b.choices
+    np.testing.assert_array_equal(a.series["err"], b.series["err"])
+
+
+def test_schemes_differ_in_the_papers_direction_on_the_osc_task():
+    """Short version of Fig. 3: with few slots, optimized ordering tracks gamma better than sequential."""
+    e = simulate(SIM, "osc", "E", 200, duration=1.0).metrics
+    b = simulate(SIM, "osc", "B", 200, duration=1.0).metrics
+    assert e["rmsd"] < b["rmsd"]
+    assert e["commands_per_joint"][6] == max(e["commands_per_joint"])  # joint 7 carries gamma
+
+
+def test_state_frames_only_master_runs_on_the_robot_scenario():
+    robot = scenario.load("paper-robot")
+    m = simulate(robot, "force", "E", 600, duration=0.5).metrics
+    assert m["fault"] is None and m["achieved_rate"] == pytest.approx(600, rel=0.01)
+
+
+def test_bus_capacity_matches_the_papers_robot():
+    robot = scenario.load("paper-robot")
+    capacity = bus_capacity(robot, ArmCodec(robot.joints.node_ids))
+    assert 1200 <= capacity <= 1300  # "up to 1200 commands per second" with answers at 500 kbit/s
+    with pytest.raises(RateError):
+        build_nodes(robot, "force", "E", 1400)
+
+
+def test_a_joint_that_goes_silent_stops_the_arm():
+    nodes = build_nodes(SIM, "line", "B", 300, duration=2.0)
+    dead = nodes.joints[2]
+    alive = [n for n in nodes.all if n is not dead]
+    media = [Medium("arm", SIM.arm_bus.bitrate), Medium("sensor", SIM.sensor_bus.bitrate)]
+    sim = Simulation(nodes.all, media, t_start=-STARTUP, t_end=3.0, done=lambda: nodes.master.finished)
+    sim.run(until=0.5)
+    sim.nodes = alive  # joint 3 stops: no heartbeats, no answers
+    for bus in sim.subscribers.values():
+        if dead in bus:
+            bus.remove(dead)
+    sim.run()
+    master = nodes.master
+    assert master.finished and master.fault == "heartbeat lost from joint(s) 3"
+    assert 0.5 + SIM.master.heartbeat_timeout - 0.1 <= sim.now <= 0.5 + SIM.master.heartbeat_timeout + 0.05
+    for joint in nodes.joints:
+        if joint is not dead:
+            assert joint.segment.target == 0.0
