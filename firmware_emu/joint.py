@@ -91,6 +91,10 @@ class JointNode(Node):
 
     def on_frame(self, now: float, frame: can.Message) -> list[can.Message]:
         self.stats.rx += 1
+        kind = self.codec.kind_of(frame.arbitration_id)
+        if kind is not None and (kind[0] in ("state", "emcy", "heartbeat")
+                                 or (kind[0] == "command" and kind[1] != self.config.index)):
+            return []  # other nodes' traffic: not ours to decode
         try:
             decoded = self.codec.decode(frame)
         except FrameError as exc:

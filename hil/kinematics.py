@@ -47,6 +47,13 @@ def euler_rate_matrix(angles: np.ndarray) -> np.ndarray:
     return np.array([[cg * cb, -sg, 0.0], [sg * cb, cg, 0.0], [-sb, 0.0, 1.0]])
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product along the last axis of 3-vectors (broadcasting); much faster than np.cross here."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def wrap_angle(x):
     """Wrap to (-pi, pi]."""
     return (np.asarray(x) + math.pi) % (2 * math.pi) - math.pi
@@ -105,7 +112,7 @@ class ArmModel:
         ev = e - s
         e_p = ev - (ev @ n) * n
         r_p = self.elbow_ref - (self.elbow_ref @ n) * n
-        return math.atan2(n @ np.cross(r_p, e_p), r_p @ e_p)
+        return math.atan2(n @ cross(r_p, e_p), r_p @ e_p)
 
     def task(self, q: np.ndarray) -> np.ndarray:
         """The 7 task coordinates p(q)."""
@@ -159,9 +166,9 @@ class ArmModel:
         dr_p = -np.outer(n, r @ dn) - rn * dn
         x = r_p @ e_p
         dx = e_p @ dr_p + r_p @ de_p
-        c = np.cross(r_p, e_p)
+        c = cross(r_p, e_p)
         y = n @ c
-        dc = np.cross(dr_p.T, e_p) + np.cross(r_p, de_p.T)  # 7x3
+        dc = cross(dr_p.T, e_p) + cross(r_p, de_p.T)  # 7x3
         dy = c @ dn + dc @ n
         return (x * dy - y * dx) / (x * x + y * y)
 

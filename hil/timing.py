@@ -12,6 +12,7 @@ Only classical CAN (no FD). Error frames and overload frames are not modelled he
 
 from __future__ import annotations
 
+import re
 from functools import lru_cache
 
 import can
@@ -74,10 +75,54 @@ def count_stuff_bits(bits: list[int]) -> int:
     return stuffed
 
 
+def _crc_table() -> list[int]:
+    table = []
+    for byte in range(256):
+        reg = byte << 7
+        for _ in range(8):
+            reg = ((reg << 1) ^ CRC15_POLY) if reg & 0x4000 else (reg << 1)
+            reg &= 0x7FFF
+        table.append(reg)
+    return table
+
+
+_CRC_TABLE = _crc_table()
+_RUNS = re.compile(r"0+|1+")
+
+
+def _stuffed_length(arbitration_id: int, is_extended: bool, is_remote: bool, dlc: int, data: bytes) -> int:
+    """Fast path of frame_bits_unstuffed + count_stuff_bits: header bit by bit, data bytes through a
+    CRC table, stuff bits counted per run of equal bits. Equal to the reference (see the tests)."""
+    if is_extended:
+        header = ((arbitration_id >> 18) << 27 | 0b11 << 25 | (arbitration_id & 0x3FFFF) << 7
+                  | (1 if is_remote else 0) << 6 | dlc)  # SOF, base id, SRR, IDE, id ext, RTR, r1, r0, DLC
+        width = 1 + 11 + 2 + 18 + 3 + 4
+    else:
+        header = arbitration_id << 7 | (1 if is_remote else 0) << 6 | dlc
+        width = 1 + 11 + 3 + 4
+    crc = 0
+    for i in range(width - 1, -1, -1):  # the SOF bit is the leading 0 of the header
+        nxt = ((header >> i) & 1) ^ ((crc >> 14) & 1)
+        crc = (crc << 1) & 0x7FFF
+        if nxt:
+            crc ^= CRC15_POLY
+    payload = b"" if is_remote else data[:dlc]
+    for byte in payload:
+        crc = ((crc << 8) & 0x7FFF) ^ _CRC_TABLE[((crc >> 7) ^ byte) & 0xFF]
+    n_bits = width + 8 * len(payload) + 15
+    value = ((header << (8 * len(payload))) | int.from_bytes(payload, "big")) << 15 | crc
+    stuffed = 0
+    carry = 0  # 1 when a stuff bit just ended a run: it has the next run's value and counts toward it
+    for run in _RUNS.finditer(format(value, f"0{n_bits}b")):
+        length = run.end() - run.start() + carry
+        stuffed += length // 5
+        carry = 1 if length % 5 == 0 else 0
+    return n_bits + stuffed
+
+
 @lru_cache(maxsize=65536)
 def _frame_bits(arbitration_id: int, is_extended: bool, is_remote: bool, dlc: int, data: bytes) -> int:
-    region = frame_bits_unstuffed(arbitration_id, is_extended, is_remote, dlc, data)
-    return len(region) + count_stuff_bits(region) + TAIL_BITS
+    return _stuffed_length(arbitration_id, is_extended, is_remote, dlc, data) + TAIL_BITS
 
 
 def frame_bits(msg: can.Message) -> int:

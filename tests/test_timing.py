@@ -117,3 +117,14 @@ def test_frame_length_between_unstuffed_and_worst_case(ext, ident, data):
     msg = can.Message(arbitration_id=ident, data=data, is_extended_id=ext)
     unstuffed = (67 if ext else 47) + 8 * len(data)
     assert unstuffed <= frame_bits(msg) <= max_frame_bits(len(data), ext)
+
+
+@settings(max_examples=500)
+@given(ext=st.booleans(), remote=st.booleans(), ident=st.integers(0, (1 << 29) - 1), data=st.binary(max_size=8))
+def test_fast_frame_length_equals_the_bit_by_bit_reference(ext, remote, ident, data):
+    ident = ident if ext else ident & 0x7FF
+    dlc = len(data)
+    region = frame_bits_unstuffed(ident, ext, remote, dlc, data)
+    msg = can.Message(arbitration_id=ident, data=None if remote else data, dlc=dlc, is_remote_frame=remote,
+                      is_extended_id=ext)
+    assert frame_bits(msg) == len(region) + count_stuff_bits(region) + 13
