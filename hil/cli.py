@@ -87,6 +87,99 @@ def sim(scenario_name, task, scheme, rate, duration, seed, out) -> None:
         click.echo(f"wrote {out / 'metrics.json'}")
 
 
+def parse_list(value: str, kind=str) -> list:
+    try:
+        items = [kind(x.strip()) for x in value.split(",") if x.strip()]
+    except ValueError:
+        raise click.BadParameter(f"not a comma-separated list of {kind.__name__}: {value!r}") from None
+    if not items:
+        raise click.BadParameter("empty list")
+    return items
+
+
+class progress_bar:
+    """A rich progress bar fed by the sweep's progress callback (quiet when not a terminal)."""
+
+    def __init__(self, label: str) -> None:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn, TimeRemainingColumn
+
+        self.progress = Progress("[bold]" + label, BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                                 TimeRemainingColumn(), transient=False)
+        self.task = None
+
+    def __enter__(self):
+        self.progress.__enter__()
+        return self
+
+    def __call__(self, done: int, total: int) -> None:
+        if self.task is None:
+            self.task = self.progress.add_task("runs", total=total)
+        self.progress.update(self.task, completed=done)
+
+    def __exit__(self, *exc):
+        return self.progress.__exit__(*exc)
+
+
+@main.command()
+@scenario_option
+@task_option
+@click.option("--schemes", default="A,B,C,D,E", show_default=True, help="Comma-separated schemes.")
+@click.option("--rates", required=True, help="Comma-separated message rates (msg/s).")
+@click.option("--duration", type=float, default=None, help="Seconds of task time per run.")
+@click.option("--jobs", type=int, default=None, help="Worker processes (default: all cores).")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
+@user_errors
+def sweep(scenario_name, task, schemes, rates, duration, jobs, out) -> None:
+    """Run every (scheme, rate) pair; write results.csv and thresholds.csv."""
+    from hil.sweep import check_grid, run_grid, sweep_specs, thresholds, write_results, write_thresholds
+
+    scheme_list = [x.upper() for x in parse_list(schemes)]
+    for x in scheme_list:
+        if x not in SCHEMES:
+            raise click.BadParameter(f"unknown scheme {x!r}", param_hint="--schemes")
+    rate_list = parse_list(rates, float)
+    load_scenario(scenario_name)
+    check_grid(scenario_name, rate_list)
+    specs = sweep_specs(scenario_name, task, scheme_list, rate_list, duration)
+    t0 = time.perf_counter()
+    with progress_bar(f"sweep {task}") as bar:
+        rows = run_grid(specs, jobs=jobs, progress=bar)
+    out.mkdir(parents=True, exist_ok=True)
+    write_results(rows, out / "results.csv")
+    limits = thresholds(rows)
+    write_thresholds(limits, out / "thresholds.csv")
+    for row in limits:
+        rate = row["min_stable_rate"]
+        click.echo(f"{task} {row['scheme']}: stable from {f'{rate:g} msg/s' if rate else 'never (in this grid)'}")
+    click.echo(f"{len(rows)} runs in {time.perf_counter() - t0:.1f} s; wrote {out / 'results.csv'}, "
+               f"{out / 'thresholds.csv'}")
+
+
+@main.command()
+@scenario_option
+@click.option("--rates", default=None, help="Comma-separated rates (default: 12 rates from 50 to 2000 msg/s).")
+@click.option("--duration", type=float, default=None, help="Seconds of task time per run (default: the scenario's).")
+@click.option("--jobs", type=int, default=None, help="Worker processes (default: all cores).")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
+@user_errors
+def paper(scenario_name, rates, duration, jobs, out) -> None:
+    """Reproduce the paper's Section IV: CSV files, six figures, summary.json."""
+    from hil.paper import PAPER_RATES, reproduce
+    from hil.sweep import check_grid
+
+    rate_list = parse_list(rates, float) if rates else PAPER_RATES
+    load_scenario(scenario_name)
+    check_grid(scenario_name, rate_list)
+    t0 = time.perf_counter()
+    with progress_bar("paper") as bar:
+        summary = reproduce(scenario_name, out, rate_list, duration, jobs, progress=bar)
+    for task in TASKS:
+        lim = summary[task]["min_stable_rate"]
+        click.echo(f"{task:5s} stable from: " + ", ".join(f"{k} {v:g}" if v else f"{k} never"
+                                                         for k, v in sorted(lim.items())))
+    click.echo(f"done in {time.perf_counter() - t0:.1f} s; wrote {out}")
+
+
 @main.command()
 @scenario_option
 def show(scenario_name) -> None:

@@ -40,6 +40,13 @@ def zyx_angles(rot: np.ndarray) -> np.ndarray:
     return np.array([alpha, beta, gamma])
 
 
+def euler_rate_inverse(angles: np.ndarray) -> np.ndarray:
+    """E^-1: (alpha_dot, beta_dot, gamma_dot) = E^-1 @ omega (singular at beta = +-pi/2)."""
+    _, beta, gamma = angles
+    cb, sb, cg, sg = math.cos(beta), math.sin(beta), math.cos(gamma), math.sin(gamma)
+    return np.array([[cg / cb, sg / cb, 0.0], [-sg, cg, 0.0], [cg * sb / cb, sg * sb / cb, 1.0]])
+
+
 def euler_rate_matrix(angles: np.ndarray) -> np.ndarray:
     """E with omega = E @ (alpha_dot, beta_dot, gamma_dot) for R = Rz(gamma) Ry(beta) Rx(alpha)."""
     _, beta, gamma = angles
@@ -103,8 +110,8 @@ class ArmModel:
         pin.framesForwardKinematics(self.model, self.data, q)
 
     def tool_position(self, q: np.ndarray) -> np.ndarray:
-        self._fk(q)
-        return self.data.oMf[self._tool].translation.copy()
+        pin.forwardKinematics(self.model, self.data, q)
+        return pin.updateFramePlacement(self.model, self.data, self._tool).translation.copy()
 
     def _elbow_angle(self, s, e, w):
         d = w - s
@@ -138,7 +145,7 @@ class ArmModel:
         jac = np.empty((7, 7))
         jac[0:3] = j_tool[0:3]
         omega_ref = self.r_ref.T @ j_tool[3:6]
-        jac[3:6] = np.linalg.solve(euler_rate_matrix(p[3:6]), omega_ref)
+        jac[3:6] = euler_rate_inverse(p[3:6]) @ omega_ref
         jac[6] = self._elbow_jacobian(
             pin.getFrameJacobian(model, data, self._shoulder, lwa)[0:3],
             pin.getFrameJacobian(model, data, self._elbow, lwa)[0:3],

@@ -124,13 +124,18 @@ class ArmCodec:
         self._by_id[self._master_hb.frame_id] = ("master_heartbeat", -1, self._master_hb)
         self._by_id[self._sync.frame_id] = ("sync", -1, self._sync)
         self._by_id[self._nmt.frame_id] = ("nmt", -1, self._nmt)
+        self._state_velocity_range = []
+        for msg in self._state:
+            sig = msg.get_signal_by_name(m.state_velocity)
+            self._state_velocity_range.append((-math.inf if sig.minimum is None else sig.minimum,
+                                               math.inf if sig.maximum is None else sig.maximum))
         vel = self._command[0].get_signal_by_name(m.command_velocity)
         self.velocity_range = (vel.minimum if vel.minimum is not None else -math.inf,
                                vel.maximum if vel.maximum is not None else math.inf)
 
-    def _frame(self, msg, values: dict) -> can.Message:
-        return can.Message(arbitration_id=msg.frame_id, data=msg.encode(values), is_extended_id=msg.is_extended_frame,
-                           channel=self.channel)
+    def _frame(self, msg, values: dict, strict: bool = True) -> can.Message:
+        return can.Message(arbitration_id=msg.frame_id, data=msg.encode(values, strict=strict),
+                           is_extended_id=msg.is_extended_frame, channel=self.channel)
 
     def command(self, index: int, controlword: int, velocity: float) -> can.Message:
         m = self.mapping
@@ -138,11 +143,10 @@ class ArmCodec:
 
     def state(self, index: int, status: int, position: float, velocity: float) -> can.Message:
         m = self.mapping
-        vel_signal = self._state[index].get_signal_by_name(m.state_velocity)
-        lo = vel_signal.minimum if vel_signal.minimum is not None else -math.inf
-        hi = vel_signal.maximum if vel_signal.maximum is not None else math.inf
+        lo, hi = self._state_velocity_range[index]
+        # velocity is clamped to its signal's range, so cantools' range check can be skipped (hot path)
         return self._frame(self._state[index], {m.state_status: status, m.state_position: position,
-                                                m.state_velocity: min(max(velocity, lo), hi)})
+                                                m.state_velocity: min(max(velocity, lo), hi)}, strict=False)
 
     def emcy(self, index: int, error_code: int, reason: int, detail: float = 0.0) -> can.Message:
         msg = self._emcy[index]
@@ -220,18 +224,19 @@ class SensorCodec:
         self._force = _message(self.db, m.force_message)
         _check_signals(self._force, *m.force_signals)
         self._hb = _message(self.db, m.heartbeat_message)
+        self._force_defaults = {sig.name: 0 for sig in self._force.signals}
+        self._force_ranges = {sig.name: (sig.minimum, sig.maximum) for sig in self._force.signals}
         self.force_id = self._force.frame_id
         self.heartbeat_id = self._hb.frame_id
 
     def force(self, fx: float, fy: float, fz: float, counter: int) -> can.Message:
-        values = dict(zip(self.mapping.force_signals, (fx, fy, fz)))
-        for s in self._force.signals:
-            if s.name in values:
-                values[s.name] = min(max(values[s.name], s.minimum), s.maximum)
-        values.setdefault(self.mapping.counter_signal, counter & 0xFF)
-        for s in self._force.signals:
-            values.setdefault(s.name, 0)
-        return can.Message(arbitration_id=self._force.frame_id, data=self._force.encode(values),
+        values = dict(self._force_defaults)
+        for name, value in zip(self.mapping.force_signals, (fx, fy, fz)):
+            lo, hi = self._force_ranges[name]
+            values[name] = min(max(value, lo), hi)
+        values[self.mapping.counter_signal] = counter & 0xFF
+        # every value is clamped to its signal's range: skip cantools' range check (hot path)
+        return can.Message(arbitration_id=self._force.frame_id, data=self._force.encode(values, strict=False),
                            is_extended_id=False, channel=self.channel)
 
     def heartbeat(self, state: int) -> can.Message:

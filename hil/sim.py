@@ -68,9 +68,11 @@ class Simulation:
                 self._submit(node, node.start(self.now))
             for medium in media:
                 medium.try_start(self.now)
+        # a node's wake-up time changes only when the node itself handles something
+        wake = {node: node.next_wakeup() for node in nodes}
         while True:
             t_bus = min(m.next_event() for m in media)
-            t_node = min(n.next_wakeup() for n in nodes)
+            t_node = min(wake.values()) if wake else math.inf
             t_probe = min((p.next_time for p in self.probes), default=math.inf)
             t = min(t_bus, t_node, t_probe)
             if t == math.inf or t > t_stop:
@@ -90,12 +92,14 @@ class Simulation:
                     if self.frame_hook is not None:
                         self.frame_hook(frame, sender)
                     for node in self.subscribers[medium.name]:
-                        if node is not sender:
+                        if node is not sender and node in wake:
                             self._submit(node, node.on_frame(t, frame))
+                            wake[node] = node.next_wakeup()
             if t_node <= t:
                 for node in nodes:
-                    if node.next_wakeup() <= t:
+                    if wake[node] <= t:
                         self._submit(node, node.on_timer(t))
+                        wake[node] = node.next_wakeup()
             if t_probe <= t:
                 for probe in self.probes:
                     if probe.next_time <= t:

@@ -3,7 +3,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.kinematics import ArmModel, KinematicsError, wrap_angle
+from hil.kinematics import ArmModel, KinematicsError, euler_rate_inverse, euler_rate_matrix, wrap_angle
 from hil.urdf_gen import PAPER_ARM_DH, urdf_from_dh
 
 SHIPPED = Path(__file__).parents[1] / "hil" / "models" / "paper_arm7.urdf"
@@ -92,3 +92,10 @@ def test_inverse_kinematics_reaches_the_start_pose():
     target = np.array([-0.01, 0.34, 0.048, 0.0, 0.0, 0.05, -0.05])
     q = arm.inverse(target, np.array([-1.5319, -1.5092, -0.1123, -1.6279, 2.3041, 1.3986, -0.325]))
     np.testing.assert_allclose(arm.task(q), target, atol=1e-9)
+
+
+def test_euler_rate_inverse():
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        angles = rng.uniform([-3, -1.4, -3], [3, 1.4, 3])
+        np.testing.assert_allclose(euler_rate_inverse(angles) @ euler_rate_matrix(angles), np.eye(3), atol=1e-12)

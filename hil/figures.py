@@ -1,0 +1,83 @@
+"""The paper's figures, as PNG, from sweep results (matplotlib, no display needed)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+COLORS = {"A": "tab:blue", "B": "tab:orange", "C": "tab:green", "D": "tab:red", "E": "black"}
+TITLES = {"line": "Straight line", "osc": "Straight line with oscillating gamma",
+          "force": "Force tracking with step disturbances"}
+
+
+def rmsd_vs_rate(rows: list[dict], task: str, path: Path, threshold: float | None = None) -> None:
+    fig, ax = plt.subplots(figsize=(6, 4))
+    unit = "N" if task == "force" else "m"
+    for scheme in sorted({r["scheme"] for r in rows if r["task"] == task}):
+        pts = sorted((r["rate"], r["rmsd"]) for r in rows if r["task"] == task and r["scheme"] == scheme)
+        ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", ms=3, label=scheme, color=COLORS.get(scheme))
+    if threshold is not None:
+        ax.axhline(threshold, color="grey", ls=":", lw=1, label="stable limit")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("messages per second")
+    ax.set_ylabel(f"RMSD [{unit}]")
+    ax.set_title(TITLES.get(task, task))
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def force_vs_time(series: dict[str, tuple[np.ndarray, np.ndarray]], target: float, rate: float, path: Path,
+                  window=(2.5, 4.0), steps=()) -> None:
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for scheme, (t, force) in sorted(series.items()):
+        mask = (t >= window[0]) & (t <= window[1])
+        ax.plot(t[mask], force[mask], label=scheme, color=COLORS.get(scheme), lw=1.2 if scheme == "E" else 0.9)
+    ax.axhline(target, color="grey", ls="--", lw=1)
+    for t_step in steps:
+        if window[0] <= t_step <= window[1]:
+            ax.axvline(t_step, color="grey", ls=":", lw=0.8)
+    ax.set_ylim(0, 2 * target)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("force [N]")
+    ax.set_title(f"Force tracking at {rate:g} msg/s (target {target:g} N)")
+    ax.legend(loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def relative_rates(choices, n: int, t_grid: np.ndarray, window: float) -> np.ndarray:
+    """Share of the commands in a centred window that went to each joint: array (len(t_grid), n)."""
+    times = np.array([c[0] for c in choices if c[1] >= 0])
+    joints = np.array([c[1] for c in choices if c[1] >= 0], dtype=int)
+    out = np.zeros((len(t_grid), n))
+    for k, t in enumerate(t_grid):
+        sel = joints[(times >= t - window / 2) & (times < t + window / 2)]
+        if len(sel):
+            out[k] = np.bincount(sel, minlength=n) / len(sel)
+    return out
+
+
+def joint_rates(t_grid: np.ndarray, shares: np.ndarray, rate: float, path: Path, steps=()) -> None:
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for j in range(shares.shape[1]):
+        ax.plot(t_grid, shares[:, j], label=f"joint {j + 1}", lw=1.5 if j in (1, 3) else 1.0)
+    for t_step in steps:
+        if t_grid[0] <= t_step <= t_grid[-1]:
+            ax.axvline(t_step, color="grey", ls=":", lw=0.8)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("share of commands")
+    ax.set_title(f"Relative command rate per joint, scheme E at {rate:g} msg/s")
+    ax.legend(ncol=2, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,105 @@
+"""Reproduce the paper's Section IV: every task x scheme x rate, the six figures and the numbers behind them."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+from firmware_emu.world import Surface
+from hil import figures
+from hil import scenario as scenarios
+from hil.sweep import RunSpec, run_grid, thresholds, write_results, write_thresholds
+from master.schedulers import SCHEMES
+from master.tasks import TASKS
+
+PAPER_RATES = [50, 80, 100, 130, 200, 300, 450, 600, 800, 1000, 1500, 2000]
+FIG_RATES = (130.0, 450.0)  # Figs. 5 and 6
+FIG7_RATE = 450.0
+FIG7_WINDOW = (2.9, 3.6)  # s, around the disturbance at 3.04 s
+
+
+def _public(row: dict) -> dict:
+    return {k: v for k, v in row.items() if not k.startswith("_")}
+
+
+def reproduce(scenario_name: str, out: Path, rates=None, duration: float | None = None, jobs: int | None = None,
+              schemes=None, progress=None) -> dict:
+    s = scenarios.load(scenario_name)
+    rates = [float(r) for r in (rates or PAPER_RATES)]
+    schemes = list(schemes or sorted(SCHEMES))
+    specs = [RunSpec(scenario_name, task, scheme, rate, duration,
+                     keep_series=task == "force" and rate in FIG_RATES)
+             for task in TASKS for scheme in schemes for rate in rates]
+    extra = [RunSpec(scenario_name, "force", scheme, rate, duration, keep_series=True)
+             for rate in FIG_RATES if rate not in rates for scheme in schemes]
+    rows = run_grid(specs + extra, jobs=jobs, progress=progress)
+    grid_rows, fig_rows = rows[:len(specs)], [r for r in rows if "_series_t" in r]
+    out.mkdir(parents=True, exist_ok=True)
+    public = [_public(r) for r in grid_rows]
+    write_results(public, out / "results.csv")
+    limits = thresholds(public)
+    write_thresholds(limits, out / "thresholds.csv")
+
+    for task, name in zip(TASKS, ("fig2_line.png", "fig3_osc.png", "fig4_force.png")):
+        figures.rmsd_vs_rate(public, task, out / name, threshold=getattr(s.stability, task))
+
+    world = Surface(s.world.surface_height, s.world.step, s.world.omega, s.world.stiffness)
+    steps = world.step_times(max(r["duration"] for r in grid_rows))
+    for rate, name in zip(FIG_RATES, ("fig5_force_130", "fig6_force_450")):
+        series = {r["scheme"]: (r["_series_t"], r["_series_force"]) for r in fig_rows if r["rate"] == rate}
+        figures.force_vs_time(series, s.task.force_target, rate, out / f"{name}.png", steps=steps)
+        _write_columns(out / f"{name}.csv", "t", next(iter(series.values()))[0],
+                       {f"force_{k}": v[1] for k, v in sorted(series.items())})
+
+    fig7 = {}
+    e_450 = next((r for r in fig_rows if r["rate"] == FIG7_RATE and r["scheme"] == "E"), None)
+    if e_450 is not None:
+        t_grid = np.round(np.arange(FIG7_WINDOW[0], FIG7_WINDOW[1] + 1e-9, 0.005), 6)
+        shares = figures.relative_rates(e_450["_choices"], 7, t_grid, window=0.1)
+        figures.joint_rates(t_grid, shares, FIG7_RATE, out / "fig7_joint_rates.png", steps=steps)
+        _write_columns(out / "fig7_joint_rates.csv", "t", t_grid, {f"joint{j + 1}": shares[:, j] for j in range(7)})
+        fig7 = _fig7_summary(t_grid, shares, steps)
+
+    summary = _summary(public, limits, s, fig7)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
+    return summary
+
+
+def _write_columns(path: Path, first: str, t, columns: dict) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow([first, *columns])
+        for i, ti in enumerate(t):
+            w.writerow([f"{ti:.6g}", *(f"{col[i]:.6g}" for col in columns.values())])
+
+
+def _fig7_summary(t_grid, shares, steps) -> dict:
+    """Which joints gain share of the commands right after the first disturbance in the window."""
+    step = next((t for t in steps if t_grid[0] < t < t_grid[-1]), None)
+    if step is None:
+        return {}
+    before = shares[(t_grid >= step - 0.1) & (t_grid < step)].mean(axis=0)
+    after = shares[(t_grid >= step + 0.03) & (t_grid < step + 0.08)].mean(axis=0)
+    gain = after - before
+    order = [int(j) + 1 for j in np.argsort(-gain)]
+    return {"disturbance_s": round(step, 4), "share_before": [round(float(x), 4) for x in before],
+            "share_after": [round(float(x), 4) for x in after], "joints_by_gain": order}
+
+
+def _summary(rows, limits, s, fig7) -> dict:
+    out: dict = {"scenario": s.name, "stable_thresholds": {t: getattr(s.stability, t) for t in TASKS}}
+    for task in TASKS:
+        lim = {r["scheme"]: r["min_stable_rate"] for r in limits if r["task"] == task}
+        e = lim.get("E")
+        out[task] = {"min_stable_rate": lim,
+                     "ratio_to_E": {k: (round(v / e, 3) if v and e else None) for k, v in lim.items()}}
+        by_rate: dict[float, dict[str, float]] = {}
+        for r in rows:
+            if r["task"] == task:
+                by_rate.setdefault(r["rate"], {})[r["scheme"]] = r["rmsd"]
+        out[task]["best_scheme_by_rate"] = {f"{rate:g}": min(v, key=v.get) for rate, v in sorted(by_rate.items())}
+    out["fig7"] = fig7
+    return out

@@ -1,0 +1,140 @@
+"""Parameter sweeps: many simulated runs on all cores, their CSV files and the stability thresholds.
+
+`min_stable_rate`: the lowest rate of the grid from which a scheme is stable at that rate and at
+every higher rate of the grid; None when it is not stable at the highest rate. "Stable" is the
+scenario's rule (`[stability]`, see hil/simrun.py).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable
+
+from hil import scenario as scenarios
+from hil.assemble import arm_codec, check_rate
+
+RESULT_HEADER = ["task", "scheme", "rate", "rmsd", "unit", "stable", "bus_load"]
+THRESHOLD_HEADER = ["task", "scheme", "min_stable_rate"]
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    scenario: str  # name or path (workers load it themselves)
+    task: str
+    scheme: str
+    rate: float
+    duration: float | None = None
+    keep_series: bool = False  # return the force series and the choices (for figures)
+    overrides: tuple[tuple[str, str, float], ...] = ()  # (section, key, value), e.g. ("master", "kp", 0.005)
+
+
+def apply_overrides(s, overrides):
+    for section, key, value in overrides:
+        part = getattr(s, section)
+        s = dataclasses.replace(s, **{section: dataclasses.replace(part, **{key: value})})
+    return s
+
+
+def run_one(spec: RunSpec) -> dict:
+    from hil.simrun import simulate
+
+    s = apply_overrides(scenarios.load(spec.scenario), spec.overrides)
+    result = simulate(s, spec.task, spec.scheme, spec.rate, spec.duration)
+    row = dict(result.metrics)
+    if spec.keep_series:
+        row["_series_t"] = result.series["t"]
+        row["_series_force"] = result.series["force"]
+        row["_series_err"] = result.series["err"]
+        row["_choices"] = result.choices
+    return row
+
+
+def default_jobs() -> int:
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+
+
+def run_grid(specs: list[RunSpec], jobs: int | None = None,
+             progress: Callable[[int, int], None] | None = None) -> list[dict]:
+    """Run every spec; results come back in the order of `specs` whatever the finishing order."""
+    jobs = jobs or default_jobs()
+    results: list[dict | None] = [None] * len(specs)
+    if jobs == 1:
+        for i, spec in enumerate(specs):
+            results[i] = run_one(spec)
+            if progress:
+                progress(i + 1, len(specs))
+        return results  # type: ignore[return-value]
+    # longest runs first keeps both cores busy to the end
+    order = sorted(range(len(specs)), key=lambda i: -specs[i].rate)
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        futures = {pool.submit(run_one, specs[i]): i for i in order}
+        done = 0
+        for future in as_completed(futures):
+            results[futures[future]] = future.result()
+            done += 1
+            if progress:
+                progress(done, len(specs))
+    return results  # type: ignore[return-value]
+
+
+def check_grid(scenario_name: str, rates: Iterable[float]) -> None:
+    """Refuse, before running anything, a grid with a rate the bus cannot carry."""
+    s = scenarios.load(scenario_name)
+    codec = arm_codec(s)
+    for rate in rates:
+        check_rate(s, codec, rate)
+
+
+def min_stable_rate(rows: list[dict]) -> float | None:
+    """Lowest grid rate from which every higher rate is stable (rows of one task and scheme)."""
+    threshold = None
+    for row in sorted(rows, key=lambda r: r["rate"], reverse=True):
+        if not row["stable"]:
+            break
+        threshold = row["rate"]
+    return threshold
+
+
+def thresholds(rows: list[dict]) -> list[dict]:
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for row in rows:
+        groups.setdefault((row["task"], row["scheme"]), []).append(row)
+    return [{"task": task, "scheme": scheme, "min_stable_rate": min_stable_rate(group)}
+            for (task, scheme), group in groups.items()]
+
+
+def _fmt(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    return str(value)
+
+
+def write_results(rows: list[dict], path: Path) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(RESULT_HEADER)
+        for row in rows:
+            w.writerow([_fmt(row[k]) for k in RESULT_HEADER])
+
+
+def write_thresholds(rows: list[dict], path: Path) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(THRESHOLD_HEADER)
+        for row in rows:
+            w.writerow([_fmt(row[k]) for k in THRESHOLD_HEADER])
+
+
+def sweep_specs(scenario_name: str, task: str, schemes: list[str], rates: list[float],
+                duration: float | None = None, overrides=()) -> list[RunSpec]:
+    return [RunSpec(scenario_name, task, scheme, rate, duration, overrides=tuple(overrides))
+            for scheme in schemes for rate in rates]

@@ -1,0 +1,72 @@
+import csv
+
+import pytest
+from click.testing import CliRunner
+
+from hil.cli import main
+from hil.sweep import min_stable_rate, thresholds, write_results, write_thresholds
+
+
+def rows(stable_by_rate, task="force", scheme="E"):
+    return [{"task": task, "scheme": scheme, "rate": r, "rmsd": 1.0, "unit": "N", "stable": s, "bus_load": 0.1}
+            for r, s in stable_by_rate.items()]
+
+
+@pytest.mark.parametrize("pattern, expected", [
+    ({50: False, 100: True, 200: True}, 100),
+    ({50: True, 100: True, 200: True}, 50),
+    ({50: True, 100: False, 200: True}, 200),  # must stay stable at every higher rate
+    ({50: False, 100: True, 200: False}, None),  # not stable at the highest rate: never
+    ({200: True, 50: False, 100: True}, 100),  # order of the rows does not matter
+])
+def test_threshold_rule(pattern, expected):
+    assert min_stable_rate(rows(pattern)) == expected
+
+
+def test_csv_format(tmp_path):
+    data = rows({50.0: False, 130.0: True}) + rows({50.0: True, 130.0: True}, scheme="B")
+    write_results(data, tmp_path / "results.csv")
+    write_thresholds(thresholds(data) + [{"task": "force", "scheme": "C", "min_stable_rate": None}],
+                     tmp_path / "thresholds.csv")
+    lines = (tmp_path / "results.csv").read_text().splitlines()
+    assert lines[0] == "task,scheme,rate,rmsd,unit,stable,bus_load"
+    assert lines[1] == "force,E,50,1,N,false,0.1"
+    assert lines[2] == "force,E,130,1,N,true,0.1"
+    assert (tmp_path / "thresholds.csv").read_text().splitlines() == [
+        "task,scheme,min_stable_rate", "force,E,130", "force,B,50", "force,C,"]
+
+
+def test_small_sweep_end_to_end(tmp_path):
+    args = ["sweep", "--task", "force", "--schemes", "B,E", "--rates", "100,400", "--duration", "0.4",
+            "--jobs", "2"]
+    for out in ("a", "b"):
+        result = CliRunner().invoke(main, args + ["--out", str(tmp_path / out)])
+        assert result.exit_code == 0, result.output
+    with open(tmp_path / "a" / "results.csv") as fh:
+        table = list(csv.DictReader(fh))
+    assert [(r["scheme"], r["rate"]) for r in table] == [("B", "100"), ("B", "400"), ("E", "100"), ("E", "400")]
+    assert all(r["stable"] in ("true", "false") and r["unit"] == "N" for r in table)
+    assert 0 < float(table[0]["bus_load"]) < 1
+    with open(tmp_path / "a" / "thresholds.csv") as fh:
+        assert [r["scheme"] for r in csv.DictReader(fh)] == ["B", "E"]
+    for name in ("results.csv", "thresholds.csv"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+
+
+def test_sweep_refuses_a_rate_the_bus_cannot_carry(tmp_path):
+    result = CliRunner().invoke(main, ["sweep", "--rates", "100,9000", "--out", str(tmp_path)])
+    assert result.exit_code == 2 and "more than the arm bus carries" in result.output
+    assert not (tmp_path / "results.csv").exists()
+
+
+def test_paper_on_a_tiny_grid_writes_every_output(tmp_path):
+    result = CliRunner().invoke(main, ["paper", "--rates", "130,450", "--duration", "0.4", "--jobs", "2",
+                                       "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    for name in ("results.csv", "thresholds.csv", "summary.json", "fig2_line.png", "fig3_osc.png",
+                 "fig4_force.png", "fig5_force_130.png", "fig6_force_450.png", "fig7_joint_rates.png",
+                 "fig5_force_130.csv", "fig7_joint_rates.csv"):
+        assert (tmp_path / name).stat().st_size > 0, name
+        if name.endswith(".png"):
+            assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert len((tmp_path / "results.csv").read_text().splitlines()) == 1 + 3 * 5 * 2
