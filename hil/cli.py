@@ -35,13 +35,34 @@ def user_errors(fn):
     return wrapper
 
 
-def load_scenario(name: str):
-    return scenarios.load(name)
+def parse_overrides(items) -> tuple:
+    """--set section.key=value -> ((section, key, value), ...), values as TOML scalars."""
+    import tomllib
+
+    out = []
+    for item in items:
+        key, sep, value = item.partition("=")
+        section, dot, name = key.strip().partition(".")
+        if not sep or not dot:
+            raise click.BadParameter(f"expected section.key=value, got {item!r}", param_hint="--set")
+        try:
+            out.append((section, name, tomllib.loads(f"v = {value.strip()}")["v"]))
+        except tomllib.TOMLDecodeError:
+            raise click.BadParameter(f"{item!r}: the value is not a TOML value", param_hint="--set") from None
+    return tuple(out)
+
+
+def load_scenario(name: str, overrides=()):
+    from hil.sweep import apply_overrides
+
+    return apply_overrides(scenarios.load(name), overrides)
 
 
 scenario_option = click.option("--scenario", "scenario_name", default="paper-sim", show_default=True,
                                help="Scenario name (shipped) or path to a TOML file.")
 task_option = click.option("--task", type=click.Choice(TASKS), default="force", show_default=True)
+set_option = click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
+                          help="Override a scenario value, e.g. --set master.kp=0.005 (repeatable).")
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -66,12 +87,13 @@ def list_scenarios() -> None:
 @click.option("--seed", type=int, default=None, help="Random seed (default: the scenario's).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Directory for metrics.json, timeseries.csv and choices.csv.")
+@set_option
 @user_errors
-def sim(scenario_name, task, scheme, rate, duration, seed, out) -> None:
+def sim(scenario_name, task, scheme, rate, duration, seed, out, overrides) -> None:
     """Run one experiment in deterministic virtual time."""
     from hil.simrun import simulate, write_outputs
 
-    s = load_scenario(scenario_name)
+    s = load_scenario(scenario_name, parse_overrides(overrides))
     t0 = time.perf_counter()
     result = simulate(s, task, scheme.upper(), rate, duration, seed)
     wall = time.perf_counter() - t0
@@ -128,8 +150,9 @@ class progress_bar:
 @click.option("--duration", type=float, default=None, help="Seconds of task time per run.")
 @click.option("--jobs", type=int, default=None, help="Worker processes (default: all cores).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
+@set_option
 @user_errors
-def sweep(scenario_name, task, schemes, rates, duration, jobs, out) -> None:
+def sweep(scenario_name, task, schemes, rates, duration, jobs, out, overrides) -> None:
     """Run every (scheme, rate) pair; write results.csv and thresholds.csv."""
     from hil.sweep import check_grid, run_grid, sweep_specs, thresholds, write_results, write_thresholds
 
@@ -138,9 +161,10 @@ def sweep(scenario_name, task, schemes, rates, duration, jobs, out) -> None:
         if x not in SCHEMES:
             raise click.BadParameter(f"unknown scheme {x!r}", param_hint="--schemes")
     rate_list = parse_list(rates, float)
-    load_scenario(scenario_name)
-    check_grid(scenario_name, rate_list)
-    specs = sweep_specs(scenario_name, task, scheme_list, rate_list, duration)
+    overrides = parse_overrides(overrides)
+    load_scenario(scenario_name, overrides)
+    check_grid(scenario_name, rate_list, overrides)
+    specs = sweep_specs(scenario_name, task, scheme_list, rate_list, duration, overrides)
     t0 = time.perf_counter()
     with progress_bar(f"sweep {task}") as bar:
         rows = run_grid(specs, jobs=jobs, progress=bar)

@@ -127,7 +127,7 @@ class Scenario:
         raise ScenarioError(f"{self.path}: arm.urdf: no file {self.arm.urdf!r}")
 
 
-def _check_type(value, annotation, where: str, file: Path):
+def check_type(value, annotation, where: str, file: Path):
     origin = typing.get_origin(annotation)
     if annotation is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -151,7 +151,7 @@ def _check_type(value, annotation, where: str, file: Path):
         if not isinstance(value, list):
             raise ScenarioError(f"{file}: {where}: expected a list, got {value!r}")
         (item,) = typing.get_args(annotation)
-        return [_check_type(v, item, f"{where}[{i}]", file) for i, v in enumerate(value)]
+        return [check_type(v, item, f"{where}[{i}]", file) for i, v in enumerate(value)]
     if annotation is dict:
         if not isinstance(value, dict):
             raise ScenarioError(f"{file}: {where}: expected a table, got {value!r}")
@@ -178,7 +178,7 @@ def _build(cls, table, where: str, file: Path):
         if dataclasses.is_dataclass(hint):
             values[name] = _build(hint, table[name], key, file)
         else:
-            values[name] = _check_type(table[name], hint, key, file)
+            values[name] = check_type(table[name], hint, key, file)
     return cls(**values)
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import os
+import typing
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,8 +35,15 @@ class RunSpec:
 
 
 def apply_overrides(s, overrides):
+    """A scenario with (section, key, value) overrides, each checked like a value in the file."""
     for section, key, value in overrides:
-        part = getattr(s, section)
+        part = getattr(s, section, None)
+        if not dataclasses.is_dataclass(part):
+            raise scenarios.ScenarioError(f"{s.path}: --set {section}.{key}: no section {section!r}")
+        hints = typing.get_type_hints(type(part))
+        if key not in hints:
+            raise scenarios.ScenarioError(f"{s.path}: --set {section}.{key}: unknown key")
+        value = scenarios.check_type(value, hints[key], f"--set {section}.{key}", s.path)
         s = dataclasses.replace(s, **{section: dataclasses.replace(part, **{key: value})})
     return s
 
@@ -82,9 +90,9 @@ def run_grid(specs: list[RunSpec], jobs: int | None = None,
     return results  # type: ignore[return-value]
 
 
-def check_grid(scenario_name: str, rates: Iterable[float]) -> None:
+def check_grid(scenario_name: str, rates: Iterable[float], overrides=()) -> None:
     """Refuse, before running anything, a grid with a rate the bus cannot carry."""
-    s = scenarios.load(scenario_name)
+    s = apply_overrides(scenarios.load(scenario_name), overrides)
     codec = arm_codec(s)
     for rate in rates:
         check_rate(s, codec, rate)

@@ -93,3 +93,14 @@ def test_console_script_runs():
     result = subprocess.run([sys.executable, "-m", "hil.cli", "scenarios"], capture_output=True, text=True,
                             check=True)
     assert "paper-sim" in result.stdout
+
+
+def test_cli_set_overrides_are_checked():
+    ok = CliRunner().invoke(main, ["sim", "--set", "master.kp=0.004", "--set", "joints.acceleration=30",
+                                   "--duration", "0.2"])
+    assert ok.exit_code == 0, ok.output
+    for bad, text in (("master.kpp=1", "--set master.kpp: unknown key"),
+                      ("master.kp=\"x\"", "--set master.kp: expected a number"),
+                      ("nosuch.kp=1", "no section")):
+        result = CliRunner().invoke(main, ["sim", "--set", bad, "--duration", "0.2"])
+        assert result.exit_code == 2 and text in result.output, result.output
