@@ -89,6 +89,12 @@ class JointNode(Node):
         first_response = self.responses[0] if self.responses else math.inf
         return min(first_response, self.next_heartbeat, self.watchdog_deadline)
 
+    def acceptance_filters(self, channel: str) -> list[dict] | None:
+        c = self.codec
+        ids = [c.frame_id("nmt"), c.frame_id("sync"), c.frame_id("master_heartbeat"),
+               c.frame_id("command", self.config.index)]
+        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
+
     def on_frame(self, now: float, frame: can.Message) -> list[can.Message]:
         self.stats.rx += 1
         kind = self.codec.kind_of(frame.arbitration_id)

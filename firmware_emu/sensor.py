@@ -63,6 +63,9 @@ class SensorNode(Node):
     def next_wakeup(self) -> float:
         return min(self.next_sample, self.next_heartbeat)
 
+    def acceptance_filters(self, channel: str) -> list[dict] | None:
+        return [{"can_id": 0x000, "can_mask": 0x7FF, "extended": False}]  # NMT only: it needs no input
+
     def on_frame(self, now: float, frame: can.Message) -> list[can.Message]:
         self.stats.rx += 1
         return []

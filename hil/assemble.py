@@ -109,32 +109,47 @@ class ArmNodes:
         return [self.master, *self.joints, self.sensor]
 
 
+def make_joint(s: Scenario, index: int, codec: ArmCodec, plant, sync_mode: bool, q0: np.ndarray) -> JointNode:
+    j = s.joints
+    return JointNode(JointConfig(node_id=j.node_ids[index], index=index, accel=j.acceleration,
+                                 max_velocity=j.max_velocity, turnaround=j.turnaround,
+                                 heartbeat_period=j.heartbeat_period, watchdog_timeout=j.watchdog_timeout,
+                                 sync_mode=sync_mode, respond=j.respond, q0=float(q0[index])), codec, plant)
+
+
+def make_sensor(s: Scenario, scodec: SensorCodec, arm: ArmModel, plant, seed: int | None = None) -> SensorNode:
+    return SensorNode(SensorConfig(rate=s.sensor.rate, noise=s.sensor.noise, heartbeat_period=s.sensor.heartbeat_period,
+                                   seed=s.seed if seed is None else seed), scodec, arm, plant, surface(s))
+
+
+def make_master(s: Scenario, task: Task, scheme: str, rate: float, duration: float | None, codec: ArmCodec,
+                scodec: SensorCodec, arm: ArmModel, q0: np.ndarray, plant=None, boot_timeout: float = 5.0) -> MasterNode:
+    """The master; it reads the plant truth only with `master.state = "ideal"` and a plant given."""
+    scheduler = make_scheduler(scheme, len(s.joints.node_ids))
+    m, j = s.master, s.joints
+    law = ControlLaw(arm, task, Gains(a=m.a, kp=m.kp, ki=m.ki, integral_limit=m.integral_limit),
+                     np.full(len(q0), j.max_velocity))
+    estimator = (IdealEstimator(plant) if m.state == "ideal" and plant is not None
+                 else FrameEstimator(q0, j.acceleration))
+    config = MasterConfig(rate=rate, duration=s.task.duration if duration is None else duration,
+                          heartbeat_period=m.heartbeat_period, heartbeat_timeout=m.heartbeat_timeout,
+                          bringup_period=m.bringup_period, stiffness_model=s.world.stiffness,
+                          boot_timeout=boot_timeout)
+    return MasterNode(config, codec, scheduler, law, estimator, scodec)
+
+
 def build_nodes(s: Scenario, task_name: str, scheme: str, rate: float, duration: float | None = None,
                 seed: int | None = None) -> ArmNodes:
+    """All nodes of an arm for the simulator, sharing one in-memory plant store."""
     task = make_task(s, task_name)
-    scheduler = make_scheduler(scheme, len(s.joints.node_ids))
+    sync_mode = make_scheduler(scheme, len(s.joints.node_ids)).synchronized
     codec = arm_codec(s)
     check_rate(s, codec, rate)
     scodec = sensor_codec(s)
     arm = arm_model(s)
     q0 = start_configuration(s, arm)
     plant = PlantState(len(q0))
-    j = s.joints
-    joints = [JointNode(JointConfig(node_id=nid, index=i, accel=j.acceleration, max_velocity=j.max_velocity,
-                                    turnaround=j.turnaround, heartbeat_period=j.heartbeat_period,
-                                    watchdog_timeout=j.watchdog_timeout, sync_mode=scheduler.synchronized,
-                                    respond=j.respond, q0=float(q0[i])), codec, plant)
-              for i, nid in enumerate(j.node_ids)]
-    world = surface(s)
-    sensor = SensorNode(SensorConfig(rate=s.sensor.rate, noise=s.sensor.noise,
-                                     heartbeat_period=s.sensor.heartbeat_period,
-                                     seed=s.seed if seed is None else seed), scodec, arm, plant, world)
-    m = s.master
-    law = ControlLaw(arm, task, Gains(a=m.a, kp=m.kp, ki=m.ki, integral_limit=m.integral_limit),
-                     np.full(len(q0), j.max_velocity))
-    estimator = IdealEstimator(plant) if m.state == "ideal" else FrameEstimator(q0, j.acceleration)
-    master = MasterNode(MasterConfig(rate=rate, duration=s.task.duration if duration is None else duration,
-                                     heartbeat_period=m.heartbeat_period, heartbeat_timeout=m.heartbeat_timeout,
-                                     bringup_period=m.bringup_period, stiffness_model=s.world.stiffness),
-                        codec, scheduler, law, estimator, scodec)
-    return ArmNodes(joints, sensor, master, plant, arm, task, world, codec, scodec)
+    joints = [make_joint(s, i, codec, plant, sync_mode, q0) for i in range(len(q0))]
+    sensor = make_sensor(s, scodec, arm, plant, seed)
+    master = make_master(s, task, scheme, rate, duration, codec, scodec, arm, q0, plant)
+    return ArmNodes(joints, sensor, master, plant, arm, task, sensor.surface, codec, scodec)

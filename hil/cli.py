@@ -204,6 +204,164 @@ def paper(scenario_name, rates, duration, jobs, out) -> None:
     click.echo(f"done in {time.perf_counter() - t0:.1f} s; wrote {out}")
 
 
+def bus_options(prefix: str = "", what: str = "the bus"):
+    """python-can's --interface, --channel, --bitrate and config file, optionally prefixed (--sensor-...)."""
+    dash = f"--{prefix}-" if prefix else "--"
+    under = f"{prefix}_" if prefix else ""
+
+    def decorate(fn):
+        fn = click.option(f"{dash}can-config", f"{under}can_config", default=None,
+                          help=f"python-can config file for {what}.")(fn)
+        fn = click.option(f"{dash}bitrate", f"{under}bitrate", type=int, default=None,
+                          help=f"Bit rate of {what} (default: the scenario's).")(fn)
+        fn = click.option(f"{dash}channel", f"{under}channel", default=None,
+                          help=f"python-can channel of {what} (emulated: a bus name).")(fn)
+        fn = click.option(f"{dash}interface", f"{under}interface", default=None,
+                          help=f"python-can interface of {what} (default: hil, the emulated medium).")(fn)
+        return fn
+
+    return decorate
+
+
+def live_errors(fn):
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        from hil.live.processes import LiveError
+
+        try:
+            return fn(*args, **kwargs)
+        except LiveError as exc:
+            click.echo(f"hil: error: {exc}", err=True)
+            sys.exit(BAD_INPUT)
+
+    return wrapper
+
+
+epoch_option = click.option("--epoch", type=float, default=None,
+                            help="Task time 0 on CLOCK_MONOTONIC (hil up sets it; default: now + 1 s).")
+plant_option = click.option("--plant", default=None, help="Shared-memory plant state name (hil up sets it).")
+
+
+def _epoch(value):
+    return time.monotonic() + 1.0 if value is None else value
+
+
+@main.command()
+@click.option("--channel", default="arm", show_default=True, help="Bus name (or socket path).")
+@click.option("--bitrate", type=int, default=500_000, show_default=True)
+@click.option("--duration", type=float, default=None, help="Stop after this many seconds.")
+@click.option("--stats", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write the bus statistics (JSON) here on exit.")
+@click.option("--report", type=float, default=0.0, help="Print statistics every N seconds.")
+@click.option("--window", type=float, nargs=2, default=None, help="CLOCK_MONOTONIC window for load statistics.")
+def bus(channel, bitrate, duration, stats, report, window) -> None:
+    """Run an emulated CAN bus (the local medium) until Ctrl-C."""
+    from hil.live.busserver import run_bus
+
+    try:
+        st = run_bus(channel, bitrate, duration, stats, report, tuple(window) if window else None,
+                     echo=lambda m: click.echo(m, err=True))
+    except RuntimeError as exc:
+        click.echo(f"hil: error: {exc}", err=True)
+        sys.exit(BAD_INPUT)
+    err = st["timing_error_us"]
+    click.echo(f"bus {channel}: {st['frames']} frames, load {st['bus_load']:.1%}, timing error p50 "
+               f"{err['p50']:.0f} us, p99 {err['p99']:.0f} us, max {err['max']:.0f} us", err=True)
+
+
+@main.command()
+@click.option("--id", "node_id", type=int, required=True, help="CANopen node id of the joint.")
+@scenario_option
+@bus_options()
+@click.option("--sync", is_flag=True, help="Synchronous mode: latch commands until SYNC.")
+@epoch_option
+@plant_option
+@user_errors
+@live_errors
+def joint(node_id, scenario_name, interface, channel, bitrate, can_config, sync, epoch, plant) -> None:
+    """Run one emulated joint controller on a bus."""
+    from hil.live.processes import BusArgs, run_joint
+
+    s = load_scenario(scenario_name)
+    sys.exit(run_joint(s, node_id, BusArgs(interface, channel, bitrate, can_config), _epoch(epoch), plant, sync))
+
+
+@main.command()
+@scenario_option
+@bus_options()
+@epoch_option
+@plant_option
+@user_errors
+@live_errors
+def sensor(scenario_name, interface, channel, bitrate, can_config, epoch, plant) -> None:
+    """Run the emulated F/T sensor on its bus (needs the joints' shared plant state)."""
+    from hil.live.processes import BusArgs, run_sensor
+
+    s = load_scenario(scenario_name)
+    sys.exit(run_sensor(s, BusArgs(interface, channel, bitrate, can_config), _epoch(epoch), plant))
+
+
+@main.command("master")
+@scenario_option
+@task_option
+@click.option("--scheme", type=click.Choice(sorted(SCHEMES), case_sensitive=False), default="E", show_default=True)
+@click.option("--rate", type=float, default=450.0, show_default=True)
+@click.option("--duration", type=float, default=None)
+@bus_options(what="the arm bus")
+@bus_options("sensor", what="the sensor bus")
+@click.option("--no-sensor", is_flag=True, help="Run without a sensor bus (free-motion tasks).")
+@click.option("--boot-timeout", type=float, default=10.0, show_default=True,
+              help="Seconds to wait for every joint's heartbeat.")
+@epoch_option
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None)
+@set_option
+@user_errors
+@live_errors
+def master_cmd(scenario_name, task, scheme, rate, duration, interface, channel, bitrate, can_config,
+               sensor_interface, sensor_channel, sensor_bitrate, sensor_can_config, no_sensor, boot_timeout,
+               epoch, out, overrides) -> None:
+    """Run the master (control loop + scheduler) against emulated or real joints."""
+    from hil.live.processes import BusArgs, run_master
+
+    s = load_scenario(scenario_name, parse_overrides(overrides))
+    sensor_bus = None if no_sensor else BusArgs(sensor_interface, sensor_channel, sensor_bitrate, sensor_can_config)
+    code = run_master(s, task, scheme.upper(), rate, duration, BusArgs(interface, channel, bitrate, can_config),
+                      sensor_bus, _epoch(epoch), out, boot_timeout)
+    sys.exit(code)
+
+
+@main.command()
+@scenario_option
+@task_option
+@click.option("--scheme", type=click.Choice(sorted(SCHEMES), case_sensitive=False), default="E", show_default=True)
+@click.option("--rate", type=float, default=450.0, show_default=True)
+@click.option("--duration", type=float, default=None, help="Seconds of task time (default: the scenario's).")
+@click.option("--startup", type=float, default=4.0, show_default=True,
+              help="Seconds from launch to task time 0 (all processes must be up by then).")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/latest"),
+              show_default=True)
+@user_errors
+def up(scenario_name, task, scheme, rate, duration, startup, out) -> None:
+    """Run the emulated arm: buses, 7 joints, the sensor and the master, each its own process."""
+    from hil.live.up import up as run_up
+
+    s = load_scenario(scenario_name)
+    result = run_up(s, scenario_name, task, scheme.upper(), rate, duration, out, startup, echo=click.echo)
+    m = result.metrics
+    if m:
+        err = m.get("timing_error_us") or {}
+        click.echo(f"{m['task']} scheme {m['scheme']} at {m['rate']:g} msg/s (achieved {m['achieved_rate'] or 0:.1f}): "
+                   f"RMSD {m['rmsd']:.4g} {m['unit']}, {'stable' if m['stable'] else 'NOT stable'}, "
+                   f"bus load {(m['bus_load'] or 0):.1%}, deadline misses {m['deadline_misses']}, "
+                   f"timing error p50/p99/max {err.get('p50', 0):.0f}/{err.get('p99', 0):.0f}/"
+                   f"{err.get('max', 0):.0f} us")
+        click.echo(f"CPU per process (% of a core): " + ", ".join(f"{k} {v}" for k, v in m["cpu_percent"].items()))
+        click.echo(f"wrote {out / 'metrics.json'}")
+    if result.message:
+        click.echo(f"hil up: {result.message}", err=True)
+    sys.exit(result.exit_code)
+
+
 @main.command()
 @scenario_option
 def show(scenario_name) -> None:

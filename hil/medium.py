@@ -49,6 +49,7 @@ class Medium:
         self._pending: list[tuple[int, int, float, can.Message, object]] = []
         self._seq = 0
         self.current: tuple[float, float, can.Message, object] | None = None  # start, end, frame, sender
+        self.last_end = -math.inf
 
     def submit(self, now: float, frame: can.Message, sender: object = None) -> None:
         heapq.heappush(self._pending, (priority(frame), self._seq, now, frame, sender))
@@ -66,11 +67,16 @@ class Medium:
         """End time of the frame on the wire, else inf (pending frames start at `try_start`)."""
         return self.current[1] if self.current is not None else math.inf
 
-    def try_start(self, now: float) -> bool:
-        """If the bus is idle and frames are waiting, start the winner of arbitration at `now`."""
+    def try_start(self, now: float, back_to_back: bool = False) -> bool:
+        """If the bus is idle and frames are waiting, start the winner of arbitration at `now`.
+
+        With `back_to_back` (the live runtime, which wakes up a little late) a frame that was already
+        waiting when the previous one ended starts at that end time, as on a real bus."""
         if self.current is not None or not self._pending:
             return False
         _, _, ready, frame, sender = heapq.heappop(self._pending)
+        if back_to_back:
+            now = min(now, max(self.last_end, ready))
         bits = frame_bits(frame)
         end = now + bits / self.bitrate
         self.current = (now, end, frame, sender)
@@ -91,5 +97,6 @@ class Medium:
             return None
         _, end, frame, sender = self.current
         self.current = None
+        self.last_end = end
         frame.timestamp = end
         return frame, sender

@@ -49,6 +49,13 @@ class Node:
     def next_wakeup(self) -> float:
         return math.inf
 
+    def acceptance_filters(self, channel: str) -> list[dict] | None:
+        """python-can filters for the frames this node needs on `channel` (None: all frames).
+
+        Plain data, no I/O: a runtime may program them into the controller (or the emulated bus)
+        so that a node is not woken for traffic it ignores, as a CAN controller's filters do."""
+        return None
+
     @property
     def finished(self) -> bool:
         """True when the node has nothing more to do (the master, at the end of its run)."""

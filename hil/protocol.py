@@ -160,6 +160,13 @@ class ArmCodec:
             encoded[sig.name] = value
         return self._frame(msg, encoded)
 
+    def frame_id(self, kind: str, index: int = -1) -> int:
+        """The identifier of a role ("command", "state", "sync", "nmt", "master_heartbeat", ...)."""
+        for ident, (k, i, _) in self._by_id.items():
+            if k == kind and i == index:
+                return ident
+        raise KeyError((kind, index))
+
     def kind_of(self, frame_id: int) -> tuple[str, int] | None:
         """(kind, joint index) of an identifier, None if unknown."""
         entry = self._by_id.get(frame_id)

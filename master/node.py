@@ -1,6 +1,7 @@
 """The master: control loop and command scheduler, as a sans-IO node on the arm and sensor buses.
 
 Phases:
+0. boot: waits for a heartbeat (boot-up or periodic) from every joint, as a CANopen master does;
 1. bring-up: NMT start to all nodes, then the CiA 402 enable sequence (shutdown, switch on, enable
    operation) to every joint; waits until every joint's statusword says "operation enabled";
 2. run: one scheduled frame per bus slot, at t_k = k / rate from t = 0 to the end of the run;
@@ -35,6 +36,7 @@ class MasterConfig:
     heartbeat_timeout: float = 0.35  # a joint heartbeat older than this stops the arm
     bringup_period: float = 0.001  # s between bring-up and stop frames
     enable_timeout: float = 1.0  # s for all joints to reach operation enabled
+    boot_timeout: float = 5.0  # s for every joint to be heard after the master starts
     stiffness_model: float = 10_000.0  # N/m, contact model used by scheme D's force predictor
 
 
@@ -94,9 +96,16 @@ class MasterNode(Node):
 
     # -- node interface ------------------------------------------------------------------------
     def start(self, now: float) -> list[can.Message]:
+        self.phase = "boot"
+        self._heard = np.zeros(self.n, dtype=bool)
+        self._next_hb = now
+        self._enable_deadline = now + self.config.boot_timeout
+        return []
+
+    def _boot_done(self, now: float) -> list[can.Message]:
+        """Every joint has been heard: NMT start, then the enable sequence."""
         self.phase = "bringup"
         self.hb_deadline[:] = now + self.config.heartbeat_timeout
-        self._next_hb = now
         for cw in (CW_SHUTDOWN, CW_SWITCH_ON, CW_ENABLE_OPERATION):
             self._queue.extend(self.codec.command(i, cw, 0.0) for i in range(self.n))
         self._next_queued = now + self.config.bringup_period
@@ -135,6 +144,10 @@ class MasterNode(Node):
                 self._check_ready(now)
         elif kind == "heartbeat":
             self.hb_deadline[index] = now + self.config.heartbeat_timeout
+            if self.phase == "boot":
+                self._heard[index] = True
+                if self._heard.all():
+                    return self._boot_done(now)
         elif kind == "emcy":
             self.log.events.append((now, f"EMCY from joint {self.codec.joint_ids[index]}: "
                                          f"code 0x{int(values.get('ErrorCode', 0)):04X} "
@@ -168,6 +181,9 @@ class MasterNode(Node):
             if late.size:
                 ids = ", ".join(str(self.codec.joint_ids[i]) for i in late)
                 self._stop(now, f"heartbeat lost from joint(s) {ids}")
+        if self.phase == "boot" and now >= self._enable_deadline:
+            silent = ", ".join(str(self.codec.joint_ids[i]) for i in np.flatnonzero(~self._heard))
+            self._stop(now, f"no heartbeat from joint(s) {silent} within {self.config.boot_timeout:g} s")
         if self.phase == "bringup" and not self._check_ready(now) and now >= self._enable_deadline:
             self._stop(now, "joints did not reach operation enabled in time")
         if self.phase == "run" and now >= self._next_slot:
@@ -216,6 +232,12 @@ class MasterNode(Node):
     def _stop(self, now: float, reason: str | None) -> None:
         """Command every joint to zero (then SYNC if latched), and finish."""
         if self.phase in ("stop", "done"):
+            return
+        if self.phase == "boot":  # nothing was started: nothing to stop
+            if reason:
+                self.fault = reason
+                self.log.events.append((now, reason))
+            self.phase = "done"
             return
         if reason:
             self.fault = reason

@@ -170,3 +170,9 @@ def test_heartbeat_keeps_its_period():
         times.append(t)
     assert times == pytest.approx([0.1, 0.2, 0.3, 0.4, 0.5])
     assert math.isinf(make_joint(heartbeat_period=0)[0].next_wakeup())
+
+
+def test_acceptance_filters_pass_exactly_what_the_joint_uses():
+    joint, _ = make_joint()
+    wanted = {f["can_id"] for f in joint.acceptance_filters("arm")}
+    assert wanted == {0x000, 0x080, 0x77F, 0x203}

@@ -1,0 +1,1 @@
+"""The live runtime: one OS process per node, wall clock, python-can buses."""

@@ -1,0 +1,226 @@
+"""The local emulated medium: a bus process that applies the timing model to the frames it carries.
+
+Clients (nodes, python-can tools) connect to its Unix socket. A frame a client sends is queued on the
+`Medium` at its arrival time; the medium carries one frame at a time, lowest identifier first, at
+the configured bitrate; at end-of-frame time the frame goes to every client (the sender gets an
+echo marked "own"), timestamped with its model end time. The server measures how late each delivery
+is against the model (the timing error) and keeps the bus statistics. It sends nothing off the
+machine: the socket is a file.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import math
+import select
+import signal
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hil.live.wire import (FILTER, FLAG_EXTENDED, OP_ADD_FILTER, OP_CLEAR_FILTERS, OP_ECHO, RECORD, is_control,
+                           matches, pack, socket_path, unpack, unpack_control)
+from hil.medium import Medium
+
+
+def tighten_timer_slack() -> None:
+    """Ask Linux for 1 us timer slack (default 50 us), so sleeps wake closer to their deadline."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(29, 1, 0, 0, 0)  # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        pass
+
+
+class Client:
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock = sock
+        self.buffer = b""
+        self.filters: list[tuple[int, int, bool, bool]] = []  # can_id, mask, check extended, extended
+        self.echo = True
+
+
+class BusServer:
+    def __init__(self, channel: str, bitrate: float, path: Path | None = None,
+                 window: tuple[float, float] | None = None) -> None:
+        self.channel = channel
+        self.window = window  # (start, end) on CLOCK_MONOTONIC: bus load and frames counted inside it
+        self.window_busy = 0.0
+        self.window_frames = 0
+        self.medium = Medium(channel, bitrate)
+        self.path = Path(path) if path else socket_path(channel)
+        self.clients: list[Client] = []
+        self._by_sock: dict[socket.socket, Client] = {}
+        self.errors: list[float] = []  # s, delivery time minus model end-of-frame time
+        self.wall_offset = time.time() - time.monotonic()
+        self.started = time.monotonic()
+        self.running = True
+        self.max_clients = 64
+
+    # -- life cycle -----------------------------------------------------------------------------
+    def open(self) -> None:
+        if self.path.exists():
+            probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            try:
+                probe.connect(str(self.path))
+            except OSError:
+                self.path.unlink()  # stale socket of a bus that died
+            else:
+                probe.close()
+                raise RuntimeError(f"a bus is already running on {self.path}")
+        self.listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self.listener.bind(str(self.path))
+        self.listener.listen(self.max_clients)
+        self.listener.setblocking(False)
+
+    def close(self) -> None:
+        for client in self.clients:
+            client.sock.close()
+        self.clients.clear()
+        try:
+            self.listener.close()
+            self.path.unlink()
+        except (OSError, AttributeError):
+            pass
+
+    def stop(self, *_args) -> None:
+        self.running = False
+
+    # -- event loop ----------------------------------------------------------------------------
+    def serve(self, duration: float | None = None) -> None:
+        deadline = math.inf if duration is None else time.monotonic() + duration
+        while self.running:
+            now = time.monotonic()
+            if now >= deadline:
+                break
+            timeout = min(self.medium.next_event(), deadline) - now
+            # select() sleeps with microsecond resolution; epoll's timeout is rounded up to milliseconds
+            readable, _, _ = select.select([self.listener, *self._by_sock], [], [], max(0.0, min(timeout, 0.2)))
+            now = time.monotonic()
+            for sock in readable:
+                if sock is self.listener:
+                    self._accept()
+                else:
+                    self._read(self._by_sock[sock], now)
+            self._advance(time.monotonic())
+
+    def _advance(self, now: float) -> None:
+        while True:
+            delivered = self.medium.finish(now)
+            if delivered is not None:
+                frame, sender = delivered
+                self.errors.append(now - frame.timestamp)
+                frame.timestamp += self.wall_offset
+                record, own = pack(frame), pack(frame, own=True)
+                ident, ext = frame.arbitration_id, frame.is_extended_id
+                for client in list(self.clients):
+                    if client is sender:
+                        if client.echo:
+                            self._send(client, own)
+                    elif matches(client.filters, ident, ext):
+                        self._send(client, record)
+            if not self.medium.try_start(now, back_to_back=True):
+                return
+            start, end = self.medium.current[0], self.medium.current[1]
+            if self.window is not None and self.window[0] <= start < self.window[1]:
+                self.window_busy += end - start
+                self.window_frames += 1
+            if self.medium.next_event() > now:
+                return
+
+    def _accept(self) -> None:
+        sock, _ = self.listener.accept()
+        sock.setblocking(False)
+        client = Client(sock)
+        self.clients.append(client)
+        self._by_sock[sock] = client
+
+    def _drop(self, client: Client) -> None:
+        self._by_sock.pop(client.sock, None)
+        client.sock.close()
+        if client in self.clients:
+            self.clients.remove(client)
+
+    def _read(self, client: Client, now: float) -> None:
+        try:
+            chunk = client.sock.recv(65536)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            chunk = b""
+        if not chunk:
+            self._drop(client)
+            return
+        data = client.buffer + chunk
+        size = RECORD.size
+        usable = len(data) - len(data) % size
+        for offset in range(0, usable, size):
+            record = data[offset:offset + size]
+            if is_control(record):
+                self._control(client, record)
+                continue
+            msg, _ = unpack(record, self.channel)
+            if msg.is_error_frame or msg.dlc > 8:
+                continue  # error frames are not injected by clients (yet); never crash on input
+            self.medium.submit(now, msg, client)
+        client.buffer = data[usable:]
+
+    def _control(self, client: Client, record: bytes) -> None:
+        op, flags, ident, data = unpack_control(record)
+        if op == OP_CLEAR_FILTERS:
+            client.filters = []
+        elif op == OP_ADD_FILTER:
+            can_id, mask = FILTER.unpack(data)
+            client.filters.append((can_id, mask, bool(ident & 1), bool(flags & FLAG_EXTENDED)))
+        elif op == OP_ECHO:
+            client.echo = bool(data[0])
+
+    def _send(self, client: Client, record: bytes) -> None:
+        try:
+            client.sock.send(record)
+        except (BlockingIOError, InterruptedError):
+            pass  # a client that does not read loses frames, as a full receive FIFO would
+        except OSError:
+            self._drop(client)
+
+    # -- statistics ----------------------------------------------------------------------------
+    def stats(self) -> dict:
+        st = self.medium.stats
+        elapsed = max(time.monotonic() - self.started, 1e-9)
+        err = np.array(self.errors) * 1e6 if self.errors else np.zeros(1)
+        return {"channel": self.channel, "bitrate": self.medium.bitrate, "frames": st.frames, "bits": st.bits,
+                "busy_time_s": st.busy_time, "elapsed_s": elapsed, "bus_load": st.busy_time / elapsed,
+                "per_id": {f"0x{k:03X}": v for k, v in sorted(st.per_id.items())},
+                "max_wait_s": st.max_wait,
+                **({"window_s": self.window[1] - self.window[0], "window_frames": self.window_frames,
+                    "window_bus_load": self.window_busy / (self.window[1] - self.window[0])} if self.window else {}),
+                "timing_error_us": {"p50": float(np.percentile(err, 50)), "p99": float(np.percentile(err, 99)),
+                                    "max": float(err.max())}}
+
+
+def run_bus(channel: str, bitrate: float, duration: float | None = None, stats_path: Path | None = None,
+            report_every: float = 0.0, window: tuple[float, float] | None = None, echo=print) -> dict:
+    """Run a bus process until SIGINT/SIGTERM or `duration`; write its statistics to `stats_path`."""
+    tighten_timer_slack()
+    server = BusServer(channel, bitrate, window=window)
+    server.open()
+    signal.signal(signal.SIGTERM, server.stop)
+    signal.signal(signal.SIGINT, server.stop)
+    echo(f"bus {channel!r} at {bitrate:g} bit/s on {server.path}")
+    try:
+        if report_every > 0:
+            end = math.inf if duration is None else time.monotonic() + duration
+            while server.running and time.monotonic() < end:
+                server.serve(min(report_every, end - time.monotonic()))
+                st = server.stats()
+                echo(f"bus {channel}: {st['frames']} frames, load {st['bus_load']:.1%}")
+        else:
+            server.serve(duration)
+    finally:
+        stats = server.stats()
+        server.close()
+        if stats_path is not None:
+            Path(stats_path).write_text(json.dumps(stats, indent=2) + "\n")
+    return stats

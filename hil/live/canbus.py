@@ -1,0 +1,87 @@
+"""python-can interface ``hil``: attach any python-can program to a running emulated bus.
+
+    bus = can.Bus(interface="hil", channel="arm")
+    python -m can.logger -i hil -c arm
+    python -m can.viewer -i hil -c arm
+
+Registered through the ``can.interface`` entry point. The channel is a bus name (its socket lives in
+the per-user socket directory, see hil.live.wire) or a socket path. `bitrate` is accepted for
+python-can compatibility and must match the bus process's, if given.
+"""
+
+from __future__ import annotations
+
+import select
+import socket
+import time
+
+import can
+
+from hil.live.wire import OP_ECHO, RECORD, control, filter_records, pack, socket_path, unpack
+
+
+class EmulatedBus(can.BusABC):
+    def __init__(self, channel: str = "arm", receive_own_messages: bool = False, bitrate: int | None = None,
+                 **kwargs) -> None:
+        channel = str(channel)
+        self._path = socket_path(channel)
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            self._sock.connect(str(self._path))
+        except OSError as exc:
+            self._sock.close()
+            raise can.CanInitializationError(
+                f"no emulated CAN bus on {self._path} ({exc.strerror}); start one with "
+                f"`hil bus --channel {channel}` or `hil up`") from exc
+        self._buffer = b""
+        self._own = receive_own_messages
+        self.channel_info = f"canarm-hil emulated bus {channel!r} ({self._path})"
+        self._channel = channel
+        super().__init__(channel=channel, **kwargs)
+        if not receive_own_messages:
+            self._sock.sendall(control(OP_ECHO, b"\0"))
+
+    def _apply_filters(self, filters) -> None:
+        """Acceptance filters run in the bus process, like a CAN controller's hardware filters."""
+        self._hw_filters = bool(filters)
+        if getattr(self, "_sock", None) is not None:
+            self._sock.sendall(filter_records(filters))
+
+    def fileno(self) -> int:
+        return self._sock.fileno()
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        try:
+            self._sock.sendall(pack(msg))
+        except OSError as exc:
+            raise can.CanOperationError(f"emulated bus {self._channel!r}: {exc}") from exc
+
+    def _recv_internal(self, timeout: float | None):
+        deadline = None if timeout is None else time.monotonic() + timeout
+        size = RECORD.size
+        while True:
+            while len(self._buffer) >= size:
+                record, self._buffer = self._buffer[:size], self._buffer[size:]
+                msg, own = unpack(record, self._channel)
+                if own and not self._own:
+                    continue
+                msg.is_rx = not own
+                return msg, getattr(self, "_hw_filters", False) and not own
+            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+            readable, _, _ = select.select([self._sock], [], [], remaining)  # 0: poll once
+            if not readable:
+                return None, False
+            chunk = self._sock.recv(65536)
+            if not chunk:
+                raise can.CanOperationError(f"emulated bus {self._channel!r} closed")
+            self._buffer += chunk
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self._sock.close()
+
+    @staticmethod
+    def _detect_available_configs():
+        from hil.live.wire import socket_dir
+
+        return [{"interface": "hil", "channel": p.stem} for p in sorted(socket_dir().glob("*.sock"))]

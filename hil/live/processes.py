@@ -1,0 +1,160 @@
+"""The processes of a live arm: a joint, the F/T sensor, the master. Each runs one sans-IO node.
+
+Every process takes python-can's interface, channel and bitrate (and python-can's config file), so
+any of them can sit on a real bus: the master on ``socketcan``/``can0`` against real drives, or an
+emulated joint standing in for a missing one on a real bus.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+
+from hil.assemble import (arm_codec, arm_model, make_joint, make_master, make_sensor, make_task, sensor_codec,
+                          start_configuration)
+from hil.live.busserver import tighten_timer_slack
+from hil.live.runner import NodeRunner
+from hil.live.shmplant import SharedPlant
+from hil.plant import PlantState
+from hil.scenario import Scenario
+from master.schedulers import make_scheduler
+
+
+class LiveError(RuntimeError):
+    """A bus that cannot be opened, or another problem a user must fix (exit code 2)."""
+
+
+@dataclass(frozen=True)
+class BusArgs:
+    interface: str | None = "hil"
+    channel: str | None = None
+    bitrate: int | None = None
+    config: str | None = None  # python-can config file
+
+    def open(self, default_channel: str, default_bitrate: int) -> can.BusABC:
+        kwargs: dict = {}
+        if self.config:
+            if not Path(self.config).is_file():
+                raise LiveError(f"{self.config}: python-can config file not found")
+            kwargs.update(can.util.load_config(path=self.config))
+        for key, value in (("interface", self.interface), ("channel", self.channel), ("bitrate", self.bitrate)):
+            if value is not None:
+                kwargs[key] = value
+        kwargs.setdefault("interface", "hil")
+        kwargs.setdefault("channel", default_channel)
+        kwargs.setdefault("bitrate", default_bitrate)
+        try:
+            return can.Bus(**kwargs)
+        except (can.CanError, ValueError, ImportError, OSError) as exc:
+            raise LiveError(f"cannot open CAN bus {kwargs['interface']}:{kwargs['channel']}: {exc}") from exc
+
+
+def _plant(name: str | None, n: int):
+    return SharedPlant(name, n) if name else PlantState(n)
+
+
+def run_joint(s: Scenario, node_id: int, bus: BusArgs, epoch: float, plant_name: str | None, sync: bool) -> int:
+    if node_id not in s.joints.node_ids:
+        raise LiveError(f"joint id {node_id} is not in the scenario's joints.node_ids {s.joints.node_ids}")
+    tighten_timer_slack()
+    index = s.joints.node_ids.index(node_id)
+    codec = arm_codec(s)
+    q0 = start_configuration(s, arm_model(s))
+    plant = _plant(plant_name, len(q0))
+    node = make_joint(s, index, codec, plant, sync, q0)
+    can_bus = bus.open("arm", s.arm_bus.bitrate)
+    try:
+        runner = NodeRunner(node, {codec.channel: can_bus}, epoch)
+        runner.install_signal_handlers()
+        runner.run()
+    finally:
+        can_bus.shutdown()
+    return 0
+
+
+def run_sensor(s: Scenario, bus: BusArgs, epoch: float, plant_name: str | None) -> int:
+    tighten_timer_slack()
+    scodec = sensor_codec(s)
+    arm = arm_model(s)
+    plant = _plant(plant_name, 7)
+    if isinstance(plant, PlantState):
+        raise LiveError("the sensor emulator needs the joints' plant state: give --plant (hil up does)")
+    deadline = time.monotonic() + 10.0
+    while not plant.published():  # wait for every joint's first segment
+        if time.monotonic() > deadline:
+            raise LiveError("no joint published its state within 10 s")
+        time.sleep(0.01)
+    node = make_sensor(s, scodec, arm, plant)
+    can_bus = bus.open("sensor", s.sensor_bus.bitrate)
+    try:
+        runner = NodeRunner(node, {scodec.channel: can_bus}, epoch)
+        runner.install_signal_handlers()
+        runner.run()
+    finally:
+        can_bus.shutdown()
+    return 0
+
+
+def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: float | None, arm_bus: BusArgs,
+               sensor_bus: BusArgs | None, epoch: float, out: Path | None, boot_timeout: float = 10.0) -> int:
+    """Run the master; 0 on a clean run, 1 when it stopped the arm on a fault."""
+    tighten_timer_slack()
+    task = make_task(s, task_name)
+    codec = arm_codec(s)
+    from hil.assemble import check_rate
+
+    check_rate(s, codec, rate)
+    scodec = sensor_codec(s)
+    arm = arm_model(s)
+    q0 = start_configuration(s, arm)
+    master = make_master(s, task, scheme, rate, duration, codec, scodec, arm, q0, plant=None,
+                         boot_timeout=boot_timeout)
+    buses = {codec.channel: arm_bus.open("arm", s.arm_bus.bitrate)}
+    if sensor_bus is not None:
+        buses[scodec.channel] = sensor_bus.open("sensor", s.sensor_bus.bitrate)
+    runner = NodeRunner(master, buses, epoch, deadline_tolerance=0.25 / rate,
+                        on_interrupt=lambda now: master._stop(now, "interrupted"))
+    runner.install_signal_handlers()
+    t_wall = time.monotonic()
+    try:
+        runner.run()
+    finally:
+        for b in buses.values():
+            b.shutdown()
+    if out is not None:
+        write_master_outputs(master, runner, out, time.monotonic() - t_wall)
+    return 0 if master.fault is None else 1
+
+
+def write_master_outputs(master, runner: NodeRunner, out: Path, wall: float) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    duration = master.config.duration
+    run = [c for c in master.log.choices if 0.0 <= c[0] < duration]
+    counts = [0] * master.n
+    for _, joint, _ in run:
+        if joint >= 0:
+            counts[joint] += 1
+    report = {"fault": master.fault, "events": [f"{t:.6f} {text}" for t, text in master.log.events],
+              "scheduled": len(run), "achieved_rate": len(run) / duration, "commands_per_joint": counts,
+              "sync_frames": sum(1 for c in run if c[1] < 0), "first_slot": run[0][0] if run else None,
+              "malformed_frames": master.stats.malformed, "wall_s": wall, **runner.stats.summary()}
+    (out / "master.json").write_text(json.dumps(report, indent=2) + "\n")
+    with open(out / "choices.csv", "w", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(["t", "joint", "command"])
+        for t, joint, value in master.log.choices:
+            w.writerow([f"{t:.9g}", joint + 1, f"{value:.9g}"])
+    with open(out / "forces.csv", "w", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(["t", "force"])
+        for t, force in master.log.forces:
+            w.writerow([f"{t:.9g}", f"{force:.6g}"])
+
+
+def sync_mode_of(scheme: str) -> bool:
+    return make_scheduler(scheme, 7).synchronized

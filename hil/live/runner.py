@@ -1,0 +1,159 @@
+"""Drive a sans-IO node with python-can buses and the wall clock.
+
+The node's time is ``time.monotonic() - epoch`` (CLOCK_MONOTONIC is the same in every process of
+the machine, so all processes of a run share one clock). Frames are read with `select` on the
+buses' file descriptors where the interface has one (the emulated bus, SocketCAN), else with one
+reader thread per bus. Every timer wake-up's lateness is recorded; one later than
+`deadline_tolerance` is a deadline miss.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import select
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from hil.node import Node
+
+
+@dataclass
+class RunnerStats:
+    lateness: list[float] = field(default_factory=list)  # s, timer wake-ups after their deadline
+    deadline_misses: int = 0
+    sent: int = 0
+    received: int = 0
+    send_errors: int = 0
+
+    def summary(self) -> dict:
+        late = np.array(self.lateness) * 1e6 if self.lateness else np.zeros(1)
+        return {"timer_lateness_us": {"p50": float(np.percentile(late, 50)), "p99": float(np.percentile(late, 99)),
+                                      "max": float(late.max())},
+                "deadline_misses": self.deadline_misses, "sent": self.sent, "received": self.received,
+                "send_errors": self.send_errors}
+
+
+class NodeRunner:
+    def __init__(self, node: Node, buses: dict[str, can.BusABC], epoch: float,
+                 deadline_tolerance: float = 0.001, on_interrupt=None) -> None:
+        self.node = node
+        self.buses = buses
+        self.epoch = epoch
+        self.deadline_tolerance = deadline_tolerance
+        self.on_interrupt = on_interrupt
+        self.stats = RunnerStats()
+        self.interrupted = False
+        self.error: Exception | None = None
+        self._stop = threading.Event()
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._fds = {}
+        for channel, bus in buses.items():
+            filters = node.acceptance_filters(channel)
+            if filters is not None:
+                bus.set_filters(filters)
+            try:
+                fd = bus.fileno()
+            except (AttributeError, NotImplementedError, OSError):
+                fd = -1
+            self._fds[channel] = fd
+
+    def now(self) -> float:
+        return time.monotonic() - self.epoch
+
+    def install_signal_handlers(self) -> None:
+        def handler(signum, frame):
+            self.interrupted = True
+
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+
+    def _send(self, frames: list[can.Message]) -> None:
+        default = next(iter(self.buses))
+        for frame in frames:
+            bus = self.buses.get(frame.channel or default)
+            if bus is None:
+                continue
+            try:
+                bus.send(frame)
+                self.stats.sent += 1
+            except can.CanError:
+                self.stats.send_errors += 1
+
+    def _deliver(self, channel: str, msg: can.Message) -> None:
+        msg.channel = channel
+        self.stats.received += 1
+        self._send(self.node.on_frame(self.now(), msg))
+
+    def _reader(self, channel: str, bus: can.BusABC) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = bus.recv(0.05)
+            except can.CanError as exc:
+                self._queue.put((channel, exc))
+                return
+            if msg is not None:
+                self._queue.put((channel, msg))
+
+    def run(self, until: float = math.inf) -> None:
+        """Run until the node is finished, `until` (node time) or an interrupt has been handled."""
+        node = self.node
+        threaded = [ch for ch, fd in self._fds.items() if fd < 0]
+        threads = [threading.Thread(target=self._reader, args=(ch, self.buses[ch]), daemon=True) for ch in threaded]
+        for t in threads:
+            t.start()
+        selectable = [(ch, self.buses[ch], fd) for ch, fd in self._fds.items() if fd >= 0]
+        fds = [fd for _, _, fd in selectable]
+        self._send(node.start(self.now()))
+        interrupt_handled = False
+        try:
+            while not node.finished:
+                now = self.now()
+                if now >= until:
+                    break
+                if self.interrupted and not interrupt_handled:
+                    interrupt_handled = True
+                    if self.on_interrupt is None:
+                        break
+                    self.on_interrupt(now)
+                # frames already buffered by an interface, then due timers
+                for channel, bus, _ in selectable:
+                    while (msg := bus.recv(0)) is not None:
+                        self._deliver(channel, msg)
+                while not self._queue.empty():
+                    channel, item = self._queue.get_nowait()
+                    if isinstance(item, Exception):
+                        raise item
+                    self._deliver(channel, item)
+                wake = node.next_wakeup()
+                now = self.now()
+                if now >= wake:
+                    late = now - wake
+                    self.stats.lateness.append(late)
+                    if late > self.deadline_tolerance:
+                        self.stats.deadline_misses += 1
+                    self._send(node.on_timer(now))
+                    continue
+                timeout = min(wake - now, until - now, 0.05)
+                if fds:
+                    select.select(fds, [], [], max(0.0, timeout) if not threaded else min(max(0.0, timeout), 0.001))
+                else:
+                    try:
+                        channel, item = self._queue.get(timeout=max(0.0, timeout))
+                    except queue.Empty:
+                        continue
+                    if isinstance(item, Exception):
+                        raise item
+                    self._deliver(channel, item)
+        except can.CanError as exc:
+            self.error = exc
+            raise
+        finally:
+            self._stop.set()
+            for t in threads:
+                t.join(timeout=0.5)

@@ -1,0 +1,274 @@
+"""`hil up`: run a whole emulated arm as separate processes and supervise them.
+
+Order: the two bus processes, the 7 joints and the sensor (they share the plant state through shared
+memory), then the master. All use one epoch on CLOCK_MONOTONIC, a few seconds ahead so that every
+process is up and the master's boot-up and enable sequence are done before the task starts at t = 0.
+Children run in their own session: Ctrl-C reaches only the supervisor, which first interrupts the
+master (it commands the arm to zero and writes its outputs), then stops the joints, the sensor and
+the buses. A child that dies stops the run: the rest are stopped and `hil up` exits non-zero naming
+the child and its last error line. While it runs, a recorder samples the true state from shared
+memory for the metrics, as the simulator's recorder does.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from hil.assemble import arm_codec, arm_model, check_rate, make_task, surface
+from hil.live.shmplant import SharedPlant
+from hil.live.wire import socket_path
+from hil.metrics import Recorder, rmsd
+from hil.scenario import Scenario
+from master.schedulers import make_scheduler
+
+HIL = [sys.executable, "-m", "hil.cli"]
+
+
+@dataclass
+class Child:
+    name: str
+    args: list[str]
+    log: Path
+    proc: subprocess.Popen | None = None
+    started: float = 0.0
+    returncode: int | None = None
+    cpu_s: float = 0.0
+    wall_s: float = 0.0
+    expected_exit: bool = False
+
+    def last_error(self) -> str:
+        try:
+            lines = [ln for ln in self.log.read_text(errors="replace").splitlines() if ln.strip()]
+        except OSError:
+            return ""
+        return lines[-1] if lines else ""
+
+
+@dataclass
+class UpResult:
+    exit_code: int
+    metrics: dict = field(default_factory=dict)
+    message: str = ""
+
+
+class Supervisor:
+    def __init__(self, echo=print) -> None:
+        self.children: list[Child] = []
+        self.echo = echo
+
+    def spawn(self, name: str, args: list[str], logdir: Path) -> Child:
+        child = Child(name, args, logdir / f"{name}.log")
+        log = open(child.log, "wb")
+        child.proc = subprocess.Popen(HIL + args, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                      start_new_session=True)
+        log.close()
+        child.started = time.monotonic()
+        self.children.append(child)
+        self.echo(f"  started {name} (pid {child.proc.pid})")
+        return child
+
+    def reap(self, block: bool = False) -> Child | None:
+        """Collect one exited child (with its CPU time); None if none exited."""
+        for child in self.children:
+            if child.returncode is None:
+                try:
+                    pid, status, usage = os.wait4(child.proc.pid, 0 if block else os.WNOHANG)
+                except ChildProcessError:
+                    pid, status, usage = child.proc.pid, 0, None
+                if pid:
+                    child.returncode = os.waitstatus_to_exitcode(status)
+                    child.proc.returncode = child.returncode
+                    child.wall_s = time.monotonic() - child.started
+                    if usage is not None:
+                        child.cpu_s = usage.ru_utime + usage.ru_stime
+                    return child
+        return None
+
+    def signal(self, child: Child, sig: int) -> None:
+        if child.returncode is None:
+            child.expected_exit = True
+            try:
+                child.proc.send_signal(sig)
+            except ProcessLookupError:
+                pass
+
+    def wait_for(self, child: Child, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while child.returncode is None and time.monotonic() < end:
+            if self.reap() is None:
+                time.sleep(0.01)
+        return child.returncode is not None
+
+    def stop(self, children: list[Child], timeout: float = 3.0) -> None:
+        for child in children:
+            self.signal(child, signal.SIGTERM)
+        for child in children:
+            if not self.wait_for(child, timeout):
+                child.proc.kill()
+                self.wait_for(child, 1.0)
+
+
+def _sample_truth(plant: SharedPlant, recorder: Recorder, epoch: float, duration: float, period: float,
+                  stop: threading.Event) -> None:
+    while not stop.is_set():
+        t = time.monotonic() - epoch
+        if t >= duration:
+            return
+        if t >= 0:
+            recorder(t)
+        next_t = (math.floor(t / period) + 1) * period
+        time.sleep(max(0.0, next_t - (time.monotonic() - epoch)))
+
+
+def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, duration: float | None, out: Path,
+       startup: float = 4.0, echo=print) -> UpResult:
+    """Run the arm; return the exit code and the metrics (also written to out/metrics.json)."""
+    codec = arm_codec(s)
+    check_rate(s, codec, rate)
+    task_obj = make_task(s, task)
+    duration = s.task.duration if duration is None else duration
+    sync = make_scheduler(scheme, len(s.joints.node_ids)).synchronized
+    out.mkdir(parents=True, exist_ok=True)
+    logdir = out / "logs"
+    logdir.mkdir(exist_ok=True)
+    for channel in ("arm", "sensor"):
+        if socket_path(channel).exists():
+            try:
+                import socket as _socket
+
+                probe = _socket.socket(_socket.AF_UNIX, _socket.SOCK_STREAM)
+                probe.connect(str(socket_path(channel)))
+                probe.close()
+                return UpResult(2, message=f"an emulated bus {channel!r} is already running on "
+                                           f"{socket_path(channel)} (another hil up?)")
+            except OSError:
+                pass
+    plant_name = f"canarm-hil-{os.getpid()}"
+    plant = SharedPlant(plant_name, len(s.joints.node_ids), create=True)
+    sup = Supervisor(echo)
+    stop_recorder = threading.Event()
+    interrupted = False
+    failure: Child | None = None
+    master = None
+    previous_handler = signal.getsignal(signal.SIGINT)
+
+    def on_sigint(signum, frame):
+        nonlocal interrupted
+        interrupted = True
+
+    signal.signal(signal.SIGINT, on_sigint)
+    signal.signal(signal.SIGTERM, on_sigint)
+    try:
+        epoch = time.monotonic() + startup
+        echo(f"hil up: {task} task, scheme {scheme}, {rate:g} msg/s for {duration:g} s "
+             f"(scenario {s.name}); task starts in {startup:g} s")
+        window = ["--window", repr(epoch), repr(epoch + duration)]
+        buses = [sup.spawn("bus-arm", ["bus", "--channel", "arm", "--bitrate", str(s.arm_bus.bitrate),
+                                       "--stats", str(out / "bus-arm.json"), *window], logdir),
+                 sup.spawn("bus-sensor", ["bus", "--channel", "sensor", "--bitrate", str(s.sensor_bus.bitrate),
+                                          "--stats", str(out / "bus-sensor.json"), *window], logdir)]
+        end = time.monotonic() + 10
+        while not all(socket_path(c).exists() for c in ("arm", "sensor")):
+            if time.monotonic() > end or any(b.proc.poll() is not None for b in buses):
+                return UpResult(1, message="the bus processes did not start: " + "; ".join(
+                    f"{b.name}: {b.last_error()}" for b in buses))
+            time.sleep(0.01)
+        common = ["--scenario", scenario_arg, "--epoch", repr(epoch)]
+        nodes = [sup.spawn(f"joint{nid}", ["joint", "--id", str(nid), "--plant", plant_name, *common,
+                                           *(["--sync"] if sync else []), "--channel", "arm"], logdir)
+                 for nid in s.joints.node_ids]
+        nodes.append(sup.spawn("sensor", ["sensor", "--plant", plant_name, *common, "--channel", "sensor"], logdir))
+        master = sup.spawn("master", ["master", *common, "--task", task, "--scheme", scheme, "--rate", repr(rate),
+                                      "--duration", repr(duration), "--out", str(out), "--channel", "arm",
+                                      "--sensor-channel", "sensor"], logdir)
+        recorder = Recorder(arm_model(s), plant, task_obj, surface(s))
+        sampler = threading.Thread(target=_sample_truth, args=(plant, recorder, epoch, duration, s.sample_period,
+                                                                stop_recorder), daemon=True)
+        end = time.monotonic() + 10
+        while not plant.published() and time.monotonic() < end:
+            time.sleep(0.01)
+        sampler.start()
+        last_report = time.monotonic()
+        while master.returncode is None:
+            if interrupted:
+                echo("hil up: interrupted: stopping the arm")
+                sup.signal(master, signal.SIGINT)
+                sup.wait_for(master, 5.0)
+                break
+            child = sup.reap()
+            if child is not None and child is not master and not child.expected_exit:
+                failure = child
+                break
+            if child is None:
+                time.sleep(0.02)
+            if time.monotonic() - last_report > 1.0:
+                last_report = time.monotonic()
+                t = time.monotonic() - epoch
+                if t > 0:
+                    echo(f"  t = {min(t, duration):5.1f} s  ({len(recorder.t)} truth samples)")
+        if failure is not None:
+            sup.signal(master, signal.SIGINT)
+            sup.wait_for(master, 5.0)
+        stop_recorder.set()
+        sampler.join(timeout=1.0)
+        sup.stop(nodes)
+        sup.stop(buses)
+    finally:
+        signal.signal(signal.SIGINT, previous_handler)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        stop_recorder.set()
+        for child in sup.children:
+            if child.returncode is None:
+                child.proc.kill()
+                sup.wait_for(child, 1.0)
+        plant.close()
+
+    if failure is not None:
+        message = f"{failure.name} exited with code {failure.returncode}: {failure.last_error() or 'no output'}"
+        echo(f"hil up: {message}")
+        return UpResult(1, message=message)
+    metrics = _metrics(s, task, task_obj, scheme, rate, duration, out, recorder, sup)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    code = 0 if master.returncode == 0 and not interrupted else (130 if interrupted else 1)
+    if master.returncode not in (0, None) and not interrupted:
+        return UpResult(code, metrics, f"master exited with code {master.returncode}: {master.last_error()}")
+    return UpResult(code, metrics, "interrupted" if interrupted else "")
+
+
+def _metrics(s, task, task_obj, scheme, rate, duration, out, recorder, sup) -> dict:
+    def load(name):
+        path = out / name
+        return json.loads(path.read_text()) if path.exists() else {}
+
+    master, arm_bus, sensor_bus = load("master.json"), load("bus-arm.json"), load("bus-sensor.json")
+    series = recorder.arrays()
+    metrics = {"task": task, "scheme": scheme.upper(), "rate": rate, "duration": duration, "scenario": s.name,
+               "runtime": "live", **rmsd(task_obj, series, s.stability.settle)}
+    threshold = getattr(s.stability, task)
+    metrics.update({
+        "stable": bool(not master.get("fault") and master and metrics["rmsd"] <= threshold),
+        "stable_threshold": threshold,
+        "achieved_rate": master.get("achieved_rate"),
+        "commands_per_joint": master.get("commands_per_joint"),
+        "sync_frames": master.get("sync_frames"),
+        "deadline_misses": master.get("deadline_misses"),
+        "master_timer_lateness_us": master.get("timer_lateness_us"),
+        "fault": master.get("fault"),
+        "events": master.get("events", []),
+        "bus_load": arm_bus.get("window_bus_load"),
+        "frames": {"arm": arm_bus.get("window_frames"), "sensor": sensor_bus.get("window_frames")},
+        "timing_error_us": arm_bus.get("timing_error_us"),
+        "sensor_timing_error_us": sensor_bus.get("timing_error_us"),
+        "truth_samples": len(series["t"]),
+        "cpu_percent": {c.name: round(100 * c.cpu_s / c.wall_s, 1) if c.wall_s else None for c in sup.children},
+    })
+    return metrics

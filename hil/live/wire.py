@@ -1,0 +1,95 @@
+"""The emulated medium's wire format and where its sockets live.
+
+Nodes reach a bus process over a Unix stream socket (no root, no kernel module, no network). Every
+frame, in both directions, is one 24-byte record:
+
+    float64 timestamp (s, time.time() clock: the frame's end-of-frame time on the bus)
+    uint32  arbitration id
+    uint8   flags: 1 extended id, 2 remote frame, 4 error frame, 8 own (an echo of the client's frame),
+            16 control (client to bus only, see below)
+    uint8   dlc
+    8 bytes data
+    2 bytes padding
+
+Control records (flag 16) configure the client's connection: dlc is the operation, 1 clear the
+acceptance filters, 2 add a filter (data = can_id, can_mask as two little-endian uint32; flag 1:
+extended frames only, arbitration id bit 0 set: the extended flag must match), 3 echo own frames
+(data[0] = 0 or 1). With no filter a client receives every frame, as python-can does.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import tempfile
+from pathlib import Path
+
+import can
+
+RECORD = struct.Struct("<dIBB8s2x")
+FLAG_EXTENDED, FLAG_REMOTE, FLAG_ERROR, FLAG_OWN, FLAG_CONTROL = 1, 2, 4, 8, 16
+OP_CLEAR_FILTERS, OP_ADD_FILTER, OP_ECHO = 1, 2, 3
+FILTER = struct.Struct("<II")
+
+
+def control(op: int, data: bytes = b"", flags: int = 0, ident: int = 0) -> bytes:
+    return RECORD.pack(0.0, ident, FLAG_CONTROL | flags, op, data.ljust(8, b"\0"))
+
+
+def filter_records(filters) -> bytes:
+    """Control records that set python-can style filters ({"can_id", "can_mask", "extended"?})."""
+    out = [control(OP_CLEAR_FILTERS)]
+    for f in filters or []:
+        has_ext = "extended" in f
+        out.append(control(OP_ADD_FILTER, FILTER.pack(f["can_id"] & 0x1FFFFFFF, f["can_mask"] & 0x1FFFFFFF),
+                           FLAG_EXTENDED if f.get("extended") else 0, 1 if has_ext else 0))
+    return b"".join(out)
+
+
+def matches(filters, ident: int, extended: bool) -> bool:
+    if not filters:
+        return True
+    for can_id, mask, check_ext, ext in filters:
+        if (ident & mask) == (can_id & mask) and (not check_ext or ext == extended):
+            return True
+    return False
+
+
+def socket_dir() -> Path:
+    """Directory of the bus sockets: $CANARM_HIL_DIR, else a per-user directory under the temp dir."""
+    env = os.environ.get("CANARM_HIL_DIR")
+    path = Path(env) if env else Path(tempfile.gettempdir()) / f"canarm-hil-{os.getuid()}"
+    path.mkdir(mode=0o700, parents=True, exist_ok=True)
+    return path
+
+
+def socket_path(channel: str) -> Path:
+    """A channel is a bus name ("arm") or a path to a socket."""
+    if "/" in channel:
+        return Path(channel)
+    return socket_dir() / f"{channel}.sock"
+
+
+def pack(msg: can.Message, own: bool = False) -> bytes:
+    flags = ((FLAG_EXTENDED if msg.is_extended_id else 0) | (FLAG_REMOTE if msg.is_remote_frame else 0)
+             | (FLAG_ERROR if msg.is_error_frame else 0) | (FLAG_OWN if own else 0))
+    return RECORD.pack(msg.timestamp or 0.0, msg.arbitration_id, flags, msg.dlc, bytes(msg.data).ljust(8, b"\0"))
+
+
+def unpack_control(record: bytes) -> tuple[int, int, int, bytes]:
+    """(operation, flags, arbitration id, data) of a control record."""
+    _, ident, flags, op, data = RECORD.unpack(record)
+    return op, flags, ident, data
+
+
+def is_control(record: bytes) -> bool:
+    return bool(record[12] & FLAG_CONTROL)
+
+
+def unpack(record: bytes, channel: str | None = None) -> tuple[can.Message, bool]:
+    timestamp, ident, flags, dlc, data = RECORD.unpack(record)
+    remote = bool(flags & FLAG_REMOTE)
+    msg = can.Message(timestamp=timestamp, arbitration_id=ident, is_extended_id=bool(flags & FLAG_EXTENDED),
+                      is_remote_frame=remote, is_error_frame=bool(flags & FLAG_ERROR), dlc=min(dlc, 8),
+                      data=None if remote else data[:min(dlc, 8)], channel=channel, check=False)
+    return msg, bool(flags & FLAG_OWN)
