@@ -254,12 +254,14 @@ def _epoch(value):
               help="Write the bus statistics (JSON) here on exit.")
 @click.option("--report", type=float, default=0.0, help="Print statistics every N seconds.")
 @click.option("--window", type=float, nargs=2, default=None, help="CLOCK_MONOTONIC window for load statistics.")
-def bus(channel, bitrate, duration, stats, report, window) -> None:
+@click.option("--bridge", default=None, metavar="INTERFACE:CHANNEL",
+              help="Mirror the bus onto a python-can bus with its timing, e.g. socketcan:vcan0.")
+def bus(channel, bitrate, duration, stats, report, window, bridge) -> None:
     """Run an emulated CAN bus (the local medium) until Ctrl-C."""
     from hil.live.busserver import run_bus
 
     try:
-        st = run_bus(channel, bitrate, duration, stats, report, tuple(window) if window else None,
+        st = run_bus(channel, bitrate, duration, stats, report, tuple(window) if window else None, bridge,
                      echo=lambda m: click.echo(m, err=True))
     except RuntimeError as exc:
         click.echo(f"hil: error: {exc}", err=True)
@@ -340,13 +342,16 @@ def master_cmd(scenario_name, task, scheme, rate, duration, interface, channel, 
               help="Seconds from launch to task time 0 (all processes must be up by then).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/latest"),
               show_default=True)
+@click.option("--bridge", default=None, metavar="INTERFACE:CHANNEL",
+              help="Mirror the arm bus onto a python-can bus with its timing, e.g. socketcan:vcan0.")
 @user_errors
-def up(scenario_name, task, scheme, rate, duration, startup, out) -> None:
+def up(scenario_name, task, scheme, rate, duration, startup, out, bridge) -> None:
     """Run the emulated arm: buses, 7 joints, the sensor and the master, each its own process."""
     from hil.live.up import up as run_up
 
     s = load_scenario(scenario_name)
-    result = run_up(s, scenario_name, task, scheme.upper(), rate, duration, out, startup, echo=click.echo)
+    result = run_up(s, scenario_name, task, scheme.upper(), rate, duration, out, startup, echo=click.echo,
+                    bridge=bridge)
     m = result.metrics
     if m:
         err = m.get("timing_error_us") or {}

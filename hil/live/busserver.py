@@ -19,6 +19,7 @@ import socket
 import time
 from pathlib import Path
 
+import can
 import numpy as np
 
 from hil.live.wire import (FILTER, FLAG_EXTENDED, OP_ADD_FILTER, OP_CLEAR_FILTERS, OP_ECHO, RECORD, is_control,
@@ -34,6 +35,23 @@ def tighten_timer_slack() -> None:
         pass
 
 
+def open_bridge(spec: str, bitrate: float):
+    interface, sep, channel = spec.partition(":")
+    if not sep or not interface or not channel:
+        raise RuntimeError(f"--bridge wants INTERFACE:CHANNEL (e.g. socketcan:vcan0), got {spec!r}")
+    try:
+        bus = can.Bus(interface=interface, channel=channel, bitrate=int(bitrate))
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise RuntimeError(f"cannot open the bridge bus {spec}: {exc}") from exc
+    try:
+        if bus.fileno() < 0:
+            raise NotImplementedError
+    except (NotImplementedError, AttributeError):
+        bus.shutdown()
+        raise RuntimeError(f"the bridge bus {spec} has no file descriptor to wait on (use socketcan or hil)")
+    return bus
+
+
 class Client:
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
@@ -44,8 +62,14 @@ class Client:
 
 class BusServer:
     def __init__(self, channel: str, bitrate: float, path: Path | None = None,
-                 window: tuple[float, float] | None = None) -> None:
+                 window: tuple[float, float] | None = None, bridge=None) -> None:
         self.channel = channel
+        # a python-can bus (SocketCAN vcan0, ...) that mirrors this medium: frames carried here are sent
+        # there at their end-of-frame time; frames from there are arbitrated and carried here
+        self.bridge = bridge
+        self.bridged_in = 0
+        self.bridged_out = 0
+        self.bridge_error: str | None = None
         self.window = window  # (start, end) on CLOCK_MONOTONIC: bus load and frames counted inside it
         self.window_busy = 0.0
         self.window_frames = 0
@@ -97,11 +121,14 @@ class BusServer:
                 break
             timeout = min(self.medium.next_event(), deadline) - now
             # select() sleeps with microsecond resolution; epoll's timeout is rounded up to milliseconds
-            readable, _, _ = select.select([self.listener, *self._by_sock], [], [], max(0.0, min(timeout, 0.2)))
+            fds = [self.listener, *self._by_sock] + ([self.bridge] if self.bridge is not None else [])
+            readable, _, _ = select.select(fds, [], [], max(0.0, min(timeout, 0.2)))
             now = time.monotonic()
             for sock in readable:
                 if sock is self.listener:
                     self._accept()
+                elif sock is self.bridge:
+                    self._read_bridge(now)
                 else:
                     self._read(self._by_sock[sock], now)
             self._advance(time.monotonic())
@@ -113,6 +140,8 @@ class BusServer:
                 frame, sender = delivered
                 self.errors.append(now - frame.timestamp)
                 frame.timestamp += self.wall_offset
+                if self.bridge is not None and sender is not self.bridge:
+                    self._send_bridge(frame)
                 record, own = pack(frame), pack(frame, own=True)
                 ident, ext = frame.arbitration_id, frame.is_extended_id
                 for client in list(self.clients):
@@ -167,6 +196,30 @@ class BusServer:
             self.medium.submit(now, msg, client)
         client.buffer = data[usable:]
 
+    def _read_bridge(self, now: float) -> None:
+        try:
+            self._read_bridge_frames(now)
+        except can.CanError as exc:  # the bridged bus went away: keep the emulated bus running
+            self.bridge_error = str(exc)
+            self.bridge = None
+
+    def _read_bridge_frames(self, now: float) -> None:
+        while (msg := self.bridge.recv(0)) is not None:
+            if msg.is_error_frame or msg.is_fd:
+                continue
+            self.bridged_in += 1
+            self.medium.submit(now, can.Message(arbitration_id=msg.arbitration_id, data=msg.data,
+                                                is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
+                                                dlc=msg.dlc, channel=self.channel), self.bridge)
+
+    def _send_bridge(self, frame) -> None:
+        try:
+            self.bridge.send(can.Message(arbitration_id=frame.arbitration_id, data=frame.data, dlc=frame.dlc,
+                                         is_extended_id=frame.is_extended_id, is_remote_frame=frame.is_remote_frame))
+            self.bridged_out += 1
+        except can.CanError:
+            pass
+
     def _control(self, client: Client, record: bytes) -> None:
         op, flags, ident, data = unpack_control(record)
         if op == OP_CLEAR_FILTERS:
@@ -193,7 +246,8 @@ class BusServer:
         return {"channel": self.channel, "bitrate": self.medium.bitrate, "frames": st.frames, "bits": st.bits,
                 "busy_time_s": st.busy_time, "elapsed_s": elapsed, "bus_load": st.busy_time / elapsed,
                 "per_id": {f"0x{k:03X}": v for k, v in sorted(st.per_id.items())},
-                "max_wait_s": st.max_wait,
+                "max_wait_s": st.max_wait, "bridged_in": self.bridged_in, "bridged_out": self.bridged_out,
+                "bridge_error": self.bridge_error,
                 **({"window_s": self.window[1] - self.window[0], "window_frames": self.window_frames,
                     "window_bus_load": self.window_busy / (self.window[1] - self.window[0])} if self.window else {}),
                 "timing_error_us": {"p50": float(np.percentile(err, 50)), "p99": float(np.percentile(err, 99)),
@@ -201,10 +255,14 @@ class BusServer:
 
 
 def run_bus(channel: str, bitrate: float, duration: float | None = None, stats_path: Path | None = None,
-            report_every: float = 0.0, window: tuple[float, float] | None = None, echo=print) -> dict:
-    """Run a bus process until SIGINT/SIGTERM or `duration`; write its statistics to `stats_path`."""
+            report_every: float = 0.0, window: tuple[float, float] | None = None, bridge: str | None = None,
+            echo=print) -> dict:
+    """Run a bus process until SIGINT/SIGTERM or `duration`; write its statistics to `stats_path`.
+
+    `bridge` is "INTERFACE:CHANNEL" of a python-can bus to mirror, e.g. "socketcan:vcan0"."""
     tighten_timer_slack()
-    server = BusServer(channel, bitrate, window=window)
+    bridge_bus = open_bridge(bridge, bitrate) if bridge else None
+    server = BusServer(channel, bitrate, window=window, bridge=bridge_bus)
     server.open()
     signal.signal(signal.SIGTERM, server.stop)
     signal.signal(signal.SIGINT, server.stop)
@@ -221,6 +279,26 @@ def run_bus(channel: str, bitrate: float, duration: float | None = None, stats_p
     finally:
         stats = server.stats()
         server.close()
+        if bridge_bus is not None:
+            bridge_bus.shutdown()
         if stats_path is not None:
             Path(stats_path).write_text(json.dumps(stats, indent=2) + "\n")
     return stats
+
+
+def socketcan_status(channel: str = "vcan0") -> tuple[bool, str]:
+    """Whether SocketCAN is usable here (AF_CAN in the kernel, the interface up), and why not."""
+    if not hasattr(socket, "AF_CAN"):
+        return False, "this Python has no AF_CAN (SocketCAN) support"
+    try:
+        sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except OSError as exc:
+        return False, f"this kernel has no SocketCAN (AF_CAN: {exc.strerror}); SocketCAN tests skipped"
+    try:
+        sock.bind((channel,))
+    except OSError as exc:
+        return False, (f"no {channel} ({exc.strerror}); create it with: sudo modprobe vcan && "
+                       f"sudo ip link add dev {channel} type vcan && sudo ip link set {channel} up")
+    finally:
+        sock.close()
+    return True, ""

@@ -130,7 +130,7 @@ def _sample_truth(plant: SharedPlant, recorder: Recorder, epoch: float, duration
 
 
 def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, duration: float | None, out: Path,
-       startup: float = 4.0, echo=print) -> UpResult:
+       startup: float = 4.0, echo=print, bridge: str | None = None) -> UpResult:
     """Run the arm; return the exit code and the metrics (also written to out/metrics.json)."""
     codec = arm_codec(s)
     check_rate(s, codec, rate)
@@ -173,7 +173,8 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
              f"(scenario {s.name}); task starts in {startup:g} s")
         window = ["--window", repr(epoch), repr(epoch + duration)]
         buses = [sup.spawn("bus-arm", ["bus", "--channel", "arm", "--bitrate", str(s.arm_bus.bitrate),
-                                       "--stats", str(out / "bus-arm.json"), *window], logdir),
+                                       "--stats", str(out / "bus-arm.json"), *window,
+                                       *(["--bridge", bridge] if bridge else [])], logdir),
                  sup.spawn("bus-sensor", ["bus", "--channel", "sensor", "--bitrate", str(s.sensor_bus.bitrate),
                                           "--stats", str(out / "bus-sensor.json"), *window], logdir)]
         end = time.monotonic() + 10

@@ -1,0 +1,207 @@
+"""Live runtime tests: real OS processes on the local emulated medium (Unix sockets, no network).
+
+They check behaviour, not timing: timing figures come from benchmarks/bench_live.py.
+"""
+
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import can
+import pytest
+
+from hil.live.busserver import BusServer
+from hil.live.wire import socket_path
+
+
+@pytest.fixture
+def bus_dir(tmp_path_factory, monkeypatch):
+    # a short private directory for the sockets (Unix socket paths are limited to ~100 bytes)
+    path = tmp_path_factory.mktemp("s")
+    monkeypatch.setenv("CANARM_HIL_DIR", str(path))
+    return path
+
+
+@pytest.fixture
+def server(bus_dir):
+    srv = BusServer("t", 500_000)
+    srv.open()
+    thread = threading.Thread(target=srv.serve, daemon=True)
+    thread.start()
+    yield srv
+    srv.stop()
+    thread.join(2)
+    srv.close()
+
+
+def frame(ident, data=b"\x01"):
+    return can.Message(arbitration_id=ident, data=data, is_extended_id=False)
+
+
+def recv_all(bus, count, timeout=2.0):
+    got = []
+    end = time.monotonic() + timeout
+    while len(got) < count and time.monotonic() < end:
+        msg = bus.recv(0.1)
+        if msg is not None:
+            got.append(msg)
+    return got
+
+
+def test_python_can_interface_is_registered():
+    assert can.interfaces.BACKENDS["hil"] == ("hil.live.canbus", "EmulatedBus")
+
+
+def test_no_bus_running_is_a_clear_error(bus_dir):
+    with pytest.raises(can.CanInitializationError, match="hil bus --channel nothing"):
+        can.Bus(interface="hil", channel="nothing")
+
+
+def test_frames_arrive_in_arbitration_order_with_bus_timestamps(server):
+    with can.Bus(interface="hil", channel="t") as tx, can.Bus(interface="hil", channel="t") as rx:
+        time.sleep(0.05)
+        # a burst queued at once: the bus carries one at a time, lowest identifier first
+        tx.send(frame(0x300))  # starts alone on the idle bus
+        for ident in (0x700, 0x181, 0x080):
+            tx.send(frame(ident))
+        got = recv_all(rx, 4)
+        ids = [m.arbitration_id for m in got]
+        assert ids[0] == 0x300 and sorted(ids[1:]) == [0x080, 0x181, 0x700]
+        stamps = [m.timestamp for m in got]
+        assert stamps == sorted(stamps) and abs(stamps[0] - time.time()) < 5
+        assert recv_all(tx, 1, timeout=0.2) == []  # no echo of its own frames by default
+    assert server.medium.stats.frames == 4
+
+
+def test_back_to_back_frames_are_spaced_by_their_duration(server):
+    from hil.timing import frame_bits
+
+    with can.Bus(interface="hil", channel="t") as tx, can.Bus(interface="hil", channel="t") as rx:
+        time.sleep(0.05)
+        frames = [frame(0x100 + i, bytes(8)) for i in range(5)]
+        for f in frames:
+            tx.send(f)
+        got = recv_all(rx, 5)
+    gaps = [b.timestamp - a.timestamp for a, b in zip(got, got[1:])]
+    for f, gap in zip(frames[1:], gaps):
+        assert gap == pytest.approx(frame_bits(f) / 500_000, abs=1e-6)  # epoch timestamps: ~0.2 us resolution
+
+
+def test_acceptance_filters_and_own_echo(server):
+    with can.Bus(interface="hil", channel="t", receive_own_messages=True) as tx, \
+            can.Bus(interface="hil", channel="t", can_filters=[{"can_id": 0x203, "can_mask": 0x7FF}]) as rx:
+        time.sleep(0.05)
+        for ident in (0x201, 0x203, 0x204):
+            tx.send(frame(ident))
+        assert [m.arbitration_id for m in recv_all(rx, 3, timeout=0.5)] == [0x203]
+        echoed = recv_all(tx, 3, timeout=0.5)
+        assert [m.arbitration_id for m in echoed] == [0x201, 0x203, 0x204] and not echoed[0].is_rx
+
+
+def test_garbage_from_a_client_does_not_kill_the_bus(server):
+    raw = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    raw.connect(str(socket_path("t")))
+    raw.sendall(b"\xff" * 50)  # not records, not aligned
+    raw.close()
+    with can.Bus(interface="hil", channel="t") as tx, can.Bus(interface="hil", channel="t") as rx:
+        time.sleep(0.05)
+        tx.send(frame(0x123))
+        assert [m.arbitration_id for m in recv_all(rx, 1)] == [0x123]
+
+
+def run_up(out, *args, **kwargs):
+    cmd = [sys.executable, "-m", "hil.cli", "up", "--out", str(out), *args]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy(),
+                            **kwargs)
+
+
+def test_hil_up_runs_the_arm_as_processes_and_a_python_can_bus_can_listen(bus_dir, tmp_path):
+    out = tmp_path / "run"
+    proc = run_up(out, "--task", "force", "--scheme", "C", "--rate", "400", "--duration", "1.5", "--startup", "3")
+    # attach an ordinary python-can Bus, from this (another) process, once the bus exists
+    end = time.monotonic() + 20
+    while not socket_path("arm").exists() and time.monotonic() < end:
+        time.sleep(0.05)
+    time.sleep(0.2)
+    seen = set()
+    with can.Bus(interface="hil", channel="arm") as listener:
+        end = time.monotonic() + 8
+        while time.monotonic() < end and not {*range(0x201, 0x208), 0x080} <= seen:
+            msg = listener.recv(0.2)
+            if msg is not None:
+                seen.add(msg.arbitration_id)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 0, stdout + stderr
+    assert {*range(0x201, 0x208), *range(0x181, 0x188), 0x080, 0x77F} <= seen  # every joint, SYNC, heartbeat
+    metrics = json.loads((out / "metrics.json").read_text())
+    for key in ("task", "scheme", "rate", "achieved_rate", "rmsd", "unit", "stable", "bus_load", "frames",
+                "deadline_misses", "timing_error_us"):
+        assert key in metrics, key
+    assert metrics["fault"] is None and metrics["unit"] == "N"
+    assert all(n > 0 for n in metrics["commands_per_joint"])
+    assert metrics["sync_frames"] > 0 and metrics["frames"]["arm"] > 0 and metrics["frames"]["sensor"] > 0
+    assert set(metrics["timing_error_us"]) == {"p50", "p99", "max"}
+    per_id = json.loads((out / "bus-arm.json").read_text())["per_id"]
+    for joint in range(1, 8):
+        assert per_id[f"0x{0x200 + joint:03X}"] > 0 and per_id[f"0x{0x180 + joint:03X}"] > 0
+    assert per_id["0x080"] == metrics["sync_frames"] or per_id["0x080"] >= metrics["sync_frames"]
+    assert not socket_path("arm").exists()  # buses closed and cleaned up
+
+
+def test_a_child_that_dies_stops_the_run(bus_dir, tmp_path):
+    proc = run_up(tmp_path / "run", "--task", "line", "--scheme", "B", "--rate", "300", "--duration", "6",
+                  "--startup", "3")
+    pid = None
+    for line in proc.stdout:
+        m = re.search(r"started joint3 \(pid (\d+)\)", line)
+        if m:
+            pid = int(m.group(1))
+        if "t =" in line and pid:
+            break
+    assert pid is not None
+    os.kill(pid, signal.SIGKILL)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode not in (0, None)
+    assert "joint3 exited with code -9" in stderr + stdout
+    assert not socket_path("arm").exists()
+
+
+def test_bridge_mirrors_frames_both_ways(server, bus_dir):
+    """The bridge that puts the emulated bus on vcan0, tested against a second emulated bus."""
+    far = BusServer("far", 500_000)
+    far.open()
+    far_thread = threading.Thread(target=far.serve, daemon=True)
+    far_thread.start()
+    server.bridge = can.Bus(interface="hil", channel="far")
+    try:
+        with can.Bus(interface="hil", channel="t") as near_node, can.Bus(interface="hil", channel="far") as far_tool:
+            time.sleep(0.1)
+            near_node.send(frame(0x201))
+            assert [m.arbitration_id for m in recv_all(far_tool, 1)] == [0x201]  # mirrored out
+            far_tool.send(frame(0x181))
+            assert [m.arbitration_id for m in recv_all(near_node, 1)] == [0x181]  # carried in
+            assert recv_all(far_tool, 1, timeout=0.3) == []  # ... and not mirrored back
+    finally:
+        far.stop()
+        far_thread.join(2)
+        far.close()
+
+
+def test_socketcan_path(bus_dir):
+    from hil.live.busserver import socketcan_status
+
+    ok, reason = socketcan_status("vcan0")
+    if not ok:
+        pytest.skip(reason)
+    proc = run_up(bus_dir / "run", "--task", "line", "--scheme", "E", "--rate", "300", "--duration", "1",
+                  "--startup", "3", "--bridge", "socketcan:vcan0")
+    with can.Bus(interface="socketcan", channel="vcan0") as candump:
+        seen = {m.arbitration_id for m in recv_all(candump, 200, timeout=6)}
+    proc.communicate(timeout=60)
+    assert proc.returncode == 0 and {0x201, 0x181} <= seen
