@@ -28,9 +28,9 @@ def bus_dir(tmp_path_factory, monkeypatch):
     return path
 
 
-@pytest.fixture
-def server(bus_dir):
-    srv = BusServer("t", 500_000)
+@pytest.fixture(params=[500_000])
+def server(bus_dir, request):
+    srv = BusServer("t", request.param)
     srv.open()
     thread = threading.Thread(target=srv.serve, daemon=True)
     thread.start()
@@ -63,22 +63,27 @@ def test_no_bus_running_is_a_clear_error(bus_dir):
         can.Bus(interface="hil", channel="nothing")
 
 
+SLOW_BUS = pytest.mark.parametrize("server", [10_000], indirect=True)  # 13 ms frames: bursts queue reliably
+
+
+@SLOW_BUS
 def test_frames_arrive_in_arbitration_order_with_bus_timestamps(server):
     with can.Bus(interface="hil", channel="t") as tx, can.Bus(interface="hil", channel="t") as rx:
         time.sleep(0.05)
-        # a burst queued at once: the bus carries one at a time, lowest identifier first
         tx.send(frame(0x300))  # starts alone on the idle bus
+        time.sleep(0.003)  # ... and is still on the wire (~7 ms) when the rest arrive
         for ident in (0x700, 0x181, 0x080):
             tx.send(frame(ident))
         got = recv_all(rx, 4)
         ids = [m.arbitration_id for m in got]
-        assert ids[0] == 0x300 and sorted(ids[1:]) == [0x080, 0x181, 0x700]
+        assert ids == [0x300, 0x080, 0x181, 0x700]  # then lowest identifier first
         stamps = [m.timestamp for m in got]
         assert stamps == sorted(stamps) and abs(stamps[0] - time.time()) < 5
         assert recv_all(tx, 1, timeout=0.2) == []  # no echo of its own frames by default
     assert server.medium.stats.frames == 4
 
 
+@SLOW_BUS
 def test_back_to_back_frames_are_spaced_by_their_duration(server):
     from hil.timing import frame_bits
 
@@ -90,7 +95,7 @@ def test_back_to_back_frames_are_spaced_by_their_duration(server):
         got = recv_all(rx, 5)
     gaps = [b.timestamp - a.timestamp for a, b in zip(got, got[1:])]
     for f, gap in zip(frames[1:], gaps):
-        assert gap == pytest.approx(frame_bits(f) / 500_000, abs=1e-6)  # epoch timestamps: ~0.2 us resolution
+        assert gap == pytest.approx(frame_bits(f) / 10_000, abs=1e-6)  # epoch timestamps: ~0.2 us resolution
 
 
 def test_acceptance_filters_and_own_echo(server):
