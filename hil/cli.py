@@ -377,5 +377,23 @@ def show(scenario_name) -> None:
     click.echo(json.dumps(dataclasses.asdict(s), indent=2, default=str))
 
 
+def entry() -> None:
+    """Console entry point. HIL_PROFILE=DIR writes a cProfile file per process into DIR (for developers)."""
+    import os
+
+    profile_dir = os.environ.get("HIL_PROFILE")
+    if not profile_dir:
+        main()
+        return
+    import cProfile
+
+    profiler = cProfile.Profile()
+    try:
+        profiler.runcall(main, standalone_mode=False)
+    finally:
+        name = "-".join(a.strip("-") for a in sys.argv[1:3]) or "hil"
+        profiler.dump_stats(os.path.join(profile_dir, f"{name}-{os.getpid()}.prof"))
+
+
 if __name__ == "__main__":  # pragma: no cover
-    main()
+    entry()

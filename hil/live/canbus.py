@@ -50,6 +50,10 @@ class EmulatedBus(can.BusABC):
     def fileno(self) -> int:
         return self._sock.fileno()
 
+    def pending(self) -> bool:
+        """Whole records already read from the socket and not yet returned by recv()."""
+        return len(self._buffer) >= RECORD.size
+
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         try:
             self._sock.sendall(pack(msg))

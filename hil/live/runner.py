@@ -109,6 +109,8 @@ class NodeRunner:
             t.start()
         selectable = [(ch, self.buses[ch], fd) for ch, fd in self._fds.items() if fd >= 0]
         fds = [fd for _, _, fd in selectable]
+        buffered = {bus for _, bus, _ in selectable if hasattr(bus, "pending")}
+        ready = set(fds)  # read everything once at start
         self._send(node.start(self.now()))
         interrupt_handled = False
         try:
@@ -121,10 +123,12 @@ class NodeRunner:
                     if self.on_interrupt is None:
                         break
                     self.on_interrupt(now)
-                # frames already buffered by an interface, then due timers
-                for channel, bus, _ in selectable:
-                    while (msg := bus.recv(0)) is not None:
-                        self._deliver(channel, msg)
+                # frames on readable buses (and already buffered by an interface), then due timers
+                for channel, bus, fd in selectable:
+                    if fd in ready or (bus in buffered and bus.pending()):
+                        while (msg := bus.recv(0)) is not None:
+                            self._deliver(channel, msg)
+                ready = ()
                 while not self._queue.empty():
                     channel, item = self._queue.get_nowait()
                     if isinstance(item, Exception):
@@ -141,7 +145,8 @@ class NodeRunner:
                     continue
                 timeout = min(wake - now, until - now, 0.05)
                 if fds:
-                    select.select(fds, [], [], max(0.0, timeout) if not threaded else min(max(0.0, timeout), 0.001))
+                    wait = max(0.0, timeout) if not threaded else min(max(0.0, timeout), 0.001)
+                    ready = set(select.select(fds, [], [], wait)[0])
                 else:
                     try:
                         channel, item = self._queue.get(timeout=max(0.0, timeout))

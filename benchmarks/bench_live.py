@@ -1,0 +1,69 @@
+"""Live timing: the emulated arm as processes, and its agreement with the simulator.
+
+    .venv/bin/python benchmarks/bench_live.py                 # 30 s at 1200 msg/s + agreement runs
+    .venv/bin/python benchmarks/bench_live.py --duration 10   # shorter
+
+1. `hil up` on the paper-robot scenario (500 kbit/s, answers, 300 us turnaround) at 1200 commands/s
+   for `--duration` s: achieved rate, deadline misses, frames lost (commands without an answer),
+   timing error against the model (p50/p99/max) and CPU per process.
+2. The force task live and simulated (same scenario, master on state frames in both) at 450 and
+   1200 msg/s: RMSD and achieved rate side by side.
+Reports figures; asserts nothing. Uses the per-user socket directory: no other hil up may run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from hil import scenario
+from hil.simrun import simulate
+from hil.sweep import apply_overrides
+
+
+def hil_up(out: Path, rate: float, duration: float, scheme: str = "E") -> dict:
+    subprocess.run([sys.executable, "-m", "hil.cli", "up", "--scenario", "paper-robot", "--task", "force",
+                    "--scheme", scheme, "--rate", str(rate), "--duration", str(duration), "--out", str(out)],
+                   check=True, stdout=subprocess.DEVNULL)
+    metrics = json.loads((out / "metrics.json").read_text())
+    per_id = json.loads((out / "bus-arm.json").read_text())["per_id"]
+    commands = sum(v for k, v in per_id.items() if 0x201 <= int(k, 16) <= 0x27F)
+    answers = sum(v for k, v in per_id.items() if 0x181 <= int(k, 16) <= 0x1FF)
+    metrics["frames_lost"] = commands - answers
+    return metrics
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--duration", type=float, default=30.0)
+    parser.add_argument("--agreement-duration", type=float, default=5.0)
+    args = parser.parse_args()
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
+    with tempfile.TemporaryDirectory() as tmp:
+        m = hil_up(Path(tmp) / "load", 1200, args.duration)
+        err = m["timing_error_us"]
+        print(f"\n1200 msg/s, {args.duration:g} s, paper-robot, scheme E, 500 kbit/s with answers:")
+        print(f"  achieved rate {m['achieved_rate']:.1f} msg/s, deadline misses {m['deadline_misses']}, "
+              f"frames lost {m['frames_lost']}, bus load {m['bus_load']:.1%}")
+        print(f"  timing error vs model: p50 {err['p50']:.0f} us, p99 {err['p99']:.0f} us, max {err['max']:.0f} us")
+        print(f"  master timer lateness: {json.dumps(m['master_timer_lateness_us'])}")
+        print("  CPU per process (% of one core): " + ", ".join(f"{k} {v}" for k, v in m["cpu_percent"].items()))
+
+        s = apply_overrides(scenario.load("paper-robot"), [("master", "state", "frames")])
+        print(f"\nlive vs simulated, force task, scheme E, {args.agreement_duration:g} s:")
+        print(f"  {'rate':>6s} {'live RMSD':>10s} {'sim RMSD':>9s} {'ratio':>6s} {'live rate':>10s} {'sim rate':>9s}")
+        for rate in (450.0, 1200.0):
+            live = hil_up(Path(tmp) / f"agree{rate:g}", rate, args.agreement_duration)
+            sim = simulate(s, "force", "E", rate, args.agreement_duration).metrics
+            print(f"  {rate:6.0f} {live['rmsd']:10.3f} {sim['rmsd']:9.3f} {live['rmsd'] / sim['rmsd']:6.2f} "
+                  f"{live['achieved_rate']:10.1f} {sim['achieved_rate']:9.1f}")
+
+
+if __name__ == "__main__":
+    main()
