@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# The main job: install into .venv, then run the emulated arm with the default settings.
-# Extra arguments go to the command, e.g. ./run.sh --scheme B --rate 450
+# The main job: install into .venv, then run the emulated arm with its default settings
+# (hil up: paper-robot scenario, force task, scheme E at 450 msg/s, 5 s, results in runs/latest).
+# Extra arguments go to hil up, e.g. ./run.sh --scheme B --rate 1000
 set -euo pipefail
 cd "$(dirname "$0")"
 ./setup-venv.sh
-.venv/bin/hil sim --task force --scheme B --rate 130 "$@"
-.venv/bin/hil sim --task force --scheme E --rate 130 "$@"
+exec .venv/bin/hil up "$@"

@@ -86,7 +86,7 @@ def list_scenarios() -> None:
 @click.option("--duration", type=float, default=None, help="Seconds of task time (default: the scenario's).")
 @click.option("--seed", type=int, default=None, help="Random seed (default: the scenario's).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Directory for metrics.json, timeseries.csv and choices.csv.")
+              help="Directory for metrics.json, timeseries.csv, choices.csv and log.mcap.")
 @set_option
 @user_errors
 def sim(scenario_name, task, scheme, rate, duration, seed, out, overrides) -> None:
@@ -95,7 +95,9 @@ def sim(scenario_name, task, scheme, rate, duration, seed, out, overrides) -> No
 
     s = load_scenario(scenario_name, parse_overrides(overrides))
     t0 = time.perf_counter()
-    result = simulate(s, task, scheme.upper(), rate, duration, seed)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    result = simulate(s, task, scheme.upper(), rate, duration, seed, log_path=out / "log.mcap" if out else None)
     wall = time.perf_counter() - t0
     m = result.metrics
     if out is not None:
@@ -333,7 +335,8 @@ def master_cmd(scenario_name, task, scheme, rate, duration, interface, channel, 
 
 
 @main.command()
-@scenario_option
+@click.option("--scenario", "scenario_name", default="paper-robot", show_default=True,
+              help="Scenario name (shipped) or path to a TOML file.")
 @task_option
 @click.option("--scheme", type=click.Choice(sorted(SCHEMES), case_sensitive=False), default="E", show_default=True)
 @click.option("--rate", type=float, default=450.0, show_default=True)
@@ -350,6 +353,9 @@ def up(scenario_name, task, scheme, rate, duration, startup, out, bridge) -> Non
     from hil.live.up import up as run_up
 
     s = load_scenario(scenario_name)
+    if s.master.state == "ideal":
+        click.echo("note: live, the master knows only what the state frames tell it "
+                   "(master.state = \"ideal\" is for simulation)")
     result = run_up(s, scenario_name, task, scheme.upper(), rate, duration, out, startup, echo=click.echo,
                     bridge=bridge)
     m = result.metrics
@@ -365,6 +371,119 @@ def up(scenario_name, task, scheme, rate, duration, startup, out, bridge) -> Non
     if result.message:
         click.echo(f"hil up: {result.message}", err=True)
     sys.exit(result.exit_code)
+
+
+def log_errors(fn):
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        from hil.mcaplog import LogError
+
+        try:
+            return fn(*args, **kwargs)
+        except LogError as exc:
+            click.echo(f"hil: error: {exc}", err=True)
+            sys.exit(BAD_INPUT)
+
+    return wrapper
+
+
+log_argument = click.argument("log", type=click.Path(dir_okay=False, path_type=Path))
+
+
+def parse_ids(value: str | None):
+    if not value:
+        return None
+    try:
+        return {int(x, 0) for x in value.split(",") if x.strip()}
+    except ValueError:
+        raise click.BadParameter(f"not a comma-separated list of identifiers: {value!r}") from None
+
+
+@main.command()
+@log_argument
+@click.option("--interface", default="hil", show_default=True, help="python-can interface to replay onto.")
+@click.option("--channel", default=None, help="Channel (default: each logged bus onto the emulated bus of its name).")
+@click.option("--bus", "buses", default=None, help="Replay only these logged buses (comma-separated, e.g. arm).")
+@click.option("--ids", default=None, help="Replay only these identifiers (comma-separated, 0x201,0x202).")
+@click.option("--speed", type=float, default=1.0, show_default=True)
+@click.option("--loop", type=int, default=1, show_default=True, help="Play the log this many times.")
+@log_errors
+def replay(log, interface, channel, buses, ids, speed, loop) -> None:
+    """Put a log's frames back on a bus with their original timing."""
+    from hil.replay import replay as run_replay
+
+    if not log.is_file():
+        click.echo(f"hil: error: {log}: no such file", err=True)
+        sys.exit(BAD_INPUT)
+    stats = run_replay(log, interface, channel, parse_list(buses) if buses else None, parse_ids(ids), speed, loop,
+                       echo=lambda m: click.echo(m, err=True))
+    late = stats["send_lateness_us"]
+    line = (f"replayed {stats['frames']} frames of {', '.join(stats['buses'])} at x{speed:g}; send lateness "
+            f"p50 {late['p50']:.0f} us, p99 {late['p99']:.0f} us, max {late['max']:.0f} us")
+    eof = stats["end_of_frame_error_us"]
+    if eof:
+        line += f"; end-of-frame error vs log p50 {eof['p50']:.0f} us, p99 {eof['p99']:.0f} us, max {eof['max']:.0f} us"
+    click.echo(line)
+
+
+@main.command()
+@log_argument
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
+@log_errors
+def report(log, out) -> None:
+    """Metrics (JSON) and plots (PNG) from a log, without a bus."""
+    from hil.report import report as make_report
+
+    if not log.is_file():
+        click.echo(f"hil: error: {log}: no such file", err=True)
+        sys.exit(BAD_INPUT)
+    metrics, contents = make_report(log, out)
+    if contents.warning:
+        click.echo(f"warning: {contents.warning}", err=True)
+    rmsd = metrics.get("rmsd")
+    click.echo(f"{metrics['task']} scheme {metrics['scheme']}: " + ", ".join(f"{k} {v}" for k, v in metrics["frames"].items())
+               + " frames" + (f", RMSD {rmsd:.4g} {metrics['unit']} ({metrics['rmsd_source']})" if rmsd is not None else "")
+               + f", commands per joint {metrics['commands_per_joint']}; wrote {out / 'report.json'}")
+
+
+@main.group()
+def log() -> None:
+    """Work with MCAP logs."""
+
+
+EXPORT_FORMATS = {"candump": ("CanutilsLogWriter", ".log"), "asc": ("ASCWriter", ".asc"),
+                  "blf": ("BLFWriter", ".blf"), "csv": ("CSVWriter", ".csv")}
+
+
+@log.command("export")
+@log_argument
+@click.option("--format", "fmt", type=click.Choice(sorted(EXPORT_FORMATS)), required=True)
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Output file (default: the log's name with the format's suffix).")
+@click.option("--bus", "buses", default=None, help="Only these logged buses (comma-separated).")
+@log_errors
+def log_export(log, fmt, out, buses) -> None:
+    """Export a log's frames with python-can's writers (candump, ASC, BLF, CSV)."""
+    import can
+
+    from hil.mcaplog import read_log
+
+    if not log.is_file():
+        click.echo(f"hil: error: {log}: no such file", err=True)
+        sys.exit(BAD_INPUT)
+    contents = read_log(log)
+    if contents.warning:
+        click.echo(f"warning: {contents.warning}", err=True)
+    writer_name, suffix = EXPORT_FORMATS[fmt]
+    out = out or log.with_suffix(suffix)
+    wanted = set(parse_list(buses)) if buses else None
+    count = 0
+    with getattr(can, writer_name)(str(out)) as writer:
+        for bus, msg in contents.frames:
+            if wanted is None or bus in wanted:
+                writer.on_message_received(msg)
+                count += 1
+    click.echo(f"wrote {count} frames to {out}")
 
 
 @main.command()

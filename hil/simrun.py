@@ -12,8 +12,10 @@ from pathlib import Path
 import numpy as np
 
 from hil.assemble import ArmNodes, build_nodes
+from hil.mcaplog import McapLog
 from hil.medium import Medium
 from hil.metrics import Recorder, rmsd
+from hil.recording import MasterStateWriter, run_metadata
 from hil.scenario import Scenario
 from hil.sim import Simulation
 
@@ -25,18 +27,35 @@ DRAIN = 0.05  # s after the end of the task for the stop sequence
 class SimResult:
     metrics: dict
     series: dict[str, np.ndarray]
-    choices: list[tuple[float, int, float]]
+    choices: list  # master.node.Choice
     nodes: ArmNodes
 
 
 def simulate(s: Scenario, task: str, scheme: str, rate: float, duration: float | None = None,
-             seed: int | None = None, record: bool = True) -> SimResult:
+             seed: int | None = None, log_path: Path | None = None) -> SimResult:
+    """Run one experiment; with `log_path`, record every frame of both buses and the master's state
+    to an MCAP log (log time: ns since the start of the simulation, task time 0 at STARTUP)."""
     nodes = build_nodes(s, task, scheme, rate, duration, seed)
     duration = nodes.master.config.duration
     arm_bus = Medium(nodes.codec.channel, s.arm_bus.bitrate)
     sensor_bus = Medium(nodes.sensor_codec.channel, s.sensor_bus.bitrate)
+    log = state_writer = None
+    hook = None
+    if log_path is not None:
+        def to_ns(t: float) -> int:
+            return int(round((t + STARTUP) * 1e9))
+
+        log = McapLog(log_path, run_metadata(s, "simulation", task, scheme, rate, duration,
+                                             "ns since the start of the simulation", to_ns(0.0)),
+                      {nodes.codec.channel: nodes.codec.db, nodes.sensor_codec.channel: nodes.sensor_codec.db},
+                      flush_interval=math.inf)
+        state_writer = MasterStateWriter(log, nodes.master, to_ns)
+
+        def hook(frame, sender):
+            log.frame(frame, frame.channel, to_ns(frame.timestamp))
+
     sim = Simulation(nodes.all, [arm_bus, sensor_bus], t_start=-STARTUP, t_end=duration + DRAIN,
-                     done=lambda: nodes.master.finished)
+                     done=lambda: nodes.master.finished, frame_hook=hook)
     recorder = Recorder(nodes.arm, nodes.plant, nodes.task, nodes.surface)
     sim.add_probe(s.sample_period, recorder, t0=0.0)
 
@@ -49,16 +68,19 @@ def simulate(s: Scenario, task: str, scheme: str, rate: float, duration: float |
     b1, f1, s1 = snapshot()
     sim.probes.clear()
     sim.run()
+    if log is not None:
+        state_writer.update()
+        log.close()
     series = recorder.arrays()
     master = nodes.master
     run_choices = [c for c in master.log.choices if 0.0 <= c[0] < duration]
     counts = [0] * len(nodes.joints)
     syncs = 0
-    for _, joint, _ in run_choices:
-        if joint < 0:
+    for choice in run_choices:
+        if choice.joint < 0:
             syncs += 1
         else:
-            counts[joint] += 1
+            counts[choice.joint] += 1
     metrics = {"task": task, "scheme": scheme.upper(), "rate": rate, "duration": duration,
                "scenario": s.name, "seed": s.seed if seed is None else seed, **rmsd(nodes.task, series, s.stability.settle)}
     threshold = getattr(s.stability, task)
@@ -96,5 +118,5 @@ def write_outputs(result: SimResult, out: Path) -> None:
     with open(out / "choices.csv", "w", newline="") as fh:
         w = csv.writer(fh, lineterminator="\n")
         w.writerow(["t", "joint", "command"])  # joint 1..n, 0 = SYNC
-        for t, joint, value in result.choices:
-            w.writerow([_g(t), joint + 1, _g(value)])
+        for c in result.choices:
+            w.writerow([_g(c.t), c.joint + 1, _g(c.value)])

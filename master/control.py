@@ -34,12 +34,16 @@ class ControlLaw:
         self.task = task
         self.gains = gains
         self.max_velocity = np.asarray(max_velocity, dtype=float)
+        self.last_error = 0.0  # |p_d - p| of the last call, z left out in the force task (for logs)
 
     def desired_task_velocity(self, t: float, p: np.ndarray, force: float, integral: float) -> np.ndarray:
         p_d, dp_d = self.task.reference(t)
         err = p_d - p
         err[3:7] = wrap_angle(err[3:7])
         v_d = self.gains.a * err + dp_d
+        if self.task.is_force:
+            err[2] = 0.0
+        self.last_error = float(np.sqrt(err @ err))
         if self.task.is_force:
             f_err = self.task.force_target - force
             v_d[2] = -(self.gains.kp * f_err + self.gains.ki * integral)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import can
 import numpy as np
@@ -40,9 +41,17 @@ class MasterConfig:
     stiffness_model: float = 10_000.0  # N/m, contact model used by scheme D's force predictor
 
 
+class Choice(NamedTuple):
+    t: float
+    joint: int  # 0-based, -1 for SYNC
+    value: float  # rad/s
+    force: float  # the last measured force when the choice was made
+    task_error: float  # the master's estimate of |p_d - p| (z left out in the force task)
+
+
 @dataclass
 class MasterLog:
-    choices: list[tuple[float, int, float]] = field(default_factory=list)  # (t, joint or -1 SYNC, value)
+    choices: list[Choice] = field(default_factory=list)
     events: list[tuple[float, str]] = field(default_factory=list)
     forces: list[tuple[float, float]] = field(default_factory=list)  # (t, measured force)
 
@@ -213,7 +222,7 @@ class MasterNode(Node):
 
     def _run_slot(self, t: float) -> can.Message:
         action: Action = self.scheduler.next(self, t)
-        self.log.choices.append((t, action.joint, action.value))
+        self.log.choices.append(Choice(t, action.joint, action.value, self.force, self.law.last_error))
         if action.joint < 0:
             for i in range(self.n):
                 self.estimator.on_applied(t, i, self.latched[i])

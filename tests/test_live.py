@@ -134,15 +134,21 @@ def test_hil_up_runs_the_arm_as_processes_and_a_python_can_bus_can_listen(bus_di
     while not socket_path("arm").exists() and time.monotonic() < end:
         time.sleep(0.05)
     time.sleep(0.2)
-    seen = set()
+    captured = []
     with can.Bus(interface="hil", channel="arm") as listener:
-        end = time.monotonic() + 8
-        while time.monotonic() < end and not {*range(0x201, 0x208), 0x080} <= seen:
-            msg = listener.recv(0.2)
+        end = time.monotonic() + 30
+        while time.monotonic() < end:  # until hil up closes the bus
+            try:
+                msg = listener.recv(0.2)
+            except can.CanOperationError:
+                break
             if msg is not None:
-                seen.add(msg.arbitration_id)
+                captured.append(msg)
+            elif proc.poll() is not None:
+                break
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 0, stdout + stderr
+    seen = {m.arbitration_id for m in captured}
     assert {*range(0x201, 0x208), *range(0x181, 0x188), 0x080, 0x77F} <= seen  # every joint, SYNC, heartbeat
     metrics = json.loads((out / "metrics.json").read_text())
     for key in ("task", "scheme", "rate", "achieved_rate", "rmsd", "unit", "stable", "bus_load", "frames",
@@ -157,6 +163,16 @@ def test_hil_up_runs_the_arm_as_processes_and_a_python_can_bus_can_listen(bus_di
         assert per_id[f"0x{0x200 + joint:03X}"] > 0 and per_id[f"0x{0x180 + joint:03X}"] > 0
     assert per_id["0x080"] == metrics["sync_frames"] or per_id["0x080"] >= metrics["sync_frames"]
     assert not socket_path("arm").exists()  # buses closed and cleaned up
+    # the master's MCAP log has, in order and content, the frames this process captured from the bus
+    from hil.mcaplog import read_log
+
+    logged = [m for b, m in read_log(out / "log.mcap").frames if b == "arm"]
+    lo, hi = logged[0].timestamp, logged[-1].timestamp
+    window = [m for m in captured if lo - 1e-6 <= m.timestamp <= hi + 1e-6]
+    assert len(window) == len(logged) > 1000
+    for a, b in zip(window, logged):
+        assert (a.arbitration_id, bytes(a.data), a.dlc) == (b.arbitration_id, bytes(b.data), b.dlc)
+        assert abs(a.timestamp - b.timestamp) < 1e-6
 
 
 def test_a_child_that_dies_stops_the_run(bus_dir, tmp_path):

@@ -72,10 +72,13 @@ class EmulatedBus(can.BusABC):
                 msg.is_rx = not own
                 return msg, getattr(self, "_hw_filters", False) and not own
             remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
-            readable, _, _ = select.select([self._sock], [], [], remaining)  # 0: poll once
-            if not readable:
-                return None, False
-            chunk = self._sock.recv(65536)
+            try:
+                readable, _, _ = select.select([self._sock], [], [], remaining)  # 0: poll once
+                if not readable:
+                    return None, False
+                chunk = self._sock.recv(65536)
+            except (OSError, ValueError) as exc:  # reset by the bus process, or socket closed
+                raise can.CanOperationError(f"emulated bus {self._channel!r}: {exc}") from exc
             if not chunk:
                 raise can.CanOperationError(f"emulated bus {self._channel!r} closed")
             self._buffer += chunk

@@ -20,6 +20,8 @@ from hil.assemble import (arm_codec, arm_model, make_joint, make_master, make_se
 from hil.live.busserver import tighten_timer_slack
 from hil.live.runner import NodeRunner
 from hil.live.shmplant import SharedPlant
+from hil.mcaplog import McapLog
+from hil.recording import MasterStateWriter, run_metadata
 from hil.plant import PlantState
 from hil.scenario import Scenario
 from master.schedulers import make_scheduler
@@ -36,8 +38,8 @@ class BusArgs:
     bitrate: int | None = None
     config: str | None = None  # python-can config file
 
-    def open(self, default_channel: str, default_bitrate: int) -> can.BusABC:
-        kwargs: dict = {}
+    def open(self, default_channel: str, default_bitrate: int, receive_own: bool = False) -> can.BusABC:
+        kwargs: dict = {"receive_own_messages": True} if receive_own else {}
         if self.config:
             if not Path(self.config).is_file():
                 raise LiveError(f"{self.config}: python-can config file not found")
@@ -101,8 +103,10 @@ def run_sensor(s: Scenario, bus: BusArgs, epoch: float, plant_name: str | None) 
 
 
 def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: float | None, arm_bus: BusArgs,
-               sensor_bus: BusArgs | None, epoch: float, out: Path | None, boot_timeout: float = 10.0) -> int:
-    """Run the master; 0 on a clean run, 1 when it stopped the arm on a fault."""
+               sensor_bus: BusArgs | None, epoch: float, out: Path | None, boot_timeout: float = 10.0,
+               log_flush: float = 1.0) -> int:
+    """Run the master; 0 on a clean run, 1 when it stopped the arm on a fault. With `out`, every frame
+    it sends or receives goes to out/log.mcap (flushed every `log_flush` s)."""
     tighten_timer_slack()
     task = make_task(s, task_name)
     codec = arm_codec(s)
@@ -114,11 +118,32 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
     q0 = start_configuration(s, arm)
     master = make_master(s, task, scheme, rate, duration, codec, scodec, arm, q0, plant=None,
                          boot_timeout=boot_timeout)
-    buses = {codec.channel: arm_bus.open("arm", s.arm_bus.bitrate)}
+    # own frames come back as echoes with their bus timestamps, so the log has every frame on the bus
+    buses = {codec.channel: arm_bus.open("arm", s.arm_bus.bitrate, receive_own=True)}
     if sensor_bus is not None:
-        buses[scodec.channel] = sensor_bus.open("sensor", s.sensor_bus.bitrate)
+        buses[scodec.channel] = sensor_bus.open("sensor", s.sensor_bus.bitrate, receive_own=True)
+    log = state_writer = None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        unix_epoch = time.time() - (time.monotonic() - epoch)  # task time 0 in UNIX time
+
+        def to_ns(t: float) -> int:
+            return int(round((unix_epoch + t) * 1e9))
+
+        log = McapLog(out / "log.mcap", run_metadata(s, "live", task_name, scheme, rate, master.config.duration,
+                                                     "UNIX time ns (bus timestamps)", to_ns(0.0)),
+                      {codec.channel: codec.db, scodec.channel: scodec.db}, flush_interval=log_flush)
+        state_writer = MasterStateWriter(log, master, to_ns)
+
+    def after_step() -> None:
+        if state_writer is not None:
+            state_writer.update()
+            log.maybe_flush()
+
     runner = NodeRunner(master, buses, epoch, deadline_tolerance=0.25 / rate,
-                        on_interrupt=lambda now: master._stop(now, "interrupted"))
+                        on_interrupt=lambda now: master._stop(now, "interrupted"),
+                        frame_log=(lambda channel, msg: log.frame(msg, channel)) if log else None,
+                        after_step=after_step)
     runner.install_signal_handlers()
     t_wall = time.monotonic()
     try:
@@ -126,6 +151,9 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
     finally:
         for b in buses.values():
             b.shutdown()
+        if log is not None:
+            state_writer.update()
+            log.close()
     if out is not None:
         write_master_outputs(master, runner, out, time.monotonic() - t_wall)
     return 0 if master.fault is None else 1
@@ -136,9 +164,9 @@ def write_master_outputs(master, runner: NodeRunner, out: Path, wall: float) -> 
     duration = master.config.duration
     run = [c for c in master.log.choices if 0.0 <= c[0] < duration]
     counts = [0] * master.n
-    for _, joint, _ in run:
-        if joint >= 0:
-            counts[joint] += 1
+    for c in run:
+        if c.joint >= 0:
+            counts[c.joint] += 1
     report = {"fault": master.fault, "events": [f"{t:.6f} {text}" for t, text in master.log.events],
               "scheduled": len(run), "achieved_rate": len(run) / duration, "commands_per_joint": counts,
               "sync_frames": sum(1 for c in run if c[1] < 0), "first_slot": run[0][0] if run else None,
@@ -147,8 +175,8 @@ def write_master_outputs(master, runner: NodeRunner, out: Path, wall: float) -> 
     with open(out / "choices.csv", "w", newline="") as fh:
         w = csv.writer(fh, lineterminator="\n")
         w.writerow(["t", "joint", "command"])
-        for t, joint, value in master.log.choices:
-            w.writerow([f"{t:.9g}", joint + 1, f"{value:.9g}"])
+        for c in master.log.choices:
+            w.writerow([f"{c.t:.9g}", c.joint + 1, f"{c.value:.9g}"])
     with open(out / "forces.csv", "w", newline="") as fh:
         w = csv.writer(fh, lineterminator="\n")
         w.writerow(["t", "force"])

@@ -41,8 +41,13 @@ class RunnerStats:
 
 class NodeRunner:
     def __init__(self, node: Node, buses: dict[str, can.BusABC], epoch: float,
-                 deadline_tolerance: float = 0.001, on_interrupt=None) -> None:
+                 deadline_tolerance: float = 0.001, on_interrupt=None, frame_log=None, after_step=None) -> None:
+        """`frame_log(channel, frame)` sees every frame received, including the echoes of the node's
+        own frames (buses opened with receive_own_messages), which are not given to the node.
+        `after_step()` runs after every handled frame or timer."""
         self.node = node
+        self.frame_log = frame_log
+        self.after_step = after_step
         self.buses = buses
         self.epoch = epoch
         self.deadline_tolerance = deadline_tolerance
@@ -87,8 +92,14 @@ class NodeRunner:
 
     def _deliver(self, channel: str, msg: can.Message) -> None:
         msg.channel = channel
+        if self.frame_log is not None:
+            self.frame_log(channel, msg)
+        if not msg.is_rx:
+            return  # the echo of our own frame: logged, not an input
         self.stats.received += 1
         self._send(self.node.on_frame(self.now(), msg))
+        if self.after_step is not None:
+            self.after_step()
 
     def _reader(self, channel: str, bus: can.BusABC) -> None:
         while not self._stop.is_set():
@@ -142,6 +153,8 @@ class NodeRunner:
                     if late > self.deadline_tolerance:
                         self.stats.deadline_misses += 1
                     self._send(node.on_timer(now))
+                    if self.after_step is not None:
+                        self.after_step()
                     continue
                 timeout = min(wake - now, until - now, 0.05)
                 if fds:

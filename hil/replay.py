@@ -1,0 +1,126 @@
+"""`hil replay`: put a log's frames back on a bus with their original timing.
+
+All frames are scheduled on one monotonic clock: frame i is sent at
+start + (its original start-of-frame time - the first frame's) / speed, its start-of-frame time
+being its end-of-frame timestamp minus its duration at the log's bitrate, so that on the emulated
+medium it ends when it ended in the log. Reported: how late each send was (the replay's own timing
+error) and, where the bus echoes frames with their end-of-frame time (the emulated medium), how far
+those end times were from the log's.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+import numpy as np
+
+from hil.live.busserver import tighten_timer_slack
+from hil.mcaplog import LogError, read_log
+from hil.timing import frame_bits
+
+
+def _percentiles(values_s: list[float]) -> dict:
+    if not values_s:
+        return {"p50": None, "p99": None, "max": None}
+    us = np.abs(np.array(values_s)) * 1e6
+    return {"p50": float(np.percentile(us, 50)), "p99": float(np.percentile(us, 99)), "max": float(us.max())}
+
+
+@dataclass
+class ReplayPlan:
+    frames: list[tuple[str, can.Message, float]]  # bus, frame, send offset (s from the first, at speed 1)
+    bitrates: dict[str, int]
+    warning: str | None
+
+
+def plan(log: Path, buses=None, ids=None) -> ReplayPlan:
+    contents = read_log(log)
+    bitrates = {"arm": int(contents.metadata.get("bitrate_arm", 500_000)),
+                "sensor": int(contents.metadata.get("bitrate_sensor", 500_000))}
+    chosen = [(bus, msg) for bus, msg in contents.frames
+              if (not buses or bus in buses) and (not ids or msg.arbitration_id in ids) and not msg.is_error_frame]
+    if not chosen:
+        raise LogError(f"{log}: no frames to replay (buses {sorted({b for b, _ in contents.frames})})")
+    starts = [msg.timestamp - frame_bits(msg) / bitrates.get(bus, 500_000) for bus, msg in chosen]
+    t0 = min(starts)
+    return ReplayPlan([(bus, msg, start - t0) for (bus, msg), start in zip(chosen, starts)], bitrates,
+                      contents.warning)
+
+
+def replay(log: Path, interface: str = "hil", channel: str | None = None, buses=None, ids=None,
+           speed: float = 1.0, loop: int = 1, echo=print) -> dict:
+    if speed <= 0:
+        raise ValueError("--speed must be > 0")
+    p = plan(log, buses, ids)
+    if p.warning:
+        echo(f"warning: {p.warning}")
+    bus_names = sorted({bus for bus, _, _ in p.frames})
+    if channel is not None and len(bus_names) > 1:
+        raise LogError(f"{log}: frames of {len(bus_names)} buses ({', '.join(bus_names)}): choose one with --bus "
+                       f"to replay onto --channel {channel}")
+    tighten_timer_slack()
+    targets: dict[str, can.BusABC] = {}
+    try:
+        for name in bus_names:
+            targets[name] = can.Bus(interface=interface, channel=channel or name,
+                                    bitrate=p.bitrates.get(name, 500_000), receive_own_messages=True)
+    except (can.CanError, OSError, ValueError) as exc:
+        for b in targets.values():
+            b.shutdown()
+        raise LogError(f"cannot open {interface} bus {channel or name}: {exc}") from exc
+    echoes: dict[str, list[float]] = {name: [] for name in bus_names}
+    stop = threading.Event()
+
+    def collect(name: str, bus: can.BusABC) -> None:
+        while not stop.is_set():
+            try:
+                msg = bus.recv(0.05)
+            except can.CanError:
+                return
+            if msg is not None and not msg.is_rx:
+                echoes[name].append(msg.timestamp)
+
+    readers = [threading.Thread(target=collect, args=(n, b), daemon=True) for n, b in targets.items()]
+    for t in readers:
+        t.start()
+    lateness: list[float] = []
+    scheduled_end: dict[str, list[float]] = {name: [] for name in bus_names}
+    period = (p.frames[-1][2] + 0.001)
+    start = time.monotonic() + 0.05
+    unix_start = time.time() + (start - time.monotonic())
+    sent = 0
+    try:
+        for k in range(loop):
+            for bus, msg, offset in p.frames:
+                target = start + (k * period + offset) / speed
+                while (delay := target - time.monotonic()) > 0:
+                    time.sleep(delay)
+                out = can.Message(arbitration_id=msg.arbitration_id, data=msg.data, dlc=msg.dlc,
+                                  is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame)
+                try:
+                    targets[bus].send(out)
+                except can.CanError as exc:
+                    raise LogError(f"replay stopped after {sent} frames: {exc}") from exc
+                lateness.append(time.monotonic() - target)
+                duration = frame_bits(msg) / p.bitrates.get(bus, 500_000)
+                scheduled_end[bus].append(unix_start + (k * period + offset) / speed + duration)
+                sent += 1
+        time.sleep(0.2)
+    finally:
+        stop.set()
+        for t in readers:
+            t.join(1.0)
+        for b in targets.values():
+            b.shutdown()
+    end_errors = []
+    for name in bus_names:
+        got, want = echoes[name], scheduled_end[name]
+        if len(got) == len(want):  # only where the bus echoed every frame
+            end_errors += [g - w for g, w in zip(got, want)]
+    return {"frames": sent, "buses": bus_names, "speed": speed, "loops": loop,
+            "send_lateness_us": _percentiles(lateness),
+            "end_of_frame_error_us": _percentiles(end_errors) if end_errors else None}

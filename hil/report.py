@@ -1,0 +1,120 @@
+"""`hil report`: metrics and plots from a log alone, without a bus.
+
+- per-joint command counts and rates (RPDO frames on the arm bus), SYNC count;
+- bus load per bus: the frames' exact lengths (hil.timing) at the bitrate in the log's metadata,
+  over the time the log spans;
+- RMSD: for the force task, of the measured force (the sensor's force frames, decoded with the DBC)
+  against the target, over the task; for free motion, of the master's estimate of the task error
+  (the log holds no ground truth);
+- plots: force or task error against time, and each joint's share of the commands over time.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from hil.mcaplog import LogContents, read_log  # noqa: E402
+from hil.protocol import SensorCodec  # noqa: E402
+from hil.timing import frame_bits  # noqa: E402
+
+
+def report(log: Path, out: Path) -> tuple[dict, LogContents]:
+    contents = read_log(log)
+    meta = contents.metadata
+    joint_ids = [int(x) for x in meta.get("joint_ids", "1,2,3,4,5,6,7").split(",")]
+    zero = int(meta["task_time_zero_ns"]) * 1e-9 if "task_time_zero_ns" in meta else None
+    duration = float(meta["duration"]) if "duration" in meta else None
+    by_bus: dict[str, list] = {}
+    for bus, msg in contents.frames:
+        by_bus.setdefault(bus, []).append(msg)
+    arm = by_bus.get("arm", [])
+    t_first = min((m.timestamp for msgs in by_bus.values() for m in msgs), default=0.0)
+    t_last = max((m.timestamp for msgs in by_bus.values() for m in msgs), default=0.0)
+    span = max(t_last - t_first, 1e-9)
+    window = (zero, zero + duration) if zero is not None and duration else (t_first, t_last)
+    in_task = [m for m in arm if window[0] <= m.timestamp < window[1]]
+    task_span = max(window[1] - window[0], 1e-9)
+    counts = [sum(1 for m in in_task if m.arbitration_id == 0x200 + j) for j in joint_ids]
+    loads = {}
+    for bus, msgs in by_bus.items():
+        bitrate = int(meta.get(f"bitrate_{bus}", 500_000))
+        loads[bus] = sum(frame_bits(m) for m in msgs) / bitrate / span
+    metrics = {"log": str(log), "complete": contents.complete, "warning": contents.warning,
+               "task": meta.get("task"), "scheme": meta.get("scheme"), "rate": float(meta.get("rate", "nan")),
+               "runtime": meta.get("runtime"), "frames": {bus: len(msgs) for bus, msgs in by_bus.items()},
+               "span_s": span, "bus_load": loads, "commands_per_joint": counts,
+               "command_rate_per_joint": [c / task_span for c in counts],
+               "sync_frames": sum(1 for m in in_task if m.arbitration_id == 0x080),
+               "events": [f"{t:.6f} {text}" for t, text in contents.events]}
+    t_force, force = _forces(by_bus.get("sensor", []), zero)
+    target = float(meta.get("force_target", "0"))
+    if meta.get("task") == "force" and len(force):
+        mask = (t_force >= 0) & (t_force < (duration or np.inf))
+        metrics.update(rmsd=float(np.sqrt(np.mean((target - force[mask]) ** 2))) if mask.any() else None,
+                       unit="N", rmsd_source="measured force (sensor frames)")
+    elif contents.states:
+        err = np.array([s["task_error"] for s in contents.states])
+        metrics.update(rmsd=float(np.sqrt(np.mean(err ** 2))), unit="m", rmsd_source="master's estimate")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "report.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    _plot_signal(contents, t_force, force, target, meta, out / "task.png")
+    _plot_joint_rates(in_task, joint_ids, zero or t_first, out / "joint_rates.png")
+    return metrics, contents
+
+
+def _forces(frames, zero):
+    codec = SensorCodec()
+    t, f = [], []
+    for msg in frames:
+        try:
+            value = codec.decode_force(msg)
+        except ValueError:
+            continue
+        if value is not None:
+            t.append(msg.timestamp - (zero or 0.0))
+            f.append(value[2])
+    return np.array(t), np.array(f)
+
+
+def _plot_signal(contents, t_force, force, target, meta, path: Path) -> None:
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    if meta.get("task") == "force" and len(force):
+        ax.plot(t_force, force, lw=0.8, label="measured force")
+        ax.axhline(target, color="grey", ls="--", lw=1, label="target")
+        ax.set_ylabel("force [N]")
+    else:
+        ax.plot([s["t"] for s in contents.states], [s["task_error"] for s in contents.states], lw=0.8,
+                label="task error (master's estimate)")
+        ax.set_ylabel("task error")
+    ax.set_xlabel("task time [s]")
+    ax.set_title(f"{meta.get('task', '?')} task, scheme {meta.get('scheme', '?')} at {meta.get('rate', '?')} msg/s")
+    ax.legend(loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plot_joint_rates(frames, joint_ids, zero, path: Path, window: float = 0.1) -> None:
+    t = np.array([m.timestamp - zero for m in frames if 0x201 <= m.arbitration_id <= 0x27F])
+    j = np.array([m.arbitration_id - 0x200 for m in frames if 0x201 <= m.arbitration_id <= 0x27F])
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    if len(t):
+        grid = np.arange(t.min() + window / 2, t.max() - window / 2, window / 4)
+        for jid in joint_ids:
+            share = [np.mean(j[(t >= g - window / 2) & (t < g + window / 2)] == jid)
+                     if np.any((t >= g - window / 2) & (t < g + window / 2)) else 0.0 for g in grid]
+            ax.plot(grid, share, lw=1, label=f"joint {jid}")
+    ax.set_xlabel("task time [s]")
+    ax.set_ylabel("share of commands")
+    ax.set_title(f"Relative command rate per joint ({window * 1000:.0f} ms window)")
+    ax.legend(ncol=4, fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
