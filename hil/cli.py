@@ -22,13 +22,17 @@ BAD_INPUT = 2
 
 
 def user_errors(fn):
-    """Turn the errors a user's input can cause into one line on stderr and exit code 2."""
+    """Turn the errors a user's input can cause (bad scenario, DBC, URDF, rate, bus, log) into one line
+    on stderr and exit code 2."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
+        from hil.live.processes import LiveError
+        from hil.mcaplog import LogError
+
         try:
             return fn(*args, **kwargs)
-        except (ScenarioError, ProtocolError, KinematicsError, RateError) as exc:
+        except (ScenarioError, ProtocolError, KinematicsError, RateError, LiveError, LogError) as exc:
             click.echo(f"hil: error: {exc}", err=True)
             sys.exit(BAD_INPUT)
 
@@ -225,20 +229,6 @@ def bus_options(prefix: str = "", what: str = "the bus"):
     return decorate
 
 
-def live_errors(fn):
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        from hil.live.processes import LiveError
-
-        try:
-            return fn(*args, **kwargs)
-        except LiveError as exc:
-            click.echo(f"hil: error: {exc}", err=True)
-            sys.exit(BAD_INPUT)
-
-    return wrapper
-
-
 epoch_option = click.option("--epoch", type=float, default=None,
                             help="Task time 0 on CLOCK_MONOTONIC (hil up sets it; default: now + 1 s).")
 plant_option = click.option("--plant", default=None, help="Shared-memory plant state name (hil up sets it).")
@@ -281,7 +271,6 @@ def bus(channel, bitrate, duration, stats, report, window, bridge) -> None:
 @epoch_option
 @plant_option
 @user_errors
-@live_errors
 def joint(node_id, scenario_name, interface, channel, bitrate, can_config, sync, epoch, plant) -> None:
     """Run one emulated joint controller on a bus."""
     from hil.live.processes import BusArgs, run_joint
@@ -296,7 +285,6 @@ def joint(node_id, scenario_name, interface, channel, bitrate, can_config, sync,
 @epoch_option
 @plant_option
 @user_errors
-@live_errors
 def sensor(scenario_name, interface, channel, bitrate, can_config, epoch, plant) -> None:
     """Run the emulated F/T sensor on its bus (needs the joints' shared plant state)."""
     from hil.live.processes import BusArgs, run_sensor
@@ -320,7 +308,6 @@ def sensor(scenario_name, interface, channel, bitrate, can_config, epoch, plant)
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None)
 @set_option
 @user_errors
-@live_errors
 def master_cmd(scenario_name, task, scheme, rate, duration, interface, channel, bitrate, can_config,
                sensor_interface, sensor_channel, sensor_bitrate, sensor_can_config, no_sensor, boot_timeout,
                epoch, out, overrides) -> None:
@@ -373,21 +360,7 @@ def up(scenario_name, task, scheme, rate, duration, startup, out, bridge) -> Non
     sys.exit(result.exit_code)
 
 
-def log_errors(fn):
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        from hil.mcaplog import LogError
-
-        try:
-            return fn(*args, **kwargs)
-        except LogError as exc:
-            click.echo(f"hil: error: {exc}", err=True)
-            sys.exit(BAD_INPUT)
-
-    return wrapper
-
-
-log_argument = click.argument("log", type=click.Path(dir_okay=False, path_type=Path))
+log_argument = click.argument("log", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 
 
 def parse_ids(value: str | None):
@@ -407,14 +380,11 @@ def parse_ids(value: str | None):
 @click.option("--ids", default=None, help="Replay only these identifiers (comma-separated, 0x201,0x202).")
 @click.option("--speed", type=float, default=1.0, show_default=True)
 @click.option("--loop", type=int, default=1, show_default=True, help="Play the log this many times.")
-@log_errors
+@user_errors
 def replay(log, interface, channel, buses, ids, speed, loop) -> None:
     """Put a log's frames back on a bus with their original timing."""
     from hil.replay import replay as run_replay
 
-    if not log.is_file():
-        click.echo(f"hil: error: {log}: no such file", err=True)
-        sys.exit(BAD_INPUT)
     stats = run_replay(log, interface, channel, parse_list(buses) if buses else None, parse_ids(ids), speed, loop,
                        echo=lambda m: click.echo(m, err=True))
     late = stats["send_lateness_us"]
@@ -429,14 +399,11 @@ def replay(log, interface, channel, buses, ids, speed, loop) -> None:
 @main.command()
 @log_argument
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
-@log_errors
+@user_errors
 def report(log, out) -> None:
     """Metrics (JSON) and plots (PNG) from a log, without a bus."""
     from hil.report import report as make_report
 
-    if not log.is_file():
-        click.echo(f"hil: error: {log}: no such file", err=True)
-        sys.exit(BAD_INPUT)
     metrics, contents = make_report(log, out)
     if contents.warning:
         click.echo(f"warning: {contents.warning}", err=True)
@@ -461,16 +428,13 @@ EXPORT_FORMATS = {"candump": ("CanutilsLogWriter", ".log"), "asc": ("ASCWriter",
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Output file (default: the log's name with the format's suffix).")
 @click.option("--bus", "buses", default=None, help="Only these logged buses (comma-separated).")
-@log_errors
+@user_errors
 def log_export(log, fmt, out, buses) -> None:
     """Export a log's frames with python-can's writers (candump, ASC, BLF, CSV)."""
     import can
 
     from hil.mcaplog import read_log
 
-    if not log.is_file():
-        click.echo(f"hil: error: {log}: no such file", err=True)
-        sys.exit(BAD_INPUT)
     contents = read_log(log)
     if contents.warning:
         click.echo(f"warning: {contents.warning}", err=True)

@@ -67,7 +67,7 @@ def relative_rates(choices, n: int, t_grid: np.ndarray, window: float) -> np.nda
     return out
 
 
-def joint_rates(t_grid: np.ndarray, shares: np.ndarray, rate: float, path: Path, steps=()) -> None:
+def joint_rates(t_grid: np.ndarray, shares: np.ndarray, rate: float, path: Path, steps=(), title=None) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     for j in range(shares.shape[1]):
         ax.plot(t_grid, shares[:, j], label=f"joint {j + 1}", lw=1.5 if j in (1, 3) else 1.0)
@@ -76,7 +76,7 @@ def joint_rates(t_grid: np.ndarray, shares: np.ndarray, rate: float, path: Path,
             ax.axvline(t_step, color="grey", ls=":", lw=0.8)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("share of commands")
-    ax.set_title(f"Relative command rate per joint, scheme E at {rate:g} msg/s")
+    ax.set_title(title or f"Relative command rate per joint, scheme E at {rate:g} msg/s")
     ax.legend(ncol=2, fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -6,6 +6,11 @@ being its end-of-frame timestamp minus its duration at the log's bitrate, so tha
 medium it ends when it ended in the log. Reported: how late each send was (the replay's own timing
 error) and, where the bus echoes frames with their end-of-frame time (the emulated medium), how far
 those end times were from the log's.
+
+Where the bus echoes frames, at most one replayed frame per bus is in flight: a frame is sent only
+after the previous one's echo came back. On schedule this changes nothing (the echo arrives by the
+next frame's start time); when the replay runs late, it keeps the log's order instead of letting
+frames that queue up together be reordered by arbitration.
 """
 
 from __future__ import annotations
@@ -73,6 +78,8 @@ def replay(log: Path, interface: str = "hil", channel: str | None = None, buses=
             b.shutdown()
         raise LogError(f"cannot open {interface} bus {channel or name}: {exc}") from exc
     echoes: dict[str, list[float]] = {name: [] for name in bus_names}
+    sent_on: dict[str, int] = {name: 0 for name in bus_names}
+    echoing = {name: interface == "hil" or interface == "socketcan" for name in bus_names}
     stop = threading.Event()
 
     def collect(name: str, bus: can.BusABC) -> None:
@@ -99,12 +106,19 @@ def replay(log: Path, interface: str = "hil", channel: str | None = None, buses=
                 target = start + (k * period + offset) / speed
                 while (delay := target - time.monotonic()) > 0:
                     time.sleep(delay)
+                if echoing[bus] and sent_on[bus]:
+                    wait_until = time.monotonic() + 0.05
+                    while len(echoes[bus]) < sent_on[bus] and time.monotonic() < wait_until:
+                        time.sleep(0.0001)
+                    if len(echoes[bus]) < sent_on[bus]:
+                        echoing[bus] = False  # this bus does not echo after all: stop waiting
                 out = can.Message(arbitration_id=msg.arbitration_id, data=msg.data, dlc=msg.dlc,
                                   is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame)
                 try:
                     targets[bus].send(out)
                 except can.CanError as exc:
                     raise LogError(f"replay stopped after {sent} frames: {exc}") from exc
+                sent_on[bus] += 1
                 lateness.append(time.monotonic() - target)
                 duration = frame_bits(msg) / p.bitrates.get(bus, 500_000)
                 scheduled_end[bus].append(unix_start + (k * period + offset) / speed + duration)

@@ -20,6 +20,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from hil import figures  # noqa: E402
 from hil.mcaplog import LogContents, read_log  # noqa: E402
 from hil.protocol import SensorCodec  # noqa: E402
 from hil.timing import frame_bits  # noqa: E402
@@ -102,19 +103,11 @@ def _plot_signal(contents, t_force, force, target, meta, path: Path) -> None:
 
 
 def _plot_joint_rates(frames, joint_ids, zero, path: Path, window: float = 0.1) -> None:
-    t = np.array([m.timestamp - zero for m in frames if 0x201 <= m.arbitration_id <= 0x27F])
-    j = np.array([m.arbitration_id - 0x200 for m in frames if 0x201 <= m.arbitration_id <= 0x27F])
-    fig, ax = plt.subplots(figsize=(7, 3.5))
-    if len(t):
-        grid = np.arange(t.min() + window / 2, t.max() - window / 2, window / 4)
-        for jid in joint_ids:
-            share = [np.mean(j[(t >= g - window / 2) & (t < g + window / 2)] == jid)
-                     if np.any((t >= g - window / 2) & (t < g + window / 2)) else 0.0 for g in grid]
-            ax.plot(grid, share, lw=1, label=f"joint {jid}")
-    ax.set_xlabel("task time [s]")
-    ax.set_ylabel("share of commands")
-    ax.set_title(f"Relative command rate per joint ({window * 1000:.0f} ms window)")
-    ax.legend(ncol=4, fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    """Each joint's share of the command frames over time, as the paper's Fig. 7."""
+    index = {0x200 + jid: i for i, jid in enumerate(joint_ids)}
+    commands = [(m.timestamp - zero, index[m.arbitration_id]) for m in frames if m.arbitration_id in index]
+    t = np.array([c[0] for c in commands])
+    grid = np.arange(t.min() + window / 2, t.max() - window / 2, window / 4) if len(t) else np.zeros(0)
+    shares = figures.relative_rates(commands, len(joint_ids), grid, window)
+    figures.joint_rates(grid, shares, 0.0, path,
+                        title=f"Relative command rate per joint ({window * 1000:.0f} ms window)")

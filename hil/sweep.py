@@ -126,20 +126,20 @@ def _fmt(value) -> str:
     return str(value)
 
 
-def write_results(rows: list[dict], path: Path) -> None:
+def _write_csv(rows: list[dict], header: list[str], path: Path) -> None:
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh, lineterminator="\n")
-        w.writerow(RESULT_HEADER)
+        w.writerow(header)
         for row in rows:
-            w.writerow([_fmt(row[k]) for k in RESULT_HEADER])
+            w.writerow([_fmt(row[k]) for k in header])
+
+
+def write_results(rows: list[dict], path: Path) -> None:
+    _write_csv(rows, RESULT_HEADER, path)
 
 
 def write_thresholds(rows: list[dict], path: Path) -> None:
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh, lineterminator="\n")
-        w.writerow(THRESHOLD_HEADER)
-        for row in rows:
-            w.writerow([_fmt(row[k]) for k in THRESHOLD_HEADER])
+    _write_csv(rows, THRESHOLD_HEADER, path)
 
 
 def sweep_specs(scenario_name: str, task: str, schemes: list[str], rates: list[float],

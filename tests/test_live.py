@@ -63,7 +63,15 @@ def test_no_bus_running_is_a_clear_error(bus_dir):
         can.Bus(interface="hil", channel="nothing")
 
 
-SLOW_BUS = pytest.mark.parametrize("server", [10_000], indirect=True)  # 13 ms frames: bursts queue reliably
+# 1 kbit/s: a frame lasts 50-130 ms, far longer than any scheduling delay of a loaded machine
+SLOW_BUS = pytest.mark.parametrize("server", [1_000], indirect=True)
+
+
+def wait_on_wire(server, timeout=5.0):
+    end = time.monotonic() + timeout
+    while server.medium.current is None and time.monotonic() < end:
+        time.sleep(0.001)
+    assert server.medium.current is not None
 
 
 @SLOW_BUS
@@ -71,10 +79,10 @@ def test_frames_arrive_in_arbitration_order_with_bus_timestamps(server):
     with can.Bus(interface="hil", channel="t") as tx, can.Bus(interface="hil", channel="t") as rx:
         time.sleep(0.05)
         tx.send(frame(0x300))  # starts alone on the idle bus
-        time.sleep(0.003)  # ... and is still on the wire (~7 ms) when the rest arrive
+        wait_on_wire(server)  # ... and is still on the wire (~60 ms) when the rest arrive
         for ident in (0x700, 0x181, 0x080):
             tx.send(frame(ident))
-        got = recv_all(rx, 4)
+        got = recv_all(rx, 4, timeout=5)
         ids = [m.arbitration_id for m in got]
         assert ids == [0x300, 0x080, 0x181, 0x700]  # then lowest identifier first
         stamps = [m.timestamp for m in got]
@@ -89,13 +97,15 @@ def test_back_to_back_frames_are_spaced_by_their_duration(server):
 
     with can.Bus(interface="hil", channel="t") as tx, can.Bus(interface="hil", channel="t") as rx:
         time.sleep(0.05)
-        frames = [frame(0x100 + i, bytes(8)) for i in range(5)]
-        for f in frames:
+        frames = [frame(0x100 + i, bytes(2)) for i in range(3)]
+        tx.send(frames[0])
+        wait_on_wire(server)
+        for f in frames[1:]:  # queued while the first is on the wire: they follow back to back
             tx.send(f)
-        got = recv_all(rx, 5)
+        got = recv_all(rx, 3, timeout=5)
     gaps = [b.timestamp - a.timestamp for a, b in zip(got, got[1:])]
     for f, gap in zip(frames[1:], gaps):
-        assert gap == pytest.approx(frame_bits(f) / 10_000, abs=1e-6)  # epoch timestamps: ~0.2 us resolution
+        assert gap == pytest.approx(frame_bits(f) / 1_000, abs=1e-6)  # epoch timestamps: ~0.2 us resolution
 
 
 def test_acceptance_filters_and_own_echo(server):

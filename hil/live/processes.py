@@ -69,9 +69,13 @@ def run_joint(s: Scenario, node_id: int, bus: BusArgs, epoch: float, plant_name:
     q0 = start_configuration(s, arm_model(s))
     plant = _plant(plant_name, len(q0))
     node = make_joint(s, index, codec, plant, sync, q0)
-    can_bus = bus.open("arm", s.arm_bus.bitrate)
+    return _run_on_one_bus(node, codec.channel, bus.open("arm", s.arm_bus.bitrate), epoch)
+
+
+def _run_on_one_bus(node, channel: str, can_bus: can.BusABC, epoch: float) -> int:
+    """Run a node on one bus until SIGINT/SIGTERM (or it finishes)."""
     try:
-        runner = NodeRunner(node, {codec.channel: can_bus}, epoch)
+        runner = NodeRunner(node, {channel: can_bus}, epoch)
         runner.install_signal_handlers()
         runner.run()
     finally:
@@ -92,14 +96,7 @@ def run_sensor(s: Scenario, bus: BusArgs, epoch: float, plant_name: str | None) 
             raise LiveError("no joint published its state within 10 s")
         time.sleep(0.01)
     node = make_sensor(s, scodec, arm, plant)
-    can_bus = bus.open("sensor", s.sensor_bus.bitrate)
-    try:
-        runner = NodeRunner(node, {scodec.channel: can_bus}, epoch)
-        runner.install_signal_handlers()
-        runner.run()
-    finally:
-        can_bus.shutdown()
-    return 0
+    return _run_on_one_bus(node, scodec.channel, bus.open("sensor", s.sensor_bus.bitrate), epoch)
 
 
 def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: float | None, arm_bus: BusArgs,
