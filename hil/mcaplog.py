@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import re
+import struct
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -31,20 +32,23 @@ from typing import Iterator
 import can
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import LIBRARY_IDENTIFIER as MCAP_LIBRARY
+from mcap.writer import CompressionType
+from mcap.writer import Writer as McapWriter
 from mcap_ros2.decoder import DecoderFactory
-from mcap_ros2.writer import Writer as Ros2Writer
 
 FRAME_TYPE = "can_msgs/msg/Frame"
-_TIME = "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n"
+_TIME_MSGDEF = "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n"
 _SEP = "=" * 80 + "\n"
 FRAME_MSGDEF = ("std_msgs/Header header\nuint32 id\nbool is_rtr\nbool is_extended\nbool is_error\nuint8 dlc\n"
                 "uint8[8] data\n" + _SEP + "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n"
-                + _SEP + _TIME)
+                + _SEP + _TIME_MSGDEF)
 STATE_TYPE = "canarm_hil/msg/MasterState"
 STATE_MSGDEF = ("builtin_interfaces/Time stamp\nfloat64 task_time\nint32 joint\nfloat64 command\nfloat64 force\n"
-                "float64 task_error\n" + _SEP + _TIME)
+                "float64 task_error\n" + _SEP + _TIME_MSGDEF)
 EVENT_TYPE = "canarm_hil/msg/Event"
-EVENT_MSGDEF = "builtin_interfaces/Time stamp\nfloat64 task_time\nstring text\n" + _SEP + _TIME
+EVENT_MSGDEF = "builtin_interfaces/Time stamp\nfloat64 task_time\nstring text\n" + _SEP + _TIME_MSGDEF
 METADATA_NAME = "canarm-hil"
 
 
@@ -64,14 +68,30 @@ def type_name(name: str) -> str:
     return out if out[:1].isalpha() else f"M{out}"
 
 
-def _stamp(ns: int) -> dict:
-    return {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
+
+# -- CDR encoding ------------------------------------------------------------------------------
+# The messages written here have fixed layouts, so they are packed with precompiled structs: about
+# 10x faster than the generic encoder of mcap-ros2-support, which matters in the live master's
+# process. tests/test_mcap.py checks the bytes against that encoder; reading uses its decoder.
+_CDR_LE = b"\x00\x01\x00\x00"  # encapsulation header: plain CDR, little endian
+_TIME = struct.Struct("<iI")
+_FRAME_TAIL = struct.Struct("<I???B8s")  # id, is_rtr, is_extended, is_error, dlc, data[8]
+_STATE = struct.Struct("<iIdi4xddd")  # stamp, task_time, joint, (pad to 8), command, force, task_error
+_EVENT_HEAD = struct.Struct("<iIdI")  # stamp, task_time, text length
 
 
-class _Writer(Ros2Writer):
-    def flush(self) -> None:
-        """Finish the chunk in progress and flush the file (mcap's Writer.flush)."""
-        self._writer.flush()
+def _cdr_string_at(text: str, offset: int) -> bytes:
+    """A CDR string at `offset` (from the start of the payload), padded so the next field is 4-aligned."""
+    raw = text.encode() + b"\0"
+    body = struct.pack("<I", len(raw)) + raw
+    end = offset + len(body)
+    return body + b"\0" * (-end % 4)
+
+
+def cdr_frame(ns: int, frame_id_part: bytes, ident: int, rtr: bool, ext: bool, err: bool, dlc: int,
+              data: bytes) -> bytes:
+    return (_CDR_LE + _TIME.pack(ns // 1_000_000_000, ns % 1_000_000_000) + frame_id_part
+            + _FRAME_TAIL.pack(ident, rtr, ext, err, dlc, data))
 
 
 class McapLog:
@@ -81,10 +101,12 @@ class McapLog:
                  flush_interval: float = 1.0, chunk_size: int = 256 * 1024) -> None:
         self.path = Path(path)
         self._file = open(self.path, "wb")
-        self._w = _Writer(self._file, chunk_size=chunk_size)
-        self._frame_schema = self._w.register_msgdef(FRAME_TYPE, FRAME_MSGDEF)
-        self._state_schema = self._w.register_msgdef(STATE_TYPE, STATE_MSGDEF)
-        self._event_schema = self._w.register_msgdef(EVENT_TYPE, EVENT_MSGDEF)
+        self._w = McapWriter(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w.start(profile="ros2", library=f"canarm-hil; {MCAP_LIBRARY}")
+        self._frame_schema = self._schema(FRAME_TYPE, FRAME_MSGDEF)
+        self._state_channel = self._channel("/master/state", self._schema(STATE_TYPE, STATE_MSGDEF))
+        self._event_channel = self._channel("/master/events", self._schema(EVENT_TYPE, EVENT_MSGDEF))
+        self._bus_channels: dict[str, tuple[int, bytes]] = {}  # bus -> channel id, encoded frame_id
         self._databases = databases or {}  # bus name -> cantools database
         self._decoded: dict[tuple[str, int, bool], tuple | None] = {}
         self.flush_interval = flush_interval
@@ -94,15 +116,23 @@ class McapLog:
         if metadata:
             self._w.add_metadata(METADATA_NAME, {k: str(v) for k, v in metadata.items()})
 
+    def _schema(self, name: str, msgdef: str) -> int:
+        return self._w.register_schema(name, SchemaEncoding.ROS2, msgdef.encode())
+
+    def _channel(self, topic: str, schema_id: int) -> int:
+        return self._w.register_channel(topic, MessageEncoding.CDR, schema_id)
+
     # -- writing ------------------------------------------------------------------------------
     def frame(self, msg: can.Message, bus: str, log_time_ns: int | None = None) -> None:
         ns = int(round(msg.timestamp * 1e9)) if log_time_ns is None else log_time_ns
+        channel = self._bus_channels.get(bus)
+        if channel is None:
+            channel = (self._channel(f"/can/{bus}", self._frame_schema), _cdr_string_at(bus, 8))
+            self._bus_channels[bus] = channel
         data = bytes(msg.data) if not msg.is_remote_frame else b""
-        self._w.write_message(f"/can/{bus}", self._frame_schema, {
-            "header": {"stamp": _stamp(ns), "frame_id": bus}, "id": msg.arbitration_id,
-            "is_rtr": bool(msg.is_remote_frame), "is_extended": bool(msg.is_extended_id),
-            "is_error": bool(msg.is_error_frame), "dlc": msg.dlc, "data": list(data.ljust(8, b"\0"))},
-            log_time=ns, publish_time=ns)
+        self._w.add_message(channel[0], log_time=ns, publish_time=ns, data=cdr_frame(
+            ns, channel[1], msg.arbitration_id, bool(msg.is_remote_frame), bool(msg.is_extended_id),
+            bool(msg.is_error_frame), msg.dlc, data.ljust(8, b"\0")[:8]))
         self.frames += 1
         self._write_decoded(msg, bus, ns, data)
         self.maybe_flush()
@@ -120,35 +150,36 @@ class McapLog:
             except KeyError:
                 dbc_msg = None
             if dbc_msg is not None and dbc_msg.is_extended_frame == bool(msg.is_extended_id):
-                fields = [(s.name, snake(s.name)) for s in dbc_msg.signals]
-                msgdef = "builtin_interfaces/Time stamp\n" + "".join(f"float64 {f}\n" for _, f in fields) + _SEP + _TIME
-                schema = self._w.register_msgdef(f"canarm_hil/msg/{type_name(dbc_msg.name)}", msgdef)
-                entry = (dbc_msg, fields, schema, f"/can/{bus}/{dbc_msg.name}")
+                names = [sig.name for sig in dbc_msg.signals]
+                msgdef = ("builtin_interfaces/Time stamp\n" + "".join(f"float64 {snake(n)}\n" for n in names)
+                          + _SEP + _TIME_MSGDEF)
+                schema = self._schema(f"canarm_hil/msg/{type_name(dbc_msg.name)}", msgdef)
+                channel = self._channel(f"/can/{bus}/{dbc_msg.name}", schema)
+                entry = (dbc_msg, names, channel, struct.Struct("<iI" + "d" * len(names)))
             self._decoded[key] = entry
         if entry is None:
             return
-        dbc_msg, fields, schema, topic = entry
+        dbc_msg, names, channel, packer = entry
         if len(data) != dbc_msg.length:
             return  # malformed: the raw frame is logged, nothing to decode
         try:
             values = dbc_msg.decode(data, decode_choices=False)
         except Exception:
             return
-        out = {"stamp": _stamp(ns)}
-        for name, f in fields:
-            out[f] = float(values.get(name, math.nan))
-        self._w.write_message(topic, schema, out, log_time=ns, publish_time=ns)
+        payload = _CDR_LE + packer.pack(ns // 1_000_000_000, ns % 1_000_000_000,
+                                        *(float(values.get(n, math.nan)) for n in names))
+        self._w.add_message(channel, log_time=ns, publish_time=ns, data=payload)
 
     def master_state(self, ns: int, task_time: float, joint: int, command: float, force: float,
                      task_error: float) -> None:
-        self._w.write_message("/master/state", self._state_schema, {
-            "stamp": _stamp(ns), "task_time": task_time, "joint": joint, "command": command, "force": force,
-            "task_error": task_error}, log_time=ns, publish_time=ns)
+        payload = _CDR_LE + _STATE.pack(ns // 1_000_000_000, ns % 1_000_000_000, task_time, joint, command, force,
+                                        task_error)
+        self._w.add_message(self._state_channel, log_time=ns, publish_time=ns, data=payload)
 
     def event(self, ns: int, task_time: float, text: str) -> None:
-        self._w.write_message("/master/events", self._event_schema,
-                              {"stamp": _stamp(ns), "task_time": task_time, "text": text},
-                              log_time=ns, publish_time=ns)
+        raw = text.encode() + b"\0"
+        payload = _CDR_LE + _EVENT_HEAD.pack(ns // 1_000_000_000, ns % 1_000_000_000, task_time, len(raw)) + raw
+        self._w.add_message(self._event_channel, log_time=ns, publish_time=ns, data=payload)
 
     def maybe_flush(self) -> None:
         now = time.monotonic()

@@ -203,3 +203,45 @@ def test_a_master_killed_with_sigkill_leaves_a_log_report_can_read(tmp_path, bus
     assert not log.complete
     last = max(m.timestamp for _, m in log.frames)
     assert last >= kill_time - 1.5  # all but about the last second (flushed every second)
+
+
+def test_fast_cdr_encoding_equals_the_libraries_encoder(tmp_path):
+    """McapLog packs its CDR by hand (fast); the bytes must be what mcap-ros2-support would write."""
+    from mcap.reader import make_reader
+    from mcap_ros2.writer import Writer as Ros2Writer
+
+    from hil.mcaplog import EVENT_MSGDEF, EVENT_TYPE, FRAME_MSGDEF, FRAME_TYPE, STATE_MSGDEF, STATE_TYPE
+
+    cases = [("arm", can.Message(arbitration_id=0x203, data=b"\x0f\x00\x01\x02\x03\x04", is_extended_id=False)),
+             ("sensor", can.Message(arbitration_id=0x1ABCDE, data=b"\xff" * 8, is_extended_id=True)),
+             ("a", can.Message(arbitration_id=0x701, is_remote_frame=True, dlc=1, is_extended_id=False)),
+             ("abcd", can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))]
+    ns = 1_797_000_000_123_456_789
+    ours = McapLog(tmp_path / "ours.mcap")
+    with open(tmp_path / "lib.mcap", "wb") as fh:
+        lib = Ros2Writer(fh)
+        frame_schema = lib.register_msgdef(FRAME_TYPE, FRAME_MSGDEF)
+        stamp = {"sec": ns // 10**9, "nanosec": ns % 10**9}
+        for bus, msg in cases:
+            ours.frame(msg, bus, log_time_ns=ns)
+            data = b"" if msg.is_remote_frame else bytes(msg.data)
+            lib.write_message(f"/can/{bus}", frame_schema, {
+                "header": {"stamp": stamp, "frame_id": bus}, "id": msg.arbitration_id,
+                "is_rtr": msg.is_remote_frame, "is_extended": msg.is_extended_id, "is_error": False,
+                "dlc": msg.dlc, "data": list(data.ljust(8, b"\0"))}, log_time=ns)
+        ours.master_state(ns, 1.25, 4, -0.5, 19.5, 0.002)
+        lib.write_message("/master/state", lib.register_msgdef(STATE_TYPE, STATE_MSGDEF), {
+            "stamp": stamp, "task_time": 1.25, "joint": 4, "command": -0.5, "force": 19.5, "task_error": 0.002},
+            log_time=ns)
+        ours.event(ns, 2.0, "heartbeat lost from joint(s) 3")
+        lib.write_message("/master/events", lib.register_msgdef(EVENT_TYPE, EVENT_MSGDEF), {
+            "stamp": stamp, "task_time": 2.0, "text": "heartbeat lost from joint(s) 3"}, log_time=ns)
+        lib.finish()
+    ours.close()
+
+    def payloads(path):
+        with open(path, "rb") as fh:
+            return sorted((c.topic, m.data) for _, c, m in make_reader(fh).iter_messages()
+                          if c.topic.count("/") <= 2)
+
+    assert payloads(tmp_path / "ours.mcap") == payloads(tmp_path / "lib.mcap")
