@@ -29,7 +29,11 @@ class Recorder:
         self.force: list[float] = []
 
     def __call__(self, t: float) -> None:
-        q = self.plant.positions(t)
+        self.record(t, self.plant.positions(t))
+
+    def record(self, t: float, q: np.ndarray) -> None:
+        """One sample from joint positions already read (the live recorder reads them during the run
+        and computes the task coordinates afterwards)."""
         p = self.arm.task(q)
         p_d, _ = self.task.reference(t)
         e = p_d - p

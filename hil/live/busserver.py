@@ -13,6 +13,7 @@ from __future__ import annotations
 import ctypes
 import json
 import math
+import os
 import select
 import signal
 import socket
@@ -25,6 +26,18 @@ import numpy as np
 from hil.live.wire import (FILTER, FLAG_EXTENDED, OP_ADD_FILTER, OP_CLEAR_FILTERS, OP_ECHO, RECORD, is_control,
                            matches, pack, socket_path, unpack, unpack_control)
 from hil.medium import Medium
+
+
+def emulated_hardware_priority(niceness: int = -10) -> str:
+    """Run the emulated hardware (buses, joints, sensor) ahead of the master under test.
+
+    A HIL rig must keep the emulated devices' timing whatever the master does; on a small machine the
+    processes compete for cores. Raising priority needs root (CAP_SYS_NICE); without it nothing changes."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, niceness)
+        return f"priority raised (nice {niceness})"
+    except (PermissionError, OSError, AttributeError):
+        return "priority unchanged (needs root to raise it)"
 
 
 def tighten_timer_slack() -> None:
@@ -52,10 +65,15 @@ def open_bridge(spec: str, bitrate: float):
     return bus
 
 
+OUTBOX_LIMIT = 24 * 200_000  # bytes: ~1 minute of a busy bus per client
+
+
 class Client:
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
         self.buffer = b""
+        self.outbox = bytearray()  # records the socket could not take yet, in order
+        self.dropped = 0
         self.filters: list[tuple[int, int, bool, bool]] = []  # can_id, mask, check extended, extended
         self.echo = True
 
@@ -70,6 +88,7 @@ class BusServer:
         self.bridged_in = 0
         self.bridged_out = 0
         self.bridge_error: str | None = None
+        self.dropped_by_gone_clients = 0
         self.window = window  # (start, end) on CLOCK_MONOTONIC: bus load and frames counted inside it
         self.window_busy = 0.0
         self.window_frames = 0
@@ -122,7 +141,12 @@ class BusServer:
             timeout = min(self.medium.next_event(), deadline) - now
             # select() sleeps with microsecond resolution; epoll's timeout is rounded up to milliseconds
             fds = [self.listener, *self._by_sock] + ([self.bridge] if self.bridge is not None else [])
-            readable, _, _ = select.select(fds, [], [], max(0.0, min(timeout, 0.2)))
+            backlog = [c.sock for c in self.clients if c.outbox]
+            readable, writable, _ = select.select(fds, backlog, [], max(0.0, min(timeout, 0.2)))
+            for sock in writable:
+                client = self._by_sock.get(sock)
+                if client is not None:
+                    self._flush(client)
             now = time.monotonic()
             for sock in readable:
                 if sock is self.listener:
@@ -167,6 +191,7 @@ class BusServer:
         self._by_sock[sock] = client
 
     def _drop(self, client: Client) -> None:
+        self.dropped_by_gone_clients += client.dropped
         self._by_sock.pop(client.sock, None)
         client.sock.close()
         if client in self.clients:
@@ -231,12 +256,36 @@ class BusServer:
             client.echo = bool(data[0])
 
     def _send(self, client: Client, record: bytes) -> None:
+        """Send a record, or queue it behind those the client's socket could not take yet.
+
+        A Unix socket's buffer holds only a few hundred small records, so a client that is busy for a
+        moment would lose frames; they wait here instead, up to OUTBOX_LIMIT (then they are dropped
+        and counted, as by a full receive FIFO)."""
+        if client.outbox:
+            if len(client.outbox) >= OUTBOX_LIMIT:
+                client.dropped += 1
+            else:
+                client.outbox += record
+            return
         try:
-            client.sock.send(record)
+            sent = client.sock.send(record)
         except (BlockingIOError, InterruptedError):
-            pass  # a client that does not read loses frames, as a full receive FIFO would
+            sent = 0
         except OSError:
             self._drop(client)
+            return
+        if sent < len(record):
+            client.outbox += record[sent:]
+
+    def _flush(self, client: Client) -> None:
+        try:
+            sent = client.sock.send(client.outbox)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            self._drop(client)
+            return
+        del client.outbox[:sent]
 
     # -- statistics ----------------------------------------------------------------------------
     def stats(self) -> dict:
@@ -247,6 +296,7 @@ class BusServer:
                 "busy_time_s": st.busy_time, "elapsed_s": elapsed, "bus_load": st.busy_time / elapsed,
                 "per_id": {f"0x{k:03X}": v for k, v in sorted(st.per_id.items())},
                 "max_wait_s": st.max_wait, "bridged_in": self.bridged_in, "bridged_out": self.bridged_out,
+                "dropped_deliveries": self.dropped_by_gone_clients + sum(c.dropped for c in self.clients),
                 "bridge_error": self.bridge_error,
                 **({"window_s": self.window[1] - self.window[0], "window_frames": self.window_frames,
                     "window_bus_load": self.window_busy / (self.window[1] - self.window[0])} if self.window else {}),

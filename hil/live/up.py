@@ -117,14 +117,16 @@ class Supervisor:
                 self.wait_for(child, 1.0)
 
 
-def _sample_truth(plant: SharedPlant, recorder: Recorder, epoch: float, duration: float, period: float,
+def _sample_truth(plant: SharedPlant, samples: list, epoch: float, duration: float, period: float,
                   stop: threading.Event) -> None:
+    """Read the joints' true positions every `period` during the task (cheap: the task coordinates are
+    computed after the run, so that the recorder takes little CPU from the processes it measures)."""
     while not stop.is_set():
         t = time.monotonic() - epoch
         if t >= duration:
             return
         if t >= 0:
-            recorder(t)
+            samples.append((t, plant.positions(t)))
         next_t = (math.floor(t / period) + 1) * period
         time.sleep(max(0.0, next_t - (time.monotonic() - epoch)))
 
@@ -192,7 +194,8 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
                                       "--duration", repr(duration), "--out", str(out), "--channel", "arm",
                                       "--sensor-channel", "sensor"], logdir)
         recorder = Recorder(arm_model(s), plant, task_obj, surface(s))
-        sampler = threading.Thread(target=_sample_truth, args=(plant, recorder, epoch, duration, s.sample_period,
+        samples: list = []
+        sampler = threading.Thread(target=_sample_truth, args=(plant, samples, epoch, duration, s.sample_period,
                                                                 stop_recorder), daemon=True)
         end = time.monotonic() + 10
         while not plant.published() and time.monotonic() < end:
@@ -215,7 +218,7 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
                 last_report = time.monotonic()
                 t = time.monotonic() - epoch
                 if t > 0:
-                    echo(f"  t = {min(t, duration):5.1f} s  ({len(recorder.t)} truth samples)")
+                    echo(f"  t = {min(t, duration):5.1f} s  ({len(samples)} truth samples)")
         if failure is not None:
             sup.signal(master, signal.SIGINT)
             sup.wait_for(master, 5.0)
@@ -237,12 +240,23 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
         message = f"{failure.name} exited with code {failure.returncode}: {failure.last_error() or 'no output'}"
         echo(f"hil up: {message}")
         return UpResult(1, message=message)
+    for t, q in samples:
+        recorder.record(t, q)
     metrics = _metrics(s, task, task_obj, scheme, rate, duration, out, recorder, sup)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
     code = 0 if master.returncode == 0 and not interrupted else (130 if interrupted else 1)
     if master.returncode not in (0, None) and not interrupted:
         return UpResult(code, metrics, f"master exited with code {master.returncode}: {master.last_error()}")
     return UpResult(code, metrics, "interrupted" if interrupted else "")
+
+
+def _own_cpu_percent(sup) -> float | None:
+    """This process's CPU (the supervisor and its truth recorder), over the run."""
+    import resource
+
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    wall = max((c.wall_s for c in sup.children), default=0.0)
+    return round(100 * (usage.ru_utime + usage.ru_stime) / wall, 1) if wall else None
 
 
 def _metrics(s, task, task_obj, scheme, rate, duration, out, recorder, sup) -> dict:
@@ -270,6 +284,7 @@ def _metrics(s, task, task_obj, scheme, rate, duration, out, recorder, sup) -> d
         "timing_error_us": arm_bus.get("timing_error_us"),
         "sensor_timing_error_us": sensor_bus.get("timing_error_us"),
         "truth_samples": len(series["t"]),
-        "cpu_percent": {c.name: round(100 * c.cpu_s / c.wall_s, 1) if c.wall_s else None for c in sup.children},
+        "cpu_percent": {**{c.name: round(100 * c.cpu_s / c.wall_s, 1) if c.wall_s else None for c in sup.children},
+                        "supervisor": _own_cpu_percent(sup)},
     })
     return metrics
