@@ -78,6 +78,7 @@ class MasterNode(Node):
         self.latched = np.zeros(self.n)
         self.drive = [DriveState.SWITCH_ON_DISABLED] * self.n
         self.hb_deadline = np.full(self.n, math.inf)
+        self._heard = np.zeros(self.n, dtype=bool)  # joints heard during boot
         self.force = 0.0
         self.integral = 0.0
         self._last_force_t: float | None = None
@@ -106,7 +107,6 @@ class MasterNode(Node):
     # -- node interface ------------------------------------------------------------------------
     def start(self, now: float) -> list[can.Message]:
         self.phase = "boot"
-        self._heard = np.zeros(self.n, dtype=bool)
         self._next_hb = now
         self._enable_deadline = now + self.config.boot_timeout
         return []
@@ -189,15 +189,15 @@ class MasterNode(Node):
             late = np.flatnonzero(self.hb_deadline <= now)
             if late.size:
                 ids = ", ".join(str(self.codec.joint_ids[i]) for i in late)
-                self._stop(now, f"heartbeat lost from joint(s) {ids}")
+                self.stop(now, f"heartbeat lost from joint(s) {ids}")
         if self.phase == "boot" and now >= self._enable_deadline:
             silent = ", ".join(str(self.codec.joint_ids[i]) for i in np.flatnonzero(~self._heard))
-            self._stop(now, f"no heartbeat from joint(s) {silent} within {self.config.boot_timeout:g} s")
+            self.stop(now, f"no heartbeat from joint(s) {silent} within {self.config.boot_timeout:g} s")
         if self.phase == "bringup" and not self._check_ready(now) and now >= self._enable_deadline:
-            self._stop(now, "joints did not reach operation enabled in time")
+            self.stop(now, "joints did not reach operation enabled in time")
         if self.phase == "run" and now >= self._next_slot:
             if self._next_slot >= self.config.duration:
-                self._stop(now, None)
+                self.stop(now, None)
             else:
                 out.append(self._run_slot(self._next_slot))
                 self._slot += 1
@@ -229,7 +229,7 @@ class MasterNode(Node):
             return self.codec.sync()
         value = action.value
         if not math.isfinite(value):
-            self._stop(t, f"control law produced a non-finite command for joint {action.joint + 1}")
+            self.stop(t, f"control law produced a non-finite command for joint {action.joint + 1}")
             value = 0.0
         self.u_sent[action.joint] = value
         if self.scheduler.synchronized:
@@ -238,7 +238,7 @@ class MasterNode(Node):
             self.estimator.on_applied(t, action.joint, value)
         return self.codec.command(action.joint, CW_ENABLE_OPERATION, value)
 
-    def _stop(self, now: float, reason: str | None) -> None:
+    def stop(self, now: float, reason: str | None) -> None:
         """Command every joint to zero (then SYNC if latched), and finish."""
         if self.phase in ("stop", "done"):
             return

@@ -140,7 +140,7 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
             log.maybe_flush()
 
     runner = NodeRunner(master, buses, epoch, deadline_tolerance=0.25 / rate,
-                        on_interrupt=lambda now: master._stop(now, "interrupted"),
+                        on_interrupt=lambda now: master.stop(now, "interrupted"),
                         frame_log=(lambda channel, msg: log.frame(msg, channel)) if log else None,
                         after_step=after_step)
     runner.install_signal_handlers()
