@@ -236,3 +236,36 @@ def test_socketcan_path(bus_dir):
         seen = {m.arbitration_id for m in recv_all(candump, 200, timeout=6)}
     proc.communicate(timeout=60)
     assert proc.returncode == 0 and {0x201, 0x181} <= seen
+
+
+def test_ctrl_c_stops_everything_commands_zero_and_closes_the_log(bus_dir, tmp_path):
+    from hil.mcaplog import read_log
+    from hil.protocol import ArmCodec
+
+    out = tmp_path / "run"
+    proc = run_up(out, "--task", "line", "--scheme", "E", "--rate", "300", "--duration", "20", "--startup", "3")
+    for line in proc.stdout:
+        if re.search(r"t =\s+[1-9]", line):
+            break
+    proc.send_signal(signal.SIGINT)  # what Ctrl-C in the terminal sends to hil up
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stdout + stderr
+    assert "interrupted: stopping the arm" in stdout
+    log = read_log(out / "log.mcap")
+    assert log.complete  # closed cleanly, not recovered
+    codec = ArmCodec(range(1, 8))
+    last = {}
+    for bus, msg in log.frames:
+        decoded = codec.decode(msg) if bus == "arm" else None
+        if decoded and decoded[0] == "command":
+            last[decoded[1]] = codec.command_fields(decoded[2])[1]
+    assert last == {i: 0.0 for i in range(7)}  # the last command to every joint is zero velocity
+    assert any("interrupted" in text for _, text in log.events)
+    assert not socket_path("arm").exists()
+
+
+def test_master_with_an_unknown_interface_is_a_clear_error(bus_dir):
+    result = subprocess.run([sys.executable, "-m", "hil.cli", "master", "--interface", "nosuchcan",
+                             "--channel", "x", "--duration", "1"], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and "cannot open CAN bus nosuchcan:x" in result.stderr
+    assert "Traceback" not in result.stderr

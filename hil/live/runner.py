@@ -53,6 +53,8 @@ class NodeRunner:
         self.deadline_tolerance = deadline_tolerance
         self.on_interrupt = on_interrupt
         self.stats = RunnerStats()
+        self._sent_on = {channel: 0 for channel in buses}
+        self._echoed_on = {channel: 0 for channel in buses}
         self.interrupted = False
         self.error: Exception | None = None
         self._stop = threading.Event()
@@ -87,6 +89,7 @@ class NodeRunner:
             try:
                 bus.send(frame)
                 self.stats.sent += 1
+                self._sent_on[frame.channel or default] += 1
             except can.CanError:
                 self.stats.send_errors += 1
 
@@ -95,6 +98,7 @@ class NodeRunner:
         if self.frame_log is not None:
             self.frame_log(channel, msg)
         if not msg.is_rx:
+            self._echoed_on[channel] += 1
             return  # the echo of our own frame: logged, not an input
         self.stats.received += 1
         self._send(self.node.on_frame(self.now(), msg))
@@ -110,6 +114,19 @@ class NodeRunner:
                 return
             if msg is not None:
                 self._queue.put((channel, msg))
+
+    def _drain(self, selectable, grace: float = 0.2) -> None:
+        """After the node is done: read until every frame it sent has come back as an echo (so the
+        frame log has them, e.g. the stop sequence's last zero command), for at most `grace` s."""
+        end = time.monotonic() + grace
+        while time.monotonic() < end:
+            waiting = [(ch, bus, fd) for ch, bus, fd in selectable if self._echoed_on[ch] < self._sent_on[ch]]
+            if not waiting:
+                return
+            select.select([fd for _, _, fd in waiting], [], [], max(0.0, end - time.monotonic()))
+            for channel, bus, _ in waiting:
+                while (msg := bus.recv(0)) is not None:
+                    self._deliver(channel, msg)
 
     def run(self, until: float = math.inf) -> None:
         """Run until the node is finished, `until` (node time) or an interrupt has been handled."""
@@ -168,6 +185,8 @@ class NodeRunner:
                     if isinstance(item, Exception):
                         raise item
                     self._deliver(channel, item)
+            if self.frame_log is not None:
+                self._drain(selectable)
         except can.CanError as exc:
             self.error = exc
             raise
