@@ -1,8 +1,11 @@
 """The environment the tool touches: a surface with normal +z and a linear contact spring.
 
-The surface height is z(t) = z0 + step * round(sin(omega t)) (eq. 16 of the paper, read with the
-1 mm amplitude outside the rounding: z = 0.05 + 0.001 round(sin 5t); with the amplitude inside the
-rounding the surface would never move). This puts steps at t = 3.04 s and 3.25 s as in Figs. 5-6.
+Two surface profiles:
+- "steps" (Section IV): z(t) = z0 + step * round(sin(omega t)), eq. 16 of the paper read with the
+  1 mm amplitude outside the rounding (z = 0.05 + 0.001 round(sin 5t); with the amplitude inside the
+  rounding the surface would never move). Steps at t = 3.04 s and 3.25 s, as in Figs. 5-6.
+- "bump" (Section V): the surface is `step` higher between `bump_start` and `bump_end`, as when the
+  tool runs over the second fork lying on the table.
 The tool presses down on the surface; the contact force on the tool is k * penetration along +z.
 """
 
@@ -22,10 +25,15 @@ class Surface:
     step: float = 0.001  # m, amplitude of the step disturbance (0 = flat)
     omega: float = 5.0  # rad/s of the sine inside the rounding
     stiffness: float = 10_000.0  # N/m
+    profile: str = "steps"  # or "bump"
+    bump_start: float = 0.0  # s (bump profile)
+    bump_end: float = 0.0  # s
 
     def z(self, t: float) -> float:
         if self.step == 0.0:
             return self.height
+        if self.profile == "bump":
+            return self.height + (self.step if self.bump_start <= t < self.bump_end else 0.0)
         return self.height + self.step * round_half_away(math.sin(self.omega * t))
 
     def force(self, t: float, tool_z: float) -> float:
@@ -37,6 +45,8 @@ class Surface:
         """Times in [0, t_end] at which the surface height steps."""
         if self.step == 0.0:
             return []
+        if self.profile == "bump":
+            return [t for t in (self.bump_start, self.bump_end) if t <= t_end]
         times = []
         k = 0
         while True:

@@ -54,7 +54,8 @@ def start_configuration(s: Scenario, arm: ArmModel) -> np.ndarray:
 
 def surface(s: Scenario) -> Surface:
     w = s.world
-    return Surface(height=w.surface_height, step=w.step, omega=w.omega, stiffness=w.stiffness)
+    return Surface(height=w.surface_height, step=w.step, omega=w.omega, stiffness=w.stiffness, profile=w.profile,
+                   bump_start=w.bump_start, bump_end=w.bump_end)
 
 
 def arm_codec(s: Scenario) -> ArmCodec:

@@ -48,17 +48,32 @@ class Recorder:
                 "err": np.array(self.err).reshape(-1, 7), "force": np.array(self.force)}
 
 
-def rmsd(task: Task, rec: dict[str, np.ndarray], settle: float = 0.0) -> dict[str, float]:
-    mask = rec["t"] >= settle
-    err = rec["err"][mask]
-    if not len(err):
-        return {"rmsd": math.nan, "unit": "N" if task.is_force else "m"}
-    out = {"rmsd_position_m": float(np.sqrt(np.mean(np.sum(err[:, :3] ** 2, axis=1)))),
-           "rmsd_orientation_rad": float(np.sqrt(np.mean(np.sum(err[:, 3:6] ** 2, axis=1)))),
-           "rmsd_elbow_rad": float(np.sqrt(np.mean(err[:, 6] ** 2)))}
+def _rmsd(task: Task, rec: dict[str, np.ndarray], mask: np.ndarray) -> float:
+    if not mask.any():
+        return math.nan
     if task.is_force:
-        f_err = task.force_target - rec["force"][mask]
-        out.update(rmsd=float(np.sqrt(np.mean(f_err ** 2))), unit="N")
-    else:
-        out.update(rmsd=float(np.sqrt(np.mean(np.sum(err ** 2, axis=1)))), unit="m")
+        return float(np.sqrt(np.mean((task.force_target - rec["force"][mask]) ** 2)))
+    return float(np.sqrt(np.mean(np.sum(rec["err"][mask] ** 2, axis=1))))
+
+
+def rmsd(task: Task, rec: dict[str, np.ndarray], settle: float = 0.0) -> dict[str, float]:
+    """RMSDs over the whole run; with `settle` > 0 also `rmsd_settled`, over t >= settle only (whether
+    the error has settled after a disturbance)."""
+    everything = rec["t"] >= 0.0
+    err = rec["err"]
+    out = {"unit": "N" if task.is_force else "m", "rmsd": _rmsd(task, rec, everything)}
+    if len(err):
+        out.update(rmsd_position_m=float(np.sqrt(np.mean(np.sum(err[:, :3] ** 2, axis=1)))),
+                   rmsd_orientation_rad=float(np.sqrt(np.mean(np.sum(err[:, 3:6] ** 2, axis=1)))),
+                   rmsd_elbow_rad=float(np.sqrt(np.mean(err[:, 6] ** 2))))
+    if settle > 0:
+        out["rmsd_settled"] = _rmsd(task, rec, rec["t"] >= settle)
+        out["settled_from_s"] = settle
     return out
+
+
+def is_stable(metrics: dict, threshold: float, fault) -> bool:
+    """The scenario's rule: no fault, and the RMSD (the settled one where the scenario has a settle
+    time) at or below the task's threshold."""
+    value = metrics.get("rmsd_settled", metrics["rmsd"])
+    return bool(fault is None and math.isfinite(value) and value <= threshold)

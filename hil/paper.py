@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from firmware_emu.world import Surface
 from hil import figures
+from hil.assemble import surface
 from hil import scenario as scenarios
 from hil.sweep import RunSpec, run_grid, thresholds, write_results, write_thresholds
 from master.schedulers import SCHEMES
@@ -46,7 +46,7 @@ def reproduce(scenario_name: str, out: Path, rates=None, duration: float | None 
     for task, name in zip(TASKS, ("fig2_line.png", "fig3_osc.png", "fig4_force.png")):
         figures.rmsd_vs_rate(public, task, out / name, threshold=getattr(s.stability, task))
 
-    world = Surface(s.world.surface_height, s.world.step, s.world.omega, s.world.stiffness)
+    world = surface(s)
     steps = world.step_times(max(r["duration"] for r in grid_rows))
     for rate, name in zip(FIG_RATES, ("fig5_force_130", "fig6_force_450")):
         series = {r["scheme"]: (r["_series_t"], r["_series_force"]) for r in fig_rows if r["rate"] == rate}

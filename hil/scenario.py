@@ -80,6 +80,9 @@ class WorldSection:
     step: float = 0.001
     omega: float = 5.0
     stiffness: float = 10_000.0
+    profile: str = "steps"  # "steps" (eq. 16) or "bump" (a raised section between bump_start and bump_end)
+    bump_start: float = 0.0
+    bump_end: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -98,7 +101,7 @@ class StabilitySection:
     line: float = 0.001
     osc: float = 0.001
     force: float = 2.0
-    settle: float = 0.0  # s excluded from the start of the RMSD window
+    settle: float = 0.0  # s: > 0 judges stability on the RMSD from this time on (rmsd_settled)
 
 
 @dataclass(frozen=True)
@@ -241,4 +244,7 @@ def _validate(s: Scenario, file: Path) -> None:
     need(s.task.duration > 0, "task.duration", "must be > 0")
     need(s.task.line_time > 0, "task.line_time", "must be > 0")
     need(s.world.stiffness > 0, "world.stiffness", "must be > 0")
+    need(s.world.profile in ("steps", "bump"), "world.profile", 'must be "steps" or "bump"')
+    need(s.world.profile != "bump" or s.world.bump_end > s.world.bump_start, "world.bump_end",
+         "must be after world.bump_start")
     need(s.sample_period > 0, "sample_period", "must be > 0")

@@ -14,7 +14,7 @@ import numpy as np
 from hil.assemble import ArmNodes, build_nodes
 from hil.mcaplog import McapLog
 from hil.medium import Medium
-from hil.metrics import Recorder, rmsd
+from hil.metrics import Recorder, is_stable, rmsd
 from hil.recording import MasterStateWriter, run_metadata
 from hil.scenario import Scenario
 from hil.sim import Simulation
@@ -85,7 +85,7 @@ def simulate(s: Scenario, task: str, scheme: str, rate: float, duration: float |
                "scenario": s.name, "seed": s.seed if seed is None else seed, **rmsd(nodes.task, series, s.stability.settle)}
     threshold = getattr(s.stability, task)
     metrics.update({
-        "stable": bool(master.fault is None and math.isfinite(metrics["rmsd"]) and metrics["rmsd"] <= threshold),
+        "stable": is_stable(metrics, threshold, master.fault),
         "stable_threshold": threshold,
         "bus_load": (b1 - b0) / duration,
         "achieved_rate": len(run_choices) / duration,

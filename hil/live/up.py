@@ -26,7 +26,7 @@ from pathlib import Path
 from hil.assemble import arm_codec, arm_model, check_rate, make_task, surface
 from hil.live.shmplant import SharedPlant
 from hil.live.wire import socket_path
-from hil.metrics import Recorder, rmsd
+from hil.metrics import Recorder, is_stable, rmsd
 from hil.scenario import Scenario
 from master.schedulers import make_scheduler
 
@@ -270,7 +270,7 @@ def _metrics(s, task, task_obj, scheme, rate, duration, out, recorder, sup) -> d
                "runtime": "live", **rmsd(task_obj, series, s.stability.settle)}
     threshold = getattr(s.stability, task)
     metrics.update({
-        "stable": bool(not master.get("fault") and master and metrics["rmsd"] <= threshold),
+        "stable": bool(master) and is_stable(metrics, threshold, master.get("fault")),
         "stable_threshold": threshold,
         "achieved_rate": master.get("achieved_rate"),
         "commands_per_joint": master.get("commands_per_joint"),
