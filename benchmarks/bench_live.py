@@ -17,6 +17,7 @@ import argparse
 import json
 import os
 import platform
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -43,6 +44,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--duration", type=float, default=30.0)
     parser.add_argument("--agreement-duration", type=float, default=5.0)
+    parser.add_argument("--repeat", type=int, default=3, help="live runs per agreement rate (median reported)")
     args = parser.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
     with tempfile.TemporaryDirectory() as tmp:
@@ -56,13 +58,18 @@ def main() -> None:
         print("  CPU per process (% of one core): " + ", ".join(f"{k} {v}" for k, v in m["cpu_percent"].items()))
 
         s = apply_overrides(scenario.load("paper-robot"), [("master", "state", "frames")])
-        print(f"\nlive vs simulated, force task, scheme E, {args.agreement_duration:g} s:")
-        print(f"  {'rate':>6s} {'live RMSD':>10s} {'sim RMSD':>9s} {'ratio':>6s} {'live rate':>10s} {'sim rate':>9s}")
+        print(f"\nlive vs simulated, force task, scheme E, {args.agreement_duration:g} s "
+              f"(live: median of {args.repeat} runs, range in brackets):")
+        print(f"  {'rate':>6s} {'live RMSD':>22s} {'sim RMSD':>9s} {'ratio':>6s} {'live rate':>10s} {'sim rate':>9s}")
         for rate in (450.0, 1200.0):
-            live = hil_up(Path(tmp) / f"agree{rate:g}", rate, args.agreement_duration)
+            lives = [hil_up(Path(tmp) / f"agree{rate:g}-{k}", rate, args.agreement_duration)
+                     for k in range(args.repeat)]
+            rmsds = sorted(m["rmsd"] for m in lives)
+            live = statistics.median(rmsds)
             sim = simulate(s, "force", "E", rate, args.agreement_duration).metrics
-            print(f"  {rate:6.0f} {live['rmsd']:10.3f} {sim['rmsd']:9.3f} {live['rmsd'] / sim['rmsd']:6.2f} "
-                  f"{live['achieved_rate']:10.1f} {sim['achieved_rate']:9.1f}")
+            rates = statistics.median(m["achieved_rate"] for m in lives)
+            print(f"  {rate:6.0f} {live:8.3f} [{rmsds[0]:.3f}-{rmsds[-1]:.3f}] {sim['rmsd']:9.3f} "
+                  f"{live / sim['rmsd']:6.2f} {rates:10.1f} {sim['achieved_rate']:9.1f}")
 
 
 if __name__ == "__main__":

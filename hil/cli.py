@@ -353,7 +353,7 @@ def up(scenario_name, task, scheme, rate, duration, startup, out, bridge) -> Non
                    f"bus load {(m['bus_load'] or 0):.1%}, deadline misses {m['deadline_misses']}, "
                    f"timing error p50/p99/max {err.get('p50', 0):.0f}/{err.get('p99', 0):.0f}/"
                    f"{err.get('max', 0):.0f} us")
-        click.echo(f"CPU per process (% of a core): " + ", ".join(f"{k} {v}" for k, v in m["cpu_percent"].items()))
+        click.echo("CPU per process (% of a core): " + ", ".join(f"{k} {v}" for k, v in m["cpu_percent"].items()))
         click.echo(f"wrote {out / 'metrics.json'}")
     if result.message:
         click.echo(f"hil up: {result.message}", err=True)

@@ -23,8 +23,8 @@ from pathlib import Path
 import can
 import numpy as np
 
-from hil.live.wire import (FILTER, FLAG_EXTENDED, OP_ADD_FILTER, OP_CLEAR_FILTERS, OP_ECHO, RECORD, is_control,
-                           matches, pack, socket_path, unpack, unpack_control)
+from hil.live.wire import (FILTER, FLAG_EXTENDED, OP_ADD_FILTER, OP_CLEAR_FILTERS, OP_ECHO, RECORD, bus_running,
+                           is_control, matches, pack, socket_path, unpack, unpack_control)
 from hil.medium import Medium
 
 
@@ -104,15 +104,10 @@ class BusServer:
 
     # -- life cycle -----------------------------------------------------------------------------
     def open(self) -> None:
+        if bus_running(str(self.path)):
+            raise RuntimeError(f"a bus is already running on {self.path}")
         if self.path.exists():
-            probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-            try:
-                probe.connect(str(self.path))
-            except OSError:
-                self.path.unlink()  # stale socket of a bus that died
-            else:
-                probe.close()
-                raise RuntimeError(f"a bus is already running on {self.path}")
+            self.path.unlink()  # stale socket of a bus that died
         self.listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         self.listener.bind(str(self.path))
         self.listener.listen(self.max_clients)

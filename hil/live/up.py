@@ -25,7 +25,7 @@ from pathlib import Path
 
 from hil.assemble import arm_codec, arm_model, check_rate, make_task, surface
 from hil.live.shmplant import SharedPlant
-from hil.live.wire import socket_path
+from hil.live.wire import bus_running, socket_path
 from hil.metrics import Recorder, is_stable, rmsd
 from hil.scenario import Scenario
 from master.schedulers import make_scheduler
@@ -143,17 +143,9 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
     logdir = out / "logs"
     logdir.mkdir(exist_ok=True)
     for channel in ("arm", "sensor"):
-        if socket_path(channel).exists():
-            try:
-                import socket as _socket
-
-                probe = _socket.socket(_socket.AF_UNIX, _socket.SOCK_STREAM)
-                probe.connect(str(socket_path(channel)))
-                probe.close()
-                return UpResult(2, message=f"an emulated bus {channel!r} is already running on "
-                                           f"{socket_path(channel)} (another hil up?)")
-            except OSError:
-                pass
+        if bus_running(channel):
+            return UpResult(2, message=f"an emulated bus {channel!r} is already running on "
+                                       f"{socket_path(channel)} (another hil up?)")
     plant_name = f"canarm-hil-{os.getpid()}"
     plant = SharedPlant(plant_name, len(s.joints.node_ids), create=True)
     sup = Supervisor(echo)

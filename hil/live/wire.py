@@ -93,3 +93,20 @@ def unpack(record: bytes, channel: str | None = None) -> tuple[can.Message, bool
                       is_remote_frame=remote, is_error_frame=bool(flags & FLAG_ERROR), dlc=min(dlc, 8),
                       data=None if remote else data[:min(dlc, 8)], channel=channel, check=False)
     return msg, bool(flags & FLAG_OWN)
+
+
+def bus_running(channel: str) -> bool:
+    """True if a bus process answers on the channel's socket (a socket file alone may be stale)."""
+    import socket
+
+    path = socket_path(channel)
+    if not path.exists():
+        return False
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        probe.connect(str(path))
+        return True
+    except OSError:
+        return False
+    finally:
+        probe.close()
