@@ -55,10 +55,14 @@ def euler_rate_matrix(angles: np.ndarray) -> np.ndarray:
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product along the last axis of 3-vectors (broadcasting); much faster than np.cross here."""
+    """Cross product along the last axis of 3-vectors (broadcasting); faster than np.cross here."""
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a1 * b2 - a2 * b1
+    out[..., 1] = a2 * b0 - a0 * b2
+    out[..., 2] = a0 * b1 - a1 * b0
+    return out
 
 
 def wrap_angle(x):
@@ -101,6 +105,7 @@ class ArmModel:
             ids["tool"], ids["shoulder"], ids["elbow"], ids["wrist"])
         self.r_ref = rpy_matrix(*self.orientation_reference_rpy)
         self.elbow_ref = np.asarray(self.elbow_reference, dtype=float)
+        self._elbow_ref_tuple = tuple(float(x) for x in self.elbow_ref)
         self.lower = np.array(self.model.lowerPositionLimit)
         self.upper = np.array(self.model.upperPositionLimit)
         self.velocity_limit = np.array(self.model.velocityLimit)
@@ -113,13 +118,21 @@ class ArmModel:
         pin.forwardKinematics(self.model, self.data, q)
         return pin.updateFramePlacement(self.model, self.data, self._tool).translation.copy()
 
-    def _elbow_angle(self, s, e, w):
-        d = w - s
-        n = d / np.linalg.norm(d)
-        ev = e - s
-        e_p = ev - (ev @ n) * n
-        r_p = self.elbow_ref - (self.elbow_ref @ n) * n
-        return math.atan2(n @ cross(r_p, e_p), r_p @ e_p)
+    def _elbow_angle(self, s, e, w) -> float:
+        """phi from the shoulder, elbow and wrist points, in plain float arithmetic (it runs at every
+        truth sample and slot; numpy's per-call cost dominates on 3-vectors)."""
+        sx, sy, sz = float(s[0]), float(s[1]), float(s[2])
+        dx, dy, dz = float(w[0]) - sx, float(w[1]) - sy, float(w[2]) - sz
+        inv = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
+        nx, ny, nz = dx * inv, dy * inv, dz * inv
+        ex, ey, ez = float(e[0]) - sx, float(e[1]) - sy, float(e[2]) - sz
+        en = ex * nx + ey * ny + ez * nz
+        ex, ey, ez = ex - en * nx, ey - en * ny, ez - en * nz  # elbow, projected on the circle's plane
+        rx, ry, rz = self._elbow_ref_tuple
+        rn = rx * nx + ry * ny + rz * nz
+        rx, ry, rz = rx - rn * nx, ry - rn * ny, rz - rn * nz  # reference, projected
+        cx, cy, cz = ry * ez - rz * ey, rz * ex - rx * ez, rx * ey - ry * ex
+        return math.atan2(nx * cx + ny * cy + nz * cz, rx * ex + ry * ey + rz * ez)
 
     def task(self, q: np.ndarray) -> np.ndarray:
         """The 7 task coordinates p(q)."""
