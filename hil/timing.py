@@ -87,7 +87,19 @@ def _crc_table() -> list[int]:
 
 
 _CRC_TABLE = _crc_table()
-_RUNS = re.compile(r"0+|1+")
+_LONG_RUNS = re.compile(r"0{4,}|1{4,}")
+
+
+@lru_cache(maxsize=4096)
+def _header_crc(header: int, width: int) -> int:
+    """CRC register after the header bits (SOF .. DLC); headers repeat, payloads do not."""
+    crc = 0
+    for i in range(width - 1, -1, -1):  # the SOF bit is the leading 0 of the header
+        nxt = ((header >> i) & 1) ^ ((crc >> 14) & 1)
+        crc = (crc << 1) & 0x7FFF
+        if nxt:
+            crc ^= CRC15_POLY
+    return crc
 
 
 def _stuffed_length(arbitration_id: int, is_extended: bool, is_remote: bool, dlc: int, data: bytes) -> int:
@@ -100,23 +112,24 @@ def _stuffed_length(arbitration_id: int, is_extended: bool, is_remote: bool, dlc
     else:
         header = arbitration_id << 7 | (1 if is_remote else 0) << 6 | dlc
         width = 1 + 11 + 3 + 4
-    crc = 0
-    for i in range(width - 1, -1, -1):  # the SOF bit is the leading 0 of the header
-        nxt = ((header >> i) & 1) ^ ((crc >> 14) & 1)
-        crc = (crc << 1) & 0x7FFF
-        if nxt:
-            crc ^= CRC15_POLY
+    crc = _header_crc(header, width)
     payload = b"" if is_remote else data[:dlc]
     for byte in payload:
         crc = ((crc << 8) & 0x7FFF) ^ _CRC_TABLE[((crc >> 7) ^ byte) & 0xFF]
     n_bits = width + 8 * len(payload) + 15
     value = ((header << (8 * len(payload))) | int.from_bytes(payload, "big")) << 15 | crc
+    # A stuff bit after every 5 equal bits; it has the next run's value and counts toward it (carry).
+    # Only runs of 4 or more can gain a stuff bit (4 only with a carry, i.e. right after a run whose
+    # length, carry included, is a multiple of 5), so shorter runs are skipped: they end any carry.
     stuffed = 0
-    carry = 0  # 1 when a stuff bit just ended a run: it has the next run's value and counts toward it
-    for run in _RUNS.finditer(format(value, f"0{n_bits}b")):
-        length = run.end() - run.start() + carry
+    carry = 0
+    last_end = -1
+    for run in _LONG_RUNS.finditer(format(value, f"0{n_bits}b")):
+        start, end = run.span()
+        length = end - start + (carry if start == last_end else 0)
         stuffed += length // 5
         carry = 1 if length % 5 == 0 else 0
+        last_end = end
     return n_bits + stuffed
 
 
