@@ -15,6 +15,13 @@ TITLES = {"line": "Straight line", "osc": "Straight line with oscillating gamma"
           "force": "Force tracking with step disturbances"}
 
 
+def save(fig, path: Path, dpi: int = 120) -> None:
+    """Lay out, write the PNG and free the figure."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+
+
 def rmsd_vs_rate(rows: list[dict], task: str, path: Path, threshold: float | None = None) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     unit = "N" if task == "force" else "m"
@@ -30,9 +37,7 @@ def rmsd_vs_rate(rows: list[dict], task: str, path: Path, threshold: float | Non
     ax.set_title(TITLES.get(task, task))
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save(fig, path)
 
 
 def force_vs_time(series: dict[str, tuple[np.ndarray, np.ndarray]], target: float, rate: float, path: Path,
@@ -50,9 +55,7 @@ def force_vs_time(series: dict[str, tuple[np.ndarray, np.ndarray]], target: floa
     ax.set_ylabel("force [N]")
     ax.set_title(f"Force tracking at {rate:g} msg/s (target {target:g} N)")
     ax.legend(loc="upper right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save(fig, path)
 
 
 def relative_rates(choices, n: int, t_grid: np.ndarray, window: float) -> np.ndarray:
@@ -78,6 +81,4 @@ def joint_rates(t_grid: np.ndarray, shares: np.ndarray, rate: float, path: Path,
     ax.set_ylabel("share of commands")
     ax.set_title(title or f"Relative command rate per joint, scheme E at {rate:g} msg/s")
     ax.legend(ncol=2, fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save(fig, path)

@@ -97,9 +97,7 @@ def _plot_signal(contents, t_force, force, target, meta, path: Path) -> None:
     ax.set_xlabel("task time [s]")
     ax.set_title(f"{meta.get('task', '?')} task, scheme {meta.get('scheme', '?')} at {meta.get('rate', '?')} msg/s")
     ax.legend(loc="upper right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    figures.save(fig, path, dpi=110)
 
 
 def _plot_joint_rates(frames, joint_ids, zero, path: Path, window: float = 0.1) -> None:
