@@ -71,9 +71,6 @@ class JointNode(Node):
         if self.plant is not None:
             self.plant.publish(self.config.index, self.segment)
 
-    def position_velocity(self, t: float) -> tuple[float, float]:
-        return self.segment.at(t)
-
     # -- node interface ----------------------------------------------------------------------
     def start(self, now: float) -> list[can.Message]:
         self.segment = Segment(now, self.config.q0, 0.0, 0.0, self.config.accel)

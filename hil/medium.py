@@ -33,7 +33,6 @@ class BusStats:
     busy_time: float = 0.0
     per_id: Counter = field(default_factory=Counter)
     max_wait: float = 0.0  # longest time a frame waited for the bus
-    total_wait: float = 0.0
 
     def load(self, duration: float) -> float:
         return self.busy_time / duration if duration > 0 else 0.0
@@ -86,7 +85,6 @@ class Medium:
         st.bits += bits
         st.busy_time += end - now
         st.per_id[frame.arbitration_id] += 1
-        st.total_wait += wait
         if wait > st.max_wait:
             st.max_wait = wait
         return True

@@ -129,9 +129,6 @@ class ArmCodec:
             sig = msg.get_signal_by_name(m.state_velocity)
             self._state_velocity_range.append((-math.inf if sig.minimum is None else sig.minimum,
                                                math.inf if sig.maximum is None else sig.maximum))
-        vel = self._command[0].get_signal_by_name(m.command_velocity)
-        self.velocity_range = (vel.minimum if vel.minimum is not None else -math.inf,
-                               vel.maximum if vel.maximum is not None else math.inf)
 
     def _frame(self, msg, values: dict, strict: bool = True) -> can.Message:
         return can.Message(arbitration_id=msg.frame_id, data=msg.encode(values, strict=strict),
@@ -233,8 +230,6 @@ class SensorCodec:
         self._hb = _message(self.db, m.heartbeat_message)
         self._force_defaults = {sig.name: 0 for sig in self._force.signals}
         self._force_ranges = {sig.name: (sig.minimum, sig.maximum) for sig in self._force.signals}
-        self.force_id = self._force.frame_id
-        self.heartbeat_id = self._hb.frame_id
 
     def force(self, fx: float, fy: float, fz: float, counter: int) -> can.Message:
         values = dict(self._force_defaults)

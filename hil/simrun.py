@@ -73,14 +73,7 @@ def simulate(s: Scenario, task: str, scheme: str, rate: float, duration: float |
         log.close()
     series = recorder.arrays()
     master = nodes.master
-    run_choices = [c for c in master.log.choices if 0.0 <= c[0] < duration]
-    counts = [0] * len(nodes.joints)
-    syncs = 0
-    for choice in run_choices:
-        if choice.joint < 0:
-            syncs += 1
-        else:
-            counts[choice.joint] += 1
+    run = master.log.summary(master.n, duration)
     metrics = {"task": task, "scheme": scheme.upper(), "rate": rate, "duration": duration,
                "scenario": s.name, "seed": s.seed if seed is None else seed, **rmsd(nodes.task, series, s.stability.settle)}
     threshold = getattr(s.stability, task)
@@ -88,9 +81,9 @@ def simulate(s: Scenario, task: str, scheme: str, rate: float, duration: float |
         "stable": is_stable(metrics, threshold, master.fault),
         "stable_threshold": threshold,
         "bus_load": (b1 - b0) / duration,
-        "achieved_rate": len(run_choices) / duration,
-        "commands_per_joint": counts,
-        "sync_frames": syncs,
+        "achieved_rate": run.scheduled / duration,
+        "commands_per_joint": run.commands_per_joint,
+        "sync_frames": run.sync_frames,
         "frames": {"arm": f1 - f0, "sensor": s1 - s0},
         "bus_max_wait_s": arm_bus.stats.max_wait,
         "fault": master.fault,

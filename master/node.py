@@ -50,10 +50,30 @@ class Choice(NamedTuple):
 
 
 @dataclass
+class RunSummary:
+    scheduled: int  # scheduled slots (commands + SYNC) in the task window
+    commands_per_joint: list[int]
+    sync_frames: int
+
+
+@dataclass
 class MasterLog:
     choices: list[Choice] = field(default_factory=list)
     events: list[tuple[float, str]] = field(default_factory=list)
     forces: list[tuple[float, float]] = field(default_factory=list)  # (t, measured force)
+
+    def summary(self, n: int, duration: float) -> RunSummary:
+        """What was scheduled in the task window [0, duration)."""
+        counts = [0] * n
+        syncs = scheduled = 0
+        for c in self.choices:
+            if 0.0 <= c.t < duration:
+                scheduled += 1
+                if c.joint < 0:
+                    syncs += 1
+                else:
+                    counts[c.joint] += 1
+        return RunSummary(scheduled, counts, syncs)
 
 
 class MasterNode(Node):

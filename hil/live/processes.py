@@ -24,7 +24,6 @@ from hil.mcaplog import McapLog
 from hil.recording import MasterStateWriter, run_metadata
 from hil.plant import PlantState
 from hil.scenario import Scenario
-from master.schedulers import make_scheduler
 
 
 class LiveError(RuntimeError):
@@ -161,14 +160,11 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
 def write_master_outputs(master, runner: NodeRunner, out: Path, wall: float) -> None:
     out.mkdir(parents=True, exist_ok=True)
     duration = master.config.duration
-    run = [c for c in master.log.choices if 0.0 <= c[0] < duration]
-    counts = [0] * master.n
-    for c in run:
-        if c.joint >= 0:
-            counts[c.joint] += 1
+    run = master.log.summary(master.n, duration)
     report = {"fault": master.fault, "events": [f"{t:.6f} {text}" for t, text in master.log.events],
-              "scheduled": len(run), "achieved_rate": len(run) / duration, "commands_per_joint": counts,
-              "sync_frames": sum(1 for c in run if c[1] < 0), "first_slot": run[0][0] if run else None,
+              "scheduled": run.scheduled, "achieved_rate": run.scheduled / duration,
+              "commands_per_joint": run.commands_per_joint, "sync_frames": run.sync_frames,
+              "first_slot": next((c.t for c in master.log.choices if c.t >= 0.0), None),
               "malformed_frames": master.stats.malformed, "wall_s": wall, **runner.stats.summary()}
     (out / "master.json").write_text(json.dumps(report, indent=2) + "\n")
     with open(out / "choices.csv", "w", newline="") as fh:
@@ -181,7 +177,3 @@ def write_master_outputs(master, runner: NodeRunner, out: Path, wall: float) -> 
         w.writerow(["t", "force"])
         for t, force in master.log.forces:
             w.writerow([f"{t:.9g}", f"{force:.6g}"])
-
-
-def sync_mode_of(scheme: str) -> bool:
-    return make_scheduler(scheme, 7).synchronized
