@@ -14,6 +14,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 
 def round_half_away(x: float) -> float:
     return math.floor(x + 0.5) if x >= 0 else -math.floor(-x + 0.5)
@@ -35,6 +37,20 @@ class Surface:
         if self.profile == "bump":
             return self.height + (self.step if self.bump_start <= t < self.bump_end else 0.0)
         return self.height + self.step * round_half_away(math.sin(self.omega * t))
+
+    def z_many(self, t: np.ndarray) -> np.ndarray:
+        """`z` at many times at once."""
+        t = np.asarray(t, dtype=float)
+        if self.step == 0.0:
+            return np.full(t.shape, self.height)
+        if self.profile == "bump":
+            return self.height + np.where((self.bump_start <= t) & (t < self.bump_end), self.step, 0.0)
+        x = np.sin(self.omega * t)
+        return self.height + self.step * np.where(x >= 0, np.floor(x + 0.5), -np.floor(-x + 0.5))
+
+    def force_many(self, t: np.ndarray, tool_z: np.ndarray) -> np.ndarray:
+        """`force` at many times at once."""
+        return self.stiffness * np.maximum(self.z_many(t) - np.asarray(tool_z, dtype=float), 0.0)
 
     def force(self, t: float, tool_z: float) -> float:
         """Normal contact force on the tool (N, >= 0)."""

@@ -96,7 +96,7 @@ def check_rate(s: Scenario, codec: ArmCodec, rate: float) -> None:
 @dataclass
 class ArmNodes:
     joints: list[JointNode]
-    sensor: SensorNode
+    sensor: SensorNode | None  # None: the sensor bus is left silent (see `build_nodes`)
     master: MasterNode
     plant: PlantState
     arm: ArmModel
@@ -107,7 +107,7 @@ class ArmNodes:
 
     @property
     def all(self):
-        return [self.master, *self.joints, self.sensor]
+        return [self.master, *self.joints] + ([self.sensor] if self.sensor is not None else [])
 
 
 def make_joint(s: Scenario, index: int, codec: ArmCodec, plant, sync_mode: bool, q0: np.ndarray) -> JointNode:
@@ -140,8 +140,10 @@ def make_master(s: Scenario, task: Task, scheme: str, rate: float, duration: flo
 
 
 def build_nodes(s: Scenario, task_name: str, scheme: str, rate: float, duration: float | None = None,
-                seed: int | None = None) -> ArmNodes:
-    """All nodes of an arm for the simulator, sharing one in-memory plant store."""
+                seed: int | None = None, with_sensor: bool = True, history: bool = False) -> ArmNodes:
+    """All nodes of an arm for the simulator, sharing one in-memory plant store (keeping every
+    published segment with `history`). Without `with_sensor` the F/T sensor node is left out: its
+    bus is separate from the arm bus, so a task that does not read the force runs the same without it."""
     task = make_task(s, task_name)
     sync_mode = make_scheduler(scheme, len(s.joints.node_ids)).synchronized
     codec = arm_codec(s)
@@ -149,8 +151,8 @@ def build_nodes(s: Scenario, task_name: str, scheme: str, rate: float, duration:
     scodec = sensor_codec(s)
     arm = arm_model(s)
     q0 = start_configuration(s, arm)
-    plant = PlantState(len(q0))
+    plant = PlantState(len(q0), history=history)
     joints = [make_joint(s, i, codec, plant, sync_mode, q0) for i in range(len(q0))]
-    sensor = make_sensor(s, scodec, arm, plant, seed)
+    sensor = make_sensor(s, scodec, arm, plant, seed) if with_sensor else None
     master = make_master(s, task, scheme, rate, duration, codec, scodec, arm, q0, plant)
-    return ArmNodes(joints, sensor, master, plant, arm, task, sensor.surface, codec, scodec)
+    return ArmNodes(joints, sensor, master, plant, arm, task, surface(s), codec, scodec)

@@ -95,6 +95,7 @@ class ArmModel:
                 raise KinematicsError(f"{self.urdf}: joint {self.model.names[j]} is not revolute")
         self.data = self.model.createData()
         self.n = 7
+        self._chain = self._revolute_chain()
         ids = {}
         for role in ("tool", "shoulder", "elbow", "wrist"):
             name = getattr(self, f"{role}_frame")
@@ -106,11 +107,66 @@ class ArmModel:
         self.r_ref = rpy_matrix(*self.orientation_reference_rpy)
         self.elbow_ref = np.asarray(self.elbow_reference, dtype=float)
         self._elbow_ref_tuple = tuple(float(x) for x in self.elbow_ref)
+        self._r_ref_t = np.ascontiguousarray(self.r_ref.T)
         self.lower = np.array(self.model.lowerPositionLimit)
         self.upper = np.array(self.model.upperPositionLimit)
         self.velocity_limit = np.array(self.model.velocityLimit)
 
     # -- forward kinematics ------------------------------------------------------------------
+    def _revolute_chain(self) -> list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]]:
+        """(parent joint, q index, placement rotation, placement translation, unit axis) per joint,
+        for the batched forward kinematics; the axis is the joint's motion subspace."""
+        model, data = self.model, self.data
+        pin.forwardKinematics(model, data, pin.neutral(model))
+        chain = []
+        for j in range(1, model.njoints):
+            s = np.asarray(data.joints[j].S).ravel()
+            if np.linalg.norm(s[:3]) > 1e-12 or abs(np.linalg.norm(s[3:]) - 1.0) > 1e-12:
+                raise KinematicsError(f"{self.urdf}: joint {model.names[j]} is not a revolute joint")
+            placement = model.jointPlacements[j]
+            chain.append((model.parents[j], model.joints[j].idx_q, placement.rotation.copy(),
+                          placement.translation.copy(), s[3:].copy()))
+        return chain
+
+    def _placements_many(self, qs: np.ndarray) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """World placements (rotations (N, 3, 3), translations (N, 3)) of the tool, shoulder, elbow
+        and wrist frames for N configurations at once, by the same chain Pinocchio walks."""
+        count = len(qs)
+        rot = {0: np.broadcast_to(np.eye(3), (count, 3, 3))}
+        pos = {0: np.zeros((count, 3))}
+        for j, (parent, iq, r_place, t_place, axis) in enumerate(self._chain, start=1):
+            k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+            angle = qs[:, iq][:, None, None]
+            r_joint = np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)  # Rodrigues
+            pos[j] = pos[parent] + rot[parent] @ t_place
+            rot[j] = rot[parent] @ r_place @ r_joint
+        out = {}
+        for fid in (self._tool, self._shoulder, self._elbow, self._wrist):
+            frame = self.model.frames[fid]
+            parent = frame.parentJoint
+            out[fid] = (rot[parent] @ frame.placement.rotation,
+                        pos[parent] + rot[parent] @ frame.placement.translation)
+        return out
+
+    def task_many(self, qs: np.ndarray) -> np.ndarray:
+        """p(q) for N configurations, (N, 7) to (N, 7): the same map as `task`, vectorised (the
+        simulator's truth samples are computed this way after the run)."""
+        qs = np.asarray(qs, dtype=float).reshape(-1, 7)
+        frames = self._placements_many(qs)
+        r_tool, p_tool = frames[self._tool]
+        r = self._r_ref_t @ r_tool
+        alpha = np.arctan2(r[:, 2, 1], r[:, 2, 2])
+        beta = np.arctan2(-r[:, 2, 0], np.hypot(r[:, 2, 1], r[:, 2, 2]))
+        gamma = np.arctan2(r[:, 1, 0], r[:, 0, 0])
+        s, e, w = (frames[f][1] for f in (self._shoulder, self._elbow, self._wrist))
+        d = w - s
+        n = d / np.linalg.norm(d, axis=1, keepdims=True)
+        ev = e - s
+        ref = self.elbow_ref
+        x = ev @ ref - (n @ ref) * np.einsum("ij,ij->i", ev, n)
+        y = np.einsum("ij,ij->i", n, np.cross(ref, ev))
+        return np.column_stack([p_tool, alpha, beta, gamma, np.arctan2(y, x)])
+
     def _fk(self, q: np.ndarray) -> None:
         pin.framesForwardKinematics(self.model, self.data, q)
 
@@ -118,34 +174,46 @@ class ArmModel:
         pin.forwardKinematics(self.model, self.data, q)
         return pin.updateFramePlacement(self.model, self.data, self._tool).translation.copy()
 
-    def _elbow_angle(self, s, e, w) -> float:
-        """phi from the shoulder, elbow and wrist points, in plain float arithmetic (it runs at every
-        truth sample and slot; numpy's per-call cost dominates on 3-vectors)."""
-        sx, sy, sz = float(s[0]), float(s[1]), float(s[2])
-        dx, dy, dz = float(w[0]) - sx, float(w[1]) - sy, float(w[2]) - sz
-        inv = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
-        nx, ny, nz = dx * inv, dy * inv, dz * inv
-        ex, ey, ez = float(e[0]) - sx, float(e[1]) - sy, float(e[2]) - sz
-        en = ex * nx + ey * ny + ez * nz
-        ex, ey, ez = ex - en * nx, ey - en * ny, ez - en * nz  # elbow, projected on the circle's plane
+    def _task_from_data(self) -> list[float]:
+        """p(q) from the frame placements in `self.data`, as 7 floats.
+
+        Plain float arithmetic throughout: this runs at every truth sample and every bus slot, and
+        on 3-vectors numpy's per-call cost is larger than the arithmetic."""
+        o = self.data.oMf
+        tool = o[self._tool]
+        x, y, z = tool.translation.tolist()
+        (r00, _, _), (r10, _, _), (r20, r21, r22) = (self._r_ref_t @ tool.rotation).tolist()
+        alpha = math.atan2(r21, r22)
+        beta = math.atan2(-r20, math.hypot(r21, r22))
+        gamma = math.atan2(r10, r00)
+        phi = self._elbow_terms(o)[0]
+        return [x, y, z, alpha, beta, gamma, phi]
+
+    def _elbow_terms(self, o):
+        """phi and what its derivative needs: (phi, x, y, n, ev, c, |d|) with phi = atan2(y, x).
+
+        With the shoulder s, elbow e, wrist w, the unit axis n = d / |d|, d = w - s, ev = e - s and
+        the reference direction r: the projections on the circle's plane give
+        x = r_p . e_p = r . ev - (r . n)(ev . n) and y = n . (r_p x e_p) = n . (r x ev)."""
+        sx, sy, sz = o[self._shoulder].translation.tolist()
+        ex, ey, ez = o[self._elbow].translation.tolist()
+        wx, wy, wz = o[self._wrist].translation.tolist()
+        dx, dy, dz = wx - sx, wy - sy, wz - sz
+        nd = math.sqrt(dx * dx + dy * dy + dz * dz)
+        n = (dx / nd, dy / nd, dz / nd)
+        ev = (ex - sx, ey - sy, ez - sz)
         rx, ry, rz = self._elbow_ref_tuple
-        rn = rx * nx + ry * ny + rz * nz
-        rx, ry, rz = rx - rn * nx, ry - rn * ny, rz - rn * nz  # reference, projected
-        cx, cy, cz = ry * ez - rz * ey, rz * ex - rx * ez, rx * ey - ry * ex
-        return math.atan2(nx * cx + ny * cy + nz * cz, rx * ex + ry * ey + rz * ez)
+        c = (ry * ev[2] - rz * ev[1], rz * ev[0] - rx * ev[2], rx * ev[1] - ry * ev[0])  # r x ev
+        rn = rx * n[0] + ry * n[1] + rz * n[2]
+        en = ev[0] * n[0] + ev[1] * n[1] + ev[2] * n[2]
+        x = rx * ev[0] + ry * ev[1] + rz * ev[2] - rn * en
+        y = n[0] * c[0] + n[1] * c[1] + n[2] * c[2]
+        return math.atan2(y, x), x, y, n, ev, c, nd, rn, en
 
     def task(self, q: np.ndarray) -> np.ndarray:
         """The 7 task coordinates p(q)."""
         self._fk(q)
-        return self._task_from_data()
-
-    def _task_from_data(self) -> np.ndarray:
-        o = self.data.oMf
-        tool = o[self._tool]
-        angles = zyx_angles(self.r_ref.T @ tool.rotation)
-        phi = self._elbow_angle(o[self._shoulder].translation, o[self._elbow].translation,
-                                o[self._wrist].translation)
-        return np.concatenate([tool.translation, angles, [phi]])
+        return np.array(self._task_from_data())
 
     def jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(p(q), J(q)) with J = dp/dq, 7x7."""
@@ -157,40 +225,34 @@ class ArmModel:
         j_tool = pin.getFrameJacobian(model, data, self._tool, lwa)
         jac = np.empty((7, 7))
         jac[0:3] = j_tool[0:3]
-        omega_ref = self.r_ref.T @ j_tool[3:6]
-        jac[3:6] = euler_rate_inverse(p[3:6]) @ omega_ref
+        # Euler rates: (alpha, beta, gamma)_dot = E^-1 R_ref^T omega
+        jac[3:6] = (euler_rate_inverse(p[3:6]) @ self._r_ref_t) @ j_tool[3:6]
         jac[6] = self._elbow_jacobian(
             pin.getFrameJacobian(model, data, self._shoulder, lwa)[0:3],
             pin.getFrameJacobian(model, data, self._elbow, lwa)[0:3],
             pin.getFrameJacobian(model, data, self._wrist, lwa)[0:3])
-        return p, jac
+        return np.array(p), jac
 
     def _elbow_jacobian(self, js, je, jw) -> np.ndarray:
-        """d(phi)/dq by the chain rule through phi = atan2(y, x).
+        """d(phi)/dq, with js, je, jw the 3x7 position Jacobians of shoulder, elbow and wrist.
 
-        Vectors are 3-vectors, their derivatives 3x7 (one column per joint)."""
-        o = self.data.oMf
-        s, e, w = (o[self._shoulder].translation, o[self._elbow].translation, o[self._wrist].translation)
-        r = self.elbow_ref
-        d, dd = w - s, jw - js
-        nd = np.linalg.norm(d)
-        n = d / nd
-        dn = (dd - np.outer(n, n @ dd)) / nd
-        ev, dev = e - s, je - js
-        en = ev @ n
-        den = n @ dev + ev @ dn
-        e_p = ev - en * n
-        de_p = dev - np.outer(n, den) - en * dn
-        rn = r @ n
-        r_p = r - rn * n
-        dr_p = -np.outer(n, r @ dn) - rn * dn
-        x = r_p @ e_p
-        dx = e_p @ dr_p + r_p @ de_p
-        c = cross(r_p, e_p)
-        y = n @ c
-        dc = cross(dr_p.T, e_p) + cross(r_p, de_p.T)  # 7x3
-        dy = c @ dn + dc @ n
-        return (x * dy - y * dx) / (x * x + y * y)
+        phi = atan2(y, x) gives d phi = (x dy - y dx) / (x^2 + y^2), with the gradients
+        dx/d ev = r - (r.n) n, dy/d ev = n x r, dx/dn = -(ev.n) r - (r.n) ev, dy/dn = r x ev;
+        n = d / |d| passes the part of the n-gradient normal to n, over |d|, to d = w - s."""
+        _, x, y, n, ev, c, nd, rn, en = self._elbow_terms(self.data.oMf)
+        rx, ry, rz = self._elbow_ref_tuple
+        n0, n1, n2 = n
+        k = 1.0 / (x * x + y * y)
+        # gradient with respect to ev = e - s
+        ge = ((x * (n1 * rz - n2 * ry) - y * (rx - rn * n0)) * k,
+              (x * (n2 * rx - n0 * rz) - y * (ry - rn * n1)) * k,
+              (x * (n0 * ry - n1 * rx) - y * (rz - rn * n2)) * k)
+        # gradient with respect to n, then to d = w - s
+        gn = [(x * c[i] + y * (en * r + rn * ev[i])) * k for i, r in enumerate((rx, ry, rz))]
+        gnn = gn[0] * n0 + gn[1] * n1 + gn[2] * n2
+        gd = ((gn[0] - gnn * n0) / nd, (gn[1] - gnn * n1) / nd, (gn[2] - gnn * n2) / nd)
+        g = np.array([ge, gd, (-ge[0] - gd[0], -ge[1] - gd[1], -ge[2] - gd[2])])  # for e, w, s
+        return (g[0] @ je) + (g[1] @ jw) + (g[2] @ js)
 
     # -- inverse kinematics (for start configurations) ----------------------------------------
     def inverse(self, p_target: np.ndarray, q_seed: np.ndarray, tol: float = 1e-10,

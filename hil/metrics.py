@@ -14,38 +14,20 @@ import numpy as np
 
 from firmware_emu.world import Surface
 from hil.kinematics import ArmModel, wrap_angle
-from hil.plant import PlantState
 from master.tasks import Task
 
 
-class Recorder:
-    """A probe: call it with t to record one sample of the truth."""
-
-    def __init__(self, arm: ArmModel, plant: PlantState, task: Task, world: Surface) -> None:
-        self.arm, self.plant, self.task, self.world = arm, plant, task, world
-        self.t: list[float] = []
-        self.p: list[np.ndarray] = []
-        self.err: list[np.ndarray] = []
-        self.force: list[float] = []
-
-    def __call__(self, t: float) -> None:
-        self.record(t, self.plant.positions(t))
-
-    def record(self, t: float, q: np.ndarray) -> None:
-        """One sample from joint positions already read (the live recorder reads them during the run
-        and computes the task coordinates afterwards)."""
-        p = self.arm.task(q)
-        p_d, _ = self.task.reference(t)
-        e = p_d - p
-        e[3:7] = wrap_angle(e[3:7])
-        self.t.append(t)
-        self.p.append(p)
-        self.err.append(e)
-        self.force.append(self.world.force(t, p[2]) if self.task.is_force else 0.0)
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        return {"t": np.array(self.t), "p": np.array(self.p).reshape(-1, 7),
-                "err": np.array(self.err).reshape(-1, 7), "force": np.array(self.force)}
+def truth_series(arm: ArmModel, task: Task, world: Surface, t: np.ndarray, q: np.ndarray) -> dict[str, np.ndarray]:
+    """The task-space truth at sample times `t` from the true joint positions `q` (N, 7): task
+    coordinates `p`, task error `err` = p_d - p (angles wrapped) and the true contact `force`
+    (zero outside the force task); all computed at once, after the run."""
+    t = np.asarray(t, dtype=float)
+    q = np.asarray(q, dtype=float).reshape(-1, arm.n)
+    p = arm.task_many(q)
+    err = task.reference_many(t) - p
+    err[:, 3:7] = wrap_angle(err[:, 3:7])
+    force = world.force_many(t, p[:, 2]) if task.is_force else np.zeros(len(t))
+    return {"t": t, "p": p, "err": err, "force": force}
 
 
 def _rmsd(task: Task, rec: dict[str, np.ndarray], mask: np.ndarray) -> float:

@@ -46,13 +46,19 @@ class Segment:
 
 
 class PlantState:
-    """Segments of all joints; positions and velocities of the whole arm at any time."""
+    """Segments of all joints; positions and velocities of the whole arm at any time.
 
-    def __init__(self, n: int) -> None:
+    With `history`, it also keeps every segment each joint published, so that the simulator can
+    evaluate the true positions at all sample times after the run, vectorised (`positions_many`)."""
+
+    def __init__(self, n: int, history: bool = False) -> None:
         self.segments: list[Segment | None] = [None] * n
+        self.history: list[list[Segment]] | None = [[] for _ in range(n)] if history else None
 
     def publish(self, index: int, segment: Segment) -> None:
         self.segments[index] = segment
+        if self.history is not None:
+            self.history[index].append(segment)
 
     def state(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         q = np.empty(len(self.segments))
@@ -65,3 +71,24 @@ class PlantState:
 
     def positions(self, t: float) -> np.ndarray:
         return self.state(t)[0]
+
+    def positions_many(self, times: np.ndarray) -> np.ndarray:
+        """(len(times), n) true positions from the history: at each time, the segment published last
+        at or before it, evaluated as `Segment.at` does."""
+        if self.history is None:
+            raise RuntimeError("this plant store keeps no history")
+        times = np.asarray(times, dtype=float)
+        out = np.empty((len(times), len(self.history)))
+        for i, segments in enumerate(self.history):
+            if not segments:
+                raise RuntimeError(f"joint {i + 1} has published no state")
+            t0, q0, v0, target, accel = np.array([(s.t0, s.q0, s.v0, s.target, s.accel) for s in segments]).T
+            k = np.maximum(np.searchsorted(t0, times, side="right") - 1, 0)
+            t0, q0, v0, target, accel = t0[k], q0[k], v0[k], target[k], accel[k]
+            dt = times - t0
+            dv = target - v0
+            ramp = np.abs(dv) / accel
+            a = np.where(dv > 0, accel, -accel)
+            q_ramp = q0 + 0.5 * (v0 + target) * ramp
+            out[:, i] = np.where(dt < ramp, q0 + v0 * dt + 0.5 * a * dt * dt, q_ramp + target * (dt - ramp))
+        return out

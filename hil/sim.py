@@ -1,33 +1,20 @@
 """Discrete-event runtime: all nodes in one process, a virtual clock, the timing model as the bus.
 
-Each step advances the clock to the earliest of: a frame ending on a medium, a node's wake-up, a
-probe. At one instant, frames are delivered first (in medium order), then due timers fire (in node
-order), then probes run, then every idle medium starts its arbitration winner. Nothing depends on
+Each step advances the clock to the earliest of: a frame ending on a medium, a node's wake-up. At
+one instant, frames are delivered first (in medium order), then due timers fire (in node order),
+then every idle medium starts its arbitration winner. Nothing depends on
 the wall clock or on hash order, so a scenario and seed give bit-identical results.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Callable
 
 import can
 
 from hil.medium import Medium
 from hil.node import Node
-
-
-@dataclass
-class Probe:
-    period: float
-    fn: Callable[[float], None]
-    t0: float = 0.0
-    count: int = 0
-
-    @property
-    def next_time(self) -> float:
-        return self.t0 + self.count * self.period
 
 
 class Simulation:
@@ -38,7 +25,6 @@ class Simulation:
         self.media = {m.name: m for m in media}
         self.now = t_start
         self.t_end = t_end
-        self.probes: list[Probe] = []
         self.frame_hook = frame_hook
         self.done = done
         self.subscribers: dict[str, list[Node]] = {name: [] for name in self.media}
@@ -48,9 +34,6 @@ class Simulation:
                     raise ValueError(f"node {node.name} is on bus {channel!r}, which does not exist")
                 self.subscribers[channel].append(node)
         self.events = 0
-
-    def add_probe(self, period: float, fn: Callable[[float], None], t0: float = 0.0) -> None:
-        self.probes.append(Probe(period, fn, t0))
 
     def _submit(self, node: Node, frames: list[can.Message]) -> None:
         for frame in frames:
@@ -73,8 +56,7 @@ class Simulation:
         while True:
             t_bus = min(m.next_event() for m in media)
             t_node = min(wake.values()) if wake else math.inf
-            t_probe = min((p.next_time for p in self.probes), default=math.inf)
-            t = min(t_bus, t_node, t_probe)
+            t = min(t_bus, t_node)
             if t == math.inf or t > t_stop:
                 if t_stop != math.inf:
                     self.now = t_stop
@@ -100,10 +82,5 @@ class Simulation:
                     if wake[node] <= t:
                         self._submit(node, node.on_timer(t))
                         wake[node] = node.next_wakeup()
-            if t_probe <= t:
-                for probe in self.probes:
-                    if probe.next_time <= t:
-                        probe.fn(probe.next_time)
-                        probe.count += 1
             for medium in media:
                 medium.try_start(t)

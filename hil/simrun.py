@@ -14,7 +14,7 @@ import numpy as np
 from hil.assemble import ArmNodes, build_nodes
 from hil.mcaplog import McapLog
 from hil.medium import Medium
-from hil.metrics import Recorder, is_stable, rmsd
+from hil.metrics import is_stable, rmsd, truth_series
 from hil.recording import MasterStateWriter, run_metadata
 from hil.scenario import Scenario
 from hil.sim import Simulation
@@ -32,10 +32,16 @@ class SimResult:
 
 
 def simulate(s: Scenario, task: str, scheme: str, rate: float, duration: float | None = None,
-             seed: int | None = None, log_path: Path | None = None) -> SimResult:
+             seed: int | None = None, log_path: Path | None = None, with_sensor: bool | None = None) -> SimResult:
     """Run one experiment; with `log_path`, record every frame of both buses and the master's state
-    to an MCAP log (log time: ns since the start of the simulation, task time 0 at STARTUP)."""
-    nodes = build_nodes(s, task, scheme, rate, duration, seed)
+    to an MCAP log (log time: ns since the start of the simulation, task time 0 at STARTUP).
+
+    The F/T sensor runs when the task reads it or a log is written, unless `with_sensor` says
+    otherwise: a free-motion task never reads the force, and the sensor is on its own bus, so
+    leaving it out changes no result and saves a third of a short run's time."""
+    if with_sensor is None:
+        with_sensor = task == "force" or log_path is not None
+    nodes = build_nodes(s, task, scheme, rate, duration, seed, with_sensor=with_sensor, history=True)
     duration = nodes.master.config.duration
     arm_bus = Medium(nodes.codec.channel, s.arm_bus.bitrate)
     sensor_bus = Medium(nodes.sensor_codec.channel, s.sensor_bus.bitrate)
@@ -56,22 +62,21 @@ def simulate(s: Scenario, task: str, scheme: str, rate: float, duration: float |
 
     sim = Simulation(nodes.all, [arm_bus, sensor_bus], t_start=-STARTUP, t_end=duration + DRAIN,
                      done=lambda: nodes.master.finished, frame_hook=hook)
-    recorder = Recorder(nodes.arm, nodes.plant, nodes.task, nodes.surface)
-    sim.add_probe(s.sample_period, recorder, t0=0.0)
 
     def snapshot():
         return arm_bus.stats.busy_time, arm_bus.stats.frames, sensor_bus.stats.frames
 
     sim.run(until=0.0)
     b0, f0, s0 = snapshot()
-    sim.run(until=duration - 1e-12)  # samples in [0, duration)
+    sim.run(until=duration - 1e-12)  # the task window [0, duration)
     b1, f1, s1 = snapshot()
-    sim.probes.clear()
     sim.run()
     if log is not None:
         state_writer.update()
         log.close()
-    series = recorder.arrays()
+    # the truth, sampled every sample_period in [0, duration), from the joints' published motion
+    times = s.sample_period * np.arange(math.ceil(duration / s.sample_period - 1e-9))
+    series = truth_series(nodes.arm, nodes.task, nodes.surface, times, nodes.plant.positions_many(times))
     master = nodes.master
     run = master.log.summary(master.n, duration)
     metrics = {"task": task, "scheme": scheme.upper(), "rate": rate, "duration": duration,

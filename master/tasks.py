@@ -44,3 +44,13 @@ class Task:
             p[5] += self.osc_amplitude * math.sin(self.osc_omega * t)
             dp[5] = self.osc_amplitude * self.osc_omega * math.cos(self.osc_omega * t)
         return p, dp
+
+    def reference_many(self, t: np.ndarray) -> np.ndarray:
+        """p_d at many times at once, (N, 7): the same as `reference(t)[0]`, vectorised."""
+        t = np.asarray(t, dtype=float)
+        p = np.tile(np.array(self.start, dtype=float), (len(t), 1))
+        tau = np.clip(t, 0.0, self.line_time)
+        p[:, 1] += 0.5 * self.line_length * (1.0 - np.cos(math.pi / self.line_time * tau))
+        if self.osc_amplitude:
+            p[:, 5] += self.osc_amplitude * np.sin(self.osc_omega * t)
+        return p

@@ -1,6 +1,7 @@
 import math
 
 import can
+import numpy as np
 import pytest
 
 from firmware_emu import cia402
@@ -176,3 +177,18 @@ def test_acceptance_filters_pass_exactly_what_the_joint_uses():
     joint, _ = make_joint()
     wanted = {f["can_id"] for f in joint.acceptance_filters("arm")}
     assert wanted == {0x000, 0x080, 0x77F, 0x203}
+
+
+def test_plant_history_gives_the_positions_each_segment_gave_at_its_time():
+    plant = PlantState(2, history=True)
+    plant.publish(0, Segment(t0=-0.1, q0=0.5, v0=0.0, target=0.0, accel=10.0))
+    plant.publish(1, Segment(t0=-0.1, q0=-1.0, v0=0.0, target=0.0, accel=10.0))
+    times = [i * 0.001 for i in range(400)]
+    expected = []
+    for k, t in enumerate(times):  # retarget as a joint does, and read as a live probe would
+        if k % 37 == 0:
+            plant.publish(k % 2, plant.segments[k % 2].retarget(t, (-1) ** k * 0.3 * k / 400))
+        expected.append(plant.positions(t))
+    np.testing.assert_allclose(plant.positions_many(times), expected, rtol=0, atol=1e-15)
+    with pytest.raises(RuntimeError, match="no history"):
+        PlantState(2).positions_many(times)

@@ -99,3 +99,13 @@ def test_euler_rate_inverse():
     for _ in range(20):
         angles = rng.uniform([-3, -1.4, -3], [3, 1.4, 3])
         np.testing.assert_allclose(euler_rate_inverse(angles) @ euler_rate_matrix(angles), np.eye(3), atol=1e-12)
+
+
+def test_batched_task_map_equals_pinocchio_per_configuration():
+    """The truth samples are computed after a run, for all configurations at once."""
+    arm = ArmModel(SHIPPED, orientation_reference_rpy=REF_RPY, elbow_reference=(0, 0, 1))
+    qs = np.random.default_rng(3).uniform(-2.5, 2.5, (400, 7))
+    diff = arm.task_many(qs) - np.array([arm.task(q) for q in qs])
+    diff[:, 3:] = wrap_angle(diff[:, 3:])
+    assert np.max(np.abs(diff)) <= 1e-12
+    assert arm.task_many(np.empty((0, 7))).shape == (0, 7)

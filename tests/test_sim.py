@@ -73,3 +73,14 @@ def test_a_joint_that_goes_silent_stops_the_arm():
     for joint in nodes.joints:
         if joint is not dead:
             assert joint.segment.target == 0.0
+
+
+def test_a_free_motion_task_gives_the_same_result_without_the_sensor():
+    """The sensor is on its own bus and no free-motion law reads it, so the simulator leaves it out."""
+    with_sensor = simulate(SIM, "osc", "E", 300, duration=0.5, with_sensor=True)
+    without = simulate(SIM, "osc", "E", 300, duration=0.5)
+    assert without.nodes.sensor is None and with_sensor.metrics["frames"]["sensor"] > 0
+    # the same decisions; only the force the master last heard (logged with each choice) is missing
+    assert [c._replace(force=0.0) for c in without.choices] == [c._replace(force=0.0) for c in with_sensor.choices]
+    np.testing.assert_array_equal(without.series["err"], with_sensor.series["err"])
+    assert simulate(SIM, "force", "E", 300, duration=0.2).nodes.sensor is not None

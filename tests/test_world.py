@@ -38,3 +38,18 @@ def test_stability_is_judged_on_the_settled_rmsd_when_the_scenario_has_a_settle_
     assert settled["rmsd_settled"] == pytest.approx(0.01)
     assert not is_stable(whole, 0.5, None) and is_stable(settled, 0.5, None)
     assert not is_stable(settled, 0.5, "heartbeat lost from joint(s) 3")
+
+
+@pytest.mark.parametrize("surface", [Surface(), Surface(profile="bump", step=0.009, bump_start=1.0, bump_end=2.0),
+                                     Surface(step=0.0)])
+def test_vectorised_surface_equals_the_scalar_one(surface):
+    t = np.linspace(-0.5, 7.0, 3001)
+    z = 0.0495 + 0.002 * np.sin(3 * t)
+    np.testing.assert_array_equal(surface.force_many(t, z), [surface.force(a, b) for a, b in zip(t, z)])
+
+
+@pytest.mark.parametrize("osc", [0.0, 0.005])
+def test_vectorised_reference_equals_the_scalar_one(osc):
+    task = Task("osc", start=(0.5, -0.1, 0.3, 0.0, 0.0, 0.05, 0.2), osc_amplitude=osc)
+    t = np.linspace(-0.5, 6.0, 777)
+    np.testing.assert_allclose(task.reference_many(t), [task.reference(x)[0] for x in t], rtol=0, atol=1e-15)

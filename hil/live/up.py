@@ -26,7 +26,7 @@ from pathlib import Path
 from hil.assemble import arm_codec, arm_model, check_rate, make_task, surface
 from hil.live.shmplant import SharedPlant
 from hil.live.wire import bus_running, socket_path
-from hil.metrics import Recorder, is_stable, rmsd
+from hil.metrics import is_stable, rmsd, truth_series
 from hil.scenario import Scenario
 from master.schedulers import make_scheduler
 
@@ -185,7 +185,6 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
         master = sup.spawn("master", ["master", *common, "--task", task, "--scheme", scheme, "--rate", repr(rate),
                                       "--duration", repr(duration), "--out", str(out), "--channel", "arm",
                                       "--sensor-channel", "sensor"], logdir)
-        recorder = Recorder(arm_model(s), plant, task_obj, surface(s))
         samples: list = []
         sampler = threading.Thread(target=_sample_truth, args=(plant, samples, epoch, duration, s.sample_period,
                                                                 stop_recorder), daemon=True)
@@ -232,9 +231,8 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
         message = f"{failure.name} exited with code {failure.returncode}: {failure.last_error() or 'no output'}"
         echo(f"hil up: {message}")
         return UpResult(1, message=message)
-    for t, q in samples:
-        recorder.record(t, q)
-    metrics = _metrics(s, task, task_obj, scheme, rate, duration, out, recorder, sup)
+    series = truth_series(arm_model(s), task_obj, surface(s), [t for t, _ in samples], [q for _, q in samples])
+    metrics = _metrics(s, task, task_obj, scheme, rate, duration, out, series, sup)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
     code = 0 if master.returncode == 0 and not interrupted else (130 if interrupted else 1)
     if master.returncode not in (0, None) and not interrupted:
@@ -251,13 +249,12 @@ def _own_cpu_percent(sup) -> float | None:
     return round(100 * (usage.ru_utime + usage.ru_stime) / wall, 1) if wall else None
 
 
-def _metrics(s, task, task_obj, scheme, rate, duration, out, recorder, sup) -> dict:
+def _metrics(s, task, task_obj, scheme, rate, duration, out, series, sup) -> dict:
     def load(name):
         path = out / name
         return json.loads(path.read_text()) if path.exists() else {}
 
     master, arm_bus, sensor_bus = load("master.json"), load("bus-arm.json"), load("bus-sensor.json")
-    series = recorder.arrays()
     metrics = {"task": task, "scheme": scheme.upper(), "rate": rate, "duration": duration, "scenario": s.name,
                "runtime": "live", **rmsd(task_obj, series, s.stability.settle)}
     threshold = getattr(s.stability, task)
