@@ -174,11 +174,11 @@ class ArmModel:
         pin.forwardKinematics(self.model, self.data, q)
         return pin.updateFramePlacement(self.model, self.data, self._tool).translation.copy()
 
-    def _task_from_data(self) -> list[float]:
-        """p(q) from the frame placements in `self.data`, as 7 floats.
+    def _task_from_data(self, phi: float | None = None) -> list[float]:
+        """p(q) from the frame placements in `self.data`, as 7 floats (`phi` if already computed).
 
-        Plain float arithmetic throughout: this runs at every truth sample and every bus slot, and
-        on 3-vectors numpy's per-call cost is larger than the arithmetic."""
+        Plain float arithmetic throughout: this runs at every bus slot, and on 3-vectors numpy's
+        per-call cost is larger than the arithmetic."""
         o = self.data.oMf
         tool = o[self._tool]
         x, y, z = tool.translation.tolist()
@@ -186,15 +186,18 @@ class ArmModel:
         alpha = math.atan2(r21, r22)
         beta = math.atan2(-r20, math.hypot(r21, r22))
         gamma = math.atan2(r10, r00)
-        phi = self._elbow_terms(o)[0]
+        if phi is None:
+            phi = self._elbow_terms()[0]
         return [x, y, z, alpha, beta, gamma, phi]
 
-    def _elbow_terms(self, o):
-        """phi and what its derivative needs: (phi, x, y, n, ev, c, |d|) with phi = atan2(y, x).
+    def _elbow_terms(self) -> tuple:
+        """phi and what its derivative needs, (phi, x, y, n, ev, c, |d|, r.n, ev.n) with
+        phi = atan2(y, x), from the frame placements in `self.data`.
 
         With the shoulder s, elbow e, wrist w, the unit axis n = d / |d|, d = w - s, ev = e - s and
         the reference direction r: the projections on the circle's plane give
         x = r_p . e_p = r . ev - (r . n)(ev . n) and y = n . (r_p x e_p) = n . (r x ev)."""
+        o = self.data.oMf
         sx, sy, sz = o[self._shoulder].translation.tolist()
         ex, ey, ez = o[self._elbow].translation.tolist()
         wx, wy, wz = o[self._wrist].translation.tolist()
@@ -220,7 +223,8 @@ class ArmModel:
         model, data = self.model, self.data
         pin.computeJointJacobians(model, data, q)
         pin.updateFramePlacements(model, data)
-        p = self._task_from_data()
+        elbow = self._elbow_terms()
+        p = self._task_from_data(elbow[0])
         lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         j_tool = pin.getFrameJacobian(model, data, self._tool, lwa)
         jac = np.empty((7, 7))
@@ -228,18 +232,20 @@ class ArmModel:
         # Euler rates: (alpha, beta, gamma)_dot = E^-1 R_ref^T omega
         jac[3:6] = (euler_rate_inverse(p[3:6]) @ self._r_ref_t) @ j_tool[3:6]
         jac[6] = self._elbow_jacobian(
+            elbow,
             pin.getFrameJacobian(model, data, self._shoulder, lwa)[0:3],
             pin.getFrameJacobian(model, data, self._elbow, lwa)[0:3],
             pin.getFrameJacobian(model, data, self._wrist, lwa)[0:3])
         return np.array(p), jac
 
-    def _elbow_jacobian(self, js, je, jw) -> np.ndarray:
-        """d(phi)/dq, with js, je, jw the 3x7 position Jacobians of shoulder, elbow and wrist.
+    def _elbow_jacobian(self, elbow: tuple, js, je, jw) -> np.ndarray:
+        """d(phi)/dq from the `_elbow_terms`, with js, je, jw the 3x7 position Jacobians of shoulder,
+        elbow and wrist.
 
         phi = atan2(y, x) gives d phi = (x dy - y dx) / (x^2 + y^2), with the gradients
         dx/d ev = r - (r.n) n, dy/d ev = n x r, dx/dn = -(ev.n) r - (r.n) ev, dy/dn = r x ev;
         n = d / |d| passes the part of the n-gradient normal to n, over |d|, to d = w - s."""
-        _, x, y, n, ev, c, nd, rn, en = self._elbow_terms(self.data.oMf)
+        _, x, y, n, ev, c, nd, rn, en = elbow
         rx, ry, rz = self._elbow_ref_tuple
         n0, n1, n2 = n
         k = 1.0 / (x * x + y * y)

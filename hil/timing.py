@@ -12,7 +12,6 @@ Only classical CAN (no FD). Error frames and overload frames are not modelled he
 
 from __future__ import annotations
 
-import re
 from functools import lru_cache
 
 import can
@@ -87,24 +86,58 @@ def _crc_table() -> list[int]:
 
 
 _CRC_TABLE = _crc_table()
-_LONG_RUNS = re.compile(r"0{4,}|1{4,}")
+
+
+# Bit stuffing as a state machine: the state is the current run, (bit << 3) | length with length
+# 1..4 (a run reaching 5 gets a stuff bit, the complement, which starts the next run at length 1).
+def _stuff_step(state: int, value: int, width: int) -> tuple[int, int]:
+    """(state, stuff bits) after feeding `width` bits of `value`, most significant first."""
+    bit, length = state >> 3, state & 7
+    stuffed = 0
+    for i in range(width - 1, -1, -1):
+        b = (value >> i) & 1
+        if b == bit:
+            length += 1
+        else:
+            bit, length = b, 1
+        if length == 5:
+            stuffed += 1
+            bit, length = 1 - b, 1
+    return (bit << 3) | length, stuffed
+
+
+def _stuff_table(width: int) -> list[int]:
+    """For every (state, chunk of `width` bits): new state << 4 | stuff bits."""
+    table = [0] * (16 << width)
+    for state in [(b << 3) | n for b in (0, 1) for n in range(1, 5)]:
+        for value in range(1 << width):
+            new, stuffed = _stuff_step(state, value, width)
+            table[(state << width) | value] = (new << 4) | stuffed
+    return table
+
+
+_STUFF8 = _stuff_table(8)
+_STUFF7 = _stuff_table(7)
 
 
 @lru_cache(maxsize=4096)
-def _header_crc(header: int, width: int) -> int:
-    """CRC register after the header bits (SOF .. DLC); headers repeat, payloads do not."""
+def _header(header: int, width: int) -> tuple[int, int, int]:
+    """(CRC register, stuffing state, stuff bits) after the header bits (SOF .. DLC): headers
+    repeat, payloads do not."""
     crc = 0
     for i in range(width - 1, -1, -1):  # the SOF bit is the leading 0 of the header
         nxt = ((header >> i) & 1) ^ ((crc >> 14) & 1)
         crc = (crc << 1) & 0x7FFF
         if nxt:
             crc ^= CRC15_POLY
-    return crc
+    state, stuffed = _stuff_step(0b0001, header, width - 1)  # the SOF starts a run of one 0
+    return crc, state, stuffed
 
 
 def _stuffed_length(arbitration_id: int, is_extended: bool, is_remote: bool, dlc: int, data: bytes) -> int:
-    """Fast path of frame_bits_unstuffed + count_stuff_bits: header bit by bit, data bytes through a
-    CRC table, stuff bits counted per run of equal bits. Equal to the reference (see the tests)."""
+    """Fast path of frame_bits_unstuffed + count_stuff_bits: the header cached, then each data byte
+    through a CRC table and a stuffing table, then the CRC through the stuffing tables. Equal to the
+    reference (see the tests)."""
     if is_extended:
         header = ((arbitration_id >> 18) << 27 | 0b11 << 25 | (arbitration_id & 0x3FFFF) << 7
                   | (1 if is_remote else 0) << 6 | dlc)  # SOF, base id, SRR, IDE, id ext, RTR, r1, r0, DLC
@@ -112,25 +145,17 @@ def _stuffed_length(arbitration_id: int, is_extended: bool, is_remote: bool, dlc
     else:
         header = arbitration_id << 7 | (1 if is_remote else 0) << 6 | dlc
         width = 1 + 11 + 3 + 4
-    crc = _header_crc(header, width)
+    crc, state, stuffed = _header(header, width)
     payload = b"" if is_remote else data[:dlc]
+    crc_table, stuff8 = _CRC_TABLE, _STUFF8
     for byte in payload:
-        crc = ((crc << 8) & 0x7FFF) ^ _CRC_TABLE[((crc >> 7) ^ byte) & 0xFF]
-    n_bits = width + 8 * len(payload) + 15
-    value = ((header << (8 * len(payload))) | int.from_bytes(payload, "big")) << 15 | crc
-    # A stuff bit after every 5 equal bits; it has the next run's value and counts toward it (carry).
-    # Only runs of 4 or more can gain a stuff bit (4 only with a carry, i.e. right after a run whose
-    # length, carry included, is a multiple of 5), so shorter runs are skipped: they end any carry.
-    stuffed = 0
-    carry = 0
-    last_end = -1
-    for run in _LONG_RUNS.finditer(format(value, f"0{n_bits}b")):
-        start, end = run.span()
-        length = end - start + (carry if start == last_end else 0)
-        stuffed += length // 5
-        carry = 1 if length % 5 == 0 else 0
-        last_end = end
-    return n_bits + stuffed
+        crc = ((crc << 8) & 0x7FFF) ^ crc_table[((crc >> 7) ^ byte) & 0xFF]
+        step = stuff8[(state << 8) | byte]
+        state = step >> 4
+        stuffed += step & 15
+    step = _STUFF7[(state << 7) | (crc >> 8)]
+    stuffed += (step & 15) + (stuff8[((step >> 4) << 8) | (crc & 0xFF)] & 15)
+    return width + 8 * len(payload) + 15 + stuffed
 
 
 @lru_cache(maxsize=65536)

@@ -54,7 +54,7 @@ class ControlLaw:
         """(u, J): joint velocity command and the Jacobian it was computed with."""
         p, jac = self.arm.jacobian(q)
         u = np.linalg.solve(jac, self.desired_task_velocity(t, p, force, integral))
-        ratio = np.max(np.abs(u) / self.max_velocity)
+        ratio = (np.abs(u) / self.max_velocity).max()
         if ratio > 1.0:
             u = u / ratio
         return u, jac
