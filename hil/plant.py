@@ -70,7 +70,10 @@ class PlantState:
         return q, v
 
     def positions(self, t: float) -> np.ndarray:
-        return self.state(t)[0]
+        try:
+            return np.array([seg.at(t)[0] for seg in self.segments])
+        except AttributeError:  # a joint has published nothing yet
+            return self.state(t)[0]
 
     def positions_many(self, times: np.ndarray) -> np.ndarray:
         """(len(times), n) true positions from the history: at each time, the segment published last

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from functools import lru_cache
 from pathlib import Path
 
 import can
@@ -71,11 +72,19 @@ def load_dbc(name: str, base: Path | None = None) -> cantools.database.can.Datab
         ([base / name] if base else []) + [Path(name), dbc_path(name)])
     for candidate in candidates:
         if candidate.is_file():
-            try:
-                return cantools.database.load_file(str(candidate), database_format="dbc")
-            except Exception as exc:  # cantools raises several types for bad files
-                raise ProtocolError(f"{candidate}: not a valid DBC file: {exc}") from exc
+            stat = candidate.stat()
+            return _parse_dbc(str(candidate.resolve()), stat.st_mtime_ns, stat.st_size)
     raise ProtocolError(f"DBC file {name!r} not found")
+
+
+@lru_cache(maxsize=32)
+def _parse_dbc(path: str, mtime_ns: int, size: int) -> cantools.database.can.Database:
+    """One parse per file version and process (a sweep builds an arm per run; the codecs only read
+    the database)."""
+    try:
+        return cantools.database.load_file(path, database_format="dbc")
+    except Exception as exc:  # cantools raises several types for bad files
+        raise ProtocolError(f"{path}: not a valid DBC file: {exc}") from exc
 
 
 def _message(db, template: str, node_id: int | None = None):

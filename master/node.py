@@ -97,7 +97,7 @@ class MasterNode(Node):
         self.u_sent = np.zeros(self.n)
         self.latched = np.zeros(self.n)
         self.drive = [DriveState.SWITCH_ON_DISABLED] * self.n
-        self.hb_deadline = np.full(self.n, math.inf)
+        self.hb_deadline = [math.inf] * self.n  # a list: read at every wake-up, numpy is slower on 7 floats
         self._heard = np.zeros(self.n, dtype=bool)  # joints heard during boot
         self.force = 0.0
         self.integral = 0.0
@@ -134,7 +134,7 @@ class MasterNode(Node):
     def _boot_done(self, now: float) -> list[can.Message]:
         """Every joint has been heard: NMT start, then the enable sequence."""
         self.phase = "bringup"
-        self.hb_deadline[:] = now + self.config.heartbeat_timeout
+        self.hb_deadline = [now + self.config.heartbeat_timeout] * self.n
         for cw in (CW_SHUTDOWN, CW_SWITCH_ON, CW_ENABLE_OPERATION):
             self._queue.extend(self.codec.command(i, cw, 0.0) for i in range(self.n))
         self._next_queued = now + self.config.bringup_period
@@ -148,7 +148,7 @@ class MasterNode(Node):
     def next_wakeup(self) -> float:
         if self.phase == "done":
             return math.inf
-        hb = float(self.hb_deadline.min()) if self.phase in ("bringup", "run") else math.inf
+        hb = min(self.hb_deadline) if self.phase in ("bringup", "run") else math.inf
         return min(self._next_hb, self._next_queued, self._next_slot, hb, self._enable_deadline)
 
     def on_frame(self, now: float, frame: can.Message) -> list[can.Message]:
@@ -206,8 +206,8 @@ class MasterNode(Node):
             out.append(self.codec.master_heartbeat(HB_OPERATIONAL))
             self._next_hb = now + self.config.heartbeat_period if self.phase != "stop" else math.inf
         if self.phase in ("bringup", "run"):
-            late = np.flatnonzero(self.hb_deadline <= now)
-            if late.size:
+            late = [i for i, deadline in enumerate(self.hb_deadline) if deadline <= now]
+            if late:
                 ids = ", ".join(str(self.codec.joint_ids[i]) for i in late)
                 self.stop(now, f"heartbeat lost from joint(s) {ids}")
         if self.phase == "boot" and now >= self._enable_deadline:
