@@ -232,6 +232,10 @@ def bus_options(prefix: str = "", what: str = "the bus"):
 epoch_option = click.option("--epoch", type=float, default=None,
                             help="Task time 0 on CLOCK_MONOTONIC (hil up sets it; default: now + 1 s).")
 plant_option = click.option("--plant", default=None, help="Shared-memory plant state name (hil up sets it).")
+priority_option = click.option("--priority", type=click.Choice(["realtime", "nice", "none"]), default="realtime",
+                               show_default=True,
+                               help="Scheduling of the emulated hardware: SCHED_FIFO (falls back to nice -10, "
+                                    "then unchanged, where not permitted), nice -10, or unchanged.")
 
 
 def _epoch(value):
@@ -248,13 +252,14 @@ def _epoch(value):
 @click.option("--window", type=float, nargs=2, default=None, help="CLOCK_MONOTONIC window for load statistics.")
 @click.option("--bridge", default=None, metavar="INTERFACE:CHANNEL",
               help="Mirror the bus onto a python-can bus with its timing, e.g. socketcan:vcan0.")
-def bus(channel, bitrate, duration, stats, report, window, bridge) -> None:
+@priority_option
+def bus(channel, bitrate, duration, stats, report, window, bridge, priority) -> None:
     """Run an emulated CAN bus (the local medium) until Ctrl-C."""
     from hil.live.busserver import run_bus
 
     try:
         st = run_bus(channel, bitrate, duration, stats, report, tuple(window) if window else None, bridge,
-                     echo=lambda m: click.echo(m, err=True))
+                     echo=lambda m: click.echo(m, err=True), priority=priority)
     except RuntimeError as exc:
         click.echo(f"hil: error: {exc}", err=True)
         sys.exit(BAD_INPUT)
@@ -270,13 +275,15 @@ def bus(channel, bitrate, duration, stats, report, window, bridge) -> None:
 @click.option("--sync", is_flag=True, help="Synchronous mode: latch commands until SYNC.")
 @epoch_option
 @plant_option
+@priority_option
 @user_errors
-def joint(node_id, scenario_name, interface, channel, bitrate, can_config, sync, epoch, plant) -> None:
+def joint(node_id, scenario_name, interface, channel, bitrate, can_config, sync, epoch, plant, priority) -> None:
     """Run one emulated joint controller on a bus."""
     from hil.live.processes import BusArgs, run_joint
 
     s = load_scenario(scenario_name)
-    sys.exit(run_joint(s, node_id, BusArgs(interface, channel, bitrate, can_config), _epoch(epoch), plant, sync))
+    sys.exit(run_joint(s, node_id, BusArgs(interface, channel, bitrate, can_config), _epoch(epoch), plant, sync,
+                       priority))
 
 
 @main.command()
@@ -284,13 +291,14 @@ def joint(node_id, scenario_name, interface, channel, bitrate, can_config, sync,
 @bus_options()
 @epoch_option
 @plant_option
+@priority_option
 @user_errors
-def sensor(scenario_name, interface, channel, bitrate, can_config, epoch, plant) -> None:
+def sensor(scenario_name, interface, channel, bitrate, can_config, epoch, plant, priority) -> None:
     """Run the emulated F/T sensor on its bus (needs the joints' shared plant state)."""
     from hil.live.processes import BusArgs, run_sensor
 
     s = load_scenario(scenario_name)
-    sys.exit(run_sensor(s, BusArgs(interface, channel, bitrate, can_config), _epoch(epoch), plant))
+    sys.exit(run_sensor(s, BusArgs(interface, channel, bitrate, can_config), _epoch(epoch), plant, priority))
 
 
 @main.command("master")
@@ -334,8 +342,9 @@ def master_cmd(scenario_name, task, scheme, rate, duration, interface, channel, 
               show_default=True)
 @click.option("--bridge", default=None, metavar="INTERFACE:CHANNEL",
               help="Mirror the arm bus onto a python-can bus with its timing, e.g. socketcan:vcan0.")
+@priority_option
 @user_errors
-def up(scenario_name, task, scheme, rate, duration, startup, out, bridge) -> None:
+def up(scenario_name, task, scheme, rate, duration, startup, out, bridge, priority) -> None:
     """Run the emulated arm: buses, 7 joints, the sensor and the master, each its own process."""
     from hil.live.up import up as run_up
 
@@ -344,7 +353,7 @@ def up(scenario_name, task, scheme, rate, duration, startup, out, bridge) -> Non
         click.echo("note: live, the master knows only what the state frames tell it "
                    "(master.state = \"ideal\" is for simulation)")
     result = run_up(s, scenario_name, task, scheme.upper(), rate, duration, out, startup, echo=click.echo,
-                    bridge=bridge)
+                    bridge=bridge, priority=priority)
     m = result.metrics
     if m:
         err = m.get("timing_error_us") or {}

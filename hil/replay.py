@@ -23,7 +23,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from hil.live.busserver import tighten_timer_slack
+from hil.live.realtime import tighten_timer_slack
 from hil.mcaplog import LogError, read_log
 from hil.timing import frame_bits
 

@@ -119,6 +119,38 @@ def test_acceptance_filters_and_own_echo(server):
         assert [m.arbitration_id for m in echoed] == [0x201, 0x203, 0x204] and not echoed[0].is_rx
 
 
+def test_recipients_follow_filter_changes_and_new_clients(server):
+    """The bus caches who receives each identifier; a filter change or a new client must show at once."""
+    with can.Bus(interface="hil", channel="t") as tx, \
+            can.Bus(interface="hil", channel="t", can_filters=[{"can_id": 0x203, "can_mask": 0x7FF}]) as rx:
+        time.sleep(0.05)
+        tx.send(frame(0x203))
+        assert [m.arbitration_id for m in recv_all(rx, 1)] == [0x203]
+        rx.set_filters([{"can_id": 0x204, "can_mask": 0x7FF}])
+        with can.Bus(interface="hil", channel="t") as late:
+            time.sleep(0.05)
+            for ident in (0x203, 0x204):
+                tx.send(frame(ident))
+            assert [m.arbitration_id for m in recv_all(rx, 2, timeout=0.5)] == [0x204]
+            assert [m.arbitration_id for m in recv_all(late, 2)] == [0x203, 0x204]
+
+
+def test_priority_falls_back_where_the_os_refuses(monkeypatch):
+    from hil.live import realtime
+
+    def refuse(*args):
+        raise PermissionError
+
+    monkeypatch.setattr(realtime.os, "sched_setscheduler", refuse)
+    monkeypatch.setattr(realtime.os, "setpriority", lambda *args: None)
+    assert realtime.raise_priority("bus") == "priority raised (nice -10)"
+    monkeypatch.setattr(realtime.os, "setpriority", refuse)
+    assert realtime.raise_priority("device").startswith("priority unchanged (raising it needs root")
+    assert realtime.raise_priority("bus", "none") == "priority unchanged"
+    with pytest.raises(ValueError, match="realtime, nice, none"):
+        realtime.raise_priority("bus", "fast")
+
+
 def test_garbage_from_a_client_does_not_kill_the_bus(server):
     raw = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     raw.connect(str(socket_path("t")))

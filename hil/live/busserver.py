@@ -10,10 +10,8 @@ machine: the socket is a file.
 
 from __future__ import annotations
 
-import ctypes
 import json
 import math
-import os
 import select
 import signal
 import socket
@@ -24,28 +22,9 @@ import can
 import numpy as np
 
 from hil.live.wire import (FILTER, FLAG_EXTENDED, OP_ADD_FILTER, OP_CLEAR_FILTERS, OP_ECHO, RECORD, bus_running,
-                           is_control, matches, pack, socket_path, unpack, unpack_control)
+                           is_control, matches, own_record, pack, socket_path, unpack, unpack_control)
+from hil.live.realtime import raise_priority, tighten_timer_slack
 from hil.medium import Medium
-
-
-def emulated_hardware_priority(niceness: int = -10) -> str:
-    """Run the emulated hardware (buses, joints, sensor) ahead of the master under test.
-
-    A HIL rig must keep the emulated devices' timing whatever the master does; on a small machine the
-    processes compete for cores. Raising priority needs root (CAP_SYS_NICE); without it nothing changes."""
-    try:
-        os.setpriority(os.PRIO_PROCESS, 0, niceness)
-        return f"priority raised (nice {niceness})"
-    except (PermissionError, OSError, AttributeError):
-        return "priority unchanged (needs root to raise it)"
-
-
-def tighten_timer_slack() -> None:
-    """Ask Linux for 1 us timer slack (default 50 us), so sleeps wake closer to their deadline."""
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(29, 1, 0, 0, 0)  # PR_SET_TIMERSLACK
-    except (OSError, AttributeError):
-        pass
 
 
 def open_bridge(spec: str, bitrate: float):
@@ -96,10 +75,13 @@ class BusServer:
         self.path = Path(path) if path else socket_path(channel)
         self.clients: list[Client] = []
         self._by_sock: dict[socket.socket, Client] = {}
+        self._fds: list = []  # what select() waits on; rebuilt when a client comes or goes
+        self._recipients: dict[tuple[int, bool], list[Client]] = {}  # (id, extended) -> clients whose filters pass it
         self.errors: list[float] = []  # s, delivery time minus model end-of-frame time
         self.wall_offset = time.time() - time.monotonic()
         self.started = time.monotonic()
         self.running = True
+        self._backlogged = False  # some client has records waiting in its outbox
         self.max_clients = 64
 
     # -- life cycle -----------------------------------------------------------------------------
@@ -112,6 +94,7 @@ class BusServer:
         self.listener.bind(str(self.path))
         self.listener.listen(self.max_clients)
         self.listener.setblocking(False)
+        self._clients_changed()
 
     def close(self) -> None:
         for client in self.clients:
@@ -135,14 +118,14 @@ class BusServer:
                 break
             timeout = min(self.medium.next_event(), deadline) - now
             # select() sleeps with microsecond resolution; epoll's timeout is rounded up to milliseconds
-            fds = [self.listener, *self._by_sock] + ([self.bridge] if self.bridge is not None else [])
-            backlog = [c.sock for c in self.clients if c.outbox]
-            readable, writable, _ = select.select(fds, backlog, [], max(0.0, min(timeout, 0.2)))
+            backlog = [c.sock for c in self.clients if c.outbox] if self._backlogged else []
+            readable, writable, _ = select.select(self._fds, backlog, [], max(0.0, min(timeout, 0.2)))
+            now = time.monotonic()
+            self._deliver(now)  # first the frame that has ended: its delivery time is the timing error
             for sock in writable:
                 client = self._by_sock.get(sock)
                 if client is not None:
                     self._flush(client)
-            now = time.monotonic()
             for sock in readable:
                 if sock is self.listener:
                     self._accept()
@@ -153,22 +136,9 @@ class BusServer:
             self._advance(time.monotonic())
 
     def _advance(self, now: float) -> None:
+        """Deliver what has ended by `now` and start the next arbitration winners (back to back)."""
         while True:
-            delivered = self.medium.finish(now)
-            if delivered is not None:
-                frame, sender = delivered
-                self.errors.append(now - frame.timestamp)
-                frame.timestamp += self.wall_offset
-                if self.bridge is not None and sender is not self.bridge:
-                    self._send_bridge(frame)
-                record, own = pack(frame), pack(frame, own=True)
-                ident, ext = frame.arbitration_id, frame.is_extended_id
-                for client in list(self.clients):
-                    if client is sender:
-                        if client.echo:
-                            self._send(client, own)
-                    elif matches(client.filters, ident, ext):
-                        self._send(client, record)
+            self._deliver(now)
             if not self.medium.try_start(now, back_to_back=True):
                 return
             start, end = self.medium.current[0], self.medium.current[1]
@@ -178,12 +148,38 @@ class BusServer:
             if self.medium.next_event() > now:
                 return
 
+    def _deliver(self, now: float) -> None:
+        """The frame on the wire, if it has ended by `now`, to every client whose filters pass it."""
+        delivered = self.medium.finish(now)
+        if delivered is None:
+            return
+        frame, sender = delivered
+        self.errors.append(now - frame.timestamp)
+        frame.timestamp += self.wall_offset
+        if self.bridge is not None and sender is not self.bridge:
+            self._send_bridge(frame)
+        record = pack(frame)
+        key = (frame.arbitration_id, frame.is_extended_id)
+        recipients = self._recipients.get(key)
+        if recipients is None:
+            recipients = self._recipients[key] = [c for c in self.clients if matches(c.filters, *key)]
+        for client in recipients:
+            if client is not sender:
+                self._send(client, record)
+        if isinstance(sender, Client) and sender.echo and self._by_sock.get(sender.sock) is sender:
+            self._send(sender, own_record(record))
+
     def _accept(self) -> None:
         sock, _ = self.listener.accept()
         sock.setblocking(False)
         client = Client(sock)
         self.clients.append(client)
         self._by_sock[sock] = client
+        self._clients_changed()
+
+    def _clients_changed(self) -> None:
+        self._fds = [self.listener, *self._by_sock] + ([self.bridge] if self.bridge is not None else [])
+        self._recipients.clear()
 
     def _drop(self, client: Client) -> None:
         self.dropped_by_gone_clients += client.dropped
@@ -191,6 +187,7 @@ class BusServer:
         client.sock.close()
         if client in self.clients:
             self.clients.remove(client)
+        self._clients_changed()
 
     def _read(self, client: Client, now: float) -> None:
         try:
@@ -222,6 +219,7 @@ class BusServer:
         except can.CanError as exc:  # the bridged bus went away: keep the emulated bus running
             self.bridge_error = str(exc)
             self.bridge = None
+            self._clients_changed()
 
     def _read_bridge_frames(self, now: float) -> None:
         while (msg := self.bridge.recv(0)) is not None:
@@ -242,6 +240,7 @@ class BusServer:
 
     def _control(self, client: Client, record: bytes) -> None:
         op, flags, ident, data = unpack_control(record)
+        self._recipients.clear()
         if op == OP_CLEAR_FILTERS:
             client.filters = []
         elif op == OP_ADD_FILTER:
@@ -261,6 +260,7 @@ class BusServer:
                 client.dropped += 1
             else:
                 client.outbox += record
+                self._backlogged = True
             return
         try:
             sent = client.sock.send(record)
@@ -271,6 +271,7 @@ class BusServer:
             return
         if sent < len(record):
             client.outbox += record[sent:]
+            self._backlogged = True
 
     def _flush(self, client: Client) -> None:
         try:
@@ -281,6 +282,7 @@ class BusServer:
             self._drop(client)
             return
         del client.outbox[:sent]
+        self._backlogged = any(c.outbox for c in self.clients)
 
     # -- statistics ----------------------------------------------------------------------------
     def stats(self) -> dict:
@@ -301,17 +303,18 @@ class BusServer:
 
 def run_bus(channel: str, bitrate: float, duration: float | None = None, stats_path: Path | None = None,
             report_every: float = 0.0, window: tuple[float, float] | None = None, bridge: str | None = None,
-            echo=print) -> dict:
+            echo=print, priority: str = "realtime") -> dict:
     """Run a bus process until SIGINT/SIGTERM or `duration`; write its statistics to `stats_path`.
 
     `bridge` is "INTERFACE:CHANNEL" of a python-can bus to mirror, e.g. "socketcan:vcan0"."""
     tighten_timer_slack()
+    got = raise_priority("bus", priority)
     bridge_bus = open_bridge(bridge, bitrate) if bridge else None
     server = BusServer(channel, bitrate, window=window, bridge=bridge_bus)
     server.open()
     signal.signal(signal.SIGTERM, server.stop)
     signal.signal(signal.SIGINT, server.stop)
-    echo(f"bus {channel!r} at {bitrate:g} bit/s on {server.path}")
+    echo(f"bus {channel!r} at {bitrate:g} bit/s on {server.path}; {got}")
     try:
         if report_every > 0:
             end = math.inf if duration is None else time.monotonic() + duration

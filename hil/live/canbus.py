@@ -34,6 +34,7 @@ class EmulatedBus(can.BusABC):
                 f"no emulated CAN bus on {self._path} ({exc.strerror}); start one with "
                 f"`hil bus --channel {channel}` or `hil up`") from exc
         self._buffer = b""
+        self._pos = 0  # start of the first record in _buffer not yet returned
         self._own = receive_own_messages
         self.channel_info = f"canarm-hil emulated bus {channel!r} ({self._path})"
         self._channel = channel
@@ -52,7 +53,7 @@ class EmulatedBus(can.BusABC):
 
     def pending(self) -> bool:
         """Whole records already read from the socket and not yet returned by recv()."""
-        return len(self._buffer) >= RECORD.size
+        return len(self._buffer) - self._pos >= RECORD.size
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         try:
@@ -64,19 +65,27 @@ class EmulatedBus(can.BusABC):
         deadline = None if timeout is None else time.monotonic() + timeout
         size = RECORD.size
         while True:
-            while len(self._buffer) >= size:
-                record, self._buffer = self._buffer[:size], self._buffer[size:]
+            while len(self._buffer) - self._pos >= size:
+                record = self._buffer[self._pos:self._pos + size]
+                self._pos += size
                 msg, own = unpack(record, self._channel)
                 if own and not self._own:
                     continue
                 msg.is_rx = not own
                 return msg, getattr(self, "_hw_filters", False) and not own
-            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+            self._buffer, self._pos = self._buffer[self._pos:], 0
             try:
-                readable, _, _ = select.select([self._sock], [], [], remaining)  # 0: poll once
-                if not readable:
-                    return None, False
-                chunk = self._sock.recv(65536)
+                if timeout == 0:  # a poll: one non-blocking read, no select (the hot path of a runner)
+                    try:
+                        chunk = self._sock.recv(65536, socket.MSG_DONTWAIT)
+                    except BlockingIOError:
+                        return None, False
+                else:
+                    remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+                    readable, _, _ = select.select([self._sock], [], [], remaining)
+                    if not readable:
+                        return None, False
+                    chunk = self._sock.recv(65536)
             except (OSError, ValueError) as exc:  # reset by the bus process, or socket closed
                 raise can.CanOperationError(f"emulated bus {self._channel!r}: {exc}") from exc
             if not chunk:

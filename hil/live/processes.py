@@ -17,7 +17,7 @@ import can
 
 from hil.assemble import (arm_codec, arm_model, make_joint, make_master, make_sensor, make_task, sensor_codec,
                           start_configuration)
-from hil.live.busserver import emulated_hardware_priority, tighten_timer_slack
+from hil.live.realtime import raise_priority, tighten_timer_slack
 from hil.live.runner import NodeRunner
 from hil.live.shmplant import SharedPlant
 from hil.mcaplog import McapLog
@@ -59,11 +59,12 @@ def _plant(name: str | None, n: int):
     return SharedPlant(name, n) if name else PlantState(n)
 
 
-def run_joint(s: Scenario, node_id: int, bus: BusArgs, epoch: float, plant_name: str | None, sync: bool) -> int:
+def run_joint(s: Scenario, node_id: int, bus: BusArgs, epoch: float, plant_name: str | None, sync: bool,
+              priority: str = "realtime") -> int:
     if node_id not in s.joints.node_ids:
         raise LiveError(f"joint id {node_id} is not in the scenario's joints.node_ids {s.joints.node_ids}")
     tighten_timer_slack()
-    print(f"joint {node_id}: {emulated_hardware_priority()}", flush=True)
+    print(f"joint {node_id}: {raise_priority('device', priority)}", flush=True)
     index = s.joints.node_ids.index(node_id)
     codec = arm_codec(s)
     q0 = start_configuration(s, arm_model(s))
@@ -83,9 +84,9 @@ def _run_on_one_bus(node, channel: str, can_bus: can.BusABC, epoch: float) -> in
     return 0
 
 
-def run_sensor(s: Scenario, bus: BusArgs, epoch: float, plant_name: str | None) -> int:
+def run_sensor(s: Scenario, bus: BusArgs, epoch: float, plant_name: str | None, priority: str = "realtime") -> int:
     tighten_timer_slack()
-    print(f"sensor: {emulated_hardware_priority()}", flush=True)
+    print(f"sensor: {raise_priority('device', priority)}", flush=True)
     scodec = sensor_codec(s)
     arm = arm_model(s)
     plant = _plant(plant_name, 7)

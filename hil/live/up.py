@@ -60,10 +60,31 @@ class UpResult:
     message: str = ""
 
 
+def process_cpu_s(pid: int | None = None) -> float | None:
+    """CPU seconds (user + system) a process has used so far: another one from /proc (Linux), this
+    one (all its threads) from getrusage; None where that is not available."""
+    if pid is None:
+        import resource
+
+        usage = resource.getrusage(resource.RUSAGE_SELF)
+        return usage.ru_utime + usage.ru_stime
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 class Supervisor:
     def __init__(self, echo=print) -> None:
         self.children: list[Child] = []
         self.echo = echo
+
+    def cpu_snapshot(self) -> tuple[float, dict[str, float | None]]:
+        """(monotonic time, CPU seconds so far of every running child and of "supervisor")."""
+        cpu = {c.name: process_cpu_s(c.proc.pid) for c in self.children if c.returncode is None}
+        cpu["supervisor"] = process_cpu_s()
+        return time.monotonic(), cpu
 
     def spawn(self, name: str, args: list[str], logdir: Path) -> Child:
         child = Child(name, args, logdir / f"{name}.log")
@@ -132,7 +153,7 @@ def _sample_truth(plant: SharedPlant, samples: list, epoch: float, duration: flo
 
 
 def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, duration: float | None, out: Path,
-       startup: float = 4.0, echo=print, bridge: str | None = None) -> UpResult:
+       startup: float = 4.0, echo=print, bridge: str | None = None, priority: str = "realtime") -> UpResult:
     """Run the arm; return the exit code and the metrics (also written to out/metrics.json)."""
     codec = arm_codec(s)
     check_rate(s, codec, rate)
@@ -166,11 +187,12 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
         echo(f"hil up: {task} task, scheme {scheme}, {rate:g} msg/s for {duration:g} s "
              f"(scenario {s.name}); task starts in {startup:g} s")
         window = ["--window", repr(epoch), repr(epoch + duration)]
+        hardware = ["--priority", priority]
         buses = [sup.spawn("bus-arm", ["bus", "--channel", "arm", "--bitrate", str(s.arm_bus.bitrate),
-                                       "--stats", str(out / "bus-arm.json"), *window,
+                                       "--stats", str(out / "bus-arm.json"), *window, *hardware,
                                        *(["--bridge", bridge] if bridge else [])], logdir),
                  sup.spawn("bus-sensor", ["bus", "--channel", "sensor", "--bitrate", str(s.sensor_bus.bitrate),
-                                          "--stats", str(out / "bus-sensor.json"), *window], logdir)]
+                                          "--stats", str(out / "bus-sensor.json"), *window, *hardware], logdir)]
         end = time.monotonic() + 10
         while not all(socket_path(c).exists() for c in ("arm", "sensor")):
             if time.monotonic() > end or any(b.proc.poll() is not None for b in buses):
@@ -178,10 +200,11 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
                     f"{b.name}: {b.last_error()}" for b in buses))
             time.sleep(0.01)
         common = ["--scenario", scenario_arg, "--epoch", repr(epoch)]
-        nodes = [sup.spawn(f"joint{nid}", ["joint", "--id", str(nid), "--plant", plant_name, *common,
+        nodes = [sup.spawn(f"joint{nid}", ["joint", "--id", str(nid), "--plant", plant_name, *common, *hardware,
                                            *(["--sync"] if sync else []), "--channel", "arm"], logdir)
                  for nid in s.joints.node_ids]
-        nodes.append(sup.spawn("sensor", ["sensor", "--plant", plant_name, *common, "--channel", "sensor"], logdir))
+        nodes.append(sup.spawn("sensor", ["sensor", "--plant", plant_name, *common, *hardware, "--channel", "sensor"],
+                               logdir))
         master = sup.spawn("master", ["master", *common, "--task", task, "--scheme", scheme, "--rate", repr(rate),
                                       "--duration", repr(duration), "--out", str(out), "--channel", "arm",
                                       "--sensor-channel", "sensor"], logdir)
@@ -193,7 +216,11 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
             time.sleep(0.01)
         sampler.start()
         last_report = time.monotonic()
+        cpu_marks = []  # CPU snapshots at task time 0 and at the end of the task: the steady state
         while master.returncode is None:
+            t = time.monotonic() - epoch
+            if len(cpu_marks) < 2 and t >= (0.0 if not cpu_marks else duration):
+                cpu_marks.append(sup.cpu_snapshot())
             if interrupted:
                 echo("hil up: interrupted: stopping the arm")
                 sup.signal(master, signal.SIGINT)
@@ -232,7 +259,7 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
         echo(f"hil up: {message}")
         return UpResult(1, message=message)
     series = truth_series(arm_model(s), task_obj, surface(s), [t for t, _ in samples], [q for _, q in samples])
-    metrics = _metrics(s, task, task_obj, scheme, rate, duration, out, series, sup)
+    metrics = _metrics(s, task, task_obj, scheme, rate, duration, out, series, sup, cpu_marks)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
     code = 0 if master.returncode == 0 and not interrupted else (130 if interrupted else 1)
     if master.returncode not in (0, None) and not interrupted:
@@ -249,12 +276,24 @@ def _own_cpu_percent(sup) -> float | None:
     return round(100 * (usage.ru_utime + usage.ru_stime) / wall, 1) if wall else None
 
 
-def _metrics(s, task, task_obj, scheme, rate, duration, out, series, sup) -> dict:
+def _task_cpu_percent(marks) -> dict[str, float | None] | None:
+    """CPU per process, % of one core, between the snapshots at task time 0 and the task's end."""
+    if len(marks) < 2:
+        return None
+    (t0, cpu0), (t1, cpu1) = marks
+    return {name: (round(100 * (cpu1[name] - start) / (t1 - t0), 1)
+                   if start is not None and cpu1.get(name) is not None else None)
+            for name, start in cpu0.items()}
+
+
+def _metrics(s, task, task_obj, scheme, rate, duration, out, series, sup, cpu_marks=()) -> dict:
     def load(name):
         path = out / name
         return json.loads(path.read_text()) if path.exists() else {}
 
     master, arm_bus, sensor_bus = load("master.json"), load("bus-arm.json"), load("bus-sensor.json")
+    lifetime = {**{c.name: round(100 * c.cpu_s / c.wall_s, 1) if c.wall_s else None for c in sup.children},
+                "supervisor": _own_cpu_percent(sup)}
     metrics = {"task": task, "scheme": scheme.upper(), "rate": rate, "duration": duration, "scenario": s.name,
                "runtime": "live", **rmsd(task_obj, series, s.stability.settle)}
     threshold = getattr(s.stability, task)
@@ -273,7 +312,8 @@ def _metrics(s, task, task_obj, scheme, rate, duration, out, series, sup) -> dic
         "timing_error_us": arm_bus.get("timing_error_us"),
         "sensor_timing_error_us": sensor_bus.get("timing_error_us"),
         "truth_samples": len(series["t"]),
-        "cpu_percent": {**{c.name: round(100 * c.cpu_s / c.wall_s, 1) if c.wall_s else None for c in sup.children},
-                        "supervisor": _own_cpu_percent(sup)},
+        # during the task (start-up imports left out) where /proc allows, else over each whole life
+        "cpu_percent": _task_cpu_percent(cpu_marks) or lifetime,
+        "cpu_percent_lifetime": lifetime,
     })
     return metrics

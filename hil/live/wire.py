@@ -76,6 +76,11 @@ def pack(msg: can.Message, own: bool = False) -> bytes:
     return RECORD.pack(msg.timestamp or 0.0, msg.arbitration_id, flags, msg.dlc, bytes(msg.data).ljust(8, b"\0"))
 
 
+def own_record(record: bytes) -> bytes:
+    """The same record marked as the echo of the receiving client's own frame."""
+    return record[:12] + bytes((record[12] | FLAG_OWN,)) + record[13:]
+
+
 def unpack_control(record: bytes) -> tuple[int, int, int, bytes]:
     """(operation, flags, arbitration id, data) of a control record."""
     _, ident, flags, op, data = RECORD.unpack(record)

@@ -1,0 +1,51 @@
+"""Scheduling of the emulated hardware: real-time priority where the OS allows it, tight timer slack.
+
+A HIL rig must keep the emulated devices' timing whatever the master under test does, and on a small
+machine the processes compete for the cores. The emulated bus processes define every frame's timing,
+so they run highest; the emulated devices (joints, sensor) next; the master and the supervisor stay
+ordinary processes, as a user's master would be.
+
+Policies:
+- "realtime": SCHED_FIFO at the role's level (needs root or CAP_SYS_NICE), else as "nice";
+- "nice": nice -10 (needs the same rights), else unchanged;
+- "none": unchanged.
+The processes block in select() between events, so they leave the cores to others; Linux's real-time
+throttling (by default 5% of every second kept for ordinary processes) bounds a runaway one.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+
+POLICIES = ("realtime", "nice", "none")
+FIFO_LEVEL = {"bus": 30, "device": 20}  # SCHED_FIFO priorities: the medium above the devices on it
+NICENESS = -10
+
+
+def tighten_timer_slack() -> None:
+    """Ask Linux for 1 us timer slack (default 50 us), so sleeps wake closer to their deadline."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(29, 1, 0, 0, 0)  # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        pass
+
+
+def raise_priority(role: str, policy: str = "realtime") -> str:
+    """Apply `policy` to this process as an emulated `role` ("bus" or "device"); says what it got."""
+    if policy not in POLICIES:
+        raise ValueError(f"priority policy must be one of {', '.join(POLICIES)}, got {policy!r}")
+    if policy == "realtime":
+        level = FIFO_LEVEL[role]
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(level))
+            return f"real-time priority (SCHED_FIFO {level})"
+        except (PermissionError, OSError, AttributeError):
+            pass  # no right to it: try nice
+    if policy in ("realtime", "nice"):
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, NICENESS)
+            return f"priority raised (nice {NICENESS})"
+        except (PermissionError, OSError, AttributeError):
+            return "priority unchanged (raising it needs root or CAP_SYS_NICE)"
+    return "priority unchanged"
