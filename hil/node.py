@@ -41,6 +41,7 @@ class Node:
         return []
 
     def on_frame(self, now: float, frame: can.Message) -> list[can.Message]:
+        """A frame received; `now` is its end-of-frame time on the bus (the time a runtime knows)."""
         return []
 
     def on_timer(self, now: float) -> list[can.Message]:

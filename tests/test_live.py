@@ -151,6 +151,26 @@ def test_priority_falls_back_where_the_os_refuses(monkeypatch):
         realtime.raise_priority("bus", "fast")
 
 
+def test_a_client_gone_while_a_frame_is_delivered_to_it_does_not_kill_the_bus(bus_dir):
+    """A client that hung up is dropped when the delivery to it fails, and again seen readable (EOF)
+    in the same round: the bus must carry on."""
+    srv = BusServer("t", 500_000)
+    srv.open()
+    try:
+        gone = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        gone.connect(str(srv.path))
+        srv._accept()
+        gone.close()
+        now = time.monotonic()
+        srv.medium.submit(now, frame(0x201), None)
+        srv.medium.try_start(now)
+        time.sleep(0.002)  # the frame has ended; the hung-up client is readable
+        srv.serve(duration=0.01)
+        assert srv.clients == [] and srv.medium.stats.frames == 1
+    finally:
+        srv.close()
+
+
 def test_garbage_from_a_client_does_not_kill_the_bus(server):
     raw = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     raw.connect(str(socket_path("t")))
@@ -301,3 +321,18 @@ def test_master_with_an_unknown_interface_is_a_clear_error(bus_dir):
                              "--channel", "x", "--duration", "1"], capture_output=True, text=True, timeout=60)
     assert result.returncode == 2 and "cannot open CAN bus nosuchcan:x" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_a_received_frame_gets_its_bus_time_as_node_time():
+    """Live, as in the simulator, a node sees a frame at its end-of-frame time, not when it was read."""
+    from hil.live.runner import NodeRunner
+    from hil.node import Node
+
+    epoch = time.monotonic() - 10.0
+    runner = NodeRunner(Node(), {}, epoch)
+    now = runner.now()
+    wall = lambda node_t: node_t + epoch + (time.time() - time.monotonic())  # noqa: E731
+    assert runner.frame_time(can.Message(timestamp=wall(now - 0.0003)), now) == pytest.approx(now - 0.0003, abs=5e-5)
+    assert runner.frame_time(can.Message(timestamp=wall(now + 0.5)), now) == now  # not in the future
+    assert runner.frame_time(can.Message(timestamp=wall(now - 5.0)), now) == now  # stale or another clock
+    assert runner.frame_time(can.Message(timestamp=0.0), now) == now  # no timestamp

@@ -131,8 +131,8 @@ class BusServer:
                     self._accept()
                 elif sock is self.bridge:
                     self._read_bridge(now)
-                else:
-                    self._read(self._by_sock[sock], now)
+                elif (client := self._by_sock.get(sock)) is not None:  # not dropped in this round
+                    self._read(client, now)
             self._advance(time.monotonic())
 
     def _advance(self, now: float) -> None:

@@ -3,8 +3,10 @@
 The node's time is ``time.monotonic() - epoch`` (CLOCK_MONOTONIC is the same in every process of
 the machine, so all processes of a run share one clock). Frames are read with `select` on the
 buses' file descriptors where the interface has one (the emulated bus, SocketCAN), else with one
-reader thread per bus. Every timer wake-up's lateness is recorded; one later than
-`deadline_tolerance` is a deadline miss.
+reader thread per bus. A frame is handed to the node with its bus timestamp as the time (converted
+to node time; the time of reading where the timestamp is missing or implausible), as the simulator
+does. Every timer wake-up's lateness is recorded; one later than `deadline_tolerance` is a deadline
+miss.
 """
 
 from __future__ import annotations
@@ -26,17 +28,23 @@ from hil.node import Node
 @dataclass
 class RunnerStats:
     lateness: list[float] = field(default_factory=list)  # s, timer wake-ups after their deadline
+    timer_cpu: list[float] = field(default_factory=list)  # s of CPU per timer wake-up handled
+    frame_cpu: list[float] = field(default_factory=list)  # s of CPU per frame received (logging included)
     deadline_misses: int = 0
     sent: int = 0
     received: int = 0
     send_errors: int = 0
 
     def summary(self) -> dict:
-        late = np.array(self.lateness) * 1e6 if self.lateness else np.zeros(1)
-        return {"timer_lateness_us": {"p50": float(np.percentile(late, 50)), "p99": float(np.percentile(late, 99)),
-                                      "max": float(late.max())},
+        return {"timer_lateness_us": _percentiles(self.lateness),
+                "timer_cpu_us": _percentiles(self.timer_cpu), "frame_cpu_us": _percentiles(self.frame_cpu),
                 "deadline_misses": self.deadline_misses, "sent": self.sent, "received": self.received,
                 "send_errors": self.send_errors}
+
+
+def _percentiles(seconds: list[float]) -> dict[str, float]:
+    us = np.array(seconds) * 1e6 if seconds else np.zeros(1)
+    return {"p50": float(np.percentile(us, 50)), "p99": float(np.percentile(us, 99)), "max": float(us.max())}
 
 
 class NodeRunner:
@@ -59,6 +67,7 @@ class NodeRunner:
         self.error: Exception | None = None
         self._stop = threading.Event()
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._wall_offset = time.time() - time.monotonic()  # frame timestamps are on the wall clock
         self._fds = {}
         for channel, bus in buses.items():
             filters = node.acceptance_filters(channel)
@@ -72,6 +81,11 @@ class NodeRunner:
 
     def now(self) -> float:
         return time.monotonic() - self.epoch
+
+    def frame_time(self, msg: can.Message, now: float) -> float:
+        """Node time of a received frame: its bus timestamp if that lies in the last second, else now."""
+        t = (msg.timestamp or 0.0) - self._wall_offset - self.epoch
+        return min(t, now) if now - 1.0 < t else now
 
     def install_signal_handlers(self) -> None:
         def handler(signum, frame):
@@ -94,6 +108,7 @@ class NodeRunner:
                 self.stats.send_errors += 1
 
     def _deliver(self, channel: str, msg: can.Message) -> None:
+        cpu = time.thread_time()
         msg.channel = channel
         if self.frame_log is not None:
             self.frame_log(channel, msg)
@@ -101,9 +116,10 @@ class NodeRunner:
             self._echoed_on[channel] += 1
             return  # the echo of our own frame: logged, not an input
         self.stats.received += 1
-        self._send(self.node.on_frame(self.now(), msg))
+        self._send(self.node.on_frame(self.frame_time(msg, self.now()), msg))
         if self.after_step is not None:
             self.after_step()
+        self.stats.frame_cpu.append(time.thread_time() - cpu)
 
     def _reader(self, channel: str, bus: can.BusABC) -> None:
         while not self._stop.is_set():
@@ -169,9 +185,11 @@ class NodeRunner:
                     self.stats.lateness.append(late)
                     if late > self.deadline_tolerance:
                         self.stats.deadline_misses += 1
+                    cpu = time.thread_time()
                     self._send(node.on_timer(now))
                     if self.after_step is not None:
                         self.after_step()
+                    self.stats.timer_cpu.append(time.thread_time() - cpu)
                     continue
                 timeout = min(wake - now, until - now, 0.05)
                 if fds:
