@@ -3,9 +3,12 @@
     .venv/bin/python benchmarks/bench_live.py                 # 30 s at 1200 msg/s + agreement runs
     .venv/bin/python benchmarks/bench_live.py --duration 10   # shorter
 
+0. The machine's floor: how late a process wakes from a 400 us sleep with nothing else running
+   (at the emulated bus's priority), and the CPU of one control-law evaluation with warm caches and
+   right after the caches were evicted (as when 11 processes share 2 cores).
 1. `hil up` on the paper-robot scenario (500 kbit/s, answers, 300 us turnaround) at 1200 commands/s
    for `--duration` s: achieved rate, deadline misses, frames lost (commands without an answer),
-   timing error against the model (p50/p99/max) and CPU per process.
+   timing error against the model (p50/p99/max) and CPU per process over the task.
 2. The force task live and simulated (same scenario, master on state frames in both) at 450 and
    1200 msg/s: RMSD and achieved rate side by side.
 Reports figures; asserts nothing. Uses the per-user socket directory: no other hil up may run.
@@ -15,17 +18,60 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import platform
+import select
 import statistics
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
+import numpy as np
+
 from hil import scenario
+from hil.assemble import build_nodes
+from hil.live.realtime import raise_priority, tighten_timer_slack
 from hil.simrun import simulate
 from hil.sweep import apply_overrides
+
+
+def _timer_floor() -> None:
+    tighten_timer_slack()
+    got = raise_priority("bus")
+    late = []
+    for _ in range(3000):
+        t = time.monotonic() + 0.0004
+        select.select([], [], [], max(0.0, t - time.monotonic()))
+        late.append(time.monotonic() - t)
+    p50, p99, worst = np.percentile(np.array(late) * 1e6, [50, 99, 100])
+    print(f"  timer wake-up lateness, idle machine ({got}): p50 {p50:.0f} us, p99 {p99:.0f} us, "
+          f"max {worst:.0f} us", flush=True)
+
+
+def machine_floor() -> None:
+    """Wake-up lateness of a 400 us select() sleep at the bus's priority (in a child process, so that
+    this one and the runs it starts keep their ordinary scheduling); control-law CPU."""
+    child = multiprocessing.get_context("fork").Process(target=_timer_floor)
+    child.start()
+    child.join()
+    nodes = build_nodes(scenario.load("paper-robot"), "force", "E", 450.0)
+    law, q = nodes.master.law, nodes.master.estimator.positions(0.0)
+    junk = np.ones(2 * 1024 * 1024)  # 16 MB, more than the caches
+    warm, cold = [], []
+    for _ in range(2000):
+        t0 = time.thread_time()
+        law(1.0, q, 5.0, 0.1)
+        warm.append(time.thread_time() - t0)
+    for _ in range(500):
+        junk += 1.0
+        t0 = time.thread_time()
+        law(1.0, q, 5.0, 0.1)
+        cold.append(time.thread_time() - t0)
+    print(f"  control law (Jacobian, solve, limits) CPU: {np.median(warm) * 1e6:.0f} us with warm caches, "
+          f"{np.median(cold) * 1e6:.0f} us right after evicting them (medians)")
 
 
 def hil_up(out: Path, rate: float, duration: float, scheme: str = "E") -> dict:
@@ -47,6 +93,8 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3, help="live runs per agreement rate (median reported)")
     args = parser.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
+    print("\nmachine floor:")
+    machine_floor()
     with tempfile.TemporaryDirectory() as tmp:
         m = hil_up(Path(tmp) / "load", 1200, args.duration)
         err = m["timing_error_us"]
@@ -55,7 +103,10 @@ def main() -> None:
               f"frames lost {m['frames_lost']}, bus load {m['bus_load']:.1%}")
         print(f"  timing error vs model: p50 {err['p50']:.0f} us, p99 {err['p99']:.0f} us, max {err['max']:.0f} us")
         print(f"  master timer lateness: {json.dumps(m['master_timer_lateness_us'])}")
-        print("  CPU per process (% of one core): " + ", ".join(f"{k} {v}" for k, v in m["cpu_percent"].items()))
+        print(f"  master CPU per slot wake-up: {json.dumps(m['master_timer_cpu_us'])}, "
+              f"per frame received: {json.dumps(m['master_frame_cpu_us'])}")
+        print("  CPU per process over the task (% of one core): "
+              + ", ".join(f"{k} {v}" for k, v in m["cpu_percent"].items()))
 
         s = apply_overrides(scenario.load("paper-robot"), [("master", "state", "frames")])
         print(f"\nlive vs simulated, force task, scheme E, {args.agreement_duration:g} s "
