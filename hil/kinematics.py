@@ -11,6 +11,8 @@ p = (x, y, z, alpha, beta, gamma, phi):
 
 The Jacobian is analytic: Pinocchio's frame Jacobians (LOCAL_WORLD_ALIGNED) for positions and the
 angular velocity, the Euler-rate map for the angles, and the chain rule through atan2 for phi.
+`task_many` evaluates p for many configurations at once (the simulator's truth samples, after a
+run): the same joint chain, read from the Pinocchio model, in vectorised numpy.
 Any URDF with 7 revolute joints loads the same way; name its tool, shoulder, elbow and wrist frames.
 """
 
@@ -32,14 +34,6 @@ def rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
     return pin.rpy.rpyToMatrix(roll, pitch, yaw)
 
 
-def zyx_angles(rot: np.ndarray) -> np.ndarray:
-    """(alpha, beta, gamma) with rot = Rz(gamma) Ry(beta) Rx(alpha)."""
-    beta = math.atan2(-rot[2, 0], math.hypot(rot[2, 1], rot[2, 2]))
-    alpha = math.atan2(rot[2, 1], rot[2, 2])
-    gamma = math.atan2(rot[1, 0], rot[0, 0])
-    return np.array([alpha, beta, gamma])
-
-
 def euler_rate_inverse(angles: np.ndarray) -> np.ndarray:
     """E^-1: (alpha_dot, beta_dot, gamma_dot) = E^-1 @ omega (singular at beta = +-pi/2)."""
     _, beta, gamma = angles
@@ -52,17 +46,6 @@ def euler_rate_matrix(angles: np.ndarray) -> np.ndarray:
     _, beta, gamma = angles
     cb, sb, cg, sg = math.cos(beta), math.sin(beta), math.cos(gamma), math.sin(gamma)
     return np.array([[cg * cb, -sg, 0.0], [sg * cb, cg, 0.0], [-sb, 0.0, 1.0]])
-
-
-def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product along the last axis of 3-vectors (broadcasting); faster than np.cross here."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = a1 * b2 - a2 * b1
-    out[..., 1] = a2 * b0 - a0 * b2
-    out[..., 2] = a0 * b1 - a1 * b0
-    return out
 
 
 def wrap_angle(x):

@@ -91,7 +91,10 @@ _CRC_TABLE = _crc_table()
 # Bit stuffing as a state machine: the state is the current run, (bit << 3) | length with length
 # 1..4 (a run reaching 5 gets a stuff bit, the complement, which starts the next run at length 1).
 def _stuff_step(state: int, value: int, width: int) -> tuple[int, int]:
-    """(state, stuff bits) after feeding `width` bits of `value`, most significant first."""
+    """(state, stuff bits) after feeding `width` bits of `value`, most significant first.
+
+    The rule of `count_stuff_bits`, resumable from a state; it only builds the tables, and
+    `count_stuff_bits` stays the independent reference the fast path is tested against."""
     bit, length = state >> 3, state & 7
     stuffed = 0
     for i in range(width - 1, -1, -1):

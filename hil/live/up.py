@@ -269,11 +269,8 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
 
 def _own_cpu_percent(sup) -> float | None:
     """This process's CPU (the supervisor and its truth recorder), over the run."""
-    import resource
-
-    usage = resource.getrusage(resource.RUSAGE_SELF)
     wall = max((c.wall_s for c in sup.children), default=0.0)
-    return round(100 * (usage.ru_utime + usage.ru_stime) / wall, 1) if wall else None
+    return round(100 * process_cpu_s() / wall, 1) if wall else None
 
 
 def _task_cpu_percent(marks) -> dict[str, float | None] | None:

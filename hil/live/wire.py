@@ -70,9 +70,9 @@ def socket_path(channel: str) -> Path:
     return socket_dir() / f"{channel}.sock"
 
 
-def pack(msg: can.Message, own: bool = False) -> bytes:
+def pack(msg: can.Message) -> bytes:
     flags = ((FLAG_EXTENDED if msg.is_extended_id else 0) | (FLAG_REMOTE if msg.is_remote_frame else 0)
-             | (FLAG_ERROR if msg.is_error_frame else 0) | (FLAG_OWN if own else 0))
+             | (FLAG_ERROR if msg.is_error_frame else 0))
     return RECORD.pack(msg.timestamp or 0.0, msg.arbitration_id, flags, msg.dlc, bytes(msg.data).ljust(8, b"\0"))
 
 
