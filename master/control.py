@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import eigenpy
 import numpy as np
 
 from hil.kinematics import ArmModel, wrap_angle
@@ -53,7 +54,9 @@ class ControlLaw:
                  integral: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """(u, J): joint velocity command and the Jacobian it was computed with."""
         p, jac = self.arm.jacobian(q)
-        u = np.linalg.solve(jac, self.desired_task_velocity(t, p, force, integral))
+        # LU with partial pivoting (Eigen's, as LAPACK's gesv; a third of numpy.linalg.solve's call
+        # cost): a singular J gives a non-finite u, which the master turns into a stop with a fault
+        u = eigenpy.PartialPivLU(jac).solve(self.desired_task_velocity(t, p, force, integral))
         ratio = (np.abs(u) / self.max_velocity).max()
         if ratio > 1.0:
             u = u / ratio

@@ -220,8 +220,9 @@ class MasterNode(Node):
                 self.stop(now, None)
             else:
                 out.append(self._run_slot(self._next_slot))
-                self._slot += 1
-                self._next_slot = self._slot * self.slot_period
+                if self.phase == "run":  # the slot may have stopped the arm (a non-finite command)
+                    self._slot += 1
+                    self._next_slot = self._slot * self.slot_period
         if self._queue and now >= self._next_queued:
             out.append(self._queue.pop(0))
             self._next_queued = now + self.config.bringup_period if self._queue else math.inf

@@ -84,3 +84,21 @@ def test_a_free_motion_task_gives_the_same_result_without_the_sensor():
     assert [c._replace(force=0.0) for c in without.choices] == [c._replace(force=0.0) for c in with_sensor.choices]
     np.testing.assert_array_equal(without.series["err"], with_sensor.series["err"])
     assert simulate(SIM, "force", "E", 300, duration=0.2).nodes.sensor is not None
+
+
+def test_a_singular_jacobian_stops_the_arm_with_a_fault_not_a_crash(monkeypatch):
+    from hil.kinematics import ArmModel
+
+    real = ArmModel.jacobian
+    calls = {"n": 0}
+
+    def jacobian(self, q):
+        p, jac = real(self, q)
+        calls["n"] += 1
+        if calls["n"] > 100:  # after start-up (the inverse kinematics of the start pose uses it too)
+            jac[6] = 0.0
+        return p, jac
+
+    monkeypatch.setattr(ArmModel, "jacobian", jacobian)
+    m = simulate(SIM, "line", "E", 400, duration=0.5).metrics
+    assert m["fault"] is not None and "non-finite command" in m["fault"]
