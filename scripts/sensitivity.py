@@ -1,6 +1,6 @@
 """How sensitive are the paper's results to the choices it did not fix? Writes docs/sensitivity.md.
 
-    .venv/bin/python scripts/sensitivity.py            # a few minutes on 2 cores
+    .venv/bin/python scripts/sensitivity.py            # about 2 minutes on 2 cores
 
 For each variation of one choice (joint acceleration, force gains, position gain) it sweeps the force
 task over a grid of rates for every scheme, and reports each scheme's lowest stable rate and its
