@@ -239,7 +239,7 @@ def test_hil_up_runs_the_arm_as_processes_and_a_python_can_bus_can_listen(bus_di
 
 def test_a_child_that_dies_stops_the_run(bus_dir, tmp_path):
     proc = run_up(tmp_path / "run", "--task", "line", "--scheme", "B", "--rate", "300", "--duration", "6",
-                  "--startup", "3")
+                  "--startup", "3", "--priority", "none")
     pid = None
     for line in proc.stdout:
         m = re.search(r"started joint3 \(pid (\d+)\)", line)
@@ -253,6 +253,9 @@ def test_a_child_that_dies_stops_the_run(bus_dir, tmp_path):
     assert proc.returncode not in (0, None)
     assert "joint3 exited with code -9" in stderr + stdout
     assert not socket_path("arm").exists()
+    # --priority reaches every emulated device and bus
+    for name in ("bus-arm", "bus-sensor", "joint1", "sensor"):
+        assert "priority unchanged" in (tmp_path / "run" / "logs" / f"{name}.log").read_text()
 
 
 def test_bridge_mirrors_frames_both_ways(server, bus_dir):
