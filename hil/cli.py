@@ -343,8 +343,10 @@ def master_cmd(scenario_name, task, scheme, rate, duration, interface, channel, 
 @click.option("--bridge", default=None, metavar="INTERFACE:CHANNEL",
               help="Mirror the arm bus onto a python-can bus with its timing, e.g. socketcan:vcan0.")
 @priority_option
+@click.option("--pin-master/--no-pin-master", default=True, show_default=True,
+              help="Give the master a CPU of its own (the last one allowed), the rest to everything else.")
 @user_errors
-def up(scenario_name, task, scheme, rate, duration, startup, out, bridge, priority) -> None:
+def up(scenario_name, task, scheme, rate, duration, startup, out, bridge, priority, pin_master) -> None:
     """Run the emulated arm: buses, 7 joints, the sensor and the master, each its own process."""
     from hil.live.up import up as run_up
 
@@ -353,7 +355,7 @@ def up(scenario_name, task, scheme, rate, duration, startup, out, bridge, priori
         click.echo("note: live, the master knows only what the state frames tell it "
                    "(master.state = \"ideal\" is for simulation)")
     result = run_up(s, scenario_name, task, scheme.upper(), rate, duration, out, startup, echo=click.echo,
-                    bridge=bridge, priority=priority)
+                    bridge=bridge, priority=priority, pin_master=pin_master)
     m = result.metrics
     if m:
         err = m.get("timing_error_us") or {}

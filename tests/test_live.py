@@ -151,6 +151,15 @@ def test_priority_falls_back_where_the_os_refuses(monkeypatch):
         realtime.raise_priority("bus", "fast")
 
 
+def test_the_master_gets_the_last_cpu_to_itself(monkeypatch):
+    from hil.live import realtime
+
+    monkeypatch.setattr(realtime.os, "sched_getaffinity", lambda pid: {0, 1, 2, 3})
+    assert realtime.master_cpu_split() == ({0, 1, 2}, {3})
+    monkeypatch.setattr(realtime.os, "sched_getaffinity", lambda pid: {5})
+    assert realtime.master_cpu_split() is None  # one CPU: nothing to split
+
+
 def test_a_client_gone_while_a_frame_is_delivered_to_it_does_not_kill_the_bus(bus_dir):
     """A client that hung up is dropped when the delivery to it fails, and again seen readable (EOF)
     in the same round: the bus must carry on."""
@@ -210,6 +219,8 @@ def test_hil_up_runs_the_arm_as_processes_and_a_python_can_bus_can_listen(bus_di
                 break
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 0, stdout + stderr
+    if len(os.sched_getaffinity(0)) >= 2:  # the master was given a CPU of its own
+        assert re.search(r"CPUs: master on \[\d+\], buses, devices and supervisor on \[", stdout), stdout
     seen = {m.arbitration_id for m in captured}
     assert {*range(0x201, 0x208), *range(0x181, 0x188), 0x080, 0x77F} <= seen  # every joint, SYNC, heartbeat
     metrics = json.loads((out / "metrics.json").read_text())

@@ -11,6 +11,9 @@ Policies:
 - "none": unchanged.
 The processes block in select() between events, so they leave the cores to others; Linux's real-time
 throttling (by default 5% of every second kept for ordinary processes) bounds a runaway one.
+
+CPU placement (`hil up`, on by default): the master gets a CPU of its own and everything else shares
+the others, so that the emulated hardware does not take the master's core from it between slots.
 """
 
 from __future__ import annotations
@@ -49,3 +52,25 @@ def raise_priority(role: str, policy: str = "realtime") -> str:
         except (PermissionError, OSError, AttributeError):
             return "priority unchanged (raising it needs root or CAP_SYS_NICE)"
     return "priority unchanged"
+
+
+def master_cpu_split() -> tuple[set[int], set[int]] | None:
+    """(CPUs for the emulated hardware, CPU for the master) out of those this process may use: the
+    master gets the last one to itself, the rest go to the buses, devices and supervisor. None with
+    fewer than two CPUs, or where the OS has no CPU affinity."""
+    try:
+        allowed = sorted(os.sched_getaffinity(0))
+    except AttributeError:
+        return None
+    if len(allowed) < 2:
+        return None
+    return set(allowed[:-1]), {allowed[-1]}
+
+
+def pin(pid: int, cpus: set[int]) -> bool:
+    """Restrict a process (0: this one) to `cpus`; False where the OS refuses."""
+    try:
+        os.sched_setaffinity(pid, cpus)
+        return True
+    except (AttributeError, OSError):
+        return False

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hil.assemble import arm_codec, arm_model, check_rate, make_task, surface
+from hil.live.realtime import master_cpu_split, pin
 from hil.live.shmplant import SharedPlant
 from hil.live.wire import bus_running, socket_path
 from hil.metrics import is_stable, rmsd, truth_series
@@ -153,7 +154,8 @@ def _sample_truth(plant: SharedPlant, samples: list, epoch: float, duration: flo
 
 
 def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, duration: float | None, out: Path,
-       startup: float = 4.0, echo=print, bridge: str | None = None, priority: str = "realtime") -> UpResult:
+       startup: float = 4.0, echo=print, bridge: str | None = None, priority: str = "realtime",
+       pin_master: bool = True) -> UpResult:
     """Run the arm; return the exit code and the metrics (also written to out/metrics.json)."""
     codec = arm_codec(s)
     check_rate(s, codec, rate)
@@ -170,6 +172,10 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
     plant_name = f"canarm-hil-{os.getpid()}"
     plant = SharedPlant(plant_name, len(s.joints.node_ids), create=True)
     sup = Supervisor(echo)
+    placement = master_cpu_split() if pin_master else None
+    previous_cpus = os.sched_getaffinity(0) if placement else None
+    if placement and not pin(0, placement[0]):  # the children inherit it; the master is moved after
+        placement = None
     stop_recorder = threading.Event()
     interrupted = False
     failure: Child | None = None
@@ -208,6 +214,8 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
         master = sup.spawn("master", ["master", *common, "--task", task, "--scheme", scheme, "--rate", repr(rate),
                                       "--duration", repr(duration), "--out", str(out), "--channel", "arm",
                                       "--sensor-channel", "sensor"], logdir)
+        if placement and pin(master.proc.pid, placement[1]):
+            echo(f"  CPUs: master on {sorted(placement[1])}, buses, devices and supervisor on {sorted(placement[0])}")
         samples: list = []
         sampler = threading.Thread(target=_sample_truth, args=(plant, samples, epoch, duration, s.sample_period,
                                                                 stop_recorder), daemon=True)
@@ -247,6 +255,8 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
     finally:
         signal.signal(signal.SIGINT, previous_handler)
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        if previous_cpus:
+            pin(0, previous_cpus)
         stop_recorder.set()
         for child in sup.children:
             if child.returncode is None:
