@@ -2,8 +2,8 @@
 
 Each step advances the clock to the earliest of: a frame ending on a medium, a node's wake-up. At
 one instant, frames are delivered first (in medium order), then due timers fire (in node order),
-then every idle medium starts its arbitration winner. Nothing depends on
-the wall clock or on hash order, so a scenario and seed give bit-identical results.
+then every idle medium starts its arbitration winner. Nothing depends on the wall clock or on hash
+order, so a scenario and seed give bit-identical results.
 """
 
 from __future__ import annotations

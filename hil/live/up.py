@@ -172,10 +172,9 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
     plant_name = f"canarm-hil-{os.getpid()}"
     plant = SharedPlant(plant_name, len(s.joints.node_ids), create=True)
     sup = Supervisor(echo)
+    # CPU placement waits until just before the task: start-up (imports, bring-up) uses every core
     placement = master_cpu_split() if pin_master else None
     previous_cpus = os.sched_getaffinity(0) if placement else None
-    if placement and not pin(0, placement[0]):  # the children inherit it; the master is moved after
-        placement = None
     stop_recorder = threading.Event()
     interrupted = False
     failure: Child | None = None
@@ -214,8 +213,6 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
         master = sup.spawn("master", ["master", *common, "--task", task, "--scheme", scheme, "--rate", repr(rate),
                                       "--duration", repr(duration), "--out", str(out), "--channel", "arm",
                                       "--sensor-channel", "sensor"], logdir)
-        if placement and pin(master.proc.pid, placement[1]):
-            echo(f"  CPUs: master on {sorted(placement[1])}, buses, devices and supervisor on {sorted(placement[0])}")
         samples: list = []
         sampler = threading.Thread(target=_sample_truth, args=(plant, samples, epoch, duration, s.sample_period,
                                                                 stop_recorder), daemon=True)
@@ -227,6 +224,9 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
         cpu_marks = []  # CPU snapshots at task time 0 and at the end of the task: the steady state
         while master.returncode is None:
             t = time.monotonic() - epoch
+            if placement is not None and t >= -0.25:
+                _place(sup, master, placement, echo)
+                placement = None
             if len(cpu_marks) < 2 and t >= (0.0 if not cpu_marks else duration):
                 cpu_marks.append(sup.cpu_snapshot())
             if interrupted:
@@ -275,6 +275,18 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
     if master.returncode not in (0, None) and not interrupted:
         return UpResult(code, metrics, f"master exited with code {master.returncode}: {master.last_error()}")
     return UpResult(code, metrics, "interrupted" if interrupted else "")
+
+
+def _place(sup: Supervisor, master: Child, placement: tuple[set[int], set[int]], echo) -> None:
+    """The master on its own CPU, every other child and this process on the rest."""
+    hardware, own = placement
+    moved = pin(master.proc.pid, own)
+    for child in sup.children:
+        if child is not master and child.returncode is None:
+            moved = pin(child.proc.pid, hardware) and moved
+    moved = pin(0, hardware) and moved
+    echo(f"  CPUs: master on {sorted(own)}, buses, devices and supervisor on {sorted(hardware)}"
+         + ("" if moved else " (not every process could be moved)"))
 
 
 def _own_cpu_percent(sup) -> float | None:
