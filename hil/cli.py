@@ -13,6 +13,7 @@ import click
 from hil import scenario as scenarios
 from hil.assemble import RateError
 from hil.kinematics import KinematicsError
+from hil.live.realtime import POLICIES
 from hil.protocol import ProtocolError
 from hil.scenario import ScenarioError
 from master.schedulers import SCHEMES
@@ -232,7 +233,7 @@ def bus_options(prefix: str = "", what: str = "the bus"):
 epoch_option = click.option("--epoch", type=float, default=None,
                             help="Task time 0 on CLOCK_MONOTONIC (hil up sets it; default: now + 1 s).")
 plant_option = click.option("--plant", default=None, help="Shared-memory plant state name (hil up sets it).")
-priority_option = click.option("--priority", type=click.Choice(["realtime", "nice", "none"]), default="realtime",
+priority_option = click.option("--priority", type=click.Choice(POLICIES), default="realtime",
                                show_default=True,
                                help="Scheduling of the emulated hardware: SCHED_FIFO (falls back to nice -10, "
                                     "then unchanged, where not permitted), nice -10, or unchanged.")
