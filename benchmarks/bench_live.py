@@ -4,8 +4,9 @@
     .venv/bin/python benchmarks/bench_live.py --duration 10   # shorter
 
 0. The machine's floor: how late a process wakes from a 400 us sleep with nothing else running
-   (at the emulated bus's priority), and the CPU of one control-law evaluation with warm caches and
-   right after the caches were evicted (as when 11 processes share 2 cores).
+   (at the emulated bus's priority) and what one sleep and wake-up costs in CPU, and the CPU of one
+   control-law evaluation with warm caches and right after the caches were evicted (as when 11
+   processes share 2 cores).
 1. `hil up` on the paper-robot scenario (500 kbit/s, answers, 300 us turnaround) at 1200 commands/s
    for `--duration` s: achieved rate, deadline misses, frames lost (commands without an answer),
    timing error against the model (p50/p99/max) and CPU per process over the task.
@@ -41,14 +42,16 @@ from hil.sweep import apply_overrides
 def _timer_floor() -> None:
     tighten_timer_slack()
     got = raise_priority("bus")
-    late = []
+    late, cpu = [], []
     for _ in range(3000):
         t = time.monotonic() + 0.0004
+        c0 = time.thread_time()
         select.select([], [], [], max(0.0, t - time.monotonic()))
+        cpu.append(time.thread_time() - c0)
         late.append(time.monotonic() - t)
     p50, p99, worst = np.percentile(np.array(late) * 1e6, [50, 99, 100])
     print(f"  timer wake-up lateness, idle machine ({got}): p50 {p50:.0f} us, p99 {p99:.0f} us, "
-          f"max {worst:.0f} us", flush=True)
+          f"max {worst:.0f} us; CPU per sleep and wake-up p50 {np.median(cpu) * 1e6:.0f} us", flush=True)
 
 
 def machine_floor() -> None:
