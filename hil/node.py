@@ -58,6 +58,14 @@ class Node:
         return None
 
     @property
+    def batch_frames(self) -> bool:
+        """True while frames only update state that the node's next timer reads: `on_frame` sends
+        nothing and nothing needs it sooner. A runtime may then hand the node its frames in batches
+        just before that timer, each with its bus time and in order, instead of waking for each one;
+        the node decides the same as with every frame given at once (the master in its run phase)."""
+        return False
+
+    @property
     def finished(self) -> bool:
         """True when the node has nothing more to do (the master, at the end of its run)."""
         return False

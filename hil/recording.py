@@ -32,7 +32,9 @@ def run_metadata(s: Scenario, runtime: str, task: str, scheme: str, rate: float,
 
 
 class MasterStateWriter:
-    """Writes the master's new decisions and events to the log; call `update()` as often as convenient."""
+    """Writes the master's new decisions and events to the log (an McapLog, or the live master's
+    hil.live.logwriter.ProcessLog, which has its writing methods); call `update()` as often as
+    convenient."""
 
     def __init__(self, log: McapLog, master, to_ns: Callable[[float], int]) -> None:
         self.log = log

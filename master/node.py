@@ -145,6 +145,12 @@ class MasterNode(Node):
     def finished(self) -> bool:
         return self.phase == "done"
 
+    @property
+    def batch_frames(self) -> bool:
+        """In the run phase frames only update the estimate, force and heartbeat deadlines that the
+        next slot reads (boot and bring-up answer frames, so they are handled as they come)."""
+        return self.phase == "run"
+
     def next_wakeup(self) -> float:
         if self.phase == "done":
             return math.inf

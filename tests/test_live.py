@@ -220,7 +220,8 @@ def test_hil_up_runs_the_arm_as_processes_and_a_python_can_bus_can_listen(bus_di
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 0, stdout + stderr
     if len(os.sched_getaffinity(0)) >= 2:  # the master was given a CPU of its own
-        assert re.search(r"CPUs: master on \[\d+\], buses, devices and supervisor on \[", stdout), stdout
+        assert re.search(r"CPUs: master on \[\d+\], buses, devices, supervisor and the master's log writer on \[",
+                         stdout), stdout
     seen = {m.arbitration_id for m in captured}
     assert {*range(0x201, 0x208), *range(0x181, 0x188), 0x080, 0x77F} <= seen  # every joint, SYNC, heartbeat
     metrics = json.loads((out / "metrics.json").read_text())
@@ -231,6 +232,8 @@ def test_hil_up_runs_the_arm_as_processes_and_a_python_can_bus_can_listen(bus_di
     assert all(n > 0 for n in metrics["commands_per_joint"])
     assert metrics["sync_frames"] > 0 and metrics["frames"]["arm"] > 0 and metrics["frames"]["sensor"] > 0
     assert set(metrics["timing_error_us"]) == {"p50", "p99", "max"}
+    if os.path.exists(f"/proc/{os.getpid()}/task/{os.getpid()}/children"):  # the log writer is measured too
+        assert metrics["cpu_percent"]["master-mcap-log"] is not None
     per_id = json.loads((out / "bus-arm.json").read_text())["per_id"]
     for joint in range(1, 8):
         assert per_id[f"0x{0x200 + joint:03X}"] > 0 and per_id[f"0x{0x180 + joint:03X}"] > 0

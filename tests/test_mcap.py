@@ -178,7 +178,8 @@ def test_replay_onto_the_emulated_bus_matches_the_log(tmp_path, bus_dir):
     assert "end-of-frame error vs log" in stdout
 
 
-def test_a_master_killed_with_sigkill_leaves_a_log_report_can_read(tmp_path, bus_dir):
+def test_a_master_killed_with_sigkill_leaves_a_finished_log(tmp_path, bus_dir):
+    """The log writer process outlives the master and finishes the file; hil up waits for it."""
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "up", "--task", "force", "--scheme", "E", "--rate",
                              "300", "--duration", "8", "--startup", "3", "--out", str(out)],
@@ -197,12 +198,11 @@ def test_a_master_killed_with_sigkill_leaves_a_log_report_can_read(tmp_path, bus
     assert proc.returncode != 0
     result = subprocess.run([sys.executable, "-m", "hil.cli", "report", str(out / "log.mcap"), "--out",
                              str(tmp_path / "rep")], capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr
-    assert "warning:" in result.stderr and "recovered" in result.stderr
+    assert result.returncode == 0 and result.stderr == "", result.stderr
     log = read_log(out / "log.mcap")
-    assert not log.complete
+    assert log.complete and log.warning is None
     last = max(m.timestamp for _, m in log.frames)
-    assert last >= kill_time - 1.5  # all but about the last second (flushed every second)
+    assert last >= kill_time - 0.5  # all but the master's last batch (about 50 ms)
 
 
 def test_fast_cdr_encoding_equals_the_libraries_encoder(tmp_path):

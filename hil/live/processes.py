@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import json
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,10 +21,16 @@ from hil.assemble import (arm_codec, arm_model, make_joint, make_master, make_se
 from hil.live.realtime import raise_priority, tighten_timer_slack
 from hil.live.runner import NodeRunner
 from hil.live.shmplant import SharedPlant
-from hil.mcaplog import McapLog
+from hil.live.logwriter import ProcessLog
 from hil.recording import MasterStateWriter, run_metadata
 from hil.plant import PlantState
 from hil.scenario import Scenario
+
+
+# The master in its run phase reads its frames in one batch this long before each slot, and again at
+# the slot, instead of waking for each frame (hil.live.runner): at 1200 msg/s, 5 points of a core less
+# and slots as punctual as before (README, Benchmarks). Long enough for a batch's few frames.
+FRAME_BATCH_LEAD = 150e-6
 
 
 class LiveError(RuntimeError):
@@ -129,9 +136,16 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
         def to_ns(t: float) -> int:
             return int(round((unix_epoch + t) * 1e9))
 
-        log = McapLog(out / "log.mcap", run_metadata(s, "live", task_name, scheme, rate, master.config.duration,
-                                                     "UNIX time ns (bus timestamps)", to_ns(0.0)),
-                      {codec.channel: codec.db, scodec.channel: scodec.db}, flush_interval=log_flush)
+        try:
+            log = ProcessLog(out / "log.mcap", run_metadata(s, "live", task_name, scheme, rate,
+                                                            master.config.duration, "UNIX time ns (bus timestamps)",
+                                                            to_ns(0.0)),
+                             {codec.channel: codec.db, scodec.channel: scodec.db}, flush_interval=log_flush)
+        except OSError as exc:
+            for b in buses.values():
+                b.shutdown()
+            raise LiveError(str(exc)) from exc
+        print(f"master: logging every frame to {out / 'log.mcap'} (writer process {log.pid})", flush=True)
         state_writer = MasterStateWriter(log, master, to_ns)
 
     def after_step() -> None:
@@ -142,7 +156,7 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
     runner = NodeRunner(master, buses, epoch, deadline_tolerance=0.25 / rate,
                         on_interrupt=lambda now: master.stop(now, "interrupted"),
                         frame_log=(lambda channel, msg: log.frame(msg, channel)) if log else None,
-                        after_step=after_step)
+                        after_step=after_step, batch_lead=FRAME_BATCH_LEAD)
     runner.install_signal_handlers()
     t_wall = time.monotonic()
     try:
@@ -155,6 +169,9 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
             log.close()
     if out is not None:
         write_master_outputs(master, runner, out, time.monotonic() - t_wall)
+    if log is not None and log.error:
+        print(f"master: {log.error}", file=sys.stderr, flush=True)
+        return 1
     return 0 if master.fault is None else 1
 
 

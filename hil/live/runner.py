@@ -7,6 +7,13 @@ reader thread per bus. A frame is handed to the node with its bus timestamp as t
 to node time; the time of reading where the timestamp is missing or implausible), as the simulator
 does. Every timer wake-up's lateness is recorded; one later than `deadline_tolerance` is a deadline
 miss.
+
+While the node says `batch_frames` (the master in its run phase), a runner given `batch_lead` does
+not wake for each frame: it sleeps until `batch_lead` s before the node's next timer, hands the node
+every frame that has arrived, sleeps until the timer, hands it the few that came meanwhile and fires
+the timer; the frames are logged after the timer's frames are sent. Two wake-ups per timer instead
+of one per frame and timer: on a machine where a wake-up costs tens of microseconds of CPU, that is
+most of the difference (see README, Benchmarks).
 """
 
 from __future__ import annotations
@@ -49,10 +56,12 @@ def _percentiles(seconds: list[float]) -> dict[str, float]:
 
 class NodeRunner:
     def __init__(self, node: Node, buses: dict[str, can.BusABC], epoch: float,
-                 deadline_tolerance: float = 0.001, on_interrupt=None, frame_log=None, after_step=None) -> None:
+                 deadline_tolerance: float = 0.001, on_interrupt=None, frame_log=None, after_step=None,
+                 batch_lead: float | None = None) -> None:
         """`frame_log(channel, frame)` sees every frame received, including the echoes of the node's
         own frames (buses opened with receive_own_messages), which are not given to the node.
-        `after_step()` runs after every handled frame or timer."""
+        `after_step()` runs after every handled frame or timer. `batch_lead`: see the module's doc
+        (None: every frame is handled as it arrives)."""
         self.node = node
         self.frame_log = frame_log
         self.after_step = after_step
@@ -60,6 +69,9 @@ class NodeRunner:
         self.epoch = epoch
         self.deadline_tolerance = deadline_tolerance
         self.on_interrupt = on_interrupt
+        self.batch_lead = batch_lead
+        self._unlogged: list[tuple[str, can.Message]] = []  # frames whose logging waits for the timer
+        self._batching = False
         self.stats = RunnerStats()
         self._sent_on = {channel: 0 for channel in buses}
         self._echoed_on = {channel: 0 for channel in buses}
@@ -111,7 +123,10 @@ class NodeRunner:
         cpu = time.thread_time()
         msg.channel = channel
         if self.frame_log is not None:
-            self.frame_log(channel, msg)
+            if self._batching:
+                self._unlogged.append((channel, msg))
+            else:
+                self.frame_log(channel, msg)
         if not msg.is_rx:
             self._echoed_on[channel] += 1
             return  # the echo of our own frame: logged, not an input
@@ -120,6 +135,11 @@ class NodeRunner:
         if self.after_step is not None:
             self.after_step()
         self.stats.frame_cpu.append(time.thread_time() - cpu)
+
+    def _log_unlogged(self) -> None:
+        for channel, msg in self._unlogged:
+            self.frame_log(channel, msg)
+        self._unlogged.clear()
 
     def _reader(self, channel: str, bus: can.BusABC) -> None:
         while not self._stop.is_set():
@@ -155,6 +175,8 @@ class NodeRunner:
         fds = [fd for _, _, fd in selectable]
         buffered = {bus for _, bus, _ in selectable if hasattr(bus, "pending")}
         ready = set(fds)  # read everything once at start
+        may_batch = self.batch_lead is not None and bool(fds) and not threaded
+        self._batching = False
         self._send(node.start(self.now()))
         interrupt_handled = False
         try:
@@ -187,12 +209,20 @@ class NodeRunner:
                         self.stats.deadline_misses += 1
                     cpu = time.thread_time()
                     self._send(node.on_timer(now))
+                    if self._unlogged:
+                        self._log_unlogged()
                     if self.after_step is not None:
                         self.after_step()
                     self.stats.timer_cpu.append(time.thread_time() - cpu)
+                    self._batching = may_batch and node.batch_frames
                     continue
                 timeout = min(wake - now, until - now, 0.05)
-                if fds:
+                if self._batching:
+                    # sleep without watching the buses: until batch_lead before the timer, then until it
+                    lead_at = wake - self.batch_lead
+                    select.select([], [], [], max(0.0, min(lead_at - now if now < lead_at else wake - now, timeout)))
+                    ready = set(fds)
+                elif fds:
                     wait = max(0.0, timeout) if not threaded else min(max(0.0, timeout), 0.001)
                     ready = set(select.select(fds, [], [], wait)[0])
                 else:
@@ -203,7 +233,9 @@ class NodeRunner:
                     if isinstance(item, Exception):
                         raise item
                     self._deliver(channel, item)
+            self._batching = False
             if self.frame_log is not None:
+                self._log_unlogged()
                 self._drain(selectable)
         except can.CanError as exc:
             self.error = exc

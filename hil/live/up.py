@@ -76,16 +76,57 @@ def process_cpu_s(pid: int | None = None) -> float | None:
         return None
 
 
+def child_processes(pid: int) -> list[tuple[int, str]]:
+    """(pid, name) of a process's children (Linux /proc; [] elsewhere)."""
+    try:
+        pids = [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except (OSError, ValueError):
+        return []
+    out = []
+    for child in pids:
+        try:
+            out.append((child, Path(f"/proc/{child}/comm").read_text().strip()))
+        except OSError:
+            pass
+    return out
+
+
+def process_alive(pid: int) -> bool:
+    """True while a process exists and is not a zombie (Linux /proc)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
 class Supervisor:
     def __init__(self, echo=print) -> None:
         self.children: list[Child] = []
+        self.helpers: dict[int, str] = {}  # pid -> name of the children's own children (the master's log writer)
         self.echo = echo
 
+    def find_helpers(self) -> dict[int, str]:
+        for c in self.children:
+            if c.returncode is None:
+                for pid, comm in child_processes(c.proc.pid):
+                    self.helpers.setdefault(pid, f"{c.name}-{comm}")
+        return self.helpers
+
     def cpu_snapshot(self) -> tuple[float, dict[str, float | None]]:
-        """(monotonic time, CPU seconds so far of every running child and of "supervisor")."""
+        """(monotonic time, CPU seconds so far of every running child, of the children's own children
+        (as "master-mcap-log") and of "supervisor")."""
         cpu = {c.name: process_cpu_s(c.proc.pid) for c in self.children if c.returncode is None}
+        for pid, name in self.find_helpers().items():
+            cpu[name] = process_cpu_s(pid)
         cpu["supervisor"] = process_cpu_s()
         return time.monotonic(), cpu
+
+    def wait_helpers(self, timeout: float = 10.0) -> None:
+        """Wait for the children's children to end: a master that was killed leaves its log writer
+        finishing the file."""
+        end = time.monotonic() + timeout
+        while any(process_alive(pid) for pid in self.helpers) and time.monotonic() < end:
+            time.sleep(0.01)
 
     def spawn(self, name: str, args: list[str], logdir: Path) -> Child:
         child = Child(name, args, logdir / f"{name}.log")
@@ -252,6 +293,7 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
         sampler.join(timeout=1.0)
         sup.stop(nodes)
         sup.stop(buses)
+        sup.wait_helpers()
     finally:
         signal.signal(signal.SIGINT, previous_handler)
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
@@ -284,8 +326,11 @@ def _place(sup: Supervisor, master: Child, placement: tuple[set[int], set[int]],
     for child in sup.children:
         if child is not master and child.returncode is None:
             moved = pin(child.proc.pid, hardware) and moved
+    for pid in sup.find_helpers():  # the master's log writer is not part of its control loop
+        moved = pin(pid, hardware) and moved
     moved = pin(0, hardware) and moved
-    echo(f"  CPUs: master on {sorted(own)}, buses, devices and supervisor on {sorted(hardware)}"
+    echo(f"  CPUs: master on {sorted(own)}, buses, devices, supervisor and the master's log writer on "
+         f"{sorted(hardware)}"
          + ("" if moved else " (not every process could be moved)"))
 
 

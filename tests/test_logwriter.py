@@ -1,0 +1,141 @@
+"""The live master's log writer process: same log as an in-process McapLog, survives a killed master."""
+
+import os
+import random
+import signal
+import socket
+import time
+
+import pytest
+
+from hil.live.logwriter import ProcessLog, _RecordReader
+from hil.mcaplog import LogError, McapLog, read_log
+from tests.test_mcap import CODEC, frames, same
+
+META = {"task": "force", "scheme": "E"}
+
+
+def feed(log, msgs):
+    for k, m in enumerate(msgs):
+        log.frame(m, "arm" if k % 3 else "sensor")
+        if k % 10 == 0:
+            log.master_state(int((1000 + k * 1e-3) * 1e9), k * 1e-3, k % 7 + 1, 0.01 * k, 20.0 + k, 1e-3 * k)
+        if k % 97 == 0:
+            log.event(int((1000 + k * 1e-3) * 1e9), k * 1e-3, f"event {k} \u00b5s")
+        log.maybe_flush()
+
+
+def contents(path):
+    got = read_log(path)
+    return got, [(bus, m) for bus, m in got.frames]
+
+
+def test_the_process_log_equals_an_in_process_log(tmp_path):
+    msgs = frames(2000)
+    direct = McapLog(tmp_path / "direct.mcap", META, {"arm": CODEC.db})
+    feed(direct, msgs)
+    direct.close()
+    child = ProcessLog(tmp_path / "child.mcap", META, {"arm": CODEC.db}, batch_bytes=1000)
+    feed(child, msgs)
+    child.close()
+    assert child.error is None and child.frames == 2000
+    a, fa = contents(tmp_path / "direct.mcap")
+    b, fb = contents(tmp_path / "child.mcap")
+    assert b.complete and b.metadata == META
+    assert [bus for bus, _ in fb] == [bus for bus, _ in fa]
+    assert all(same(x, y) for (_, x), (_, y) in zip(fa, fb)) and len(fb) == 2000
+    assert b.states == a.states and len(b.states) == 200
+    assert b.events == a.events and b.events[1] == (0.097, "event 97 \u00b5s")
+
+
+def test_records_split_anywhere_between_reads_parse_the_same():
+    class Sink:
+        def __init__(self):
+            self.calls = []
+
+        def frame(self, msg, bus):
+            self.calls.append(("F", bus, msg.arbitration_id, bytes(msg.data), msg.timestamp))
+
+        def master_state(self, *args):
+            self.calls.append(("S", *args))
+
+        def event(self, *args):
+            self.calls.append(("E", *args))
+
+    class Capture(ProcessLog):  # the parent's packing, without a child
+        def __init__(self):
+            self._buffer = bytearray()
+            self._channels = {}
+            self.frames = 0
+
+        def maybe_flush(self):
+            pass
+
+    packed = Capture()
+    feed(packed, frames(300))
+    data = bytes(packed._buffer)
+    whole = Sink()
+    _RecordReader(whole).feed(data)
+    assert len([c for c in whole.calls if c[0] == "F"]) == 300
+    rng = random.Random(1)
+    for _ in range(20):
+        split, reader = Sink(), None
+        reader = _RecordReader(split)
+        pos = 0
+        while pos < len(data):
+            step = rng.randint(1, 60)
+            reader.feed(data[pos:pos + step])
+            pos += step
+        assert split.calls == whole.calls and reader.pending == b""
+
+
+def test_a_killed_master_leaves_a_finished_log(tmp_path):
+    """The writer ends with its pipe: when the process that fed it dies, the file is still finished."""
+    path = tmp_path / "killed.mcap"
+    pid = os.fork()
+    if pid == 0:  # the "master": logs, hands its records over, dies without closing
+        try:
+            log = ProcessLog(path, META, {"arm": CODEC.db})
+            feed(log, frames(500))
+            log._write()
+            os.kill(os.getpid(), signal.SIGKILL)
+        finally:
+            os._exit(3)
+    _, status = os.waitpid(pid, 0)
+    assert os.WIFSIGNALED(status)
+    got = None
+    for _ in range(1000):  # the orphaned writer finishes on its own
+        try:
+            got = read_log(path)
+        except LogError:  # not written yet
+            got = None
+        if got is not None and got.complete:
+            break
+        time.sleep(0.01)
+    assert got.complete and got.warning is None and len(got.frames) == 500
+
+
+def test_the_writer_does_not_keep_the_masters_bus_connections(tmp_path):
+    ours, theirs = socket.socketpair()
+    log = ProcessLog(tmp_path / "a.mcap", META, {})
+    ours.close()  # the master closes its bus: the peer must see the connection end
+    theirs.settimeout(5.0)
+    assert theirs.recv(1) == b""
+    log.close()
+    theirs.close()
+
+
+def test_an_unwritable_log_is_an_error_with_the_reason(tmp_path):
+    with pytest.raises(OSError, match="MCAP log writer for .*(No such file|not a directory)"):
+        ProcessLog(tmp_path / "missing" / "dir" / "a.mcap", META, {})
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(OSError, match="MCAP log writer"):
+        ProcessLog(tmp_path / "file" / "a.mcap", META, {})
+
+
+def test_a_writer_that_dies_is_reported_and_the_master_runs_on(tmp_path):
+    log = ProcessLog(tmp_path / "a.mcap", META, {"arm": CODEC.db}, batch_bytes=1)
+    os.kill(log.pid, signal.SIGKILL)
+    feed(log, frames(50))  # writes into a pipe nobody reads fail with EPIPE: noted, not raised
+    log.close()
+    assert log.error is not None and ("stopped" in log.error or "exited with code -9" in log.error)
