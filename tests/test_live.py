@@ -353,3 +353,24 @@ def test_a_received_frame_gets_its_bus_time_as_node_time():
     assert runner.frame_time(can.Message(timestamp=wall(now + 0.5)), now) == now  # not in the future
     assert runner.frame_time(can.Message(timestamp=wall(now - 5.0)), now) == now  # stale or another clock
     assert runner.frame_time(can.Message(timestamp=0.0), now) == now  # no timestamp
+
+
+def test_shared_plant_rows_cross_processes_without_tracker_processes():
+    """A joint attaching to the plant block starts no resource-tracker process of its own."""
+    from hil.live.shmplant import SharedPlant
+    from hil.plant import Segment
+
+    name = f"canarm-hil-test-{os.getpid()}"
+    owner = SharedPlant(name, 7, create=True)
+    try:
+        code = (f"import os, sys\nfrom hil.live.shmplant import SharedPlant\nfrom hil.plant import Segment\n"
+                f"p = SharedPlant({name!r}, 7)\np.publish(3, Segment(1.0, 0.5, 0.25, 0.25, 2.0))\n"
+                f"children = open(f'/proc/{{os.getpid()}}/task/{{os.getpid()}}/children').read().split()\n"
+                f"p.close()\nprint(len(children))\n")
+        result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+        assert result.returncode == 0, result.stderr
+        assert result.stdout.strip() == "0" and result.stderr == ""  # no tracker child, no leak warning
+        assert owner.segment(3) == Segment(1.0, 0.5, 0.25, 0.25, 2.0)
+    finally:
+        owner.close()
+    assert not os.path.exists(f"/dev/shm/{name}")  # the creator unlinked it

@@ -18,17 +18,26 @@ from hil.plant import Segment
 COLS = 6  # seq, t0, q0, v0, target, accel
 
 
+def _attach(name: str) -> shared_memory.SharedMemory:
+    """Open an existing block without registering it with a resource tracker: the creator owns (and
+    unlinks) it, and registering would start a tracker process in every joint and the sensor."""
+    try:
+        return shared_memory.SharedMemory(name=name, track=False)  # Python 3.13+
+    except TypeError:
+        pass
+    register = resource_tracker.register
+    resource_tracker.register = lambda *args, **kwargs: None  # Python 3.11, 3.12: no `track` argument
+    try:
+        return shared_memory.SharedMemory(name=name)
+    finally:
+        resource_tracker.register = register
+
+
 class SharedPlant:
     def __init__(self, name: str, n: int = 7, create: bool = False) -> None:
         self.n = n
         size = n * COLS * 8
-        self.shm = shared_memory.SharedMemory(name=name, create=create, size=size)
-        if not create:
-            # the creator owns (and unlinks) the block; stop this process's tracker from doing it too
-            try:
-                resource_tracker.unregister(self.shm._name, "shared_memory")
-            except Exception:
-                pass
+        self.shm = shared_memory.SharedMemory(name=name, create=True, size=size) if create else _attach(name)
         self.rows = np.ndarray((n, COLS), dtype=np.float64, buffer=self.shm.buf)
         if create:
             self.rows[:] = 0.0

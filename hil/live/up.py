@@ -262,13 +262,15 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
             time.sleep(0.01)
         sampler.start()
         last_report = time.monotonic()
-        cpu_marks = []  # CPU snapshots at task time 0 and at the end of the task: the steady state
+        # CPU snapshots at task time 0 and just before the task's end (the master's helpers end with it)
+        cpu_marks = []
+        cpu_end = duration - min(0.1, duration / 10)
         while master.returncode is None:
             t = time.monotonic() - epoch
             if placement is not None and t >= -0.25:
                 _place(sup, master, placement, echo)
                 placement = None
-            if len(cpu_marks) < 2 and t >= (0.0 if not cpu_marks else duration):
+            if len(cpu_marks) < 2 and t >= (0.0 if not cpu_marks else cpu_end):
                 cpu_marks.append(sup.cpu_snapshot())
             if interrupted:
                 echo("hil up: interrupted: stopping the arm")
@@ -341,7 +343,7 @@ def _own_cpu_percent(sup) -> float | None:
 
 
 def _task_cpu_percent(marks) -> dict[str, float | None] | None:
-    """CPU per process, % of one core, between the snapshots at task time 0 and the task's end."""
+    """CPU per process, % of one core, between the snapshots at task time 0 and 0.1 s before its end."""
     if len(marks) < 2:
         return None
     (t0, cpu0), (t1, cpu1) = marks
