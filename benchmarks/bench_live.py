@@ -2,11 +2,13 @@
 
     .venv/bin/python benchmarks/bench_live.py                 # 30 s at 1200 msg/s + agreement runs
     .venv/bin/python benchmarks/bench_live.py --duration 10   # shorter
+    .venv/bin/python benchmarks/bench_live.py --floor-only    # only part 0 (15 s)
 
 0. The machine's floor: how late a process wakes from a 400 us sleep with nothing else running
    (at the emulated bus's priority) and what one sleep and wake-up costs in CPU, and the CPU of one
-   control-law evaluation with warm caches and right after the caches were evicted (as when 11
-   processes share 2 cores).
+   control-law evaluation with warm caches, right after the caches were evicted (as when 12
+   processes share 2 cores), and right after sleeping 100, 400 and 800 us (as the master does
+   between slots).
 1. `hil up` on the paper-robot scenario (500 kbit/s, answers, 300 us turnaround) at 1200 commands/s
    for `--duration` s: achieved rate, deadline misses, frames lost (commands without an answer),
    timing error against the model (p50/p99/max) and CPU per process over the task.
@@ -75,6 +77,16 @@ def machine_floor() -> None:
         cold.append(time.thread_time() - t0)
     print(f"  control law (Jacobian, solve, limits) CPU: {np.median(warm) * 1e6:.0f} us with warm caches, "
           f"{np.median(cold) * 1e6:.0f} us right after evicting them (medians)")
+    after_sleep = []
+    for gap in (0.0001, 0.0004, 0.0008):
+        cpu = []
+        for _ in range(1500):
+            select.select([], [], [], gap)
+            t0 = time.thread_time()
+            law(1.0, q, 5.0, 0.1)
+            cpu.append(time.thread_time() - t0)
+        after_sleep.append(f"{np.median(cpu) * 1e6:.0f} us after {gap * 1e6:.0f} us")
+    print(f"  control law after a sleep (nothing else running): {', '.join(after_sleep)} (medians)")
 
 
 def hil_up(out: Path, rate: float, duration: float, scheme: str = "E") -> dict:
@@ -94,10 +106,13 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=30.0)
     parser.add_argument("--agreement-duration", type=float, default=5.0)
     parser.add_argument("--repeat", type=int, default=3, help="live runs per agreement rate (median reported)")
+    parser.add_argument("--floor-only", action="store_true", help="only the machine's floor (part 0)")
     args = parser.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
     print("\nmachine floor:")
     machine_floor()
+    if args.floor_only:
+        return
     with tempfile.TemporaryDirectory() as tmp:
         m = hil_up(Path(tmp) / "load", 1200, args.duration)
         err = m["timing_error_us"]

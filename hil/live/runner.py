@@ -36,7 +36,7 @@ from hil.node import Node
 class RunnerStats:
     lateness: list[float] = field(default_factory=list)  # s, timer wake-ups after their deadline
     timer_cpu: list[float] = field(default_factory=list)  # s of CPU per timer wake-up handled
-    frame_cpu: list[float] = field(default_factory=list)  # s of CPU per frame received (logging included)
+    frame_cpu: list[float] = field(default_factory=list)  # s of CPU per frame received (and logged, unless batched)
     deadline_misses: int = 0
     sent: int = 0
     received: int = 0

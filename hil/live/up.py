@@ -372,7 +372,7 @@ def _metrics(s, task, task_obj, scheme, rate, duration, out, series, sup, cpu_ma
         "deadline_misses": master.get("deadline_misses"),
         "master_timer_lateness_us": master.get("timer_lateness_us"),
         "master_timer_cpu_us": master.get("timer_cpu_us"),  # CPU per slot / heartbeat wake-up
-        "master_frame_cpu_us": master.get("frame_cpu_us"),  # CPU per frame received, logging included
+        "master_frame_cpu_us": master.get("frame_cpu_us"),  # CPU per frame received (batched: its logging in the slot)
         "fault": master.get("fault"),
         "events": master.get("events", []),
         "bus_load": arm_bus.get("window_bus_load"),
