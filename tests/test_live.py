@@ -333,11 +333,14 @@ def test_ctrl_c_stops_everything_commands_zero_and_closes_the_log(bus_dir, tmp_p
     assert not socket_path("arm").exists()
 
 
-def test_master_with_an_unknown_interface_is_a_clear_error(bus_dir):
+@pytest.mark.parametrize("with_log", [False, True])
+def test_master_with_an_unknown_interface_is_a_clear_error(bus_dir, tmp_path, with_log):
+    out = ["--out", str(tmp_path / "run")] if with_log else []
     result = subprocess.run([sys.executable, "-m", "hil.cli", "master", "--interface", "nosuchcan",
-                             "--channel", "x", "--duration", "1"], capture_output=True, text=True, timeout=60)
+                             "--channel", "x", "--duration", "1", *out], capture_output=True, text=True, timeout=60)
     assert result.returncode == 2 and "cannot open CAN bus nosuchcan:x" in result.stderr
     assert "Traceback" not in result.stderr
+    assert not (tmp_path / "run" / "log.mcap").exists()  # the log writer was stopped, its empty file removed
 
 
 def test_a_received_frame_gets_its_bus_time_as_node_time():

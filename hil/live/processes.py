@@ -124,12 +124,10 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
     q0 = start_configuration(s, arm)
     master = make_master(s, task, scheme, rate, duration, codec, scodec, arm, q0, plant=None,
                          boot_timeout=boot_timeout)
-    # own frames come back as echoes with their bus timestamps, so the log has every frame on the bus
-    buses = {codec.channel: arm_bus.open("arm", s.arm_bus.bitrate, receive_own=True)}
-    if sensor_bus is not None:
-        buses[scodec.channel] = sensor_bus.open("sensor", s.sensor_bus.bitrate, receive_own=True)
     log = state_writer = None
     if out is not None:
+        # the log writer is forked before the buses are opened: it holds no bus connection, and no
+        # thread an interface may start can hold a lock across the fork
         out.mkdir(parents=True, exist_ok=True)
         unix_epoch = time.time() - (time.monotonic() - epoch)  # task time 0 in UNIX time
 
@@ -142,11 +140,22 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
                                                             to_ns(0.0)),
                              {codec.channel: codec.db, scodec.channel: scodec.db}, flush_interval=log_flush)
         except OSError as exc:
-            for b in buses.values():
-                b.shutdown()
             raise LiveError(str(exc)) from exc
         print(f"master: logging every frame to {out / 'log.mcap'} (writer process {log.pid})", flush=True)
         state_writer = MasterStateWriter(log, master, to_ns)
+    # own frames come back as echoes with their bus timestamps, so the log has every frame on the bus
+    buses: dict[str, can.BusABC] = {}
+    try:
+        buses[codec.channel] = arm_bus.open("arm", s.arm_bus.bitrate, receive_own=True)
+        if sensor_bus is not None:
+            buses[scodec.channel] = sensor_bus.open("sensor", s.sensor_bus.bitrate, receive_own=True)
+    except LiveError:
+        for b in buses.values():
+            b.shutdown()
+        if log is not None:  # nothing was run: no log
+            log.close()
+            log.path.unlink(missing_ok=True)
+        raise
 
     def after_step() -> None:
         if state_writer is not None:
