@@ -28,6 +28,7 @@ import select
 import signal
 import struct
 import time
+import traceback
 from pathlib import Path
 
 import can
@@ -65,6 +66,8 @@ class ProcessLog:
             code = 1
             try:
                 code = _child(read_fd, status_w, self.path, metadata, databases, flush_interval)
+            except BaseException:  # noqa: BLE001 - say why on the master's stderr, then exit
+                traceback.print_exc()
             finally:
                 os._exit(code)
         os.close(read_fd)
@@ -76,6 +79,10 @@ class ProcessLog:
             os.close(status_r)
         if status != "ok":
             self._fd_close()
+            try:
+                os.kill(self.pid, signal.SIGKILL)  # if it hangs
+            except ProcessLookupError:
+                pass
             self._reap()
             raise OSError(f"MCAP log writer for {self.path}: {status}")
 
