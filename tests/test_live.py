@@ -267,6 +267,8 @@ def test_a_child_that_dies_stops_the_run(bus_dir, tmp_path):
     assert proc.returncode not in (0, None)
     assert "joint3 exited with code -9" in stderr + stdout
     assert not socket_path("arm").exists()
+    master_log = (tmp_path / "run" / "logs" / "master.log").read_text()
+    assert re.search(r"master: fault: (interrupted|heartbeat lost from joint\(s\) 3)", master_log), master_log
     # --priority reaches every emulated device and bus
     for name in ("bus-arm", "bus-sensor", "joint1", "sensor"):
         assert "priority unchanged" in (tmp_path / "run" / "logs" / f"{name}.log").read_text()

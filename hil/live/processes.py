@@ -178,6 +178,13 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
             log.close()
     if out is not None:
         write_master_outputs(master, runner, out, time.monotonic() - t_wall)
+    if master.fault is not None:
+        print(f"master: fault: {master.fault}", file=sys.stderr, flush=True)
+    else:
+        run = master.log.summary(master.n, master.config.duration)
+        print(f"master: done: {run.scheduled} slots in {master.config.duration:g} s of task time "
+              f"({run.scheduled / master.config.duration:.1f} msg/s), {runner.stats.deadline_misses} late",
+              flush=True)
     if log is not None and log.error:
         print(f"master: {log.error}", file=sys.stderr, flush=True)
         return 1
