@@ -87,11 +87,14 @@ class PlantState:
                 raise RuntimeError(f"joint {i + 1} has published no state")
             t0, q0, v0, target, accel = np.array([(s.t0, s.q0, s.v0, s.target, s.accel) for s in segments]).T
             k = np.maximum(np.searchsorted(t0, times, side="right") - 1, 0)
-            t0, q0, v0, target, accel = t0[k], q0[k], v0[k], target[k], accel[k]
-            dt = times - t0
-            dv = target - v0
-            ramp = np.abs(dv) / accel
-            a = np.where(dv > 0, accel, -accel)
-            q_ramp = q0 + 0.5 * (v0 + target) * ramp
-            out[:, i] = np.where(dt < ramp, q0 + v0 * dt + 0.5 * a * dt * dt, q_ramp + target * (dt - ramp))
+            out[:, i] = segment_positions(times - t0[k], q0[k], v0[k], target[k], accel[k])
         return out
+
+
+def segment_positions(dt, q0, v0, target, accel) -> np.ndarray:
+    """`Segment.at(t0 + dt)[0]` elementwise, for arrays of segment parameters and elapsed times."""
+    dv = target - v0
+    ramp = np.abs(dv) / accel
+    a = np.where(dv > 0, accel, -accel)
+    q_ramp = q0 + 0.5 * (v0 + target) * ramp
+    return np.where(dt < ramp, q0 + v0 * dt + 0.5 * a * dt * dt, q_ramp + target * (dt - ramp))

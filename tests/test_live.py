@@ -14,6 +14,7 @@ import threading
 import time
 
 import can
+import numpy as np
 import pytest
 
 from hil.live.busserver import BusServer
@@ -376,6 +377,15 @@ def test_shared_plant_rows_cross_processes_without_tracker_processes():
         assert result.returncode == 0, result.stderr
         assert result.stdout.strip() == "0" and result.stderr == ""  # no tracker child, no leak warning
         assert owner.segment(3) == Segment(1.0, 0.5, 0.25, 0.25, 2.0)
+        # the recorder's snapshots, evaluated after the run, give what positions() gives at the time
+        from hil.live.up import _truth_positions
+
+        for i in range(7):
+            if i != 3:
+                owner.publish(i, Segment(0.1 * i, 0.2 * i, -0.3 + 0.1 * i, 0.4 - 0.1 * i, 1.0 + i))
+        samples = [(t, owner.snapshot()) for t in (0.05, 0.3, 0.9, 1.2, 2.0)]  # some before a t0
+        times, positions = _truth_positions(samples, 7)
+        assert positions == pytest.approx(np.array([owner.positions(t) for t in times]), abs=1e-15)
     finally:
         owner.close()
     assert not os.path.exists(f"/dev/shm/{name}")  # the creator unlinked it

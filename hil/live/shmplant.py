@@ -58,6 +58,15 @@ class SharedPlant:
             if seq == row[0] and int(seq) % 2 == 0:
                 return Segment(*values)
 
+    def snapshot(self) -> np.ndarray:
+        """(n, 5) copy of every row's segment (t0, q0, v0, target, accel), each row consistent: the
+        cheap way to record the truth (evaluate it later with hil.plant.segment_positions)."""
+        while True:
+            rows = self.rows.copy()
+            seq = rows[:, 0]
+            if np.array_equal(seq, self.rows[:, 0]) and not np.any(seq % 2):
+                return rows[:, 1:]
+
     @property
     def segments(self) -> list[Segment]:
         return [self.segment(i) for i in range(self.n)]

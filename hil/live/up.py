@@ -23,11 +23,14 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from hil.assemble import arm_codec, arm_model, check_rate, make_task, surface
 from hil.live.realtime import master_cpu_split, pin
 from hil.live.shmplant import SharedPlant
 from hil.live.wire import bus_running, socket_path
 from hil.metrics import is_stable, rmsd, truth_series
+from hil.plant import segment_positions
 from hil.scenario import Scenario
 from master.schedulers import make_scheduler
 
@@ -180,16 +183,27 @@ class Supervisor:
                 self.wait_for(child, 1.0)
 
 
+def _truth_positions(samples: list, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(times, positions) from the recorder's (t, segments) samples: each joint's segment at t,
+    evaluated there (at its start if it began after t: a joint publishes at its frame's time)."""
+    if not samples:
+        return np.zeros(0), np.zeros((0, n))
+    times = np.array([t for t, _ in samples])
+    t0, q0, v0, target, accel = np.stack([rows for _, rows in samples]).transpose(2, 0, 1)
+    return times, segment_positions(np.maximum(times[:, None] - t0, 0.0), q0, v0, target, accel)
+
+
 def _sample_truth(plant: SharedPlant, samples: list, epoch: float, duration: float, period: float,
                   stop: threading.Event) -> None:
-    """Read the joints' true positions every `period` during the task (cheap: the task coordinates are
-    computed after the run, so that the recorder takes little CPU from the processes it measures)."""
+    """Copy the joints' motion segments every `period` during the task. Cheap, so that the recorder
+    takes little CPU from the processes it measures: the positions and task coordinates at the
+    sample times are computed after the run (`_truth_positions`, `truth_series`)."""
     while not stop.is_set():
         t = time.monotonic() - epoch
         if t >= duration:
             return
         if t >= 0:
-            samples.append((t, plant.positions(t)))
+            samples.append((t, plant.snapshot()))
         next_t = (math.floor(t / period) + 1) * period
         time.sleep(max(0.0, next_t - (time.monotonic() - epoch)))
 
@@ -312,7 +326,7 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
         message = f"{failure.name} exited with code {failure.returncode}: {failure.last_error() or 'no output'}"
         echo(f"hil up: {message}")
         return UpResult(1, message=message)
-    series = truth_series(arm_model(s), task_obj, surface(s), [t for t, _ in samples], [q for _, q in samples])
+    series = truth_series(arm_model(s), task_obj, surface(s), *_truth_positions(samples, len(s.joints.node_ids)))
     metrics = _metrics(s, task, task_obj, scheme, rate, duration, out, series, sup, cpu_marks)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
     code = 0 if master.returncode == 0 and not interrupted else (130 if interrupted else 1)
