@@ -80,15 +80,25 @@ class PlantState:
         at or before it, evaluated as `Segment.at` does."""
         if self.history is None:
             raise RuntimeError("this plant store keeps no history")
-        times = np.asarray(times, dtype=float)
-        out = np.empty((len(times), len(self.history)))
         for i, segments in enumerate(self.history):
             if not segments:
                 raise RuntimeError(f"joint {i + 1} has published no state")
-            t0, q0, v0, target, accel = np.array([(s.t0, s.q0, s.v0, s.target, s.accel) for s in segments]).T
-            k = np.maximum(np.searchsorted(t0, times, side="right") - 1, 0)
-            out[:, i] = segment_positions(times - t0[k], q0[k], v0[k], target[k], accel[k])
-        return out
+        return positions_from_history([np.array([(s.t0, s.q0, s.v0, s.target, s.accel) for s in segments])
+                                       for segments in self.history], times)
+
+
+def positions_from_history(histories: list[np.ndarray], times) -> np.ndarray:
+    """(len(times), n) positions from each joint's segments in the order published ((m, 5) arrays of
+    t0, q0, v0, target, accel): at each time, the last segment that had started by then."""
+    times = np.asarray(times, dtype=float)
+    out = np.empty((len(times), len(histories)))
+    for i, rows in enumerate(histories):
+        t0, q0, v0, target, accel = np.asarray(rows, dtype=float).reshape(-1, 5).T
+        # a live joint may publish a segment a few microseconds before its predecessor's start (a frame
+        # read after a timer): the search runs on the running maximum, which is t0 itself in simulation
+        k = np.maximum(np.searchsorted(np.maximum.accumulate(t0), times, side="right") - 1, 0)
+        out[:, i] = segment_positions(times - t0[k], q0[k], v0[k], target[k], accel[k])
+    return out
 
 
 def segment_positions(dt, q0, v0, target, accel) -> np.ndarray:

@@ -361,31 +361,70 @@ def test_a_received_frame_gets_its_bus_time_as_node_time():
     assert runner.frame_time(can.Message(timestamp=0.0), now) == now  # no timestamp
 
 
-def test_shared_plant_rows_cross_processes_without_tracker_processes():
-    """A joint attaching to the plant block starts no resource-tracker process of its own."""
-    from hil.live.shmplant import SharedPlant
+def _segments(seed, count):
     from hil.plant import Segment
+
+    rng = np.random.default_rng(seed)
+    t0 = np.cumsum(rng.uniform(1e-4, 3e-3, count)) - 0.1
+    return [Segment(float(t), float(q), float(v), float(g), float(a)) for t, q, v, g, a in
+            zip(t0, rng.normal(0, 1, count), rng.normal(0, 0.3, count), rng.normal(0, 0.3, count),
+                rng.uniform(1, 20, count))]
+
+
+def test_shared_plant_crosses_processes_and_the_recorder_keeps_every_segment():
+    """Joints publish from another process (starting no resource tracker); the recorder's history
+    gives the positions the simulator's plant store gives for the same segments."""
+    from hil.live.shmplant import SharedPlant
+    from hil.live.truth import TruthRecorder
+    from hil.plant import PlantState
 
     name = f"canarm-hil-test-{os.getpid()}"
     owner = SharedPlant(name, 7, create=True)
+    reference = PlantState(7, history=True)
     try:
-        code = (f"import os, sys\nfrom hil.live.shmplant import SharedPlant\nfrom hil.plant import Segment\n"
-                f"p = SharedPlant({name!r}, 7)\np.publish(3, Segment(1.0, 0.5, 0.25, 0.25, 2.0))\n"
-                f"children = open(f'/proc/{{os.getpid()}}/task/{{os.getpid()}}/children').read().split()\n"
-                f"p.close()\nprint(len(children))\n")
+        recorder = TruthRecorder(owner)
+        code = ("import os, sys\nfrom hil.live.shmplant import SharedPlant\nfrom tests.test_live import _segments\n"
+                f"p = SharedPlant({name!r}, 7)\n"
+                "for i in range(7):\n    for seg in _segments(i, 500):\n        p.publish(i, seg)\n"
+                "children = open(f'/proc/{os.getpid()}/task/{os.getpid()}/children').read().split()\n"
+                "p.close()\nprint(len(children))\n")
         result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
         assert result.returncode == 0, result.stderr
         assert result.stdout.strip() == "0" and result.stderr == ""  # no tracker child, no leak warning
-        assert owner.segment(3) == Segment(1.0, 0.5, 0.25, 0.25, 2.0)
-        # the recorder's snapshots, evaluated after the run, give what positions() gives at the time
-        from hil.live.up import _truth_positions
-
         for i in range(7):
-            if i != 3:
-                owner.publish(i, Segment(0.1 * i, 0.2 * i, -0.3 + 0.1 * i, 0.4 - 0.1 * i, 1.0 + i))
-        samples = [(t, owner.snapshot()) for t in (0.05, 0.3, 0.9, 1.2, 2.0)]  # some before a t0
-        times, positions = _truth_positions(samples, 7)
-        assert positions == pytest.approx(np.array([owner.positions(t) for t in times]), abs=1e-15)
+            for seg in _segments(i, 500):
+                reference.publish(i, seg)
+        recorder.stop()  # reads everything published
+        assert recorder.error is None and recorder.segments == 7 * 500
+        times = recorder.sample_times(1.0, 0.001)
+        assert len(times) == 1000 and times[-1] == pytest.approx(0.999)
+        positions = recorder.positions(times)
+        assert np.array_equal(positions, reference.positions_many(times))
+        for k in range(0, 1000, 37):  # each is the segment in force at that time, evaluated there
+            t = times[k]
+            for i, segs in enumerate(reference.history):
+                seg = [x for x in segs if x.t0 <= t][-1]
+                assert positions[k, i] == pytest.approx(seg.at(t)[0], abs=1e-12)
+        assert owner.segments == [segs[-1] for segs in reference.history]
+        late = max(seg.t0 for seg in owner.segments) + 0.01
+        assert owner.positions(late) == pytest.approx(reference.positions(late), abs=1e-15)
     finally:
         owner.close()
     assert not os.path.exists(f"/dev/shm/{name}")  # the creator unlinked it
+
+
+def test_a_recorder_that_falls_a_ring_behind_says_so():
+    from hil.live.shmplant import RING, HistoryLost, SharedPlant
+    from hil.live.truth import TruthRecorder
+
+    plant = SharedPlant(f"canarm-hil-test-lost-{os.getpid()}", 2, create=True)
+    try:
+        for seg in _segments(0, RING + 5):
+            plant.publish(0, seg)
+        with pytest.raises(HistoryLost, match="joint 1"):
+            plant.history(0, 0)
+        recorder = TruthRecorder(plant)
+        recorder.stop()
+        assert recorder.error is not None and "truth recorder: joint 1" in recorder.error
+    finally:
+        plant.close()

@@ -1,9 +1,14 @@
 """The plant-state store in shared memory: the live counterpart of hil.plant.PlantState.
 
-Each joint process writes its own joint's motion segment (t0, q0, v0, target, accel) whenever it
-changes; the sensor process and the supervisor's recorder read all of them. One writer per row, so a
-sequence counter per row (a seqlock) is enough: the writer makes it odd, writes, makes it even; a
-reader retries until it sees the same even value before and after its copy.
+Each joint process appends its joint's motion segments (t0, q0, v0, target, accel) to its own ring
+in the block whenever they change. The sensor process reads every joint's latest segment; `hil up`'s
+recorder copies the new ones every few tens of milliseconds, so that the true positions at every
+sample time are evaluated after the run from the whole history, exactly as in the simulator
+(`positions_from_history`), instead of sampling the block a thousand times a second.
+
+One writer per ring: an entry is written before the ring's count is raised, and a reader that copied
+an entry checks, by reading the count again, that the writer has not come round to it meanwhile.
+This relies on another process seeing the writer's stores in program order, as x86 guarantees.
 Times are seconds since the run's epoch, the same clock as the nodes'.
 """
 
@@ -13,9 +18,14 @@ from multiprocessing import resource_tracker, shared_memory
 
 import numpy as np
 
-from hil.plant import Segment
+from hil.plant import Segment, segment_positions
 
-COLS = 6  # seq, t0, q0, v0, target, accel
+RING = 4096  # segments per joint: a joint changes at most once per command it gets (1200/s at most)
+COLS = 5  # t0, q0, v0, target, accel
+
+
+class HistoryLost(RuntimeError):
+    """The recorder fell more than a ring behind a joint: segments were overwritten unread."""
 
 
 def _attach(name: str) -> shared_memory.SharedMemory:
@@ -26,7 +36,7 @@ def _attach(name: str) -> shared_memory.SharedMemory:
     except TypeError:
         pass
     register = resource_tracker.register
-    resource_tracker.register = lambda *args, **kwargs: None  # Python 3.11, 3.12: no `track` argument
+    resource_tracker.register = lambda *args, **kwargs: None  # Python 3.10-3.12: no `track` argument
     try:
         return shared_memory.SharedMemory(name=name)
     finally:
@@ -36,58 +46,61 @@ def _attach(name: str) -> shared_memory.SharedMemory:
 class SharedPlant:
     def __init__(self, name: str, n: int = 7, create: bool = False) -> None:
         self.n = n
-        size = n * COLS * 8
+        size = (n + n * RING * COLS) * 8
         self.shm = shared_memory.SharedMemory(name=name, create=True, size=size) if create else _attach(name)
-        self.rows = np.ndarray((n, COLS), dtype=np.float64, buffer=self.shm.buf)
+        block = np.ndarray((n + n * RING * COLS,), dtype=np.float64, buffer=self.shm.buf)
+        self.counts = block[:n]  # segments each joint has published (float64: exact up to 2**53)
+        self.ring = block[n:].reshape(n, RING, COLS)
         if create:
-            self.rows[:] = 0.0
-            self.rows[:, 5] = 1.0
+            block[:] = 0.0
         self.creator = create
+        self._rows = np.arange(n)
 
     def publish(self, index: int, segment: Segment) -> None:
-        row = self.rows[index]
-        row[0] += 1.0  # odd: writing
-        row[1:6] = (segment.t0, segment.q0, segment.v0, segment.target, segment.accel)
-        row[0] += 1.0  # even: consistent
+        count = int(self.counts[index])
+        self.ring[index, count % RING] = (segment.t0, segment.q0, segment.v0, segment.target, segment.accel)
+        self.counts[index] = count + 1
+
+    def published(self) -> bool:
+        """True once every joint has written its first segment."""
+        return bool(np.all(self.counts >= 1))
+
+    def latest(self) -> np.ndarray:
+        """(n, 5): every joint's current segment."""
+        while True:
+            counts = self.counts.astype(np.int64)
+            if not counts.all():
+                missing = ", ".join(str(i + 1) for i in np.flatnonzero(counts == 0))
+                raise RuntimeError(f"joint(s) {missing} have published no state")
+            rows = self.ring[self._rows, (counts - 1) % RING]  # a copy
+            if np.all(self.counts - counts < RING - 1):
+                return rows
 
     def segment(self, index: int) -> Segment:
-        row = self.rows[index]
-        while True:
-            seq = row[0]
-            values = row[1:6].copy()
-            if seq == row[0] and int(seq) % 2 == 0:
-                return Segment(*values)
-
-    def snapshot(self) -> np.ndarray:
-        """(n, 5) copy of every row's segment (t0, q0, v0, target, accel), each row consistent: the
-        cheap way to record the truth (evaluate it later with hil.plant.segment_positions)."""
-        while True:
-            rows = self.rows.copy()
-            seq = rows[:, 0]
-            if np.array_equal(seq, self.rows[:, 0]) and not np.any(seq % 2):
-                return rows[:, 1:]
+        return Segment(*self.latest()[index].tolist())
 
     @property
     def segments(self) -> list[Segment]:
-        return [self.segment(i) for i in range(self.n)]
-
-    def published(self) -> bool:
-        """True once every joint has written its row at least once."""
-        return bool(np.all(self.rows[:, 0] >= 2))
-
-    def state(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        q = np.empty(self.n)
-        v = np.empty(self.n)
-        for i in range(self.n):
-            seg = self.segment(i)
-            q[i], v[i] = seg.at(max(t, seg.t0))
-        return q, v
+        return [Segment(*row) for row in self.latest().tolist()]
 
     def positions(self, t: float) -> np.ndarray:
-        return self.state(t)[0]
+        """True joint positions at t (each joint's current segment; at its start if it began after t)."""
+        t0, q0, v0, target, accel = self.latest().T
+        return segment_positions(np.maximum(t - t0, 0.0), q0, v0, target, accel)
+
+    def history(self, index: int, start: int) -> tuple[np.ndarray, int]:
+        """(segments `start` up to now, the count to start from next time) of one joint."""
+        count = int(self.counts[index])
+        if count - start > RING - 1:
+            raise HistoryLost(f"joint {index + 1}: {count - start} segments since the last read, "
+                              f"more than the {RING - 1} the ring keeps")
+        rows = self.ring[index, np.arange(start, count) % RING]
+        if int(self.counts[index]) - start > RING - 1:
+            raise HistoryLost(f"joint {index + 1}: segments overwritten while they were read")
+        return rows, count
 
     def close(self) -> None:
-        del self.rows
+        del self.counts, self.ring
         self.shm.close()
         if self.creator:
             self.shm.unlink()

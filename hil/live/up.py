@@ -6,19 +6,18 @@ process is up and the master's boot-up and enable sequence are done before the t
 Children run in their own session: Ctrl-C reaches only the supervisor, which first interrupts the
 master (it commands the arm to zero and writes its outputs), then stops the joints, the sensor and
 the buses. A child that dies stops the run: the rest are stopped and `hil up` exits non-zero naming
-the child and its last error line. While it runs, a recorder samples the true state from shared
-memory for the metrics, as the simulator's recorder does.
+the child and its last error line. While it runs, a recorder copies the joints' motion segments from
+shared memory (hil.live.truth); the true state at the sample times is evaluated after the run, as
+the simulator does.
 """
 
 from __future__ import annotations
 
 import json
-import math
 import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,9 +27,9 @@ import numpy as np
 from hil.assemble import arm_codec, arm_model, check_rate, make_task, surface
 from hil.live.realtime import master_cpu_split, pin
 from hil.live.shmplant import SharedPlant
+from hil.live.truth import TruthRecorder
 from hil.live.wire import bus_running, socket_path
 from hil.metrics import is_stable, rmsd, truth_series
-from hil.plant import segment_positions
 from hil.scenario import Scenario
 from master.schedulers import make_scheduler
 
@@ -183,31 +182,6 @@ class Supervisor:
                 self.wait_for(child, 1.0)
 
 
-def _truth_positions(samples: list, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """(times, positions) from the recorder's (t, segments) samples: each joint's segment at t,
-    evaluated there (at its start if it began after t: a joint publishes at its frame's time)."""
-    if not samples:
-        return np.zeros(0), np.zeros((0, n))
-    times = np.array([t for t, _ in samples])
-    t0, q0, v0, target, accel = np.stack([rows for _, rows in samples]).transpose(2, 0, 1)
-    return times, segment_positions(np.maximum(times[:, None] - t0, 0.0), q0, v0, target, accel)
-
-
-def _sample_truth(plant: SharedPlant, samples: list, epoch: float, duration: float, period: float,
-                  stop: threading.Event) -> None:
-    """Copy the joints' motion segments every `period` during the task. Cheap, so that the recorder
-    takes little CPU from the processes it measures: the positions and task coordinates at the
-    sample times are computed after the run (`_truth_positions`, `truth_series`)."""
-    while not stop.is_set():
-        t = time.monotonic() - epoch
-        if t >= duration:
-            return
-        if t >= 0:
-            samples.append((t, plant.snapshot()))
-        next_t = (math.floor(t / period) + 1) * period
-        time.sleep(max(0.0, next_t - (time.monotonic() - epoch)))
-
-
 def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, duration: float | None, out: Path,
        startup: float = 4.0, echo=print, bridge: str | None = None, priority: str = "realtime",
        pin_master: bool = True) -> UpResult:
@@ -230,7 +204,8 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
     # CPU placement waits until just before the task: start-up (imports, bring-up) uses every core
     placement = master_cpu_split() if pin_master else None
     previous_cpus = os.sched_getaffinity(0) if placement else None
-    stop_recorder = threading.Event()
+    recorder: TruthRecorder | None = None
+    truth_end = 0.0
     interrupted = False
     failure: Child | None = None
     master = None
@@ -268,13 +243,11 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
         master = sup.spawn("master", ["master", *common, "--task", task, "--scheme", scheme, "--rate", repr(rate),
                                       "--duration", repr(duration), "--out", str(out), "--channel", "arm",
                                       "--sensor-channel", "sensor"], logdir)
-        samples: list = []
-        sampler = threading.Thread(target=_sample_truth, args=(plant, samples, epoch, duration, s.sample_period,
-                                                                stop_recorder), daemon=True)
         end = time.monotonic() + 10
         while not plant.published() and time.monotonic() < end:
             time.sleep(0.01)
-        sampler.start()
+        recorder = TruthRecorder(plant)
+        recorder.start()
         last_report = time.monotonic()
         # CPU snapshots at task time 0 and just before the task's end (the master's helpers end with it)
         cpu_marks = []
@@ -301,12 +274,12 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
                 last_report = time.monotonic()
                 t = time.monotonic() - epoch
                 if t > 0:
-                    echo(f"  t = {min(t, duration):5.1f} s  ({len(samples)} truth samples)")
+                    echo(f"  t = {min(t, duration):5.1f} s  ({recorder.segments} joint motion segments recorded)")
         if failure is not None:
             sup.signal(master, signal.SIGINT)
             sup.wait_for(master, 5.0)
-        stop_recorder.set()
-        sampler.join(timeout=1.0)
+        recorder.stop()
+        truth_end = min(duration, time.monotonic() - epoch)
         sup.stop(nodes)
         sup.stop(buses)
         sup.wait_helpers()
@@ -315,7 +288,8 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
         if previous_cpus:
             pin(0, previous_cpus)
-        stop_recorder.set()
+        if recorder is not None:
+            recorder.stop()
         for child in sup.children:
             if child.returncode is None:
                 child.proc.kill()
@@ -326,7 +300,14 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
         message = f"{failure.name} exited with code {failure.returncode}: {failure.last_error() or 'no output'}"
         echo(f"hil up: {message}")
         return UpResult(1, message=message)
-    series = truth_series(arm_model(s), task_obj, surface(s), *_truth_positions(samples, len(s.joints.node_ids)))
+    if recorder.error is not None:
+        echo(f"hil up: {recorder.error}")
+        return UpResult(1, message=recorder.error)
+    times = recorder.sample_times(truth_end, s.sample_period)
+    q = recorder.positions(times)
+    if q is None:  # a joint never published its state: no truth
+        times, q = times[:0], np.zeros((0, len(s.joints.node_ids)))
+    series = truth_series(arm_model(s), task_obj, surface(s), times, q)
     metrics = _metrics(s, task, task_obj, scheme, rate, duration, out, series, sup, cpu_marks)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
     code = 0 if master.returncode == 0 and not interrupted else (130 if interrupted else 1)
