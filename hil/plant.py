@@ -31,18 +31,23 @@ class Segment:
 
     def at(self, t: float) -> tuple[float, float]:
         """(position, velocity) at time t >= t0."""
-        dt = t - self.t0
-        dv = self.target - self.v0
-        ramp = abs(dv) / self.accel
-        if dt < ramp:
-            a = self.accel if dv > 0 else -self.accel
-            return self.q0 + self.v0 * dt + 0.5 * a * dt * dt, self.v0 + a * dt
-        q_ramp = self.q0 + 0.5 * (self.v0 + self.target) * ramp
-        return q_ramp + self.target * (dt - ramp), self.target
+        return motion_at(self.t0, self.q0, self.v0, self.target, self.accel, t)
 
     def retarget(self, t: float, target: float) -> "Segment":
         q, v = self.at(t)
         return Segment(t, q, v, target, self.accel)
+
+
+def motion_at(t0: float, q0: float, v0: float, target: float, accel: float, t: float) -> tuple[float, float]:
+    """(position, velocity) at time t >= t0 of the segment (t0, q0, v0, target, accel)."""
+    dt = t - t0
+    dv = target - v0
+    ramp = abs(dv) / accel
+    if dt < ramp:
+        a = accel if dv > 0 else -accel
+        return q0 + v0 * dt + 0.5 * a * dt * dt, v0 + a * dt
+    q_ramp = q0 + 0.5 * (v0 + target) * ramp
+    return q_ramp + target * (dt - ramp), target
 
 
 class PlantState:

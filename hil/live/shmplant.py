@@ -18,7 +18,7 @@ from multiprocessing import resource_tracker, shared_memory
 
 import numpy as np
 
-from hil.plant import Segment, segment_positions
+from hil.plant import Segment, motion_at
 
 RING = 4096  # segments per joint: a joint changes at most once per command it gets (1200/s at most)
 COLS = 5  # t0, q0, v0, target, accel
@@ -54,7 +54,6 @@ class SharedPlant:
         if create:
             block[:] = 0.0
         self.creator = create
-        self._rows = np.arange(n)
 
     def publish(self, index: int, segment: Segment) -> None:
         count = int(self.counts[index])
@@ -65,28 +64,28 @@ class SharedPlant:
         """True once every joint has written its first segment."""
         return bool(np.all(self.counts >= 1))
 
-    def latest(self) -> np.ndarray:
-        """(n, 5): every joint's current segment."""
+    def latest(self) -> list[list[float]]:
+        """Every joint's current segment, as [t0, q0, v0, target, accel] (plain floats: the sensor
+        reads them at every sample)."""
         while True:
-            counts = self.counts.astype(np.int64)
-            if not counts.all():
-                missing = ", ".join(str(i + 1) for i in np.flatnonzero(counts == 0))
+            counts = self.counts.tolist()
+            if 0.0 in counts:
+                missing = ", ".join(str(i + 1) for i, c in enumerate(counts) if c == 0.0)
                 raise RuntimeError(f"joint(s) {missing} have published no state")
-            rows = self.ring[self._rows, (counts - 1) % RING]  # a copy
-            if np.all(self.counts - counts < RING - 1):
+            rows = [self.ring[i, (int(c) - 1) % RING].tolist() for i, c in enumerate(counts)]
+            if all(now - c < RING - 1 for c, now in zip(counts, self.counts.tolist())):
                 return rows
 
     def segment(self, index: int) -> Segment:
-        return Segment(*self.latest()[index].tolist())
+        return Segment(*self.latest()[index])
 
     @property
     def segments(self) -> list[Segment]:
-        return [Segment(*row) for row in self.latest().tolist()]
+        return [Segment(*row) for row in self.latest()]
 
     def positions(self, t: float) -> np.ndarray:
         """True joint positions at t (each joint's current segment; at its start if it began after t)."""
-        t0, q0, v0, target, accel = self.latest().T
-        return segment_positions(np.maximum(t - t0, 0.0), q0, v0, target, accel)
+        return np.array([motion_at(*row, max(t, row[0]))[0] for row in self.latest()])
 
     def history(self, index: int, start: int) -> tuple[np.ndarray, int]:
         """(segments `start` up to now, the count to start from next time) of one joint."""
