@@ -136,6 +136,20 @@ def test_recipients_follow_filter_changes_and_new_clients(server):
             assert [m.arbitration_id for m in recv_all(late, 2)] == [0x203, 0x204]
 
 
+def test_freeze_heap_leaves_the_collector_only_new_objects():
+    import gc
+
+    from hil.live.realtime import freeze_heap
+
+    code = ("import gc, hil.cli\nfrom hil.live.realtime import freeze_heap\n"
+            "before = len(gc.get_objects())\nfreeze_heap()\n"
+            "print(before, gc.get_freeze_count(), len(gc.get_objects()))\n")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    before, frozen, left = map(int, result.stdout.split())
+    assert before > 10_000 and frozen >= before * 0.9 and left < 100
+    assert callable(freeze_heap) and gc.isenabled()  # this process (pytest) is left alone
+
+
 def test_priority_falls_back_where_the_os_refuses(monkeypatch):
     from hil.live import realtime
 

@@ -114,6 +114,8 @@ def run(monkeypatch, batch, batch_lead):
     bus.clock = clock
     monkeypatch.setattr(runner_module, "time", clock)
     monkeypatch.setattr(runner_module, "select", clock)
+    frozen = []
+    monkeypatch.setattr(runner_module, "freeze_heap", lambda: frozen.append(clock.t))  # not pytest's heap
     node = TimerNode(batch)
     node.clock = clock
     logged = []
@@ -126,6 +128,7 @@ def run(monkeypatch, batch, batch_lead):
     end = 20 * PERIOD - 1e-9
     clock.draining_from = epoch + end
     r.run(until=end)
+    assert frozen == [epoch]  # the start-up heap is frozen once, before the loop
     return node, clock, logged, bus
 
 

@@ -12,6 +12,8 @@ Policies:
 The processes block in select() between events, so they leave the cores to others; Linux's real-time
 throttling (by default 5% of every second kept for ordinary processes) bounds a runaway one.
 
+Every live loop starts with `freeze_heap()`, so that the garbage collector does not stall it.
+
 CPU placement (`hil up`, on by default): the master gets a CPU of its own and everything else shares
 the others, so that the emulated hardware does not take the master's core from it between slots.
 """
@@ -19,11 +21,22 @@ the others, so that the emulated hardware does not take the master's core from i
 from __future__ import annotations
 
 import ctypes
+import gc
 import os
 
 POLICIES = ("realtime", "nice", "none")
 FIFO_LEVEL = {"bus": 30, "device": 20}  # SCHED_FIFO priorities: the medium above the devices on it
 NICENESS = -10
+
+
+def freeze_heap() -> None:
+    """Collect once, then move every object alive (the imports, models and codecs of start-up) to
+    the garbage collector's permanent generation, so that a full collection in the loop scans only
+    what the loop made. With all that a process imports (python-can, cantools, numpy, Pinocchio:
+    about 42 000 objects) a full collection took 18 ms, and stalled the emulated bus for 16-51 ms
+    in the middle of a run (README, Benchmarks)."""
+    gc.collect()
+    gc.freeze()
 
 
 def tighten_timer_slack() -> None:
