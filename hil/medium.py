@@ -69,13 +69,22 @@ class Medium:
     def try_start(self, now: float, back_to_back: bool = False) -> bool:
         """If the bus is idle and frames are waiting, start the winner of arbitration at `now`.
 
-        With `back_to_back` (the live runtime, which wakes up a little late) a frame that was already
-        waiting when the previous one ended starts at that end time, as on a real bus."""
+        With `back_to_back` (the live runtime, which wakes up a little late and learns of frames after
+        they arrived) the bus's real history is replayed: the next frame starts when the bus was
+        free and a frame was waiting (the previous end, or the first arrival since), won by the lowest
+        identifier among the frames waiting then, as on a real bus."""
         if self.current is not None or not self._pending:
             return False
-        _, _, ready, frame, sender = heapq.heappop(self._pending)
         if back_to_back:
-            now = min(now, max(self.last_end, ready))
+            # the bus was free from max(last end, first arrival): arbitration is among the frames
+            # waiting at that instant, which may be before `now`
+            now = min(now, max(self.last_end, min(entry[2] for entry in self._pending)))
+            entry = min(entry for entry in self._pending if entry[2] <= now)
+            self._pending.remove(entry)
+            heapq.heapify(self._pending)
+        else:
+            entry = heapq.heappop(self._pending)
+        _, _, ready, frame, sender = entry
         bits = frame_bits(frame)
         end = now + bits / self.bitrate
         self.current = (now, end, frame, sender)

@@ -109,6 +109,31 @@ def test_back_to_back_frames_are_spaced_by_their_duration(server):
         assert gap == pytest.approx(frame_bits(f) / 1_000, abs=1e-6)  # epoch timestamps: ~0.2 us resolution
 
 
+def test_a_frame_arrives_when_its_client_sent_it(bus_dir):
+    """The bus takes a record's send stamp as the frame's arrival (if recent), so that reading it late
+    shows as timing error instead of moving the frame; an implausible stamp is replaced."""
+    from hil.live.busserver import Client
+    from hil.live.wire import pack
+
+    srv = BusServer("t", 500_000)
+    srv.open()
+    ours, theirs = socket.socketpair()
+    try:
+        client = Client(ours)
+        now = time.monotonic()
+        wall = now + srv.wall_offset
+        theirs.sendall(pack(frame(0x101), wall - 0.02) + pack(frame(0x102), wall - 10.0)
+                       + pack(frame(0x103), wall + 5.0) + pack(frame(0x104), 0.0))
+        srv._read(client, now)
+        arrivals = {entry[3].arbitration_id: entry[2] for entry in srv.medium._pending}
+        assert arrivals[0x101] == pytest.approx(now - 0.02, abs=1e-6)
+        assert arrivals[0x102] == arrivals[0x103] == arrivals[0x104] == now
+    finally:
+        ours.close()
+        theirs.close()
+        srv.close()
+
+
 def test_acceptance_filters_and_own_echo(server):
     with can.Bus(interface="hil", channel="t", receive_own_messages=True) as tx, \
             can.Bus(interface="hil", channel="t", can_filters=[{"can_id": 0x203, "can_mask": 0x7FF}]) as rx:

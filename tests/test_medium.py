@@ -58,3 +58,31 @@ def test_equal_ids_keep_submission_order_and_standard_beats_extended():
         t = bus.next_event()
         got.append(bus.finish(t)[0])
     assert got == [x1, x2, ext]
+
+
+def test_late_reader_replays_the_bus_as_it_was():
+    """Live, the bus process learns of frames after they were sent: with back_to_back, the frame that
+    was alone on the idle bus starts when it was sent, and the rest arbitrate at its end."""
+    bus = Medium("arm", 500_000)
+    alone, later = frame(0x300), frame(0x100)
+    bus.submit(1.0, alone)  # sent at 1.0 on an idle bus ...
+    bus.submit(1.00005, later)  # ... the lower identifier 50 us later, while 0x300 is on the wire
+    assert bus.try_start(1.002, back_to_back=True)  # both read at 2 ms
+    start, end, current, _ = bus.current
+    assert current is alone and start == 1.0 and end == pytest.approx(1.0 + frame_bits(alone) / 500_000)
+    bus.finish(1.002)
+    assert bus.try_start(1.002, back_to_back=True)
+    start, _, current, _ = bus.current
+    assert current is later and start == pytest.approx(end)  # back to back, not at the time of reading
+    bus.finish(1.01)
+    # frames sent together still go lowest identifier first
+    together = [frame(0x700), frame(0x181), frame(0x080)]
+    for f in together:
+        bus.submit(2.0, f)
+    order = []
+    t = 2.001
+    while bus.try_start(t, back_to_back=True):
+        order.append(bus.current[2].arbitration_id)
+        t = max(t, bus.next_event())
+        bus.finish(t)
+    assert order == [0x080, 0x181, 0x700]

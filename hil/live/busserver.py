@@ -1,7 +1,7 @@
 """The local emulated medium: a bus process that applies the timing model to the frames it carries.
 
 Clients (nodes, python-can tools) connect to its Unix socket. A frame a client sends is queued on the
-`Medium` at its arrival time; the medium carries one frame at a time, lowest identifier first, at
+`Medium` at its arrival time (when the client sent it); the medium carries one frame at a time, lowest identifier first, at
 the configured bitrate; at end-of-frame time the frame goes to every client (the sender gets an
 echo marked "own"), timestamped with its model end time. The server measures how late each delivery
 is against the model (the timing error) and keeps the bus statistics. It sends nothing off the
@@ -45,6 +45,11 @@ def open_bridge(spec: str, bitrate: float):
 
 
 OUTBOX_LIMIT = 24 * 200_000  # bytes: ~1 minute of a busy bus per client
+# A client's frame arrives on the medium when the client sent it (its record's timestamp), not when
+# this process got round to reading it: a bus process that wakes late then shows that lateness as
+# timing error instead of shifting the frame. Stamps older than this (or in the future, or absent)
+# are not trusted: the time of reading is used.
+ARRIVAL_WINDOW = 0.1
 
 
 class Client:
@@ -202,6 +207,7 @@ class BusServer:
         data = client.buffer + chunk
         size = RECORD.size
         usable = len(data) - len(data) % size
+        earliest = now - ARRIVAL_WINDOW
         for offset in range(0, usable, size):
             record = data[offset:offset + size]
             if is_control(record):
@@ -210,7 +216,8 @@ class BusServer:
             msg, _ = unpack(record, self.channel)
             if msg.is_error_frame or msg.dlc > 8:
                 continue  # error frames are not injected by clients (yet); never crash on input
-            self.medium.submit(now, msg, client)
+            sent = msg.timestamp - self.wall_offset
+            self.medium.submit(sent if earliest <= sent <= now else now, msg, client)
         client.buffer = data[usable:]
 
     def _read_bridge(self, now: float) -> None:

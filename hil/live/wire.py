@@ -3,7 +3,8 @@
 Nodes reach a bus process over a Unix stream socket (no root, no kernel module, no network). Every
 frame, in both directions, is one 24-byte record:
 
-    float64 timestamp (s, time.time() clock: the frame's end-of-frame time on the bus)
+    float64 timestamp (s, time.time() clock): bus to client, the frame's end-of-frame time on the
+            bus; client to bus, when the client sent it (the frame's arrival, see BusServer)
     uint32  arbitration id
     uint8   flags: 1 extended id, 2 remote frame, 4 error frame, 8 own (an echo of the client's frame),
             16 control (client to bus only, see below)
@@ -70,10 +71,12 @@ def socket_path(channel: str) -> Path:
     return socket_dir() / f"{channel}.sock"
 
 
-def pack(msg: can.Message) -> bytes:
+def pack(msg: can.Message, timestamp: float | None = None) -> bytes:
+    """The record of a frame, with `timestamp` (default: the frame's own)."""
     flags = ((FLAG_EXTENDED if msg.is_extended_id else 0) | (FLAG_REMOTE if msg.is_remote_frame else 0)
              | (FLAG_ERROR if msg.is_error_frame else 0))
-    return RECORD.pack(msg.timestamp or 0.0, msg.arbitration_id, flags, msg.dlc, bytes(msg.data).ljust(8, b"\0"))
+    stamp = (msg.timestamp or 0.0) if timestamp is None else timestamp
+    return RECORD.pack(stamp, msg.arbitration_id, flags, msg.dlc, bytes(msg.data).ljust(8, b"\0"))
 
 
 def own_record(record: bytes) -> bytes:
