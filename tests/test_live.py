@@ -120,10 +120,9 @@ def test_a_frame_arrives_when_its_client_sent_it(bus_dir):
     ours, theirs = socket.socketpair()
     try:
         client = Client(ours)
-        now = time.monotonic()
-        wall = now + srv.wall_offset
-        theirs.sendall(pack(frame(0x101), wall - 0.02) + pack(frame(0x102), wall - 10.0)
-                       + pack(frame(0x103), wall + 5.0) + pack(frame(0x104), 0.0))
+        now = time.monotonic()  # client stamps are on CLOCK_MONOTONIC, like the bus's own time
+        theirs.sendall(pack(frame(0x101), now - 0.02) + pack(frame(0x102), now - 10.0)
+                       + pack(frame(0x103), now + 5.0) + pack(frame(0x104), 0.0))
         srv._read(client, now)
         arrivals = {entry[3].arbitration_id: entry[2] for entry in srv.medium._pending}
         assert arrivals[0x101] == pytest.approx(now - 0.02, abs=1e-6)

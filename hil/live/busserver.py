@@ -216,7 +216,7 @@ class BusServer:
             msg, _ = unpack(record, self.channel)
             if msg.is_error_frame or msg.dlc > 8:
                 continue  # error frames are not injected by clients (yet); never crash on input
-            sent = msg.timestamp - self.wall_offset
+            sent = msg.timestamp  # CLOCK_MONOTONIC, as `now`
             self.medium.submit(sent if earliest <= sent <= now else now, msg, client)
         client.buffer = data[usable:]
 

@@ -57,7 +57,7 @@ class EmulatedBus(can.BusABC):
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         try:
-            self._sock.sendall(pack(msg, time.time()))  # stamped: the bus times the frame from now
+            self._sock.sendall(pack(msg, time.monotonic()))  # stamped: the bus times the frame from now
         except OSError as exc:
             raise can.CanOperationError(f"emulated bus {self._channel!r}: {exc}") from exc
 

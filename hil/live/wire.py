@@ -3,8 +3,10 @@
 Nodes reach a bus process over a Unix stream socket (no root, no kernel module, no network). Every
 frame, in both directions, is one 24-byte record:
 
-    float64 timestamp (s, time.time() clock): bus to client, the frame's end-of-frame time on the
-            bus; client to bus, when the client sent it (the frame's arrival, see BusServer)
+    float64 timestamp (s): bus to client, the frame's end-of-frame time on the bus (time.time()
+            clock, as python-can timestamps are); client to bus, when the client sent it, on
+            CLOCK_MONOTONIC (time.monotonic(), which no clock adjustment moves; the frame's
+            arrival, see BusServer)
     uint32  arbitration id
     uint8   flags: 1 extended id, 2 remote frame, 4 error frame, 8 own (an echo of the client's frame),
             16 control (client to bus only, see below)
