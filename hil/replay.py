@@ -23,7 +23,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from hil.live.realtime import freeze_heap, keep_memory_mapped, tighten_timer_slack
+from hil.live.realtime import freeze_heap, tighten_timer_slack
 from hil.mcaplog import LogError, read_log
 from hil.timing import frame_bits
 
@@ -78,7 +78,6 @@ def replay(log: Path, interface: str = "hil", channel: str | None = None, buses=
             b.shutdown()
         raise LogError(f"cannot open {interface} bus {channel or name}: {exc}") from exc
     echoes: dict[str, list[float]] = {name: [] for name in bus_names}
-    keep_memory_mapped()
     freeze_heap()  # the plan's frames: a full collection while pacing them would stall the replay
     sent_on: dict[str, int] = {name: 0 for name in bus_names}
     echoing = {name: interface == "hil" or interface == "socketcan" for name in bus_names}

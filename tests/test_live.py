@@ -174,24 +174,6 @@ def test_freeze_heap_leaves_the_collector_only_new_objects():
     assert callable(freeze_heap) and gc.isenabled()  # this process (pytest) is left alone
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc malloc tuning")
-def test_memory_a_loop_freed_stays_mapped():
-    """After keep_memory_mapped, allocating again what was freed takes no new page faults."""
-    code = ("import resource, sys\nfrom hil.live.realtime import keep_memory_mapped\n"
-            "if sys.argv[1] == 'kept':\n    keep_memory_mapped()\n"
-            "def faults():\n    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
-            "block = bytearray(8_000_000)\ndel block\nstart = faults()\n"
-            "for _ in range(10):\n    block = bytearray(8_000_000)\n    del block\n"
-            "print(faults() - start)\n")
-    faults = {}
-    for mode in ("kept", "default"):
-        result = subprocess.run([sys.executable, "-c", code, mode], capture_output=True, text=True, timeout=60)
-        assert result.returncode == 0, result.stderr
-        faults[mode] = int(result.stdout)
-    assert faults["default"] > 1_000  # glibc gives the block back and maps it afresh
-    assert faults["kept"] < 100
-
-
 def test_priority_falls_back_where_the_os_refuses(monkeypatch):
     from hil.live import realtime
 

@@ -116,7 +116,6 @@ def run(monkeypatch, batch, batch_lead):
     monkeypatch.setattr(runner_module, "select", clock)
     frozen = []
     monkeypatch.setattr(runner_module, "freeze_heap", lambda: frozen.append(clock.t))  # not pytest's heap
-    monkeypatch.setattr(runner_module, "keep_memory_mapped", lambda: None)  # nor pytest's malloc
     node = TimerNode(batch)
     node.clock = clock
     logged = []

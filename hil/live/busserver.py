@@ -23,7 +23,7 @@ import numpy as np
 
 from hil.live.wire import (FILTER, FLAG_EXTENDED, OP_ADD_FILTER, OP_CLEAR_FILTERS, OP_ECHO, RECORD, bus_running,
                            is_control, matches, own_record, pack, socket_path, unpack, unpack_control)
-from hil.live.realtime import freeze_heap, keep_memory_mapped, raise_priority, tighten_timer_slack
+from hil.live.realtime import freeze_heap, raise_priority, tighten_timer_slack
 from hil.medium import Medium
 
 
@@ -322,7 +322,6 @@ def run_bus(channel: str, bitrate: float, duration: float | None = None, stats_p
     signal.signal(signal.SIGTERM, server.stop)
     signal.signal(signal.SIGINT, server.stop)
     echo(f"bus {channel!r} at {bitrate:g} bit/s on {server.path}; {got}")
-    keep_memory_mapped()
     freeze_heap()
     try:
         if report_every > 0:

@@ -33,7 +33,6 @@ from pathlib import Path
 
 import can
 
-from hil.live.realtime import keep_memory_mapped
 from hil.live.wire import RECORD, pack, unpack
 
 _CHANNEL = struct.Struct("<BH")
@@ -161,7 +160,6 @@ def _child(read_fd: int, status_fd: int, path: Path, metadata: dict, databases: 
         os.nice(10)  # below the master and the emulated hardware; it only has to keep up on average
     except OSError:
         pass
-    keep_memory_mapped()
     from hil.mcaplog import McapLog
 
     try:

@@ -12,8 +12,7 @@ Policies:
 The processes block in select() between events, so they leave the cores to others; Linux's real-time
 throttling (by default 5% of every second kept for ordinary processes) bounds a runaway one.
 
-Every live loop starts with `keep_memory_mapped()` and `freeze_heap()`, so that neither page faults
-nor the garbage collector stall it.
+Every live loop starts with `freeze_heap()`, so that the garbage collector does not stall it.
 
 CPU placement (`hil up`, on by default): the master gets a CPU of its own and everything else shares
 the others, so that the emulated hardware does not take the master's core from it between slots.
@@ -38,19 +37,6 @@ def freeze_heap() -> None:
     in the middle of a run (README, Benchmarks)."""
     gc.collect()
     gc.freeze()
-
-
-def keep_memory_mapped() -> None:
-    """glibc malloc: never hand freed memory back to the OS and never map large blocks of their own,
-    so that memory the process has touched stays mapped and a steady loop takes no page faults (on a
-    VM a fault on memory the host has taken back stalls the whole virtual CPU, not just this
-    process). Elsewhere nothing happens."""
-    try:
-        libc = ctypes.CDLL(None)
-        libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD: trim only above 1 GB free at the top
-        libc.mallopt(-4, 0)  # M_MMAP_MAX: no mmap()ed blocks
-    except (OSError, AttributeError):
-        pass
 
 
 def tighten_timer_slack() -> None:

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from hil.live.realtime import freeze_heap, keep_memory_mapped
+from hil.live.realtime import freeze_heap
 from hil.node import Node
 
 
@@ -176,7 +176,6 @@ class NodeRunner:
         fds = [fd for _, _, fd in selectable]
         buffered = {bus for _, bus, _ in selectable if hasattr(bus, "pending")}
         ready = set(fds)  # read everything once at start
-        keep_memory_mapped()
         freeze_heap()
         may_batch = self.batch_lead is not None and bool(fds) and not threaded
         self._batching = False
