@@ -1,9 +1,9 @@
 """The local emulated medium: a bus process that applies the timing model to the frames it carries.
 
 Clients (nodes, python-can tools) connect to its Unix socket. A frame a client sends is queued on the
-`Medium` at its arrival time (when the client sent it); the medium carries one frame at a time, lowest identifier first, at
-the configured bitrate; at end-of-frame time the frame goes to every client (the sender gets an
-echo marked "own"), timestamped with its model end time. The server measures how late each delivery
+`Medium` at its arrival time (when the client sent it); the medium carries one frame at a time,
+lowest identifier first, at the configured bitrate; at end-of-frame time the frame goes to every
+client (the sender gets an echo marked "own"), timestamped with its model end time. The server measures how late each delivery
 is against the model (the timing error) and keeps the bus statistics. It sends nothing off the
 machine: the socket is a file.
 """

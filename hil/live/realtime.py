@@ -33,7 +33,7 @@ def freeze_heap() -> None:
     """Collect once, then move every object alive (the imports, models and codecs of start-up) to
     the garbage collector's permanent generation, so that a full collection in the loop scans only
     what the loop made. With all that a process imports (python-can, cantools, numpy, Pinocchio:
-    about 42 000 objects) a full collection took 18 ms, and stalled the emulated bus for 16-51 ms
+    about 42 000 objects) a full collection took 18 ms, and stalled the emulated bus for 16-28 ms
     in the middle of a run (README, Benchmarks)."""
     gc.collect()
     gc.freeze()
