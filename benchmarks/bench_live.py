@@ -8,7 +8,8 @@
    (at the emulated bus's priority) and what one sleep and wake-up costs in CPU, and the CPU of one
    control-law evaluation with warm caches, right after the caches were evicted (as when 12
    processes share 2 cores), and right after sleeping 100, 400 and 800 us (as the master does
-   between slots).
+   between slots); a full garbage collection in a process with a live process's imports, before
+   and after freezing them.
 1. `hil up` on the paper-robot scenario (500 kbit/s, answers, 300 us turnaround) at 1200 commands/s
    for `--duration` s: achieved rate, deadline misses, frames lost (commands without an answer),
    timing error against the model (p50/p99/max) and CPU per process over the task.
@@ -87,6 +88,31 @@ def machine_floor() -> None:
             cpu.append(time.thread_time() - t0)
         after_sleep.append(f"{np.median(cpu) * 1e6:.0f} us after {gap * 1e6:.0f} us")
     print(f"  control law after a sleep (nothing else running): {', '.join(after_sleep)} (medians)")
+    child = multiprocessing.get_context("spawn").Process(target=_collection_time)  # a fresh interpreter
+    child.start()
+    child.join()
+
+
+def _collection_time() -> None:
+    """A full garbage collection in a process that has imported what a live process imports, before
+    and after hil.live.realtime.freeze_heap."""
+    import gc
+
+    import hil.cli  # noqa: F401 - the imports of every hil process
+    from hil.assemble import build_nodes as build  # noqa: F401
+    from hil.live.realtime import freeze_heap
+
+    def collect_ms() -> float:
+        t0 = time.perf_counter()
+        gc.collect()
+        return (time.perf_counter() - t0) * 1e3
+
+    tracked = len(gc.get_objects())
+    before = statistics.median(collect_ms() for _ in range(5))
+    freeze_heap()
+    after = statistics.median(collect_ms() for _ in range(5))
+    print(f"  full garbage collection after the imports ({tracked} objects): {before:.1f} ms; "
+          f"after freeze_heap: {after:.3f} ms (medians of 5)", flush=True)
 
 
 def hil_up(out: Path, rate: float, duration: float, scheme: str = "E") -> dict:

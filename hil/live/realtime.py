@@ -33,8 +33,8 @@ def freeze_heap() -> None:
     """Collect once, then move every object alive (the imports, models and codecs of start-up) to
     the garbage collector's permanent generation, so that a full collection in the loop scans only
     what the loop made. With all that a process imports (python-can, cantools, numpy, Pinocchio:
-    about 42 000 objects) a full collection took 18 ms, and stalled the emulated bus for 16-28 ms
-    in the middle of a run (README, Benchmarks)."""
+    about 45 000 objects) a full collection takes 8-18 ms, and stalled the emulated bus for 16-28 ms
+    in the middle of a run (README, Benchmarks; benchmarks/bench_live.py --floor-only)."""
     gc.collect()
     gc.freeze()
 
