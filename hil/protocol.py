@@ -102,6 +102,23 @@ def _check_signals(message, *names: str) -> None:
             raise ProtocolError(f"DBC message {message.name!r} has no signal {name!r}")
 
 
+def encodable_range(signal) -> tuple[float, float]:
+    """The physical values a DBC signal can carry: its declared minimum and maximum, within what its
+    raw bits hold (scaled and offset)."""
+    if signal.is_float:
+        lo, hi = -math.inf, math.inf
+    else:
+        raw_lo, raw_hi = ((-(1 << (signal.length - 1)), (1 << (signal.length - 1)) - 1) if signal.is_signed
+                          else (0, (1 << signal.length) - 1))
+        ends = (raw_lo * signal.scale + signal.offset, raw_hi * signal.scale + signal.offset)
+        lo, hi = min(ends), max(ends)
+    if signal.minimum is not None:
+        lo = max(lo, signal.minimum)
+    if signal.maximum is not None:
+        hi = min(hi, signal.maximum)
+    return lo, hi
+
+
 class ArmCodec:
     """Encode and decode the arm bus frames for joints with the given node ids (index 0..n-1)."""
 
@@ -133,11 +150,9 @@ class ArmCodec:
         self._by_id[self._master_hb.frame_id] = ("master_heartbeat", -1, self._master_hb)
         self._by_id[self._sync.frame_id] = ("sync", -1, self._sync)
         self._by_id[self._nmt.frame_id] = ("nmt", -1, self._nmt)
-        self._state_velocity_range = []
-        for msg in self._state:
-            sig = msg.get_signal_by_name(m.state_velocity)
-            self._state_velocity_range.append((-math.inf if sig.minimum is None else sig.minimum,
-                                               math.inf if sig.maximum is None else sig.maximum))
+        # (position range, velocity range) of each joint's state frame
+        self._state_ranges = [(encodable_range(msg.get_signal_by_name(m.state_position)),
+                               encodable_range(msg.get_signal_by_name(m.state_velocity))) for msg in self._state]
 
     def _frame(self, msg, values: dict, strict: bool = True) -> can.Message:
         return can.Message(arbitration_id=msg.frame_id, data=msg.encode(values, strict=strict),
@@ -148,11 +163,13 @@ class ArmCodec:
         return self._frame(self._command[index], {m.command_control: controlword, m.command_velocity: velocity})
 
     def state(self, index: int, status: int, position: float, velocity: float) -> can.Message:
+        """A joint's state frame. Position and velocity saturate at what their signals can carry, as a
+        drive's actual-value objects do (and so cantools' range check can be skipped: hot path)."""
         m = self.mapping
-        lo, hi = self._state_velocity_range[index]
-        # velocity is clamped to its signal's range, so cantools' range check can be skipped (hot path)
-        return self._frame(self._state[index], {m.state_status: status, m.state_position: position,
-                                                m.state_velocity: min(max(velocity, lo), hi)}, strict=False)
+        (p_lo, p_hi), (v_lo, v_hi) = self._state_ranges[index]
+        return self._frame(self._state[index], {m.state_status: status,
+                                                m.state_position: min(max(position, p_lo), p_hi),
+                                                m.state_velocity: min(max(velocity, v_lo), v_hi)}, strict=False)
 
     def emcy(self, index: int, error_code: int, reason: int, detail: float = 0.0) -> can.Message:
         msg = self._emcy[index]

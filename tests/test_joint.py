@@ -192,3 +192,30 @@ def test_plant_history_gives_the_positions_each_segment_gave_at_its_time():
     np.testing.assert_allclose(plant.positions_many(times), expected, rtol=0, atol=1e-15)
     with pytest.raises(RuntimeError, match="no history"):
         PlantState(2).positions_many(times)
+
+
+def test_state_frames_saturate_where_their_signals_end():
+    """A position or velocity beyond what the DBC signal holds is sent at its limit, not a crash."""
+    from hil.protocol import encodable_range
+
+    position = CODEC._state[2].get_signal_by_name("PositionActual")
+    assert encodable_range(position) == (-2147.48, 2147.48)
+    for q, v in ((5000.0, 9.0), (-1e9, -1e9)):
+        fields = CODEC.state_fields(CODEC.decode(CODEC.state(2, 0x27, q, v))[2])
+        assert fields[1] == pytest.approx(math.copysign(2147.48, q)) and fields[2] == pytest.approx(
+            3.2767 if v > 0 else -3.2768)
+
+
+def test_encodable_range_of_signals_without_declared_limits():
+    from types import SimpleNamespace
+
+    from hil.protocol import encodable_range
+
+    def sig(**kw):
+        base = dict(is_float=False, length=8, is_signed=False, scale=0.5, offset=10.0, minimum=None, maximum=None)
+        return SimpleNamespace(**{**base, **kw})
+
+    assert encodable_range(sig()) == (10.0, 137.5)
+    assert encodable_range(sig(is_signed=True, scale=-1.0, offset=0.0)) == (-127.0, 128.0)
+    assert encodable_range(sig(minimum=20.0)) == (20.0, 137.5)
+    assert encodable_range(sig(is_float=True, length=32)) == (-math.inf, math.inf)
