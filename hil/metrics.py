@@ -17,6 +17,11 @@ from hil.kinematics import ArmModel, wrap_angle
 from master.tasks import Task
 
 
+def sample_times(end: float, period: float) -> np.ndarray:
+    """The truth's sample grid, k * period in [0, end) (both runtimes)."""
+    return period * np.arange(max(0, math.ceil(end / period - 1e-9)))
+
+
 def truth_series(arm: ArmModel, task: Task, world: Surface, t: np.ndarray, q: np.ndarray) -> dict[str, np.ndarray]:
     """The task-space truth at sample times `t` from the true joint positions `q` (N, 7): task
     coordinates `p`, task error `err` = p_d - p (angles wrapped) and the true contact `force`

@@ -14,7 +14,7 @@ import numpy as np
 from hil.assemble import ArmNodes, build_nodes
 from hil.mcaplog import McapLog
 from hil.medium import Medium
-from hil.metrics import is_stable, rmsd, truth_series
+from hil.metrics import is_stable, rmsd, sample_times, truth_series
 from hil.recording import MasterStateWriter, run_metadata
 from hil.scenario import Scenario
 from hil.sim import Simulation
@@ -75,7 +75,7 @@ def simulate(s: Scenario, task: str, scheme: str, rate: float, duration: float |
         state_writer.update()
         log.close()
     # the truth, sampled every sample_period in [0, duration), from the joints' published motion
-    times = s.sample_period * np.arange(math.ceil(duration / s.sample_period - 1e-9))
+    times = sample_times(duration, s.sample_period)
     series = truth_series(nodes.arm, nodes.task, nodes.surface, times, nodes.plant.positions_many(times))
     master = nodes.master
     run = master.log.summary(master.n, duration)

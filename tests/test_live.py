@@ -414,6 +414,7 @@ def test_shared_plant_crosses_processes_and_the_recorder_keeps_every_segment():
     gives the positions the simulator's plant store gives for the same segments."""
     from hil.live.shmplant import SharedPlant
     from hil.live.truth import TruthRecorder
+    from hil.metrics import sample_times
     from hil.plant import PlantState
 
     name = f"canarm-hil-test-{os.getpid()}"
@@ -434,7 +435,7 @@ def test_shared_plant_crosses_processes_and_the_recorder_keeps_every_segment():
                 reference.publish(i, seg)
         recorder.stop()  # reads everything published
         assert recorder.error is None and recorder.segments == 7 * 500
-        times = recorder.sample_times(1.0, 0.001)
+        times = sample_times(1.0, 0.001)
         assert len(times) == 1000 and times[-1] == pytest.approx(0.999)
         positions = recorder.positions(times)
         assert np.array_equal(positions, reference.positions_many(times))

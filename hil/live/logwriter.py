@@ -36,7 +36,6 @@ import can
 from hil.live.wire import RECORD, pack, unpack
 
 _CHANNEL = struct.Struct("<BH")
-_FRAME_TAG = struct.Struct("<B")
 _STATE = struct.Struct("<qdiddd")
 _EVENT = struct.Struct("<qdH")
 PIPE_BYTES = 1 << 20  # Linux's default pipe-max-size: about 7 s of a busy master's records
@@ -93,7 +92,7 @@ class ProcessLog:
             index = self._channels[bus] = len(self._channels)
             name = bus.encode()
             self._buffer += b"C" + _CHANNEL.pack(index, len(name)) + name
-        self._buffer += b"F" + _FRAME_TAG.pack(index) + pack(msg)
+        self._buffer += b"F" + bytes((index,)) + pack(msg)
         self.frames += 1
 
     def master_state(self, ns: int, task_time: float, joint: int, command: float, force: float,

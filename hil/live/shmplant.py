@@ -76,9 +76,6 @@ class SharedPlant:
             if all(now - c < RING - 1 for c, now in zip(counts, self.counts.tolist())):
                 return rows
 
-    def segment(self, index: int) -> Segment:
-        return Segment(*self.latest()[index])
-
     @property
     def segments(self) -> list[Segment]:
         return [Segment(*row) for row in self.latest()]

@@ -8,7 +8,6 @@ evaluated after the run, as the simulator does (`hil.plant.positions_from_histor
 
 from __future__ import annotations
 
-import math
 import threading
 
 import numpy as np
@@ -53,10 +52,6 @@ class TruthRecorder:
                     self.segments += len(rows)
         except HistoryLost as exc:
             self.error = f"truth recorder: {exc}"
-
-    def sample_times(self, end: float, period: float) -> np.ndarray:
-        """The simulator's sample grid, k * period in [0, end)."""
-        return period * np.arange(max(0, math.ceil(end / period - 1e-9)))
 
     def positions(self, times: np.ndarray) -> np.ndarray | None:
         """(len(times), n) true positions; None if a joint never published its state."""

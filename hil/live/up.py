@@ -29,7 +29,7 @@ from hil.live.realtime import master_cpu_split, pin
 from hil.live.shmplant import SharedPlant
 from hil.live.truth import TruthRecorder
 from hil.live.wire import bus_running, socket_path
-from hil.metrics import is_stable, rmsd, truth_series
+from hil.metrics import is_stable, rmsd, sample_times, truth_series
 from hil.scenario import Scenario
 from master.schedulers import make_scheduler
 
@@ -303,7 +303,7 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
     if recorder.error is not None:
         echo(f"hil up: {recorder.error}")
         return UpResult(1, message=recorder.error)
-    times = recorder.sample_times(truth_end, s.sample_period)
+    times = sample_times(truth_end, s.sample_period)
     q = recorder.positions(times)
     if q is None:  # a joint never published its state: no truth
         times, q = times[:0], np.zeros((0, len(s.joints.node_ids)))
