@@ -29,11 +29,12 @@ def user_errors(fn):
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         from hil.live.processes import LiveError
+        from hil.live.startgate import StartError
         from hil.mcaplog import LogError
 
         try:
             return fn(*args, **kwargs)
-        except (ScenarioError, ProtocolError, KinematicsError, RateError, LiveError, LogError) as exc:
+        except (ScenarioError, ProtocolError, KinematicsError, RateError, LiveError, LogError, StartError) as exc:
             click.echo(f"hil: error: {exc}", err=True)
             sys.exit(BAD_INPUT)
 
@@ -232,6 +233,8 @@ def bus_options(prefix: str = "", what: str = "the bus"):
 
 epoch_option = click.option("--epoch", type=float, default=None,
                             help="Task time 0 on CLOCK_MONOTONIC (hil up sets it; default: now + 1 s).")
+start_fd_option = click.option("--start-fd", type=int, default=None, hidden=True,
+                                help="hil up's start handshake (hil.live.startgate); replaces --epoch.")
 plant_option = click.option("--plant", default=None, help="Shared-memory plant state name (hil up sets it).")
 priority_option = click.option("--priority", type=click.Choice(POLICIES), default="realtime",
                                show_default=True,
@@ -239,7 +242,12 @@ priority_option = click.option("--priority", type=click.Choice(POLICIES), defaul
                                     "then unchanged, where not permitted), nice -10, or unchanged.")
 
 
-def _epoch(value):
+def _epoch(value, start_fd=None):
+    """Task time 0: hil up's start signal, --epoch, or 1 s from now."""
+    if start_fd is not None:
+        from hil.live.startgate import StartSignal
+
+        return StartSignal(start_fd)
     return time.monotonic() + 1.0 if value is None else value
 
 
@@ -254,13 +262,15 @@ def _epoch(value):
 @click.option("--bridge", default=None, metavar="INTERFACE:CHANNEL",
               help="Mirror the bus onto a python-can bus with its timing, e.g. socketcan:vcan0.")
 @priority_option
-def bus(channel, bitrate, duration, stats, report, window, bridge, priority) -> None:
+@start_fd_option
+def bus(channel, bitrate, duration, stats, report, window, bridge, priority, start_fd) -> None:
     """Run an emulated CAN bus (the local medium) until Ctrl-C."""
     from hil.live.busserver import run_bus
 
     try:
         st = run_bus(channel, bitrate, duration, stats, report, tuple(window) if window else None, bridge,
-                     echo=lambda m: click.echo(m, err=True), priority=priority)
+                     echo=lambda m: click.echo(m, err=True), priority=priority,
+                     start=None if start_fd is None else _epoch(None, start_fd))
     except RuntimeError as exc:
         click.echo(f"hil: error: {exc}", err=True)
         sys.exit(BAD_INPUT)
@@ -275,31 +285,35 @@ def bus(channel, bitrate, duration, stats, report, window, bridge, priority) -> 
 @bus_options()
 @click.option("--sync", is_flag=True, help="Synchronous mode: latch commands until SYNC.")
 @epoch_option
+@start_fd_option
 @plant_option
 @priority_option
 @user_errors
-def joint(node_id, scenario_name, interface, channel, bitrate, can_config, sync, epoch, plant, priority) -> None:
+def joint(node_id, scenario_name, interface, channel, bitrate, can_config, sync, epoch, start_fd, plant,
+          priority) -> None:
     """Run one emulated joint controller on a bus."""
     from hil.live.processes import BusArgs, run_joint
 
     s = load_scenario(scenario_name)
-    sys.exit(run_joint(s, node_id, BusArgs(interface, channel, bitrate, can_config), _epoch(epoch), plant, sync,
-                       priority))
+    sys.exit(run_joint(s, node_id, BusArgs(interface, channel, bitrate, can_config), _epoch(epoch, start_fd), plant,
+                       sync, priority))
 
 
 @main.command()
 @scenario_option
 @bus_options()
 @epoch_option
+@start_fd_option
 @plant_option
 @priority_option
 @user_errors
-def sensor(scenario_name, interface, channel, bitrate, can_config, epoch, plant, priority) -> None:
+def sensor(scenario_name, interface, channel, bitrate, can_config, epoch, start_fd, plant, priority) -> None:
     """Run the emulated F/T sensor on its bus (needs the joints' shared plant state)."""
     from hil.live.processes import BusArgs, run_sensor
 
     s = load_scenario(scenario_name)
-    sys.exit(run_sensor(s, BusArgs(interface, channel, bitrate, can_config), _epoch(epoch), plant, priority))
+    sys.exit(run_sensor(s, BusArgs(interface, channel, bitrate, can_config), _epoch(epoch, start_fd), plant,
+                        priority))
 
 
 @main.command("master")
@@ -314,19 +328,20 @@ def sensor(scenario_name, interface, channel, bitrate, can_config, epoch, plant,
 @click.option("--boot-timeout", type=float, default=10.0, show_default=True,
               help="Seconds to wait for every joint's heartbeat.")
 @epoch_option
+@start_fd_option
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None)
 @set_option
 @user_errors
 def master_cmd(scenario_name, task, scheme, rate, duration, interface, channel, bitrate, can_config,
                sensor_interface, sensor_channel, sensor_bitrate, sensor_can_config, no_sensor, boot_timeout,
-               epoch, out, overrides) -> None:
+               epoch, start_fd, out, overrides) -> None:
     """Run the master (control loop + scheduler) against emulated or real joints."""
     from hil.live.processes import BusArgs, run_master
 
     s = load_scenario(scenario_name, parse_overrides(overrides))
     sensor_bus = None if no_sensor else BusArgs(sensor_interface, sensor_channel, sensor_bitrate, sensor_can_config)
     code = run_master(s, task, scheme.upper(), rate, duration, BusArgs(interface, channel, bitrate, can_config),
-                      sensor_bus, _epoch(epoch), out, boot_timeout)
+                      sensor_bus, _epoch(epoch, start_fd), out, boot_timeout)
     sys.exit(code)
 
 
@@ -337,8 +352,9 @@ def master_cmd(scenario_name, task, scheme, rate, duration, interface, channel, 
 @click.option("--scheme", type=click.Choice(sorted(SCHEMES), case_sensitive=False), default="E", show_default=True)
 @click.option("--rate", type=float, default=450.0, show_default=True)
 @click.option("--duration", type=float, default=None, help="Seconds of task time (default: the scenario's).")
-@click.option("--startup", type=float, default=4.0, show_default=True,
-              help="Seconds from launch to task time 0 (all processes must be up by then).")
+@click.option("--startup", type=float, default=1.0, show_default=True,
+              help="Seconds from the moment every process is set up to task time 0 (the master's boot-up "
+                   "and enable sequence happen in them).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/latest"),
               show_default=True)
 @click.option("--bridge", default=None, metavar="INTERFACE:CHANNEL",

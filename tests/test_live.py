@@ -18,15 +18,8 @@ import numpy as np
 import pytest
 
 from hil.live.busserver import BusServer
+from hil.live.up import _task_cpu_percent, late_start
 from hil.live.wire import socket_path
-
-
-@pytest.fixture
-def bus_dir(tmp_path_factory, monkeypatch):
-    # a short private directory for the sockets (Unix socket paths are limited to ~100 bytes)
-    path = tmp_path_factory.mktemp("s")
-    monkeypatch.setenv("CANARM_HIL_DIR", str(path))
-    return path
 
 
 @pytest.fixture(params=[500_000])
@@ -238,7 +231,7 @@ def run_up(out, *args, **kwargs):
 
 def test_hil_up_runs_the_arm_as_processes_and_a_python_can_bus_can_listen(bus_dir, tmp_path):
     out = tmp_path / "run"
-    proc = run_up(out, "--task", "force", "--scheme", "C", "--rate", "400", "--duration", "1.5", "--startup", "3")
+    proc = run_up(out, "--task", "force", "--scheme", "C", "--rate", "400", "--duration", "1.5")
     # attach an ordinary python-can Bus, from this (another) process, once the bus exists
     end = time.monotonic() + 20
     while not socket_path("arm").exists() and time.monotonic() < end:
@@ -268,6 +261,7 @@ def test_hil_up_runs_the_arm_as_processes_and_a_python_can_bus_can_listen(bus_di
                 "deadline_misses", "timing_error_us"):
         assert key in metrics, key
     assert metrics["fault"] is None and metrics["unit"] == "N"
+    assert metrics["first_slot"] == 0.0  # every process was set up before task time 0 (the start handshake)
     assert all(n > 0 for n in metrics["commands_per_joint"])
     assert metrics["sync_frames"] > 0 and metrics["frames"]["arm"] > 0 and metrics["frames"]["sensor"] > 0
     assert set(metrics["timing_error_us"]) == {"p50", "p99", "max"}
@@ -292,7 +286,7 @@ def test_hil_up_runs_the_arm_as_processes_and_a_python_can_bus_can_listen(bus_di
 
 def test_a_child_that_dies_stops_the_run(bus_dir, tmp_path):
     proc = run_up(tmp_path / "run", "--task", "line", "--scheme", "B", "--rate", "300", "--duration", "6",
-                  "--startup", "3", "--priority", "none")
+                  "--priority", "none")
     pid = None
     for line in proc.stdout:
         m = re.search(r"started joint3 \(pid (\d+)\)", line)
@@ -341,7 +335,7 @@ def test_socketcan_path(bus_dir):
     if not ok:
         pytest.skip(reason)
     proc = run_up(bus_dir / "run", "--task", "line", "--scheme", "E", "--rate", "300", "--duration", "1",
-                  "--startup", "3", "--bridge", "socketcan:vcan0")
+                  "--bridge", "socketcan:vcan0")
     with can.Bus(interface="socketcan", channel="vcan0") as candump:
         seen = {m.arbitration_id for m in recv_all(candump, 200, timeout=6)}
     proc.communicate(timeout=60)
@@ -353,7 +347,7 @@ def test_ctrl_c_stops_everything_commands_zero_and_closes_the_log(bus_dir, tmp_p
     from hil.protocol import ArmCodec
 
     out = tmp_path / "run"
-    proc = run_up(out, "--task", "line", "--scheme", "E", "--rate", "300", "--duration", "20", "--startup", "3")
+    proc = run_up(out, "--task", "line", "--scheme", "E", "--rate", "300", "--duration", "20")
     for line in proc.stdout:
         if re.search(r"t =\s+[1-9]", line):
             break
@@ -467,3 +461,19 @@ def test_a_recorder_that_falls_a_ring_behind_says_so():
         assert recorder.error is not None and "truth recorder: joint 1" in recorder.error
     finally:
         plant.close()
+
+
+@pytest.mark.parametrize("first, fault, late", [(0.0, None, False), (0.004, None, False), (0.25, None, True),
+                                                (None, None, True), (None, "no heartbeat from joint(s) 3", False)])
+def test_a_master_late_for_the_task_fails_the_run(first, fault, late):
+    message = late_start({"first_slot": first, "fault": fault}, rate=450.0)
+    assert bool(message) is late
+    if late:
+        assert "give a longer --startup" in message
+
+
+def test_cpu_of_a_process_first_seen_at_the_end_mark_counts_from_zero():
+    """A master late to fork its log writer must not lose the writer's CPU figure."""
+    marks = [(10.0, {"master": 1.0, "supervisor": 0.5}), (20.0, {"master": 3.0, "supervisor": 0.6,
+                                                               "master-mcap-log": 1.5})]
+    assert _task_cpu_percent(marks) == {"master": 20.0, "supervisor": 1.0, "master-mcap-log": 15.0}

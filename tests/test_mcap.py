@@ -140,13 +140,6 @@ def test_sim_writes_a_log_and_report_reads_it(tmp_path):
     assert (tmp_path / "rep" / "task.png").stat().st_size and (tmp_path / "rep" / "joint_rates.png").stat().st_size
 
 
-@pytest.fixture
-def bus_dir(tmp_path_factory, monkeypatch):
-    path = tmp_path_factory.mktemp("s")
-    monkeypatch.setenv("CANARM_HIL_DIR", str(path))
-    return path
-
-
 def test_replay_onto_the_emulated_bus_matches_the_log(tmp_path, bus_dir):
     CliRunner().invoke(main, ["sim", "--task", "line", "--scheme", "B", "--rate", "300", "--duration", "0.2",
                               "--out", str(tmp_path / "run")])
@@ -182,7 +175,7 @@ def test_a_master_killed_with_sigkill_leaves_a_finished_log(tmp_path, bus_dir):
     """The log writer process outlives the master and finishes the file; hil up waits for it."""
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "up", "--task", "force", "--scheme", "E", "--rate",
-                             "300", "--duration", "8", "--startup", "3", "--out", str(out)],
+                             "300", "--duration", "8", "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     pid = None
     for line in proc.stdout:

@@ -15,6 +15,7 @@ import math
 import select
 import signal
 import socket
+import threading
 import time
 from pathlib import Path
 
@@ -24,6 +25,7 @@ import numpy as np
 from hil.live.wire import (FILTER, FLAG_EXTENDED, OP_ADD_FILTER, OP_CLEAR_FILTERS, OP_ECHO, RECORD, bus_running,
                            is_control, matches, own_record, pack, socket_path, unpack, unpack_control)
 from hil.live.realtime import freeze_heap, raise_priority, tighten_timer_slack
+from hil.live.startgate import StartError, StartSignal
 from hil.medium import Medium
 
 
@@ -310,10 +312,11 @@ class BusServer:
 
 def run_bus(channel: str, bitrate: float, duration: float | None = None, stats_path: Path | None = None,
             report_every: float = 0.0, window: tuple[float, float] | None = None, bridge: str | None = None,
-            echo=print, priority: str = "realtime") -> dict:
+            echo=print, priority: str = "realtime", start: StartSignal | None = None) -> dict:
     """Run a bus process until SIGINT/SIGTERM or `duration`; write its statistics to `stats_path`.
 
-    `bridge` is "INTERFACE:CHANNEL" of a python-can bus to mirror, e.g. "socketcan:vcan0"."""
+    `bridge` is "INTERFACE:CHANNEL" of a python-can bus to mirror, e.g. "socketcan:vcan0". With
+    `start` (hil up's start signal), the statistics window is the task's, once it is sent."""
     tighten_timer_slack()
     got = raise_priority("bus", priority)
     bridge_bus = open_bridge(bridge, bitrate) if bridge else None
@@ -322,6 +325,8 @@ def run_bus(channel: str, bitrate: float, duration: float | None = None, stats_p
     signal.signal(signal.SIGTERM, server.stop)
     signal.signal(signal.SIGINT, server.stop)
     echo(f"bus {channel!r} at {bitrate:g} bit/s on {server.path}; {got}")
+    if start is not None:  # the bus serves while the others set up: the window comes in a thread
+        threading.Thread(target=_window_from, args=(start, server, echo), daemon=True).start()
     freeze_heap()
     try:
         if report_every > 0:
@@ -340,6 +345,15 @@ def run_bus(channel: str, bitrate: float, duration: float | None = None, stats_p
         if stats_path is not None:
             Path(stats_path).write_text(json.dumps(stats, indent=2) + "\n")
     return stats
+
+
+def _window_from(start: StartSignal, server: BusServer, echo) -> None:
+    try:
+        epoch, duration = start.wait()
+    except StartError as exc:
+        echo(f"bus {server.channel}: {exc}")
+        return
+    server.window = (epoch, epoch + duration)
 
 
 def socketcan_status(channel: str = "vcan0") -> tuple[bool, str]:

@@ -21,6 +21,7 @@ from hil.assemble import (arm_codec, arm_model, make_joint, make_master, make_se
 from hil.live.realtime import raise_priority, tighten_timer_slack
 from hil.live.runner import NodeRunner
 from hil.live.shmplant import SharedPlant
+from hil.live.startgate import StartSignal, task_epoch
 from hil.live.logwriter import ProcessLog
 from hil.recording import MasterStateWriter, run_metadata
 from hil.plant import PlantState
@@ -66,8 +67,10 @@ def _plant(name: str | None, n: int):
     return SharedPlant(name, n) if name else PlantState(n)
 
 
-def run_joint(s: Scenario, node_id: int, bus: BusArgs, epoch: float, plant_name: str | None, sync: bool,
-              priority: str = "realtime") -> int:
+def run_joint(s: Scenario, node_id: int, bus: BusArgs, epoch: float | StartSignal, plant_name: str | None,
+              sync: bool, priority: str = "realtime") -> int:
+    """Run one joint; `epoch` is task time 0 on CLOCK_MONOTONIC, or the start signal of `hil up`
+    (waited for once the joint is set up, as in every process here)."""
     if node_id not in s.joints.node_ids:
         raise LiveError(f"joint id {node_id} is not in the scenario's joints.node_ids {s.joints.node_ids}")
     tighten_timer_slack()
@@ -77,6 +80,7 @@ def run_joint(s: Scenario, node_id: int, bus: BusArgs, epoch: float, plant_name:
     q0 = start_configuration(s, arm_model(s))
     plant = _plant(plant_name, len(q0))
     node = make_joint(s, index, codec, plant, sync, q0)
+    epoch = task_epoch(epoch)
     return _run_on_one_bus(node, codec.channel, bus.open("arm", s.arm_bus.bitrate), epoch)
 
 
@@ -91,7 +95,8 @@ def _run_on_one_bus(node, channel: str, can_bus: can.BusABC, epoch: float) -> in
     return 0
 
 
-def run_sensor(s: Scenario, bus: BusArgs, epoch: float, plant_name: str | None, priority: str = "realtime") -> int:
+def run_sensor(s: Scenario, bus: BusArgs, epoch: float | StartSignal, plant_name: str | None,
+               priority: str = "realtime") -> int:
     tighten_timer_slack()
     print(f"sensor: {raise_priority('device', priority)}", flush=True)
     scodec = sensor_codec(s)
@@ -99,6 +104,7 @@ def run_sensor(s: Scenario, bus: BusArgs, epoch: float, plant_name: str | None, 
     plant = _plant(plant_name, 7)
     if isinstance(plant, PlantState):
         raise LiveError("the sensor emulator needs the joints' plant state: give --plant (hil up does)")
+    epoch = task_epoch(epoch)  # the joints start with it
     deadline = time.monotonic() + 10.0
     while not plant.published():  # wait for every joint's first segment
         if time.monotonic() > deadline:
@@ -109,7 +115,7 @@ def run_sensor(s: Scenario, bus: BusArgs, epoch: float, plant_name: str | None, 
 
 
 def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: float | None, arm_bus: BusArgs,
-               sensor_bus: BusArgs | None, epoch: float, out: Path | None, boot_timeout: float = 10.0,
+               sensor_bus: BusArgs | None, epoch: float | StartSignal, out: Path | None, boot_timeout: float = 10.0,
                log_flush: float = 1.0) -> int:
     """Run the master; 0 on a clean run, 1 when it stopped the arm on a fault. With `out`, every frame
     it sends or receives goes to out/log.mcap (flushed every `log_flush` s)."""
@@ -124,6 +130,7 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
     q0 = start_configuration(s, arm)
     master = make_master(s, task, scheme, rate, duration, codec, scodec, arm, q0, plant=None,
                          boot_timeout=boot_timeout)
+    epoch = task_epoch(epoch)
     log = state_writer = None
     if out is not None:
         # the log writer is forked before the buses are opened: it holds no bus connection, and no

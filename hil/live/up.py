@@ -1,8 +1,9 @@
 """`hil up`: run a whole emulated arm as separate processes and supervise them.
 
 Order: the two bus processes, the 7 joints and the sensor (they share the plant state through shared
-memory), then the master. All use one epoch on CLOCK_MONOTONIC, a few seconds ahead so that every
-process is up and the master's boot-up and enable sequence are done before the task starts at t = 0.
+memory), then the master. Each sets itself up and says it is ready (hil.live.startgate); once all
+are, task time 0 is fixed `startup` s ahead (for the master's boot-up and enable sequence) and sent to
+all, so the task starts on time however long the slowest process took to import and build its models.
 Children run in their own session: Ctrl-C reaches only the supervisor, which first interrupts the
 master (it commands the arm to zero and writes its outputs), then stops the joints, the sensor and
 the buses. A child that dies stops the run: the rest are stopped and `hil up` exits non-zero naming
@@ -27,6 +28,7 @@ import numpy as np
 from hil.assemble import arm_codec, arm_model, check_rate, make_task, surface
 from hil.live.realtime import master_cpu_split, pin
 from hil.live.shmplant import SharedPlant
+from hil.live.startgate import StartGate, wait_all_ready
 from hil.live.truth import TruthRecorder
 from hil.live.wire import bus_running, socket_path
 from hil.metrics import is_stable, rmsd, sample_times, truth_series
@@ -130,12 +132,22 @@ class Supervisor:
         while any(process_alive(pid) for pid in self.helpers) and time.monotonic() < end:
             time.sleep(0.01)
 
-    def spawn(self, name: str, args: list[str], logdir: Path) -> Child:
+    def spawn(self, name: str, args: list[str], logdir: Path, gate: StartGate | None = None) -> Child:
+        """Start `hil ARGS` as child `name`, its output in logdir/NAME.log; with a gate, the child
+        gets its task start through it (``--start-fd``)."""
+        fds: tuple[int, ...] = ()
+        if gate is not None:
+            fds = (gate.child_fd(name),)
+            args = [*args, "--start-fd", str(fds[0])]
         child = Child(name, args, logdir / f"{name}.log")
         log = open(child.log, "wb")
-        child.proc = subprocess.Popen(HIL + args, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                      start_new_session=True)
-        log.close()
+        try:
+            child.proc = subprocess.Popen(HIL + args, stdout=log, stderr=subprocess.STDOUT,
+                                          stdin=subprocess.DEVNULL, start_new_session=True, pass_fds=fds)
+        finally:
+            log.close()
+            if gate is not None:
+                gate.spawned(name)
         child.started = time.monotonic()
         self.children.append(child)
         self.echo(f"  started {name} (pid {child.proc.pid})")
@@ -183,9 +195,13 @@ class Supervisor:
 
 
 def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, duration: float | None, out: Path,
-       startup: float = 4.0, echo=print, bridge: str | None = None, priority: str = "realtime",
-       pin_master: bool = True) -> UpResult:
-    """Run the arm; return the exit code and the metrics (also written to out/metrics.json)."""
+       startup: float = 1.0, echo=print, bridge: str | None = None, priority: str = "realtime",
+       pin_master: bool = True, ready_timeout: float = 120.0) -> UpResult:
+    """Run the arm; return the exit code and the metrics (also written to out/metrics.json).
+
+    `startup`: seconds from the moment every process is ready (hil.live.startgate) to task time 0,
+    for the master's boot-up and enable sequence; `ready_timeout`: how long processes may take to be
+    ready."""
     codec = arm_codec(s)
     check_rate(s, codec, rate)
     task_obj = make_task(s, task)
@@ -217,32 +233,54 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
 
     signal.signal(signal.SIGINT, on_sigint)
     signal.signal(signal.SIGTERM, on_sigint)
+    gate = StartGate()
     try:
-        epoch = time.monotonic() + startup
-        echo(f"hil up: {task} task, scheme {scheme}, {rate:g} msg/s for {duration:g} s "
-             f"(scenario {s.name}); task starts in {startup:g} s")
-        window = ["--window", repr(epoch), repr(epoch + duration)]
+        echo(f"hil up: {task} task, scheme {scheme}, {rate:g} msg/s for {duration:g} s (scenario {s.name})")
         hardware = ["--priority", priority]
         buses = [sup.spawn("bus-arm", ["bus", "--channel", "arm", "--bitrate", str(s.arm_bus.bitrate),
-                                       "--stats", str(out / "bus-arm.json"), *window, *hardware,
-                                       *(["--bridge", bridge] if bridge else [])], logdir),
+                                       "--stats", str(out / "bus-arm.json"), *hardware,
+                                       *(["--bridge", bridge] if bridge else [])], logdir, gate),
                  sup.spawn("bus-sensor", ["bus", "--channel", "sensor", "--bitrate", str(s.sensor_bus.bitrate),
-                                          "--stats", str(out / "bus-sensor.json"), *window, *hardware], logdir)]
-        end = time.monotonic() + 10
+                                          "--stats", str(out / "bus-sensor.json"), *hardware], logdir, gate)]
+        end = time.monotonic() + ready_timeout
         while not all(socket_path(c).exists() for c in ("arm", "sensor")):
             if time.monotonic() > end or any(b.proc.poll() is not None for b in buses):
                 return UpResult(1, message="the bus processes did not start: " + "; ".join(
                     f"{b.name}: {b.last_error()}" for b in buses))
             time.sleep(0.01)
-        common = ["--scenario", scenario_arg, "--epoch", repr(epoch)]
+        common = ["--scenario", scenario_arg]
         nodes = [sup.spawn(f"joint{nid}", ["joint", "--id", str(nid), "--plant", plant_name, *common, *hardware,
-                                           *(["--sync"] if sync else []), "--channel", "arm"], logdir)
+                                           *(["--sync"] if sync else []), "--channel", "arm"], logdir, gate)
                  for nid in s.joints.node_ids]
         nodes.append(sup.spawn("sensor", ["sensor", "--plant", plant_name, *common, *hardware, "--channel", "sensor"],
-                               logdir))
+                               logdir, gate))
         master = sup.spawn("master", ["master", *common, "--task", task, "--scheme", scheme, "--rate", repr(rate),
                                       "--duration", repr(duration), "--out", str(out), "--channel", "arm",
-                                      "--sensor-channel", "sensor"], logdir)
+                                      "--sensor-channel", "sensor"], logdir, gate)
+
+        # every process sets itself up (imports, models, buses), then task time 0 is fixed `startup` s ahead
+        def keep_going() -> bool:
+            nonlocal failure
+            child = sup.reap()
+            if child is not None and not child.expected_exit:
+                failure = child
+            return failure is None and not interrupted
+
+        t_ready = time.monotonic()
+        not_ready = wait_all_ready(gate, ready_timeout, keep_going)
+        if failure is not None or interrupted or not_ready:
+            sup.stop(sup.children)
+            if failure is not None:
+                message = f"{failure.name} exited with code {failure.returncode}: {failure.last_error() or 'no output'}"
+            elif interrupted:
+                message = "interrupted before the task started"
+            else:
+                message = f"not ready within {ready_timeout:g} s: {', '.join(not_ready)}"
+            echo(f"hil up: {message}")
+            return UpResult(130 if interrupted and failure is None else 1, message=message)
+        epoch = time.monotonic() + startup
+        gate.release(epoch, duration)
+        echo(f"  every process is ready ({time.monotonic() - t_ready:.1f} s); the task starts in {startup:g} s")
         end = time.monotonic() + 10
         while not plant.published() and time.monotonic() < end:
             time.sleep(0.01)
@@ -295,6 +333,7 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
                 child.proc.kill()
                 sup.wait_for(child, 1.0)
         plant.close()
+        gate.close()
 
     if failure is not None:
         message = f"{failure.name} exited with code {failure.returncode}: {failure.last_error() or 'no output'}"
@@ -313,7 +352,20 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
     code = 0 if master.returncode == 0 and not interrupted else (130 if interrupted else 1)
     if master.returncode not in (0, None) and not interrupted:
         return UpResult(code, metrics, f"master exited with code {master.returncode}: {master.last_error()}")
+    late = late_start(metrics, rate)
+    if late and not interrupted:
+        return UpResult(1, metrics, late)
     return UpResult(code, metrics, "interrupted" if interrupted else "")
+
+
+def late_start(metrics: dict, rate: float) -> str:
+    """Why a run did not run the task from t = 0 (the master entered its run phase late), or ""."""
+    first = metrics.get("first_slot")
+    if metrics.get("fault") is None and (first is None or first > 2.0 / rate):
+        when = "never" if first is None else f"at t = {first:.3f} s"
+        return (f"the master's first slot came {when}, not at 0: the arm was not commanded until then "
+                f"(give a longer --startup)")
+    return ""
 
 
 def _place(sup: Supervisor, master: Child, placement: tuple[set[int], set[int]], echo) -> None:
@@ -342,6 +394,8 @@ def _task_cpu_percent(marks) -> dict[str, float | None] | None:
     if len(marks) < 2:
         return None
     (t0, cpu0), (t1, cpu1) = marks
+    # a process first seen at the end mark (a helper forked after the first) used no CPU before it
+    cpu0 = {**{name: 0.0 for name in cpu1}, **cpu0}
     return {name: (round(100 * (cpu1[name] - start) / (t1 - t0), 1)
                    if start is not None and cpu1.get(name) is not None else None)
             for name, start in cpu0.items()}
@@ -369,6 +423,7 @@ def _metrics(s, task, task_obj, scheme, rate, duration, out, series, sup, cpu_ma
         "master_timer_cpu_us": master.get("timer_cpu_us"),  # CPU per slot / heartbeat wake-up
         "master_frame_cpu_us": master.get("frame_cpu_us"),  # CPU per frame received (batched: its logging in the slot)
         "fault": master.get("fault"),
+        "first_slot": master.get("first_slot"),  # s of task time: 0 unless the master was late for the task
         "events": master.get("events", []),
         "bus_load": arm_bus.get("window_bus_load"),
         "frames": {"arm": arm_bus.get("window_frames"), "sensor": sensor_bus.get("window_frames")},
