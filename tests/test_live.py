@@ -342,6 +342,20 @@ def test_socketcan_path(bus_dir):
     assert proc.returncode == 0 and {0x201, 0x181} <= seen
 
 
+def test_ctrl_c_while_the_processes_set_up_stops_them_all(bus_dir, tmp_path):
+    proc = run_up(tmp_path / "run", "--task", "line", "--duration", "5")
+    for line in proc.stdout:
+        if "started master" in line:  # the children are importing: nobody is ready yet
+            break
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stdout + stderr
+    assert "hil up: interrupted before the task started" in stderr
+    assert "every process is ready" not in stdout
+    assert not socket_path("arm").exists() and not socket_path("sensor").exists()
+    assert not [f for f in os.listdir("/dev/shm") if f.startswith(f"canarm-hil-{proc.pid}")]
+
+
 def test_ctrl_c_stops_everything_commands_zero_and_closes_the_log(bus_dir, tmp_path):
     from hil.mcaplog import read_log
     from hil.protocol import ArmCodec

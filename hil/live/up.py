@@ -57,6 +57,9 @@ class Child:
             return ""
         return lines[-1] if lines else ""
 
+    def exit_message(self) -> str:
+        return f"{self.name} exited with code {self.returncode}: {self.last_error() or 'no output'}"
+
 
 @dataclass
 class UpResult:
@@ -271,12 +274,11 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
         if failure is not None or interrupted or not_ready:
             sup.stop(sup.children)
             if failure is not None:
-                message = f"{failure.name} exited with code {failure.returncode}: {failure.last_error() or 'no output'}"
+                message = failure.exit_message()
             elif interrupted:
                 message = "interrupted before the task started"
             else:
                 message = f"not ready within {ready_timeout:g} s: {', '.join(not_ready)}"
-            echo(f"hil up: {message}")
             return UpResult(130 if interrupted and failure is None else 1, message=message)
         epoch = time.monotonic() + startup
         gate.release(epoch, duration)
@@ -336,11 +338,8 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
         gate.close()
 
     if failure is not None:
-        message = f"{failure.name} exited with code {failure.returncode}: {failure.last_error() or 'no output'}"
-        echo(f"hil up: {message}")
-        return UpResult(1, message=message)
+        return UpResult(1, message=failure.exit_message())
     if recorder.error is not None:
-        echo(f"hil up: {recorder.error}")
         return UpResult(1, message=recorder.error)
     times = sample_times(truth_end, s.sample_period)
     q = recorder.positions(times)
@@ -351,7 +350,7 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
     code = 0 if master.returncode == 0 and not interrupted else (130 if interrupted else 1)
     if master.returncode not in (0, None) and not interrupted:
-        return UpResult(code, metrics, f"master exited with code {master.returncode}: {master.last_error()}")
+        return UpResult(code, metrics, master.exit_message())
     late = late_start(metrics, rate)
     if late and not interrupted:
         return UpResult(1, metrics, late)
