@@ -379,6 +379,7 @@ def up(scenario_name, task, scheme, rate, duration, startup, out, bridge, priori
         click.echo(f"{m['task']} scheme {m['scheme']} at {m['rate']:g} msg/s (achieved {m['achieved_rate'] or 0:.1f}): "
                    f"RMSD {m['rmsd']:.4g} {m['unit']}, {'stable' if m['stable'] else 'NOT stable'}, "
                    f"bus load {(m['bus_load'] or 0):.1%}, deadline misses {m['deadline_misses']}, "
+                   f"skipped slots {m['skipped_slots']}, "
                    f"timing error p50/p99/max {err.get('p50', 0):.0f}/{err.get('p99', 0):.0f}/"
                    f"{err.get('max', 0):.0f} us")
         click.echo("CPU per process (% of a core): " + ", ".join(f"{k} {v}" for k, v in m["cpu_percent"].items()))

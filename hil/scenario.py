@@ -72,6 +72,7 @@ class MasterSection:
     heartbeat_period: float = 0.1
     heartbeat_timeout: float = 0.35
     bringup_period: float = 0.001
+    max_catch_up: float = 0.005  # s: live, a slot due longer ago than this is skipped (after a stall)
 
 
 @dataclass(frozen=True)
@@ -240,6 +241,7 @@ def _validate(s: Scenario, file: Path) -> None:
         need(1_000 <= bus.bitrate <= 1_000_000, f"{key}.bitrate", "classical CAN runs at 1 kbit/s .. 1 Mbit/s")
     need(s.sensor.rate > 0, "sensor.rate", "must be > 0")
     need(s.master.state in ("ideal", "frames"), "master.state", 'must be "ideal" or "frames"')
+    need(s.master.max_catch_up >= 0, "master.max_catch_up", "must be >= 0")
     need(len(s.task.start) == 7, "task.start", "needs 7 task coordinates (x, y, z, alpha, beta, gamma, phi)")
     need(s.task.duration > 0, "task.duration", "must be > 0")
     need(s.task.line_time > 0, "task.line_time", "must be > 0")

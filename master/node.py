@@ -4,7 +4,9 @@ Phases:
 0. boot: waits for a heartbeat (boot-up or periodic) from every joint, as a CANopen master does;
 1. bring-up: NMT start to all nodes, then the CiA 402 enable sequence (shutdown, switch on, enable
    operation) to every joint; waits until every joint's statusword says "operation enabled";
-2. run: one scheduled frame per bus slot, at t_k = k / rate from t = 0 to the end of the run;
+2. run: one scheduled frame per bus slot, at t_k = k / rate from t = 0 to the end of the run (a
+   master woken more than `max_catch_up` after a slot's time, after a stall, skips the slots that
+   have passed instead of sending them in a burst);
 3. stop: zero velocity to every joint (plus SYNC in synchronized mode), then done.
 
 It sends its own heartbeat (the joints' watchdogs listen to it) and watches the joints' heartbeats:
@@ -39,6 +41,7 @@ class MasterConfig:
     enable_timeout: float = 1.0  # s for all joints to reach operation enabled
     boot_timeout: float = 5.0  # s for every joint to be heard after the master starts
     stiffness_model: float = 10_000.0  # N/m, contact model used by scheme D's force predictor
+    max_catch_up: float = 0.005  # s: a slot due longer ago than this is skipped, not sent late
 
 
 class Choice(NamedTuple):
@@ -108,6 +111,7 @@ class MasterNode(Node):
         self._slot = 0
         self._next_slot = math.inf
         self._enable_deadline = math.inf
+        self.skipped_slots = 0
 
     # -- context for the schedulers ------------------------------------------------------------
     def control(self, t: float):
@@ -222,6 +226,8 @@ class MasterNode(Node):
         if self.phase == "bringup" and not self._check_ready(now) and now >= self._enable_deadline:
             self.stop(now, "joints did not reach operation enabled in time")
         if self.phase == "run" and now >= self._next_slot:
+            if now - self._next_slot > self.config.max_catch_up:
+                self._skip_passed_slots(now)
             if self._next_slot >= self.config.duration:
                 self.stop(now, None)
             else:
@@ -236,6 +242,20 @@ class MasterNode(Node):
                 self.phase = "done"
         self.stats.tx += len(out)
         return out
+
+    def _skip_passed_slots(self, now: float) -> None:
+        """Woken long after a slot's time (its process or machine stalled): go on with the latest
+        slot whose time has come. Sending the passed ones in a burst would put commands for past
+        times on the bus and hold it busy long after the stall, the joints' heartbeats (the lowest
+        priority) first: a 60 ms stall became a heartbeat-loss fault that way."""
+        latest = max(self._slot, math.floor(now * self.config.rate + 1e-9))
+        skipped = latest - self._slot
+        if skipped:
+            self.log.events.append((now, f"skipped {skipped} slot(s): woke {1e3 * (now - self._next_slot):.1f} ms "
+                                         f"after the slot's time"))
+            self.skipped_slots += skipped
+            self._slot = latest
+            self._next_slot = latest * self.slot_period
 
     def _check_ready(self, now: float) -> bool:
         """Enter the run phase once every joint is enabled; the first slot is the next k / rate >= 0."""
@@ -281,6 +301,7 @@ class MasterNode(Node):
         self.phase = "stop"
         self._next_slot = math.inf
         self._enable_deadline = math.inf
+        self.skipped_slots = 0
         self._queue = [self.codec.command(i, CW_ENABLE_OPERATION, 0.0) for i in range(self.n)]
         if self.scheduler.synchronized:
             self._queue.append(self.codec.sync())

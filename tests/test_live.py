@@ -261,6 +261,7 @@ def test_hil_up_runs_the_arm_as_processes_and_a_python_can_bus_can_listen(bus_di
                 "deadline_misses", "timing_error_us"):
         assert key in metrics, key
     assert metrics["fault"] is None and metrics["unit"] == "N"
+    assert isinstance(metrics["skipped_slots"], int)
     assert metrics["first_slot"] == 0.0  # every process was set up before task time 0 (the start handshake)
     assert all(n > 0 for n in metrics["commands_per_joint"])
     assert metrics["sync_frames"] > 0 and metrics["frames"]["arm"] > 0 and metrics["frames"]["sensor"] > 0

@@ -102,3 +102,22 @@ def test_a_singular_jacobian_stops_the_arm_with_a_fault_not_a_crash(monkeypatch)
     monkeypatch.setattr(ArmModel, "jacobian", jacobian)
     m = simulate(SIM, "line", "E", 400, duration=0.5).metrics
     assert m["fault"] is not None and "non-finite command" in m["fault"]
+
+
+def test_a_master_woken_long_after_a_slot_skips_the_passed_slots():
+    """Live, a stalled master goes on with the latest slot instead of sending the passed ones in a
+    burst; within master.max_catch_up it catches up one slot per wake-up. The simulator is never late."""
+    nodes = build_nodes(SIM, "line", "E", 400, duration=2.0)
+    media = [Medium("arm", SIM.arm_bus.bitrate), Medium("sensor", SIM.sensor_bus.bitrate)]
+    Simulation(nodes.all, media, t_start=-STARTUP, t_end=3.0).run(until=0.5)
+    master, codec = nodes.master, ArmCodec(SIM.joints.node_ids)
+    assert master.skipped_slots == 0 and not master.log.events
+    due = master._next_slot
+    out = master.on_timer(due + 0.0601)  # woken 60.1 ms after the slot's time
+    assert [codec.decode(f)[0] for f in out if f.arbitration_id != 0x77F] == ["command"]
+    assert master.skipped_slots == 24
+    assert master.log.choices[-1].t == pytest.approx(due + 24 / 400)
+    assert master.log.events[-1][1] == "skipped 24 slot(s): woke 60.1 ms after the slot's time"
+    due = master._next_slot
+    master.on_timer(due + 0.003)  # 3 ms late: caught up
+    assert master.skipped_slots == 24 and master._next_slot == pytest.approx(due + 1 / 400)

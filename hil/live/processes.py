@@ -190,7 +190,8 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
     else:
         run = master.log.summary(master.n, master.config.duration)
         print(f"master: done: {run.scheduled} slots in {master.config.duration:g} s of task time "
-              f"({run.scheduled / master.config.duration:.1f} msg/s), {runner.stats.deadline_misses} late",
+              f"({run.scheduled / master.config.duration:.1f} msg/s), {runner.stats.deadline_misses} late, "
+              f"{master.skipped_slots} skipped",
               flush=True)
     if log is not None and log.error:
         print(f"master: {log.error}", file=sys.stderr, flush=True)
@@ -206,6 +207,7 @@ def write_master_outputs(master, runner: NodeRunner, out: Path, wall: float) -> 
               "scheduled": run.scheduled, "achieved_rate": run.scheduled / duration,
               "commands_per_joint": run.commands_per_joint, "sync_frames": run.sync_frames,
               "first_slot": next((c.t for c in master.log.choices if c.t >= 0.0), None),
+              "skipped_slots": master.skipped_slots,
               "malformed_frames": master.stats.malformed, "wall_s": wall, **runner.stats.summary()}
     (out / "master.json").write_text(json.dumps(report, indent=2) + "\n")
     with open(out / "choices.csv", "w", newline="") as fh:

@@ -418,6 +418,7 @@ def _metrics(s, task, task_obj, scheme, rate, duration, out, series, sup, cpu_ma
         "commands_per_joint": master.get("commands_per_joint"),
         "sync_frames": master.get("sync_frames"),
         "deadline_misses": master.get("deadline_misses"),
+        "skipped_slots": master.get("skipped_slots"),  # passed during stalls of the master (not sent late)
         "master_timer_lateness_us": master.get("timer_lateness_us"),
         "master_timer_cpu_us": master.get("timer_cpu_us"),  # CPU per slot / heartbeat wake-up
         "master_frame_cpu_us": master.get("frame_cpu_us"),  # CPU per frame received (batched: its logging in the slot)
