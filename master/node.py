@@ -301,7 +301,6 @@ class MasterNode(Node):
         self.phase = "stop"
         self._next_slot = math.inf
         self._enable_deadline = math.inf
-        self.skipped_slots = 0
         self._queue = [self.codec.command(i, CW_ENABLE_OPERATION, 0.0) for i in range(self.n)]
         if self.scheduler.synchronized:
             self._queue.append(self.codec.sync())

@@ -121,3 +121,5 @@ def test_a_master_woken_long_after_a_slot_skips_the_passed_slots():
     due = master._next_slot
     master.on_timer(due + 0.003)  # 3 ms late: caught up
     assert master.skipped_slots == 24 and master._next_slot == pytest.approx(due + 1 / 400)
+    master.stop(due + 0.01, None)
+    assert master.skipped_slots == 24  # what master.json reports at the end
