@@ -116,10 +116,16 @@ def _collection_time() -> None:
 
 
 def hil_up(out: Path, rate: float, duration: float, scheme: str = "E") -> dict:
-    subprocess.run([sys.executable, "-m", "hil.cli", "up", "--scenario", "paper-robot", "--task", "force",
-                    "--scheme", scheme, "--rate", str(rate), "--duration", str(duration), "--out", str(out)],
-                   check=True, stdout=subprocess.DEVNULL)
+    """One `hil up` run's metrics, with the frames lost; a run that faulted (a stall of the machine
+    can make the master lose a heartbeat) is reported with its fault, not dropped."""
+    run = subprocess.run([sys.executable, "-m", "hil.cli", "up", "--scenario", "paper-robot", "--task", "force",
+                          "--scheme", scheme, "--rate", str(rate), "--duration", str(duration), "--out", str(out)],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    if not (out / "metrics.json").exists():
+        raise SystemExit(f"hil up failed (exit {run.returncode}): {run.stderr.strip()}")
     metrics = json.loads((out / "metrics.json").read_text())
+    if run.returncode != 0:
+        print(f"  (a run ended with exit code {run.returncode}: {run.stderr.strip()})")
     per_id = json.loads((out / "bus-arm.json").read_text())["per_id"]
     commands = sum(v for k, v in per_id.items() if 0x201 <= int(k, 16) <= 0x27F)
     answers = sum(v for k, v in per_id.items() if 0x181 <= int(k, 16) <= 0x1FF)
@@ -144,7 +150,8 @@ def main() -> None:
         err = m["timing_error_us"]
         print(f"\n1200 msg/s, {args.duration:g} s, paper-robot, scheme E, 500 kbit/s with answers:")
         print(f"  achieved rate {m['achieved_rate']:.1f} msg/s, deadline misses {m['deadline_misses']}, "
-              f"frames lost {m['frames_lost']}, bus load {m['bus_load']:.1%}")
+              f"skipped slots {m['skipped_slots']}, frames lost {m['frames_lost']}, bus load {m['bus_load']:.1%}"
+              + (f", FAULT: {m['fault']}" if m["fault"] else ""))
         print(f"  timing error vs model: p50 {err['p50']:.0f} us, p99 {err['p99']:.0f} us, max {err['max']:.0f} us")
         print(f"  master timer lateness: {json.dumps(m['master_timer_lateness_us'])}")
         print(f"  master CPU per slot wake-up: {json.dumps(m['master_timer_cpu_us'])}, "
