@@ -22,6 +22,9 @@ from master.tasks import TASKS
 BAD_INPUT = 2
 
 
+POSITIVE = click.FloatRange(min=0.0, min_open=True)  # durations: a run of 0 s or less is a mistake
+
+
 def user_errors(fn):
     """Turn the errors a user's input can cause (bad scenario, DBC, URDF, rate, bus, log) into one line
     on stderr and exit code 2."""
@@ -89,7 +92,7 @@ def list_scenarios() -> None:
 @task_option
 @click.option("--scheme", type=click.Choice(sorted(SCHEMES), case_sensitive=False), default="E", show_default=True)
 @click.option("--rate", type=float, default=130.0, show_default=True, help="Scheduled frames per second.")
-@click.option("--duration", type=float, default=None, help="Seconds of task time (default: the scenario's).")
+@click.option("--duration", type=POSITIVE, default=None, help="Seconds of task time (default: the scenario's).")
 @click.option("--seed", type=int, default=None, help="Random seed (default: the scenario's).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Directory for metrics.json, timeseries.csv, choices.csv and log.mcap.")
@@ -155,7 +158,7 @@ class progress_bar:
 @task_option
 @click.option("--schemes", default="A,B,C,D,E", show_default=True, help="Comma-separated schemes.")
 @click.option("--rates", required=True, help="Comma-separated message rates (msg/s).")
-@click.option("--duration", type=float, default=None, help="Seconds of task time per run.")
+@click.option("--duration", type=POSITIVE, default=None, help="Seconds of task time per run.")
 @click.option("--jobs", type=int, default=None, help="Worker processes (default: all cores).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
 @set_option
@@ -190,7 +193,7 @@ def sweep(scenario_name, task, schemes, rates, duration, jobs, out, overrides) -
 @main.command()
 @scenario_option
 @click.option("--rates", default=None, help="Comma-separated rates (default: 12 rates from 50 to 2000 msg/s).")
-@click.option("--duration", type=float, default=None, help="Seconds of task time per run (default: the scenario's).")
+@click.option("--duration", type=POSITIVE, default=None, help="Seconds of task time per run (default: the scenario's).")
 @click.option("--jobs", type=int, default=None, help="Worker processes (default: all cores).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
 @user_errors
@@ -254,7 +257,7 @@ def _epoch(value, start_fd=None):
 @main.command()
 @click.option("--channel", default="arm", show_default=True, help="Bus name (or socket path).")
 @click.option("--bitrate", type=int, default=500_000, show_default=True)
-@click.option("--duration", type=float, default=None, help="Stop after this many seconds.")
+@click.option("--duration", type=POSITIVE, default=None, help="Stop after this many seconds.")
 @click.option("--stats", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Write the bus statistics (JSON) here on exit.")
 @click.option("--report", type=float, default=0.0, help="Print statistics every N seconds.")
@@ -321,7 +324,7 @@ def sensor(scenario_name, interface, channel, bitrate, can_config, epoch, start_
 @task_option
 @click.option("--scheme", type=click.Choice(sorted(SCHEMES), case_sensitive=False), default="E", show_default=True)
 @click.option("--rate", type=float, default=450.0, show_default=True)
-@click.option("--duration", type=float, default=None)
+@click.option("--duration", type=POSITIVE, default=None)
 @bus_options(what="the arm bus")
 @bus_options("sensor", what="the sensor bus")
 @click.option("--no-sensor", is_flag=True, help="Run without a sensor bus (free-motion tasks).")
@@ -351,8 +354,8 @@ def master_cmd(scenario_name, task, scheme, rate, duration, interface, channel, 
 @task_option
 @click.option("--scheme", type=click.Choice(sorted(SCHEMES), case_sensitive=False), default="E", show_default=True)
 @click.option("--rate", type=float, default=450.0, show_default=True)
-@click.option("--duration", type=float, default=None, help="Seconds of task time (default: the scenario's).")
-@click.option("--startup", type=float, default=1.0, show_default=True,
+@click.option("--duration", type=POSITIVE, default=None, help="Seconds of task time (default: the scenario's).")
+@click.option("--startup", type=click.FloatRange(min=0.0), default=1.0, show_default=True,
               help="Seconds from the moment every process is set up to task time 0 (the master's boot-up "
                    "and enable sequence happen in them).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/latest"),

@@ -104,3 +104,12 @@ def test_cli_set_overrides_are_checked():
                       ("nosuch.kp=1", "no section")):
         result = CliRunner().invoke(main, ["sim", "--set", bad, "--duration", "0.2"])
         assert result.exit_code == 2 and text in result.output, result.output
+
+
+@pytest.mark.parametrize("args", [["sim", "--duration", "0"], ["sweep", "--duration", "-1"], ["up", "--duration", "-1"],
+                                  ["up", "--startup", "-0.5"], ["master", "--duration", "0"],
+                                  ["bus", "--duration", "0"]])
+def test_cli_a_run_of_no_time_is_refused(args):
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 2 and "Invalid value for '--" in result.output, result.output
+    assert "Traceback" not in result.output

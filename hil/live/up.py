@@ -361,9 +361,10 @@ def late_start(metrics: dict, rate: float) -> str:
     """Why a run did not run the task from t = 0 (the master entered its run phase late), or ""."""
     first = metrics.get("first_slot")
     if metrics.get("fault") is None and (first is None or first > 2.0 / rate):
-        when = "never" if first is None else f"at t = {first:.3f} s"
-        return (f"the master's first slot came {when}, not at 0: the arm was not commanded until then "
-                f"(give a longer --startup)")
+        if first is None:
+            return "the master never reached its run phase in the task's time (give a longer --startup)"
+        return (f"the master's first slot came at t = {first:.3f} s, not 0: the arm was not commanded until "
+                f"then (give a longer --startup)")
     return ""
 
 
