@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -22,7 +23,26 @@ from master.tasks import TASKS
 BAD_INPUT = 2
 
 
-POSITIVE = click.FloatRange(min=0.0, min_open=True)  # durations: a run of 0 s or less is a mistake
+class Seconds(click.ParamType):
+    """A finite number of seconds, > 0 (or >= 0 with `zero`): a run of no time, of NaN or of forever
+    is a mistake (click's FloatRange lets NaN through)."""
+
+    name = "seconds"
+
+    def __init__(self, zero: bool = False) -> None:
+        self.zero = zero
+
+    def convert(self, value, param, ctx):
+        try:
+            x = float(value)
+        except (TypeError, ValueError):
+            self.fail(f"{value!r} is not a number", param, ctx)
+        if not math.isfinite(x) or x < 0 or (x == 0 and not self.zero):
+            self.fail(f"{value!r} is not a finite number of seconds {'>= 0' if self.zero else '> 0'}", param, ctx)
+        return x
+
+
+POSITIVE = Seconds()
 
 
 def user_errors(fn):
@@ -355,7 +375,7 @@ def master_cmd(scenario_name, task, scheme, rate, duration, interface, channel, 
 @click.option("--scheme", type=click.Choice(sorted(SCHEMES), case_sensitive=False), default="E", show_default=True)
 @click.option("--rate", type=float, default=450.0, show_default=True)
 @click.option("--duration", type=POSITIVE, default=None, help="Seconds of task time (default: the scenario's).")
-@click.option("--startup", type=click.FloatRange(min=0.0), default=1.0, show_default=True,
+@click.option("--startup", type=Seconds(zero=True), default=1.0, show_default=True,
               help="Seconds from the moment every process is set up to task time 0 (the master's boot-up "
                    "and enable sequence happen in them).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/latest"),

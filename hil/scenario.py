@@ -219,11 +219,12 @@ def load(name_or_path: str | Path) -> Scenario:
     data.setdefault("name", file.stem)
     scenario = _build(Scenario, data, "", file)
     scenario = dataclasses.replace(scenario, path=file)
-    _validate(scenario, file)
+    validate(scenario, file)
     return scenario
 
 
-def _validate(s: Scenario, file: Path) -> None:
+def validate(s: Scenario, file: Path) -> None:
+    """Cross-field and range checks of a loaded (or overridden) scenario; ScenarioError on the first."""
     def need(cond: bool, key: str, what: str) -> None:
         if not cond:
             raise ScenarioError(f"{file}: {key}: {what}")

@@ -45,6 +45,12 @@ def apply_overrides(s, overrides):
             raise scenarios.ScenarioError(f"{s.path}: --set {section}.{key}: unknown key")
         value = scenarios.check_type(value, hints[key], f"--set {section}.{key}", s.path)
         s = dataclasses.replace(s, **{section: dataclasses.replace(part, **{key: value})})
+    if overrides:  # ranges and cross-field checks too, as for values in the file
+        try:
+            scenarios.validate(s, s.path)
+        except scenarios.ScenarioError as exc:
+            given = ", ".join(f"{section}.{key}" for section, key, _ in overrides)
+            raise scenarios.ScenarioError(f"{exc} (with --set {given})") from None
     return s
 
 

@@ -101,14 +101,17 @@ def test_cli_set_overrides_are_checked():
     assert ok.exit_code == 0, ok.output
     for bad, text in (("master.kpp=1", "--set master.kpp: unknown key"),
                       ("master.kp=\"x\"", "--set master.kp: expected a number"),
-                      ("nosuch.kp=1", "no section")):
+                      ("nosuch.kp=1", "no section"),
+                      ("master.max_catch_up=-1", "master.max_catch_up: must be >= 0 (with --set master.max_catch_up)"),
+                      ("joints.acceleration=0", "joints.acceleration: must be > 0")):
         result = CliRunner().invoke(main, ["sim", "--set", bad, "--duration", "0.2"])
         assert result.exit_code == 2 and text in result.output, result.output
 
 
-@pytest.mark.parametrize("args", [["sim", "--duration", "0"], ["sweep", "--duration", "-1"], ["up", "--duration", "-1"],
-                                  ["up", "--startup", "-0.5"], ["master", "--duration", "0"],
-                                  ["bus", "--duration", "0"]])
+@pytest.mark.parametrize("args", [["sim", "--duration", "0"], ["sim", "--duration", "nan"], ["sim", "--duration", "inf"],
+                                  ["sweep", "--duration", "-1"], ["up", "--duration", "-1"],
+                                  ["up", "--startup", "-0.5"], ["up", "--startup", "nan"],
+                                  ["master", "--duration", "0"], ["bus", "--duration", "0"]])
 def test_cli_a_run_of_no_time_is_refused(args):
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 2 and "Invalid value for '--" in result.output, result.output
