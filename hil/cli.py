@@ -23,13 +23,12 @@ from master.tasks import TASKS
 BAD_INPUT = 2
 
 
-class Seconds(click.ParamType):
-    """A finite number of seconds, > 0 (or >= 0 with `zero`): a run of no time, of NaN or of forever
-    is a mistake (click's FloatRange lets NaN through)."""
+class Finite(click.ParamType):
+    """A finite number > 0 (or >= 0 with `zero`): a run of no time, of NaN or of forever, a replay at
+    speed 0, is a mistake (click's FloatRange lets NaN through)."""
 
-    name = "seconds"
-
-    def __init__(self, zero: bool = False) -> None:
+    def __init__(self, name: str = "seconds", zero: bool = False) -> None:
+        self.name = name
         self.zero = zero
 
     def convert(self, value, param, ctx):
@@ -38,11 +37,12 @@ class Seconds(click.ParamType):
         except (TypeError, ValueError):
             self.fail(f"{value!r} is not a number", param, ctx)
         if not math.isfinite(x) or x < 0 or (x == 0 and not self.zero):
-            self.fail(f"{value!r} is not a finite number of seconds {'>= 0' if self.zero else '> 0'}", param, ctx)
+            self.fail(f"{value!r} is not a finite number {'>= 0' if self.zero else '> 0'}", param, ctx)
         return x
 
 
-POSITIVE = Seconds()
+POSITIVE = Finite()
+BITRATE = click.IntRange(1_000, 1_000_000)  # classical CAN, bit/s
 
 
 def user_errors(fn):
@@ -179,7 +179,7 @@ class progress_bar:
 @click.option("--schemes", default="A,B,C,D,E", show_default=True, help="Comma-separated schemes.")
 @click.option("--rates", required=True, help="Comma-separated message rates (msg/s).")
 @click.option("--duration", type=POSITIVE, default=None, help="Seconds of task time per run.")
-@click.option("--jobs", type=int, default=None, help="Worker processes (default: all cores).")
+@click.option("--jobs", type=click.IntRange(min=1), default=None, help="Worker processes (default: all cores).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
 @set_option
 @user_errors
@@ -214,7 +214,7 @@ def sweep(scenario_name, task, schemes, rates, duration, jobs, out, overrides) -
 @scenario_option
 @click.option("--rates", default=None, help="Comma-separated rates (default: 12 rates from 50 to 2000 msg/s).")
 @click.option("--duration", type=POSITIVE, default=None, help="Seconds of task time per run (default: the scenario's).")
-@click.option("--jobs", type=int, default=None, help="Worker processes (default: all cores).")
+@click.option("--jobs", type=click.IntRange(min=1), default=None, help="Worker processes (default: all cores).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
 @user_errors
 def paper(scenario_name, rates, duration, jobs, out) -> None:
@@ -243,7 +243,7 @@ def bus_options(prefix: str = "", what: str = "the bus"):
     def decorate(fn):
         fn = click.option(f"{dash}can-config", f"{under}can_config", default=None,
                           help=f"python-can config file for {what}.")(fn)
-        fn = click.option(f"{dash}bitrate", f"{under}bitrate", type=int, default=None,
+        fn = click.option(f"{dash}bitrate", f"{under}bitrate", type=BITRATE, default=None,
                           help=f"Bit rate of {what} (default: the scenario's).")(fn)
         fn = click.option(f"{dash}channel", f"{under}channel", default=None,
                           help=f"python-can channel of {what} (emulated: a bus name).")(fn)
@@ -276,11 +276,11 @@ def _epoch(value, start_fd=None):
 
 @main.command()
 @click.option("--channel", default="arm", show_default=True, help="Bus name (or socket path).")
-@click.option("--bitrate", type=int, default=500_000, show_default=True)
+@click.option("--bitrate", type=BITRATE, default=500_000, show_default=True)
 @click.option("--duration", type=POSITIVE, default=None, help="Stop after this many seconds.")
 @click.option("--stats", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Write the bus statistics (JSON) here on exit.")
-@click.option("--report", type=float, default=0.0, help="Print statistics every N seconds.")
+@click.option("--report", type=Finite(zero=True), default=0.0, help="Print statistics every N seconds.")
 @click.option("--window", type=float, nargs=2, default=None, help="CLOCK_MONOTONIC window for load statistics.")
 @click.option("--bridge", default=None, metavar="INTERFACE:CHANNEL",
               help="Mirror the bus onto a python-can bus with its timing, e.g. socketcan:vcan0.")
@@ -303,7 +303,7 @@ def bus(channel, bitrate, duration, stats, report, window, bridge, priority, sta
 
 
 @main.command()
-@click.option("--id", "node_id", type=int, required=True, help="CANopen node id of the joint.")
+@click.option("--id", "node_id", type=click.IntRange(1, 127), required=True, help="CANopen node id of the joint.")
 @scenario_option
 @bus_options()
 @click.option("--sync", is_flag=True, help="Synchronous mode: latch commands until SYNC.")
@@ -348,7 +348,7 @@ def sensor(scenario_name, interface, channel, bitrate, can_config, epoch, start_
 @bus_options(what="the arm bus")
 @bus_options("sensor", what="the sensor bus")
 @click.option("--no-sensor", is_flag=True, help="Run without a sensor bus (free-motion tasks).")
-@click.option("--boot-timeout", type=float, default=10.0, show_default=True,
+@click.option("--boot-timeout", type=POSITIVE, default=10.0, show_default=True,
               help="Seconds to wait for every joint's heartbeat.")
 @epoch_option
 @start_fd_option
@@ -375,7 +375,7 @@ def master_cmd(scenario_name, task, scheme, rate, duration, interface, channel, 
 @click.option("--scheme", type=click.Choice(sorted(SCHEMES), case_sensitive=False), default="E", show_default=True)
 @click.option("--rate", type=float, default=450.0, show_default=True)
 @click.option("--duration", type=POSITIVE, default=None, help="Seconds of task time (default: the scenario's).")
-@click.option("--startup", type=Seconds(zero=True), default=1.0, show_default=True,
+@click.option("--startup", type=Finite(zero=True), default=1.0, show_default=True,
               help="Seconds from the moment every process is set up to task time 0 (the master's boot-up "
                    "and enable sequence happen in them).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/latest"),
@@ -430,8 +430,8 @@ def parse_ids(value: str | None):
 @click.option("--channel", default=None, help="Channel (default: each logged bus onto the emulated bus of its name).")
 @click.option("--bus", "buses", default=None, help="Replay only these logged buses (comma-separated, e.g. arm).")
 @click.option("--ids", default=None, help="Replay only these identifiers (comma-separated, 0x201,0x202).")
-@click.option("--speed", type=float, default=1.0, show_default=True)
-@click.option("--loop", type=int, default=1, show_default=True, help="Play the log this many times.")
+@click.option("--speed", type=Finite("factor"), default=1.0, show_default=True, help="Time scale: 2 plays twice as fast.")
+@click.option("--loop", type=click.IntRange(min=1), default=1, show_default=True, help="Play the log this many times.")
 @user_errors
 def replay(log, interface, channel, buses, ids, speed, loop) -> None:
     """Put a log's frames back on a bus with their original timing."""

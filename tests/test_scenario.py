@@ -111,8 +111,12 @@ def test_cli_set_overrides_are_checked():
 @pytest.mark.parametrize("args", [["sim", "--duration", "0"], ["sim", "--duration", "nan"], ["sim", "--duration", "inf"],
                                   ["sweep", "--duration", "-1"], ["up", "--duration", "-1"],
                                   ["up", "--startup", "-0.5"], ["up", "--startup", "nan"],
-                                  ["master", "--duration", "0"], ["bus", "--duration", "0"]])
-def test_cli_a_run_of_no_time_is_refused(args):
+                                  ["master", "--duration", "0"], ["bus", "--duration", "0"],
+                                  ["replay", "--speed", "0", "x.mcap"], ["replay", "--speed", "nan", "x.mcap"],
+                                  ["replay", "--loop", "0", "x.mcap"], ["bus", "--bitrate", "0"],
+                                  ["master", "--bitrate", "2000000"], ["joint", "--id", "0"],
+                                  ["sweep", "--jobs", "-2", "--out", "x"], ["master", "--boot-timeout", "0"]])
+def test_cli_out_of_range_numbers_are_refused(args):
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 2 and "Invalid value for '--" in result.output, result.output
     assert "Traceback" not in result.output
