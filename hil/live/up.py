@@ -240,6 +240,7 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
     try:
         echo(f"hil up: {task} task, scheme {scheme}, {rate:g} msg/s for {duration:g} s (scenario {s.name})")
         hardware = ["--priority", priority]
+        t_launch = time.monotonic()
         buses = [sup.spawn("bus-arm", ["bus", "--channel", "arm", "--bitrate", str(s.arm_bus.bitrate),
                                        "--stats", str(out / "bus-arm.json"), *hardware,
                                        *(["--bridge", bridge] if bridge else [])], logdir, gate),
@@ -269,7 +270,6 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
                 failure = child
             return failure is None and not interrupted
 
-        t_ready = time.monotonic()
         not_ready = wait_all_ready(gate, ready_timeout, keep_going)
         if failure is not None or interrupted or not_ready:
             sup.stop(sup.children)
@@ -282,7 +282,8 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
             return UpResult(130 if interrupted and failure is None else 1, message=message)
         epoch = time.monotonic() + startup
         gate.release(epoch, duration)
-        echo(f"  every process is ready ({time.monotonic() - t_ready:.1f} s); the task starts in {startup:g} s")
+        echo(f"  every process is ready ({time.monotonic() - t_launch:.1f} s after launch); "
+             f"the task starts in {startup:g} s")
         end = time.monotonic() + 10
         while not plant.published() and time.monotonic() < end:
             time.sleep(0.01)
