@@ -64,9 +64,9 @@ def test_a_child_not_ready_in_time_is_named():
 def test_waiting_stops_when_the_supervisor_says_so():
     gate = StartGate()
     fd = child_end(gate, "joint1")
-    calls = []
+    answers = iter([True, True, False])  # e.g. Ctrl-C on the third look
     try:
-        assert wait_all_ready(gate, timeout=30, keep_going=lambda: len(calls) < 3 and not calls.append(1)) == ["joint1"]
+        assert wait_all_ready(gate, timeout=30, keep_going=lambda: next(answers)) == ["joint1"]
     finally:
         gate.close()
         os.close(fd)
