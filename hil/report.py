@@ -39,7 +39,9 @@ def report(log: Path, out: Path) -> tuple[dict, LogContents]:
     t_first = min((m.timestamp for msgs in by_bus.values() for m in msgs), default=0.0)
     t_last = max((m.timestamp for msgs in by_bus.values() for m in msgs), default=0.0)
     span = max(t_last - t_first, 1e-9)
-    window = (zero, zero + duration) if zero is not None and duration else (t_first, t_last)
+    # the task starts at the master's first slot: t = 0, or later if the arm was enabled only then
+    t0 = min((s["t"] for s in contents.states if s["t"] >= 0.0), default=0.0)
+    window = (zero + t0, zero + t0 + duration) if zero is not None and duration else (t_first, t_last)
     in_task = [m for m in arm if window[0] <= m.timestamp < window[1]]
     task_span = max(window[1] - window[0], 1e-9)
     counts = [sum(1 for m in in_task if m.arbitration_id == 0x200 + j) for j in joint_ids]
@@ -57,7 +59,7 @@ def report(log: Path, out: Path) -> tuple[dict, LogContents]:
     t_force, force = _forces(by_bus.get("sensor", []), zero)
     target = float(meta.get("force_target", "0"))
     if meta.get("task") == "force" and len(force):
-        mask = (t_force >= 0) & (t_force < (duration or np.inf))
+        mask = (t_force >= t0) & (t_force < t0 + (duration or np.inf))
         metrics.update(rmsd=float(np.sqrt(np.mean((target - force[mask]) ** 2))) if mask.any() else None,
                        unit="N", rmsd_source="measured force (sensor frames)")
     elif contents.states:

@@ -78,7 +78,7 @@ def simulate(s: Scenario, task: str, scheme: str, rate: float, duration: float |
     times = sample_times(duration, s.sample_period)
     series = truth_series(nodes.arm, nodes.task, nodes.surface, times, nodes.plant.positions_many(times))
     master = nodes.master
-    run = master.log.summary(master.n, duration)
+    run = master.log.summary(master.n, duration, master.t0)
     metrics = {"task": task, "scheme": scheme.upper(), "rate": rate, "duration": duration,
                "scenario": s.name, "seed": s.seed if seed is None else seed, **rmsd(nodes.task, series, s.stability.settle)}
     threshold = getattr(s.stability, task)

@@ -4,7 +4,9 @@ Phases:
 0. boot: waits for a heartbeat (boot-up or periodic) from every joint, as a CANopen master does;
 1. bring-up: NMT start to all nodes, then the CiA 402 enable sequence (shutdown, switch on, enable
    operation) to every joint; waits until every joint's statusword says "operation enabled";
-2. run: one scheduled frame per bus slot, at t_k = k / rate from t = 0 to the end of the run (a
+2. run: one scheduled frame per bus slot, at t_k = k / rate, from the task's start t0 (0, or the
+   first slot after every joint is enabled if that is later: the task then starts at its beginning
+   there, never midway) for `duration` s of task time (a
    master woken more than `max_catch_up` after a slot's time, after a stall, skips the slots that
    have passed instead of sending them in a burst);
 3. stop: zero velocity to every joint (plus SYNC in synchronized mode), then done.
@@ -65,12 +67,12 @@ class MasterLog:
     events: list[tuple[float, str]] = field(default_factory=list)
     forces: list[tuple[float, float]] = field(default_factory=list)  # (t, measured force)
 
-    def summary(self, n: int, duration: float) -> RunSummary:
-        """What was scheduled in the task window [0, duration)."""
+    def summary(self, n: int, duration: float, start: float = 0.0) -> RunSummary:
+        """What was scheduled in the task window [start, start + duration)."""
         counts = [0] * n
         syncs = scheduled = 0
         for c in self.choices:
-            if 0.0 <= c.t < duration:
+            if start <= c.t < start + duration:
                 scheduled += 1
                 if c.joint < 0:
                     syncs += 1
@@ -112,10 +114,11 @@ class MasterNode(Node):
         self._next_slot = math.inf
         self._enable_deadline = math.inf
         self.skipped_slots = 0
+        self.t0 = 0.0  # node time of the task's start (its first slot)
 
     # -- context for the schedulers ------------------------------------------------------------
     def control(self, t: float):
-        return self.law(t, self.estimator.positions(t), self.force, self.integral)
+        return self.law(t - self.t0, self.estimator.positions(t), self.force, self.integral)
 
     def predicted_control(self, t_apply: float):
         t_now = self._slot * self.slot_period
@@ -126,7 +129,7 @@ class MasterNode(Node):
             z_pred = self.law.arm.tool_position(q_pred)[2]
             force = max(0.0, self.force + self.config.stiffness_model * (z_now - z_pred))
             integral = self.integral + (self.law.task.force_target - self.force) * (t_apply - t_now)
-        return self.law(t_apply, q_pred, force, integral)
+        return self.law(t_apply - self.t0, q_pred, force, integral)
 
     # -- node interface ------------------------------------------------------------------------
     def start(self, now: float) -> list[can.Message]:
@@ -228,7 +231,7 @@ class MasterNode(Node):
         if self.phase == "run" and now >= self._next_slot:
             if now - self._next_slot > self.config.max_catch_up:
                 self._skip_passed_slots(now)
-            if self._next_slot >= self.config.duration:
+            if self._next_slot >= self.t0 + self.config.duration:
                 self.stop(now, None)
             else:
                 out.append(self._run_slot(self._next_slot))
@@ -258,13 +261,16 @@ class MasterNode(Node):
             self._next_slot = latest * self.slot_period
 
     def _check_ready(self, now: float) -> bool:
-        """Enter the run phase once every joint is enabled; the first slot is the next k / rate >= 0."""
+        """Enter the run phase once every joint is enabled; the first slot is the next k / rate >= 0,
+        and the task starts there."""
         if self._queue or not all(d is DriveState.OPERATION_ENABLED for d in self.drive):
             return False
         self.phase = "run"
         self._enable_deadline = math.inf
         self._slot = max(0, math.ceil(now * self.config.rate - 1e-9))
-        self._next_slot = self._slot * self.slot_period
+        self._next_slot = self.t0 = self._slot * self.slot_period
+        if self.t0 > 0.0:
+            self.log.events.append((now, f"the arm was enabled after task time 0: the task starts at t = {self.t0:.3f} s"))
         return True
 
     def _run_slot(self, t: float) -> can.Message:

@@ -123,3 +123,23 @@ def test_a_master_woken_long_after_a_slot_skips_the_passed_slots():
     assert master.skipped_slots == 24 and master._next_slot == pytest.approx(due + 1 / 400)
     master.stop(due + 0.01, None)
     assert master.skipped_slots == 24  # what master.json reports at the end
+
+
+def test_an_arm_enabled_after_task_time_0_starts_the_task_at_its_beginning():
+    """A master that sees the arm enabled only after t = 0 (started by hand against a real arm, or
+    slow drives) starts the task there, at its beginning, instead of jumping into its middle."""
+    def first_choices(t_start):
+        nodes = build_nodes(SIM, "line", "E", 400, duration=0.5)
+        media = [Medium("arm", SIM.arm_bus.bitrate), Medium("sensor", SIM.sensor_bus.bitrate)]
+        Simulation(nodes.all, media, t_start=t_start, t_end=3.0, done=lambda: nodes.master.finished).run()
+        return nodes.master
+
+    on_time, late = first_choices(-STARTUP), first_choices(0.3)
+    assert on_time.t0 == 0.0 and late.t0 > 0.3 and late.fault is None
+    assert late.log.choices[0].t == late.t0
+    assert any("the task starts at t = " in text for _, text in late.log.events)
+    # the same task from the same pose: the same first decisions, the same task errors
+    assert [c.joint for c in late.log.choices[:50]] == [c.joint for c in on_time.log.choices[:50]]
+    assert [c.task_error for c in late.log.choices[:50]] == pytest.approx([c.task_error for c in on_time.log.choices[:50]],
+                                                                           abs=1e-9)
+    assert late.log.summary(late.n, 0.5, late.t0).scheduled == on_time.log.summary(on_time.n, 0.5).scheduled == 200

@@ -188,7 +188,7 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
     if master.fault is not None:
         print(f"master: fault: {master.fault}", file=sys.stderr, flush=True)
     else:
-        run = master.log.summary(master.n, master.config.duration)
+        run = master.log.summary(master.n, master.config.duration, master.t0)
         print(f"master: done: {run.scheduled} slots in {master.config.duration:g} s of task time "
               f"({run.scheduled / master.config.duration:.1f} msg/s), {runner.stats.deadline_misses} late, "
               f"{master.skipped_slots} skipped",
@@ -202,7 +202,7 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
 def write_master_outputs(master, runner: NodeRunner, out: Path, wall: float) -> None:
     out.mkdir(parents=True, exist_ok=True)
     duration = master.config.duration
-    run = master.log.summary(master.n, duration)
+    run = master.log.summary(master.n, duration, master.t0)
     report = {"fault": master.fault, "events": [f"{t:.6f} {text}" for t, text in master.log.events],
               "scheduled": run.scheduled, "achieved_rate": run.scheduled / duration,
               "commands_per_joint": run.commands_per_joint, "sync_frames": run.sync_frames,

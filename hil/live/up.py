@@ -364,8 +364,8 @@ def late_start(metrics: dict, rate: float) -> str:
     if metrics.get("fault") is None and (first is None or first > 2.0 / rate):
         if first is None:
             return "the master never reached its run phase in the task's time (give a longer --startup)"
-        return (f"the master's first slot came at t = {first:.3f} s, not 0: the arm was not commanded until "
-                f"then (give a longer --startup)")
+        return (f"the master's first slot came at t = {first:.3f} s, not 0: its task ran that much behind the "
+                f"emulated world and the truth (give a longer --startup)")
     return ""
 
 
