@@ -86,6 +86,26 @@ def test_frames_arrive_in_arbitration_order_with_bus_timestamps(server):
 
 
 @SLOW_BUS
+def test_frames_sent_while_one_is_on_the_wire_are_read_when_it_ends(server):
+    """The bus process does not wake for them (they carry their send time); they then go back to
+    back in arbitration order, as if read as they came."""
+    from hil.timing import frame_bits
+
+    with can.Bus(interface="hil", channel="t") as tx, can.Bus(interface="hil", channel="t") as rx:
+        time.sleep(0.05)
+        tx.send(frame(0x300, bytes(8)))  # about 130 ms on the wire at 1 kbit/s
+        wait_on_wire(server)
+        first = server.medium.current
+        tx.send(frame(0x200))
+        tx.send(frame(0x100))
+        time.sleep(0.02)
+        assert server.medium.current is first and server.medium.queued == 0  # still in the socket
+        got = recv_all(rx, 3, timeout=5)
+    assert [m.arbitration_id for m in got] == [0x300, 0x100, 0x200]
+    assert got[1].timestamp - got[0].timestamp == pytest.approx(frame_bits(got[1]) / 1_000, abs=1e-6)
+
+
+@SLOW_BUS
 def test_back_to_back_frames_are_spaced_by_their_duration(server):
     from hil.timing import frame_bits
 

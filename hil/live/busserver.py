@@ -3,9 +3,10 @@
 Clients (nodes, python-can tools) connect to its Unix socket. A frame a client sends is queued on the
 `Medium` at its arrival time (when the client sent it); the medium carries one frame at a time,
 lowest identifier first, at the configured bitrate; at end-of-frame time the frame goes to every
-client (the sender gets an echo marked "own"), timestamped with its model end time. The server measures how late each delivery
-is against the model (the timing error) and keeps the bus statistics. It sends nothing off the
-machine: the socket is a file.
+client (the sender gets an echo marked "own"), timestamped with its model end time. While a frame is
+on the wire the clients' sockets are not watched: what they send meanwhile is read, with its send
+time, when the frame ends. The server measures how late each delivery is against the model (the
+timing error) and keeps the bus statistics. It sends nothing off the machine: the socket is a file.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from hil.live.wire import (FILTER, FLAG_EXTENDED, OP_ADD_FILTER, OP_CLEAR_FILTER
 from hil.live.realtime import freeze_heap, raise_priority, tighten_timer_slack
 from hil.live.startgate import StartError, StartSignal
 from hil.medium import Medium
+from hil.timing import max_frame_bits
 
 
 def open_bridge(spec: str, bitrate: float):
@@ -49,8 +51,9 @@ def open_bridge(spec: str, bitrate: float):
 OUTBOX_LIMIT = 24 * 200_000  # bytes: ~1 minute of a busy bus per client
 # A client's frame arrives on the medium when the client sent it (its record's timestamp), not when
 # this process got round to reading it: a bus process that wakes late then shows that lateness as
-# timing error instead of shifting the frame. Stamps older than this (or in the future, or absent)
-# are not trusted: the time of reading is used.
+# timing error instead of shifting the frame. Stamps older than this, or than two of the longest
+# frames on a slow bus (frames sent while one is on the wire are read when it ends), or in the future
+# or absent, are not trusted: the time of reading is used.
 ARRIVAL_WINDOW = 0.1
 
 
@@ -79,10 +82,12 @@ class BusServer:
         self.window_busy = 0.0
         self.window_frames = 0
         self.medium = Medium(channel, bitrate)
+        self.arrival_window = max(ARRIVAL_WINDOW, 2 * max_frame_bits(8, is_extended=True) / bitrate)
         self.path = Path(path) if path else socket_path(channel)
         self.clients: list[Client] = []
         self._by_sock: dict[socket.socket, Client] = {}
         self._fds: list = []  # what select() waits on; rebuilt when a client comes or goes
+        self._busy_fds: list = []
         self._recipients: dict[tuple[int, bool], list[Client]] = {}  # (id, extended) -> clients whose filters pass it
         self.errors: list[float] = []  # s, delivery time minus model end-of-frame time
         self.wall_offset = time.time() - time.monotonic()
@@ -124,11 +129,18 @@ class BusServer:
             if now >= deadline:
                 break
             timeout = min(self.medium.next_event(), deadline) - now
+            # While a frame is on the wire, nothing a client sends can change it, and what they send
+            # carries its send time: the clients' sockets are read when it ends, one wake-up instead
+            # of one more per frame that arrives meanwhile (a third of them at 1200 msg/s).
+            on_wire = self.medium.current is not None
             # select() sleeps with microsecond resolution; epoll's timeout is rounded up to milliseconds
             backlog = [c.sock for c in self.clients if c.outbox] if self._backlogged else []
-            readable, writable, _ = select.select(self._fds, backlog, [], max(0.0, min(timeout, 0.2)))
+            readable, writable, _ = select.select(self._busy_fds if on_wire else self._fds, backlog, [],
+                                                  max(0.0, min(timeout, 0.2)))
             now = time.monotonic()
             self._deliver(now)  # first the frame that has ended: its delivery time is the timing error
+            if on_wire and self.medium.current is None:  # it has ended: what came meanwhile
+                readable = select.select(self._fds, [], [], 0)[0]
             for sock in writable:
                 client = self._by_sock.get(sock)
                 if client is not None:
@@ -186,6 +198,7 @@ class BusServer:
 
     def _clients_changed(self) -> None:
         self._fds = [self.listener, *self._by_sock] + ([self.bridge] if self.bridge is not None else [])
+        self._busy_fds = [self.bridge] if self.bridge is not None else []  # watched while a frame is on the wire
         self._recipients.clear()
 
     def _drop(self, client: Client) -> None:
@@ -209,7 +222,7 @@ class BusServer:
         data = client.buffer + chunk
         size = RECORD.size
         usable = len(data) - len(data) % size
-        earliest = now - ARRIVAL_WINDOW
+        earliest = now - self.arrival_window
         for offset in range(0, usable, size):
             record = data[offset:offset + size]
             if is_control(record):
