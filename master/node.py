@@ -4,11 +4,10 @@ Phases:
 0. boot: waits for a heartbeat (boot-up or periodic) from every joint, as a CANopen master does;
 1. bring-up: NMT start to all nodes, then the CiA 402 enable sequence (shutdown, switch on, enable
    operation) to every joint; waits until every joint's statusword says "operation enabled";
-2. run: one scheduled frame per bus slot, at t_k = k / rate, from the task's start t0 (0, or the
-   first slot after every joint is enabled if that is later: the task then starts at its beginning
-   there, never midway) for `duration` s of task time (a
-   master woken more than `max_catch_up` after a slot's time, after a stall, skips the slots that
-   have passed instead of sending them in a burst);
+2. run: one scheduled frame per bus slot, at t_k = k / rate, for `duration` s from the task's start
+   t0: 0, or the first slot after every joint is enabled if that is later (the task then starts at
+   its beginning there, never midway). A master woken more than `max_catch_up` after a slot's time
+   (a stall) skips the slots that have passed instead of sending them in a burst;
 3. stop: zero velocity to every joint (plus SYNC in synchronized mode), then done.
 
 It sends its own heartbeat (the joints' watchdogs listen to it) and watches the joints' heartbeats:
