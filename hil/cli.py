@@ -289,11 +289,12 @@ def _epoch(value, start_fd=None):
 def bus(channel, bitrate, duration, stats, report, window, bridge, priority, start_fd) -> None:
     """Run an emulated CAN bus (the local medium) until Ctrl-C."""
     from hil.live.busserver import run_bus
+    from hil.live.startgate import StartSignal
 
     try:
         st = run_bus(channel, bitrate, duration, stats, report, tuple(window) if window else None, bridge,
                      echo=lambda m: click.echo(m, err=True), priority=priority,
-                     start=None if start_fd is None else _epoch(None, start_fd))
+                     start=None if start_fd is None else StartSignal(start_fd))
     except RuntimeError as exc:
         click.echo(f"hil: error: {exc}", err=True)
         sys.exit(BAD_INPUT)
