@@ -54,10 +54,10 @@ def statusword(state: DriveState, warning: bool = False, target_reached: bool = 
     return word
 
 
+_BY_STATUS = {state.value & 0x006F: state for state in DriveState}
+
+
 def state_of(statusword_value: int) -> DriveState | None:
-    """The drive state a statusword reports (None if it is not one of ours)."""
-    masked = statusword_value & 0x006F
-    for state in DriveState:
-        if state.value & 0x006F == masked:
-            return state
-    return None
+    """The drive state a statusword reports (None if it is not one of ours). A dict look-up: the
+    master reads one statusword per answer, over a thousand a second."""
+    return _BY_STATUS.get(statusword_value & 0x006F)

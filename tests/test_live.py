@@ -157,6 +157,60 @@ def test_acceptance_filters_and_own_echo(server):
         assert [m.arbitration_id for m in echoed] == [0x201, 0x203, 0x204] and not echoed[0].is_rx
 
 
+def _filtered_traffic(read):
+    """Frames a receiver with a filter and its own echoes gets, read with `read(bus)`, once the
+    sender of the last frame has its echo (so everything has been delivered)."""
+    only_203 = [{"can_id": 0x203, "can_mask": 0x7FF}]
+    with can.Bus(interface="hil", channel="t", receive_own_messages=True, can_filters=only_203) as rx, \
+            can.Bus(interface="hil", channel="t", receive_own_messages=True) as other:
+        time.sleep(0.05)
+        for ident in (0x201, 0x203):
+            rx.send(frame(ident))
+        for ident in (0x203, 0x204):
+            other.send(frame(ident))
+        assert len(recv_all(other, 4)) == 4  # its two echoes and rx's two frames
+        return [(m.arbitration_id, m.is_rx) for m in read(rx)]
+
+
+def test_recv_ready_gives_what_recv_gives(server):
+    """The runner's one-read path: the same frames as recv(), the bus's filters on other clients'
+    frames and the software filter on the own echoes included."""
+    def by_recv(bus):  # recv(0) gives None at a frame that fails the software filter: go on while buffered
+        got = []
+        while (msg := bus.recv(0)) is not None or bus.pending():
+            got += [msg] if msg is not None else []
+        return got
+
+    expected = [(0x203, False), (0x203, True)]  # own 0x201 filtered out, 0x204 not for it
+    assert sorted(_filtered_traffic(by_recv)) == expected
+    assert sorted(_filtered_traffic(lambda bus: bus.recv_ready())) == expected
+
+
+def test_recv_ready_reads_until_the_socket_is_empty(server):
+    """More records than one 64 KiB read holds: recv_ready reads on until the socket has no more,
+    and keeps a partial record for the next call."""
+    from hil.live.wire import pack
+
+    records = b"".join(pack(frame(0x300, k.to_bytes(2, "little")), 1.0) for k in range(3000))
+    chunks = [records[:65536], records[65536:-5]]  # the last record's tail comes later
+
+    class Socket:
+        def recv(self, size, flags=0):
+            if not chunks:
+                raise BlockingIOError
+            return chunks.pop(0)
+
+    with can.Bus(interface="hil", channel="t") as rx:
+        real, rx._sock = rx._sock, Socket()
+        try:
+            assert [int.from_bytes(m.data, "little") for m in rx.recv_ready()] == list(range(2999))
+            chunks.append(records[-5:])
+            assert [int.from_bytes(m.data, "little") for m in rx.recv_ready()] == [2999]
+            assert rx.recv_ready() == []
+        finally:
+            rx._sock = real
+
+
 def test_recipients_follow_filter_changes_and_new_clients(server):
     """The bus caches who receives each identifier; a filter change or a new client must show at once."""
     with can.Bus(interface="hil", channel="t") as tx, \

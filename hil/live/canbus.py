@@ -61,36 +61,69 @@ class EmulatedBus(can.BusABC):
         except OSError as exc:
             raise can.CanOperationError(f"emulated bus {self._channel!r}: {exc}") from exc
 
+    def _next_buffered(self) -> tuple[can.Message | None, bool]:
+        """The next frame for this client from the records already read, and whether the bus
+        process has filtered it; (None, False) when no whole record is left."""
+        size = RECORD.size
+        while len(self._buffer) - self._pos >= size:
+            record = self._buffer[self._pos:self._pos + size]
+            self._pos += size
+            msg, own = unpack(record, self._channel)
+            if own and not self._own:
+                continue
+            msg.is_rx = not own
+            return msg, getattr(self, "_hw_filters", False) and not own
+        return None, False
+
+    def _read(self, chunk: bytes) -> None:
+        if not chunk:
+            raise can.CanOperationError(f"emulated bus {self._channel!r} closed")
+        self._buffer = self._buffer[self._pos:] + chunk
+        self._pos = 0
+
+    def _read_nowait(self) -> bool:
+        """One non-blocking read of the socket into the buffer; False if nothing had arrived."""
+        try:
+            self._read(self._sock.recv(65536, socket.MSG_DONTWAIT))
+            return True
+        except BlockingIOError:
+            return False
+        except (OSError, ValueError) as exc:  # reset by the bus process, or socket closed
+            raise can.CanOperationError(f"emulated bus {self._channel!r}: {exc}") from exc
+
+    def recv_ready(self) -> list[can.Message]:
+        """Every frame that has arrived, in order, without waiting: what calling recv(0) until it
+        returns None gives, filters included, with one read of the socket instead of one call per
+        frame and a last one that finds nothing (the hot path of hil.live.runner)."""
+        while self._read_nowait() and len(self._buffer) - self._pos >= 65536:
+            pass  # a full read: more may be waiting
+        ready = []
+        while True:
+            msg, filtered = self._next_buffered()
+            if msg is None:
+                return ready
+            if filtered or self._matches_filters(msg):
+                ready.append(msg)
+
     def _recv_internal(self, timeout: float | None):
         deadline = None if timeout is None else time.monotonic() + timeout
-        size = RECORD.size
         while True:
-            while len(self._buffer) - self._pos >= size:
-                record = self._buffer[self._pos:self._pos + size]
-                self._pos += size
-                msg, own = unpack(record, self._channel)
-                if own and not self._own:
-                    continue
-                msg.is_rx = not own
-                return msg, getattr(self, "_hw_filters", False) and not own
-            self._buffer, self._pos = self._buffer[self._pos:], 0
+            msg, filtered = self._next_buffered()
+            if msg is not None:
+                return msg, filtered
+            if timeout == 0:  # a poll: one non-blocking read, no select
+                if not self._read_nowait():
+                    return None, False
+                continue
+            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
             try:
-                if timeout == 0:  # a poll: one non-blocking read, no select (the hot path of a runner)
-                    try:
-                        chunk = self._sock.recv(65536, socket.MSG_DONTWAIT)
-                    except BlockingIOError:
-                        return None, False
-                else:
-                    remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
-                    readable, _, _ = select.select([self._sock], [], [], remaining)
-                    if not readable:
-                        return None, False
-                    chunk = self._sock.recv(65536)
+                readable, _, _ = select.select([self._sock], [], [], remaining)
+                if not readable:
+                    return None, False
+                chunk = self._sock.recv(65536)
             except (OSError, ValueError) as exc:  # reset by the bus process, or socket closed
                 raise can.CanOperationError(f"emulated bus {self._channel!r}: {exc}") from exc
-            if not chunk:
-                raise can.CanOperationError(f"emulated bus {self._channel!r} closed")
-            self._buffer += chunk
+            self._read(chunk)
 
     def shutdown(self) -> None:
         super().shutdown()

@@ -61,8 +61,8 @@ class NodeRunner:
                  batch_lead: float | None = None) -> None:
         """`frame_log(channel, frame)` sees every frame received, including the echoes of the node's
         own frames (buses opened with receive_own_messages), which are not given to the node.
-        `after_step()` runs after every handled frame or timer. `batch_lead`: see the module's doc
-        (None: every frame is handled as it arrives)."""
+        `after_step()` runs after every handled frame or timer (while batching, after the timer
+        only). `batch_lead`: see the module's doc (None: every frame is handled as it arrives)."""
         self.node = node
         self.frame_log = frame_log
         self.after_step = after_step
@@ -108,6 +108,8 @@ class NodeRunner:
         signal.signal(signal.SIGTERM, handler)
 
     def _send(self, frames: list[can.Message]) -> None:
+        if not frames:
+            return
         default = next(iter(self.buses))
         for frame in frames:
             bus = self.buses.get(frame.channel or default)
@@ -133,7 +135,7 @@ class NodeRunner:
             return  # the echo of our own frame: logged, not an input
         self.stats.received += 1
         self._send(self.node.on_frame(self.frame_time(msg, self.now()), msg))
-        if self.after_step is not None:
+        if self.after_step is not None and not self._batching:
             self.after_step()
         self.stats.frame_cpu.append(time.thread_time() - cpu)
 
@@ -141,6 +143,17 @@ class NodeRunner:
         for channel, msg in self._unlogged:
             self.frame_log(channel, msg)
         self._unlogged.clear()
+
+    def _read_ready(self, channel: str, bus: can.BusABC) -> None:
+        """Hand the node every frame that has arrived on `bus`, in one read where the interface
+        can (the emulated bus's `recv_ready`)."""
+        recv_ready = getattr(bus, "recv_ready", None)
+        if recv_ready is not None:
+            for msg in recv_ready():
+                self._deliver(channel, msg)
+        else:
+            while (msg := bus.recv(0)) is not None:
+                self._deliver(channel, msg)
 
     def _reader(self, channel: str, bus: can.BusABC) -> None:
         while not self._stop.is_set():
@@ -162,8 +175,7 @@ class NodeRunner:
                 return
             select.select([fd for _, _, fd in waiting], [], [], max(0.0, end - time.monotonic()))
             for channel, bus, _ in waiting:
-                while (msg := bus.recv(0)) is not None:
-                    self._deliver(channel, msg)
+                self._read_ready(channel, bus)
 
     def run(self, until: float = math.inf) -> None:
         """Run until the node is finished, `until` (node time) or an interrupt has been handled."""
@@ -194,8 +206,7 @@ class NodeRunner:
                 # frames on readable buses (and already buffered by an interface), then due timers
                 for channel, bus, fd in selectable:
                     if fd in ready or (bus in buffered and bus.pending()):
-                        while (msg := bus.recv(0)) is not None:
-                            self._deliver(channel, msg)
+                        self._read_ready(channel, bus)
                 ready = ()
                 while not self._queue.empty():
                     channel, item = self._queue.get_nowait()
