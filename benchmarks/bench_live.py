@@ -5,11 +5,12 @@
     .venv/bin/python benchmarks/bench_live.py --floor-only    # only part 0 (15 s)
 
 0. The machine's floor: how late a process wakes from a 400 us sleep with nothing else running
-   (at the emulated bus's priority) and what one sleep and wake-up costs in CPU, and the CPU of one
-   control-law evaluation with warm caches, right after the caches were evicted (as when 12
-   processes share 2 cores), and right after sleeping 100, 400 and 800 us (as the master does
-   between slots); a full garbage collection in a process with a live process's imports, before
-   and after freezing them.
+   (at the emulated bus's priority, with idle CPUs polling as the buses keep them, then halting)
+   and what one sleep and wake-up costs in CPU, and the CPU of one control-law evaluation with warm
+   caches, right after the caches were evicted (as when 12 processes share 2 cores), and right
+   after sleeping 100, 400 and 800 us (as the master does between slots), idle CPUs halting and
+   polling; a full garbage collection in a process with a live process's imports, before and after
+   freezing them.
 1. `hil up` on the paper-robot scenario (500 kbit/s, answers, 300 us turnaround) at 1200 commands/s
    for `--duration` s: achieved rate, deadline misses, frames lost (commands without an answer),
    timing error against the model (p50/p99/max) and CPU per process over the task.
@@ -37,24 +38,27 @@ import numpy as np
 
 from hil import scenario
 from hil.assemble import build_nodes
-from hil.live.realtime import raise_priority, tighten_timer_slack
+from hil.live.realtime import hold_cpu_latency, raise_priority, release_cpu_latency, tighten_timer_slack
 from hil.simrun import simulate
 from hil.sweep import apply_overrides
 
 
 def _timer_floor() -> None:
     tighten_timer_slack()
-    got = raise_priority("bus")
-    late, cpu = [], []
-    for _ in range(3000):
-        t = time.monotonic() + 0.0004
-        c0 = time.thread_time()
-        select.select([], [], [], max(0.0, t - time.monotonic()))
-        cpu.append(time.thread_time() - c0)
-        late.append(time.monotonic() - t)
-    p50, p99, worst = np.percentile(np.array(late) * 1e6, [50, 99, 100])
-    print(f"  timer wake-up lateness, idle machine ({got}): p50 {p50:.0f} us, p99 {p99:.0f} us, "
-          f"max {worst:.0f} us; CPU per sleep and wake-up p50 {np.median(cpu) * 1e6:.0f} us", flush=True)
+    got = raise_priority("bus")  # with the CPU wake-up latency hold where it is granted, as the buses run
+    for idle in ("idle CPUs as the buses leave them", "idle CPUs halting (no latency hold)"):
+        late, cpu = [], []
+        for _ in range(3000):
+            t = time.monotonic() + 0.0004
+            c0 = time.thread_time()
+            select.select([], [], [], max(0.0, t - time.monotonic()))
+            cpu.append(time.thread_time() - c0)
+            late.append(time.monotonic() - t)
+        p50, p99, worst = np.percentile(np.array(late) * 1e6, [50, 99, 100])
+        print(f"  timer wake-up lateness, idle machine, {idle}: p50 {p50:.0f} us, p99 {p99:.0f} us, "
+              f"max {worst:.0f} us; CPU per sleep and wake-up p50 {np.median(cpu) * 1e6:.0f} us", flush=True)
+        release_cpu_latency()
+    print(f"  ({got})", flush=True)
 
 
 def machine_floor() -> None:
@@ -78,16 +82,21 @@ def machine_floor() -> None:
         cold.append(time.thread_time() - t0)
     print(f"  control law (Jacobian, solve, limits) CPU: {np.median(warm) * 1e6:.0f} us with warm caches, "
           f"{np.median(cold) * 1e6:.0f} us right after evicting them (medians)")
-    after_sleep = []
-    for gap in (0.0001, 0.0004, 0.0008):
-        cpu = []
-        for _ in range(1500):
-            select.select([], [], [], gap)
-            t0 = time.thread_time()
-            law(1.0, q, 5.0, 0.1)
-            cpu.append(time.thread_time() - t0)
-        after_sleep.append(f"{np.median(cpu) * 1e6:.0f} us after {gap * 1e6:.0f} us")
-    print(f"  control law after a sleep (nothing else running): {', '.join(after_sleep)} (medians)")
+    for idle, hold in (("halting", False), ("polling (latency held at 0)", True)):
+        if hold and not hold_cpu_latency():
+            print("  (no access to /dev/cpu_dma_latency: idle CPUs cannot be kept polling)")
+            break
+        after_sleep = []
+        for gap in (0.0001, 0.0004, 0.0008):
+            cpu = []
+            for _ in range(1500):
+                select.select([], [], [], gap)
+                t0 = time.thread_time()
+                law(1.0, q, 5.0, 0.1)
+                cpu.append(time.thread_time() - t0)
+            after_sleep.append(f"{np.median(cpu) * 1e6:.0f} us after {gap * 1e6:.0f} us")
+        print(f"  control law after a sleep, idle CPUs {idle}: {', '.join(after_sleep)} (medians)")
+    release_cpu_latency()
     child = multiprocessing.get_context("spawn").Process(target=_collection_time)  # a fresh interpreter
     child.start()
     child.join()

@@ -257,6 +257,28 @@ def test_priority_falls_back_where_the_os_refuses(monkeypatch):
         realtime.raise_priority("bus", "fast")
 
 
+def test_realtime_holds_the_cpu_latency_at_zero_while_the_process_lives(monkeypatch, tmp_path):
+    from hil.live import realtime
+
+    device = tmp_path / "cpu_dma_latency"
+    device.write_bytes(b"")
+    monkeypatch.setattr(realtime, "CPU_LATENCY_DEVICE", str(device))
+    monkeypatch.setattr(realtime, "_latency_fd", None)
+    monkeypatch.setattr(realtime.os, "sched_setscheduler", lambda *args: None)
+    try:
+        assert realtime.raise_priority("bus") == ("real-time priority (SCHED_FIFO 30); idle CPUs poll "
+                                                  "(CPU wake-up latency held at 0)")
+        assert device.read_bytes() == b"\0\0\0\0"  # a 32-bit 0, and the file stays open
+        assert realtime._latency_fd is not None and realtime.hold_cpu_latency()  # held once
+        assert device.read_bytes() == b"\0\0\0\0"
+    finally:
+        realtime.release_cpu_latency()
+    assert realtime._latency_fd is None
+    device.unlink()  # no access (as without root): the priority still applies, and says so
+    assert realtime.raise_priority("device") == ("real-time priority (SCHED_FIFO 20); CPU wake-up latency "
+                                                 "unchanged (no access to /dev/cpu_dma_latency)")
+
+
 def test_the_master_gets_the_last_cpu_to_itself(monkeypatch):
     from hil.live import realtime
 

@@ -6,11 +6,22 @@ so they run highest; the emulated devices (joints, sensor) next; the master and 
 ordinary processes, as a user's master would be.
 
 Policies:
-- "realtime": SCHED_FIFO at the role's level (needs root or CAP_SYS_NICE), else as "nice";
+- "realtime": SCHED_FIFO at the role's level (needs root or CAP_SYS_NICE), else as "nice"; and, for
+  as long as the process lives, a CPU wake-up latency of 0 (`hold_cpu_latency`), so idle CPUs poll
+  instead of halting;
 - "nice": nice -10 (needs the same rights), else unchanged;
 - "none": unchanged.
 The processes block in select() between events, so they leave the cores to others; Linux's real-time
 throttling (by default 5% of every second kept for ordinary processes) bounds a runaway one.
+
+Why the latency hold: an idle CPU that halts costs every process a wake-up of about 30 us of CPU,
+and on a VM it comes back with cold caches and branch predictors (the control law then takes twice
+as long). With the hold (as cyclictest does by default) an idle CPU polls, and a woken process runs
+at once, warm: at 1200 msg/s it took the master from 44-50% of a core to 31-34%, the arm bus from
+21-27% to 17-18% and the timing error p50 from 35-40 to 24-27 us (README, Benchmarks). The price:
+the CPUs never sleep while a run lasts (the time is the idle loop's, in no process's figure, and
+any runnable process still gets the CPU at once), so they draw more power and, on a VM, keep the
+host's cores busy. The kernel drops the request when the process exits.
 
 Every live loop starts with `freeze_heap()`, so that the garbage collector does not stall it.
 
@@ -23,10 +34,13 @@ from __future__ import annotations
 import ctypes
 import gc
 import os
+import struct
 
 POLICIES = ("realtime", "nice", "none")
 FIFO_LEVEL = {"bus": 30, "device": 20}  # SCHED_FIFO priorities: the medium above the devices on it
 NICENESS = -10
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"  # Linux PM QoS: the wake-up latency every CPU must keep
+_latency_fd: int | None = None
 
 
 def freeze_heap() -> None:
@@ -47,6 +61,32 @@ def tighten_timer_slack() -> None:
         pass
 
 
+def hold_cpu_latency() -> bool:
+    """Ask the kernel that no CPU take longer than 0 us to wake while this process lives (idle CPUs
+    then poll instead of halting); False where it refuses (it needs root) or has no PM QoS."""
+    global _latency_fd
+    if _latency_fd is not None:
+        return True
+    try:
+        fd = os.open(CPU_LATENCY_DEVICE, os.O_WRONLY)
+    except OSError:
+        return False
+    try:
+        os.write(fd, struct.pack("i", 0))
+    except OSError:
+        os.close(fd)
+        return False
+    _latency_fd = fd  # kept open: closing it (or exiting) withdraws the request
+    return True
+
+
+def release_cpu_latency() -> None:
+    global _latency_fd
+    if _latency_fd is not None:
+        os.close(_latency_fd)
+        _latency_fd = None
+
+
 def raise_priority(role: str, policy: str = "realtime") -> str:
     """Apply `policy` to this process as an emulated `role` ("bus" or "device"); says what it got."""
     if policy not in POLICIES:
@@ -55,7 +95,9 @@ def raise_priority(role: str, policy: str = "realtime") -> str:
         level = FIFO_LEVEL[role]
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(level))
-            return f"real-time priority (SCHED_FIFO {level})"
+            latency = ("idle CPUs poll (CPU wake-up latency held at 0)" if hold_cpu_latency()
+                       else "CPU wake-up latency unchanged (no access to /dev/cpu_dma_latency)")
+            return f"real-time priority (SCHED_FIFO {level}); {latency}"
         except (PermissionError, OSError, AttributeError):
             pass  # no right to it: try nice
     if policy in ("realtime", "nice"):
