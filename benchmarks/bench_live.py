@@ -3,9 +3,10 @@
     .venv/bin/python benchmarks/bench_live.py                 # 30 s at 1200 msg/s + agreement runs
     .venv/bin/python benchmarks/bench_live.py --duration 10   # shorter
     .venv/bin/python benchmarks/bench_live.py --floor-only    # only part 0 (15 s)
+    .venv/bin/python benchmarks/bench_live.py --poll-idle     # the runs with hil up --poll-idle
 
 0. The machine's floor: how late a process wakes from a 400 us sleep with nothing else running
-   (at the emulated bus's priority, with idle CPUs polling as the buses keep them, then halting)
+   (at the emulated bus's priority, with idle CPUs polling as --poll-idle keeps them, then halting)
    and what one sleep and wake-up costs in CPU, and the CPU of one control-law evaluation with warm
    caches, right after the caches were evicted (as when 12 processes share 2 cores), and right
    after sleeping 100, 400 and 800 us (as the master does between slots), idle CPUs halting and
@@ -45,8 +46,8 @@ from hil.sweep import apply_overrides
 
 def _timer_floor() -> None:
     tighten_timer_slack()
-    got = raise_priority("bus")  # with the CPU wake-up latency hold where it is granted, as the buses run
-    for idle in ("idle CPUs as the buses leave them", "idle CPUs halting (no latency hold)"):
+    got = raise_priority("bus", poll_idle=True)  # the latency hold (--poll-idle) where it is granted
+    for idle in ("idle CPUs polling (--poll-idle)", "idle CPUs halting (the default)"):
         late, cpu = [], []
         for _ in range(3000):
             t = time.monotonic() + 0.0004
@@ -124,11 +125,12 @@ def _collection_time() -> None:
           f"after freeze_heap: {after:.3f} ms (medians of 5)", flush=True)
 
 
-def hil_up(out: Path, rate: float, duration: float, scheme: str = "E") -> dict:
+def hil_up(out: Path, rate: float, duration: float, scheme: str = "E", poll_idle: bool = False) -> dict:
     """One `hil up` run's metrics, with the frames lost; a run that faulted (a stall of the machine
     can make the master lose a heartbeat) is reported with its fault, not dropped."""
     run = subprocess.run([sys.executable, "-m", "hil.cli", "up", "--scenario", "paper-robot", "--task", "force",
-                          "--scheme", scheme, "--rate", str(rate), "--duration", str(duration), "--out", str(out)],
+                          "--scheme", scheme, "--rate", str(rate), "--duration", str(duration), "--out", str(out),
+                          *(["--poll-idle"] if poll_idle else [])],
                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     if not (out / "metrics.json").exists():
         raise SystemExit(f"hil up failed (exit {run.returncode}): {run.stderr.strip()}")
@@ -148,6 +150,7 @@ def main() -> None:
     parser.add_argument("--agreement-duration", type=float, default=5.0)
     parser.add_argument("--repeat", type=int, default=3, help="live runs per agreement rate (median reported)")
     parser.add_argument("--floor-only", action="store_true", help="only the machine's floor (part 0)")
+    parser.add_argument("--poll-idle", action="store_true", help="run hil up with --poll-idle")
     args = parser.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
     print("\nmachine floor:")
@@ -155,7 +158,7 @@ def main() -> None:
     if args.floor_only:
         return
     with tempfile.TemporaryDirectory() as tmp:
-        m = hil_up(Path(tmp) / "load", 1200, args.duration)
+        m = hil_up(Path(tmp) / "load", 1200, args.duration, poll_idle=args.poll_idle)
         err = m["timing_error_us"]
         print(f"\n1200 msg/s, {args.duration:g} s, paper-robot, scheme E, 500 kbit/s with answers:")
         print(f"  achieved rate {m['achieved_rate']:.1f} msg/s, deadline misses {m['deadline_misses']}, "
@@ -173,8 +176,8 @@ def main() -> None:
               f"(live: median of {args.repeat} runs, range in brackets):")
         print(f"  {'rate':>6s} {'live RMSD':>22s} {'sim RMSD':>9s} {'ratio':>6s} {'live rate':>10s} {'sim rate':>9s}")
         for rate in (450.0, 1200.0):
-            lives = [hil_up(Path(tmp) / f"agree{rate:g}-{k}", rate, args.agreement_duration)
-                     for k in range(args.repeat)]
+            lives = [hil_up(Path(tmp) / f"agree{rate:g}-{k}", rate, args.agreement_duration,
+                            poll_idle=args.poll_idle) for k in range(args.repeat)]
             rmsds = sorted(m["rmsd"] for m in lives)
             live = statistics.median(rmsds)
             sim = simulate(s, "force", "E", rate, args.agreement_duration).metrics

@@ -259,10 +259,18 @@ epoch_option = click.option("--epoch", type=float, default=None,
 start_fd_option = click.option("--start-fd", type=int, default=None, hidden=True,
                                 help="hil up's start handshake (hil.live.startgate); replaces --epoch.")
 plant_option = click.option("--plant", default=None, help="Shared-memory plant state name (hil up sets it).")
-priority_option = click.option("--priority", type=click.Choice(POLICIES), default="realtime",
-                               show_default=True,
-                               help="Scheduling of the emulated hardware: SCHED_FIFO (falls back to nice -10, "
-                                    "then unchanged, where not permitted), nice -10, or unchanged.")
+_priority = click.option("--priority", type=click.Choice(POLICIES), default="realtime", show_default=True,
+                         help="Scheduling of the emulated hardware: SCHED_FIFO (falls back to nice -10, "
+                              "then unchanged, where not permitted), nice -10, or unchanged.")
+_poll_idle = click.option("--poll-idle", is_flag=True,
+                          help="Hold the CPU wake-up latency at 0 while running (/dev/cpu_dma_latency, needs "
+                               "root): idle CPUs poll instead of halting. Less CPU per process and a lower "
+                               "timing error p50; the CPUs never sleep, and on a VM the host may stall them "
+                               "(README, Benchmarks).")
+
+
+def priority_option(f):
+    return _priority(_poll_idle(f))
 
 
 def _epoch(value, start_fd=None):
@@ -286,14 +294,14 @@ def _epoch(value, start_fd=None):
               help="Mirror the bus onto a python-can bus with its timing, e.g. socketcan:vcan0.")
 @priority_option
 @start_fd_option
-def bus(channel, bitrate, duration, stats, report, window, bridge, priority, start_fd) -> None:
+def bus(channel, bitrate, duration, stats, report, window, bridge, priority, poll_idle, start_fd) -> None:
     """Run an emulated CAN bus (the local medium) until Ctrl-C."""
     from hil.live.busserver import run_bus
     from hil.live.startgate import StartSignal
 
     try:
         st = run_bus(channel, bitrate, duration, stats, report, tuple(window) if window else None, bridge,
-                     echo=lambda m: click.echo(m, err=True), priority=priority,
+                     echo=lambda m: click.echo(m, err=True), priority=priority, poll_idle=poll_idle,
                      start=None if start_fd is None else StartSignal(start_fd))
     except RuntimeError as exc:
         click.echo(f"hil: error: {exc}", err=True)
@@ -314,13 +322,13 @@ def bus(channel, bitrate, duration, stats, report, window, bridge, priority, sta
 @priority_option
 @user_errors
 def joint(node_id, scenario_name, interface, channel, bitrate, can_config, sync, epoch, start_fd, plant,
-          priority) -> None:
+          priority, poll_idle) -> None:
     """Run one emulated joint controller on a bus."""
     from hil.live.processes import BusArgs, run_joint
 
     s = load_scenario(scenario_name)
     sys.exit(run_joint(s, node_id, BusArgs(interface, channel, bitrate, can_config), _epoch(epoch, start_fd), plant,
-                       sync, priority))
+                       sync, priority, poll_idle))
 
 
 @main.command()
@@ -331,13 +339,14 @@ def joint(node_id, scenario_name, interface, channel, bitrate, can_config, sync,
 @plant_option
 @priority_option
 @user_errors
-def sensor(scenario_name, interface, channel, bitrate, can_config, epoch, start_fd, plant, priority) -> None:
+def sensor(scenario_name, interface, channel, bitrate, can_config, epoch, start_fd, plant, priority,
+           poll_idle) -> None:
     """Run the emulated F/T sensor on its bus (needs the joints' shared plant state)."""
     from hil.live.processes import BusArgs, run_sensor
 
     s = load_scenario(scenario_name)
     sys.exit(run_sensor(s, BusArgs(interface, channel, bitrate, can_config), _epoch(epoch, start_fd), plant,
-                        priority))
+                        priority, poll_idle))
 
 
 @main.command("master")
@@ -387,7 +396,8 @@ def master_cmd(scenario_name, task, scheme, rate, duration, interface, channel, 
 @click.option("--pin-master/--no-pin-master", default=True, show_default=True,
               help="Give the master a CPU of its own (the last one allowed), the rest to everything else.")
 @user_errors
-def up(scenario_name, task, scheme, rate, duration, startup, out, bridge, priority, pin_master) -> None:
+def up(scenario_name, task, scheme, rate, duration, startup, out, bridge, priority, poll_idle,
+       pin_master) -> None:
     """Run the emulated arm: buses, 7 joints, the sensor and the master, each its own process."""
     from hil.live.up import up as run_up
 
@@ -396,7 +406,7 @@ def up(scenario_name, task, scheme, rate, duration, startup, out, bridge, priori
         click.echo("note: live, the master knows only what the state frames tell it "
                    "(master.state = \"ideal\" is for simulation)")
     result = run_up(s, scenario_name, task, scheme.upper(), rate, duration, out, startup, echo=click.echo,
-                    bridge=bridge, priority=priority, pin_master=pin_master)
+                    bridge=bridge, priority=priority, poll_idle=poll_idle, pin_master=pin_master)
     m = result.metrics
     if m:
         err = m.get("timing_error_us") or {}

@@ -257,7 +257,7 @@ def test_priority_falls_back_where_the_os_refuses(monkeypatch):
         realtime.raise_priority("bus", "fast")
 
 
-def test_realtime_holds_the_cpu_latency_at_zero_while_the_process_lives(monkeypatch, tmp_path):
+def test_poll_idle_holds_the_cpu_latency_at_zero_while_the_process_lives(monkeypatch, tmp_path):
     from hil.live import realtime
 
     device = tmp_path / "cpu_dma_latency"
@@ -265,18 +265,20 @@ def test_realtime_holds_the_cpu_latency_at_zero_while_the_process_lives(monkeypa
     monkeypatch.setattr(realtime, "CPU_LATENCY_DEVICE", str(device))
     monkeypatch.setattr(realtime, "_latency_fd", None)
     monkeypatch.setattr(realtime.os, "sched_setscheduler", lambda *args: None)
+    assert realtime.raise_priority("bus") == "real-time priority (SCHED_FIFO 30)"  # not asked for: left alone
+    assert realtime._latency_fd is None and device.read_bytes() == b""
     try:
-        assert realtime.raise_priority("bus") == ("real-time priority (SCHED_FIFO 30); idle CPUs poll "
-                                                  "(CPU wake-up latency held at 0)")
+        assert realtime.raise_priority("bus", poll_idle=True) == ("real-time priority (SCHED_FIFO 30); idle CPUs "
+                                                                  "poll (CPU wake-up latency held at 0)")
         assert device.read_bytes() == b"\0\0\0\0"  # a 32-bit 0, and the file stays open
         assert realtime._latency_fd is not None and realtime.hold_cpu_latency()  # held once
         assert device.read_bytes() == b"\0\0\0\0"
     finally:
         realtime.release_cpu_latency()
     assert realtime._latency_fd is None
-    device.unlink()  # no access (as without root): the priority still applies, and says so
-    assert realtime.raise_priority("device") == ("real-time priority (SCHED_FIFO 20); CPU wake-up latency "
-                                                 "unchanged (no access to /dev/cpu_dma_latency)")
+    device.unlink()  # no access (as without root): the priority still applies, and it says so
+    assert realtime.raise_priority("device", "none", poll_idle=True) == (
+        "priority unchanged; idle CPUs not kept polling (no access to /dev/cpu_dma_latency: it needs root)")
 
 
 def test_the_master_gets_the_last_cpu_to_itself(monkeypatch):
@@ -383,7 +385,7 @@ def test_hil_up_runs_the_arm_as_processes_and_a_python_can_bus_can_listen(bus_di
 
 def test_a_child_that_dies_stops_the_run(bus_dir, tmp_path):
     proc = run_up(tmp_path / "run", "--task", "line", "--scheme", "B", "--rate", "300", "--duration", "6",
-                  "--priority", "none")
+                  "--priority", "none", "--poll-idle")
     pid = None
     for line in proc.stdout:
         m = re.search(r"started joint3 \(pid (\d+)\)", line)
@@ -399,9 +401,10 @@ def test_a_child_that_dies_stops_the_run(bus_dir, tmp_path):
     assert not socket_path("arm").exists()
     master_log = (tmp_path / "run" / "logs" / "master.log").read_text()
     assert re.search(r"master: fault: (interrupted|heartbeat lost from joint\(s\) 3)", master_log), master_log
-    # --priority reaches every emulated device and bus
+    # --priority and --poll-idle reach every emulated device and bus (held, or refused without root)
     for name in ("bus-arm", "bus-sensor", "joint1", "sensor"):
-        assert "priority unchanged" in (tmp_path / "run" / "logs" / f"{name}.log").read_text()
+        log = (tmp_path / "run" / "logs" / f"{name}.log").read_text()
+        assert re.search(r"priority unchanged; idle CPUs (poll|not kept polling)", log), log
 
 
 def test_bridge_mirrors_frames_both_ways(server, bus_dir):

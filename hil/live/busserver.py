@@ -325,13 +325,14 @@ class BusServer:
 
 def run_bus(channel: str, bitrate: float, duration: float | None = None, stats_path: Path | None = None,
             report_every: float = 0.0, window: tuple[float, float] | None = None, bridge: str | None = None,
-            echo=print, priority: str = "realtime", start: StartSignal | None = None) -> dict:
+            echo=print, priority: str = "realtime", start: StartSignal | None = None,
+            poll_idle: bool = False) -> dict:
     """Run a bus process until SIGINT/SIGTERM or `duration`; write its statistics to `stats_path`.
 
     `bridge` is "INTERFACE:CHANNEL" of a python-can bus to mirror, e.g. "socketcan:vcan0". With
     `start` (hil up's start signal), the statistics window is the task's, once it is sent."""
     tighten_timer_slack()
-    got = raise_priority("bus", priority)
+    got = raise_priority("bus", priority, poll_idle)
     bridge_bus = open_bridge(bridge, bitrate) if bridge else None
     server = BusServer(channel, bitrate, window=window, bridge=bridge_bus)
     server.open()

@@ -68,13 +68,13 @@ def _plant(name: str | None, n: int):
 
 
 def run_joint(s: Scenario, node_id: int, bus: BusArgs, epoch: float | StartSignal, plant_name: str | None,
-              sync: bool, priority: str = "realtime") -> int:
+              sync: bool, priority: str = "realtime", poll_idle: bool = False) -> int:
     """Run one joint; `epoch` is task time 0 on CLOCK_MONOTONIC, or the start signal of `hil up`
     (waited for once the joint is set up, as in every process here)."""
     if node_id not in s.joints.node_ids:
         raise LiveError(f"joint id {node_id} is not in the scenario's joints.node_ids {s.joints.node_ids}")
     tighten_timer_slack()
-    print(f"joint {node_id}: {raise_priority('device', priority)}", flush=True)
+    print(f"joint {node_id}: {raise_priority('device', priority, poll_idle)}", flush=True)
     index = s.joints.node_ids.index(node_id)
     codec = arm_codec(s)
     q0 = start_configuration(s, arm_model(s))
@@ -96,9 +96,9 @@ def _run_on_one_bus(node, channel: str, can_bus: can.BusABC, epoch: float) -> in
 
 
 def run_sensor(s: Scenario, bus: BusArgs, epoch: float | StartSignal, plant_name: str | None,
-               priority: str = "realtime") -> int:
+               priority: str = "realtime", poll_idle: bool = False) -> int:
     tighten_timer_slack()
-    print(f"sensor: {raise_priority('device', priority)}", flush=True)
+    print(f"sensor: {raise_priority('device', priority, poll_idle)}", flush=True)
     scodec = sensor_codec(s)
     arm = arm_model(s)
     plant = _plant(plant_name, 7)

@@ -6,22 +6,18 @@ so they run highest; the emulated devices (joints, sensor) next; the master and 
 ordinary processes, as a user's master would be.
 
 Policies:
-- "realtime": SCHED_FIFO at the role's level (needs root or CAP_SYS_NICE), else as "nice"; and, for
-  as long as the process lives, a CPU wake-up latency of 0 (`hold_cpu_latency`), so idle CPUs poll
-  instead of halting;
+- "realtime": SCHED_FIFO at the role's level (needs root or CAP_SYS_NICE), else as "nice";
 - "nice": nice -10 (needs the same rights), else unchanged;
 - "none": unchanged.
 The processes block in select() between events, so they leave the cores to others; Linux's real-time
 throttling (by default 5% of every second kept for ordinary processes) bounds a runaway one.
 
-Why the latency hold: an idle CPU that halts costs every process a wake-up of about 30 us of CPU,
-and on a VM it comes back with cold caches and branch predictors (the control law then takes twice
-as long). With the hold (as cyclictest does by default) an idle CPU polls, and a woken process runs
-at once, warm: at 1200 msg/s it took the master from 44-50% of a core to 31-34%, the arm bus from
-21-27% to 17-18% and the timing error p50 from 35-40 to 24-27 us (README, Benchmarks). The price:
-the CPUs never sleep while a run lasts (the time is the idle loop's, in no process's figure, and
-any runnable process still gets the CPU at once), so they draw more power and, on a VM, keep the
-host's cores busy. The kernel drops the request when the process exits.
+`poll_idle` (`--poll-idle`, off by default) also holds the CPU wake-up latency at 0 while the process
+lives (`hold_cpu_latency`: Linux PM QoS, as cyclictest does). Idle CPUs then poll instead of
+halting, so a woken process runs at once and with warm caches: less CPU per process and a lower
+timing error p50. But the CPUs never sleep while a run lasts (that time is the idle loop's, in no
+process's figure), and on a VM the host may stop the always-busy vCPUs for milliseconds at a time.
+README, Benchmarks, has the figures of both on this project's machine.
 
 Every live loop starts with `freeze_heap()`, so that the garbage collector does not stall it.
 
@@ -87,17 +83,24 @@ def release_cpu_latency() -> None:
         _latency_fd = None
 
 
-def raise_priority(role: str, policy: str = "realtime") -> str:
-    """Apply `policy` to this process as an emulated `role` ("bus" or "device"); says what it got."""
+def raise_priority(role: str, policy: str = "realtime", poll_idle: bool = False) -> str:
+    """Apply `policy` to this process as an emulated `role` ("bus" or "device"), and with
+    `poll_idle` hold the CPU wake-up latency at 0; says what it got."""
+    got = _apply_policy(role, policy)
+    if poll_idle:
+        got += ("; idle CPUs poll (CPU wake-up latency held at 0)" if hold_cpu_latency()
+                else "; idle CPUs not kept polling (no access to /dev/cpu_dma_latency: it needs root)")
+    return got
+
+
+def _apply_policy(role: str, policy: str) -> str:
     if policy not in POLICIES:
         raise ValueError(f"priority policy must be one of {', '.join(POLICIES)}, got {policy!r}")
     if policy == "realtime":
         level = FIFO_LEVEL[role]
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(level))
-            latency = ("idle CPUs poll (CPU wake-up latency held at 0)" if hold_cpu_latency()
-                       else "CPU wake-up latency unchanged (no access to /dev/cpu_dma_latency)")
-            return f"real-time priority (SCHED_FIFO {level}); {latency}"
+            return f"real-time priority (SCHED_FIFO {level})"
         except (PermissionError, OSError, AttributeError):
             pass  # no right to it: try nice
     if policy in ("realtime", "nice"):

@@ -199,12 +199,12 @@ class Supervisor:
 
 def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, duration: float | None, out: Path,
        startup: float = 1.0, echo=print, bridge: str | None = None, priority: str = "realtime",
-       pin_master: bool = True, ready_timeout: float = 120.0) -> UpResult:
+       pin_master: bool = True, ready_timeout: float = 120.0, poll_idle: bool = False) -> UpResult:
     """Run the arm; return the exit code and the metrics (also written to out/metrics.json).
 
     `startup`: seconds from the moment every process is ready (hil.live.startgate) to task time 0,
     for the master's boot-up and enable sequence; `ready_timeout`: how long processes may take to be
-    ready."""
+    ready; `priority` and `poll_idle`: the emulated hardware's scheduling (hil.live.realtime)."""
     codec = arm_codec(s)
     check_rate(s, codec, rate)
     task_obj = make_task(s, task)
@@ -239,7 +239,7 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
     gate = StartGate()
     try:
         echo(f"hil up: {task} task, scheme {scheme}, {rate:g} msg/s for {duration:g} s (scenario {s.name})")
-        hardware = ["--priority", priority]
+        hardware = ["--priority", priority, *(["--poll-idle"] if poll_idle else [])]
         t_launch = time.monotonic()
         buses = [sup.spawn("bus-arm", ["bus", "--channel", "arm", "--bitrate", str(s.arm_bus.bitrate),
                                        "--stats", str(out / "bus-arm.json"), *hardware,
