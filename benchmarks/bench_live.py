@@ -46,8 +46,11 @@ from hil.sweep import apply_overrides
 
 def _timer_floor() -> None:
     tighten_timer_slack()
-    got = raise_priority("bus", poll_idle=True)  # the latency hold (--poll-idle) where it is granted
-    for idle in ("idle CPUs polling (--poll-idle)", "idle CPUs halting (the default)"):
+    got = raise_priority("bus")
+    for idle, hold in (("idle CPUs polling (--poll-idle)", True), ("idle CPUs halting (the default)", False)):
+        if hold and not hold_cpu_latency():
+            print("  (no access to /dev/cpu_dma_latency: idle CPUs cannot be kept polling)", flush=True)
+            continue
         late, cpu = [], []
         for _ in range(3000):
             t = time.monotonic() + 0.0004

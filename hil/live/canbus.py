@@ -92,9 +92,10 @@ class EmulatedBus(can.BusABC):
             raise can.CanOperationError(f"emulated bus {self._channel!r}: {exc}") from exc
 
     def recv_ready(self) -> list[can.Message]:
-        """Every frame that has arrived, in order, without waiting: what calling recv(0) until it
-        returns None gives, filters included, with one read of the socket instead of one call per
-        frame and a last one that finds nothing (the hot path of hil.live.runner)."""
+        """Every frame that has arrived, in order, without waiting: the frames recv() gives, filters
+        included, from one read of the socket instead of a recv(0) per frame and one more that finds
+        nothing (the hot path of hil.live.runner). recv(0) also returns None at the first echo of
+        the client's own frame that its software filter drops, with more frames behind it."""
         while self._read_nowait() and len(self._buffer) - self._pos >= 65536:
             pass  # a full read: more may be waiting
         ready = []
