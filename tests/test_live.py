@@ -122,6 +122,42 @@ def test_back_to_back_frames_are_spaced_by_their_duration(server):
         assert gap == pytest.approx(frame_bits(f) / 1_000, abs=1e-6)  # epoch timestamps: ~0.2 us resolution
 
 
+def test_the_bus_wakes_before_a_frame_ends_but_never_delivers_early(server):
+    """The timer for a frame's end is set `wake_advance` before it; the rest is waited out. With an
+    advance far longer than the frames, every delivery still comes at or after its end."""
+    from hil.live.realtime import WakeAdvance
+
+    server.wake_advance = WakeAdvance(initial=0.005, limit=0.005, window=10**9)
+    with can.Bus(interface="hil", channel="t") as tx, can.Bus(interface="hil", channel="t") as rx:
+        time.sleep(0.05)
+        for k in range(20):
+            tx.send(frame(0x100 + k))
+        got = []
+        end = time.monotonic() + 5
+        while len(got) < 20 and time.monotonic() < end:
+            if (msg := rx.recv(0.1)) is not None:
+                got.append((time.monotonic(), msg.timestamp - server.wall_offset))  # received, model end
+    assert len(got) == 20 and all(received >= frame_end for received, frame_end in got)
+    assert min(server.errors) >= 0.0
+
+
+def test_wake_advance_is_the_lower_quartile_of_recent_lateness():
+    from hil.live.realtime import WakeAdvance
+
+    adv = WakeAdvance(initial=30e-6, window=100, limit=100e-6)
+    for k in range(99):
+        adv.record(k * 1e-6)
+    assert adv.value == 30e-6  # until a window is full
+    adv.record(99e-6)
+    assert adv.value == pytest.approx(25e-6)  # 0..99 us: the 25th value
+    for _ in range(100):
+        adv.record(1.0)  # a stalled machine: capped
+    assert adv.value == 100e-6
+    for _ in range(100):
+        adv.record(-5e-6)  # a timer that fired early: no negative advance
+    assert adv.value == 0.0
+
+
 def test_a_frame_arrives_when_its_client_sent_it(bus_dir):
     """The bus takes a record's send stamp as the frame's arrival (if recent), so that reading it late
     shows as timing error instead of moving the frame; an implausible stamp is replaced."""

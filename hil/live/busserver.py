@@ -5,7 +5,9 @@ Clients (nodes, python-can tools) connect to its Unix socket. A frame a client s
 lowest identifier first, at the configured bitrate; at end-of-frame time the frame goes to every
 client (the sender gets an echo marked "own"), timestamped with its model end time. While a frame is
 on the wire the clients' sockets are not watched: what they send meanwhile is read, with its send
-time, when the frame ends. The server measures how late each delivery is against the model (the
+time, when the frame ends. The process sets its timer for a frame's end a little before it
+(`WakeAdvance`: the lower quartile of its recent wake-ups' lateness) and waits out the rest on the
+CPU, so that deliveries are not as late as the machine's wake-ups. The server measures how late each delivery is against the model (the
 timing error) and keeps the bus statistics. It sends nothing off the machine: the socket is a file.
 """
 
@@ -25,7 +27,7 @@ import numpy as np
 
 from hil.live.wire import (FILTER, FLAG_EXTENDED, OP_ADD_FILTER, OP_CLEAR_FILTERS, OP_ECHO, RECORD, bus_running,
                            is_control, matches, own_record, pack, socket_path, unpack, unpack_control)
-from hil.live.realtime import freeze_heap, raise_priority, tighten_timer_slack
+from hil.live.realtime import WakeAdvance, freeze_heap, raise_priority, tighten_timer_slack
 from hil.live.startgate import StartError, StartSignal
 from hil.medium import Medium
 from hil.timing import max_frame_bits
@@ -83,6 +85,8 @@ class BusServer:
         self.window_frames = 0
         self.medium = Medium(channel, bitrate)
         self.arrival_window = max(ARRIVAL_WINDOW, 2 * max_frame_bits(8, is_extended=True) / bitrate)
+        self.wake_advance = WakeAdvance()  # the timer for a frame's end is set this much before it
+        self.end_wait = 0.0  # s spent on the CPU waiting for frames' ends after an early wake-up
         self.path = Path(path) if path else socket_path(channel)
         self.clients: list[Client] = []
         self._by_sock: dict[socket.socket, Client] = {}
@@ -128,7 +132,9 @@ class BusServer:
             now = time.monotonic()
             if now >= deadline:
                 break
-            timeout = min(self.medium.next_event(), deadline) - now
+            end = self.medium.next_event()
+            wake_at = end - self.wake_advance.value
+            timeout = min(wake_at, deadline) - now
             # While a frame is on the wire, nothing a client sends can change it, and what they send
             # carries its send time: the clients' sockets are read when it ends, one wake-up instead
             # of one more per frame that arrives meanwhile (a third of them at 1200 msg/s).
@@ -138,6 +144,14 @@ class BusServer:
             readable, writable, _ = select.select(self._busy_fds if on_wire else self._fds, backlog, [],
                                                   max(0.0, min(timeout, 0.2)))
             now = time.monotonic()
+            if on_wire and not readable and not writable and wake_at <= deadline and timeout <= 0.2:
+                # the wake-up for the frame's end (set wake_advance before it): if early, wait for it
+                if timeout > 0:  # it slept: how late the timer came
+                    self.wake_advance.record(now - wake_at)
+                woke = now
+                while now < end:
+                    now = time.monotonic()
+                self.end_wait += now - woke
             self._deliver(now)  # first the frame that has ended: its delivery time is the timing error
             if on_wire and self.medium.current is None:  # it has ended: what came meanwhile
                 readable = select.select(self._fds, [], [], 0)[0]
@@ -316,7 +330,8 @@ class BusServer:
                 "per_id": {f"0x{k:03X}": v for k, v in sorted(st.per_id.items())},
                 "max_wait_s": st.max_wait, "bridged_in": self.bridged_in, "bridged_out": self.bridged_out,
                 "dropped_deliveries": self.dropped_by_gone_clients + sum(c.dropped for c in self.clients),
-                "bridge_error": self.bridge_error,
+                "bridge_error": self.bridge_error, "wake_advance_us": self.wake_advance.value * 1e6,
+                "end_wait_s": self.end_wait,
                 **({"window_s": self.window[1] - self.window[0], "window_frames": self.window_frames,
                     "window_bus_load": self.window_busy / (self.window[1] - self.window[0])} if self.window else {}),
                 "timing_error_us": {"p50": float(np.percentile(err, 50)), "p99": float(np.percentile(err, 99)),

@@ -39,6 +39,32 @@ CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"  # Linux PM QoS: the wake-up latency
 _latency_fd: int | None = None
 
 
+class WakeAdvance:
+    """How long before a deadline to set a sleep's timer, so that the wake-up lands on the deadline
+    (the rest is waited out on the CPU, see `BusServer.serve`): a wake-up from a timer comes some
+    20-60 us late here (the machine's floor, README, Benchmarks), a frame's delivery with it.
+
+    The advance is the `quantile` of the last `window` wake-ups' lateness, at most `limit`: at the
+    lower quartile a quarter of the wake-ups come early and wait a few microseconds, the others are
+    that much less late. A machine that wakes faster gets a smaller advance, and waits less."""
+
+    def __init__(self, initial: float = 30e-6, quantile: float = 0.25, window: int = 256,
+                 limit: float = 100e-6) -> None:
+        self.value = initial
+        self.quantile = quantile
+        self.window = window
+        self.limit = limit
+        self._late: list[float] = []
+
+    def record(self, lateness: float) -> None:
+        """A wake-up `lateness` s after the timer (set `value` before its deadline) should have fired."""
+        self._late.append(lateness)
+        if len(self._late) >= self.window:
+            self._late.sort()
+            self.value = min(self.limit, max(0.0, self._late[int(self.quantile * len(self._late))]))
+            self._late.clear()
+
+
 def freeze_heap() -> None:
     """Collect once, then move every object alive (the imports, models and codecs of start-up) to
     the garbage collector's permanent generation, so that a full collection in the loop scans only
