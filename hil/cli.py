@@ -264,8 +264,8 @@ _priority = click.option("--priority", type=click.Choice(POLICIES), default="rea
                               "then unchanged, where not permitted), nice -10, or unchanged.")
 _poll_idle = click.option("--poll-idle", is_flag=True,
                           help="Hold the CPU wake-up latency at 0 while running (/dev/cpu_dma_latency, needs "
-                               "root): idle CPUs poll instead of halting. Less CPU per process and a lower "
-                               "timing error p50; the CPUs never sleep, and on a VM the host may stall them "
+                               "root): idle CPUs poll instead of halting. Less CPU per process and quicker "
+                               "wake-ups; the CPUs never sleep, and on a VM the host may stall them "
                                "(README, Benchmarks).")
 
 

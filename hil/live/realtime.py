@@ -14,8 +14,8 @@ throttling (by default 5% of every second kept for ordinary processes) bounds a 
 
 `poll_idle` (`--poll-idle`, off by default) also holds the CPU wake-up latency at 0 while the process
 lives (`hold_cpu_latency`: Linux PM QoS, as cyclictest does). Idle CPUs then poll instead of
-halting, so a woken process runs at once and with warm caches: less CPU per process and a lower
-timing error p50. But the CPUs never sleep while a run lasts (that time is the idle loop's, in no
+halting, so a woken process runs at once and with warm caches: less CPU per process and quicker
+wake-ups. But the CPUs never sleep while a run lasts (that time is the idle loop's, in no
 process's figure), and on a VM the host may stop the always-busy vCPUs for milliseconds at a time.
 README, Benchmarks, has the figures of both on this project's machine.
 
