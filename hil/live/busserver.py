@@ -7,8 +7,9 @@ client (the sender gets an echo marked "own"), timestamped with its model end ti
 on the wire the clients' sockets are not watched: what they send meanwhile is read, with its send
 time, when the frame ends. The process sets its timer for a frame's end a little before it
 (`WakeAdvance`: the lower quartile of its recent wake-ups' lateness) and waits out the rest on the
-CPU, so that deliveries are not as late as the machine's wake-ups. The server measures how late each delivery is against the model (the
-timing error) and keeps the bus statistics. It sends nothing off the machine: the socket is a file.
+CPU, so that deliveries are not as late as the machine's wake-ups. The server measures how late
+each delivery is against the model (the timing error) and keeps the bus statistics. It sends
+nothing off the machine: the socket is a file.
 """
 
 from __future__ import annotations

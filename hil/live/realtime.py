@@ -21,6 +21,9 @@ README, Benchmarks, has the figures of both on this project's machine.
 
 Every live loop starts with `freeze_heap()`, so that the garbage collector does not stall it.
 
+`WakeAdvance` says how early to set a timer so that the wake-up lands on its deadline (the bus
+process's frame ends).
+
 CPU placement (`hil up`, on by default): the master gets a CPU of its own and everything else shares
 the others, so that the emulated hardware does not take the master's core from it between slots.
 """
