@@ -18,7 +18,9 @@ class Clock:
     """Stands in for the runner's `time` and `select` modules: time moves only when it sleeps, and
     every sleep ends 1 us late."""
 
-    def __init__(self, bus):
+    def __init__(self, bus, late=1e-6, tick=0.0):
+        self.late = late  # how late a sleep ends
+        self.tick = tick  # how far time moves at each reading of the clock (a CPU waiting on it)
         self.t = 100.0
         self.bus = bus
         self.sleeps = []  # (watched fds?, seconds), while the node runs
@@ -27,6 +29,7 @@ class Clock:
 
     # time
     def monotonic(self):
+        self.t += self.tick
         return self.t
 
     def time(self):
@@ -39,7 +42,7 @@ class Clock:
     def select(self, rlist, wlist, xlist, timeout):
         if self.t < self.draining_from:
             self.sleeps.append((bool(rlist), timeout))
-        wake = self.t + timeout + 1e-6  # a sleep ends a little late, as a real one does
+        wake = self.t + timeout + self.late  # a sleep ends a little late, as a real one does
         if rlist:  # woken early by the next frame on the bus
             arrival = self.bus.next_arrival()
             if arrival is not None and arrival < wake:
@@ -105,12 +108,12 @@ class TimerNode(Node):
         return [can.Message(arbitration_id=0x201, data=bytes(8), channel="arm")]
 
 
-def run(monkeypatch, batch, batch_lead):
+def run(monkeypatch, batch, batch_lead, wake_advance=None, late=1e-6, tick=0.0):
     epoch = 100.0
     # three frames per timer period, at uneven times, for 20 periods
     arrivals = [epoch + k * PERIOD + offset for k in range(20) for offset in OFFSETS]
     bus = FakeBus(arrivals)
-    clock = Clock(bus)
+    clock = Clock(bus, late, tick)
     bus.clock = clock
     monkeypatch.setattr(runner_module, "time", clock)
     monkeypatch.setattr(runner_module, "select", clock)
@@ -124,11 +127,13 @@ def run(monkeypatch, batch, batch_lead):
         logged.append(msg.timestamp)
         clock.order.append("log")
 
-    r = NodeRunner(node, {"arm": bus}, epoch, frame_log=frame_log, batch_lead=batch_lead)
+    r = NodeRunner(node, {"arm": bus}, epoch, frame_log=frame_log, batch_lead=batch_lead,
+                   wake_advance=wake_advance)
     end = 20 * PERIOD - 1e-9
     clock.draining_from = epoch + end
     r.run(until=end)
-    assert frozen == [epoch]  # the start-up heap is frozen once, before the loop
+    assert frozen == [pytest.approx(epoch, abs=1e-5)]  # the start-up heap is frozen once, before the loop
+    node.lateness = r.stats.lateness
     return node, clock, logged, bus
 
 
@@ -170,3 +175,24 @@ def test_a_node_that_answers_frames_is_never_batched(monkeypatch):
     assert all(watched for watched, _ in clock.sleeps) and len(clock.sleeps) > 70
     _, clock, _, _ = run(monkeypatch, True, None)  # and a runner without batch_lead never batches
     assert all(watched for watched, _ in clock.sleeps) and len(clock.sleeps) > 70
+
+
+@pytest.mark.parametrize("batch", [False, True])
+def test_a_wake_advance_makes_the_timer_fire_on_time(monkeypatch, batch):
+    """Sleeps that end 30 us late: the timer fires 30 us late, unless the runner sets it early by a
+    wake advance and waits out the rest (on a clock that moves 0.1 us per reading)."""
+    from hil.live.realtime import WakeAdvance
+
+    node, *_ = run(monkeypatch, batch, LEAD, late=30e-6, tick=1e-7)
+    assert min(node.lateness[1:]) > 29e-6  # the first timer is due at once
+    for advance in (40e-6, 20e-6):
+        node, *_ = run(monkeypatch, batch, LEAD, WakeAdvance(initial=advance, window=10**9), late=30e-6,
+                       tick=1e-7)
+        frames = [t for kind, t in node.seen if kind == "frame"]
+        assert len(frames) == 60  # every frame still reaches the node
+        late = node.lateness[1:]
+        assert min(late) >= 0.0  # never early
+        if advance > 30e-6:  # early enough: on time, to the clock's tick
+            assert max(late) < 2e-6
+        else:  # 10 us late instead of 30
+            assert all(math.isclose(t, 10e-6, abs_tol=2e-6) for t in late)

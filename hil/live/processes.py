@@ -18,7 +18,7 @@ import can
 
 from hil.assemble import (arm_codec, arm_model, make_joint, make_master, make_sensor, make_task, sensor_codec,
                           start_configuration)
-from hil.live.realtime import raise_priority, tighten_timer_slack
+from hil.live.realtime import WakeAdvance, raise_priority, tighten_timer_slack
 from hil.live.runner import NodeRunner
 from hil.live.shmplant import SharedPlant
 from hil.live.startgate import StartSignal, task_epoch
@@ -87,7 +87,7 @@ def run_joint(s: Scenario, node_id: int, bus: BusArgs, epoch: float | StartSigna
 def _run_on_one_bus(node, channel: str, can_bus: can.BusABC, epoch: float) -> int:
     """Run a node on one bus until SIGINT/SIGTERM (or it finishes)."""
     try:
-        runner = NodeRunner(node, {channel: can_bus}, epoch)
+        runner = NodeRunner(node, {channel: can_bus}, epoch, wake_advance=WakeAdvance())
         runner.install_signal_handlers()
         runner.run()
     finally:
@@ -172,7 +172,7 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
     runner = NodeRunner(master, buses, epoch, deadline_tolerance=0.25 / rate,
                         on_interrupt=lambda now: master.stop(now, "interrupted"),
                         frame_log=(lambda channel, msg: log.frame(msg, channel)) if log else None,
-                        after_step=after_step, batch_lead=FRAME_BATCH_LEAD)
+                        after_step=after_step, batch_lead=FRAME_BATCH_LEAD, wake_advance=WakeAdvance())
     runner.install_signal_handlers()
     t_wall = time.monotonic()
     try:

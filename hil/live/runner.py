@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from hil.live.realtime import freeze_heap
+from hil.live.realtime import WakeAdvance, freeze_heap
 from hil.node import Node
 
 
@@ -58,11 +58,13 @@ def _percentiles(seconds: list[float]) -> dict[str, float]:
 class NodeRunner:
     def __init__(self, node: Node, buses: dict[str, can.BusABC], epoch: float,
                  deadline_tolerance: float = 0.001, on_interrupt=None, frame_log=None, after_step=None,
-                 batch_lead: float | None = None) -> None:
+                 batch_lead: float | None = None, wake_advance: WakeAdvance | None = None) -> None:
         """`frame_log(channel, frame)` sees every frame received, including the echoes of the node's
         own frames (buses opened with receive_own_messages), which are not given to the node.
         `after_step()` runs after every handled frame or timer (while batching, after the timer
-        only). `batch_lead`: see the module's doc (None: every frame is handled as it arrives)."""
+        only). `batch_lead`: see the module's doc (None: every frame is handled as it arrives).
+        `wake_advance` (hil.live.realtime.WakeAdvance): set the timer's sleep that much early and
+        wait out the rest, so that the timer fires on time (None: sleep to the timer)."""
         self.node = node
         self.frame_log = frame_log
         self.after_step = after_step
@@ -71,6 +73,7 @@ class NodeRunner:
         self.deadline_tolerance = deadline_tolerance
         self.on_interrupt = on_interrupt
         self.batch_lead = batch_lead
+        self.wake_advance = wake_advance
         self._unlogged: list[tuple[str, can.Message]] = []  # frames whose logging waits for the timer
         self._batching = False
         self.stats = RunnerStats()
@@ -143,6 +146,24 @@ class NodeRunner:
         for channel, msg in self._unlogged:
             self.frame_log(channel, msg)
         self._unlogged.clear()
+
+    def _sleep_to(self, wake: float, now: float, timeout: float, fds: list) -> set:
+        """Sleep until the node's timer at `wake` (node time; at most `timeout` s from `now`) or until
+        a frame comes on `fds`; the fds that are readable. With a `wake_advance` the timer is set
+        that much early and the rest is waited out on the CPU, so that the node's timer fires on
+        time rather than as late as the machine's wake-ups."""
+        advance = self.wake_advance
+        if advance is None or wake > now + timeout:  # no advance, or woken before the timer anyway
+            return set(select.select(fds, [], [], max(0.0, timeout))[0])
+        target = wake - advance.value
+        ready = set(select.select(fds, [], [], max(0.0, target - now))[0])
+        if not ready:
+            t = self.now()
+            if target > now:  # it slept: how late the timer came
+                advance.record(t - target)
+            while t < wake:
+                t = self.now()
+        return ready
 
     def _read_ready(self, channel: str, bus: can.BusABC) -> None:
         """Hand the node every frame that has arrived on `bus`, in one read where the interface
@@ -233,11 +254,15 @@ class NodeRunner:
                 if self._batching:
                     # sleep without watching the buses: until batch_lead before the timer, then until it
                     lead_at = wake - self.batch_lead
-                    select.select([], [], [], max(0.0, min(lead_at - now if now < lead_at else wake - now, timeout)))
+                    if now < lead_at:
+                        select.select([], [], [], max(0.0, min(lead_at - now, timeout)))
+                    else:
+                        self._sleep_to(wake, now, timeout, [])
                     ready = set(fds)
+                elif fds and threaded:
+                    ready = set(select.select(fds, [], [], min(max(0.0, timeout), 0.001))[0])
                 elif fds:
-                    wait = max(0.0, timeout) if not threaded else min(max(0.0, timeout), 0.001)
-                    ready = set(select.select(fds, [], [], wait)[0])
+                    ready = self._sleep_to(wake, now, timeout, fds)
                 else:
                     try:
                         channel, item = self._queue.get(timeout=max(0.0, timeout))
