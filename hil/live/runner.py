@@ -14,6 +14,10 @@ every frame that has arrived, sleeps until the timer, hands it the few that came
 the timer; the frames are logged after the timer's frames are sent. Two wake-ups per timer instead
 of one per frame and timer (at 1200 msg/s, 5 points of a core less for the master; README,
 Benchmarks).
+
+With a `wake_advance` (hil.live.realtime.WakeAdvance; every live node has one) the sleep to a timer
+ends that much early and the rest is waited out on the CPU, so that the timer fires on time rather
+than as late as the machine's wake-ups.
 """
 
 from __future__ import annotations
