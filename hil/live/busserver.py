@@ -147,11 +147,8 @@ class BusServer:
             now = time.monotonic()
             if on_wire and not readable and not writable and wake_at <= deadline and timeout <= 0.2:
                 # the wake-up for the frame's end (set wake_advance before it): if early, wait for it
-                if timeout > 0:  # it slept: how late the timer came
-                    self.wake_advance.record(now - wake_at)
                 woke = now
-                while now < end:
-                    now = time.monotonic()
+                now = self.wake_advance.wait_out(woke, wake_at, timeout > 0, end, time.monotonic)
                 self.end_wait += now - woke
             self._deliver(now)  # first the frame that has ended: its delivery time is the timing error
             if on_wire and self.medium.current is None:  # it has ended: what came meanwhile

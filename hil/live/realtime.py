@@ -67,6 +67,17 @@ class WakeAdvance:
             self.value = min(self.limit, max(0.0, self._late[int(self.quantile * len(self._late))]))
             self._late.clear()
 
+    def wait_out(self, woke: float, timer: float, slept: bool, deadline: float, clock) -> float:
+        """After a sleep whose timer was set at `timer` (`value` before `deadline`) ended at `woke`:
+        record how late it came if it slept, and wait on the CPU until `deadline` (on `clock`).
+        The time then."""
+        if slept:
+            self.record(woke - timer)
+        now = woke
+        while now < deadline:
+            now = clock()
+        return now
+
 
 def freeze_heap() -> None:
     """Collect once, then move every object alive (the imports, models and codecs of start-up) to

@@ -162,11 +162,7 @@ class NodeRunner:
         target = wake - advance.value
         ready = set(select.select(fds, [], [], max(0.0, target - now))[0])
         if not ready:
-            t = self.now()
-            if target > now:  # it slept: how late the timer came
-                advance.record(t - target)
-            while t < wake:
-                t = self.now()
+            advance.wait_out(self.now(), target, target > now, wake, self.now)
         return ready
 
     def _read_ready(self, channel: str, bus: can.BusABC) -> None:
