@@ -269,7 +269,8 @@ _poll_idle = click.option("--poll-idle", is_flag=True,
                                "(README, Benchmarks).")
 
 
-def priority_option(f):
+def scheduling_options(f):
+    """--priority and --poll-idle: how the emulated hardware is scheduled (hil.live.realtime)."""
     return _priority(_poll_idle(f))
 
 
@@ -292,7 +293,7 @@ def _epoch(value, start_fd=None):
 @click.option("--window", type=float, nargs=2, default=None, help="CLOCK_MONOTONIC window for load statistics.")
 @click.option("--bridge", default=None, metavar="INTERFACE:CHANNEL",
               help="Mirror the bus onto a python-can bus with its timing, e.g. socketcan:vcan0.")
-@priority_option
+@scheduling_options
 @start_fd_option
 def bus(channel, bitrate, duration, stats, report, window, bridge, priority, poll_idle, start_fd) -> None:
     """Run an emulated CAN bus (the local medium) until Ctrl-C."""
@@ -319,7 +320,7 @@ def bus(channel, bitrate, duration, stats, report, window, bridge, priority, pol
 @epoch_option
 @start_fd_option
 @plant_option
-@priority_option
+@scheduling_options
 @user_errors
 def joint(node_id, scenario_name, interface, channel, bitrate, can_config, sync, epoch, start_fd, plant,
           priority, poll_idle) -> None:
@@ -337,7 +338,7 @@ def joint(node_id, scenario_name, interface, channel, bitrate, can_config, sync,
 @epoch_option
 @start_fd_option
 @plant_option
-@priority_option
+@scheduling_options
 @user_errors
 def sensor(scenario_name, interface, channel, bitrate, can_config, epoch, start_fd, plant, priority,
            poll_idle) -> None:
@@ -392,7 +393,7 @@ def master_cmd(scenario_name, task, scheme, rate, duration, interface, channel, 
               show_default=True)
 @click.option("--bridge", default=None, metavar="INTERFACE:CHANNEL",
               help="Mirror the arm bus onto a python-can bus with its timing, e.g. socketcan:vcan0.")
-@priority_option
+@scheduling_options
 @click.option("--pin-master/--no-pin-master", default=True, show_default=True,
               help="Give the master a CPU of its own (the last one allowed), the rest to everything else.")
 @user_errors
