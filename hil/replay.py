@@ -23,6 +23,7 @@ from pathlib import Path
 import can
 import numpy as np
 
+from hil.live.busopen import open_bus
 from hil.live.realtime import freeze_heap, tighten_timer_slack
 from hil.mcaplog import LogError, read_log
 from hil.timing import frame_bits
@@ -69,18 +70,19 @@ def replay(log: Path, interface: str = "hil", channel: str | None = None, buses=
                        f"to replay onto --channel {channel}")
     tighten_timer_slack()
     targets: dict[str, can.BusABC] = {}
+    echoing: dict[str, bool] = {}  # wait for each frame's echo before the next (see the module's doc)
     try:
         for name in bus_names:
-            targets[name] = can.Bus(interface=interface, channel=channel or name,
-                                    bitrate=p.bitrates.get(name, 500_000), receive_own_messages=True)
-    except (can.CanError, OSError, ValueError) as exc:
+            targets[name], echoes_own = open_bus({"interface": interface, "channel": channel or name,
+                                                  "bitrate": p.bitrates.get(name, 500_000)}, receive_own=True)
+            echoing[name] = echoes_own and interface in ("hil", "socketcan")
+    except (can.CanError, OSError, ValueError, RuntimeError) as exc:
         for b in targets.values():
             b.shutdown()
         raise LogError(f"cannot open {interface} bus {channel or name}: {exc}") from exc
     echoes: dict[str, list[float]] = {name: [] for name in bus_names}
     freeze_heap()  # the plan's frames: a full collection while pacing them would stall the replay
     sent_on: dict[str, int] = {name: 0 for name in bus_names}
-    echoing = {name: interface == "hil" or interface == "socketcan" for name in bus_names}
     stop = threading.Event()
 
     def collect(name: str, bus: can.BusABC) -> None:

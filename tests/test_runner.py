@@ -1,6 +1,8 @@
 """The live runner's frame batching, on a virtual clock: which wake-ups happen and what the node sees."""
 
+import bisect
 import math
+import time
 
 import can
 import pytest
@@ -55,12 +57,13 @@ class Clock:
 class FakeBus:
     """Frames that arrive at given (virtual) times, stamped with their bus time 50 us earlier."""
 
-    def __init__(self, arrivals):
+    def __init__(self, arrivals, loopback=False):
         self.clock = None
         self.frames = [can.Message(arbitration_id=0x181 + k % 7, data=bytes(8), timestamp=t - 50e-6 + 1000.0)
                        for k, t in enumerate(arrivals)]
         self.arrivals = list(arrivals)
         self.sent = []
+        self.loopback = loopback  # hand every frame sent back as a received one 30 us later (udp_multicast)
 
     def fileno(self):
         return 7
@@ -79,6 +82,12 @@ class FakeBus:
     def send(self, msg):
         self.sent.append((self.clock.t, msg))
         self.clock.order.append("send")
+        if self.loopback:
+            t = self.clock.t + 30e-6
+            at = bisect.bisect(self.arrivals, t)
+            self.arrivals.insert(at, t)
+            self.frames.insert(at, can.Message(arbitration_id=msg.arbitration_id, data=bytes(msg.data),
+                                               timestamp=t + 1000.0))
 
 
 class TimerNode(Node):
@@ -108,11 +117,11 @@ class TimerNode(Node):
         return [can.Message(arbitration_id=0x201, data=bytes(8), channel="arm")]
 
 
-def run(monkeypatch, batch, batch_lead, wake_advance=None, late=1e-6, tick=0.0):
+def run(monkeypatch, batch, batch_lead, wake_advance=None, late=1e-6, tick=0.0, log_when_sent=(), loopback=False):
     epoch = 100.0
     # three frames per timer period, at uneven times, for 20 periods
     arrivals = [epoch + k * PERIOD + offset for k in range(20) for offset in OFFSETS]
-    bus = FakeBus(arrivals)
+    bus = FakeBus(arrivals, loopback)
     clock = Clock(bus, late, tick)
     bus.clock = clock
     monkeypatch.setattr(runner_module, "time", clock)
@@ -124,11 +133,11 @@ def run(monkeypatch, batch, batch_lead, wake_advance=None, late=1e-6, tick=0.0):
     logged = []
 
     def frame_log(channel, msg):
-        logged.append(msg.timestamp)
+        logged.append(msg)
         clock.order.append("log")
 
     r = NodeRunner(node, {"arm": bus}, epoch, frame_log=frame_log, batch_lead=batch_lead,
-                   wake_advance=wake_advance)
+                   wake_advance=wake_advance, log_when_sent=set(log_when_sent))
     end = 20 * PERIOD - 1e-9
     clock.draining_from = epoch + end
     r.run(until=end)
@@ -196,3 +205,62 @@ def test_a_wake_advance_makes_the_timer_fire_on_time(monkeypatch, batch):
             assert max(late) < 2e-6
         else:  # 10 us late instead of 30
             assert all(math.isclose(t, 10e-6, abs_tol=2e-6) for t in late)
+
+
+@pytest.mark.parametrize("batch", [False, True])
+@pytest.mark.parametrize("loopback", [False, True])
+def test_on_a_bus_without_echo_sent_frames_are_logged_when_sent_and_loopbacks_dropped(monkeypatch, batch, loopback):
+    """An interface that does not echo (log_when_sent): every frame sent is logged once, as sent
+    (not is_rx, the time of sending); where the interface hands it back as a received frame
+    (udp_multicast) that copy is neither logged nor given to the node; the run ends without
+    waiting for echoes."""
+    node, clock, logged, bus = run(monkeypatch, batch, LEAD, log_when_sent=["arm"], loopback=loopback)
+    frames = [t for kind, t in node.seen if kind == "frame"]
+    expected = [k * PERIOD + offset - 50e-6 for k in range(20) for offset in OFFSETS]
+    # the other nodes' frames only (batching, the last comes after the last timer: not read)
+    assert len(frames) >= 59 and frames == pytest.approx(expected[:len(frames)], abs=1e-9)
+    own = [m for m in logged if not m.is_rx]
+    assert len(own) == len(bus.sent) == 20 and len(logged) == len(frames) + 20
+    assert [m.timestamp for m in own] == pytest.approx([t + 1000.0 for t, _ in bus.sent])
+    assert all(m.channel == "arm" and m.arbitration_id == 0x201 for m in own)
+    assert clock.t < 100.0 + 20 * PERIOD + 0.01  # no wait for echoes at the end
+
+
+def test_a_frame_like_one_sent_is_not_a_loopback_after_the_window(monkeypatch):
+    """A received frame equal to one sent longer than LOOPBACK_WINDOW ago reaches the node."""
+    monkeypatch.setattr(runner_module, "LOOPBACK_WINDOW", 10e-6)  # shorter than the loopback's 30 us
+    node, _, logged, bus = run(monkeypatch, False, LEAD, log_when_sent=["arm"], loopback=True)
+    assert len([kind for kind, _ in node.seen if kind == "frame"]) == 60 + len(bus.sent) == 80
+    assert len(logged) == 60 + 2 * len(bus.sent)
+
+
+class BurstNode(Node):
+    """Sends one frame per timer, 1 ms apart, `count` of them, then is finished."""
+
+    def __init__(self, count):
+        super().__init__()
+        self.count = count
+        self.sent = 0
+
+    @property
+    def finished(self):
+        return self.sent >= self.count
+
+    def next_wakeup(self):
+        return self.sent * 0.001
+
+    def on_timer(self, now):
+        self.sent += 1
+        return [can.Message(arbitration_id=0x201, data=bytes([self.sent]), channel="arm")]
+
+
+@pytest.mark.parametrize("echo", [True, False])
+def test_the_last_frames_echoes_are_awaited_on_a_bus_read_by_a_thread(echo):
+    """python-can's virtual bus has no file descriptor (a reader thread feeds the runner): the run
+    still ends with every echo logged, even the last frame's; a bus that does not echo is reported."""
+    with can.Bus(interface="virtual", channel="runner-echo", receive_own_messages=echo) as bus:
+        logged = []
+        r = NodeRunner(BurstNode(5), {"arm": bus}, time.monotonic(), frame_log=lambda ch, msg: logged.append(msg))
+        r.run()
+    assert [m.data[0] for m in logged if not m.is_rx] == ([1, 2, 3, 4, 5] if echo else [])
+    assert r.missing_echoes() == ({} if echo else {"arm": (5, 0)})

@@ -18,6 +18,7 @@ import can
 
 from hil.assemble import (arm_codec, arm_model, make_joint, make_master, make_sensor, make_task, sensor_codec,
                           start_configuration)
+from hil.live.busopen import OpenedBus, open_bus
 from hil.live.realtime import WakeAdvance, raise_priority, tighten_timer_slack
 from hil.live.runner import NodeRunner
 from hil.live.shmplant import SharedPlant
@@ -45,8 +46,12 @@ class BusArgs:
     bitrate: int | None = None
     config: str | None = None  # python-can config file
 
-    def open(self, default_channel: str, default_bitrate: int, receive_own: bool = False) -> can.BusABC:
-        kwargs: dict = {"receive_own_messages": True} if receive_own else {}
+    def open(self, default_channel: str, default_bitrate: int) -> can.BusABC:
+        return self.open_echoing(default_channel, default_bitrate, receive_own=False).bus
+
+    def open_echoing(self, default_channel: str, default_bitrate: int, receive_own: bool = True) -> OpenedBus:
+        """The bus, with the echo of own frames if `receive_own` and the interface has it (hil.live.busopen)."""
+        kwargs: dict = {}
         if self.config:
             if not Path(self.config).is_file():
                 raise LiveError(f"{self.config}: python-can config file not found")
@@ -58,8 +63,8 @@ class BusArgs:
         kwargs.setdefault("channel", default_channel)
         kwargs.setdefault("bitrate", default_bitrate)
         try:
-            return can.Bus(**kwargs)
-        except (can.CanError, ValueError, ImportError, OSError) as exc:
+            return open_bus(kwargs, receive_own)
+        except (can.CanError, ValueError, ImportError, OSError, RuntimeError) as exc:
             raise LiveError(f"cannot open CAN bus {kwargs['interface']}:{kwargs['channel']}: {exc}") from exc
 
 
@@ -150,12 +155,20 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
             raise LiveError(str(exc)) from exc
         print(f"master: logging every frame to {out / 'log.mcap'} (writer process {log.pid})", flush=True)
         state_writer = MasterStateWriter(log, master, to_ns)
-    # own frames come back as echoes with their bus timestamps, so the log has every frame on the bus
+    # own frames come back as echoes with their bus timestamps, so the log has every frame on the bus;
+    # on an interface without echoes they are logged when sent
     buses: dict[str, can.BusABC] = {}
+    logged_when_sent: set[str] = set()
     try:
-        buses[codec.channel] = arm_bus.open("arm", s.arm_bus.bitrate, receive_own=True)
-        if sensor_bus is not None:
-            buses[scodec.channel] = sensor_bus.open("sensor", s.sensor_bus.bitrate, receive_own=True)
+        for channel, args, name, bitrate in ((codec.channel, arm_bus, "arm", s.arm_bus.bitrate),
+                                             (scodec.channel, sensor_bus, "sensor", s.sensor_bus.bitrate)):
+            if args is None:
+                continue
+            buses[channel], echoes = args.open_echoing(name, bitrate)
+            if not echoes:
+                logged_when_sent.add(channel)
+                print(f"master: the {name} bus's interface does not echo the frames it sends: the log takes "
+                      f"them when they are sent, with the time of sending", flush=True)
     except LiveError:
         for b in buses.values():
             b.shutdown()
@@ -172,7 +185,8 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
     runner = NodeRunner(master, buses, epoch, deadline_tolerance=0.25 / rate,
                         on_interrupt=lambda now: master.stop(now, "interrupted"),
                         frame_log=(lambda channel, msg: log.frame(msg, channel)) if log else None,
-                        after_step=after_step, batch_lead=FRAME_BATCH_LEAD, wake_advance=WakeAdvance())
+                        log_when_sent=logged_when_sent, after_step=after_step, batch_lead=FRAME_BATCH_LEAD,
+                        wake_advance=WakeAdvance())
     runner.install_signal_handlers()
     t_wall = time.monotonic()
     try:
@@ -185,6 +199,9 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
             log.close()
     if out is not None:
         write_master_outputs(master, runner, out, time.monotonic() - t_wall)
+        for channel, (sent, echoed) in runner.missing_echoes().items():
+            print(f"master: warning: the {channel} bus echoed {echoed} of the {sent} frames the master sent: "
+                  f"the log lacks the others", file=sys.stderr, flush=True)
     if master.fault is not None:
         print(f"master: fault: {master.fault}", file=sys.stderr, flush=True)
     else:

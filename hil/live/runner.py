@@ -28,6 +28,7 @@ import select
 import signal
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import can
@@ -35,6 +36,8 @@ import numpy as np
 
 from hil.live.realtime import WakeAdvance, freeze_heap
 from hil.node import Node
+
+LOOPBACK_WINDOW = 0.1  # s: a frame sent on an interface without echo that comes back later is not its loopback
 
 
 @dataclass
@@ -54,6 +57,10 @@ class RunnerStats:
                 "send_errors": self.send_errors}
 
 
+def _frame_key(msg: can.Message) -> tuple:
+    return msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.dlc, bytes(msg.data)
+
+
 def _percentiles(seconds: list[float]) -> dict[str, float]:
     us = np.array(seconds) * 1e6 if seconds else np.zeros(1)
     return {"p50": float(np.percentile(us, 50)), "p99": float(np.percentile(us, 99)), "max": float(us.max())}
@@ -62,9 +69,16 @@ def _percentiles(seconds: list[float]) -> dict[str, float]:
 class NodeRunner:
     def __init__(self, node: Node, buses: dict[str, can.BusABC], epoch: float,
                  deadline_tolerance: float = 0.001, on_interrupt=None, frame_log=None, after_step=None,
-                 batch_lead: float | None = None, wake_advance: WakeAdvance | None = None) -> None:
+                 batch_lead: float | None = None, wake_advance: WakeAdvance | None = None,
+                 log_when_sent: set[str] | frozenset = frozenset()) -> None:
         """`frame_log(channel, frame)` sees every frame received, including the echoes of the node's
-        own frames (buses opened with receive_own_messages), which are not given to the node.
+        own frames (buses opened with receive_own_messages), which are not given to the node. On the
+        channels in `log_when_sent` (interfaces that do not echo) it sees the node's frames as they
+        are sent instead, stamped with the time of sending; a frame received there within
+        LOOPBACK_WINDOW that equals the oldest one sent and not yet seen is taken for its loopback
+        (python-can's udp_multicast hands a process its own frames back as received ones), neither
+        logged again nor given to the node. On a valid CAN bus no other node sends a frame with the
+        same identifier.
         `after_step()` runs after every handled frame or timer (while batching, after the timer
         only). `batch_lead`: see the module's doc (None: every frame is handled as it arrives).
         `wake_advance` (hil.live.realtime.WakeAdvance): set the timer's sleep that much early and
@@ -78,6 +92,8 @@ class NodeRunner:
         self.on_interrupt = on_interrupt
         self.batch_lead = batch_lead
         self.wake_advance = wake_advance
+        self.log_when_sent = frozenset(log_when_sent) if frame_log is not None else frozenset()
+        self._loopbacks: dict[str, deque] = {channel: deque() for channel in self.log_when_sent}
         self._unlogged: list[tuple[str, can.Message]] = []  # frames whose logging waits for the timer
         self._batching = False
         self.stats = RunnerStats()
@@ -99,6 +115,13 @@ class NodeRunner:
                 fd = -1
             self._fds[channel] = fd
 
+    def missing_echoes(self) -> dict[str, tuple[int, int]]:
+        """(sent, echoed) of every channel awaiting echoes where fewer came back than were sent: on
+        an interface that accepted receive_own_messages but does not echo, the log lacks the node's
+        frames."""
+        return {channel: (sent, self._echoed_on[channel]) for channel, sent in self._sent_on.items()
+                if self._echoed_on[channel] < sent}
+
     def now(self) -> float:
         return time.monotonic() - self.epoch
 
@@ -119,18 +142,47 @@ class NodeRunner:
             return
         default = next(iter(self.buses))
         for frame in frames:
-            bus = self.buses.get(frame.channel or default)
+            channel = frame.channel or default
+            bus = self.buses.get(channel)
             if bus is None:
                 continue
             try:
                 bus.send(frame)
-                self.stats.sent += 1
-                self._sent_on[frame.channel or default] += 1
             except can.CanError:
                 self.stats.send_errors += 1
+                continue
+            self.stats.sent += 1
+            if channel in self.log_when_sent:
+                self._log_sent(channel, frame)
+            else:
+                self._sent_on[channel] += 1  # its echo is awaited at the end (_drain)
+
+    def _log_sent(self, channel: str, frame: can.Message) -> None:
+        """Log a frame just sent on a bus that does not echo, as its echo would be (not is_rx)."""
+        self._loopbacks[channel].append((_frame_key(frame), time.monotonic() + LOOPBACK_WINDOW))
+        frame.timestamp = time.time()
+        frame.is_rx = False
+        frame.channel = channel
+        if self._batching:
+            self._unlogged.append((channel, frame))
+        else:
+            self.frame_log(channel, frame)
+
+    def _is_loopback(self, channel: str, msg: can.Message) -> bool:
+        """Whether `msg`, received on a channel in `log_when_sent`, is the loopback of a frame sent."""
+        pending = self._loopbacks[channel]
+        now = time.monotonic()
+        while pending and pending[0][1] < now:
+            pending.popleft()  # sent long ago and never came back: this interface does not loop back
+        if pending and pending[0][0] == _frame_key(msg):
+            pending.popleft()
+            return True
+        return False
 
     def _deliver(self, channel: str, msg: can.Message) -> None:
         cpu = time.thread_time()
+        if channel in self.log_when_sent and self._is_loopback(channel, msg):
+            return
         msg.channel = channel
         if self.frame_log is not None:
             if self._batching:
@@ -190,13 +242,26 @@ class NodeRunner:
         """After the node is done: read until every frame it sent has come back as an echo (so the
         frame log has them, e.g. the stop sequence's last zero command), for at most `grace` s."""
         end = time.monotonic() + grace
-        while time.monotonic() < end:
-            waiting = [(ch, bus, fd) for ch, bus, fd in selectable if self._echoed_on[ch] < self._sent_on[ch]]
+        while (left := end - time.monotonic()) > 0:
+            while not self._queue.empty():  # what the reader threads (buses without a file descriptor) got
+                channel, item = self._queue.get_nowait()
+                if not isinstance(item, Exception):  # a bus that failed at the end: its echoes are lost
+                    self._deliver(channel, item)
+            waiting = {ch for ch, sent in self._sent_on.items() if self._echoed_on[ch] < sent}
             if not waiting:
                 return
-            select.select([fd for _, _, fd in waiting], [], [], max(0.0, end - time.monotonic()))
-            for channel, bus, _ in waiting:
-                self._read_ready(channel, bus)
+            polled = [(ch, bus, fd) for ch, bus, fd in selectable if ch in waiting]
+            if polled:  # (short sleeps where reader threads feed the other channels' echoes)
+                select.select([fd for _, _, fd in polled], [], [], left if len(polled) == len(waiting) else 0.005)
+                for channel, bus, _ in polled:
+                    self._read_ready(channel, bus)
+            else:
+                try:
+                    channel, item = self._queue.get(timeout=left)
+                except queue.Empty:
+                    return
+                if not isinstance(item, Exception):
+                    self._deliver(channel, item)
 
     def run(self, until: float = math.inf) -> None:
         """Run until the node is finished, `until` (node time) or an interrupt has been handled."""

@@ -1,0 +1,102 @@
+"""The arm's processes on a python-can interface other than the emulated medium.
+
+python-can's udp_multicast carries frames between processes as IP multicast. It runs here only in
+a network namespace of the test's own, with nothing but its loopback, so no traffic leaves the
+machine. It has no timing model and does not echo a process's frames (it hands them back as
+received ones instead), which is what the master's logging must cope with on such an interface.
+"""
+
+import csv
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections import Counter
+
+import can
+import pytest
+
+import hil.live.busopen as busopen
+from hil.mcaplog import read_log
+
+GROUP = "239.74.163.2"  # an administratively scoped IPv4 group, routed to lo in the namespace
+NETNS_SETUP = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo"
+
+
+def _no_private_netns() -> str | None:
+    """Why a private network namespace cannot be made here, or None if it can."""
+    if not (shutil.which("unshare") and shutil.which("ip")):
+        return "needs unshare (util-linux) and ip (iproute2) for a private network namespace"
+    try:
+        done = subprocess.run(["unshare", "-n", "sh", "-c", NETNS_SETUP], capture_output=True, text=True, timeout=20)
+    except subprocess.TimeoutExpired:
+        return "unshare -n did not finish"
+    if done.returncode != 0:
+        return f"cannot make a private network namespace (unshare -n, needs root): {done.stderr.strip()}"
+    return None
+
+
+def test_a_bus_that_cannot_echo_is_opened_without_it(monkeypatch):
+    opened = []
+
+    def bus(**kwargs):
+        if kwargs.get("receive_own_messages"):
+            raise can.CanInterfaceNotImplementedError("receiving own messages is not yet implemented")
+        opened.append(kwargs)
+        return "bus"
+
+    monkeypatch.setattr(busopen.can, "Bus", bus)
+    assert busopen.open_bus({"interface": "x", "channel": "c"}, receive_own=True) == ("bus", False)
+    assert opened == [{"interface": "x", "channel": "c"}]
+
+
+def test_an_interface_that_cannot_be_opened_still_raises(monkeypatch):
+    def bus(**kwargs):
+        raise can.CanInterfaceNotImplementedError("no such driver")
+
+    monkeypatch.setattr(busopen.can, "Bus", bus)
+    with pytest.raises(can.CanInterfaceNotImplementedError, match="no such driver"):
+        busopen.open_bus({"interface": "x"}, receive_own=True)
+
+
+def test_the_arm_runs_on_udp_multicast_in_a_private_network_namespace(tmp_path):
+    """7 joint processes and the master (line task, no sensor) on udp_multicast: every joint is
+    commanded and answers, and the master's log has each of its frames once."""
+    reason = _no_private_netns()
+    if reason:
+        pytest.skip(reason)
+    out = tmp_path / "run"
+    epoch = time.monotonic() + 6.0  # every process is set up by then (task time 0, CLOCK_MONOTONIC)
+    hil = f"{sys.executable} -m hil.cli"
+    bus = f"--interface udp_multicast --channel {GROUP} --epoch {epoch:.6f}"
+    script = f"""
+set -e
+{NETNS_SETUP}
+pids=""
+for id in 1 2 3 4 5 6 7; do
+  {hil} joint --id $id {bus} --priority none > {tmp_path}/joint$id.txt 2>&1 &
+  pids="$pids $!"
+done
+set +e
+{hil} master --task line --no-sensor --duration 1 {bus} --out {out}
+code=$?
+kill $pids 2>/dev/null
+wait
+exit $code
+"""
+    done = subprocess.run(["unshare", "-n", "bash", "-c", script], capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "does not echo the frames it sends" in done.stdout
+    report = json.loads((out / "master.json").read_text())
+    assert report["fault"] is None
+    assert all(n > 0 for n in report["commands_per_joint"]), report["commands_per_joint"]
+    assert report["achieved_rate"] > 0.9 * 450
+    with open(out / "choices.csv") as fh:
+        slots = len(list(csv.DictReader(fh)))
+    ids = Counter(msg.arbitration_id for _, msg in read_log(out / "log.mcap").frames)
+    commands = sum(n for ident, n in ids.items() if 0x201 <= ident <= 0x207)
+    assert commands == slots + 3 * 7 + 7  # the slots, the enable sequence, the stop: each once
+    assert all(ids[0x180 + node] > 0 and ids[0x700 + node] > 0 for node in range(1, 8))  # answers, heartbeats
