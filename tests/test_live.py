@@ -464,6 +464,50 @@ def test_bridge_mirrors_frames_both_ways(server, bus_dir):
         far.close()
 
 
+class LoopingBus:
+    """A python-can bus that hands its own frames back as received ones, as udp_multicast does."""
+
+    def __init__(self, channel):
+        self.bus = can.Bus(interface="hil", channel=channel, receive_own_messages=True)
+
+    def fileno(self):
+        return self.bus.fileno()
+
+    def recv(self, timeout=None):
+        msg = self.bus.recv(timeout)
+        if msg is not None:
+            msg.is_rx = True
+        return msg
+
+    def send(self, msg):
+        self.bus.send(msg)
+
+    def shutdown(self):
+        self.bus.shutdown()
+
+
+def test_a_bridged_bus_that_loops_frames_back_does_not_double_them(server, bus_dir):
+    far = BusServer("far", 500_000)
+    far.open()
+    far_thread = threading.Thread(target=far.serve, daemon=True)
+    far_thread.start()
+    server.bridge = LoopingBus("far")
+    try:
+        with (can.Bus(interface="hil", channel="t") as near_node, can.Bus(interface="hil", channel="t") as near_tool,
+              can.Bus(interface="hil", channel="far") as far_tool):
+            time.sleep(0.1)
+            near_node.send(frame(0x201, b"\x05"))
+            assert [m.arbitration_id for m in recv_all(far_tool, 2, timeout=0.5)] == [0x201]  # mirrored once
+            assert [m.arbitration_id for m in recv_all(near_tool, 2, timeout=0.5)] == [0x201]  # not carried back in
+            far_tool.send(frame(0x181))
+            assert [m.arbitration_id for m in recv_all(near_tool, 2, timeout=0.5)] == [0x181]  # carried in once
+    finally:
+        far.stop()
+        far_thread.join(2)
+        far.close()
+    assert server.bridged_in == 1 and server.bridged_out == 1
+
+
 def test_socketcan_path(bus_dir):
     from hil.live.busserver import socketcan_status
 

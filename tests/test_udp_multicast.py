@@ -100,3 +100,47 @@ exit $code
     commands = sum(n for ident, n in ids.items() if 0x201 <= ident <= 0x207)
     assert commands == slots + 3 * 7 + 7  # the slots, the enable sequence, the stop: each once
     assert all(ids[0x180 + node] > 0 and ids[0x700 + node] > 0 for node in range(1, 8))  # answers, heartbeats
+
+
+LISTENER = """
+import collections, json, pathlib, sys, can
+done, out = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2])
+counts = collections.Counter()
+with can.Bus(interface="udp_multicast", channel=sys.argv[3]) as bus:
+    pathlib.Path(sys.argv[4]).touch()  # listening
+    while not done.exists():
+        msg = bus.recv(0.05)
+        if msg is not None:
+            counts[f"0x{msg.arbitration_id:03X}"] += 1
+    while (msg := bus.recv(0.2)) is not None:
+        counts[f"0x{msg.arbitration_id:03X}"] += 1
+out.write_text(json.dumps(counts))
+"""
+
+
+def test_hil_up_bridged_onto_udp_multicast_shows_every_frame_once(tmp_path):
+    """`hil up --bridge udp_multicast:GROUP`: an ordinary python-can Bus on that group sees every frame
+    the emulated arm bus carried, each once, and the bus does not take its own mirrored frames back in."""
+    reason = _no_private_netns()
+    if reason:
+        pytest.skip(reason)
+    listener = tmp_path / "listen.py"
+    listener.write_text(LISTENER)
+    done, counts, ready, out = tmp_path / "done", tmp_path / "counts.json", tmp_path / "ready", tmp_path / "run"
+    script = f"""
+{NETNS_SETUP}
+{sys.executable} {listener} {done} {counts} {GROUP} {ready} &
+listener=$!
+for _ in $(seq 400); do [ -e {ready} ] && break; sleep 0.05; done
+{sys.executable} -m hil.cli up --duration 1 --task line --bridge udp_multicast:{GROUP} --out {out}
+code=$?
+touch {done}
+wait $listener
+exit $code
+"""
+    done_run = subprocess.run(["unshare", "-n", "bash", "-c", script], capture_output=True, text=True, timeout=120)
+    assert done_run.returncode == 0, done_run.stdout + done_run.stderr
+    bus = json.loads((out / "bus-arm.json").read_text())
+    carried = {ident: n for ident, n in bus["per_id"].items() if n}
+    assert bus["bridged_in"] == 0 and bus["bridged_out"] == sum(carried.values())
+    assert json.loads(counts.read_text()) == carried

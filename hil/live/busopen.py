@@ -5,13 +5,21 @@ The master logs every frame on its buses. Where the interface echoes the frames 
 from the echo, with the bus's timestamp. An interface that refuses the option (python-can raises
 `CanInterfaceNotImplementedError`, as `udp_multicast` does) is opened without it; the caller is told,
 and logs its frames when it sends them instead.
+
+`udp_multicast` also hands a process its own frames back as received ones (multicast loops back
+to every socket of the group on the host). `Loopbacks` recognises them: a frame received within
+LOOPBACK_WINDOW that equals the oldest frame sent and not yet seen. On a valid CAN bus no other node
+sends a frame with the same identifier, so nothing else matches.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from typing import NamedTuple
 
 import can
+
+LOOPBACK_WINDOW = 0.1  # s: a frame sent that comes back later than this is not taken for its loopback
 
 
 class OpenedBus(NamedTuple):
@@ -30,3 +38,30 @@ def open_bus(kwargs: dict, receive_own: bool) -> OpenedBus:
     except can.CanInterfaceNotImplementedError:
         # refused the option, or cannot be opened at all: then the retry raises that
         return OpenedBus(can.Bus(**kwargs), False)
+
+
+def _frame_key(msg: can.Message) -> tuple:
+    return msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.dlc, bytes(msg.data)
+
+
+class Loopbacks:
+    """The frames sent on a bus that does not echo, to recognise their copies if it loops them back.
+
+    Times are the caller's monotonic clock, in s."""
+
+    def __init__(self, window: float = LOOPBACK_WINDOW) -> None:
+        self.window = window
+        self._pending: deque = deque()  # (frame key, time after which it is no longer expected back)
+
+    def sent(self, msg: can.Message, now: float) -> None:
+        self._pending.append((_frame_key(msg), now + self.window))
+
+    def is_loopback(self, msg: can.Message, now: float) -> bool:
+        """Whether a received `msg` is the copy of the oldest frame sent and not yet seen back."""
+        pending = self._pending
+        while pending and pending[0][1] < now:
+            pending.popleft()  # never came back (an interface that does not loop back, or a lost copy)
+        if pending and pending[0][0] == _frame_key(msg):
+            pending.popleft()
+            return True
+        return False

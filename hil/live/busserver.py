@@ -26,6 +26,7 @@ from pathlib import Path
 import can
 import numpy as np
 
+from hil.live.busopen import Loopbacks
 from hil.live.wire import (FILTER, FLAG_EXTENDED, OP_ADD_FILTER, OP_CLEAR_FILTERS, OP_ECHO, RECORD, bus_running,
                            is_control, matches, own_record, pack, socket_path, unpack, unpack_control)
 from hil.live.realtime import WakeAdvance, freeze_heap, raise_priority, tighten_timer_slack
@@ -77,6 +78,7 @@ class BusServer:
         # a python-can bus (SocketCAN vcan0, ...) that mirrors this medium: frames carried here are sent
         # there at their end-of-frame time; frames from there are arbitrated and carried here
         self.bridge = bridge
+        self._bridge_loopbacks = Loopbacks()  # what the bridged bus hands back of our own (udp_multicast)
         self.bridged_in = 0
         self.bridged_out = 0
         self.bridge_error: str | None = None
@@ -257,8 +259,8 @@ class BusServer:
 
     def _read_bridge_frames(self, now: float) -> None:
         while (msg := self.bridge.recv(0)) is not None:
-            if msg.is_error_frame or msg.is_fd:
-                continue
+            if msg.is_error_frame or msg.is_fd or not msg.is_rx or self._bridge_loopbacks.is_loopback(msg, now):
+                continue  # not a frame, or one this bus mirrored there coming back
             self.bridged_in += 1
             self.medium.submit(now, can.Message(arbitration_id=msg.arbitration_id, data=msg.data,
                                                 is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
@@ -266,8 +268,10 @@ class BusServer:
 
     def _send_bridge(self, frame) -> None:
         try:
-            self.bridge.send(can.Message(arbitration_id=frame.arbitration_id, data=frame.data, dlc=frame.dlc,
-                                         is_extended_id=frame.is_extended_id, is_remote_frame=frame.is_remote_frame))
+            out = can.Message(arbitration_id=frame.arbitration_id, data=frame.data, dlc=frame.dlc,
+                              is_extended_id=frame.is_extended_id, is_remote_frame=frame.is_remote_frame)
+            self.bridge.send(out)
+            self._bridge_loopbacks.sent(out, time.monotonic())
             self.bridged_out += 1
         except can.CanError:
             pass

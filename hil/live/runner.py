@@ -28,16 +28,14 @@ import select
 import signal
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, field
 
 import can
 import numpy as np
 
+from hil.live.busopen import LOOPBACK_WINDOW, Loopbacks
 from hil.live.realtime import WakeAdvance, freeze_heap
 from hil.node import Node
-
-LOOPBACK_WINDOW = 0.1  # s: a frame sent on an interface without echo that comes back later is not its loopback
 
 
 @dataclass
@@ -57,10 +55,6 @@ class RunnerStats:
                 "send_errors": self.send_errors}
 
 
-def _frame_key(msg: can.Message) -> tuple:
-    return msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.dlc, bytes(msg.data)
-
-
 def _percentiles(seconds: list[float]) -> dict[str, float]:
     us = np.array(seconds) * 1e6 if seconds else np.zeros(1)
     return {"p50": float(np.percentile(us, 50)), "p99": float(np.percentile(us, 99)), "max": float(us.max())}
@@ -74,11 +68,9 @@ class NodeRunner:
         """`frame_log(channel, frame)` sees every frame received, including the echoes of the node's
         own frames (buses opened with receive_own_messages), which are not given to the node. On the
         channels in `log_when_sent` (interfaces that do not echo) it sees the node's frames as they
-        are sent instead, stamped with the time of sending; a frame received there within
-        LOOPBACK_WINDOW that equals the oldest one sent and not yet seen is taken for its loopback
-        (python-can's udp_multicast hands a process its own frames back as received ones), neither
-        logged again nor given to the node. On a valid CAN bus no other node sends a frame with the
-        same identifier.
+        are sent instead, stamped with the time of sending; where such an interface hands them back as
+        received frames (udp_multicast), those copies (hil.live.busopen.Loopbacks) are neither logged
+        again nor given to the node.
         `after_step()` runs after every handled frame or timer (while batching, after the timer
         only). `batch_lead`: see the module's doc (None: every frame is handled as it arrives).
         `wake_advance` (hil.live.realtime.WakeAdvance): set the timer's sleep that much early and
@@ -93,7 +85,7 @@ class NodeRunner:
         self.batch_lead = batch_lead
         self.wake_advance = wake_advance
         self.log_when_sent = frozenset(log_when_sent) if frame_log is not None else frozenset()
-        self._loopbacks: dict[str, deque] = {channel: deque() for channel in self.log_when_sent}
+        self._loopbacks = {channel: Loopbacks(LOOPBACK_WINDOW) for channel in self.log_when_sent}
         self._unlogged: list[tuple[str, can.Message]] = []  # frames whose logging waits for the timer
         self._batching = False
         self.stats = RunnerStats()
@@ -159,7 +151,7 @@ class NodeRunner:
 
     def _log_sent(self, channel: str, frame: can.Message) -> None:
         """Log a frame just sent on a bus that does not echo, as its echo would be (not is_rx)."""
-        self._loopbacks[channel].append((_frame_key(frame), time.monotonic() + LOOPBACK_WINDOW))
+        self._loopbacks[channel].sent(frame, time.monotonic())
         frame.timestamp = time.time()
         frame.is_rx = False
         frame.channel = channel
@@ -168,21 +160,10 @@ class NodeRunner:
         else:
             self.frame_log(channel, frame)
 
-    def _is_loopback(self, channel: str, msg: can.Message) -> bool:
-        """Whether `msg`, received on a channel in `log_when_sent`, is the loopback of a frame sent."""
-        pending = self._loopbacks[channel]
-        now = time.monotonic()
-        while pending and pending[0][1] < now:
-            pending.popleft()  # sent long ago and never came back: this interface does not loop back
-        if pending and pending[0][0] == _frame_key(msg):
-            pending.popleft()
-            return True
-        return False
-
     def _deliver(self, channel: str, msg: can.Message) -> None:
         cpu = time.thread_time()
-        if channel in self.log_when_sent and self._is_loopback(channel, msg):
-            return
+        if channel in self.log_when_sent and self._loopbacks[channel].is_loopback(msg, time.monotonic()):
+            return  # the copy of a frame sent, already logged
         msg.channel = channel
         if self.frame_log is not None:
             if self._batching:
