@@ -572,6 +572,26 @@ def test_master_with_an_unknown_interface_is_a_clear_error(bus_dir, tmp_path, wi
     assert not (tmp_path / "run" / "log.mcap").exists()  # the log writer was stopped, its empty file removed
 
 
+def test_hil_up_with_a_bridge_that_cannot_be_opened_is_a_clear_error(bus_dir, tmp_path):
+    result = subprocess.run([sys.executable, "-m", "hil.cli", "up", "--duration", "1", "--bridge", "nosuchcan:x",
+                             "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert ("the bus processes did not start: bus-arm exited with code 2: hil: error: cannot open the bridge bus "
+            "nosuchcan:x") in result.stderr
+    assert "bus-sensor" not in result.stderr  # it was running: not a cause
+    assert not socket_path("arm").exists() and not socket_path("sensor").exists()  # nothing left running
+
+
+def test_a_childs_last_error_is_its_error_line_not_a_later_warning(tmp_path):
+    from hil.live.up import Child
+
+    log = tmp_path / "bus-arm.log"
+    log.write_text("bus 'arm' ...\nhil: error: cannot open the bridge bus x:y: no\nSomeBus was not properly shut down\n")
+    assert Child("bus-arm", [], log).last_error() == "hil: error: cannot open the bridge bus x:y: no"
+    log.write_text("starting\nTraceback (most recent call last):\nValueError: boom\n\n")
+    assert Child("bus-arm", [], log).last_error() == "ValueError: boom"
+
+
 def test_a_received_frame_gets_its_bus_time_as_node_time():
     """Live, as in the simulator, a node sees a frame at its end-of-frame time, not when it was read."""
     from hil.live.runner import NodeRunner

@@ -51,11 +51,14 @@ class Child:
     expected_exit: bool = False
 
     def last_error(self) -> str:
+        """The child's last `hil: error:` line (the CLI's report of a user error), else its last line:
+        a library may print after the error (python-can warns of a bus that failed half-opened)."""
         try:
             lines = [ln for ln in self.log.read_text(errors="replace").splitlines() if ln.strip()]
         except OSError:
             return ""
-        return lines[-1] if lines else ""
+        errors = [ln for ln in lines if ln.startswith("hil: error:")]
+        return errors[-1] if errors else (lines[-1] if lines else "")
 
     def exit_message(self) -> str:
         return f"{self.name} exited with code {self.returncode}: {self.last_error() or 'no output'}"
@@ -248,9 +251,15 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
                                           "--stats", str(out / "bus-sensor.json"), *hardware], logdir, gate)]
         end = time.monotonic() + ready_timeout
         while not all(socket_path(c).exists() for c in ("arm", "sensor")):
-            if time.monotonic() > end or any(b.proc.poll() is not None for b in buses):
-                return UpResult(1, message="the bus processes did not start: " + "; ".join(
-                    f"{b.name}: {b.last_error()}" for b in buses))
+            failed = [b for b in buses if b.proc.poll() is not None]
+            if failed or time.monotonic() > end:
+                for b in failed:
+                    b.returncode = b.proc.returncode
+                user_error = any(b.returncode == 2 for b in failed)  # e.g. a --bridge that cannot be opened
+                return UpResult(2 if user_error else 1, message="the bus processes did not start: " + "; ".join(
+                    b.exit_message() for b in failed) if failed else
+                    f"the bus processes did not open their sockets within {ready_timeout:g} s: " + "; ".join(
+                        f"{b.name}: {b.last_error() or 'no output'}" for b in buses))
             time.sleep(0.01)
         common = ["--scenario", scenario_arg]
         nodes = [sup.spawn(f"joint{nid}", ["joint", "--id", str(nid), "--plant", plant_name, *common, *hardware,
@@ -331,10 +340,8 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
             pin(0, previous_cpus)
         if recorder is not None:
             recorder.stop()
-        for child in sup.children:
-            if child.returncode is None:
-                child.proc.kill()
-                sup.wait_for(child, 1.0)
+        # what still runs after a failure: asked to stop (a bus then removes its socket), killed if it does not
+        sup.stop([child for child in sup.children if child.returncode is None], timeout=2.0)
         plant.close()
         gate.close()
 
