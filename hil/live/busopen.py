@@ -54,14 +54,24 @@ class Loopbacks:
         self._pending: deque = deque()  # (frame key, time after which it is no longer expected back)
 
     def sent(self, msg: can.Message, now: float) -> None:
+        self._expire(now)  # (on an interface that loops nothing back, nothing else would)
         self._pending.append((_frame_key(msg), now + self.window))
 
     def is_loopback(self, msg: can.Message, now: float) -> bool:
         """Whether a received `msg` is the copy of the oldest frame sent and not yet seen back."""
+        self._expire(now)
         pending = self._pending
-        while pending and pending[0][1] < now:
-            pending.popleft()  # never came back (an interface that does not loop back, or a lost copy)
         if pending and pending[0][0] == _frame_key(msg):
             pending.popleft()
             return True
         return False
+
+    def _expire(self, now: float) -> None:
+        """Forget the frames that did not come back in time (an interface that does not loop back,
+        or a lost copy)."""
+        pending = self._pending
+        while pending and pending[0][1] < now:
+            pending.popleft()
+
+    def __len__(self) -> int:
+        return len(self._pending)
