@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import math
@@ -94,6 +95,31 @@ set_option = click.option("--set", "overrides", multiple=True, metavar="SECTION.
                           help="Override a scenario value, e.g. --set master.kp=0.005 (repeatable).")
 
 
+def _check_faults(ctx, param, specs):
+    from hil.faults import FaultError, parse_rule
+
+    for spec in specs:
+        try:
+            parse_rule(spec)
+        except FaultError as exc:
+            raise click.BadParameter(str(exc)) from None
+    return list(specs)
+
+
+def fault_option(what: str):
+    return click.option("--fault", "faults", multiple=True, metavar="KIND:IDS:PROBABILITY", callback=_check_faults,
+                        help=f"Inject faults on {what}: error (the frame is hit by a bit error and "
+                             "retransmitted) or drop (it never reaches the wire), for identifiers IDS (* or e.g. "
+                             "0x181-0x187,0x080), e.g. error:*:0.01 (repeatable).")
+
+
+def with_arm_faults(s, faults):
+    """The scenario with `faults` added to its arm bus's."""
+    if not faults:
+        return s
+    return dataclasses.replace(s, arm_bus=dataclasses.replace(s.arm_bus, faults=[*s.arm_bus.faults, *faults]))
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="canarm-hil")
 def main() -> None:
@@ -117,12 +143,13 @@ def list_scenarios() -> None:
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Directory for metrics.json, timeseries.csv, choices.csv and log.mcap.")
 @set_option
+@fault_option("the arm bus (added to the scenario's bus.arm.faults)")
 @user_errors
-def sim(scenario_name, task, scheme, rate, duration, seed, out, overrides) -> None:
+def sim(scenario_name, task, scheme, rate, duration, seed, out, overrides, faults) -> None:
     """Run one experiment in deterministic virtual time."""
     from hil.simrun import simulate, write_outputs
 
-    s = load_scenario(scenario_name, parse_overrides(overrides))
+    s = with_arm_faults(load_scenario(scenario_name, parse_overrides(overrides)), faults)
     t0 = time.perf_counter()
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
@@ -294,8 +321,11 @@ def _epoch(value, start_fd=None):
 @click.option("--bridge", default=None, metavar="INTERFACE:CHANNEL",
               help="Mirror the bus onto a python-can bus with its timing, e.g. socketcan:vcan0.")
 @scheduling_options
+@fault_option("this bus")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the fault draws.")
 @start_fd_option
-def bus(channel, bitrate, duration, stats, report, window, bridge, priority, poll_idle, start_fd) -> None:
+def bus(channel, bitrate, duration, stats, report, window, bridge, priority, poll_idle, faults, seed,
+        start_fd) -> None:
     """Run an emulated CAN bus (the local medium) until Ctrl-C."""
     from hil.live.busserver import run_bus
     from hil.live.startgate import StartSignal
@@ -303,7 +333,7 @@ def bus(channel, bitrate, duration, stats, report, window, bridge, priority, pol
     try:
         st = run_bus(channel, bitrate, duration, stats, report, tuple(window) if window else None, bridge,
                      echo=lambda m: click.echo(m, err=True), priority=priority, poll_idle=poll_idle,
-                     start=None if start_fd is None else StartSignal(start_fd))
+                     start=None if start_fd is None else StartSignal(start_fd), faults=faults, seed=seed)
     except RuntimeError as exc:
         click.echo(f"hil: error: {exc}", err=True)
         sys.exit(BAD_INPUT)
@@ -396,13 +426,14 @@ def master_cmd(scenario_name, task, scheme, rate, duration, interface, channel, 
 @scheduling_options
 @click.option("--pin-master/--no-pin-master", default=True, show_default=True,
               help="Give the master a CPU of its own (the last one allowed), the rest to everything else.")
+@fault_option("the arm bus (added to the scenario's bus.arm.faults)")
 @user_errors
 def up(scenario_name, task, scheme, rate, duration, startup, out, bridge, priority, poll_idle,
-       pin_master) -> None:
+       pin_master, faults) -> None:
     """Run the emulated arm: buses, 7 joints, the sensor and the master, each its own process."""
     from hil.live.up import up as run_up
 
-    s = load_scenario(scenario_name)
+    s = with_arm_faults(load_scenario(scenario_name), faults)
     if s.master.state == "ideal":
         click.echo("note: live, the master knows only what the state frames tell it "
                    "(master.state = \"ideal\" is for simulation)")

@@ -5,6 +5,10 @@ when the bus goes idle, the pending frame with the lowest arbitration priority v
 then, for equal base identifiers, standard before extended); frames of equal priority go in
 submission order. A frame is delivered to every other node at its end-of-frame time, which is also
 its timestamp. Statistics: frames and bits per identifier, busy time, queueing delay.
+
+With a `hil.faults.FaultInjector`, frames can be hit by errors (the failed attempt holds the bus up to
+the error and for the error frame; the frame is retransmitted at the next arbitration) or dropped
+before they reach the wire. Without one the medium draws nothing.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ from dataclasses import dataclass, field
 
 import can
 
+from hil.faults import FaultInjector
 from hil.timing import frame_bits
 
 
@@ -31,19 +36,31 @@ class BusStats:
     frames: int = 0
     bits: int = 0
     busy_time: float = 0.0
-    per_id: Counter = field(default_factory=Counter)
+    per_id: Counter = field(default_factory=Counter)  # frames carried (delivered)
     max_wait: float = 0.0  # longest time a frame waited for the bus
+    error_frames: int = 0  # transmissions hit by an injected error (each retransmitted)
+    errors_per_id: Counter = field(default_factory=Counter)
+    dropped_per_id: Counter = field(default_factory=Counter)  # injected drops: never on the wire
 
     def load(self, duration: float) -> float:
         return self.busy_time / duration if duration > 0 else 0.0
 
+    def faults_summary(self) -> dict:
+        """The injected faults' counts (identifiers as 0x hex keys)."""
+        return {"error_frames": self.error_frames,
+                "errors_per_id": {f"0x{k:03X}": n for k, n in sorted(self.errors_per_id.items())},
+                "dropped": sum(self.dropped_per_id.values()),
+                "dropped_per_id": {f"0x{k:03X}": n for k, n in sorted(self.dropped_per_id.items())}}
+
 
 class Medium:
-    def __init__(self, name: str, bitrate: float) -> None:
+    def __init__(self, name: str, bitrate: float, faults: FaultInjector | None = None) -> None:
         if bitrate <= 0:
             raise ValueError("bitrate must be positive")
         self.name = name
         self.bitrate = float(bitrate)
+        self.faults = faults
+        self._retry = None  # the pending entry of the frame on the wire if its transmission fails
         self.stats = BusStats()
         self._pending: list[tuple[int, int, float, can.Message, object]] = []
         self._seq = 0
@@ -51,12 +68,20 @@ class Medium:
         self.last_end = -math.inf
 
     def submit(self, now: float, frame: can.Message, sender: object = None) -> None:
+        if self.faults is not None and self.faults.drops(frame):
+            self.stats.dropped_per_id[frame.arbitration_id] += 1
+            return
         heapq.heappush(self._pending, (priority(frame), self._seq, now, frame, sender))
         self._seq += 1
 
     @property
     def idle(self) -> bool:
         return self.current is None
+
+    @property
+    def failing(self) -> bool:
+        """Whether the frame on the wire is hit by an injected error (it will not be delivered)."""
+        return self._retry is not None
 
     @property
     def queued(self) -> int:
@@ -86,10 +111,19 @@ class Medium:
             entry = heapq.heappop(self._pending)
         _, _, ready, frame, sender = entry
         bits = frame_bits(frame)
+        st = self.stats
+        failed = self.faults.error_bits(frame, bits) if self.faults is not None else None
+        if failed is not None:  # on the wire until the error and its error frame, then retransmitted
+            end = now + failed / self.bitrate
+            self.current = (now, end, frame, sender)
+            self._retry = entry
+            st.error_frames += 1
+            st.errors_per_id[frame.arbitration_id] += 1
+            st.busy_time += end - now
+            return True
         end = now + bits / self.bitrate
         self.current = (now, end, frame, sender)
         wait = now - ready
-        st = self.stats
         st.frames += 1
         st.bits += bits
         st.busy_time += end - now
@@ -105,5 +139,9 @@ class Medium:
         _, end, frame, sender = self.current
         self.current = None
         self.last_end = end
+        if self._retry is not None:  # an injected error: nobody receives it, it waits for the bus again
+            heapq.heappush(self._pending, self._retry)
+            self._retry = None
+            return None
         frame.timestamp = end
         return frame, sender

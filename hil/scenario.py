@@ -19,6 +19,8 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
+from hil.faults import FaultError, parse_rule
+
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 MODEL_DIR = Path(__file__).parent / "models"
 
@@ -53,6 +55,7 @@ class JointsSection:
 @dataclass(frozen=True)
 class BusSection:
     bitrate: int
+    faults: list[str] = field(default_factory=list)  # injected faults, hil.faults: "KIND:IDS:PROBABILITY"
 
 
 @dataclass(frozen=True)
@@ -240,6 +243,11 @@ def validate(s: Scenario, file: Path) -> None:
     need(s.joints.turnaround >= 0, "joints.turnaround", "must be >= 0")
     for key, bus in (("bus.arm", s.arm_bus), ("bus.sensor", s.sensor_bus)):
         need(1_000 <= bus.bitrate <= 1_000_000, f"{key}.bitrate", "classical CAN runs at 1 kbit/s .. 1 Mbit/s")
+        for i, spec in enumerate(bus.faults):
+            try:
+                parse_rule(spec)
+            except FaultError as exc:
+                need(False, f"{key}.faults[{i}]", str(exc))
     need(s.sensor.rate > 0, "sensor.rate", "must be > 0")
     need(s.master.state in ("ideal", "frames"), "master.state", 'must be "ideal" or "frames"')
     need(s.master.max_catch_up >= 0, "master.max_catch_up", "must be >= 0")

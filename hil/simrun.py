@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from hil.assemble import ArmNodes, build_nodes
+from hil.faults import bus_faults
 from hil.mcaplog import McapLog
 from hil.medium import Medium
 from hil.metrics import is_stable, rmsd, sample_times, truth_series
@@ -20,6 +21,8 @@ from hil.scenario import Scenario
 from hil.sim import Simulation
 
 STARTUP = 0.05  # s of virtual time before t = 0 for boot-up and the CiA 402 enable sequence
+# with injected faults, time for the master to send lost bring-up steps again (master.bringup_retry)
+FAULTY_STARTUP = 0.5
 DRAIN = 0.05  # s after the end of the task for the stop sequence
 
 
@@ -34,7 +37,8 @@ class SimResult:
 def simulate(s: Scenario, task: str, scheme: str, rate: float, duration: float | None = None,
              seed: int | None = None, log_path: Path | None = None, with_sensor: bool | None = None) -> SimResult:
     """Run one experiment; with `log_path`, record every frame of both buses and the master's state
-    to an MCAP log (log time: ns since the start of the simulation, task time 0 at STARTUP).
+    to an MCAP log (log time: ns since the start of the simulation, task time 0 at STARTUP, or at
+    FAULTY_STARTUP where faults are injected).
 
     The F/T sensor runs when the task reads it or a log is written, unless `with_sensor` says
     otherwise: a free-motion task never reads the force, and the sensor is on its own bus, so
@@ -43,13 +47,17 @@ def simulate(s: Scenario, task: str, scheme: str, rate: float, duration: float |
         with_sensor = task == "force" or log_path is not None
     nodes = build_nodes(s, task, scheme, rate, duration, seed, with_sensor=with_sensor, history=True)
     duration = nodes.master.config.duration
-    arm_bus = Medium(nodes.codec.channel, s.arm_bus.bitrate)
-    sensor_bus = Medium(nodes.sensor_codec.channel, s.sensor_bus.bitrate)
+    run_seed = s.seed if seed is None else seed
+    arm_bus = Medium(nodes.codec.channel, s.arm_bus.bitrate,
+                     bus_faults(s.arm_bus.faults, run_seed, nodes.codec.channel))
+    sensor_bus = Medium(nodes.sensor_codec.channel, s.sensor_bus.bitrate,
+                        bus_faults(s.sensor_bus.faults, run_seed, nodes.sensor_codec.channel))
+    startup = STARTUP if arm_bus.faults is None and sensor_bus.faults is None else FAULTY_STARTUP
     log = state_writer = None
     hook = None
     if log_path is not None:
         def to_ns(t: float) -> int:
-            return int(round((t + STARTUP) * 1e9))
+            return int(round((t + startup) * 1e9))
 
         log = McapLog(log_path, run_metadata(s, "simulation", task, scheme, rate, duration,
                                              "ns since the start of the simulation", to_ns(0.0)),
@@ -60,7 +68,7 @@ def simulate(s: Scenario, task: str, scheme: str, rate: float, duration: float |
         def hook(frame, sender):
             log.frame(frame, frame.channel, to_ns(frame.timestamp))
 
-    sim = Simulation(nodes.all, [arm_bus, sensor_bus], t_start=-STARTUP, t_end=duration + DRAIN,
+    sim = Simulation(nodes.all, [arm_bus, sensor_bus], t_start=-startup, t_end=duration + DRAIN,
                      done=lambda: nodes.master.finished, frame_hook=hook)
 
     def snapshot():
@@ -80,7 +88,7 @@ def simulate(s: Scenario, task: str, scheme: str, rate: float, duration: float |
     master = nodes.master
     run = master.log.summary(master.n, duration, master.t0)
     metrics = {"task": task, "scheme": scheme.upper(), "rate": rate, "duration": duration,
-               "scenario": s.name, "seed": s.seed if seed is None else seed, **rmsd(nodes.task, series, s.stability.settle)}
+               "scenario": s.name, "seed": run_seed, **rmsd(nodes.task, series, s.stability.settle)}
     threshold = getattr(s.stability, task)
     metrics.update({
         "stable": is_stable(metrics, threshold, master.fault),
@@ -96,6 +104,10 @@ def simulate(s: Scenario, task: str, scheme: str, rate: float, duration: float |
         "emcy": sum(j.emcy_sent for j in nodes.joints),
         "malformed_frames": sum(n.stats.malformed for n in nodes.all),
     })
+    faulty = [bus for bus in (arm_bus, sensor_bus) if bus.faults is not None]
+    if faulty:  # (the whole run, start-up included)
+        metrics["injected_faults"] = {bus.name: {"rules": [r.spec for r in bus.faults.rules],
+                                                 **bus.stats.faults_summary()} for bus in faulty}
     return SimResult(metrics, series, master.log.choices, nodes)
 
 

@@ -3,7 +3,10 @@
 Phases:
 0. boot: waits for a heartbeat (boot-up or periodic) from every joint, as a CANopen master does;
 1. bring-up: NMT start to all nodes, then the CiA 402 enable sequence (shutdown, switch on, enable
-   operation) to every joint; waits until every joint's statusword says "operation enabled";
+   operation) to every joint; waits until every joint's statusword says "operation enabled". A joint
+   not enabled `bringup_retry` after the sequence (its answer lost, or a command) gets the step it
+   needs again (shutdown from switch on disabled, fault reset from fault, else enable operation),
+   until `enable_timeout`;
 2. run: one scheduled frame per bus slot, at t_k = k / rate, for `duration` s from the task's start
    t0: 0, or the first slot after every joint is enabled if that is later (the task then starts at
    its beginning there, never midway). A master woken more than `max_catch_up` after a slot's time
@@ -26,7 +29,7 @@ import numpy as np
 
 from firmware_emu.cia402 import DriveState, state_of
 from hil.node import Node
-from hil.protocol import (CW_ENABLE_OPERATION, CW_SHUTDOWN, CW_SWITCH_ON, HB_OPERATIONAL, NMT_START,
+from hil.protocol import (CW_ENABLE_OPERATION, CW_FAULT_RESET, CW_SHUTDOWN, CW_SWITCH_ON, HB_OPERATIONAL, NMT_START,
                           ArmCodec, FrameError, SensorCodec)
 from master.control import ControlLaw
 from master.schedulers import Action, Scheduler
@@ -40,6 +43,7 @@ class MasterConfig:
     heartbeat_timeout: float = 0.35  # a joint heartbeat older than this stops the arm
     bringup_period: float = 0.001  # s between bring-up and stop frames
     enable_timeout: float = 1.0  # s for all joints to reach operation enabled
+    bringup_retry: float = 0.05  # s after the enable sequence before a joint not enabled is sent it again
     boot_timeout: float = 5.0  # s for every joint to be heard after the master starts
     stiffness_model: float = 10_000.0  # N/m, contact model used by scheme D's force predictor
     max_catch_up: float = 0.005  # s: a slot due longer ago than this is skipped, not sent late
@@ -108,6 +112,7 @@ class MasterNode(Node):
         self._last_force_t: float | None = None
         self._queue: list[can.Message] = []  # bring-up / stop frames, one per bringup_period
         self._next_queued = math.inf
+        self._next_retry = math.inf  # bring-up: when joints not yet enabled get their next step again
         self._next_hb = math.inf
         self._slot = 0
         self._next_slot = math.inf
@@ -161,7 +166,8 @@ class MasterNode(Node):
         if self.phase == "done":
             return math.inf
         hb = min(self.hb_deadline) if self.phase in ("bringup", "run") else math.inf
-        return min(self._next_hb, self._next_queued, self._next_slot, hb, self._enable_deadline)
+        retry = self._next_retry if self.phase == "bringup" else math.inf
+        return min(self._next_hb, self._next_queued, self._next_slot, hb, self._enable_deadline, retry)
 
     def on_frame(self, now: float, frame: can.Message) -> list[can.Message]:
         self.stats.rx += 1
@@ -225,8 +231,13 @@ class MasterNode(Node):
         if self.phase == "boot" and now >= self._enable_deadline:
             silent = ", ".join(str(self.codec.joint_ids[i]) for i in np.flatnonzero(~self._heard))
             self.stop(now, f"no heartbeat from joint(s) {silent} within {self.config.boot_timeout:g} s")
-        if self.phase == "bringup" and not self._check_ready(now) and now >= self._enable_deadline:
-            self.stop(now, "joints did not reach operation enabled in time")
+        if self.phase == "bringup" and not self._check_ready(now):
+            if now >= self._enable_deadline:
+                not_enabled = ", ".join(str(self.codec.joint_ids[i]) for i, d in enumerate(self.drive)
+                                        if d is not DriveState.OPERATION_ENABLED)
+                self.stop(now, f"joints did not reach operation enabled in time (joint(s) {not_enabled})")
+            elif not self._queue and now >= self._next_retry:
+                self._retry_enable(now)
         if self.phase == "run" and now >= self._next_slot:
             if now - self._next_slot > self.config.max_catch_up:
                 self._skip_passed_slots(now)
@@ -242,8 +253,20 @@ class MasterNode(Node):
             self._next_queued = now + self.config.bringup_period if self._queue else math.inf
             if not self._queue and self.phase == "stop":
                 self.phase = "done"
+            elif not self._queue and self.phase == "bringup":
+                self._next_retry = now + self.config.bringup_retry
         self.stats.tx += len(out)
         return out
+
+    def _retry_enable(self, now: float) -> None:
+        """Send every joint not enabled the step its last reported state needs (its answer to the
+        sequence may have been lost, or the command itself)."""
+        steps = {DriveState.SWITCH_ON_DISABLED: CW_SHUTDOWN, DriveState.FAULT: CW_FAULT_RESET}
+        for i, state in enumerate(self.drive):
+            if state is not DriveState.OPERATION_ENABLED:
+                self._queue.append(self.codec.command(i, steps.get(state, CW_ENABLE_OPERATION), 0.0))
+        self._next_queued = now
+        self._next_retry = math.inf  # set again when the queue is sent
 
     def _skip_passed_slots(self, now: float) -> None:
         """Woken long after a slot's time (its process or machine stalled): go on with the latest

@@ -26,6 +26,7 @@ from pathlib import Path
 import can
 import numpy as np
 
+from hil.faults import FaultInjector, bus_faults
 from hil.live.busopen import Loopbacks
 from hil.live.wire import (FILTER, FLAG_EXTENDED, OP_ADD_FILTER, OP_CLEAR_FILTERS, OP_ECHO, RECORD, bus_running,
                            is_control, matches, own_record, pack, socket_path, unpack, unpack_control)
@@ -73,7 +74,7 @@ class Client:
 
 class BusServer:
     def __init__(self, channel: str, bitrate: float, path: Path | None = None,
-                 window: tuple[float, float] | None = None, bridge=None) -> None:
+                 window: tuple[float, float] | None = None, bridge=None, faults: FaultInjector | None = None) -> None:
         self.channel = channel
         # a python-can bus (SocketCAN vcan0, ...) that mirrors this medium: frames carried here are sent
         # there at their end-of-frame time; frames from there are arbitrated and carried here
@@ -86,7 +87,7 @@ class BusServer:
         self.window = window  # (start, end) on CLOCK_MONOTONIC: bus load and frames counted inside it
         self.window_busy = 0.0
         self.window_frames = 0
-        self.medium = Medium(channel, bitrate)
+        self.medium = Medium(channel, bitrate, faults)  # faults: injected by the medium (hil.faults)
         self.arrival_window = max(ARRIVAL_WINDOW, 2 * max_frame_bits(8, is_extended=True) / bitrate)
         self.wake_advance = WakeAdvance()  # the timer for a frame's end is set this much before it
         self.end_wait = 0.0  # s spent on the CPU waiting for frames' ends after an early wake-up
@@ -177,7 +178,7 @@ class BusServer:
             start, end = self.medium.current[0], self.medium.current[1]
             if self.window is not None and self.window[0] <= start < self.window[1]:
                 self.window_busy += end - start
-                self.window_frames += 1
+                self.window_frames += not self.medium.failing  # frames carried, not failed attempts
             if self.medium.next_event() > now:
                 return
 
@@ -334,6 +335,8 @@ class BusServer:
                 "dropped_deliveries": self.dropped_by_gone_clients + sum(c.dropped for c in self.clients),
                 "bridge_error": self.bridge_error, "wake_advance_us": self.wake_advance.value * 1e6,
                 "end_wait_s": self.end_wait,
+                **({"injected_faults": {"rules": [r.spec for r in self.medium.faults.rules], **st.faults_summary()}}
+                   if self.medium.faults is not None else {}),
                 **({"window_s": self.window[1] - self.window[0], "window_frames": self.window_frames,
                     "window_bus_load": self.window_busy / (self.window[1] - self.window[0])} if self.window else {}),
                 "timing_error_us": {"p50": float(np.percentile(err, 50)), "p99": float(np.percentile(err, 99)),
@@ -343,19 +346,23 @@ class BusServer:
 def run_bus(channel: str, bitrate: float, duration: float | None = None, stats_path: Path | None = None,
             report_every: float = 0.0, window: tuple[float, float] | None = None, bridge: str | None = None,
             echo=print, priority: str = "realtime", start: StartSignal | None = None,
-            poll_idle: bool = False) -> dict:
+            poll_idle: bool = False, faults: list[str] = (), seed: int = 0) -> dict:
     """Run a bus process until SIGINT/SIGTERM or `duration`; write its statistics to `stats_path`.
 
     `bridge` is "INTERFACE:CHANNEL" of a python-can bus to mirror, e.g. "socketcan:vcan0". With
-    `start` (hil up's start signal), the statistics window is the task's, once it is sent."""
+    `start` (hil up's start signal), the statistics window is the task's, once it is sent. `faults`:
+    rules to inject (hil.faults), their draws seeded by `seed` and the channel."""
+    injector = bus_faults(list(faults), seed, channel)  # a bad rule fails here, before anything opens
     tighten_timer_slack()
     got = raise_priority("bus", priority, poll_idle)
     bridge_bus = open_bridge(bridge, bitrate) if bridge else None
-    server = BusServer(channel, bitrate, window=window, bridge=bridge_bus)
+    server = BusServer(channel, bitrate, window=window, bridge=bridge_bus, faults=injector)
     server.open()
     signal.signal(signal.SIGTERM, server.stop)
     signal.signal(signal.SIGINT, server.stop)
     echo(f"bus {channel!r} at {bitrate:g} bit/s on {server.path}; {got}")
+    if injector is not None:
+        echo(f"bus {channel}: injecting faults: {', '.join(r.spec for r in injector.rules)} (seed {seed})")
     if start is not None:  # the bus serves while the others set up: the window comes in a thread
         threading.Thread(target=_window_from, args=(start, server, echo), daemon=True).start()
     freeze_heap()

@@ -244,11 +244,16 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
         echo(f"hil up: {task} task, scheme {scheme}, {rate:g} msg/s for {duration:g} s (scenario {s.name})")
         hardware = ["--priority", priority, *(["--poll-idle"] if poll_idle else [])]
         t_launch = time.monotonic()
+        def faults(section) -> list[str]:  # the scenario's injected faults, drawn from its seed
+            return [arg for spec in section.faults for arg in ("--fault", spec)] + (
+                ["--seed", str(s.seed)] if section.faults else [])
+
         buses = [sup.spawn("bus-arm", ["bus", "--channel", "arm", "--bitrate", str(s.arm_bus.bitrate),
-                                       "--stats", str(out / "bus-arm.json"), *hardware,
+                                       "--stats", str(out / "bus-arm.json"), *hardware, *faults(s.arm_bus),
                                        *(["--bridge", bridge] if bridge else [])], logdir, gate),
                  sup.spawn("bus-sensor", ["bus", "--channel", "sensor", "--bitrate", str(s.sensor_bus.bitrate),
-                                          "--stats", str(out / "bus-sensor.json"), *hardware], logdir, gate)]
+                                          "--stats", str(out / "bus-sensor.json"), *hardware, *faults(s.sensor_bus)],
+                           logdir, gate)]
         end = time.monotonic() + ready_timeout
         while not all(socket_path(c).exists() for c in ("arm", "sensor")):
             failed = [b for b in buses if b.proc.poll() is not None]
@@ -443,4 +448,8 @@ def _metrics(s, task, task_obj, scheme, rate, duration, out, series, sup, cpu_ma
         "cpu_percent": _task_cpu_percent(cpu_marks) or lifetime,
         "cpu_percent_lifetime": lifetime,
     })
+    injected = {name: bus["injected_faults"] for name, bus in (("arm", arm_bus), ("sensor", sensor_bus))
+                if "injected_faults" in bus}
+    if injected:  # (the bus processes' whole life)
+        metrics["injected_faults"] = injected
     return metrics

@@ -1,0 +1,114 @@
+"""Fault injection on an emulated bus: frames hit by errors, frames that never reach the wire.
+
+A rule is written ``KIND:IDS:PROBABILITY``:
+
+- ``error``: each transmission of a matching frame fails with that probability, as a bit error does
+  on a real bus: the bus is busy up to the error (a bit position drawn uniformly over the frame),
+  then for an error frame (6-bit error flag, 8-bit delimiter) and the 3-bit intermission; no node
+  receives the frame, and the sender's controller retransmits it at the next arbitration, as CAN
+  controllers do on their own. The cost is bus time and delay, not a lost frame.
+- ``drop``: a matching frame never reaches the wire (the sending node's controller lost or aborted
+  it): no node receives it, and the sender gets no echo of it.
+
+IDS is ``*`` (every identifier) or a comma-separated list of identifiers and ranges, decimal or hex
+(``0x181-0x187,0x080``). PROBABILITY is in (0, 1]. The draws come from a generator seeded by the
+scenario's seed and the bus's name, so a simulation stays bit-for-bit reproducible; live, they
+follow the frames' order on the bus.
+"""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass
+
+import can
+
+KINDS = ("error", "drop")
+ERROR_FRAME_BITS = 6 + 8 + 3  # error flag, error delimiter, intermission
+END_OF_FRAME_BITS = 7 + 3  # an error is drawn before the end-of-frame field and intermission
+
+
+class FaultError(ValueError):
+    """A fault rule that cannot be read."""
+
+
+@dataclass(frozen=True)
+class FaultRule:
+    kind: str
+    ids: frozenset[int] | None  # None: every identifier
+    probability: float
+    spec: str
+
+    def matches(self, frame: can.Message) -> bool:
+        return self.ids is None or frame.arbitration_id in self.ids
+
+
+def _ident(text: str, spec: str) -> int:
+    try:
+        value = int(text, 0)
+    except ValueError:
+        raise FaultError(f"fault {spec!r}: {text!r} is not an identifier (decimal or 0x hex)") from None
+    if not 0 <= value <= 0x1FFFFFFF:
+        raise FaultError(f"fault {spec!r}: identifier {text} is out of range (0 .. 0x1FFFFFFF)")
+    return value
+
+
+def parse_rule(spec: str) -> FaultRule:
+    """A rule from its text, ``KIND:IDS:PROBABILITY``; FaultError saying what is wrong."""
+    parts = spec.split(":")
+    if len(parts) != 3:
+        raise FaultError(f"fault {spec!r}: expected KIND:IDS:PROBABILITY, e.g. error:0x181-0x187:0.01")
+    kind, ids_text, p_text = (part.strip() for part in parts)
+    if kind not in KINDS:
+        raise FaultError(f"fault {spec!r}: unknown kind {kind!r} (expected {' or '.join(KINDS)})")
+    ids: set[int] | None = None
+    if ids_text != "*":
+        ids = set()
+        for item in ids_text.split(","):
+            first, dash, last = item.strip().partition("-")
+            lo = _ident(first.strip(), spec)
+            hi = _ident(last.strip(), spec) if dash else lo
+            if hi < lo:
+                raise FaultError(f"fault {spec!r}: range {item.strip()!r} ends before it starts")
+            if hi - lo > 0x7FF:
+                raise FaultError(f"fault {spec!r}: range {item.strip()!r} spans more than 2048 identifiers")
+            ids.update(range(lo, hi + 1))
+    try:
+        probability = float(p_text)
+    except ValueError:
+        raise FaultError(f"fault {spec!r}: probability {p_text!r} is not a number") from None
+    if not 0.0 < probability <= 1.0:
+        raise FaultError(f"fault {spec!r}: probability must be in (0, 1], got {p_text}")
+    return FaultRule(kind, None if ids is None else frozenset(ids), probability, spec)
+
+
+class FaultInjector:
+    """The rules of one bus and the draws for them."""
+
+    def __init__(self, rules: list[FaultRule], seed: int | str = 0) -> None:
+        self.rules = list(rules)
+        self._errors = [r for r in self.rules if r.kind == "error"]
+        self._drops = [r for r in self.rules if r.kind == "drop"]
+        self.rng = random.Random(str(seed))
+
+    @classmethod
+    def from_specs(cls, specs: list[str], seed: int | str = 0) -> "FaultInjector | None":
+        """None when there are no rules (the bus then draws nothing and is exactly as without)."""
+        return cls([parse_rule(spec) for spec in specs], seed) if specs else None
+
+    def drops(self, frame: can.Message) -> bool:
+        """Whether `frame`, just sent, never reaches the wire."""
+        return any(rule.matches(frame) and self.rng.random() < rule.probability for rule in self._drops)
+
+    def error_bits(self, frame: can.Message, bits: int) -> int | None:
+        """For a transmission of `frame` (`bits` long): None if it succeeds, else how many bits the
+        failed attempt holds the bus (up to the error, then the error frame and intermission)."""
+        for rule in self._errors:
+            if rule.matches(frame) and self.rng.random() < rule.probability:
+                return self.rng.randint(1, max(1, bits - END_OF_FRAME_BITS)) + ERROR_FRAME_BITS
+        return None
+
+
+def bus_faults(specs: list[str], seed: int, channel: str) -> FaultInjector | None:
+    """The injector of one bus of a run: its rules, draws seeded by the run's seed and the bus's name."""
+    return FaultInjector.from_specs(list(specs), f"{seed}:{channel}")
