@@ -12,7 +12,7 @@ from hil import figures
 from hil.assemble import surface
 from hil import scenario as scenarios
 from hil.sweep import RunSpec, run_grid, thresholds, write_results, write_thresholds
-from master.schedulers import SCHEMES
+from master.schedulers import PAPER_SCHEMES
 from master.tasks import TASKS
 
 PAPER_RATES = [50, 80, 100, 130, 200, 300, 450, 600, 800, 1000, 1500, 2000]
@@ -29,7 +29,7 @@ def reproduce(scenario_name: str, out: Path, rates=None, duration: float | None 
               schemes=None, progress=None) -> dict:
     s = scenarios.load(scenario_name)
     rates = [float(r) for r in (rates or PAPER_RATES)]
-    schemes = list(schemes or sorted(SCHEMES))
+    schemes = list(schemes or PAPER_SCHEMES)
     specs = [RunSpec(scenario_name, task, scheme, rate, duration,
                      keep_series=task == "force" and rate in FIG_RATES)
              for task in TASKS for scheme in schemes for rate in rates]

@@ -76,6 +76,7 @@ class MasterSection:
     heartbeat_timeout: float = 0.35
     bringup_period: float = 0.001
     max_catch_up: float = 0.005  # s: live, a slot due longer ago than this is skipped (after a stall)
+    answer_timeout: float = 0.002  # s: scheme F takes a command not answered by then for lost
 
 
 @dataclass(frozen=True)
@@ -251,6 +252,7 @@ def validate(s: Scenario, file: Path) -> None:
     need(s.sensor.rate > 0, "sensor.rate", "must be > 0")
     need(s.master.state in ("ideal", "frames"), "master.state", 'must be "ideal" or "frames"')
     need(s.master.max_catch_up >= 0, "master.max_catch_up", "must be >= 0")
+    need(s.master.answer_timeout > 0, "master.answer_timeout", "must be > 0")
     need(len(s.task.start) == 7, "task.start", "needs 7 task coordinates (x, y, z, alpha, beta, gamma, phi)")
     need(s.task.duration > 0, "task.duration", "must be > 0")
     need(s.task.line_time > 0, "task.line_time", "must be > 0")

@@ -47,6 +47,8 @@ class MasterConfig:
     boot_timeout: float = 5.0  # s for every joint to be heard after the master starts
     stiffness_model: float = 10_000.0  # N/m, contact model used by scheme D's force predictor
     max_catch_up: float = 0.005  # s: a slot due longer ago than this is skipped, not sent late
+    answers: bool = True  # every command is answered by a state frame (the scenario's joints.respond)
+    answer_timeout: float = 0.002  # s: a command with no answer by then is taken as lost (scheme F)
 
 
 class Choice(NamedTuple):
@@ -103,6 +105,8 @@ class MasterNode(Node):
         self.fault: str | None = None
         self.log = MasterLog()
         self.u_sent = np.zeros(self.n)
+        self.u_answered = np.zeros(self.n)  # the last command each joint answered (scheme F)
+        self._unanswered: list[tuple[float, float] | None] = [None] * self.n  # (command, answer deadline)
         self.latched = np.zeros(self.n)
         self.drive = [DriveState.SWITCH_ON_DISABLED] * self.n
         self.hb_deadline = [math.inf] * self.n  # a list: read at every wake-up, numpy is slower on 7 floats
@@ -123,6 +127,17 @@ class MasterNode(Node):
     # -- context for the schedulers ------------------------------------------------------------
     def control(self, t: float):
         return self.law(t - self.t0, self.estimator.positions(t), self.force, self.integral)
+
+    def u_running(self, t: float) -> np.ndarray:
+        """What each joint is known or expected to run at `t`: the last command it answered, or the
+        last one sent while its answer may still come. Where commands are not answered: u_sent."""
+        if not self.config.answers:
+            return self.u_sent
+        u = self.u_answered.copy()
+        for i, pending in enumerate(self._unanswered):
+            if pending is not None and t < pending[1]:
+                u[i] = pending[0]
+        return u
 
     def predicted_control(self, t_apply: float):
         t_now = self._slot * self.slot_period
@@ -184,6 +199,10 @@ class MasterNode(Node):
             return []
         kind, index, values = decoded
         if kind == "state":
+            pending = self._unanswered[index]
+            if pending is not None:  # the answer to the last command: it arrived
+                self.u_answered[index] = pending[0]
+                self._unanswered[index] = None
             status, position, velocity = self.codec.state_fields(values)
             self.estimator.on_state(now, index, position, velocity)
             self.drive[index] = state_of(status) or self.drive[index]
@@ -307,6 +326,7 @@ class MasterNode(Node):
             self.stop(t, f"control law produced a non-finite command for joint {action.joint + 1}")
             value = 0.0
         self.u_sent[action.joint] = value
+        self._unanswered[action.joint] = (value, t + self.config.answer_timeout)
         if self.scheduler.synchronized:
             self.latched[action.joint] = value
         else:

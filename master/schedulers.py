@@ -6,7 +6,9 @@ broadcast slot. It gets the control law through a context object:
 - ``ctx.n``: number of joints; ``ctx.slot_period``: seconds between slots;
 - ``ctx.control(t)``: (u, J) from the current state estimate at time t;
 - ``ctx.predicted_control(t_apply)``: (u, J) for the state and time at which a command will act;
-- ``ctx.u_sent``: the last command sent to each joint (the paper's theta_dot_old).
+- ``ctx.u_sent``: the last command sent to each joint (the paper's theta_dot_old);
+- ``ctx.u_running(t)``: what each joint is known or expected to run: the last command it answered,
+  or one sent whose answer may still come (scheme F).
 
 Schemes (Section IV-A of the paper):
     A  sequential, same control: u computed once per cycle of n slots, u_1..u_n sent in turn.
@@ -14,6 +16,11 @@ Schemes (Section IV-A of the paper):
     C  synchronized: n command slots (joints latch), then one SYNC slot; u recomputed every slot.
     D  synchronized predictive: as C, each command computed for the state and time of its SYNC.
     E  optimized ordering: every slot, E = W J diag(u - u_old); send u_k for the column of largest norm.
+
+Beyond the paper:
+    F  E with acknowledged commands: u_old is the command a joint last answered (or one sent whose
+       answer may still come), not the last one sent. A command lost on the bus leaves its joint
+       stale, so F sends it again; E takes it for running. With no loss F chooses as E does.
 """
 
 from __future__ import annotations
@@ -106,8 +113,20 @@ class OptimizedOrdering(Scheduler):
         return Action(k, float(u[k]))
 
 
+class AcknowledgedOrdering(OptimizedOrdering):
+    """Scheme F: E's scores against what the joints are known to run (see the module's doc)."""
+
+    name = "F"
+
+    def next(self, ctx, t):
+        u, jac = ctx.control(t)
+        k = int(np.argmax(self.scores(u, jac, ctx.u_running(t))))
+        return Action(k, float(u[k]))
+
+
 SCHEMES = {"A": SequentialSameControl, "B": SequentialUpdatedControl, "C": Synchronized,
-           "D": SynchronizedPredictive, "E": OptimizedOrdering}
+           "D": SynchronizedPredictive, "E": OptimizedOrdering, "F": AcknowledgedOrdering}
+PAPER_SCHEMES = ("A", "B", "C", "D", "E")
 
 
 def make_scheduler(name: str, n: int) -> Scheduler:

@@ -219,3 +219,33 @@ def test_hil_up_injects_the_faults_it_is_given(bus_dir, tmp_path):
     assert arm["error_frames"] > 0 and arm["dropped"] > 0 and "sensor" not in metrics["injected_faults"]
     assert metrics["fault"] is None and all(n > 0 for n in metrics["commands_per_joint"])
     assert "injecting faults: error:*:0.05, drop:0x181-0x187:0.1 (seed 0)" in (out / "logs" / "bus-arm.log").read_text()
+
+
+def test_the_master_knows_which_commands_were_answered():
+    """u_running: the answered command, or the last one sent until its answer is overdue."""
+    s = scenario.load("paper-robot")
+    master = simulate(s, "line", "F", 600.0, 0.2).nodes.master  # (a finished master: its codec and config)
+    master.u_answered[:] = 0.0
+    master.u_sent[:] = 0.0
+    master._unanswered = [None] * 7
+    master.u_sent[3] = 0.5
+    master._unanswered[3] = (0.5, 1.0 + master.config.answer_timeout)
+    assert master.u_running(1.0)[3] == 0.5  # its answer may still come
+    assert master.u_running(1.0 + 2 * master.config.answer_timeout)[3] == 0.0  # overdue: taken as lost
+    master.on_frame(1.001, master.codec.state(3, 0x27, 0.0, 0.0))  # the answer comes
+    assert master.u_answered[3] == 0.5 and master.u_running(5.0)[3] == 0.5
+    unanswered = dataclasses.replace(s, joints=dataclasses.replace(s.joints, respond=False))
+    quiet = simulate(unanswered, "line", "F", 600.0, 0.2).nodes.master
+    assert quiet.u_running(10.0) is quiet.u_sent  # joints that do not answer: as E
+
+
+@pytest.mark.parametrize("faults, e_stable, f_stable", [
+    ([], True, True),
+    (["drop:0x201-0x207:0.3"], False, True),  # lost commands: F sends them again
+])
+def test_scheme_f_rides_out_lost_commands_that_e_does_not(faults, e_stable, f_stable):
+    s = with_faults(scenario.load("paper-sim"), faults)
+    e, f = (simulate(s, "force", scheme, 200.0) for scheme in ("E", "F"))
+    assert (e.metrics["stable"], f.metrics["stable"]) == (e_stable, f_stable)
+    if not faults:
+        assert [c[:3] for c in e.choices] == [c[:3] for c in f.choices]  # nothing lost: the same choices

@@ -105,4 +105,17 @@ def test_e_weights_scale_rows():
 
 def test_unknown_scheme():
     with pytest.raises(ValueError, match="unknown scheme"):
-        make_scheduler("F", 7)
+        make_scheduler("G", 7)
+
+
+def test_f_scores_against_what_the_joints_run_not_what_was_sent():
+    """Joint 2's command was sent but lost: E takes it for running and sends joint 1; F sees joint 2
+    still stale and sends it again. With everything answered, F chooses as E."""
+    ctx = Ctx(n=3)
+    ctx.u = lambda t: np.array([0.0, 1.0, 5.0])
+    ctx.u_sent[:] = [0.0, 0.0, 5.0]
+    ctx.u_running = lambda t: np.array([0.0, 0.0, 0.0])  # joint 2 never answered its 5.0
+    assert make_scheduler("E", 3).next(ctx, 0.0) == Action(1, 1.0)
+    assert make_scheduler("F", 3).next(ctx, 0.0) == Action(2, 5.0)
+    ctx.u_running = lambda t: ctx.u_sent.copy()
+    assert make_scheduler("F", 3).next(ctx, 0.0) == Action(1, 1.0)
