@@ -10,6 +10,13 @@ A rule is written ``KIND:IDS:PROBABILITY``:
 - ``drop``: a matching frame never reaches the wire (the sending node's controller lost or aborted
   it): no node receives it, and the sender gets no echo of it.
 
+A node whose transmissions keep failing goes bus-off, as ISO 11898-1 has it (simplified to the
+transmit error counter): +8 for each failed transmission, -1 for each good one; above 255 the node
+leaves the bus, the frames it has waiting are lost, and what it sends is lost until 128 x 11 bit
+times have passed; then it starts again with a counter of 0 (a controller set to recover on its
+own, as SocketCAN's restart-ms does). Error-passive signalling is not modelled. With an error
+probability above 1/9 on all of a node's frames, its counter climbs on average.
+
 IDS is ``*`` (every identifier) or a comma-separated list of identifiers and ranges, decimal or hex
 (``0x181-0x187,0x080``). PROBABILITY is in (0, 1]. The draws come from a generator seeded by the
 scenario's seed and the bus's name, so a simulation stays bit-for-bit reproducible; live, they
@@ -26,6 +33,10 @@ import can
 KINDS = ("error", "drop")
 ERROR_FRAME_BITS = 6 + 8 + 3  # error flag, error delimiter, intermission
 END_OF_FRAME_BITS = 7 + 3  # an error is drawn before the end-of-frame field and intermission
+
+
+TEC_ERROR, TEC_SUCCESS, BUS_OFF_ABOVE = 8, 1, 255  # transmit error counter (ISO 11898-1)
+BUS_OFF_RECOVERY_BITS = 128 * 11
 
 
 class FaultError(ValueError):
@@ -107,6 +118,41 @@ class FaultInjector:
             if rule.matches(frame) and self.rng.random() < rule.probability:
                 return self.rng.randint(1, max(1, bits - END_OF_FRAME_BITS)) + ERROR_FRAME_BITS
         return None
+
+
+class ErrorCounters:
+    """Each sending node's transmit error counter, and which nodes are bus-off until when."""
+
+    def __init__(self, bitrate: float) -> None:
+        self.tec: dict[object, int] = {}
+        self.off_until: dict[object, float] = {}
+        self.recovery = BUS_OFF_RECOVERY_BITS / bitrate
+
+    def failed(self, sender: object, end: float) -> bool:
+        """A transmission of `sender`'s failed (its error frame ends at `end`): True if that sent
+        it bus-off."""
+        tec = self.tec.get(sender, 0) + TEC_ERROR
+        if tec > BUS_OFF_ABOVE:
+            self.tec[sender] = 0
+            self.off_until[sender] = end + self.recovery
+            return True
+        self.tec[sender] = tec
+        return False
+
+    def succeeded(self, sender: object) -> None:
+        tec = self.tec.get(sender, 0)
+        if tec:
+            self.tec[sender] = tec - TEC_SUCCESS
+
+    def off(self, sender: object, now: float) -> bool:
+        """Whether `sender` is bus-off at `now` (it recovers once the time has passed)."""
+        until = self.off_until.get(sender)
+        if until is None:
+            return False
+        if now >= until:
+            del self.off_until[sender]
+            return False
+        return True
 
 
 def bus_faults(specs: list[str], seed: int, channel: str) -> FaultInjector | None:

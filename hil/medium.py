@@ -8,7 +8,8 @@ its timestamp. Statistics: frames and bits per identifier, busy time, queueing d
 
 With a `hil.faults.FaultInjector`, frames can be hit by errors (the failed attempt holds the bus up to
 the error and for the error frame; the frame is retransmitted at the next arbitration) or dropped
-before they reach the wire. Without one the medium draws nothing.
+before they reach the wire, and a node whose transmissions keep failing goes bus-off for a while
+(`hil.faults.ErrorCounters`). Without one the medium draws nothing.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from dataclasses import dataclass, field
 
 import can
 
-from hil.faults import FaultInjector
+from hil.faults import ErrorCounters, FaultInjector
 from hil.timing import frame_bits
 
 
@@ -41,6 +42,8 @@ class BusStats:
     error_frames: int = 0  # transmissions hit by an injected error (each retransmitted)
     errors_per_id: Counter = field(default_factory=Counter)
     dropped_per_id: Counter = field(default_factory=Counter)  # injected drops: never on the wire
+    bus_off: int = 0  # times a node went bus-off
+    lost_bus_off_per_id: Counter = field(default_factory=Counter)  # frames lost to a node being bus-off
 
     def load(self, duration: float) -> float:
         return self.busy_time / duration if duration > 0 else 0.0
@@ -50,7 +53,9 @@ class BusStats:
         return {"error_frames": self.error_frames,
                 "errors_per_id": {f"0x{k:03X}": n for k, n in sorted(self.errors_per_id.items())},
                 "dropped": sum(self.dropped_per_id.values()),
-                "dropped_per_id": {f"0x{k:03X}": n for k, n in sorted(self.dropped_per_id.items())}}
+                "dropped_per_id": {f"0x{k:03X}": n for k, n in sorted(self.dropped_per_id.items())},
+                "bus_off": self.bus_off, "lost_bus_off": sum(self.lost_bus_off_per_id.values()),
+                "lost_bus_off_per_id": {f"0x{k:03X}": n for k, n in sorted(self.lost_bus_off_per_id.items())}}
 
 
 class Medium:
@@ -60,7 +65,9 @@ class Medium:
         self.name = name
         self.bitrate = float(bitrate)
         self.faults = faults
-        self._retry = None  # the pending entry of the frame on the wire if its transmission fails
+        self._counters = ErrorCounters(bitrate) if faults is not None else None
+        self._failing = False  # the frame on the wire is hit by an injected error
+        self._retry = None  # its pending entry, to go back in the queue (None if its sender went bus-off)
         self.stats = BusStats()
         self._pending: list[tuple[int, int, float, can.Message, object]] = []
         self._seq = 0
@@ -68,9 +75,13 @@ class Medium:
         self.last_end = -math.inf
 
     def submit(self, now: float, frame: can.Message, sender: object = None) -> None:
-        if self.faults is not None and self.faults.drops(frame):
-            self.stats.dropped_per_id[frame.arbitration_id] += 1
-            return
+        if self.faults is not None:
+            if self._counters.off(sender, now):
+                self.stats.lost_bus_off_per_id[frame.arbitration_id] += 1
+                return
+            if self.faults.drops(frame):
+                self.stats.dropped_per_id[frame.arbitration_id] += 1
+                return
         heapq.heappush(self._pending, (priority(frame), self._seq, now, frame, sender))
         self._seq += 1
 
@@ -81,7 +92,7 @@ class Medium:
     @property
     def failing(self) -> bool:
         """Whether the frame on the wire is hit by an injected error (it will not be delivered)."""
-        return self._retry is not None
+        return self._failing
 
     @property
     def queued(self) -> int:
@@ -116,11 +127,22 @@ class Medium:
         if failed is not None:  # on the wire until the error and its error frame, then retransmitted
             end = now + failed / self.bitrate
             self.current = (now, end, frame, sender)
-            self._retry = entry
+            self._failing = True
             st.error_frames += 1
             st.errors_per_id[frame.arbitration_id] += 1
             st.busy_time += end - now
+            if self._counters.failed(sender, end):  # bus-off: this frame and the sender's waiting ones are lost
+                st.bus_off += 1
+                lost = [e for e in self._pending if e[4] is sender]
+                self._pending = [e for e in self._pending if e[4] is not sender]
+                heapq.heapify(self._pending)
+                for e in [entry, *lost]:
+                    st.lost_bus_off_per_id[e[3].arbitration_id] += 1
+            else:
+                self._retry = entry
             return True
+        if self._counters is not None:
+            self._counters.succeeded(sender)
         end = now + bits / self.bitrate
         self.current = (now, end, frame, sender)
         wait = now - ready
@@ -139,9 +161,11 @@ class Medium:
         _, end, frame, sender = self.current
         self.current = None
         self.last_end = end
-        if self._retry is not None:  # an injected error: nobody receives it, it waits for the bus again
-            heapq.heappush(self._pending, self._retry)
-            self._retry = None
+        if self._failing:  # an injected error: nobody receives it, it waits for the bus again
+            self._failing = False
+            if self._retry is not None:
+                heapq.heappush(self._pending, self._retry)
+                self._retry = None
             return None
         frame.timestamp = end
         return frame, sender

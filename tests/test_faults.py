@@ -113,7 +113,7 @@ def test_the_draws_follow_the_seed():
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.tuples(st.floats(0.0, 0.01), st.integers(1, 0x7FF), st.integers(0, 8)), min_size=1, max_size=30),
        st.floats(0.0, 0.7), st.integers(0, 1000))
-def test_with_errors_every_frame_is_still_delivered_once_one_at_a_time(frames, p, seed):
+def test_with_errors_every_frame_is_delivered_once_or_lost_to_bus_off_one_at_a_time(frames, p, seed):
     injector = FaultInjector([parse_rule(f"error:*:{p}")] if p > 0 else [], seed)
     medium = Medium("arm", BITRATE, injector)
     submissions = [(t, frame(ident, bytes(n)), None) for t, ident, n in frames]
@@ -129,8 +129,9 @@ def test_with_errors_every_frame_is_still_delivered_once_one_at_a_time(frames, p
 
     medium.try_start = try_start
     delivered = run_medium(medium, [(t, f) for t, f, _ in submissions], until=10.0)
-    assert sorted(ident for _, ident in delivered) == sorted(ident for _, ident, _ in frames)
-    assert len(starts) == len(frames) + medium.stats.error_frames
+    lost = medium.stats.lost_bus_off_per_id
+    assert sorted([ident for _, ident in delivered] + list(lost.elements())) == sorted(ident for _, ident, _ in frames)
+    assert len(starts) == len(delivered) + medium.stats.error_frames
     assert all(a[1] <= b[0] + 1e-15 for a, b in zip(starts, starts[1:]))  # one frame or error frame at a time
 
 
@@ -249,3 +250,39 @@ def test_scheme_f_rides_out_lost_commands_that_e_does_not(faults, e_stable, f_st
     assert (e.metrics["stable"], f.metrics["stable"]) == (e_stable, f_stable)
     if not faults:
         assert [c[:3] for c in e.choices] == [c[:3] for c in f.choices]  # nothing lost: the same choices
+
+
+def test_a_node_whose_frames_keep_failing_goes_bus_off_and_comes_back():
+    """Every transmission of 0x181 fails: after 32 failures (+8 each, above 255) its node is bus-off,
+    its waiting frames are lost, what it sends during 128 x 11 bit times is lost, then it sends again.
+    Another node's frames go on meanwhile."""
+    medium = Medium("arm", BITRATE, FaultInjector([parse_rule("error:0x181:1")]))
+    joint, other = object(), object()
+    attempt_end = []
+    t = 0.0
+    medium.submit(t, frame(0x181), joint)
+    medium.submit(t, frame(0x182), joint)  # waiting behind it, same node
+    medium.submit(t, frame(0x201), other)
+    delivered = []
+    while medium.stats.bus_off == 0:
+        medium.try_start(t)
+        t = medium.next_event()
+        attempt_end.append(t)
+        got = medium.finish(t)
+        if got:
+            delivered.append(got[0].arbitration_id)
+    assert medium.stats.error_frames == 32 and medium.stats.lost_bus_off_per_id == {0x181: 1, 0x182: 1}
+    medium.submit(t, frame(0x182), joint)  # sent while bus-off: lost
+    assert medium.stats.lost_bus_off_per_id[0x182] == 2
+    medium.try_start(t)
+    while medium.current is not None:  # the other node's frame still goes out
+        t = medium.next_event()
+        if (got := medium.finish(t)) is not None:
+            delivered.append(got[0].arbitration_id)
+    assert delivered == [0x201]
+    back = attempt_end[-1] + 128 * 11 / BITRATE
+    medium.submit(back, frame(0x182), joint)  # recovered: counter 0, sends again
+    assert medium.try_start(back) and not medium.failing
+    got = medium.finish(medium.next_event())
+    assert got[0].arbitration_id == 0x182 and got[0].timestamp == pytest.approx(back + frame_bits(got[0]) / BITRATE)
+    assert medium.stats.faults_summary()["bus_off"] == 1 and medium.stats.faults_summary()["lost_bus_off"] == 3
