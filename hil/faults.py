@@ -6,7 +6,8 @@ A rule is written ``KIND:IDS:PROBABILITY``:
   on a real bus: the bus is busy up to the error (a bit position drawn uniformly over the frame),
   then for an error frame (6-bit error flag, 8-bit delimiter) and the 3-bit intermission; no node
   receives the frame, and the sender's controller retransmits it at the next arbitration, as CAN
-  controllers do on their own. The cost is bus time and delay, not a lost frame.
+  controllers do on their own. The cost is bus time and delay, not a lost frame (unless its node
+  goes bus-off, below).
 - ``drop``: a matching frame never reaches the wire (the sending node's controller lost or aborted
   it): no node receives it, and the sender gets no echo of it.
 
@@ -33,10 +34,8 @@ import can
 KINDS = ("error", "drop")
 ERROR_FRAME_BITS = 6 + 8 + 3  # error flag, error delimiter, intermission
 END_OF_FRAME_BITS = 7 + 3  # an error is drawn before the end-of-frame field and intermission
-
-
 TEC_ERROR, TEC_SUCCESS, BUS_OFF_ABOVE = 8, 1, 255  # transmit error counter (ISO 11898-1)
-BUS_OFF_RECOVERY_BITS = 128 * 11
+BUS_OFF_RECOVERY_BITS = 128 * 11  # 128 occurrences of 11 recessive bits
 
 
 class FaultError(ValueError):

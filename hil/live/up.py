@@ -244,27 +244,25 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
         echo(f"hil up: {task} task, scheme {scheme}, {rate:g} msg/s for {duration:g} s (scenario {s.name})")
         hardware = ["--priority", priority, *(["--poll-idle"] if poll_idle else [])]
         t_launch = time.monotonic()
-        def faults(section) -> list[str]:  # the scenario's injected faults, drawn from its seed
-            return [arg for spec in section.faults for arg in ("--fault", spec)] + (
-                ["--seed", str(s.seed)] if section.faults else [])
-
         buses = [sup.spawn("bus-arm", ["bus", "--channel", "arm", "--bitrate", str(s.arm_bus.bitrate),
-                                       "--stats", str(out / "bus-arm.json"), *hardware, *faults(s.arm_bus),
+                                       "--stats", str(out / "bus-arm.json"), *hardware, *_fault_args(s, s.arm_bus),
                                        *(["--bridge", bridge] if bridge else [])], logdir, gate),
                  sup.spawn("bus-sensor", ["bus", "--channel", "sensor", "--bitrate", str(s.sensor_bus.bitrate),
-                                          "--stats", str(out / "bus-sensor.json"), *hardware, *faults(s.sensor_bus)],
+                                          "--stats", str(out / "bus-sensor.json"), *hardware,
+                                          *_fault_args(s, s.sensor_bus)],
                            logdir, gate)]
         end = time.monotonic() + ready_timeout
         while not all(socket_path(c).exists() for c in ("arm", "sensor")):
             failed = [b for b in buses if b.proc.poll() is not None]
-            if failed or time.monotonic() > end:
+            if failed:
                 for b in failed:
                     b.returncode = b.proc.returncode
                 user_error = any(b.returncode == 2 for b in failed)  # e.g. a --bridge that cannot be opened
                 return UpResult(2 if user_error else 1, message="the bus processes did not start: " + "; ".join(
-                    b.exit_message() for b in failed) if failed else
-                    f"the bus processes did not open their sockets within {ready_timeout:g} s: " + "; ".join(
-                        f"{b.name}: {b.last_error() or 'no output'}" for b in buses))
+                    b.exit_message() for b in failed))
+            if time.monotonic() > end:
+                return UpResult(1, message=f"the bus processes did not open their sockets within {ready_timeout:g} s: "
+                                           + "; ".join(f"{b.name}: {b.last_error() or 'no output'}" for b in buses))
             time.sleep(0.01)
         common = ["--scenario", scenario_arg]
         nodes = [sup.spawn(f"joint{nid}", ["joint", "--id", str(nid), "--plant", plant_name, *common, *hardware,
@@ -368,6 +366,13 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
     if late and not interrupted:
         return UpResult(1, metrics, late)
     return UpResult(code, metrics, "interrupted" if interrupted else "")
+
+
+def _fault_args(s: Scenario, section) -> list[str]:
+    """`hil bus` arguments for a bus section's injected faults, drawn from the scenario's seed."""
+    if not section.faults:
+        return []
+    return [arg for spec in section.faults for arg in ("--fault", spec)] + ["--seed", str(s.seed)]
 
 
 def late_start(metrics: dict, rate: float) -> str:
