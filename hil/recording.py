@@ -6,6 +6,7 @@ Recording is the runtime's job (it owns files); the master node only keeps its d
 
 from __future__ import annotations
 
+import json
 from importlib import metadata as importlib_metadata
 from typing import Callable
 
@@ -28,6 +29,7 @@ def run_metadata(s: Scenario, runtime: str, task: str, scheme: str, rate: float,
             "scheme": scheme, "rate": repr(rate), "duration": repr(duration), "seed": str(s.seed),
             "bitrate_arm": str(s.arm_bus.bitrate), "bitrate_sensor": str(s.sensor_bus.bitrate),
             "joint_ids": ",".join(map(str, s.joints.node_ids)), "force_target": repr(s.task.force_target),
+            "faults_arm": json.dumps(s.arm_bus.faults), "faults_sensor": json.dumps(s.sensor_bus.faults),
             "time_base": time_base, "task_time_zero_ns": str(task_time_zero_ns)}
 
 

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 from hil import scenario
 from hil.faults import ERROR_FRAME_BITS, FaultError, FaultInjector, parse_rule
+from hil.mcaplog import read_log
 from hil.medium import Medium
 from hil.simrun import simulate
 from hil.timing import frame_bits
@@ -220,6 +221,8 @@ def test_hil_up_injects_the_faults_it_is_given(bus_dir, tmp_path):
     assert arm["error_frames"] > 0 and arm["dropped"] > 0 and "sensor" not in metrics["injected_faults"]
     assert metrics["fault"] is None and all(n > 0 for n in metrics["commands_per_joint"])
     assert "injecting faults: error:*:0.05, drop:0x181-0x187:0.1 (seed 0)" in (out / "logs" / "bus-arm.log").read_text()
+    meta = read_log(out / "log.mcap").metadata  # the master's log records the rules it ran with
+    assert json.loads(meta["faults_arm"]) == ["error:*:0.05", "drop:0x181-0x187:0.1"] and meta["faults_sensor"] == "[]"
 
 
 def test_the_master_knows_which_commands_were_answered():

@@ -272,7 +272,7 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
                                logdir, gate))
         master = sup.spawn("master", ["master", *common, "--task", task, "--scheme", scheme, "--rate", repr(rate),
                                       "--duration", repr(duration), "--out", str(out), "--channel", "arm",
-                                      "--sensor-channel", "sensor"], logdir, gate)
+                                      "--sensor-channel", "sensor", *_fault_overrides(s)], logdir, gate)
 
         # every process sets itself up (imports, models, buses), then task time 0 is fixed `startup` s ahead
         def keep_going() -> bool:
@@ -373,6 +373,13 @@ def _fault_args(s: Scenario, section) -> list[str]:
     if not section.faults:
         return []
     return [arg for spec in section.faults for arg in ("--fault", spec)] + ["--seed", str(s.seed)]
+
+
+def _fault_overrides(s: Scenario) -> list[str]:
+    """`--set` arguments that give the master the buses' fault rules as run (`hil up --fault` adds
+    to the file's), so that its log's metadata records them."""
+    return [arg for name in ("arm_bus", "sensor_bus") if getattr(s, name).faults
+            for arg in ("--set", f"{name}.faults={json.dumps(getattr(s, name).faults)}")]
 
 
 def late_start(metrics: dict, rate: float) -> str:
