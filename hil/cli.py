@@ -505,7 +505,10 @@ def report(log, out) -> None:
     rmsd = metrics.get("rmsd")
     click.echo(f"{metrics['task']} scheme {metrics['scheme']}: " + ", ".join(f"{k} {v}" for k, v in metrics["frames"].items())
                + " frames" + (f", RMSD {rmsd:.4g} {metrics['unit']} ({metrics['rmsd_source']})" if rmsd is not None else "")
-               + f", commands per joint {metrics['commands_per_joint']}; wrote {out / 'report.json'}")
+               + f", commands per joint {metrics['commands_per_joint']}"
+               + "".join(f", faults injected on {bus}: {', '.join(rules)}"
+                         for bus, rules in metrics["injected_faults"].items())
+               + f"; wrote {out / 'report.json'}")
 
 
 @main.group()

@@ -55,7 +55,9 @@ def report(log: Path, out: Path) -> tuple[dict, LogContents]:
                "span_s": span, "bus_load": loads, "commands_per_joint": counts,
                "command_rate_per_joint": [c / task_span for c in counts],
                "sync_frames": sum(1 for m in in_task if m.arbitration_id == 0x080),
-               "events": [f"{t:.6f} {text}" for t, text in contents.events]}
+               "events": [f"{t:.6f} {text}" for t, text in contents.events],
+               "injected_faults": {bus: json.loads(meta[f"faults_{bus}"]) for bus in ("arm", "sensor")
+                                   if json.loads(meta.get(f"faults_{bus}", "[]"))}}
     t_force, force = _forces(by_bus.get("sensor", []), zero)
     target = float(meta.get("force_target", "0"))
     if meta.get("task") == "force" and len(force):

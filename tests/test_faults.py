@@ -289,3 +289,14 @@ def test_a_node_whose_frames_keep_failing_goes_bus_off_and_comes_back():
     got = medium.finish(medium.next_event())
     assert got[0].arbitration_id == 0x182 and got[0].timestamp == pytest.approx(back + frame_bits(got[0]) / BITRATE)
     assert medium.stats.faults_summary()["bus_off"] == 1 and medium.stats.faults_summary()["lost_bus_off"] == 3
+
+
+def test_a_log_of_a_run_with_faults_says_so_in_its_report(tmp_path):
+    from hil.report import report
+
+    s = with_faults(scenario.load("paper-robot"), ["error:*:0.05"])
+    simulate(s, "line", "E", 600.0, 0.3, log_path=tmp_path / "log.mcap")
+    metrics, _ = report(tmp_path / "log.mcap", tmp_path / "report")
+    assert metrics["injected_faults"] == {"arm": ["error:*:0.05"]}
+    simulate(scenario.load("paper-robot"), "line", "E", 600.0, 0.3, log_path=tmp_path / "clean.mcap")
+    assert report(tmp_path / "clean.mcap", tmp_path / "clean")[0]["injected_faults"] == {}
