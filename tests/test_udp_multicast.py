@@ -152,11 +152,15 @@ exit $code
 def test_loopbacks_are_matched_in_order_and_forgotten_after_the_window():
     first, second = can.Message(arbitration_id=0x201, data=b"\x01"), can.Message(arbitration_id=0x201, data=b"\x02")
     seen = busopen.Loopbacks(window=0.1)
+    other = can.Message(arbitration_id=0x181, data=b"\x01")
     seen.sent(first, 0.0)
     seen.sent(second, 0.01)
-    assert not seen.is_loopback(second, 0.02)  # not the oldest sent: another node's frame
+    assert not seen.is_loopback(other, 0.02)  # another node's frame
     assert seen.is_loopback(first, 0.02) and seen.is_loopback(second, 0.03) and len(seen) == 0
     assert not seen.is_loopback(first, 0.04)  # each copy once
+    seen.sent(first, 0.05)
+    seen.sent(second, 0.05)
+    assert seen.is_loopback(second, 0.06) and len(seen) == 0  # first's copy was lost: forgotten
     for k in range(1000):  # an interface that loops nothing back: what is kept stays bounded
         seen.sent(first, 1.0 + k * 0.001)
     assert len(seen) <= 101

@@ -8,8 +8,9 @@ and logs its frames when it sends them instead.
 
 `udp_multicast` also hands a process its own frames back as received ones (multicast loops back
 to every socket of the group on the host). `Loopbacks` recognises them: a frame received within
-LOOPBACK_WINDOW that equals the oldest frame sent and not yet seen. On a valid CAN bus no other node
-sends a frame with the same identifier, so nothing else matches.
+LOOPBACK_WINDOW that equals the oldest frame sent and not yet seen (or one of the few after it, where
+a copy was lost). On a valid CAN bus no other node sends a frame with the same identifier, so
+nothing else matches.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from typing import NamedTuple
 import can
 
 LOOPBACK_WINDOW = 0.1  # s: a frame sent that comes back later than this is not taken for its loopback
+LOOKAHEAD = 8  # copies come back in order; a match this far in means the ones before were lost
 
 
 class OpenedBus(NamedTuple):
@@ -58,12 +60,16 @@ class Loopbacks:
         self._pending.append((_frame_key(msg), now + self.window))
 
     def is_loopback(self, msg: can.Message, now: float) -> bool:
-        """Whether a received `msg` is the copy of the oldest frame sent and not yet seen back."""
+        """Whether a received `msg` is the copy of a frame sent and not yet seen back: the oldest, or
+        one of the next few if the copies of those before it were lost (they are forgotten then)."""
         self._expire(now)
         pending = self._pending
-        if pending and pending[0][0] == _frame_key(msg):
-            pending.popleft()
-            return True
+        key = _frame_key(msg)
+        for i in range(min(len(pending), LOOKAHEAD)):
+            if pending[i][0] == key:
+                for _ in range(i + 1):
+                    pending.popleft()
+                return True
         return False
 
     def _expire(self, now: float) -> None:
