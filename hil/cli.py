@@ -107,10 +107,12 @@ def _check_faults(ctx, param, specs):
 
 
 def fault_option(what: str):
-    return click.option("--fault", "faults", multiple=True, metavar="KIND:IDS:PROBABILITY", callback=_check_faults,
+    return click.option("--fault", "faults", multiple=True, metavar="KIND:IDS:PROBABILITY[@START-END]",
+                        callback=_check_faults,
                         help=f"Inject faults on {what}: error (the frame is hit by a bit error and "
                              "retransmitted) or drop (it never reaches the wire), for identifiers IDS (* or e.g. "
-                             "0x181-0x187,0x080), e.g. error:*:0.01 (repeatable).")
+                             "0x181-0x187,0x080), from START to END s of task time if given; e.g. error:*:0.01, "
+                             "drop:0x183,0x703:1@2-2.5 (repeatable).")
 
 
 def with_arm_faults(s, faults):

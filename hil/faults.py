@@ -19,13 +19,16 @@ own, as SocketCAN's restart-ms does). Error-passive signalling is not modelled. 
 probability above 1/9 on all of a node's frames, its counter climbs on average.
 
 IDS is ``*`` (every identifier) or a comma-separated list of identifiers and ranges, decimal or hex
-(``0x181-0x187,0x080``). PROBABILITY is in (0, 1]. The draws come from a generator seeded by the
-scenario's seed and the bus's name, so a simulation stays bit-for-bit reproducible; live, they
-follow the frames' order on the bus.
+(``0x181-0x187,0x080``). PROBABILITY is in (0, 1]. A rule may end in ``@START-END``: it applies only
+from START to END, in s of task time (``drop:0x183,0x703:1@2-2.4``: joint 3 silent for 0.4 s at
+t = 2 s); live, a bus learns task time 0 from `hil up`'s start signal, and a windowed rule applies
+only once it has. The draws come from a generator seeded by the scenario's seed and the bus's
+name, so a simulation stays bit-for-bit reproducible; live, they follow the frames' order on the bus.
 """
 
 from __future__ import annotations
 
+import math
 import random
 from dataclasses import dataclass
 
@@ -48,6 +51,7 @@ class FaultRule:
     ids: frozenset[int] | None  # None: every identifier
     probability: float
     spec: str
+    window: tuple[float, float] | None = None  # (start, end) in s of task time; None: always
 
     def matches(self, frame: can.Message) -> bool:
         return self.ids is None or frame.arbitration_id in self.ids
@@ -64,10 +68,12 @@ def _ident(text: str, spec: str) -> int:
 
 
 def parse_rule(spec: str) -> FaultRule:
-    """A rule from its text, ``KIND:IDS:PROBABILITY``; FaultError saying what is wrong."""
-    parts = spec.split(":")
+    """A rule from its text, ``KIND:IDS:PROBABILITY[@START-END]``; FaultError saying what is wrong."""
+    body, at, window_text = spec.partition("@")
+    window = _window(window_text.strip(), spec) if at else None
+    parts = body.split(":")
     if len(parts) != 3:
-        raise FaultError(f"fault {spec!r}: expected KIND:IDS:PROBABILITY, e.g. error:0x181-0x187:0.01")
+        raise FaultError(f"fault {spec!r}: expected KIND:IDS:PROBABILITY[@START-END], e.g. error:0x181-0x187:0.01")
     kind, ids_text, p_text = (part.strip() for part in parts)
     if kind not in KINDS:
         raise FaultError(f"fault {spec!r}: unknown kind {kind!r} (expected {' or '.join(KINDS)})")
@@ -89,32 +95,55 @@ def parse_rule(spec: str) -> FaultRule:
         raise FaultError(f"fault {spec!r}: probability {p_text!r} is not a number") from None
     if not 0.0 < probability <= 1.0:
         raise FaultError(f"fault {spec!r}: probability must be in (0, 1], got {p_text}")
-    return FaultRule(kind, None if ids is None else frozenset(ids), probability, spec)
+    return FaultRule(kind, None if ids is None else frozenset(ids), probability, spec, window)
+
+
+def _window(text: str, spec: str) -> tuple[float, float]:
+    start, dash, end = text.partition("-")
+    try:
+        window = (float(start), float(end)) if dash else None
+    except ValueError:
+        window = None
+    if window is None or not all(math.isfinite(t) for t in window) or window[1] <= window[0]:
+        raise FaultError(f"fault {spec!r}: expected @START-END in s of task time with END after START, e.g. @2-2.5")
+    return window
 
 
 class FaultInjector:
     """The rules of one bus and the draws for them."""
 
-    def __init__(self, rules: list[FaultRule], seed: int | str = 0) -> None:
+    def __init__(self, rules: list[FaultRule], seed: int | str = 0, task_zero: float | None = 0.0) -> None:
+        """`task_zero`: the bus's time at task time 0 (None: not known yet, and windowed rules do
+        not apply); the simulator's time is task time."""
         self.rules = list(rules)
         self._errors = [r for r in self.rules if r.kind == "error"]
         self._drops = [r for r in self.rules if r.kind == "drop"]
         self.rng = random.Random(str(seed))
+        self.task_zero = task_zero
+
+    def _applies(self, rule: FaultRule, frame: can.Message, now: float) -> bool:
+        if not rule.matches(frame):
+            return False
+        if rule.window is not None:
+            if self.task_zero is None or not rule.window[0] <= now - self.task_zero < rule.window[1]:
+                return False
+        return self.rng.random() < rule.probability
 
     @classmethod
-    def from_specs(cls, specs: list[str], seed: int | str = 0) -> "FaultInjector | None":
+    def from_specs(cls, specs: list[str], seed: int | str = 0, task_zero: float | None = 0.0) -> "FaultInjector | None":
         """None when there are no rules (the bus then draws nothing and is exactly as without)."""
-        return cls([parse_rule(spec) for spec in specs], seed) if specs else None
+        return cls([parse_rule(spec) for spec in specs], seed, task_zero) if specs else None
 
-    def drops(self, frame: can.Message) -> bool:
-        """Whether `frame`, just sent, never reaches the wire."""
-        return any(rule.matches(frame) and self.rng.random() < rule.probability for rule in self._drops)
+    def drops(self, frame: can.Message, now: float) -> bool:
+        """Whether `frame`, sent at `now` (the bus's time), never reaches the wire."""
+        return any(self._applies(rule, frame, now) for rule in self._drops)
 
-    def error_bits(self, frame: can.Message, bits: int) -> int | None:
-        """For a transmission of `frame` (`bits` long): None if it succeeds, else how many bits the
-        failed attempt holds the bus (up to the error, then the error frame and intermission)."""
+    def error_bits(self, frame: can.Message, bits: int, now: float) -> int | None:
+        """For a transmission of `frame` (`bits` long) starting at `now`: None if it succeeds, else how
+        many bits the failed attempt holds the bus (up to the error, then the error frame and
+        intermission)."""
         for rule in self._errors:
-            if rule.matches(frame) and self.rng.random() < rule.probability:
+            if self._applies(rule, frame, now):
                 return self.rng.randint(1, max(1, bits - END_OF_FRAME_BITS)) + ERROR_FRAME_BITS
         return None
 
@@ -154,6 +183,6 @@ class ErrorCounters:
         return True
 
 
-def bus_faults(specs: list[str], seed: int, channel: str) -> FaultInjector | None:
+def bus_faults(specs: list[str], seed: int, channel: str, task_zero: float | None = 0.0) -> FaultInjector | None:
     """The injector of one bus of a run: its rules, draws seeded by the run's seed and the bus's name."""
-    return FaultInjector.from_specs(list(specs), f"{seed}:{channel}")
+    return FaultInjector.from_specs(list(specs), f"{seed}:{channel}", task_zero)

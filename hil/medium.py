@@ -79,7 +79,7 @@ class Medium:
             if self._counters.off(sender, now):
                 self.stats.lost_bus_off_per_id[frame.arbitration_id] += 1
                 return
-            if self.faults.drops(frame):
+            if self.faults.drops(frame, now):
                 self.stats.dropped_per_id[frame.arbitration_id] += 1
                 return
         heapq.heappush(self._pending, (priority(frame), self._seq, now, frame, sender))
@@ -123,7 +123,7 @@ class Medium:
         _, _, ready, frame, sender = entry
         bits = frame_bits(frame)
         st = self.stats
-        failed = self.faults.error_bits(frame, bits) if self.faults is not None else None
+        failed = self.faults.error_bits(frame, bits, now) if self.faults is not None else None
         if failed is not None:  # on the wire until the error and its error frame, then retransmitted
             end = now + failed / self.bitrate
             self.current = (now, end, frame, sender)

@@ -33,6 +33,17 @@ def test_rules_are_read_with_ranges_and_wildcards():
     assert parse_rule("drop:*:1").ids is None and parse_rule("drop:*:1").matches(frame(0x7FF))
 
 
+def test_a_rule_may_apply_in_a_time_window_of_task_time():
+    rule = parse_rule("drop:0x183,0x703:1@2-2.5")
+    assert rule.window == (2.0, 2.5) and rule.ids == {0x183, 0x703}
+    sim = FaultInjector([rule])  # the simulator's time is task time
+    assert [sim.drops(frame(0x183), t) for t in (1.99, 2.0, 2.49, 2.5)] == [False, True, True, False]
+    live = FaultInjector([rule], task_zero=None)  # a live bus before hil up's start signal: not yet
+    assert not live.drops(frame(0x183), 1e6)
+    live.task_zero = 1000.0  # task time 0 on the bus's clock
+    assert not live.drops(frame(0x183), 1001.0) and live.drops(frame(0x183), 1002.1)
+
+
 @pytest.mark.parametrize("spec, message", [
     ("error:*", "expected KIND:IDS:PROBABILITY"),
     ("flip:*:0.1", "unknown kind 'flip'"),
@@ -43,6 +54,9 @@ def test_rules_are_read_with_ranges_and_wildcards():
     ("error:*:0", "probability must be in (0, 1]"),
     ("error:*:1.5", "probability must be in (0, 1]"),
     ("error:*:often", "'often' is not a number"),
+    ("drop:*:1@2", "expected @START-END"),
+    ("drop:*:1@3-2", "with END after START"),
+    ("drop:*:1@a-b", "expected @START-END"),
 ])
 def test_bad_rules_say_what_is_wrong(spec, message):
     with pytest.raises(FaultError, match=message.replace("(", r"\(").replace(")", r"\)")):
@@ -56,7 +70,7 @@ class FailFirst(FaultInjector):
         super().__init__([])
         self.ident, self.count, self.at = ident, count, at
 
-    def error_bits(self, msg, bits):
+    def error_bits(self, msg, bits, now):
         if msg.arbitration_id == self.ident and self.count > 0:
             self.count -= 1
             return self.at + ERROR_FRAME_BITS
@@ -106,7 +120,7 @@ def test_a_dropped_frame_never_reaches_the_wire():
 def test_the_draws_follow_the_seed():
     def draws(seed):
         injector = FaultInjector([parse_rule("error:*:0.3"), parse_rule("drop:*:0.3")], seed)
-        return [(injector.drops(frame(0x181)), injector.error_bits(frame(0x181), 100)) for _ in range(200)]
+        return [(injector.drops(frame(0x181), 0.0), injector.error_bits(frame(0x181), 100, 0.0)) for _ in range(200)]
 
     assert draws("0:arm") == draws("0:arm") and draws("0:arm") != draws("1:arm")
 
@@ -211,18 +225,20 @@ def test_the_emulated_bus_drops_and_errors_frames_for_its_clients(bus_dir):
 
 def test_hil_up_injects_the_faults_it_is_given(bus_dir, tmp_path):
     out = tmp_path / "run"
+    rules = ["error:*:0.05", "drop:0x181-0x187:0.1", "drop:0x701:1@0.2-0.4"]  # joint 1's heartbeats for 0.2 s
     done = subprocess.run([sys.executable, "-m", "hil.cli", "up", "--duration", "1", "--task", "line",
-                           "--fault", "error:*:0.05", "--fault", "drop:0x181-0x187:0.1", "--out", str(out)],
+                           *[arg for rule in rules for arg in ("--fault", rule)], "--out", str(out)],
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stdout + done.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     arm = metrics["injected_faults"]["arm"]
-    assert arm["rules"] == ["error:*:0.05", "drop:0x181-0x187:0.1"]
+    assert arm["rules"] == rules
+    assert 1 <= arm["dropped_per_id"]["0x701"] <= 3  # in the window of task time only (else: heartbeat lost)
     assert arm["error_frames"] > 0 and arm["dropped"] > 0 and "sensor" not in metrics["injected_faults"]
     assert metrics["fault"] is None and all(n > 0 for n in metrics["commands_per_joint"])
-    assert "injecting faults: error:*:0.05, drop:0x181-0x187:0.1 (seed 0)" in (out / "logs" / "bus-arm.log").read_text()
+    assert f"injecting faults: {', '.join(rules)} (seed 0)" in (out / "logs" / "bus-arm.log").read_text()
     meta = read_log(out / "log.mcap").metadata  # the master's log records the rules it ran with
-    assert json.loads(meta["faults_arm"]) == ["error:*:0.05", "drop:0x181-0x187:0.1"] and meta["faults_sensor"] == "[]"
+    assert json.loads(meta["faults_arm"]) == rules and meta["faults_sensor"] == "[]"
 
 
 def test_the_master_knows_which_commands_were_answered():
@@ -300,3 +316,14 @@ def test_a_log_of_a_run_with_faults_says_so_in_its_report(tmp_path):
     assert metrics["injected_faults"] == {"arm": ["error:*:0.05"]}
     simulate(scenario.load("paper-robot"), "line", "E", 600.0, 0.3, log_path=tmp_path / "clean.mcap")
     assert report(tmp_path / "clean.mcap", tmp_path / "clean")[0]["injected_faults"] == {}
+
+
+@pytest.mark.parametrize("silent, fault", [(0.2, None), (0.5, "heartbeat lost from joint(s) 3")])
+def test_a_joint_silent_for_longer_than_the_heartbeat_timeout_stops_the_arm(silent, fault):
+    """Joint 3's answers and heartbeats dropped from t = 1 s for `silent` s: the master's 0.35 s
+    heartbeat timeout rides out 0.2 s and stops the arm after 0.5 s."""
+    s = with_faults(scenario.load("paper-robot"), [f"drop:0x183,0x703:1@1-{1 + silent}"])
+    result = simulate(s, "line", "E", 450.0, 2.0)
+    assert result.metrics["fault"] == fault
+    if fault:
+        assert any("stopping the arm: heartbeat lost from joint(s) 3" in e for e in result.metrics["events"])

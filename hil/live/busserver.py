@@ -351,8 +351,10 @@ def run_bus(channel: str, bitrate: float, duration: float | None = None, stats_p
 
     `bridge` is "INTERFACE:CHANNEL" of a python-can bus to mirror, e.g. "socketcan:vcan0". With
     `start` (hil up's start signal), the statistics window is the task's, once it is sent. `faults`:
-    rules to inject (hil.faults), their draws seeded by `seed` and the channel."""
-    injector = bus_faults(list(faults), seed, channel)  # a bad rule fails here, before anything opens
+    rules to inject (hil.faults), their draws seeded by `seed` and the channel; their time windows
+    count from task time 0 (with `start`, once it is sent) or else from now."""
+    # a bad rule fails here, before anything opens
+    injector = bus_faults(list(faults), seed, channel, None if start is not None else time.monotonic())
     tighten_timer_slack()
     got = raise_priority("bus", priority, poll_idle)
     bridge_bus = open_bridge(bridge, bitrate) if bridge else None
@@ -392,6 +394,8 @@ def _window_from(start: StartSignal, server: BusServer, echo) -> None:
         echo(f"bus {server.channel}: {exc}")
         return
     server.window = (epoch, epoch + duration)
+    if server.medium.faults is not None:
+        server.medium.faults.task_zero = epoch  # the rules' time windows count from here
 
 
 def socketcan_status(channel: str = "vcan0") -> tuple[bool, str]:
