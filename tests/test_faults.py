@@ -130,9 +130,7 @@ def test_the_draws_follow_the_seed():
        st.floats(0.0, 0.7), st.integers(0, 1000))
 def test_with_errors_every_frame_is_delivered_once_or_lost_to_bus_off_one_at_a_time(frames, p, seed):
     injector = FaultInjector([parse_rule(f"error:*:{p}")] if p > 0 else [], seed)
-    medium = Medium("arm", BITRATE, injector)
-    submissions = [(t, frame(ident, bytes(n)), None) for t, ident, n in frames]
-    delivered = []
+    medium = Medium("arm", BITRATE, injector)  # (one sending node: every frame's sender is None)
     starts = []
     original_try_start = medium.try_start
 
@@ -143,7 +141,7 @@ def test_with_errors_every_frame_is_delivered_once_or_lost_to_bus_off_one_at_a_t
         return started
 
     medium.try_start = try_start
-    delivered = run_medium(medium, [(t, f) for t, f, _ in submissions], until=10.0)
+    delivered = run_medium(medium, [(t, frame(ident, bytes(n))) for t, ident, n in frames], until=10.0)
     lost = medium.stats.lost_bus_off_per_id
     assert sorted([ident for _, ident in delivered] + list(lost.elements())) == sorted(ident for _, ident, _ in frames)
     assert len(starts) == len(delivered) + medium.stats.error_frames
