@@ -223,7 +223,9 @@ def test_the_emulated_bus_drops_and_errors_frames_for_its_clients(bus_dir):
 
 def test_hil_up_injects_the_faults_it_is_given(bus_dir, tmp_path):
     out = tmp_path / "run"
-    rules = ["error:*:0.05", "drop:0x181-0x187:0.1", "drop:0x701:1@0.2-0.4"]  # joint 1's heartbeats for 0.2 s
+    # joint 1's heartbeats (every 0.1 s) for 0.15 s: one or two lost, a gap of at most 0.25 s, under the
+    # master's 0.35 s timeout with room for a stall of the machine
+    rules = ["error:*:0.05", "drop:0x181-0x187:0.1", "drop:0x701:1@0.2-0.35"]
     done = subprocess.run([sys.executable, "-m", "hil.cli", "up", "--duration", "1", "--task", "line",
                            *[arg for rule in rules for arg in ("--fault", rule)], "--out", str(out)],
                           capture_output=True, text=True, timeout=120)
@@ -231,7 +233,7 @@ def test_hil_up_injects_the_faults_it_is_given(bus_dir, tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     arm = metrics["injected_faults"]["arm"]
     assert arm["rules"] == rules
-    assert 1 <= arm["dropped_per_id"]["0x701"] <= 3  # in the window of task time only (else: heartbeat lost)
+    assert 1 <= arm["dropped_per_id"]["0x701"] <= 2  # in the window of task time only (else: heartbeat lost)
     assert arm["error_frames"] > 0 and arm["dropped"] > 0 and "sensor" not in metrics["injected_faults"]
     assert metrics["fault"] is None and all(n > 0 for n in metrics["commands_per_joint"])
     assert f"injecting faults: {', '.join(rules)} (seed 0)" in (out / "logs" / "bus-arm.log").read_text()
