@@ -211,8 +211,9 @@ class progress_bar:
 @click.option("--jobs", type=click.IntRange(min=1), default=None, help="Worker processes (default: all cores).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
 @set_option
+@fault_option("the arm bus of every run (added to the scenario's bus.arm.faults)")
 @user_errors
-def sweep(scenario_name, task, schemes, rates, duration, jobs, out, overrides) -> None:
+def sweep(scenario_name, task, schemes, rates, duration, jobs, out, overrides, faults) -> None:
     """Run every (scheme, rate) pair; write results.csv and thresholds.csv."""
     from hil.sweep import check_grid, run_grid, sweep_specs, thresholds, write_results, write_thresholds
 
@@ -222,6 +223,9 @@ def sweep(scenario_name, task, schemes, rates, duration, jobs, out, overrides) -
             raise click.BadParameter(f"unknown scheme {x!r}", param_hint="--schemes")
     rate_list = parse_list(rates, float)
     overrides = parse_overrides(overrides)
+    if faults:  # the runs load the scenario themselves: the rules go to them as an override
+        arm_faults = load_scenario(scenario_name, overrides).arm_bus.faults
+        overrides = (*overrides, ("arm_bus", "faults", [*arm_faults, *faults]))
     load_scenario(scenario_name, overrides)
     check_grid(scenario_name, rate_list, overrides)
     specs = sweep_specs(scenario_name, task, scheme_list, rate_list, duration, overrides)

@@ -327,3 +327,13 @@ def test_a_joint_silent_for_longer_than_the_heartbeat_timeout_stops_the_arm(sile
     assert result.metrics["fault"] == fault
     if fault:
         assert any("stopping the arm: heartbeat lost from joint(s) 3" in e for e in result.metrics["events"])
+
+
+def test_hil_sweep_takes_fault_rules_for_every_run(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "hil.cli", "sweep", "--scenario", "paper-sim", "--task", "force",
+                           "--schemes", "E,F", "--rates", "200", "--fault", "drop:0x201-0x207:0.3",
+                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    rows = (tmp_path / "results.csv").read_text().splitlines()
+    stable = {row.split(",")[1]: row.split(",")[5] for row in rows[1:]}
+    assert stable == {"E": "false", "F": "true"}  # as test_scheme_f_rides_out_lost_commands_that_e_does_not
