@@ -357,13 +357,14 @@ def bus(channel, bitrate, duration, stats, report, window, bridge, priority, pol
 @start_fd_option
 @plant_option
 @scheduling_options
+@set_option
 @user_errors
 def joint(node_id, scenario_name, interface, channel, bitrate, can_config, sync, epoch, start_fd, plant,
-          priority, poll_idle) -> None:
+          priority, poll_idle, overrides) -> None:
     """Run one emulated joint controller on a bus."""
     from hil.live.processes import BusArgs, run_joint
 
-    s = load_scenario(scenario_name)
+    s = load_scenario(scenario_name, parse_overrides(overrides))
     sys.exit(run_joint(s, node_id, BusArgs(interface, channel, bitrate, can_config), _epoch(epoch, start_fd), plant,
                        sync, priority, poll_idle))
 
@@ -375,13 +376,14 @@ def joint(node_id, scenario_name, interface, channel, bitrate, can_config, sync,
 @start_fd_option
 @plant_option
 @scheduling_options
+@set_option
 @user_errors
 def sensor(scenario_name, interface, channel, bitrate, can_config, epoch, start_fd, plant, priority,
-           poll_idle) -> None:
+           poll_idle, overrides) -> None:
     """Run the emulated F/T sensor on its bus (needs the joints' shared plant state)."""
     from hil.live.processes import BusArgs, run_sensor
 
-    s = load_scenario(scenario_name)
+    s = load_scenario(scenario_name, parse_overrides(overrides))
     sys.exit(run_sensor(s, BusArgs(interface, channel, bitrate, can_config), _epoch(epoch, start_fd), plant,
                         priority, poll_idle))
 
@@ -432,19 +434,21 @@ def master_cmd(scenario_name, task, scheme, rate, duration, interface, channel, 
 @scheduling_options
 @click.option("--pin-master/--no-pin-master", default=True, show_default=True,
               help="Give the master a CPU of its own (the last one allowed), the rest to everything else.")
+@set_option
 @fault_option("the arm bus (added to the scenario's bus.arm.faults)")
 @user_errors
 def up(scenario_name, task, scheme, rate, duration, startup, out, bridge, priority, poll_idle,
-       pin_master, faults) -> None:
+       pin_master, overrides, faults) -> None:
     """Run the emulated arm: buses, 7 joints, the sensor and the master, each its own process."""
     from hil.live.up import up as run_up
 
-    s = with_arm_faults(load_scenario(scenario_name), faults)
+    s = with_arm_faults(load_scenario(scenario_name, parse_overrides(overrides)), faults)
     if s.master.state == "ideal":
         click.echo("note: live, the master knows only what the state frames tell it "
                    "(master.state = \"ideal\" is for simulation)")
     result = run_up(s, scenario_name, task, scheme.upper(), rate, duration, out, startup, echo=click.echo,
-                    bridge=bridge, priority=priority, poll_idle=poll_idle, pin_master=pin_master)
+                    bridge=bridge, priority=priority, poll_idle=poll_idle, pin_master=pin_master,
+                    overrides=overrides)
     m = result.metrics
     if m:
         err = m.get("timing_error_us") or {}

@@ -691,3 +691,28 @@ def test_cpu_of_a_process_first_seen_at_the_end_mark_counts_from_zero():
     marks = [(10.0, {"master": 1.0, "supervisor": 0.5}), (20.0, {"master": 3.0, "supervisor": 0.6,
                                                                "master-mcap-log": 1.5})]
     assert _task_cpu_percent(marks) == {"master": 20.0, "supervisor": 1.0, "master-mcap-log": 15.0}
+
+
+def test_hil_up_hands_set_overrides_to_every_process(bus_dir, tmp_path):
+    """`hil up --set joints.turnaround=0.002`: the joint processes answer 2 ms after a command's end
+    (300 us without), the rate check uses it, and a bad value is refused before anything starts."""
+    from hil.mcaplog import read_log
+
+    def up(*args):
+        return subprocess.run([sys.executable, "-m", "hil.cli", "up", "--duration", "1", "--task", "line",
+                               "--out", str(tmp_path / "run"), *args], capture_output=True, text=True, timeout=120)
+
+    too_fast = up("--set", "joints.turnaround=0.002")  # 450 msg/s no longer fits the bus
+    assert too_fast.returncode == 2 and "at most 396 msg/s" in too_fast.stderr
+    bad = up("--set", "joints.turnaround=-1")
+    assert bad.returncode == 2 and "joints.turnaround: must be >= 0 (with --set joints.turnaround)" in bad.stderr
+    done = up("--rate", "300", "--set", "joints.turnaround=0.002")
+    assert done.returncode == 0, done.stdout + done.stderr
+    sent, gaps = {}, []
+    for bus, msg in read_log(tmp_path / "run" / "log.mcap").frames:
+        ident = msg.arbitration_id
+        if bus == "arm" and 0x201 <= ident <= 0x207:
+            sent[ident - 0x200] = msg.timestamp
+        elif bus == "arm" and 0x181 <= ident <= 0x187 and ident - 0x180 in sent:
+            gaps.append(msg.timestamp - sent.pop(ident - 0x180))
+    assert len(gaps) > 100 and np.median(gaps) > 0.002  # a command's end to its answer's end

@@ -202,10 +202,12 @@ class Supervisor:
 
 def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, duration: float | None, out: Path,
        startup: float = 1.0, echo=print, bridge: str | None = None, priority: str = "realtime",
-       pin_master: bool = True, ready_timeout: float = 120.0, poll_idle: bool = False) -> UpResult:
+       pin_master: bool = True, ready_timeout: float = 120.0, poll_idle: bool = False,
+       overrides: tuple[str, ...] = ()) -> UpResult:
     """Run the arm; return the exit code and the metrics (also written to out/metrics.json).
 
-    `startup`: seconds from the moment every process is ready (hil.live.startgate) to task time 0,
+    `s` is the scenario as run; `overrides` (`--set SECTION.KEY=VALUE` texts) are handed to every
+    child that loads it, so that they all run the same. `startup`: seconds from the moment every process is ready (hil.live.startgate) to task time 0,
     for the master's boot-up and enable sequence; `ready_timeout`: how long processes may take to be
     ready; `priority` and `poll_idle`: the emulated hardware's scheduling (hil.live.realtime)."""
     codec = arm_codec(s)
@@ -264,7 +266,7 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
                 return UpResult(1, message=f"the bus processes did not open their sockets within {ready_timeout:g} s: "
                                            + "; ".join(f"{b.name}: {b.last_error() or 'no output'}" for b in buses))
             time.sleep(0.01)
-        common = ["--scenario", scenario_arg]
+        common = ["--scenario", scenario_arg, *[arg for item in overrides for arg in ("--set", item)]]
         nodes = [sup.spawn(f"joint{nid}", ["joint", "--id", str(nid), "--plant", plant_name, *common, *hardware,
                                            *(["--sync"] if sync else []), "--channel", "arm"], logdir, gate)
                  for nid in s.joints.node_ids]
