@@ -560,11 +560,11 @@ def log_export(log, fmt, out, buses) -> None:
 
 @main.command()
 @scenario_option
-def show(scenario_name) -> None:
-    """Print a scenario as it was read (after validation)."""
-    import dataclasses
-
-    s = load_scenario(scenario_name)
+@set_option
+@user_errors
+def show(scenario_name, overrides) -> None:
+    """Print a scenario as it was read (after validation and any --set)."""
+    s = load_scenario(scenario_name, parse_overrides(overrides))
     click.echo(json.dumps(dataclasses.asdict(s), indent=2, default=str))
 
 

@@ -120,3 +120,13 @@ def test_cli_out_of_range_numbers_are_refused(args):
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 2 and "Invalid value for '--" in result.output, result.output
     assert "Traceback" not in result.output
+
+
+def test_cli_show_prints_the_scenario_as_run():
+    result = CliRunner().invoke(main, ["show", "--scenario", "paper-robot", "--set", "joints.turnaround=0.0005",
+                                       "--set", 'arm_bus.faults=["error:*:0.1"]'])
+    assert result.exit_code == 0, result.output
+    shown = json.loads(result.output)
+    assert shown["joints"]["turnaround"] == 0.0005 and shown["arm_bus"]["faults"] == ["error:*:0.1"]
+    missing = CliRunner().invoke(main, ["show", "--scenario", "no-such-scenario"])
+    assert missing.exit_code == 2 and "scenario not found" in missing.output and "Traceback" not in missing.output
