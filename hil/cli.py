@@ -224,8 +224,8 @@ def sweep(scenario_name, task, schemes, rates, duration, jobs, out, overrides, f
     rate_list = parse_list(rates, float)
     overrides = parse_overrides(overrides)
     if faults:  # the runs load the scenario themselves: the rules go to them as an override
-        arm_faults = load_scenario(scenario_name, overrides).arm_bus.faults
-        overrides = (*overrides, ("arm_bus", "faults", [*arm_faults, *faults]))
+        arm_faults = with_arm_faults(load_scenario(scenario_name, overrides), faults).arm_bus.faults
+        overrides = (*overrides, ("arm_bus", "faults", arm_faults))
     load_scenario(scenario_name, overrides)
     check_grid(scenario_name, rate_list, overrides)
     specs = sweep_specs(scenario_name, task, scheme_list, rate_list, duration, overrides)

@@ -50,12 +50,15 @@ class BusStats:
 
     def faults_summary(self) -> dict:
         """The injected faults' counts (identifiers as 0x hex keys)."""
-        return {"error_frames": self.error_frames,
-                "errors_per_id": {f"0x{k:03X}": n for k, n in sorted(self.errors_per_id.items())},
-                "dropped": sum(self.dropped_per_id.values()),
-                "dropped_per_id": {f"0x{k:03X}": n for k, n in sorted(self.dropped_per_id.items())},
+        return {"error_frames": self.error_frames, "errors_per_id": hex_counts(self.errors_per_id),
+                "dropped": sum(self.dropped_per_id.values()), "dropped_per_id": hex_counts(self.dropped_per_id),
                 "bus_off": self.bus_off, "lost_bus_off": sum(self.lost_bus_off_per_id.values()),
-                "lost_bus_off_per_id": {f"0x{k:03X}": n for k, n in sorted(self.lost_bus_off_per_id.items())}}
+                "lost_bus_off_per_id": hex_counts(self.lost_bus_off_per_id)}
+
+
+def hex_counts(counts: Counter) -> dict[str, int]:
+    """Counts per identifier with the identifiers as 0x hex keys, in order (for JSON)."""
+    return {f"0x{k:03X}": n for k, n in sorted(counts.items())}
 
 
 class Medium:

@@ -32,7 +32,7 @@ from hil.live.wire import (FILTER, FLAG_EXTENDED, OP_ADD_FILTER, OP_CLEAR_FILTER
                            is_control, matches, own_record, pack, socket_path, unpack, unpack_control)
 from hil.live.realtime import WakeAdvance, freeze_heap, raise_priority, tighten_timer_slack
 from hil.live.startgate import StartError, StartSignal
-from hil.medium import Medium
+from hil.medium import Medium, hex_counts
 from hil.timing import max_frame_bits
 
 
@@ -330,7 +330,7 @@ class BusServer:
         err = np.array(self.errors) * 1e6 if self.errors else np.zeros(1)
         return {"channel": self.channel, "bitrate": self.medium.bitrate, "frames": st.frames, "bits": st.bits,
                 "busy_time_s": st.busy_time, "elapsed_s": elapsed, "bus_load": st.busy_time / elapsed,
-                "per_id": {f"0x{k:03X}": v for k, v in sorted(st.per_id.items())},
+                "per_id": hex_counts(st.per_id),
                 "max_wait_s": st.max_wait, "bridged_in": self.bridged_in, "bridged_out": self.bridged_out,
                 "dropped_deliveries": self.dropped_by_gone_clients + sum(c.dropped for c in self.clients),
                 "bridge_error": self.bridge_error, "wake_advance_us": self.wake_advance.value * 1e6,
