@@ -1,7 +1,7 @@
 """Write the shipped DBC files: ``python -m dbc.generate`` (deterministic output).
 
 The DBC files are the source of truth for every frame layout; this script only saves typing the
-seven identical joint blocks. Identifiers follow CANopen's predefined connection set:
+identical joint blocks (`hil init` writes one for any arm with `arm_dbc(node_ids, ...)`). Identifiers follow CANopen's predefined connection set:
 NMT 0x000, SYNC 0x080, EMCY 0x080+id, TPDO1 0x180+id, RPDO1 0x200+id, heartbeat 0x700+id.
 Joint PDOs are laid out like a CiA 402 drive in profile velocity mode:
 RPDO1 = controlword (0x6040) + target velocity (0x60FF);
@@ -10,6 +10,7 @@ TPDO1 = statusword (0x6041) + position actual (0x6064) + velocity actual (0x606C
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 HERE = Path(__file__).parent
@@ -40,8 +41,20 @@ def _sig(name, start, length, signed, factor, offset, lo, hi, unit, receivers):
             f'"{unit}" {receivers}')
 
 
-def arm_dbc() -> str:
-    joints = [f"Joint{i}" for i in JOINT_IDS]
+def velocity_range(max_velocity: float) -> float:
+    """The command signal's range (rad/s or m/s): 3.2 as shipped, or the joints' velocity limit with
+    10% margin, rounded up to 0.1."""
+    return max(3.2, math.ceil(max_velocity * 11.0) / 10.0)
+
+
+def arm_dbc(joint_ids=JOINT_IDS, command_range: float = 3.2) -> str:
+    """The arm bus for joints with these node ids; the command's velocity signal carries
+    +-`command_range` (see `velocity_range`), and so does the actual velocity's (its 16 bits at
+    1e-4 rad/s hold +-3.2767, at 1e-3 +-32.767)."""
+    joint_ids = list(joint_ids)
+    actual_scale = 1e-4 if command_range <= 3.2767 else 1e-3
+    actual_range = 32767 * actual_scale
+    joints = [f"Joint{i}" for i in joint_ids]
     out = [HEADER.format(nodes=" ".join(["Master", *joints]))]
     comments = []
     values = []
@@ -54,18 +67,19 @@ def arm_dbc() -> str:
     out.append(f"BO_ {0x080} SYNC: 0 Master")
     comments.append(f'CM_ BO_ {0x080} "CANopen SYNC: joints in synchronous mode apply latched commands";')
     out.append("")
-    for i in JOINT_IDS:
+    for i in joint_ids:
         node = f"Joint{i}"
         out.append(f"BO_ {0x200 + i} RPDO1_J{i}: 6 Master")
         out.append(_sig("Controlword", 0, 16, False, 1, 0, 0, 65535, "", node))
-        out.append(_sig("TargetVelocity", 16, 32, True, 1e-6, 0, -3.2, 3.2, "rad/s", node))
+        out.append(_sig("TargetVelocity", 16, 32, True, 1e-6, 0, -command_range, command_range, "rad/s", node))
         comments.append(f'CM_ BO_ {0x200 + i} "Joint {i} command: CiA 402 controlword 0x6040 and '
                         f'target velocity 0x60FF";')
         out.append("")
         out.append(f"BO_ {0x180 + i} TPDO1_J{i}: 8 {node}")
         out.append(_sig("Statusword", 0, 16, False, 1, 0, 0, 65535, "", "Master"))
         out.append(_sig("PositionActual", 16, 32, True, 1e-6, 0, -2147.483648, 2147.483647, "rad", "Master"))
-        out.append(_sig("VelocityActual", 48, 16, True, 1e-4, 0, -3.2768, 3.2767, "rad/s", "Master"))
+        out.append(_sig("VelocityActual", 48, 16, True, actual_scale, 0, -actual_range - actual_scale, actual_range,
+                        "rad/s", "Master"))
         comments.append(f'CM_ BO_ {0x180 + i} "Joint {i} state: statusword 0x6041, position actual '
                         f'0x6064, velocity actual 0x606C";')
         out.append("")

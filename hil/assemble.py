@@ -10,7 +10,7 @@ import numpy as np
 from firmware_emu.joint import JointConfig, JointNode
 from firmware_emu.sensor import SensorConfig, SensorNode
 from firmware_emu.world import Surface
-from hil.kinematics import ArmModel, KinematicsError
+from hil.kinematics import ArmModel, KinematicsError, condition_number, manipulability
 from hil.plant import PlantState
 from hil.protocol import ArmCodec, ArmMapping, ProtocolError, SensorCodec
 from hil.scenario import Scenario, ScenarioError
@@ -19,7 +19,7 @@ from master.control import ControlLaw, Gains
 from master.estimator import FrameEstimator, IdealEstimator
 from master.node import MasterConfig, MasterNode
 from master.schedulers import make_scheduler
-from master.tasks import TASKS, Task
+from master.tasks import TASKS, Task, task_support
 
 
 class RateError(ValueError):
@@ -27,29 +27,81 @@ class RateError(ValueError):
 
 
 def arm_model(s: Scenario) -> ArmModel:
-    return _arm_model(str(s.urdf_path()), s.arm.tool_frame, s.arm.shoulder_frame, s.arm.elbow_frame,
-                      s.arm.wrist_frame, tuple(s.arm.orientation_reference_rpy), tuple(s.arm.elbow_reference))
+    """The scenario's arm, checked against the scenario: one node id and one q_seed value per
+    actuated joint, task.start in the task space, position limits; ScenarioError naming the key."""
+    a = s.arm
+    try:
+        arm = _arm_model(str(s.urdf_path()), a.tool_frame, a.shoulder_frame, a.elbow_frame, a.wrist_frame,
+                         tuple(a.orientation_reference_rpy), tuple(a.elbow_reference), s.task.space,
+                         tuple(a.joints), tuple(sorted(a.locked.items())))
+    except KinematicsError as exc:
+        raise ScenarioError(f"{s.path}: {exc.key}: {exc}") from exc
+    n, names = arm.n, ", ".join(arm.joint_names)
+
+    def need(cond: bool, key: str, what: str) -> None:
+        if not cond:
+            raise ScenarioError(f"{s.path}: {key}: {what}")
+
+    need(len(s.joints.node_ids) == n, "joints.node_ids", f"needs one node id per actuated joint: {n} ({names}), "
+         f"got {len(s.joints.node_ids)}")
+    need(len(a.q_seed) == n, "arm.q_seed", f"needs {n} values, one per actuated joint ({names})")
+    need(len(s.task.start) == arm.m, "task.start",
+         f"needs {arm.m} task coordinates ({s.task.space}: {', '.join(arm.coordinates)}), got {len(s.task.start)}")
+    need(not s.joints.position_limits or len(s.joints.position_limits) == n, "joints.position_limits",
+         f"needs one [lower, upper] per actuated joint ({n})")
+    return arm
 
 
 @lru_cache(maxsize=8)
-def _arm_model(urdf, tool, shoulder, elbow, wrist, rpy, elbow_ref) -> ArmModel:
-    return ArmModel(urdf, tool, shoulder, elbow, wrist, rpy, elbow_ref)
+def _arm_model(urdf, tool, shoulder, elbow, wrist, rpy, elbow_ref, space, joints, locked) -> ArmModel:
+    return ArmModel(urdf, tool, shoulder, elbow, wrist, rpy, elbow_ref, space, joints, locked)
 
 
-def make_task(s: Scenario, name: str) -> Task:
+def position_limits(s: Scenario, arm: ArmModel) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) of every joint: the scenario's joints.position_limits, else the URDF's."""
+    if s.joints.position_limits:
+        limits = np.array(s.joints.position_limits, dtype=float)
+        return limits[:, 0], limits[:, 1]
+    return arm.lower.copy(), arm.upper.copy()
+
+
+def joint_unit(arm: ArmModel) -> str:
+    if arm.prismatic.all():
+        return "m"
+    return "rad|m" if arm.prismatic.any() else "rad"
+
+
+def make_task(s: Scenario, name: str, arm: ArmModel | None = None) -> Task:
     if name not in TASKS:
         raise ValueError(f"unknown task {name!r}; choose from {', '.join(TASKS)}")
+    arm = arm or arm_model(s)
+    why_not = task_support(s.task.space, name)
+    if why_not:
+        raise ScenarioError(f"{s.path}: task.space: {why_not} (task {name!r} in space {s.task.space!r})")
     t = s.task
+    joint_space = s.task.space == "joint"
     return Task(name=name, start=tuple(t.start), line_length=t.line_length, line_time=t.line_time,
                 osc_amplitude=t.osc_amplitude if name == "osc" else 0.0, osc_omega=t.osc_omega,
-                force_target=t.force_target if name == "force" else 0.0)
+                force_target=t.force_target if name == "force" else 0.0, space=s.task.space,
+                unit=joint_unit(arm) if joint_space else "m",
+                line_axes=tuple(range(arm.n)) if joint_space else (1,),
+                osc_axis=arm.n - 1 if joint_space else 5)
 
 
 def start_configuration(s: Scenario, arm: ArmModel) -> np.ndarray:
+    """The joint configuration at task.start (inverse kinematics from arm.q_seed), inside the joints'
+    position limits."""
     try:
-        return arm.inverse(np.array(s.task.start), np.array(s.arm.q_seed))
+        q0 = arm.inverse(np.array(s.task.start), np.array(s.arm.q_seed))
     except KinematicsError as exc:
         raise ScenarioError(f"{s.path}: task.start: unreachable from arm.q_seed ({exc})") from exc
+    lower, upper = position_limits(s, arm)
+    outside = [f"{arm.joint_names[i]} at {q0[i]:.4g} (limits [{lower[i]:.4g}, {upper[i]:.4g}])"
+               for i in range(arm.n) if not lower[i] <= q0[i] <= upper[i]]
+    if outside:
+        raise ScenarioError(f"{s.path}: task.start: the start configuration is outside the joints' position limits: "
+                            f"{'; '.join(outside)} (`hil init` finds a start pose inside them)")
+    return q0
 
 
 def surface(s: Scenario) -> Surface:
@@ -59,11 +111,20 @@ def surface(s: Scenario) -> Surface:
 
 
 def arm_codec(s: Scenario) -> ArmCodec:
+    """The arm bus codec, checked against the joints: the command's velocity signal carries
+    joints.max_velocity (a command the firmware accepts must be encodable)."""
     base = s.path.parent if s.path else None
     try:
-        return ArmCodec(s.joints.node_ids, ArmMapping.from_dict(s.protocol), base=base)
+        codec = ArmCodec(s.joints.node_ids, ArmMapping.from_dict(s.protocol), base=base)
     except ProtocolError as exc:
         raise ScenarioError(f"{s.path}: protocol: {exc}") from exc
+    lo, hi = codec.command_velocity_range()
+    v = s.joints.max_velocity
+    if not (lo <= -v and v <= hi):
+        raise ScenarioError(f"{s.path}: joints.max_velocity: {v:g} is more than the DBC's command signal "
+                            f"({codec.mapping.command_message}.{codec.mapping.command_velocity}) carries "
+                            f"([{lo:g}, {hi:g}]); lower it, or widen the signal in the DBC")
+    return codec
 
 
 def sensor_codec(s: Scenario) -> SensorCodec:
@@ -80,7 +141,32 @@ def bus_capacity(s: Scenario, codec: ArmCodec) -> float:
         slot += s.joints.turnaround + max_frame_bits(lengths["state"]) / bitrate
     hb_frames_per_s = len(s.joints.node_ids) / s.joints.heartbeat_period + 1 / s.master.heartbeat_period
     hb_share = hb_frames_per_s * max_frame_bits(1) / bitrate
-    return (1.0 - hb_share) / slot
+    return max(0.0, 1.0 - hb_share) / slot
+
+
+def check_sensor_rate(s: Scenario, scodec: SensorCodec) -> None:
+    """The sensor bus must carry sensor.rate force frames a second and the heartbeat."""
+    bitrate = s.sensor_bus.bitrate
+    load = (s.sensor.rate * max_frame_bits(scodec.force_length()) + max_frame_bits(1) / s.sensor.heartbeat_period) / bitrate
+    if load > 1.0:
+        raise ScenarioError(f"{s.path}: sensor.rate: {s.sensor.rate:g} force frames/s need {load:.0%} of the "
+                            f"sensor bus at {bitrate} bit/s: at most 100%")
+
+
+def check_scenario(s: Scenario) -> None:
+    """Everything a run checks before it starts, without running: the arm (URDF, joints, frames),
+    the message set, the start pose and its limits, the sensor bus (`hil show` runs this)."""
+    arm = arm_model(s)
+    arm_codec(s)
+    check_sensor_rate(s, sensor_codec(s))
+    start_configuration(s, arm)
+
+
+def start_pose_quality(s: Scenario, arm: ArmModel, q0: np.ndarray) -> dict:
+    """Conditioning of the task Jacobian at the start pose (for `hil init` and `hil show`)."""
+    jac = arm.jacobian(q0)[1]
+    return {"manipulability": manipulability(jac) if arm.m <= arm.n else float("nan"),
+            "condition_number": condition_number(jac)}
 
 
 def check_rate(s: Scenario, codec: ArmCodec, rate: float) -> None:
@@ -128,8 +214,9 @@ def make_master(s: Scenario, task: Task, scheme: str, rate: float, duration: flo
     """The master; it reads the plant truth only with `master.state = "ideal"` and a plant given."""
     scheduler = make_scheduler(scheme, len(s.joints.node_ids))
     m, j = s.master, s.joints
-    law = ControlLaw(arm, task, Gains(a=m.a, kp=m.kp, ki=m.ki, integral_limit=m.integral_limit),
-                     np.full(len(q0), j.max_velocity))
+    law = ControlLaw(arm, task, Gains(a=m.a, kp=m.kp, ki=m.ki, integral_limit=m.integral_limit, damping=m.damping,
+                                      null_gain=m.null_gain),
+                     np.full(len(q0), j.max_velocity), q_rest=q0)
     estimator = (IdealEstimator(plant) if m.state == "ideal" and plant is not None
                  else FrameEstimator(q0, j.acceleration))
     config = MasterConfig(rate=rate, duration=s.task.duration if duration is None else duration,
@@ -145,12 +232,14 @@ def build_nodes(s: Scenario, task_name: str, scheme: str, rate: float, duration:
     """All nodes of an arm for the simulator, sharing one in-memory plant store (keeping every
     published segment with `history`). Without `with_sensor` the F/T sensor node is left out: its
     bus is separate from the arm bus, so a task that does not read the force runs the same without it."""
-    task = make_task(s, task_name)
+    arm = arm_model(s)
+    task = make_task(s, task_name, arm)
     sync_mode = make_scheduler(scheme, len(s.joints.node_ids)).synchronized
     codec = arm_codec(s)
     check_rate(s, codec, rate)
     scodec = sensor_codec(s)
-    arm = arm_model(s)
+    if with_sensor:
+        check_sensor_rate(s, scodec)
     q0 = start_configuration(s, arm)
     plant = PlantState(len(q0), history=history)
     joints = [make_joint(s, i, codec, plant, sync_mode, q0) for i in range(len(q0))]

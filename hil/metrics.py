@@ -1,8 +1,9 @@
 """Task metrics from the true state of the arm, sampled at a fixed period.
 
-- free motion (line, osc): the task error e = p_d - p over all 7 task coordinates with W = I, as in
+- free motion (line, osc): the task error e = p_d - p over all task coordinates with W = I, as in
   the paper's cost (eq. 3): metres for x, y, z and radians for the angles, unweighted. RMSD is
-  sqrt(mean(|e|^2)), reported in "m"; position-only and orientation-only RMSDs come with it.
+  sqrt(mean(|e|^2)), reported in "m" (in joint space: "rad" or, with prismatic joints, "rad|m");
+  position-only, orientation-only and elbow RMSDs come with it where the task space has them.
 - force: RMSD of F_d - F, F the true contact force, in "N".
 """
 
@@ -23,14 +24,14 @@ def sample_times(end: float, period: float) -> np.ndarray:
 
 
 def truth_series(arm: ArmModel, task: Task, world: Surface, t: np.ndarray, q: np.ndarray) -> dict[str, np.ndarray]:
-    """The task-space truth at sample times `t` from the true joint positions `q` (N, 7): task
+    """The task-space truth at sample times `t` from the true joint positions `q` (N, n): task
     coordinates `p`, task error `err` = p_d - p (angles wrapped) and the true contact `force`
     (zero outside the force task); all computed at once, after the run."""
     t = np.asarray(t, dtype=float)
     q = np.asarray(q, dtype=float).reshape(-1, arm.n)
     p = arm.task_many(q)
     err = task.reference_many(t) - p
-    err[:, 3:7] = wrap_angle(err[:, 3:7])
+    err[:, arm.angles] = wrap_angle(err[:, arm.angles])
     force = world.force_many(t, p[:, 2]) if task.is_force else np.zeros(len(t))
     return {"t": t, "p": p, "err": err, "force": force}
 
@@ -48,11 +49,14 @@ def rmsd(task: Task, rec: dict[str, np.ndarray], settle: float = 0.0) -> dict[st
     the error has settled after a disturbance)."""
     everything = rec["t"] >= 0.0
     err = rec["err"]
-    out = {"unit": "N" if task.is_force else "m", "rmsd": _rmsd(task, rec, everything)}
-    if len(err):
-        out.update(rmsd_position_m=float(np.sqrt(np.mean(np.sum(err[:, :3] ** 2, axis=1)))),
-                   rmsd_orientation_rad=float(np.sqrt(np.mean(np.sum(err[:, 3:6] ** 2, axis=1)))),
-                   rmsd_elbow_rad=float(np.sqrt(np.mean(err[:, 6] ** 2))))
+    unit = "N" if task.is_force else task.unit
+    out = {"unit": unit, "rmsd": _rmsd(task, rec, everything)}
+    if len(err) and task.space != "joint":
+        out["rmsd_position_m"] = float(np.sqrt(np.mean(np.sum(err[:, :3] ** 2, axis=1))))
+        if err.shape[1] >= 6:
+            out["rmsd_orientation_rad"] = float(np.sqrt(np.mean(np.sum(err[:, 3:6] ** 2, axis=1))))
+        if err.shape[1] >= 7:
+            out["rmsd_elbow_rad"] = float(np.sqrt(np.mean(err[:, 6] ** 2)))
     if settle > 0:
         out["rmsd_settled"] = _rmsd(task, rec, rec["t"] >= settle)
         out["settled_from_s"] = settle

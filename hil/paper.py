@@ -58,9 +58,10 @@ def reproduce(scenario_name: str, out: Path, rates=None, duration: float | None 
     e_450 = next((r for r in fig_rows if r["rate"] == FIG7_RATE and r["scheme"] == "E"), None)
     if e_450 is not None:
         t_grid = np.round(np.arange(FIG7_WINDOW[0], FIG7_WINDOW[1] + 1e-9, 0.005), 6)
-        shares = figures.relative_rates(e_450["_choices"], 7, t_grid, window=0.1)
+        n = len(s.joints.node_ids)
+        shares = figures.relative_rates(e_450["_choices"], n, t_grid, window=0.1)
         figures.joint_rates(t_grid, shares, FIG7_RATE, out / "fig7_joint_rates.png", steps=steps)
-        _write_columns(out / "fig7_joint_rates.csv", "t", t_grid, {f"joint{j + 1}": shares[:, j] for j in range(7)})
+        _write_columns(out / "fig7_joint_rates.csv", "t", t_grid, {f"joint{j + 1}": shares[:, j] for j in range(n)})
         fig7 = _fig7_summary(t_grid, shares, steps)
 
     summary = _summary(public, limits, s, fig7)

@@ -82,13 +82,27 @@ def _parse_dbc(path: str, mtime_ns: int, size: int) -> cantools.database.can.Dat
     """One parse per file version and process (a sweep builds an arm per run; the codecs only read
     the database)."""
     try:
-        return cantools.database.load_file(path, database_format="dbc")
+        db = cantools.database.load_file(path, database_format="dbc")
     except Exception as exc:  # cantools raises several types for bad files
         raise ProtocolError(f"{path}: not a valid DBC file: {exc}") from exc
+    seen: dict[tuple[int, bool], str] = {}
+    for msg in db.messages:
+        if msg.length > 8:
+            raise ProtocolError(f"{path}: message {msg.name!r} has {msg.length} data bytes: classical CAN "
+                                "carries at most 8")
+        key = (msg.frame_id, msg.is_extended_frame)
+        if key in seen:
+            raise ProtocolError(f"{path}: messages {seen[key]!r} and {msg.name!r} have the same identifier "
+                                f"0x{msg.frame_id:X}")
+        seen[key] = msg.name
+    return db
 
 
 def _message(db, template: str, node_id: int | None = None):
-    name = template.format(id=node_id) if node_id is not None else template
+    try:
+        name = template.format(id=node_id) if node_id is not None else template
+    except (KeyError, IndexError, ValueError) as exc:
+        raise ProtocolError(f"message name {template!r}: the only placeholder is {{id}} ({exc!r})") from None
     try:
         return db.get_message_by_name(name)
     except KeyError:
@@ -143,13 +157,17 @@ class ArmCodec:
             _check_signals(msg, m.heartbeat_state)
         # identifier -> (kind, joint index, cantools message)
         self._by_id: dict[int, tuple[str, int, object]] = {}
-        for kind, msgs in (("command", self._command), ("state", self._state), ("emcy", self._emcy),
-                           ("heartbeat", self._heartbeat)):
-            for index, msg in enumerate(msgs):
-                self._by_id[msg.frame_id] = (kind, index, msg)
-        self._by_id[self._master_hb.frame_id] = ("master_heartbeat", -1, self._master_hb)
-        self._by_id[self._sync.frame_id] = ("sync", -1, self._sync)
-        self._by_id[self._nmt.frame_id] = ("nmt", -1, self._nmt)
+        roles = [(kind, index, msg) for kind, msgs in (("command", self._command), ("state", self._state),
+                                                      ("emcy", self._emcy), ("heartbeat", self._heartbeat))
+                 for index, msg in enumerate(msgs)]
+        roles += [("master_heartbeat", -1, self._master_hb), ("sync", -1, self._sync), ("nmt", -1, self._nmt)]
+        for kind, index, msg in roles:
+            if msg.frame_id in self._by_id:
+                other = self._by_id[msg.frame_id]
+                raise ProtocolError(f"message {msg.name!r} (0x{msg.frame_id:X}) serves two roles: {other[0]} "
+                                    f"{other[1] + 1 if other[1] >= 0 else ''} and {kind} "
+                                    f"{index + 1 if index >= 0 else ''} (a message name without {{id}}?)")
+            self._by_id[msg.frame_id] = (kind, index, msg)
         # (position range, velocity range) of each joint's state frame
         self._state_ranges = [(encodable_range(msg.get_signal_by_name(m.state_position)),
                                encodable_range(msg.get_signal_by_name(m.state_velocity))) for msg in self._state]
@@ -239,6 +257,11 @@ class ArmCodec:
     def heartbeat_state(self, values: dict) -> int:
         return int(values[self.mapping.heartbeat_state])
 
+    def command_velocity_range(self) -> tuple[float, float]:
+        """The velocities (rad/s) the command frames' velocity signal can carry (every joint's)."""
+        ranges = [encodable_range(msg.get_signal_by_name(self.mapping.command_velocity)) for msg in self._command]
+        return max(r[0] for r in ranges), min(r[1] for r in ranges)
+
     def frame_lengths(self) -> dict[str, int]:
         """Data lengths of the command, state and sync frames (for bus capacity planning)."""
         return {"command": self._command[0].length, "state": self._state[0].length, "sync": self._sync.length}
@@ -266,6 +289,9 @@ class SensorCodec:
         # every value is clamped to its signal's range: skip cantools' range check (hot path)
         return can.Message(arbitration_id=self._force.frame_id, data=self._force.encode(values, strict=False),
                            is_extended_id=False, channel=self.channel)
+
+    def force_length(self) -> int:
+        return self._force.length
 
     def heartbeat(self, state: int) -> can.Message:
         return can.Message(arbitration_id=self._hb.frame_id, data=self._hb.encode({self._hb.signals[0].name: state}),

@@ -119,10 +119,10 @@ def write_outputs(result: SimResult, out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(result.metrics, indent=2, sort_keys=True) + "\n")
     ser = result.series
+    names = result.nodes.arm.coordinates  # the task space's coordinates (x, y, z, ... or q1..qn)
     with open(out / "timeseries.csv", "w", newline="") as fh:
         w = csv.writer(fh, lineterminator="\n")
-        w.writerow(["t", "x", "y", "z", "alpha", "beta", "gamma", "phi",
-                    "err_x", "err_y", "err_z", "err_alpha", "err_beta", "err_gamma", "err_phi", "force"])
+        w.writerow(["t", *names, *(f"err_{c}" for c in names), "force"])
         for t, p, e, f in zip(ser["t"], ser["p"], ser["err"], ser["force"]):
             w.writerow([_g(t), *map(_g, p), *map(_g, e), _g(f)])
     with open(out / "choices.csv", "w", newline="") as fh:

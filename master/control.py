@@ -2,7 +2,15 @@
 
     v_d = a (p_d - p) + dp_d/dt                     (eq. 12, W = I)
     v_dz = -(k_P F_e + k_I integral F_e),  F_e = F_d - F   (eq. 15, force task)
-    u = J(theta)^-1 v_d
+    u = J(theta)^-1 v_d                              (J square: m = n, as in the paper)
+
+Where J is not square (hil.kinematics task spaces other than the arm's own size), u is the damped
+least-squares solution u = J^T (J J^T + lambda^2 I)^-1 v_d (Wampler; Nakamura and Hanafusa): the
+exact least-squares one far from singularities, bounded near them. On a redundant arm (n > m) the
+motion that leaves p unchanged is used to hold the joints near the start pose q_rest:
+u += (I - J^+ J) k_null (q_rest - q), J^+ the same damped pseudo-inverse, so the elbow does not
+drift over a run (and the schedulers, which see only u and J, are unchanged). The square case keeps
+the exact solve, so the paper's results do not move.
 
 Sign of eq. 15: the tool presses down on a surface below it and F is the (positive) contact force,
 so more force needs motion in -z; the paper writes the law for the velocity into the surface.
@@ -27,20 +35,26 @@ class Gains:
     kp: float = 0.002  # (m/s)/N, eq. 15
     ki: float = 0.01  # (m/s)/(N s), eq. 15
     integral_limit: float = 50.0  # N s, anti-windup bound on the force error integral
+    damping: float = 0.01  # lambda of the damped least-squares inverse (J not square)
+    null_gain: float = 1.0  # 1/s, pull of the redundant motion toward the start pose (n > m)
 
 
 class ControlLaw:
-    def __init__(self, arm: ArmModel, task: Task, gains: Gains, max_velocity: np.ndarray) -> None:
+    def __init__(self, arm: ArmModel, task: Task, gains: Gains, max_velocity: np.ndarray,
+                 q_rest: np.ndarray | None = None) -> None:
         self.arm = arm
         self.task = task
         self.gains = gains
         self.max_velocity = np.asarray(max_velocity, dtype=float)
+        self.q_rest = None if q_rest is None else np.asarray(q_rest, dtype=float)
+        self.square = arm.m == arm.n
         self.last_error = 0.0  # |p_d - p| of the last call, z left out in the force task (for logs)
 
     def desired_task_velocity(self, t: float, p: np.ndarray, force: float, integral: float) -> np.ndarray:
         p_d, dp_d = self.task.reference(t)
         err = p_d - p
-        err[3:7] = wrap_angle(err[3:7])
+        angles = self.arm.angles
+        err[angles] = wrap_angle(err[angles])
         v_d = self.gains.a * err + dp_d
         if self.task.is_force:
             err[2] = 0.0
@@ -54,10 +68,25 @@ class ControlLaw:
                  integral: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """(u, J): joint velocity command and the Jacobian it was computed with."""
         p, jac = self.arm.jacobian(q)
-        # LU with partial pivoting (Eigen's, as LAPACK's gesv; a third of numpy.linalg.solve's call
-        # cost): a singular J gives a non-finite u, which the master turns into a stop with a fault
-        u = eigenpy.PartialPivLU(jac).solve(self.desired_task_velocity(t, p, force, integral))
+        v_d = self.desired_task_velocity(t, p, force, integral)
+        if self.square:
+            # LU with partial pivoting (Eigen's, as LAPACK's gesv; a third of numpy.linalg.solve's call
+            # cost): a singular J gives a non-finite u, which the master turns into a stop with a fault
+            u = eigenpy.PartialPivLU(jac).solve(v_d)
+        else:
+            u = self.damped_least_squares(q, jac, v_d)
         ratio = (np.abs(u) / self.max_velocity).max()
         if ratio > 1.0:
             u = u / ratio
         return u, jac
+
+    def damped_least_squares(self, q: np.ndarray, jac: np.ndarray, v_d: np.ndarray) -> np.ndarray:
+        """u = J^+ v_d with J^+ = J^T (J J^T + lambda^2 I)^-1, plus the null-space pull toward q_rest
+        on a redundant arm (see the module's doc)."""
+        damped = jac @ jac.T
+        damped[np.diag_indices_from(damped)] += self.gains.damping ** 2
+        pinv = jac.T @ np.linalg.inv(damped)
+        u = pinv @ v_d
+        if self.arm.n > self.arm.m and self.q_rest is not None and self.gains.null_gain:
+            u += (np.eye(self.arm.n) - pinv @ jac) @ (self.gains.null_gain * (self.q_rest - np.asarray(q)))
+        return u

@@ -6,6 +6,10 @@
          that would hide the differences between the schemes.
 - osc:   the line plus gamma_d = gamma0 + A sin(omega t) (eq. 14: gamma0 = 0.05, A = 0.005, omega = 20).
 - force: the line, with z replaced by force control against the surface (eq. 15).
+
+In the other task spaces (hil.kinematics.SPACES): ``pose`` has all three; ``position`` has line and
+force (no orientation to oscillate); ``joint`` moves every joint by L along the same profile (line)
+and oscillates the last joint (osc), and has no force task (no z to control). `task_support` says so.
 """
 
 from __future__ import annotations
@@ -18,15 +22,28 @@ import numpy as np
 TASKS = ("line", "osc", "force")
 
 
+def task_support(space: str, task: str) -> str | None:
+    """Why `task` is not defined in `space`, or None where it is."""
+    if task == "osc" and space == "position":
+        return "the osc task oscillates the tool's orientation, which the position space does not hold"
+    if task == "force" and space == "joint":
+        return "the force task controls the tool's z against the surface, which the joint space does not hold"
+    return None
+
+
 @dataclass(frozen=True)
 class Task:
     name: str
-    start: tuple[float, ...]  # p_d(0): x, y, z, alpha, beta, gamma, phi
+    start: tuple[float, ...]  # p_d(0) in the task space (pose+elbow: x, y, z, alpha, beta, gamma, phi)
     line_length: float = 0.2  # m along +y
     line_time: float = 5.0  # s
     osc_amplitude: float = 0.0  # rad, on gamma
     osc_omega: float = 20.0  # rad/s
     force_target: float = 0.0  # N (force task only)
+    space: str = "pose+elbow"  # hil.kinematics.SPACES
+    unit: str = "m"  # of the free-motion error: m, or in joint space rad (m for prismatic joints, rad|m mixed)
+    line_axes: tuple[int, ...] = (1,)  # the coordinates the line moves (y; joint space: all)
+    osc_axis: int = 5  # the coordinate that oscillates (gamma; joint space: the last joint)
 
     @property
     def is_force(self) -> bool:
@@ -34,23 +51,25 @@ class Task:
 
     def reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         p = np.array(self.start, dtype=float)
-        dp = np.zeros(7)
+        dp = np.zeros(len(p))
         tau = min(max(t, 0.0), self.line_time)
         w = math.pi / self.line_time
-        p[1] += 0.5 * self.line_length * (1.0 - math.cos(w * tau))
+        axes = list(self.line_axes)
+        p[axes] += 0.5 * self.line_length * (1.0 - math.cos(w * tau))
         if 0.0 < t < self.line_time:
-            dp[1] = 0.5 * self.line_length * w * math.sin(w * t)
+            dp[axes] = 0.5 * self.line_length * w * math.sin(w * t)
         if self.osc_amplitude:
-            p[5] += self.osc_amplitude * math.sin(self.osc_omega * t)
-            dp[5] = self.osc_amplitude * self.osc_omega * math.cos(self.osc_omega * t)
+            k = self.osc_axis
+            p[k] += self.osc_amplitude * math.sin(self.osc_omega * t)
+            dp[k] = self.osc_amplitude * self.osc_omega * math.cos(self.osc_omega * t)
         return p, dp
 
     def reference_many(self, t: np.ndarray) -> np.ndarray:
-        """p_d at many times at once, (N, 7): the same as `reference(t)[0]`, vectorised."""
+        """p_d at many times at once, (N, m): the same as `reference(t)[0]`, vectorised."""
         t = np.asarray(t, dtype=float)
         p = np.tile(np.array(self.start, dtype=float), (len(t), 1))
         tau = np.clip(t, 0.0, self.line_time)
-        p[:, 1] += 0.5 * self.line_length * (1.0 - np.cos(math.pi / self.line_time * tau))
+        p[:, list(self.line_axes)] += (0.5 * self.line_length * (1.0 - np.cos(math.pi / self.line_time * tau)))[:, None]
         if self.osc_amplitude:
-            p[:, 5] += self.osc_amplitude * np.sin(self.osc_omega * t)
+            p[:, self.osc_axis] += self.osc_amplitude * np.sin(self.osc_omega * t)
         return p

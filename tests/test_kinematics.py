@@ -66,7 +66,7 @@ def test_another_seven_joint_urdf_loads_the_same_way(tmp_path):
 def test_wrong_arms_are_refused(tmp_path):
     six = tmp_path / "six.urdf"
     six.write_text(urdf_from_dh("six", [r for r in PAPER_ARM_DH if r != PAPER_ARM_DH[8]]))
-    with pytest.raises(KinematicsError, match="7 revolute joints"):
+    with pytest.raises(KinematicsError, match=r"pose\+elbow needs at least 7 joints"):
         ArmModel(six)
     with pytest.raises(KinematicsError, match="no frame named"):
         ArmModel(SHIPPED, tool_frame="gripper")

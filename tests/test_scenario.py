@@ -6,6 +6,7 @@ import pytest
 from click.testing import CliRunner
 
 from hil import scenario
+from hil.assemble import check_scenario
 from hil.cli import main
 from hil.scenario import ScenarioError
 
@@ -49,7 +50,7 @@ def test_bad_values_name_file_and_key(tmp_path, edit, key):
     assert edit[0] in text
     path = write(tmp_path, text.replace(edit[0], edit[1], 1))
     with pytest.raises(ScenarioError) as err:
-        scenario.load(path)
+        check_scenario(scenario.load(path))  # what every command checks before it starts
     assert str(path) in str(err.value) and key in str(err.value)
 
 
@@ -102,8 +103,9 @@ def test_cli_set_overrides_are_checked():
     for bad, text in (("master.kpp=1", "--set master.kpp: unknown key"),
                       ("master.kp=\"x\"", "--set master.kp: expected a number"),
                       ("nosuch.kp=1", "no section"),
-                      ("master.max_catch_up=-1", "master.max_catch_up: must be >= 0 (with --set master.max_catch_up)"),
-                      ("joints.acceleration=0", "joints.acceleration: must be > 0")):
+                      ("master.max_catch_up=-1",
+                       "master.max_catch_up: -1.0 is out of range (must be >= 0 and <= 10 s) (with --set master.max_catch_up)"),
+                      ("joints.acceleration=0", "joints.acceleration: 0.0 is out of range (must be > 0")):
         result = CliRunner().invoke(main, ["sim", "--set", bad, "--duration", "0.2"])
         assert result.exit_code == 2 and text in result.output, result.output
 

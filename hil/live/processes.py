@@ -106,7 +106,7 @@ def run_sensor(s: Scenario, bus: BusArgs, epoch: float | StartSignal, plant_name
     print(f"sensor: {raise_priority('device', priority, poll_idle)}", flush=True)
     scodec = sensor_codec(s)
     arm = arm_model(s)
-    plant = _plant(plant_name, 7)
+    plant = _plant(plant_name, len(s.joints.node_ids))
     if isinstance(plant, PlantState):
         raise LiveError("the sensor emulator needs the joints' plant state: give --plant (hil up does)")
     epoch = task_epoch(epoch)  # the joints start with it
