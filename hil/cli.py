@@ -67,7 +67,7 @@ def user_errors(fn):
 
 def parse_overrides(items) -> tuple:
     """--set section.key=value -> ((section, key, value), ...), values as TOML scalars."""
-    import tomllib
+    from hil.scenario import tomllib
 
     out = []
     for item in items:
@@ -83,9 +83,14 @@ def parse_overrides(items) -> tuple:
 
 
 def load_scenario(name: str, overrides=()):
+    """The scenario with its overrides, checked as a run would check it (arm, DBC, start pose) before
+    any work starts."""
+    from hil.assemble import check_scenario
     from hil.sweep import apply_overrides
 
-    return apply_overrides(scenarios.load(name), overrides)
+    s = apply_overrides(scenarios.load(name), overrides)
+    check_scenario(s)
+    return s
 
 
 scenario_option = click.option("--scenario", "scenario_name", default="paper-sim", show_default=True,
@@ -439,7 +444,7 @@ def master_cmd(scenario_name, task, scheme, rate, duration, interface, channel, 
 @user_errors
 def up(scenario_name, task, scheme, rate, duration, startup, out, bridge, priority, poll_idle,
        pin_master, overrides, faults) -> None:
-    """Run the emulated arm: buses, 7 joints, the sensor and the master, each its own process."""
+    """Run the emulated arm: buses, one process per joint, the sensor and the master, each its own process."""
     from hil.live.up import up as run_up
 
     s = with_arm_faults(load_scenario(scenario_name, parse_overrides(overrides)), faults)
@@ -556,6 +561,56 @@ def log_export(log, fmt, out, buses) -> None:
                 writer.on_message_received(msg)
                 count += 1
     click.echo(f"wrote {count} frames to {out}")
+
+
+def _parse_locks(ctx, param, items):
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not name.strip() or not math.isfinite(out.get(name.strip(), math.nan)):
+            raise click.BadParameter(f"expected JOINT=VALUE (a number, rad or m), got {item!r}")
+    return out
+
+
+@main.command("init")
+@click.option("--urdf", type=click.Path(dir_okay=False, path_type=Path), required=True, help="URDF file of the arm.")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="Scenario file to write (.toml); the arm bus's DBC is written beside it (.dbc).")
+@click.option("--tool", default=None, help="Tool frame (default: the chain's last link).")
+@click.option("--lock", "locks", multiple=True, metavar="JOINT=VALUE", callback=_parse_locks,
+              help="Hold a joint fixed at VALUE (rad or m), e.g. a gripper's (repeatable).")
+@click.option("--joints", default=None, help="Comma-separated actuated joints, base to tool (default: every movable "
+                                             "joint on the chain to the tool).")
+@click.option("--space", type=click.Choice(["pose", "position", "joint"]), default=None,
+              help="Task space (default: pose for 6+ joints, position for 3-5, joint for 1-2).")
+@click.option("--bitrate", type=BITRATE, default=1_000_000, show_default=True, help="Arm bus bit rate.")
+@click.option("--force", is_flag=True, help="Overwrite the scenario and DBC if they exist.")
+@user_errors
+def init_cmd(urdf, out, tool, locks, joints, space, bitrate, force) -> None:
+    """Write a scenario (and its DBC) for your own arm from its URDF, ready for hil sim and hil up."""
+    from hil.init import InitError, init
+
+    if not urdf.is_file():
+        raise click.BadParameter(f"no file {urdf}", param_hint="--urdf")
+    try:
+        r = init(urdf, out, tool, locks, bitrate, space, tuple(parse_list(joints)) if joints else (), force)
+    except InitError as exc:
+        click.echo(f"hil: error: {exc}", err=True)
+        sys.exit(BAD_INPUT)
+    arm, pose = r.arm, r.pose
+    click.echo(f"arm: {arm.n} joints ({', '.join(arm.joint_names)}), node ids 1..{arm.n}, tool frame {arm.tool_frame!r}")
+    click.echo(f"task space: {arm.space} ({', '.join(arm.coordinates)})")
+    click.echo("start pose: q = [" + ", ".join(f"{x:.4f}" for x in pose.q) + "]")
+    click.echo(f"  manipulability {pose.manipulability:.4g}, condition number of J {pose.condition_number:.3g} "
+               f"(at most {pose.worst_condition_number:.3g} along the line)")
+    click.echo(f"force task: surface at z = {r.surface_height:.4f} m; joints' velocity limit {r.max_velocity:.4g}")
+    click.echo(f"arm bus at {bitrate} bit/s: about {r.capacity:.0f} command/answer pairs per second")
+    click.echo(f"wrote {r.scenario} and {r.dbc}")
+    click.echo(f"next: hil sim --scenario {r.scenario} --task line --scheme E --rate 500")
 
 
 @main.command()
