@@ -8,6 +8,8 @@ and searches a start pose:
 - away from singularities: the candidate whose worst inverse condition number of J along the whole
   line task (the start, and points along the 0.2 m line, solved by inverse kinematics from the
   previous one) is largest;
+- where an arm on a table works: the tool above the base (z > `MIN_HEIGHT`) and away from the base's
+  axis (`MIN_RADIUS`), where any candidate is (a small arm may have none: then anywhere);
 - deterministic: candidates are drawn from a fixed seed.
 
 The orientation reference is the tool's orientation at the start pose, so the Euler angles start at
@@ -33,6 +35,8 @@ CANDIDATES = 4000  # random joint configurations scored for the start pose
 REFINED = 60  # best candidates whose whole line is checked
 LINE_POINTS = 9  # poses along the line solved and checked per refined candidate
 SEED = 12345
+MIN_HEIGHT = 0.05  # m above the base frame's origin
+MIN_RADIUS = 0.15  # m from the base's z axis
 DEFAULT_VELOCITY = 2.0  # rad/s, where the URDF gives no velocity limit
 SIM_DEFAULTS = {"acceleration": 20.0, "turnaround": 0.0001, "stiffness": 10_000.0, "force_target": 20.0,
                 "line_length": 0.2, "joint_line_length": 0.2}
@@ -111,6 +115,10 @@ def find_start_pose(arm: ArmModel, line_length: float) -> StartPose:
     rng = np.random.default_rng(SEED)
     candidates = rng.uniform(lo, hi, (CANDIDATES, arm.n))
     scores = np.array([1.0 / condition_number(arm.jacobian(q)[1]) for q in candidates])
+    tool = np.array([arm.tool_position(q) for q in candidates])
+    usable = (tool[:, 2] > MIN_HEIGHT) & (np.hypot(tool[:, 0], tool[:, 1]) > MIN_RADIUS)
+    if usable.any():
+        scores = np.where(usable, scores, 0.0)
     best: tuple[float, np.ndarray] | None = None
     for i in np.argsort(-scores)[:REFINED]:
         worst = _worst_along_line(arm, candidates[i], line_length)

@@ -73,6 +73,8 @@ class ControlLaw:
             # LU with partial pivoting (Eigen's, as LAPACK's gesv; a third of numpy.linalg.solve's call
             # cost): a singular J gives a non-finite u, which the master turns into a stop with a fault
             u = eigenpy.PartialPivLU(jac).solve(v_d)
+            if u.ndim != 1:  # eigenpy gives a 1x1 system's solution as a matrix
+                u = u.reshape(-1)
         else:
             u = self.damped_least_squares(q, jac, v_d)
         ratio = (np.abs(u) / self.max_velocity).max()
