@@ -52,13 +52,15 @@ def user_errors(fn):
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
+        from hil.cluster import ClusterUnreachable
         from hil.live.processes import LiveError
         from hil.live.startgate import StartError
         from hil.mcaplog import LogError
 
         try:
             return fn(*args, **kwargs)
-        except (ScenarioError, ProtocolError, KinematicsError, RateError, LiveError, LogError, StartError) as exc:
+        except (ScenarioError, ProtocolError, KinematicsError, RateError, LiveError, LogError, StartError,
+                ClusterUnreachable) as exc:
             click.echo(f"hil: error: {exc}", err=True)
             sys.exit(BAD_INPUT)
 
@@ -214,12 +216,18 @@ class progress_bar:
 @click.option("--rates", required=True, help="Comma-separated message rates (msg/s).")
 @click.option("--duration", type=POSITIVE, default=None, help="Seconds of task time per run.")
 @click.option("--jobs", type=click.IntRange(min=1), default=None, help="Worker processes (default: all cores).")
+@click.option("--seeds", type=click.IntRange(1, 10_000), default=None,
+              help="Run every point with N seeds (the scenario's seed + 0..N-1): results.csv gets a seed column, "
+                   "summary.csv the mean RMSD with its 95%% confidence interval, thresholds.csv their spread.")
+@click.option("--cluster", default=None, metavar="tcp://HOST:PORT",
+              help="Run on the Dask scheduler at this address (default: this machine's cores).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
 @set_option
 @fault_option("the arm bus of every run (added to the scenario's bus.arm.faults)")
 @user_errors
-def sweep(scenario_name, task, schemes, rates, duration, jobs, out, overrides, faults) -> None:
+def sweep(scenario_name, task, schemes, rates, duration, jobs, seeds, cluster, out, overrides, faults) -> None:
     """Run every (scheme, rate) pair; write results.csv and thresholds.csv."""
+    from hil.cluster import ClusterError, connect, describe
     from hil.sweep import check_grid, run_grid, sweep_specs, thresholds, write_results, write_thresholds
 
     scheme_list = [x.upper() for x in parse_list(schemes)]
@@ -231,21 +239,44 @@ def sweep(scenario_name, task, schemes, rates, duration, jobs, out, overrides, f
     if faults:  # the runs load the scenario themselves: the rules go to them as an override
         arm_faults = with_arm_faults(load_scenario(scenario_name, overrides), faults).arm_bus.faults
         overrides = (*overrides, ("arm_bus", "faults", arm_faults))
-    load_scenario(scenario_name, overrides)
+    s = load_scenario(scenario_name, overrides)
     check_grid(scenario_name, rate_list, overrides)
-    specs = sweep_specs(scenario_name, task, scheme_list, rate_list, duration, overrides)
+    seed_list = [s.seed + k for k in range(seeds)] if seeds else None
+    specs = sweep_specs(scenario_name, task, scheme_list, rate_list, duration, overrides, seed_list)
+    client = connect(cluster) if cluster else None
+    if client is not None:
+        click.echo(describe(client))
     t0 = time.perf_counter()
-    with progress_bar(f"sweep {task}") as bar:
-        rows = run_grid(specs, jobs=jobs, progress=bar)
+    try:
+        with progress_bar(f"sweep {task}") as bar:
+            rows = run_grid(specs, jobs=jobs, progress=bar, cluster=client)
+    except ClusterError as exc:
+        click.echo(f"hil sweep: fault: {exc}", err=True)
+        sys.exit(1)
+    finally:
+        if client is not None:
+            client.close()
     out.mkdir(parents=True, exist_ok=True)
-    write_results(rows, out / "results.csv")
-    limits = thresholds(rows)
-    write_thresholds(limits, out / "thresholds.csv")
+    write_results(rows, out / "results.csv", with_seed=seeds is not None)
+    written = [out / "results.csv", out / "thresholds.csv"]
+    if seeds is None:
+        limits = thresholds(rows)
+        write_thresholds(limits, out / "thresholds.csv")
+    else:
+        from hil.seeds import SPREAD_HEADER, SUMMARY_HEADER, point_summary, threshold_spread
+        from hil.sweep import _write_csv
+
+        limits = threshold_spread(rows)
+        _write_csv(limits, SPREAD_HEADER, out / "thresholds.csv")
+        _write_csv(point_summary(rows), SUMMARY_HEADER, out / "summary.csv")
+        written.append(out / "summary.csv")
     for row in limits:
         rate = row["min_stable_rate"]
-        click.echo(f"{task} {row['scheme']}: stable from {f'{rate:g} msg/s' if rate else 'never (in this grid)'}")
-    click.echo(f"{len(rows)} runs in {time.perf_counter() - t0:.1f} s; wrote {out / 'results.csv'}, "
-               f"{out / 'thresholds.csv'}")
+        spread = (f" (seeds: {row['min_stable_rate_low']:g}-{row['min_stable_rate_high']:g}, "
+                  f"{row['never_stable_seeds']} never)" if seeds and row["min_stable_rate_low"] is not None else "")
+        click.echo(f"{task} {row['scheme']}: stable from {f'{rate:g} msg/s' if rate else 'never (in this grid)'}"
+                   + spread)
+    click.echo(f"{len(rows)} runs in {time.perf_counter() - t0:.1f} s; wrote {', '.join(map(str, written))}")
 
 
 @main.command()
@@ -253,19 +284,32 @@ def sweep(scenario_name, task, schemes, rates, duration, jobs, out, overrides, f
 @click.option("--rates", default=None, help="Comma-separated rates (default: 12 rates from 50 to 2000 msg/s).")
 @click.option("--duration", type=POSITIVE, default=None, help="Seconds of task time per run (default: the scenario's).")
 @click.option("--jobs", type=click.IntRange(min=1), default=None, help="Worker processes (default: all cores).")
+@click.option("--cluster", default=None, metavar="tcp://HOST:PORT",
+              help="Run on the Dask scheduler at this address (default: this machine's cores).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
 @user_errors
-def paper(scenario_name, rates, duration, jobs, out) -> None:
+def paper(scenario_name, rates, duration, jobs, cluster, out) -> None:
     """Reproduce the paper's Section IV: CSV files, six figures, summary.json."""
+    from hil.cluster import ClusterError, connect, describe
     from hil.paper import PAPER_RATES, reproduce
     from hil.sweep import check_grid
 
     rate_list = parse_list(rates, float) if rates else PAPER_RATES
     load_scenario(scenario_name)
     check_grid(scenario_name, rate_list)
+    client = connect(cluster) if cluster else None
+    if client is not None:
+        click.echo(describe(client))
     t0 = time.perf_counter()
-    with progress_bar("paper") as bar:
-        summary = reproduce(scenario_name, out, rate_list, duration, jobs, progress=bar)
+    try:
+        with progress_bar("paper") as bar:
+            summary = reproduce(scenario_name, out, rate_list, duration, jobs, progress=bar, cluster=client)
+    except ClusterError as exc:
+        click.echo(f"hil paper: fault: {exc}", err=True)
+        sys.exit(1)
+    finally:
+        if client is not None:
+            client.close()
     for task in TASKS:
         lim = summary[task]["min_stable_rate"]
         click.echo(f"{task:5s} stable from: " + ", ".join(f"{k} {v:g}" if v else f"{k} never"

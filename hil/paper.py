@@ -26,7 +26,7 @@ def _public(row: dict) -> dict:
 
 
 def reproduce(scenario_name: str, out: Path, rates=None, duration: float | None = None, jobs: int | None = None,
-              schemes=None, progress=None) -> dict:
+              schemes=None, progress=None, cluster=None) -> dict:
     s = scenarios.load(scenario_name)
     rates = [float(r) for r in (rates or PAPER_RATES)]
     schemes = list(schemes or PAPER_SCHEMES)
@@ -35,7 +35,7 @@ def reproduce(scenario_name: str, out: Path, rates=None, duration: float | None 
              for task in TASKS for scheme in schemes for rate in rates]
     extra = [RunSpec(scenario_name, "force", scheme, rate, duration, keep_series=True)
              for rate in FIG_RATES if rate not in rates for scheme in schemes]
-    rows = run_grid(specs + extra, jobs=jobs, progress=progress)
+    rows = run_grid(specs + extra, jobs=jobs, progress=progress, cluster=cluster)
     grid_rows, fig_rows = rows[:len(specs)], [r for r in rows if "_series_t" in r]
     out.mkdir(parents=True, exist_ok=True)
     public = [_public(r) for r in grid_rows]

@@ -32,6 +32,7 @@ class RunSpec:
     duration: float | None = None
     keep_series: bool = False  # return the force series and the choices (for figures)
     overrides: tuple[tuple[str, str, float], ...] = ()  # (section, key, value), e.g. ("master", "kp", 0.005)
+    seed: int | None = None  # None: the scenario's
 
 
 def apply_overrides(s, overrides):
@@ -58,7 +59,7 @@ def run_one(spec: RunSpec) -> dict:
     from hil.simrun import simulate
 
     s = apply_overrides(scenarios.load(spec.scenario), spec.overrides)
-    result = simulate(s, spec.task, spec.scheme, spec.rate, spec.duration)
+    result = simulate(s, spec.task, spec.scheme, spec.rate, spec.duration, seed=spec.seed)
     row = dict(result.metrics)
     if spec.keep_series:
         row["_series_t"] = result.series["t"]
@@ -73,8 +74,13 @@ def default_jobs() -> int:
 
 
 def run_grid(specs: list[RunSpec], jobs: int | None = None,
-             progress: Callable[[int, int], None] | None = None) -> list[dict]:
-    """Run every spec; results come back in the order of `specs` whatever the finishing order."""
+             progress: Callable[[int, int], None] | None = None, cluster=None) -> list[dict]:
+    """Run every spec, on this machine's cores or on a Dask cluster (`cluster`: a client of
+    hil.cluster.connect); results come back in the order of `specs` whatever the finishing order."""
+    if cluster is not None:
+        from hil.cluster import run_on_cluster
+
+        return run_on_cluster(specs, cluster, progress)
     jobs = jobs or default_jobs()
     results: list[dict | None] = [None] * len(specs)
     if jobs == 1:
@@ -140,8 +146,8 @@ def _write_csv(rows: list[dict], header: list[str], path: Path) -> None:
             w.writerow([_fmt(row[k]) for k in header])
 
 
-def write_results(rows: list[dict], path: Path) -> None:
-    _write_csv(rows, RESULT_HEADER, path)
+def write_results(rows: list[dict], path: Path, with_seed: bool = False) -> None:
+    _write_csv(rows, RESULT_HEADER[:3] + ["seed"] + RESULT_HEADER[3:] if with_seed else RESULT_HEADER, path)
 
 
 def write_thresholds(rows: list[dict], path: Path) -> None:
@@ -149,6 +155,6 @@ def write_thresholds(rows: list[dict], path: Path) -> None:
 
 
 def sweep_specs(scenario_name: str, task: str, schemes: list[str], rates: list[float],
-                duration: float | None = None, overrides=()) -> list[RunSpec]:
-    return [RunSpec(scenario_name, task, scheme, rate, duration, overrides=tuple(overrides))
-            for scheme in schemes for rate in rates]
+                duration: float | None = None, overrides=(), seeds: list[int] | None = None) -> list[RunSpec]:
+    return [RunSpec(scenario_name, task, scheme, rate, duration, overrides=tuple(overrides), seed=seed)
+            for scheme in schemes for rate in rates for seed in (seeds or [None])]
