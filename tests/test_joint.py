@@ -176,7 +176,7 @@ def test_heartbeat_keeps_its_period():
 def test_acceptance_filters_pass_exactly_what_the_joint_uses():
     joint, _ = make_joint()
     wanted = {f["can_id"] for f in joint.acceptance_filters("arm")}
-    assert wanted == {0x000, 0x080, 0x77F, 0x203}
+    assert wanted == {0x000, 0x080, 0x77F, 0x203, 0x303, 0x603}  # NMT, SYNC, master heartbeat, RPDO1, RPDO2, SDO
 
 
 def test_plant_history_gives_the_positions_each_segment_gave_at_its_time():
