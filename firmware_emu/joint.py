@@ -363,20 +363,24 @@ class JointNode(Node):
             if valid:
                 raise SdoAbort(ABORT_UNSUPPORTED_ACCESS)  # mapping changes while the PDO is invalid
             if sub == 0:
-                total = 0
-                for k in range(1, value + 1):
-                    entry = v[(index, k)]
-                    obj = self._object(entry >> 16, (entry >> 8) & 0xFF)
-                    if not obj.pdo_mappable or (rx and not obj.writable) or (not rx and not obj.readable) \
-                            or len(obj) != entry & 0xFF:
-                        raise SdoAbort(ABORT_CANNOT_MAP)
-                    total += entry & 0xFF
-                if total > 64:
+                entries = [v[(index, k)] for k in range(1, value + 1)]
+                for entry in entries:
+                    self._check_entry(entry, rx)
+                if sum(entry & 0xFF for entry in entries) > 64:
                     raise SdoAbort(ABORT_PDO_LENGTH)
             elif v[(index, 0)] != 0:
                 raise SdoAbort(ABORT_UNSUPPORTED_ACCESS)  # entries change while sub-index 0 is 0
+            elif value:
+                self._check_entry(value, rx)
         v[(index, sub)] = value
         self._build_pdos()
+
+    def _check_entry(self, entry: int, rx: bool) -> None:
+        """A PDO mapping entry (index << 16 | subindex << 8 | bits) that can be mapped, or SdoAbort."""
+        obj = self._object(entry >> 16, (entry >> 8) & 0xFF)
+        if not obj.pdo_mappable or (rx and not obj.writable) or (not rx and not obj.readable) \
+                or len(obj) != entry & 0xFF:
+            raise SdoAbort(ABORT_CANNOT_MAP)
 
     # -- physics -----------------------------------------------------------------------------
     def _set_target(self, now: float, target: float, accel: float | None = None) -> None:

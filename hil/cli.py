@@ -142,6 +142,22 @@ def list_scenarios() -> None:
         click.echo(name)
 
 
+@main.command("eds")
+@click.option("--scenario", "scenario_name", default="paper-robot", show_default=True,
+              help="Scenario name (shipped) or path to a TOML file.")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Folder for jointN.eds (N: node id).")
+@set_option
+@user_errors
+def eds(scenario_name, out, overrides) -> None:
+    """Write the EDS file of every joint of a scenario (CiA 306, read by any CANopen master)."""
+    from firmware_emu.eds import write_eds
+
+    s = load_scenario(scenario_name, parse_overrides(overrides))
+    for path in write_eds(s, out):
+        click.echo(f"wrote {path}")
+
+
 @main.command()
 @scenario_option
 @task_option
@@ -174,6 +190,8 @@ def sim(scenario_name, task, scheme, rate, duration, seed, out, overrides, fault
                + f" ({m['duration']:g} s simulated in {wall:.2f} s)")
     if out is not None:
         click.echo(f"wrote {out / 'metrics.json'}")
+    if m["fault"]:
+        sys.exit(1)
 
 
 def parse_list(value: str, kind=str) -> list:
@@ -483,15 +501,24 @@ def master_cmd(scenario_name, task, scheme, rate, duration, interface, channel, 
 @scheduling_options
 @click.option("--pin-master/--no-pin-master", default=True, show_default=True,
               help="Give the master a CPU of its own (the last one allowed), the rest to everything else.")
+@click.option("--master", "master_kind", type=click.Choice(["project", "none"]), default="project", show_default=True,
+              help="none: no master; the arm runs until --duration or Ctrl-C for a CANopen master of your own.")
 @set_option
 @fault_option("the arm bus (added to the scenario's bus.arm.faults)")
 @user_errors
 def up(scenario_name, task, scheme, rate, duration, startup, out, bridge, priority, poll_idle,
-       pin_master, overrides, faults) -> None:
+       pin_master, master_kind, overrides, faults) -> None:
     """Run the emulated arm: buses, one process per joint, the sensor and the master, each its own process."""
     from hil.live.up import up as run_up
+    from hil.live.up import up_without_master
 
     s = with_arm_faults(load_scenario(scenario_name, parse_overrides(overrides)), faults)
+    if master_kind == "none":
+        result = up_without_master(s, scenario_name, duration, out, echo=click.echo, bridge=bridge,
+                                   priority=priority, poll_idle=poll_idle, overrides=overrides)
+        if result.message:
+            click.echo(f"hil up: {result.message}", err=True)
+        sys.exit(result.exit_code)
     if s.master.state == "ideal":
         click.echo("note: live, the master knows only what the state frames tell it "
                    "(master.state = \"ideal\" is for simulation)")

@@ -15,6 +15,10 @@ Phases:
 
 It sends its own heartbeat (the joints' watchdogs listen to it) and watches the joints' heartbeats:
 a joint silent for longer than `heartbeat_timeout` stops the arm and ends the run with a fault.
+Statuswords are decoded with the CiA 402 masks (firmware_emu.cia402.state_of). In the run phase a
+joint reporting fault (or fault reaction active), or sending an EMCY other than the ones after which
+it goes on running (EMCY_NOT_FATAL), stops the arm with a fault naming the joint and the reason,
+e.g. "joint 7: position limit (EMCY 0x8612)".
 The master never reads the plant truth for control unless given an `IdealEstimator`.
 """
 
@@ -33,6 +37,14 @@ from hil.protocol import (CW_ENABLE_OPERATION, CW_FAULT_RESET, CW_SHUTDOWN, CW_S
                           ArmCodec, FrameError, SensorCodec)
 from master.control import ControlLaw
 from master.schedulers import Action, Scheduler
+
+FAULT_STATES = (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE)
+# EMCY codes after which the joint goes on running (it holds its target or ramps to zero and reports it
+# in its statusword): logged; any other EMCY in the run phase stops the arm with a fault
+EMCY_NOT_FATAL = frozenset({0x0000, 0x8100, 0x8200, 0x8210, 0x8220, 0x8400})
+EMCY_REASONS = {0x8612: "position limit", 0x8611: "following error", 0x7300: "sensor error",
+                0x5000: "hardware error", 0x4000: "temperature", 0x3000: "voltage", 0x2000: "current",
+                0x6000: "software error", 0x8000: "monitoring"}
 
 
 @dataclass(frozen=True)
@@ -205,7 +217,12 @@ class MasterNode(Node):
                 self._unanswered[index] = None
             status, position, velocity = self.codec.state_fields(values)
             self.estimator.on_state(now, index, position, velocity)
-            self.drive[index] = state_of(status) or self.drive[index]
+            state = state_of(status)
+            if state is not None:
+                self.drive[index] = state
+                if self.phase == "run" and state in FAULT_STATES:
+                    self.stop(now, f"joint {self.codec.joint_ids[index]}: drive fault "
+                                   f"(statusword 0x{status:04X}, {state.name.lower().replace('_', ' ')})")
             if self.phase == "bringup":
                 self._check_ready(now)
         elif kind == "heartbeat":
@@ -215,9 +232,13 @@ class MasterNode(Node):
                 if self._heard.all():
                     return self._boot_done(now)
         elif kind == "emcy":
+            code = int(values.get("ErrorCode", 0))
             self.log.events.append((now, f"EMCY from joint {self.codec.joint_ids[index]}: "
-                                         f"code 0x{int(values.get('ErrorCode', 0)):04X} "
+                                         f"code 0x{code:04X} "
                                          f"reason {int(values.get('Reason', 0))}"))
+            if self.phase == "run" and code not in EMCY_NOT_FATAL:
+                reason = EMCY_REASONS.get(code, "drive error")
+                self.stop(now, f"joint {self.codec.joint_ids[index]}: {reason} (EMCY 0x{code:04X})")
         return []
 
     def _sensor_frame(self, now: float, frame: can.Message) -> None:

@@ -15,6 +15,7 @@ the simulator does.
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -467,3 +468,92 @@ def _metrics(s, task, task_obj, scheme, rate, duration, out, series, sup, cpu_ma
     if injected:  # (the bus processes' whole life)
         metrics["injected_faults"] = injected
     return metrics
+
+
+def up_without_master(s: Scenario, scenario_arg: str, duration: float | None, out: Path, echo=print,
+                      bridge: str | None = None, priority: str = "realtime", poll_idle: bool = False,
+                      ready_timeout: float = 120.0, overrides: tuple[str, ...] = ()) -> UpResult:
+    """`hil up --master none`: the buses, the joints and the sensor, and no master, until `duration`
+    s have passed (None: until Ctrl-C or SIGTERM), for a master of the user's own (the `canopen`
+    package, ros2_canopen through --bridge, a PLC). The joints boot into pre-operational and wait for
+    NMT; their watchdog is armed only in operational. Exit 0 at the end, 1 if a child died."""
+    out.mkdir(parents=True, exist_ok=True)
+    logdir = out / "logs"
+    logdir.mkdir(exist_ok=True)
+    for channel in ("arm", "sensor"):
+        if bus_running(channel):
+            return UpResult(2, message=f"an emulated bus {channel!r} is already running on "
+                                       f"{socket_path(channel)} (another hil up?)")
+    plant_name = f"canarm-hil-{os.getpid()}"
+    plant = SharedPlant(plant_name, len(s.joints.node_ids), create=True)
+    sup = Supervisor(echo)
+    gate = StartGate()
+    stop = False
+    failure: Child | None = None
+    previous_handler = signal.getsignal(signal.SIGINT)
+
+    def on_signal(signum, frame):
+        nonlocal stop
+        stop = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        hardware = ["--priority", priority, *(["--poll-idle"] if poll_idle else [])]
+        buses = [sup.spawn(f"bus-{channel}", ["bus", "--channel", channel, "--bitrate", str(section.bitrate),
+                                              "--stats", str(out / f"bus-{channel}.json"), *hardware,
+                                              *_fault_args(s, section),
+                                              *(["--bridge", bridge] if bridge and channel == "arm" else [])],
+                           logdir, gate)
+                 for channel, section in (("arm", s.arm_bus), ("sensor", s.sensor_bus))]
+        end = time.monotonic() + ready_timeout
+        while not all(socket_path(c).exists() for c in ("arm", "sensor")):
+            failed = [b for b in buses if b.proc.poll() is not None]
+            if failed or time.monotonic() > end:
+                for b in failed:
+                    b.returncode = b.proc.returncode
+                user_error = any(b.returncode == 2 for b in failed)
+                return UpResult(2 if user_error else 1, message="the bus processes did not start: " + "; ".join(
+                    f"{b.name}: {b.last_error() or 'no output'}" for b in (failed or buses)))
+            time.sleep(0.01)
+        common = ["--scenario", scenario_arg, *[arg for item in overrides for arg in ("--set", item)]]
+        nodes = [sup.spawn(f"joint{nid}", ["joint", "--id", str(nid), "--plant", plant_name, *common, *hardware,
+                                           "--channel", "arm"], logdir, gate)
+                 for nid in s.joints.node_ids]
+        nodes.append(sup.spawn("sensor", ["sensor", "--plant", plant_name, *common, *hardware, "--channel",
+                                          "sensor"], logdir, gate))
+
+        def keep_going() -> bool:
+            nonlocal failure
+            child = sup.reap()
+            if child is not None and not child.expected_exit:
+                failure = child
+            return failure is None and not stop
+
+        not_ready = wait_all_ready(gate, ready_timeout, keep_going)
+        if failure is None and not stop and not not_ready:
+            gate.release(time.monotonic(), duration if duration is not None else 1e9)
+            echo(f"hil up: the arm of {s.name} is up with no master: joints {', '.join(map(str, s.joints.node_ids))} "
+                 f"on bus 'arm' (python-can interface 'hil', channel 'arm'), pre-operational"
+                 + (f", for {duration:g} s" if duration is not None else ", until Ctrl-C"))
+            end = math.inf if duration is None else time.monotonic() + duration
+            while not stop and time.monotonic() < end:
+                child = sup.reap()
+                if child is not None and not child.expected_exit:
+                    failure = child
+                    break
+                if child is None:
+                    time.sleep(0.02)
+        sup.stop(nodes)
+        sup.stop(buses)
+        if failure is None and not_ready and not stop:
+            return UpResult(1, message=f"not ready within {ready_timeout:g} s: {', '.join(not_ready)}")
+    finally:
+        signal.signal(signal.SIGINT, previous_handler)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        sup.stop([child for child in sup.children if child.returncode is None], timeout=2.0)
+        plant.close()
+        gate.close()
+    if failure is not None:
+        return UpResult(1, message=failure.exit_message())
+    return UpResult(0, message="")
