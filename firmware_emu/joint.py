@@ -69,11 +69,22 @@ class JointConfig:
 
 
 class _Pdo:
-    __slots__ = ("comm", "cob_id", "valid", "trans", "event", "msg", "fields", "count")
+    """A PDO as configured: its cantools message and, for speed, the signal names of the objects the
+    hot path reads or writes (None where not mapped) and the rest as `others`."""
+    __slots__ = ("comm", "cob_id", "valid", "trans", "event", "msg", "fields", "count", "controlword", "target",
+                 "status", "position", "velocity", "others")
 
     def __init__(self, comm, cob_id, valid, trans, event, msg, fields):
         self.comm, self.cob_id, self.valid, self.trans, self.event = comm, cob_id, valid, trans, event
         self.msg, self.fields, self.count = msg, fields, 0
+        by_index = {index: (name, lo, hi) for name, index, sub, lo, hi in fields if sub == 0}
+        self.controlword = by_index.get(0x6040, (None,))[0]
+        self.target = by_index.get(0x60FF, (None,))[0]
+        self.status = by_index.get(0x6041, (None,))[0]
+        self.position = by_index.get(0x6064)
+        self.velocity = by_index.get(0x606C)
+        self.others = [(name, index, sub) for name, index, sub, _, _ in fields
+                       if sub != 0 or index not in (0x6040, 0x60FF, 0x6041, 0x6064, 0x606C)]
 
 
 def first_exceed(c0: float, c1: float, c2: float, limit: float, length: float) -> float | None:
@@ -399,7 +410,8 @@ class JointNode(Node):
             self.segment = Segment(now, q, v, target, accel)
         if self.plant is not None:
             self.plant.publish(self.config.index, self.segment)
-        self._update_limit_deadline(now)
+        if self.limit_deadline != math.inf or self.upper < math.inf or self.lower > -math.inf:
+            self._update_limit_deadline(now)
 
     def _update_limit_deadline(self, now: float) -> None:
         if self.drive is DriveState.OPERATION_ENABLED and (self.upper < math.inf or self.lower > -math.inf):
@@ -594,21 +606,16 @@ class JointNode(Node):
             return [self._emcy(code, REASON_MALFORMED)]
         values = pdo.msg.decode(bytes(frame.data), decode_choices=False)
         self._now = now
-        self._feed_watchdog(now)
-        cw = velocity = None
-        for name, index, sub, _, _ in pdo.fields:
-            if index == 0x6040:
-                cw = int(values[name])
-            elif index == 0x60FF:
-                velocity = float(values[name])
-            else:
-                try:
-                    self._on_write(index, sub, int(values[name]))
-                except SdoAbort:
-                    pass
-        out = self._controlword(now, cw) if cw is not None else []
-        if velocity is not None:
-            out += self._target_velocity(now, velocity)
+        if self.watchdog_timeout > 0:
+            self.watchdog_deadline = now + self.watchdog_timeout
+        for name, index, sub in pdo.others:
+            try:
+                self._on_write(index, sub, int(values[name]))
+            except SdoAbort:
+                pass
+        out = self._controlword(now, int(values[pdo.controlword])) if pdo.controlword is not None else []
+        if pdo.target is not None:
+            out += self._target_velocity(now, float(values[pdo.target]))
         if self.config.respond:
             if self._event_tpdos:
                 self.responses.append(now + self.config.turnaround)
@@ -619,8 +626,9 @@ class JointNode(Node):
     def _controlword(self, now: float, controlword: int) -> list[can.Message]:
         was = self.drive
         self.drive = new = cia402.next_state(was, controlword, self._last_cw)
-        self._last_cw = controlword
-        self.values[(0x6040, 0)] = controlword
+        if controlword != self._last_cw:
+            self._last_cw = controlword
+            self.values[(0x6040, 0)] = controlword
         out: list[can.Message] = []
         if new is was:
             return out
@@ -674,17 +682,15 @@ class JointNode(Node):
 
     def _tpdo(self, pdo: _Pdo, now: float) -> can.Message:
         q, v = self.segment.at(now)
-        values = {}
-        for name, index, sub, lo, hi in pdo.fields:
-            if index == 0x6064:
-                values[name] = min(max(q, lo), hi)
-            elif index == 0x606C:
-                values[name] = min(max(v, lo), hi)
-            elif index == 0x6041:
-                values[name] = cia402.statusword(self.drive, self.warning, target_reached=(v == self.segment.target),
-                                                 internal_limit=self.clamped)
-            else:
-                values[name] = self.value(index, sub)
+        values = {name: self.value(index, sub) for name, index, sub in pdo.others} if pdo.others else {}
+        if pdo.status is not None:
+            values[pdo.status] = cia402.statusword(self.drive, self.warning, v == self.segment.target, self.clamped)
+        if pdo.position is not None:
+            name, lo, hi = pdo.position
+            values[name] = min(max(q, lo), hi)
+        if pdo.velocity is not None:
+            name, lo, hi = pdo.velocity
+            values[name] = min(max(v, lo), hi)
         return can.Message(arbitration_id=pdo.cob_id, data=pdo.msg.encode(values, strict=False),
                            is_extended_id=False, channel=self.codec.channel)
 
