@@ -371,3 +371,30 @@ def test_the_shipped_eds_files_are_what_the_generator_writes(tmp_path):
     for path in written:
         assert (SHIPPED / path.name).read_text() == path.read_text(), \
             f"{SHIPPED / path.name} is stale: run `hil eds --out {SHIPPED}`"
+
+
+# -- robustness ------------------------------------------------------------------------------------
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+FRAMES = st.lists(st.tuples(st.sampled_from([0x000, 0x080, 0x77F, 0x200 + NID, 0x300 + NID, 0x600 + NID, 0x700 + NID,
+                                              0x181, 0x7FF]),
+                            st.binary(min_size=0, max_size=8), st.booleans()), max_size=40)
+
+
+@settings(max_examples=60, deadline=None)
+@given(FRAMES, st.sampled_from(["pre-operational", "enabled"]))
+def test_no_frame_sequence_crashes_a_joint(frames, start):
+    joint, _ = make_joint(upper=0.5, lower=-0.5)
+    if start == "enabled":
+        enable(joint)
+    t = 1.0
+    for ident, data, remote in frames:
+        msg = can.Message(arbitration_id=ident, data=None if remote else data, dlc=len(data), is_remote_frame=remote,
+                          is_extended_id=False)
+        for out in joint.on_frame(t, msg):
+            assert isinstance(out, can.Message) and out.dlc <= 8
+        t = max(t + 0.001, min(joint.next_wakeup(), t + 0.01))
+        joint.on_timer(t)
+    assert joint.drive in DriveState

@@ -207,3 +207,16 @@ def test_base_node_402_enables_a_joint_and_moves_it_into_its_limit(arm):
     command(-100_000)
     wait_until(lambda: node.sdo[0x6064].raw < here, what="back inside the limit")
     assert node.state == "OPERATION ENABLED"
+
+
+def test_master_less_arm_ends_after_its_duration_and_nobody_faults(bus_dir, tmp_path):
+    """No master, no NMT start: the joints stay pre-operational, their watchdog unarmed, until --duration."""
+    done = subprocess.run([sys.executable, "-m", "hil.cli", "up", "--master", "none", "--duration", "1",
+                           "--priority", "none", "--out", str(tmp_path / "run")],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "is up with no master" in done.stdout and "for 1 s" in done.stdout
+    assert "Traceback" not in done.stderr
+    for nid in range(1, 8):
+        log = (tmp_path / "run" / "logs" / f"joint{nid}.log").read_text()
+        assert "EMCY" not in log and "Traceback" not in log
