@@ -492,12 +492,14 @@ class JointNode(Node):
             self._set_target(now, 0.0)
             out.append(self._emcy(EMCY_COMMUNICATION, REASON_WATCHDOG))
         if now >= self.limit_deadline:
+            # the quick stop starts when the limit was reached: a live runtime may wake the node late
+            t_hit = max(self.limit_deadline, self.segment.t0)
             self.limit_deadline = math.inf
-            q = self.segment.at(now)[0]
+            q = self.segment.at(t_hit)[0]
             self.error_code = EMCY_POSITION_LIMIT
             self.pending = None
             self.drive = DriveState.FAULT_REACTION_ACTIVE
-            self._set_target(now, 0.0, self.accel_stop)
+            self._set_target(t_hit, 0.0, self.accel_stop)
             self.stop_deadline = self.segment.t_reach
             out.append(self._emcy(EMCY_POSITION_LIMIT, REASON_POSITION_LIMIT, q))
             out.extend(self._tpdo(p, now) for p in self._event_tpdos)

@@ -186,7 +186,12 @@ def test_base_node_402_enables_a_joint_and_moves_it_into_its_limit(arm):
         wait_until(lambda: node.sdo[0x606C].raw == 2000, what="0.2 rad/s reached")
         time.sleep(0.2)  # how far it goes (measured on the bus's clock)
         command(0)
-        seen = [tap.recv(1.0) for _ in range(2)]
+        seen = []
+        end = time.monotonic() + 5.0
+        while len(seen) < 2 and time.monotonic() < end:  # (the filter may start a little after the tap)
+            m = tap.recv(0.5)
+            if m is not None and m.arbitration_id == 0x200 + NID:
+                seen.append(m)
     assert [struct.unpack_from("<l", m.data, 2)[0] for m in seen] == [200_000, 0]
     wait_until(lambda: node.sdo[0x606C].raw == 0, what="the joint at rest")
     moved = node.sdo[0x6064].raw - q0
