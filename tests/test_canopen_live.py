@@ -225,3 +225,41 @@ def test_master_less_arm_ends_after_its_duration_and_nobody_faults(bus_dir, tmp_
     for nid in range(1, 8):
         log = (tmp_path / "run" / "logs" / f"joint{nid}.log").read_text()
         assert "EMCY" not in log and "Traceback" not in log
+
+
+def test_the_projects_master_stops_the_arm_when_a_joint_reaches_its_limit(bus_dir, tmp_path):
+    """The project's master running the arm; a CANopen SDO client narrows joint 7's software position
+    limits (0x607D) to +-2 mrad around where it is: the joint stops, faults and sends EMCY 0x8612; the
+    master stops the arm with a fault naming the joint and the reason, and hil up exits 1."""
+    import json
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "up", "--task", "line", "--scheme", "E", "--rate", "300",
+                             "--duration", "6", "--priority", "none", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=os.environ.copy())
+    arm = Arm.__new__(Arm)
+    arm.proc, arm.lines, arm.output = proc, queue.Queue(), []
+    threading.Thread(target=arm._read, daemon=True).start()
+    try:
+        arm.wait_for("every process is ready")
+        network = canopen.Network()
+        network.connect(interface="hil", channel="arm")
+        try:
+            node = network.add_node(7, str(SHIPPED / "joint7.eds"))
+            hb = heartbeats(network, 7)
+            wait_until(lambda: any(state == 0x05 for _, state in hb), timeout=10.0, what="joint 7 operational")
+            here = node.sdo[0x6064].raw
+            node.sdo[0x607D][1].raw = here - 2_000
+            node.sdo[0x607D][2].raw = here + 2_000
+            emcy = node.emcy.wait(0x8612, timeout=10.0)
+            assert emcy is not None
+        finally:
+            network.disconnect()
+        assert proc.wait(timeout=60) == 1, "".join(arm.output)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["fault"] == "joint 7: position limit (EMCY 0x8612)" and not metrics["stable"]
+    assert "joint 7: position limit (EMCY 0x8612)" in "".join(arm.output)
