@@ -75,9 +75,10 @@ def layout(codec: ArmCodec, joint_index: int) -> Layout:
         for sig in sorted(msg.signals, key=lambda s: s.start):
             index = roles.get((msg.name, sig.name))
             if index is None:
-                raise ProtocolError(f"DBC message {msg.name!r}: signal {sig.name!r} is no PDO-mapped object of a joint")
+                raise ProtocolError(f"{m.dbc}: message {msg.name!r}: signal {sig.name!r} is no PDO-mapped object of a "
+                                    "joint")
             if sig.byte_order != "little_endian" or sig.start != bit or (sig.length, sig.is_signed) not in _BY_SIZE:
-                raise ProtocolError(f"DBC message {msg.name!r}: signal {sig.name!r} is not laid out as a CANopen PDO "
+                raise ProtocolError(f"{m.dbc}: message {msg.name!r}: signal {sig.name!r} is not laid out as a CANopen PDO "
                                     "maps objects (little endian, contiguous from bit 0, 8, 16 or 32 bits)")
             bit += sig.length
             signal_of[(index, 0)] = sig
