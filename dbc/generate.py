@@ -89,7 +89,7 @@ def arm_dbc(joint_ids=JOINT_IDS, command_range: float = 3.2) -> str:
         out.append(_sig("Reason", 24, 8, False, 1, 0, 0, 255, "", "Master"))
         out.append(_sig("Detail", 32, 32, True, 1e-6, 0, -2147.483648, 2147.483647, "", "Master"))
         values.append(f'VAL_ {0x080 + i} Reason 0 "None" 1 "CommandOutOfRange" 2 "CommandNotFinite" '
-                      f'3 "Watchdog" 4 "MalformedFrame" 5 "NotOperational" ;')
+                      f'3 "Watchdog" 4 "MalformedFrame" 5 "NotOperational" 6 "PositionLimit" ;')
         out.append("")
         out.append(f"BO_ {0x700 + i} HB_J{i}: 1 {node}")
         out.append(_sig("NMTState", 0, 8, False, 1, 0, 0, 127, "", "Master"))

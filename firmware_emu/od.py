@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import io
 import math
+import re
 from dataclasses import dataclass
 
 import cantools
@@ -213,10 +214,17 @@ def build(config, codec: ArmCodec) -> tuple[cod.ObjectDictionary, Layout]:
     return od, lay
 
 
+_NEGATIVE_HEX = re.compile(r"^((?:DefaultValue|LowLimit|HighLimit)=)0x-([0-9A-Fa-f]+)$", re.MULTILINE)
+
+
 def eds_text(od: cod.ObjectDictionary) -> str:
-    """The EDS file of a dictionary (deterministic: fixed file dates)."""
+    """The EDS file of a dictionary (deterministic: fixed file dates).
+
+    The `canopen` package (2.4) writes a negative integer as ``0x-5FDFB1``, which no EDS reader
+    parses (its own reads it back as no value); CiA 306 allows decimal, so such values are
+    written as decimal integers (``-6283185``)."""
     from canopen.objectdictionary import eds
 
     buf = io.StringIO()
     eds.export_eds(od, buf, file_info=dict(EDS_FILE_INFO))
-    return buf.getvalue()
+    return _NEGATIVE_HEX.sub(lambda m: f"{m.group(1)}-{int(m.group(2), 16)}", buf.getvalue())

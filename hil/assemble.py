@@ -197,11 +197,16 @@ class ArmNodes:
 
 
 def make_joint(s: Scenario, index: int, codec: ArmCodec, plant, sync_mode: bool, q0: np.ndarray) -> JointNode:
+    """The emulated drive of joint `index`, with its position limits (joints.position_limits, else
+    the URDF's) and velocity limit: the drive enforces them (firmware_emu/joint.py)."""
     j = s.joints
+    lower, upper = position_limits(s, arm_model(s))
     return JointNode(JointConfig(node_id=j.node_ids[index], index=index, accel=j.acceleration,
                                  max_velocity=j.max_velocity, turnaround=j.turnaround,
                                  heartbeat_period=j.heartbeat_period, watchdog_timeout=j.watchdog_timeout,
-                                 sync_mode=sync_mode, respond=j.respond, q0=float(q0[index])), codec, plant)
+                                 sync_mode=sync_mode, respond=j.respond, q0=float(q0[index]),
+                                 lower=float(lower[index]), upper=float(upper[index]),
+                                 over_velocity=j.over_velocity), codec, plant)
 
 
 def make_sensor(s: Scenario, scodec: SensorCodec, arm: ArmModel, plant, seed: int | None = None) -> SensorNode:

@@ -10,6 +10,7 @@ import struct
 import can
 import canopen
 import cantools
+import numpy as np
 import pytest
 from canopen.profiles.p402 import State402
 
@@ -360,6 +361,25 @@ def test_the_eds_imports_without_warnings_and_its_default_mapping_is_the_dbc(cap
             built, _ = joint._pdo_message(comm + 0x100, msg.frame_id + 0x400, tuple(entries), comm == 0x1400)
             assert [(s.name, s.start, s.length, s.is_signed, s.scale) for s in built.signals] == \
                    [(s.name, s.start, s.length, s.is_signed, s.scale) for s in msg.signals]
+
+
+def test_every_value_of_the_eds_reads_back_as_the_joint_serves_it():
+    """The canopen package reads every default, low and high limit of the EDS back as the joint's
+    dictionary has it (negative ones too: the package itself writes them in a form no reader parses)."""
+    from hil.assemble import make_joint as make_scenario_joint
+    from hil import scenario
+    from hil.assemble import arm_codec
+
+    s = scenario.load("paper-robot")
+    joint = make_scenario_joint(s, 0, arm_codec(s), None, False, np.zeros(7))
+    assert joint.config.lower == pytest.approx(-2 * math.pi)  # the URDF's limits reach the drive
+    text = odmod.eds_text(joint.od)
+    assert "=0x-" not in text
+    back = _import(text, 1)
+    for index, obj in joint.od.items():
+        for var in (obj.values() if hasattr(obj, "values") else [obj]):
+            mirror = back[index] if not hasattr(obj, "values") else back[index][var.subindex]
+            assert (mirror.default, mirror.min, mirror.max) == (var.default, var.min, var.max), (hex(index), var.name)
 
 
 def test_the_shipped_eds_files_are_what_the_generator_writes(tmp_path):

@@ -267,3 +267,34 @@ def test_up_runs_a_six_joint_arm_with_six_joint_processes(own_arms, tmp_path, bu
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["fault"] is None and len(metrics["commands_per_joint"]) == 6
     assert all(c > 0 for c in metrics["commands_per_joint"])
+
+
+def _tight_limits(s, margin=0.005):
+    """joints.position_limits of q_start +- margin: the line task drives some joint into one."""
+    from hil.assemble import arm_model, start_configuration
+
+    q0 = start_configuration(s, arm_model(s))
+    return "[" + ", ".join(f"[{float(q) - margin!r}, {float(q) + margin!r}]" for q in q0) + "]"
+
+
+def test_a_joint_driven_into_its_limit_stops_faults_and_is_reported_in_simulation():
+    from hil.sweep import apply_overrides
+
+    s = scenario.load("paper-sim")
+    limits = scenario.tomllib.loads(f"v = {_tight_limits(s)}")["v"]
+    m = simulate(apply_overrides(s, [("joints", "position_limits", limits)]), "line", "E", 300).metrics
+    assert m["fault"] is not None and "position limit (EMCY 0x8612)" in m["fault"], m["fault"]
+    assert not m["stable"] and m["emcy"] >= 1
+
+
+def test_a_joint_driven_into_its_limit_stops_the_live_run(tmp_path, bus_dir):
+    s = scenario.load("paper-robot")
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "hil.cli", "up", "--task", "line", "--scheme", "E", "--rate", "300",
+                           "--duration", "3", "--out", str(out), "--priority", "none", "--startup", "3",
+                           "--set", f"joints.position_limits={_tight_limits(s)}"],
+                          capture_output=True, text=True, timeout=240, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert "position limit (EMCY 0x8612)" in metrics["fault"], metrics["fault"]
+    assert "Traceback" not in proc.stdout + proc.stderr
