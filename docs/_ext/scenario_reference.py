@@ -1,0 +1,263 @@
+"""The scenario reference, generated from ``hil.scenario``'s dataclasses while the site is built.
+
+``{scenario-reference}`` in a page becomes one table per scenario table: every key, its type, its
+default (or "required"), its meaning and the checks made when a scenario is loaded. Everything is
+read from the code at build time, so the page cannot go stale:
+
+- keys, types and defaults from ``dataclasses.fields`` and ``typing.get_type_hints``, starting at
+  ``hil.scenario.Scenario`` and following every field whose type is a dataclass;
+- meanings from a field's ``metadata`` (``doc``, ``help`` or ``meaning``), else from the comment at
+  the end of the field's line or on the lines just above it, else from the comment at the end of
+  the key's line in a shipped scenario file (``hil/scenarios/*.toml``);
+- checks from a module-level table of ranges if ``hil.scenario`` has one (a dict named ``*RANGE*``,
+  ``*LIMIT*`` or ``*BOUND*`` keyed by ``section.key``), else from the ``need(condition, "key",
+  "what")`` calls in ``validate()``.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import importlib
+import inspect
+import io
+import json
+import math
+import textwrap
+import tokenize
+import typing
+
+from docutils import nodes
+from sphinx.util.docutils import SphinxDirective
+
+MODULE = "hil.scenario"
+ROOT = "Scenario"
+SKIP = {"path"}  # set by the loader, not a key of the file
+
+
+def type_name(hint) -> str:
+    if isinstance(hint, type) and typing.get_origin(hint) is None:
+        return hint.__name__
+    text = str(hint)
+    for prefix in ("typing.", "pathlib.", "hil.scenario."):
+        text = text.replace(prefix, "")
+    return text
+
+
+def toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value) if math.isfinite(value) else str(value)
+    if isinstance(value, (int, str)):
+        return json.dumps(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{}" if not value else "{" + ", ".join(f"{k} = {toml_value(v)}" for k, v in value.items()) + "}"
+    return str(value)
+
+
+def field_comments(cls) -> dict[str, str]:
+    """Comments of a dataclass's fields: at the end of the field's line, or on the lines above it."""
+    try:
+        source = textwrap.dedent(inspect.getsource(cls))
+    except (OSError, TypeError):
+        return {}
+    names = {f.name for f in dataclasses.fields(cls)}
+    lines: dict[int, str] = {}
+    for tok in tokenize.generate_tokens(io.StringIO(source).readline):
+        if tok.type == tokenize.COMMENT:
+            lines[tok.start[0]] = tok.string.lstrip("#").strip()
+    found: dict[str, str] = {}
+    tree = ast.parse(source)
+    for node in ast.walk(tree):
+        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and node.target.id in names:
+            trailing = [lines[n] for n in range(node.lineno, (node.end_lineno or node.lineno) + 1) if n in lines]
+            above: list[str] = []
+            n = node.lineno - 1
+            src_lines = source.splitlines()
+            while n >= 1 and src_lines[n - 1].strip().startswith("#"):
+                above.insert(0, lines.get(n, ""))
+                n -= 1
+            text = " ".join(above + trailing).strip()
+            if text:
+                found[node.target.id] = text
+    return found
+
+
+def meaning(f: dataclasses.Field, comments: dict[str, str], key: str, shipped: dict[str, str]) -> str:
+    for name in ("doc", "help", "meaning"):
+        if f.metadata.get(name):
+            return str(f.metadata[name])
+    own, example = comments.get(f.name, ""), shipped.get(key, "")
+    if len(own) > 15 or not example:  # the dataclass's own words, unless they are only a unit
+        return own
+    return example if not own or example.startswith(own) else f"{own}; {example}"
+
+
+def shipped_comments(module) -> dict[str, str]:
+    """``section.key`` -> the comment at the end of its line, from the shipped scenario files."""
+    found: dict[str, str] = {}
+    directory = getattr(module, "SCENARIO_DIR", None)
+    if directory is None:
+        return found
+    for path in sorted(directory.glob("*.toml")):
+        table = ""
+        for tok_line in path.read_text(encoding="utf-8").splitlines():
+            line = tok_line.strip()
+            if line.startswith("[") and line.endswith("]") and not line.startswith("[["):
+                table = line.strip("[]").strip()
+                continue
+            if "=" not in line or line.startswith("#"):
+                continue
+            key = line.split("=", 1)[0].strip()
+            comment = ""
+            for tok in tokenize.generate_tokens(io.StringIO(line + "\n").readline):
+                if tok.type == tokenize.COMMENT:
+                    comment = tok.string.lstrip("#").strip()
+            dotted = f"{table}.{key}" if table else key
+            if comment and dotted not in found:
+                found[dotted] = comment
+    return found
+
+
+def default_of(f: dataclasses.Field) -> str:
+    if f.default is not dataclasses.MISSING:
+        value = f.default
+    elif f.default_factory is not dataclasses.MISSING:
+        value = f.default_factory()
+    else:
+        return "required"
+    if dataclasses.is_dataclass(value):
+        return "(table)"
+    return f"`{toml_value(value)}`"
+
+
+def toml_table(prefix: str, name: str) -> str:
+    """The TOML table a field of the scenario is read from (``arm_bus`` is ``[bus.arm]``)."""
+    if not prefix and name.endswith("_bus"):
+        return f"bus.{name[: -len('_bus')]}"
+    return f"{prefix}.{name}" if prefix else name
+
+
+def checks(module) -> dict[str, list[str]]:
+    """What is checked of each key when a scenario is loaded, by dotted key."""
+    for attr, table in vars(module).items():
+        if isinstance(table, dict) and any(w in attr.upper() for w in ("RANGE", "LIMIT", "BOUND")) and \
+                table and all(isinstance(k, str) for k in table):
+            return {k: [describe_range(v)] for k, v in table.items()}
+    validate = getattr(module, "validate", None)
+    if validate is None:
+        return {}
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(validate)))
+    except (OSError, TypeError, SyntaxError):
+        return {}
+    found: dict[str, list[str]] = {}
+    for node in ast.walk(tree):
+        if not (isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and len(node.args) >= 3):
+            continue
+        key, what = node.args[1], node.args[2]
+        if isinstance(key, ast.Constant) and isinstance(key.value, str):
+            dotted = key.value
+        elif isinstance(key, ast.JoinedStr):  # f"{key}.bitrate": the constant tail, matched by suffix
+            dotted = "*" + "".join(v.value for v in key.values if isinstance(v, ast.Constant)).split("[")[0]
+        else:
+            continue
+        if isinstance(what, ast.Constant) and isinstance(what.value, str):
+            text = what.value
+        elif isinstance(what, ast.JoinedStr):
+            text = "a valid value (see the error message)"
+        else:
+            continue
+        found.setdefault(dotted, [])
+        if text not in found[dotted]:
+            found[dotted].append(text)
+    return found
+
+
+def describe_range(value) -> str:
+    if isinstance(value, (tuple, list)) and len(value) == 2:
+        lo, hi = value
+        return f"{'' if lo is None else lo} .. {'' if hi is None else hi}".strip()
+    return str(value)
+
+
+def checks_for(key: str, table: dict[str, list[str]]) -> list[str]:
+    out = list(table.get(key, []))
+    for pattern, texts in table.items():
+        if pattern.startswith("*") and key.endswith(pattern[1:]) and pattern[1:]:
+            out += [t for t in texts if t not in out]
+    return out
+
+
+def cell(text: str) -> str:
+    return text.replace("|", "\\|").replace("\n", " ")
+
+
+def reference_markdown() -> str:
+    module = importlib.import_module(MODULE)
+    root = getattr(module, ROOT)
+    table_checks = checks(module)
+    shipped = shipped_comments(module)
+    found_checks = bool(table_checks)
+    out: list[str] = []
+    queue: list[tuple[str, type]] = [("", root)]
+    while queue:
+        prefix, cls = queue.pop(0)
+        hints = typing.get_type_hints(cls)
+        comments = field_comments(cls)
+        rows, subtables = [], []
+        for f in dataclasses.fields(cls):
+            if f.name in SKIP:
+                continue
+            hint = hints.get(f.name, f.type)
+            if dataclasses.is_dataclass(hint):
+                subtables.append((toml_table(prefix, f.name), hint, f))
+                continue
+            key = toml_table(prefix, f.name)
+            rule = "; ".join(checks_for(key, table_checks))
+            rows.append(f"| `{f.name}` | {cell(type_name(hint))} | {cell(default_of(f))} | "
+                        f"{cell(meaning(f, comments, key, shipped))} | {cell(rule)} |")
+        title = f"`[{prefix}]`" if prefix else "Top level"
+        doc = inspect.getdoc(cls) if prefix else ""
+        if doc and doc.startswith(f"{cls.__name__}("):  # the dataclass's generated signature, not a docstring
+            doc = ""
+        out.append(f"### {title}\n")
+        if prefix:
+            out.append(f"Read into `{type_name(cls)}`."
+                       + (" Every key has a default; the table may be left out." if all(
+                           default_of(f) != "required" for f in dataclasses.fields(cls)) else "") + "\n")
+        if doc:
+            out.append(doc + "\n")
+        if rows:
+            out.append("| key | type | default | meaning | checked at load |")
+            out.append("| --- | --- | --- | --- | --- |")
+            out.extend(rows)
+            out.append("")
+        for sub in subtables:
+            queue.append((sub[0], sub[1]))
+    if not found_checks:
+        out.insert(0, "Ranges are checked when a scenario is loaded (`hil.scenario.validate`); the "
+                      "checks could not be read from the code, so only types and defaults are listed.\n")
+    return "\n".join(out)
+
+
+class ScenarioReference(SphinxDirective):
+    has_content = False
+
+    def run(self):
+        container = nodes.container()
+        self.state.nested_parse(self.parse_text(reference_markdown()), self.content_offset, container)
+        return container.children
+
+    def parse_text(self, text: str):
+        from docutils.statemachine import StringList
+
+        return StringList(text.splitlines(), source="hil.scenario")
+
+
+def setup(app):
+    app.add_directive("scenario-reference", ScenarioReference)
+    return {"version": "1", "parallel_read_safe": True, "parallel_write_safe": True}

@@ -1,0 +1,53 @@
+"""The documentation: the site builds with warnings as errors, the README's links resolve, and the
+layering stated as import-linter contracts in pyproject.toml holds."""
+
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).parents[1]
+BUILD_TIMEOUT = 300  # s; the build takes seconds
+
+
+@pytest.mark.docs
+@pytest.mark.slow
+def test_the_site_builds_with_warnings_as_errors(tmp_path):
+    pytest.importorskip("sphinx", reason="the docs extra is not installed (pip install -e '.[test]' installs it)")
+    result = subprocess.run(
+        [sys.executable, "-m", "sphinx", "-W", "--keep-going", "-q", "-b", "html", "-d", str(tmp_path / "doctrees"),
+         str(ROOT / "docs"), str(tmp_path / "html")],
+        capture_output=True, text=True, timeout=BUILD_TIMEOUT, cwd=ROOT)
+    assert result.returncode == 0, result.stdout + result.stderr
+    html = tmp_path / "html"
+    cli = (html / "cli.html").read_text(encoding="utf-8")
+    for command in ("hil up", "hil sim", "hil replay", "hil log export"):
+        assert command in cli, f"the CLI reference lacks {command!r}"
+    scenario = (html / "scenario-reference.html").read_text(encoding="utf-8")
+    for key in ("bus.arm", "node_ids", "max_catch_up", "settle"):
+        assert key in scenario, f"the scenario reference lacks {key!r}"
+
+
+def test_the_readme_is_short_and_its_links_resolve():
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    lines = text.splitlines()
+    assert len(lines) <= 250
+    assert "```" in "\n".join(lines[:40]), "the set-up commands belong in a code block at the top"
+    for target in re.findall(r"\]\(([^)\s]+)\)", text):
+        if re.match(r"[a-z]+:", target) or target.startswith("#"):
+            continue
+        path = target.split("#")[0]
+        assert (ROOT / path).exists(), f"README links to {target}, which does not exist"
+
+
+def test_the_import_contracts_hold():
+    lint_imports = shutil.which("lint-imports", path=str(Path(sys.executable).parent)) or shutil.which("lint-imports")
+    if lint_imports is None:
+        pytest.skip("import-linter is not installed (pip install -e '.[test]' installs it)")
+    result = subprocess.run([lint_imports, "--no-cache", "--config", str(ROOT / "pyproject.toml")],
+                            capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert " broken" in result.stdout and "0 broken" in result.stdout
