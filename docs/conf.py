@@ -38,3 +38,15 @@ html_theme = "furo"
 html_title = "canarm-hil"
 html_static_path: list[str] = []
 version = release
+
+
+def _literal_stars(app, ctx, lines):
+    """Click help is plain text, sphinx-click reads it as reStructuredText: a rule such as
+    ``error:*:0.01`` must not open an emphasis."""
+    lines[:] = [line if line.lstrip().startswith("..") else line.replace("*", r"\*") for line in lines]
+
+
+def setup(app):
+    for event in ("sphinx-click-process-options", "sphinx-click-process-description",
+                  "sphinx-click-process-arguments", "sphinx-click-process-epilog"):
+        app.connect(event, _literal_stars)

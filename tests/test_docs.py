@@ -24,8 +24,11 @@ def test_the_site_builds_with_warnings_as_errors(tmp_path):
     assert result.returncode == 0, result.stdout + result.stderr
     html = tmp_path / "html"
     cli = (html / "cli.html").read_text(encoding="utf-8")
+    assert ".. option::" not in cli and ".. click::" not in cli, "the CLI reference was not rendered"
     for command in ("hil up", "hil sim", "hil replay", "hil log export"):
-        assert command in cli, f"the CLI reference lacks {command!r}"
+        assert f"<span class=\"pre\">{command.split()[-1]}</span>" in cli or command in cli, command
+    assert cli.count('<dl class="std option">') > 20, "the CLI reference lacks the commands' options"
+    assert "--scheme" in cli and "--fault" in cli
     scenario = (html / "scenario-reference.html").read_text(encoding="utf-8")
     for key in ("bus.arm", "node_ids", "max_catch_up", "settle"):
         assert key in scenario, f"the scenario reference lacks {key!r}"

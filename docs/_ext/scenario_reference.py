@@ -224,7 +224,7 @@ def reference_markdown() -> str:
         doc = inspect.getdoc(cls) if prefix else ""
         if doc and doc.startswith(f"{cls.__name__}("):  # the dataclass's generated signature, not a docstring
             doc = ""
-        out.append(f"### {title}\n")
+        out.append(f"## {title}\n")
         if prefix:
             out.append(f"Read into `{type_name(cls)}`."
                        + (" Every key has a default; the table may be left out." if all(
