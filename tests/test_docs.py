@@ -25,8 +25,8 @@ def test_the_site_builds_with_warnings_as_errors(tmp_path):
     html = tmp_path / "html"
     cli = (html / "cli.html").read_text(encoding="utf-8")
     assert ".. option::" not in cli and ".. click::" not in cli, "the CLI reference was not rendered"
-    for command in ("hil up", "hil sim", "hil replay", "hil log export"):
-        assert f"<span class=\"pre\">{command.split()[-1]}</span>" in cli or command in cli, command
+    for command in ("hil-up", "hil-sim", "hil-replay", "hil-log-export"):
+        assert f'id="{command}"' in cli, f"the CLI reference lacks {command}"
     assert cli.count('<dl class="std option">') > 20, "the CLI reference lacks the commands' options"
     assert "--scheme" in cli and "--fault" in cli
     scenario = (html / "scenario-reference.html").read_text(encoding="utf-8")
