@@ -54,3 +54,55 @@ def test_the_import_contracts_hold():
                             capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert result.returncode == 0, result.stdout + result.stderr
     assert " broken" in result.stdout and "0 broken" in result.stdout
+
+
+def _reference():
+    sys.path.insert(0, str(ROOT / "docs" / "_ext"))
+    try:
+        import scenario_reference
+    finally:
+        sys.path.pop(0)
+    return scenario_reference
+
+
+def test_the_scenario_reference_lists_every_key_of_the_schema():
+    """Every field of hil.scenario's dataclasses, followed from Scenario, is a row of the reference."""
+    import dataclasses
+    import typing
+
+    from hil import scenario
+
+    text = _reference().reference_markdown()
+    pending = [scenario.Scenario]
+    while pending:
+        cls = pending.pop()
+        for f in dataclasses.fields(cls):
+            hint = typing.get_type_hints(cls)[f.name]
+            if dataclasses.is_dataclass(hint):
+                pending.append(hint)
+            elif f.name != "path":
+                assert f"| `{f.name}` |" in text, f"{cls.__name__}.{f.name} is missing from the scenario reference"
+    assert "`[bus.arm]`" in text and "`[master]`" in text
+
+
+def test_the_scenario_reference_reads_metadata_ranges_and_arrays_of_tables(tmp_path, monkeypatch):
+    """The generator copes with the schema growing: field metadata, a table of ranges, arrays of tables."""
+    (tmp_path / "toy_scenario.py").write_text('''
+from dataclasses import dataclass, field
+RANGES = {"joint.acceleration": (0.1, 100.0)}
+
+@dataclass
+class Joint:
+    acceleration: float = field(default=20.0, metadata={"doc": "rad/s^2, the drive's ramp"})
+    name: str = "j"  # the joint's name in the URDF
+
+@dataclass
+class Toy:
+    joint: list[Joint]
+    seed: int = 0
+''')
+    monkeypatch.syspath_prepend(str(tmp_path))
+    text = _reference().reference_markdown("toy_scenario", "Toy")
+    assert "`[[joint]]`" in text
+    assert "| `acceleration` | float | `20.0` | rad/s^2, the drive's ramp | 0.1 .. 100.0 |" in text
+    assert "| `name` | str | `\"j\"` | the joint's name in the URDF |" in text

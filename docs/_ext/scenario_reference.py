@@ -35,6 +35,26 @@ ROOT = "Scenario"
 SKIP = {"path"}  # set by the loader, not a key of the file
 
 
+def unwrap(hint):
+    """(the dataclass a field's type is a table of, "table" | "array" | None, the type without Annotated)."""
+    if typing.get_origin(hint) is typing.Annotated:
+        hint = typing.get_args(hint)[0]
+    if dataclasses.is_dataclass(hint):
+        return hint, "table", hint
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    if typing.get_origin(hint) is list and len(args) == 1 and dataclasses.is_dataclass(args[0]):
+        return args[0], "array", hint
+    if len(args) == 1 and dataclasses.is_dataclass(args[0]):  # Optional[Section]
+        return args[0], "table", hint
+    return None, None, hint
+
+
+def annotated_doc(hint) -> str:
+    if typing.get_origin(hint) is typing.Annotated:
+        return " ".join(str(a) for a in typing.get_args(hint)[1:] if isinstance(a, str))
+    return ""
+
+
 def type_name(hint) -> str:
     if isinstance(hint, type) and typing.get_origin(hint) is None:
         return hint.__name__
@@ -178,6 +198,11 @@ def checks(module) -> dict[str, list[str]]:
 
 
 def describe_range(value) -> str:
+    if not isinstance(value, (tuple, list, str)):
+        for lo_name, hi_name in (("lo", "hi"), ("min", "max"), ("low", "high"), ("minimum", "maximum")):
+            if hasattr(value, lo_name) and hasattr(value, hi_name):
+                value = (getattr(value, lo_name), getattr(value, hi_name))
+                break
     if isinstance(value, (tuple, list)) and len(value) == 2:
         lo, hi = value
         return f"{'' if lo is None else lo} .. {'' if hi is None else hi}".strip()
@@ -196,37 +221,43 @@ def cell(text: str) -> str:
     return text.replace("|", "\\|").replace("\n", " ")
 
 
-def reference_markdown() -> str:
-    module = importlib.import_module(MODULE)
-    root = getattr(module, ROOT)
+def reference_markdown(module_name: str = MODULE, root_name: str = ROOT) -> str:
+    """The reference as Markdown: one section and table per scenario table."""
+    module = importlib.import_module(module_name)
+    root = getattr(module, root_name)
     table_checks = checks(module)
     shipped = shipped_comments(module)
     found_checks = bool(table_checks)
     out: list[str] = []
     queue: list[tuple[str, type]] = [("", root)]
+    kinds: dict[str, str] = {}
     while queue:
         prefix, cls = queue.pop(0)
-        hints = typing.get_type_hints(cls)
+        hints = typing.get_type_hints(cls, include_extras=True)
         comments = field_comments(cls)
         rows, subtables = [], []
         for f in dataclasses.fields(cls):
             if f.name in SKIP:
                 continue
-            hint = hints.get(f.name, f.type)
-            if dataclasses.is_dataclass(hint):
-                subtables.append((toml_table(prefix, f.name), hint, f))
+            table_cls, kind, hint = unwrap(hints.get(f.name, f.type))
+            doc = annotated_doc(hints.get(f.name, f.type))
+            if doc:
+                comments = {**comments, f.name: doc}
+            if table_cls is not None:
+                subtables.append((toml_table(prefix, f.name), table_cls, kind))
                 continue
             key = toml_table(prefix, f.name)
             rule = "; ".join(checks_for(key, table_checks))
             rows.append(f"| `{f.name}` | {cell(type_name(hint))} | {cell(default_of(f))} | "
                         f"{cell(meaning(f, comments, key, shipped))} | {cell(rule)} |")
-        title = f"`[{prefix}]`" if prefix else "Top level"
+        title = (f"`[[{prefix}]]`" if kinds.get(prefix) == "array" else f"`[{prefix}]`") if prefix else "Top level"
         doc = inspect.getdoc(cls) if prefix else ""
         if doc and doc.startswith(f"{cls.__name__}("):  # the dataclass's generated signature, not a docstring
             doc = ""
         out.append(f"## {title}\n")
         if prefix:
-            out.append(f"Read into `{type_name(cls)}`."
+            out.append(("An array of tables, each read" if kinds.get(prefix) == "array" else "Read")
+                       + f" into `{type_name(cls)}`."
                        + (" Every key has a default; the table may be left out." if all(
                            default_of(f) != "required" for f in dataclasses.fields(cls)) else "") + "\n")
         if doc:
@@ -236,8 +267,9 @@ def reference_markdown() -> str:
             out.append("| --- | --- | --- | --- | --- |")
             out.extend(rows)
             out.append("")
-        for sub in subtables:
-            queue.append((sub[0], sub[1]))
+        for key, table_cls, kind in subtables:
+            kinds[key] = kind
+            queue.append((key, table_cls))
     if not found_checks:
         out.insert(0, "Ranges are checked when a scenario is loaded (`hil.scenario.validate`); the "
                       "checks could not be read from the code, so only types and defaults are listed.\n")
