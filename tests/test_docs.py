@@ -95,6 +95,9 @@ RANGES = {"joint.acceleration": (0.1, 100.0)}
 class Joint:
     acceleration: float = field(default=20.0, metadata={"doc": "rad/s^2, the drive's ramp"})
     name: str = "j"  # the joint's name in the URDF
+    mode: str = field(default="a", metadata={"doc": "the mode", "unit": "", "choices": ("a", "b")})
+    rate: float = field(default=1.0, metadata={"doc": "how often", "unit": "1/s", "min": 0, "min_open": True,
+                                               "max": 10})
 
 @dataclass
 class Toy:
@@ -104,5 +107,7 @@ class Toy:
     monkeypatch.syspath_prepend(str(tmp_path))
     text = _reference().reference_markdown("toy_scenario", "Toy")
     assert "`[[joint]]`" in text
-    assert "| `acceleration` | float | `20.0` | rad/s^2, the drive's ramp | 0.1 .. 100.0 |" in text
-    assert "| `name` | str | `\"j\"` | the joint's name in the URDF |" in text
+    assert "| `acceleration` | float | `20.0` |  | rad/s^2, the drive's ramp | 0.1 .. 100.0 |" in text
+    assert "| `name` | str | `\"j\"` |  | the joint's name in the URDF |  |" in text
+    assert "| `mode` | str | `\"a\"` |  | the mode | one of `\"a\"`, `\"b\"` |" in text
+    assert "| `rate` | float | `1.0` | 1/s | how often | > 0 and <= 10 |" in text

@@ -1,7 +1,7 @@
 """The scenario reference, generated from ``hil.scenario``'s dataclasses while the site is built.
 
 ``{scenario-reference}`` in a page becomes one table per scenario table: every key, its type, its
-default (or "required"), its meaning and the checks made when a scenario is loaded. Everything is
+default (or "required"), unit, meaning, range and the checks made when a scenario is loaded. Everything is
 read from the code at build time, so the page cannot go stale:
 
 - keys, types and defaults from ``dataclasses.fields`` and ``typing.get_type_hints``, starting at
@@ -9,9 +9,11 @@ read from the code at build time, so the page cannot go stale:
 - meanings from a field's ``metadata`` (``doc``, ``help`` or ``meaning``), else from the comment at
   the end of the field's line or on the lines just above it, else from the comment at the end of
   the key's line in a shipped scenario file (``hil/scenarios/*.toml``);
-- checks from a module-level table of ranges if ``hil.scenario`` has one (a dict named ``*RANGE*``,
-  ``*LIMIT*`` or ``*BOUND*`` keyed by ``section.key``), else from the ``need(condition, "key",
-  "what")`` calls in ``validate()``.
+- ranges and choices from a field's ``metadata`` (``min``, ``max``, ``min_open``, ``max_open``,
+  ``choices``, as ``hil.scenario.value`` declares them), or from a module-level table of ranges (a
+  dict named ``*RANGE*``, ``*LIMIT*`` or ``*BOUND*`` keyed by ``section.key``); and the cross-field
+  checks from the ``need(condition, "key", "what")`` calls in ``validate()``;
+- the TOML name of a section from the module's ``FILE_KEYS`` (``arm_bus`` is ``[bus.arm]``).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import inspect
 import io
 import json
 import math
+import re
 import textwrap
 import tokenize
 import typing
@@ -154,10 +157,13 @@ def default_of(f: dataclasses.Field) -> str:
     return f"`{toml_value(value)}`"
 
 
-def toml_table(prefix: str, name: str) -> str:
-    """The TOML table a field of the scenario is read from (``arm_bus`` is ``[bus.arm]``)."""
-    if not prefix and name.endswith("_bus"):
-        return f"bus.{name[: -len('_bus')]}"
+def toml_table(prefix: str, name: str, file_keys: dict | None = None) -> str:
+    """The TOML key of a field (``arm_bus`` is ``[bus.arm]``: the module's ``FILE_KEYS``, if it has one)."""
+    if not prefix:
+        if file_keys and name in file_keys:
+            return file_keys[name]
+        if file_keys is None and name.endswith("_bus"):
+            return f"bus.{name[: -len('_bus')]}"
     return f"{prefix}.{name}" if prefix else name
 
 
@@ -179,22 +185,76 @@ def checks(module) -> dict[str, list[str]]:
         if not (isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and len(node.args) >= 3):
             continue
         key, what = node.args[1], node.args[2]
+        each = ""
         if isinstance(key, ast.Constant) and isinstance(key.value, str):
             dotted = key.value
-        elif isinstance(key, ast.JoinedStr):  # f"{key}.bitrate": the constant tail, matched by suffix
-            dotted = "*" + "".join(v.value for v in key.values if isinstance(v, ast.Constant)).split("[")[0]
+        elif isinstance(key, ast.JoinedStr) and key.values:
+            first = key.values[0]
+            if isinstance(first, ast.Constant):  # f"arm.locked.{name}", f"joints.position_limits[{i}]"
+                head = str(first.value)
+                dotted = head.split("[")[0].rstrip(".")
+                each = "each item: " if "[" in head else "each entry: " if head.endswith(".") else ""
+            else:  # f"{key}.bitrate": the constant tail, matched by suffix
+                dotted = "*" + "".join(v.value for v in key.values if isinstance(v, ast.Constant)).split("[")[0]
         else:
             continue
         if isinstance(what, ast.Constant) and isinstance(what.value, str):
             text = what.value
         elif isinstance(what, ast.JoinedStr):
-            text = "a valid value (see the error message)"
+            text = fstring_text(what, vars(module))
         else:
             continue
+        text = each + text
         found.setdefault(dotted, [])
         if text not in found[dotted]:
             found[dotted].append(text)
     return found
+
+
+def fstring_text(node: ast.JoinedStr, constants: dict | None = None) -> str:
+    """An f-string message with its run-time values left out ("needs 1 to 32 node ids, got {n}" is
+    "needs 1 to 32 node ids") and the module's constants put in."""
+    parts = []
+    for v in node.values:
+        if isinstance(v, ast.Constant):
+            parts.append(str(v.value))
+        elif isinstance(v, ast.FormattedValue) and isinstance(v.value, ast.Name) and constants and \
+                isinstance(constants.get(v.value.id), (int, float)):
+            spec = "".join(str(c.value) for c in getattr(v.format_spec, "values", []) if isinstance(c, ast.Constant))
+            parts.append(format(constants[v.value.id], spec))
+        else:
+            parts.append("…")
+    text = "".join(parts)
+    for tail in (", got …", " got …"):
+        if text.endswith(tail):
+            text = text[: -len(tail)]
+    if text.startswith("… "):
+        text = text[2:]
+    return text
+
+
+def number(x) -> str:
+    if isinstance(x, int) and abs(x) < 10_000_000:
+        return str(x)
+    return f"{x:.3g}" if isinstance(x, int) else f"{x:g}"
+
+
+def metadata_range(meta) -> str:
+    """The range and choices a field's metadata declares (``min``, ``max``, ``min_open``, ``max_open``,
+    ``choices``, as ``hil.scenario.value`` writes them)."""
+    parts = []
+    choices = meta.get("choices") or ()
+    if choices:
+        parts.append("one of " + ", ".join(f"`{toml_value(c)}`" for c in choices))
+    lo, hi = meta.get("min"), meta.get("max")
+    bounds = []
+    if lo is not None:
+        bounds.append(f"{'>' if meta.get('min_open') else '>='} {number(lo)}" if isinstance(lo, (int, float)) else f">= {lo}")
+    if hi is not None:
+        bounds.append(f"{'<' if meta.get('max_open') else '<='} {number(hi)}" if isinstance(hi, (int, float)) else f"<= {hi}")
+    if bounds:
+        parts.append(" and ".join(bounds))
+    return "; ".join(parts)
 
 
 def describe_range(value) -> str:
@@ -227,12 +287,13 @@ def reference_markdown(module_name: str = MODULE, root_name: str = ROOT) -> str:
     root = getattr(module, root_name)
     table_checks = checks(module)
     shipped = shipped_comments(module)
-    found_checks = bool(table_checks)
+    file_keys = getattr(module, "FILE_KEYS", None)
     out: list[str] = []
-    queue: list[tuple[str, type]] = [("", root)]
+    queue: list[tuple[str, type, str]] = [("", root, "")]  # (TOML table, dataclass, its field's meaning)
     kinds: dict[str, str] = {}
+    any_range = bool(table_checks)
     while queue:
-        prefix, cls = queue.pop(0)
+        prefix, cls, about = queue.pop(0)
         hints = typing.get_type_hints(cls, include_extras=True)
         comments = field_comments(cls)
         rows, subtables = [], []
@@ -243,34 +304,42 @@ def reference_markdown(module_name: str = MODULE, root_name: str = ROOT) -> str:
             doc = annotated_doc(hints.get(f.name, f.type))
             if doc:
                 comments = {**comments, f.name: doc}
+            key = toml_table(prefix, f.name, file_keys)
             if table_cls is not None:
-                subtables.append((toml_table(prefix, f.name), table_cls, kind))
+                subtables.append((key, table_cls, kind, meaning(f, comments, key, shipped)))
                 continue
-            key = toml_table(prefix, f.name)
-            rule = "; ".join(checks_for(key, table_checks))
-            rows.append(f"| `{f.name}` | {cell(type_name(hint))} | {cell(default_of(f))} | "
-                        f"{cell(meaning(f, comments, key, shipped))} | {cell(rule)} |")
+            rule = [r for r in [metadata_range(f.metadata)] + checks_for(key, table_checks) if r]
+            any_range = any_range or bool(rule)
+            unit = str(f.metadata.get("unit") or "")
+            rows.append(f"| `{f.name}` | {cell(type_name(hint))} | {cell(default_of(f))} | {cell(unit)} | "
+                        f"{cell(meaning(f, comments, key, shipped))} | {cell('; '.join(rule))} |")
         title = (f"`[[{prefix}]]`" if kinds.get(prefix) == "array" else f"`[{prefix}]`") if prefix else "Top level"
         doc = inspect.getdoc(cls) if prefix else ""
         if doc and doc.startswith(f"{cls.__name__}("):  # the dataclass's generated signature, not a docstring
             doc = ""
         out.append(f"## {title}\n")
         if prefix:
-            out.append(("An array of tables, each read" if kinds.get(prefix) == "array" else "Read")
-                       + f" into `{type_name(cls)}`."
-                       + (" Every key has a default; the table may be left out." if all(
-                           default_of(f) != "required" for f in dataclasses.fields(cls)) else "") + "\n")
+            about = re.sub(r"^\[[^]]*\]:\s*", "", about)  # "[bus.arm]: the bus of ..." -> "the bus of ..."
+            lead = f"{about[0].upper()}{about[1:]}" if about else ""
+            if lead and not lead.endswith("."):
+                lead += "."
+            out.append(" ".join(filter(None, [
+                lead,
+                ("An array of tables, each read" if kinds.get(prefix) == "array" else "Read")
+                + f" into `{type_name(cls)}`.",
+                "Every key has a default; the table may be left out." if all(
+                    default_of(f) != "required" for f in dataclasses.fields(cls)) else ""])) + "\n")
         if doc:
             out.append(doc + "\n")
         if rows:
-            out.append("| key | type | default | meaning | checked at load |")
-            out.append("| --- | --- | --- | --- | --- |")
+            out.append("| key | type | default | unit | meaning | range and checks |")
+            out.append("| --- | --- | --- | --- | --- | --- |")
             out.extend(rows)
             out.append("")
-        for key, table_cls, kind in subtables:
+        for key, table_cls, kind, what in subtables:
             kinds[key] = kind
-            queue.append((key, table_cls))
-    if not found_checks:
+            queue.append((key, table_cls, what))
+    if not any_range:
         out.insert(0, "Ranges are checked when a scenario is loaded (`hil.scenario.validate`); the "
                       "checks could not be read from the code, so only types and defaults are listed.\n")
     return "\n".join(out)
