@@ -27,6 +27,10 @@ SLOW = (
     "test_sweep.py::test_paper_on_a_tiny_grid_writes_every_output",
     "test_sweep.py::test_small_sweep_end_to_end",
     "test_mcap.py::test_a_killed_writer_leaves_a_readable_log",
+    "test_own_arm.py::test_own_arm_is_stable_in_simulation",
+    "test_own_arm.py::test_init_writes_a_scenario_and_a_dbc_for_n_joints",
+    "test_own_arm.py::test_small_arms_get_a_smaller_task_space",
+    "test_scenario_input.py::test_fuzz_any_value_of_any_key_is_an_error_or_a_run",
 )
 
 
