@@ -13,7 +13,7 @@ import pytest
 
 LIVE_FILES = (
     "test_live.py", "test_udp_multicast.py", "test_startgate.py", "test_logwriter.py",
-    "test_socketcan*.py", "test_supervisor*.py",
+    "test_socketcan*.py", "test_supervisor*.py", "test_cluster.py",
 )
 LIVE_FIXTURES = ("bus_dir",)
 # Tests that are not live but take a second or more each on a 2-core machine (file::function).
