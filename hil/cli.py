@@ -151,7 +151,7 @@ def list_scenarios() -> None:
 @user_errors
 def eds(scenario_name, out, overrides) -> None:
     """Write the EDS file of every joint of a scenario (CiA 306, read by any CANopen master)."""
-    from firmware_emu.eds import write_eds
+    from hil.eds import write_eds
 
     s = load_scenario(scenario_name, parse_overrides(overrides))
     for path in write_eds(s, out):

@@ -384,7 +384,7 @@ def test_every_value_of_the_eds_reads_back_as_the_joint_serves_it():
 
 def test_the_shipped_eds_files_are_what_the_generator_writes(tmp_path):
     from hil import scenario
-    from firmware_emu.eds import SHIPPED, SHIPPED_SCENARIO, write_eds
+    from hil.eds import SHIPPED, SHIPPED_SCENARIO, write_eds
 
     written = write_eds(scenario.load(SHIPPED_SCENARIO), tmp_path)
     assert [p.name for p in written] == [f"joint{i}.eds" for i in range(1, 8)]

@@ -50,7 +50,7 @@ def test_the_import_contracts_hold():
     lint_imports = shutil.which("lint-imports", path=str(Path(sys.executable).parent)) or shutil.which("lint-imports")
     if lint_imports is None:
         pytest.skip("import-linter is not installed (pip install -e '.[test]' installs it)")
-    result = subprocess.run([lint_imports, "--no-cache", "--config", str(ROOT / "pyproject.toml")],
+    result = subprocess.run([lint_imports, "--no-cache"],  # reads the contracts from pyproject.toml in cwd
                             capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert result.returncode == 0, result.stdout + result.stderr
     assert " broken" in result.stdout and "0 broken" in result.stdout

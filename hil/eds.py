@@ -2,8 +2,9 @@
 
 `write_eds(scenario, out)` writes ``jointN.eds`` (N: the node id) for every joint, each the object
 dictionary that joint's emulator serves (firmware_emu.od), exported by the `canopen` package. The
-files in this folder are those of the default arm (the ``paper-robot`` scenario); regenerate them
-with ``hil eds --out firmware_emu/eds`` (a test checks that they are current).
+files in firmware_emu/eds/ are those of the default arm (the ``paper-robot`` scenario); regenerate
+them with ``hil eds --out firmware_emu/eds`` (a test checks that they are current). This module
+builds the joints from a scenario, so it belongs to the assembly layer, not to the firmware.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import numpy as np
 
 from firmware_emu import od as odmod
 
-SHIPPED = Path(__file__).parent
+SHIPPED = Path(odmod.__file__).parent / "eds"
 SHIPPED_SCENARIO = "paper-robot"
 
 
