@@ -403,6 +403,10 @@ def bus(channel, bitrate, duration, stats, report, window, bridge, priority, pol
     from hil.live.busserver import run_bus
     from hil.live.startgate import StartSignal
 
+    if window is not None and not (math.isfinite(window[0]) and math.isfinite(window[1]) and window[0] < window[1]):
+        click.echo(f"hil: error: --window {window[0]:g} {window[1]:g}: the window must end after it starts "
+                   f"(START END, seconds on CLOCK_MONOTONIC)", err=True)
+        sys.exit(BAD_INPUT)
     try:
         st = run_bus(channel, bitrate, duration, stats, report, tuple(window) if window else None, bridge,
                      echo=lambda m: click.echo(m, err=True), priority=priority, poll_idle=poll_idle,
@@ -475,9 +479,13 @@ def master_cmd(scenario_name, task, scheme, rate, duration, interface, channel, 
                sensor_interface, sensor_channel, sensor_bitrate, sensor_can_config, no_sensor, boot_timeout,
                epoch, start_fd, out, overrides) -> None:
     """Run the master (control loop + scheduler) against emulated or real joints."""
-    from hil.live.processes import BusArgs, run_master
+    from hil.assemble import make_task
+    from hil.live.processes import BusArgs, LiveError, run_master
 
     s = load_scenario(scenario_name, parse_overrides(overrides))
+    if no_sensor and make_task(s, task).is_force:
+        raise LiveError(f"--no-sensor: the {task} task needs the sensor bus (the measured force is its control "
+                        f"input); leave out --no-sensor, or run --task line or osc")
     sensor_bus = None if no_sensor else BusArgs(sensor_interface, sensor_channel, sensor_bitrate, sensor_can_config)
     code = run_master(s, task, scheme.upper(), rate, duration, BusArgs(interface, channel, bitrate, can_config),
                       sensor_bus, _epoch(epoch, start_fd), out, boot_timeout)
@@ -535,9 +543,15 @@ def up(scenario_name, task, scheme, rate, duration, startup, out, bridge, priori
                    f"timing error p50/p99/max {err.get('p50', 0):.0f}/{err.get('p99', 0):.0f}/"
                    f"{err.get('max', 0):.0f} us")
         click.echo("CPU per process (% of a core): " + ", ".join(f"{k} {v}" for k, v in m["cpu_percent"].items()))
+        for bus in m.get("bus_off", {}):
+            click.echo(f"bus {bus}: {m['bus_off'][bus]} bus-off(s), {m['lost_heartbeats'][bus]} heartbeat(s) lost "
+                       f"(injected faults)")
+        if m.get("fault"):
+            click.echo(f"fault: {m['fault']}")
         click.echo(f"wrote {out / 'metrics.json'}")
     if result.message:
-        click.echo(f"hil up: {result.message}", err=True)
+        click.echo(f"hil: error: {result.message}" if result.exit_code == BAD_INPUT else f"hil up: {result.message}",
+                   err=True)
     sys.exit(result.exit_code)
 
 

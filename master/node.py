@@ -264,9 +264,9 @@ class MasterNode(Node):
             out.append(self.codec.master_heartbeat(HB_OPERATIONAL))
             self._next_hb = now + self.config.heartbeat_period if self.phase != "stop" else math.inf
         if self.phase in ("bringup", "run"):
-            late = [i for i, deadline in enumerate(self.hb_deadline) if deadline <= now]
-            if late:
-                ids = ", ".join(str(self.codec.joint_ids[i]) for i in late)
+            if min(self.hb_deadline) <= now:  # named: every joint silent for over half the timeout (a bus stall)
+                silent = now + 0.5 * self.config.heartbeat_timeout
+                ids = ", ".join(str(self.codec.joint_ids[i]) for i, d in enumerate(self.hb_deadline) if d <= silent)
                 self.stop(now, f"heartbeat lost from joint(s) {ids}")
         if self.phase == "boot" and now >= self._enable_deadline:
             silent = ", ".join(str(self.codec.joint_ids[i]) for i in np.flatnonzero(~self._heard))

@@ -138,7 +138,7 @@ def test_the_bus_wakes_before_a_frame_ends_but_never_delivers_early(server):
             if (msg := rx.recv(0.1)) is not None:
                 got.append((time.monotonic(), msg.timestamp - server.wall_offset))  # received, model end
     assert len(got) == 20 and all(received >= frame_end for received, frame_end in got)
-    assert min(server.errors) >= 0.0
+    assert server.errors.n >= 20 and server.errors.min >= 0.0
 
 
 def test_wake_advance_is_the_lower_quartile_of_recent_lateness():

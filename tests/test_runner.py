@@ -138,6 +138,7 @@ def run(monkeypatch, batch, batch_lead, wake_advance=None, late=1e-6, tick=0.0, 
 
     r = NodeRunner(node, {"arm": bus}, epoch, frame_log=frame_log, batch_lead=batch_lead,
                    wake_advance=wake_advance, log_when_sent=set(log_when_sent))
+    r.stats.lateness = []  # every sample, here (a run keeps them in a fixed-size histogram)
     end = 20 * PERIOD - 1e-9
     clock.draining_from = epoch + end
     r.run(until=end)

@@ -24,10 +24,10 @@ import time
 from pathlib import Path
 
 import can
-import numpy as np
 
 from hil.faults import FaultInjector, bus_faults
 from hil.live.busopen import Loopbacks
+from hil.live.histogram import Histogram
 from hil.live.wire import (FILTER, FLAG_EXTENDED, OP_ADD_FILTER, OP_CLEAR_FILTERS, OP_ECHO, RECORD, bus_running,
                            is_control, matches, own_record, pack, socket_path, unpack, unpack_control)
 from hil.live.realtime import WakeAdvance, freeze_heap, raise_priority, tighten_timer_slack
@@ -97,7 +97,7 @@ class BusServer:
         self._fds: list = []  # what select() waits on; rebuilt when a client comes or goes
         self._busy_fds: list = []
         self._recipients: dict[tuple[int, bool], list[Client]] = {}  # (id, extended) -> clients whose filters pass it
-        self.errors: list[float] = []  # s, delivery time minus model end-of-frame time
+        self.errors = Histogram()  # s, delivery time minus model end-of-frame time (fixed size: any run's length)
         self.wall_offset = time.time() - time.monotonic()
         self.started = time.monotonic()
         self.running = True
@@ -327,7 +327,6 @@ class BusServer:
     def stats(self) -> dict:
         st = self.medium.stats
         elapsed = max(time.monotonic() - self.started, 1e-9)
-        err = np.array(self.errors) * 1e6 if self.errors else np.zeros(1)
         return {"channel": self.channel, "bitrate": self.medium.bitrate, "frames": st.frames, "bits": st.bits,
                 "busy_time_s": st.busy_time, "elapsed_s": elapsed, "bus_load": st.busy_time / elapsed,
                 "per_id": hex_counts(st.per_id),
@@ -339,8 +338,7 @@ class BusServer:
                    if self.medium.faults is not None else {}),
                 **({"window_s": self.window[1] - self.window[0], "window_frames": self.window_frames,
                     "window_bus_load": self.window_busy / (self.window[1] - self.window[0])} if self.window else {}),
-                "timing_error_us": {"p50": float(np.percentile(err, 50)), "p99": float(np.percentile(err, 99)),
-                                    "max": float(err.max())}}
+                "timing_error_us": self.errors.summary_us()}
 
 
 def run_bus(channel: str, bitrate: float, duration: float | None = None, stats_path: Path | None = None,

@@ -24,9 +24,10 @@ from hil.live.runner import NodeRunner
 from hil.live.shmplant import SharedPlant
 from hil.live.startgate import StartSignal, task_epoch
 from hil.live.logwriter import ProcessLog
-from hil.recording import MasterStateWriter, run_metadata
+from hil.recording import run_metadata
 from hil.plant import PlantState
 from hil.scenario import Scenario
+from master.node import RunSummary
 
 
 # The master in its run phase reads its frames in one batch this long before each slot, and again at
@@ -86,17 +87,20 @@ def run_joint(s: Scenario, node_id: int, bus: BusArgs, epoch: float | StartSigna
     plant = _plant(plant_name, len(q0))
     node = make_joint(s, index, codec, plant, sync, q0)
     epoch = task_epoch(epoch)
-    return _run_on_one_bus(node, codec.channel, bus.open("arm", s.arm_bus.bitrate), epoch)
+    return _run_on_one_bus(node, codec.channel, bus.open("arm", s.arm_bus.bitrate), epoch, f"joint {node_id}")
 
 
-def _run_on_one_bus(node, channel: str, can_bus: can.BusABC, epoch: float) -> int:
-    """Run a node on one bus until SIGINT/SIGTERM (or it finishes)."""
+def _run_on_one_bus(node, channel: str, can_bus: can.BusABC, epoch: float, name: str) -> int:
+    """Run a node on one bus until SIGINT/SIGTERM (or it finishes); 1 if its bus was lost."""
     try:
         runner = NodeRunner(node, {channel: can_bus}, epoch, wake_advance=WakeAdvance())
         runner.install_signal_handlers()
         runner.run()
     finally:
         can_bus.shutdown()
+    if runner.fault is not None:
+        print(f"{name}: fault: {runner.fault}", file=sys.stderr, flush=True)
+        return 1
     return 0
 
 
@@ -116,7 +120,7 @@ def run_sensor(s: Scenario, bus: BusArgs, epoch: float | StartSignal, plant_name
             raise LiveError("no joint published its state within 10 s")
         time.sleep(0.01)
     node = make_sensor(s, scodec, arm, plant)
-    return _run_on_one_bus(node, scodec.channel, bus.open("sensor", s.sensor_bus.bitrate), epoch)
+    return _run_on_one_bus(node, scodec.channel, bus.open("sensor", s.sensor_bus.bitrate), epoch, "sensor")
 
 
 def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: float | None, arm_bus: BusArgs,
@@ -136,7 +140,7 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
     master = make_master(s, task, scheme, rate, duration, codec, scodec, arm, q0, plant=None,
                          boot_timeout=boot_timeout)
     epoch = task_epoch(epoch)
-    log = state_writer = None
+    log = None
     if out is not None:
         # the log writer is forked before the buses are opened: it holds no bus connection, and no
         # thread an interface may start can hold a lock across the fork
@@ -154,7 +158,6 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
         except OSError as exc:
             raise LiveError(str(exc)) from exc
         print(f"master: logging every frame to {out / 'log.mcap'} (writer process {log.pid})", flush=True)
-        state_writer = MasterStateWriter(log, master, to_ns)
     # own frames come back as echoes with their bus timestamps, so the log has every frame on the bus;
     # on an interface without echoes they are logged when sent
     buses: dict[str, can.BusABC] = {}
@@ -176,14 +179,16 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
             log.close()
             log.path.unlink(missing_ok=True)
         raise
+    stream = MasterStream(master, log, to_ns if log is not None else None, out)
 
     def after_step() -> None:
-        if state_writer is not None:
-            state_writer.update()
+        stream.update()
+        if log is not None:
             log.maybe_flush()
 
     runner = NodeRunner(master, buses, epoch, deadline_tolerance=0.25 / rate,
                         on_interrupt=lambda now: master.stop(now, "interrupted"),
+                        on_bus_lost=lambda now, channel, fault: master.stop(now, fault),
                         frame_log=(lambda channel, msg: log.frame(msg, channel)) if log else None,
                         log_when_sent=logged_when_sent, after_step=after_step, batch_lead=FRAME_BATCH_LEAD,
                         wake_advance=WakeAdvance())
@@ -194,18 +199,19 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
     finally:
         for b in buses.values():
             b.shutdown()
+        stream.update()
+        stream.close()
         if log is not None:
-            state_writer.update()
             log.close()
     if out is not None:
-        write_master_outputs(master, runner, out, time.monotonic() - t_wall)
+        write_master_outputs(master, runner, stream, out, time.monotonic() - t_wall)
         for channel, (sent, echoed) in runner.missing_echoes().items():
             print(f"master: warning: the {channel} bus echoed {echoed} of the {sent} frames the master sent: "
                   f"the log lacks the others", file=sys.stderr, flush=True)
     if master.fault is not None:
         print(f"master: fault: {master.fault}", file=sys.stderr, flush=True)
     else:
-        run = master.log.summary(master.n, master.config.duration, master.t0)
+        run = stream.summary()
         print(f"master: done: {run.scheduled} slots in {master.config.duration:g} s of task time "
               f"({run.scheduled / master.config.duration:.1f} msg/s), {runner.stats.deadline_misses} late, "
               f"{master.skipped_slots} skipped",
@@ -216,24 +222,88 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
     return 0 if master.fault is None else 1
 
 
-def write_master_outputs(master, runner: NodeRunner, out: Path, wall: float) -> None:
+def write_master_outputs(master, runner: NodeRunner, stream: "MasterStream", out: Path, wall: float) -> None:
+    """master.json (choices.csv and forces.csv were written as the run went, by `stream`)."""
     out.mkdir(parents=True, exist_ok=True)
     duration = master.config.duration
-    run = master.log.summary(master.n, duration, master.t0)
+    run = stream.summary()
     report = {"fault": master.fault, "events": [f"{t:.6f} {text}" for t, text in master.log.events],
               "scheduled": run.scheduled, "achieved_rate": run.scheduled / duration,
               "commands_per_joint": run.commands_per_joint, "sync_frames": run.sync_frames,
-              "first_slot": next((c.t for c in master.log.choices if c.t >= 0.0), None),
-              "skipped_slots": master.skipped_slots,
-              "malformed_frames": master.stats.malformed, "wall_s": wall, **runner.stats.summary()}
+              "first_slot": stream.first_slot,
+              "skipped_slots": master.skipped_slots, "lost_buses": runner.lost,
+              "malformed_frames": master.stats.malformed, "unknown_frames": master.stats.unknown,
+              "wall_s": wall, **runner.stats.summary()}
     (out / "master.json").write_text(json.dumps(report, indent=2) + "\n")
-    with open(out / "choices.csv", "w", newline="") as fh:
-        w = csv.writer(fh, lineterminator="\n")
-        w.writerow(["t", "joint", "command"])
-        for c in master.log.choices:
-            w.writerow([f"{c.t:.9g}", c.joint + 1, f"{c.value:.9g}"])
-    with open(out / "forces.csv", "w", newline="") as fh:
-        w = csv.writer(fh, lineterminator="\n")
-        w.writerow(["t", "force"])
-        for t, force in master.log.forces:
-            w.writerow([f"{t:.9g}", f"{force:.6g}"])
+
+
+class MasterStream:
+    """Moves the master's decisions out of its memory as the run goes, so that a run of any length
+    takes the same memory: each new choice (and measured force) goes to the log (as
+    hil.recording.MasterStateWriter writes them), to choices.csv (forces.csv) appended as it comes,
+    and into the counts of the run's summary (`MasterLog.summary`'s), then leaves the master's
+    lists. Events (few) stay in the master's log for master.json and are copied to the log once.
+    Without `out` nothing is written, the counts are kept all the same."""
+
+    def __init__(self, master, log, to_ns, out: Path | None) -> None:
+        self.master = master
+        self.log = log
+        self.to_ns = to_ns
+        self._events = 0
+        self._counts = [0] * master.n
+        self._scheduled = self._syncs = 0
+        self.first_slot: float | None = None
+        self._files = []
+        self._choices_csv = self._forces_csv = None
+        if out is not None:
+            out.mkdir(parents=True, exist_ok=True)
+            for name, header in (("choices.csv", ["t", "joint", "command"]), ("forces.csv", ["t", "force"])):
+                fh = open(out / name, "w", newline="")
+                self._files.append(fh)
+                writer = csv.writer(fh, lineterminator="\n")
+                writer.writerow(header)
+                if name == "choices.csv":
+                    self._choices_csv = writer
+                else:
+                    self._forces_csv = writer
+
+    def update(self) -> None:
+        master = self.master
+        choices = master.log.choices
+        if choices:
+            start, end = master.t0, master.t0 + master.config.duration  # fixed before the first choice
+            log, to_ns, rows = self.log, self.to_ns, self._choices_csv
+            for c in choices:
+                if log is not None:
+                    log.master_state(to_ns(c.t), c.t, c.joint + 1, c.value, c.force, c.task_error)
+                if rows is not None:
+                    rows.writerow([f"{c.t:.9g}", c.joint + 1, f"{c.value:.9g}"])
+                if self.first_slot is None and c.t >= 0.0:
+                    self.first_slot = c.t
+                if start <= c.t < end:
+                    self._scheduled += 1
+                    if c.joint < 0:
+                        self._syncs += 1
+                    else:
+                        self._counts[c.joint] += 1
+            choices.clear()
+        forces = master.log.forces
+        if forces:
+            if self._forces_csv is not None:
+                self._forces_csv.writerows([f"{t:.9g}", f"{force:.6g}"] for t, force in forces)
+            forces.clear()
+        events = master.log.events
+        if len(events) > self._events:
+            if self.log is not None:
+                for t, text in events[self._events:]:
+                    self.log.event(self.to_ns(t), t, text)
+            self._events = len(events)
+
+    def summary(self) -> RunSummary:
+        return RunSummary(self._scheduled, list(self._counts), self._syncs)
+
+    def close(self) -> None:
+        for fh in self._files:
+            fh.close()
+        self._files.clear()
+        self._choices_csv = self._forces_csv = None

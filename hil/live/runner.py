@@ -31,40 +31,54 @@ import time
 from dataclasses import dataclass, field
 
 import can
-import numpy as np
 
 from hil.live.busopen import LOOPBACK_WINDOW, Loopbacks
+from hil.live.histogram import Histogram
 from hil.live.realtime import WakeAdvance, freeze_heap
 from hil.node import Node
 
 
 @dataclass
 class RunnerStats:
-    lateness: list[float] = field(default_factory=list)  # s, timer wake-ups after their deadline
-    timer_cpu: list[float] = field(default_factory=list)  # s of CPU per timer wake-up handled
-    frame_cpu: list[float] = field(default_factory=list)  # s of CPU per frame received (and logged, unless batched)
+    # fixed-size histograms (hil.live.histogram), not lists: a run of any length takes the same memory
+    lateness: Histogram = field(default_factory=Histogram)  # s, timer wake-ups after their deadline
+    timer_cpu: Histogram = field(default_factory=Histogram)  # s of CPU per timer wake-up handled
+    frame_cpu: Histogram = field(default_factory=Histogram)  # s of CPU per frame received (and logged, unless batched)
     deadline_misses: int = 0
     sent: int = 0
     received: int = 0
     send_errors: int = 0
 
     def summary(self) -> dict:
-        return {"timer_lateness_us": _percentiles(self.lateness),
-                "timer_cpu_us": _percentiles(self.timer_cpu), "frame_cpu_us": _percentiles(self.frame_cpu),
+        return {"timer_lateness_us": self.lateness.summary_us(),
+                "timer_cpu_us": self.timer_cpu.summary_us(), "frame_cpu_us": self.frame_cpu.summary_us(),
                 "deadline_misses": self.deadline_misses, "sent": self.sent, "received": self.received,
                 "send_errors": self.send_errors}
 
 
-def _percentiles(seconds: list[float]) -> dict[str, float]:
-    us = np.array(seconds) * 1e6 if seconds else np.zeros(1)
-    return {"p50": float(np.percentile(us, 50)), "p99": float(np.percentile(us, 99)), "max": float(us.max())}
+def lost_reason(exc: BaseException) -> str:
+    """Why a bus connection failed, in a few words ("connection reset"), from python-can's error."""
+    cause = exc.__cause__ or exc.__context__
+    for kind, text in ((ConnectionResetError, "connection reset"), (BrokenPipeError, "connection broken"),
+                       (ConnectionAbortedError, "connection aborted")):
+        if isinstance(exc, kind) or isinstance(cause, kind):
+            return text
+    message = str(exc)
+    if message.endswith(" closed"):  # the emulated bus's end of file: the bus process closed it
+        return "connection closed"
+    return message or type(exc).__name__
+
+
+def _connection_lost(exc: BaseException) -> bool:
+    """A send error that means the bus is gone (the emulated bus's socket), not a full queue."""
+    return isinstance(exc.__cause__ or exc.__context__, ConnectionError)
 
 
 class NodeRunner:
     def __init__(self, node: Node, buses: dict[str, can.BusABC], epoch: float,
                  deadline_tolerance: float = 0.001, on_interrupt=None, frame_log=None, after_step=None,
                  batch_lead: float | None = None, wake_advance: WakeAdvance | None = None,
-                 log_when_sent: set[str] | frozenset = frozenset()) -> None:
+                 log_when_sent: set[str] | frozenset = frozenset(), on_bus_lost=None) -> None:
         """`frame_log(channel, frame)` sees every frame received, including the echoes of the node's
         own frames (buses opened with receive_own_messages), which are not given to the node. On the
         channels in `log_when_sent` (interfaces that do not echo) it sees the node's frames as they
@@ -74,7 +88,11 @@ class NodeRunner:
         `after_step()` runs after every handled frame or timer (while batching, after the timer
         only). `batch_lead`: see the module's doc (None: every frame is handled as it arrives).
         `wake_advance` (hil.live.realtime.WakeAdvance): set the timer's sleep that much early and
-        wait out the rest, so that the timer fires on time (None: sleep to the timer)."""
+        wait out the rest, so that the timer fires on time (None: sleep to the timer).
+        A bus whose connection fails (its bus process died: "connection reset") is lost: the runner
+        stops reading and sending on it, sets `fault` ("bus arm lost: connection reset") and calls
+        `on_bus_lost(now, channel, fault)` (the master stops the arm and finishes); without one it
+        stops running. It never raises for a lost bus."""
         self.node = node
         self.frame_log = frame_log
         self.after_step = after_step
@@ -93,6 +111,9 @@ class NodeRunner:
         self._echoed_on = {channel: 0 for channel in buses}
         self.interrupted = False
         self.error: Exception | None = None
+        self.on_bus_lost = on_bus_lost
+        self.lost: dict[str, str] = {}  # channel -> why its bus was lost
+        self.fault: str | None = None  # the first bus lost, as a named fault
         self._stop = threading.Event()
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._wall_offset = time.time() - time.monotonic()  # frame timestamps are on the wall clock
@@ -112,7 +133,7 @@ class NodeRunner:
         an interface that accepted receive_own_messages but does not echo, the log lacks the node's
         frames."""
         return {channel: (sent, self._echoed_on[channel]) for channel, sent in self._sent_on.items()
-                if self._echoed_on[channel] < sent}
+                if self._echoed_on[channel] < sent and channel not in self.lost}
 
     def now(self) -> float:
         return time.monotonic() - self.epoch
@@ -138,10 +159,15 @@ class NodeRunner:
             bus = self.buses.get(channel)
             if bus is None:
                 continue
+            if channel in self.lost:
+                self.stats.send_errors += 1
+                continue
             try:
                 bus.send(frame)
-            except can.CanError:
+            except can.CanError as exc:
                 self.stats.send_errors += 1
+                if _connection_lost(exc):
+                    self._lose(channel, exc)
                 continue
             self.stats.sent += 1
             if channel in self.log_when_sent:
@@ -178,6 +204,24 @@ class NodeRunner:
         if self.after_step is not None and not self._batching:
             self.after_step()
         self.stats.frame_cpu.append(time.thread_time() - cpu)
+
+    def _lose(self, channel: str, exc: BaseException) -> None:
+        """The bus of `channel` is gone: name the fault, tell the node's owner (or stop)."""
+        if channel in self.lost:
+            return
+        reason = lost_reason(exc)
+        self.lost[channel] = reason
+        fault = f"bus {channel} lost: {reason}"
+        if self.fault is None:
+            self.fault = fault
+        if self.on_bus_lost is not None:
+            self.on_bus_lost(self.now(), channel, fault)
+
+    def _read_or_lose(self, channel: str, bus: can.BusABC) -> None:
+        try:
+            self._read_ready(channel, bus)
+        except can.CanError as exc:
+            self._lose(channel, exc)
 
     def _log_unlogged(self) -> None:
         for channel, msg in self._unlogged:
@@ -228,14 +272,14 @@ class NodeRunner:
                 channel, item = self._queue.get_nowait()
                 if not isinstance(item, Exception):  # a bus that failed at the end: its echoes are lost
                     self._deliver(channel, item)
-            waiting = {ch for ch, sent in self._sent_on.items() if self._echoed_on[ch] < sent}
+            waiting = {ch for ch, sent in self._sent_on.items() if self._echoed_on[ch] < sent and ch not in self.lost}
             if not waiting:
                 return
             polled = [(ch, bus, fd) for ch, bus, fd in selectable if ch in waiting]
             if polled:  # (short sleeps where reader threads feed the other channels' echoes)
                 select.select([fd for _, _, fd in polled], [], [], left if len(polled) == len(waiting) else 0.005)
                 for channel, bus, _ in polled:
-                    self._read_ready(channel, bus)
+                    self._read_or_lose(channel, bus)
             else:
                 try:
                     channel, item = self._queue.get(timeout=left)
@@ -255,6 +299,7 @@ class NodeRunner:
         fds = [fd for _, _, fd in selectable]
         buffered = {bus for _, bus, _ in selectable if hasattr(bus, "pending")}
         ready = set(fds)  # read everything once at start
+        lost = 0  # buses lost so far: the ones above are rebuilt without them
         freeze_heap()
         may_batch = self.batch_lead is not None and bool(fds) and not threaded
         self._batching = False
@@ -273,13 +318,24 @@ class NodeRunner:
                 # frames on readable buses (and already buffered by an interface), then due timers
                 for channel, bus, fd in selectable:
                     if fd in ready or (bus in buffered and bus.pending()):
-                        self._read_ready(channel, bus)
+                        self._read_or_lose(channel, bus)
                 ready = ()
                 while not self._queue.empty():
                     channel, item = self._queue.get_nowait()
                     if isinstance(item, Exception):
-                        raise item
-                    self._deliver(channel, item)
+                        self._lose(channel, item)
+                    elif channel not in self.lost:
+                        self._deliver(channel, item)
+                if len(self.lost) != lost:  # a bus is gone: wait on the others only
+                    lost = len(self.lost)
+                    if self.on_bus_lost is None:
+                        break
+                    selectable = [entry for entry in selectable if entry[0] not in self.lost]
+                    fds = [fd for _, _, fd in selectable]
+                    threaded = [ch for ch in threaded if ch not in self.lost]
+                    if not fds:  # batching waits on nothing but the node's timers: not without buses to read
+                        may_batch = self._batching = False
+                    continue
                 wake = node.next_wakeup()
                 now = self.now()
                 if now >= wake:
@@ -315,8 +371,9 @@ class NodeRunner:
                     except queue.Empty:
                         continue
                     if isinstance(item, Exception):
-                        raise item
-                    self._deliver(channel, item)
+                        self._lose(channel, item)
+                    elif channel not in self.lost:
+                        self._deliver(channel, item)
             self._batching = False
             if self.frame_log is not None:
                 self._log_unlogged()

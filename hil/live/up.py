@@ -7,13 +7,20 @@ all, so the task starts on time however long the slowest process took to import 
 Children run in their own session: Ctrl-C reaches only the supervisor, which first interrupts the
 master (it commands the arm to zero and writes its outputs), then stops the joints, the sensor and
 the buses. A child that dies stops the run: the rest are stopped and `hil up` exits non-zero naming
-the child and its last error line. While it runs, a recorder copies the joints' motion segments from
+the child and its last error line, and writes metrics.json with the fault (a bus process that died:
+"bus arm lost: ..."). Children die with their supervisor whatever kills it: each asks the kernel
+for SIGTERM when `hil up` ends (PR_SET_PDEATHSIG), and checks before it runs that `hil up` has not
+already gone. Two `hil up` on one socket directory cannot run at once: each claims its buses with a
+lock file (flock, held by every process of the run), and the second exits 2 at once, touching none
+of the first's files. While it runs, a recorder copies the joints' motion segments from
 shared memory (hil.live.truth); the true state at the sample times is evaluated after the run, as
 the simulator does.
 """
 
 from __future__ import annotations
 
+import ctypes
+import fcntl
 import json
 import math
 import os
@@ -62,7 +69,78 @@ class Child:
         return errors[-1] if errors else (lines[-1] if lines else "")
 
     def exit_message(self) -> str:
-        return f"{self.name} exited with code {self.returncode}: {self.last_error() or 'no output'}"
+        code = self.returncode
+        last = self.last_error()
+        if code is not None and code < 0:  # killed: its last line is no error, unless it is one
+            try:
+                name = signal.Signals(-code).name
+            except ValueError:
+                name = f"signal {-code}"
+            said = f": {last}" if last.startswith("hil: error:") or "Error" in last else ""
+            return f"{self.name} exited with code {code} (killed by {name}){said}"
+        return f"{self.name} exited with code {code}: {last or 'no output'}"
+
+    def fault(self) -> str:
+        """This child's death as a run's fault: a bus process's names its bus ("bus arm lost: ...")."""
+        if self.name.startswith("bus-"):
+            return f"bus {self.name[4:]} lost: {self.exit_message()}"
+        return self.exit_message()
+
+
+PR_SET_PDEATHSIG = 1  # prctl(2): the signal a process gets when its parent ends (Linux)
+
+
+def _prctl():
+    try:
+        return ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+
+
+def die_with_parent(parent: int, sig: int = signal.SIGTERM):
+    """A `preexec_fn` for Popen: the child gets `sig` when `parent` (this process) ends, whatever
+    ends it (SIGKILL included), and ends at once if `parent` has already gone by the time it asks
+    (the race between fork and prctl). SIGTERM, so that the master still writes what it recorded
+    and a bus removes its socket. Elsewhere than Linux: nothing."""
+    prctl = _prctl()  # looked up here, before the fork
+
+    def in_child() -> None:
+        if prctl is None:
+            return
+        prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
+        if os.getppid() != parent:
+            os.kill(os.getpid(), sig)
+
+    return in_child
+
+
+class BusClaimed(RuntimeError):
+    """Another `hil up` holds the buses (exit code 2)."""
+
+
+def claim_buses(channels) -> list[int]:
+    """Lock one file per bus next to its socket (flock, taken at once or not at all): descriptors
+    that every process of the run inherits, so that the claim lasts until the last of them ends,
+    and a second `hil up` started at the same moment finds it taken. Raises BusClaimed."""
+    fds: list[int] = []
+    try:
+        for channel in channels:
+            path = socket_path(channel).with_suffix(".lock")
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+            fds.append(fd)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                owner = os.pread(fd, 32, 0).decode(errors="replace").strip()
+                raise BusClaimed(f"the emulated bus {channel!r} is in use by another hil up"
+                                 + (f" (pid {owner})" if owner else "") + f": {path} is locked") from None
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    except BaseException:
+        for fd in fds:
+            os.close(fd)
+        raise
+    return fds
 
 
 @dataclass
@@ -111,8 +189,9 @@ def process_alive(pid: int) -> bool:
 
 
 class Supervisor:
-    def __init__(self, echo=print) -> None:
+    def __init__(self, echo=print, keep_fds: tuple[int, ...] = ()) -> None:
         self.children: list[Child] = []
+        self.keep_fds = tuple(keep_fds)  # inherited by every child (the bus claim)
         self.helpers: dict[int, str] = {}  # pid -> name of the children's own children (the master's log writer)
         self.echo = echo
 
@@ -150,7 +229,8 @@ class Supervisor:
         log = open(child.log, "wb")
         try:
             child.proc = subprocess.Popen(HIL + args, stdout=log, stderr=subprocess.STDOUT,
-                                          stdin=subprocess.DEVNULL, start_new_session=True, pass_fds=fds)
+                                          stdin=subprocess.DEVNULL, start_new_session=True,
+                                          pass_fds=fds + self.keep_fds, preexec_fn=die_with_parent(os.getpid()))
         finally:
             log.close()
             if gate is not None:
@@ -176,6 +256,14 @@ class Supervisor:
                         child.cpu_s = usage.ru_utime + usage.ru_stime
                     return child
         return None
+
+    def collect(self) -> list[Child]:
+        """Reap every child that has exited; those that exited unasked."""
+        gone = []
+        while (child := self.reap()) is not None:
+            if not child.expected_exit:
+                gone.append(child)
+        return gone
 
     def signal(self, child: Child, sig: int) -> None:
         if child.returncode is None:
@@ -210,22 +298,40 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
     `s` is the scenario as run; `overrides` (`--set SECTION.KEY=VALUE` texts) are handed to every
     child that loads it, so that they all run the same. `startup`: seconds from the moment every process is ready (hil.live.startgate) to task time 0,
     for the master's boot-up and enable sequence; `ready_timeout`: how long processes may take to be
-    ready; `priority` and `poll_idle`: the emulated hardware's scheduling (hil.live.realtime)."""
+    ready; `priority` and `poll_idle`: the emulated hardware's scheduling (hil.live.realtime).
+
+    Exit code 2 (nothing started, nothing written): the buses are taken (another `hil up`, or a
+    `hil bus` on them). 1: a runtime fault, named in metrics.json's `fault` (written whenever the
+    processes were started)."""
     codec = arm_codec(s)
     check_rate(s, codec, rate)
     task_obj = make_task(s, task)
     duration = s.task.duration if duration is None else duration
     sync = make_scheduler(scheme, len(s.joints.node_ids)).synchronized
+    try:  # before anything is written: a second hil up must not touch the first one's files
+        claim = claim_buses(("arm", "sensor"))
+    except BusClaimed as exc:
+        return UpResult(2, message=str(exc))
+    try:
+        for channel in ("arm", "sensor"):
+            if bus_running(channel):
+                return UpResult(2, message=f"an emulated bus {channel!r} is already running on "
+                                           f"{socket_path(channel)} (another hil up, or a hil bus?)")
+        return _up(s, scenario_arg, task, task_obj, scheme, rate, duration, out, startup, echo, bridge, priority,
+                   pin_master, ready_timeout, poll_idle, overrides, sync, claim)
+    finally:
+        for fd in claim:
+            os.close(fd)
+
+
+def _up(s, scenario_arg, task, task_obj, scheme, rate, duration, out, startup, echo, bridge, priority,
+        pin_master, ready_timeout, poll_idle, overrides, sync, claim) -> UpResult:
     out.mkdir(parents=True, exist_ok=True)
     logdir = out / "logs"
     logdir.mkdir(exist_ok=True)
-    for channel in ("arm", "sensor"):
-        if bus_running(channel):
-            return UpResult(2, message=f"an emulated bus {channel!r} is already running on "
-                                       f"{socket_path(channel)} (another hil up?)")
     plant_name = f"canarm-hil-{os.getpid()}"
     plant = SharedPlant(plant_name, len(s.joints.node_ids), create=True)
-    sup = Supervisor(echo)
+    sup = Supervisor(echo, keep_fds=claim)
     # CPU placement waits until just before the task: start-up (imports, bring-up) uses every core
     placement = master_cpu_split() if pin_master else None
     previous_cpus = os.sched_getaffinity(0) if placement else None
@@ -233,12 +339,22 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
     truth_end = 0.0
     interrupted = False
     failure: Child | None = None
+    gone: list[Child] = []  # children that exited unasked, in the order seen
     master = None
     previous_handler = signal.getsignal(signal.SIGINT)
 
     def on_sigint(signum, frame):
         nonlocal interrupted
         interrupted = True
+
+    def early(code: int, message: str, process: Child | None = None) -> UpResult:
+        """A run that ended before its task: metrics.json names why (unless the user must fix it, 2)."""
+        if code != 2:
+            _write_json(out / "metrics.json", {"task": task, "scheme": scheme.upper(), "rate": rate,
+                                               "duration": duration, "scenario": s.name, "runtime": "live",
+                                               "stable": False, "fault": message,
+                                               "fault_process": process.name if process else None})
+        return UpResult(code, message=message)
 
     signal.signal(signal.SIGINT, on_sigint)
     signal.signal(signal.SIGTERM, on_sigint)
@@ -261,11 +377,11 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
                 for b in failed:
                     b.returncode = b.proc.returncode
                 user_error = any(b.returncode == 2 for b in failed)  # e.g. a --bridge that cannot be opened
-                return UpResult(2 if user_error else 1, message="the bus processes did not start: " + "; ".join(
-                    b.exit_message() for b in failed))
+                return early(2 if user_error else 1, "the bus processes did not start: " + "; ".join(
+                    b.exit_message() for b in failed), failed[0])
             if time.monotonic() > end:
-                return UpResult(1, message=f"the bus processes did not open their sockets within {ready_timeout:g} s: "
-                                           + "; ".join(f"{b.name}: {b.last_error() or 'no output'}" for b in buses))
+                return early(1, f"the bus processes did not open their sockets within {ready_timeout:g} s: "
+                                + "; ".join(f"{b.name}: {b.last_error() or 'no output'}" for b in buses))
             time.sleep(0.01)
         common = ["--scenario", scenario_arg, *[arg for item in overrides for arg in ("--set", item)]]
         nodes = [sup.spawn(f"joint{nid}", ["joint", "--id", str(nid), "--plant", plant_name, *common, *hardware,
@@ -289,12 +405,10 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
         if failure is not None or interrupted or not_ready:
             sup.stop(sup.children)
             if failure is not None:
-                message = failure.exit_message()
-            elif interrupted:
-                message = "interrupted before the task started"
-            else:
-                message = f"not ready within {ready_timeout:g} s: {', '.join(not_ready)}"
-            return UpResult(130 if interrupted and failure is None else 1, message=message)
+                return early(1, failure.fault(), failure)
+            if interrupted:
+                return early(130, "interrupted before the task started")
+            return early(1, f"not ready within {ready_timeout:g} s: {', '.join(not_ready)}")
         epoch = time.monotonic() + startup
         gate.release(epoch, duration)
         echo(f"  every process is ready ({time.monotonic() - t_launch:.1f} s after launch); "
@@ -332,10 +446,14 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
                 if t > 0:
                     echo(f"  t = {min(t, duration):5.1f} s  ({recorder.segments} joint motion segments recorded)")
         if failure is not None:
-            sup.signal(master, signal.SIGINT)
-            sup.wait_for(master, 5.0)
+            gone.append(failure)
+            # a bus gone: the master finds it lost and stops the arm itself (its fault names the bus)
+            if not (failure.name.startswith("bus-") and sup.wait_for(master, 2.0)):
+                sup.signal(master, signal.SIGINT)
+                sup.wait_for(master, 5.0)
         recorder.stop()
         truth_end = min(duration, time.monotonic() - epoch)
+        gone += sup.collect()  # before the rest are stopped: who else died unasked (a bus, then its joints)
         sup.stop(nodes)
         sup.stop(buses)
         sup.wait_helpers()
@@ -351,17 +469,28 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
         plant.close()
         gate.close()
 
-    if failure is not None:
-        return UpResult(1, message=failure.exit_message())
-    if recorder.error is not None:
-        return UpResult(1, message=recorder.error)
+    # the cause of a failed run: a bus process that died before the processes on it
+    cause = next((c for c in gone if c.name.startswith("bus-")), gone[0] if gone else None)
     times = sample_times(truth_end, s.sample_period)
-    q = recorder.positions(times)
-    if q is None:  # a joint never published its state: no truth
+    q = recorder.positions(times) if recorder.error is None else None
+    if q is None:  # a joint never published its state (or the recorder lost some): no truth
         times, q = times[:0], np.zeros((0, len(s.joints.node_ids)))
     series = truth_series(arm_model(s), task_obj, surface(s), times, q)
     metrics = _metrics(s, task, task_obj, scheme, rate, duration, out, series, sup, cpu_marks)
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    metrics["master_fault"] = metrics["fault"]  # the master's own (master.json)
+    metrics["fault_process"] = None
+    if cause is not None:
+        metrics["fault"], metrics["fault_process"] = cause.fault(), cause.name
+    elif metrics["fault"] is None and recorder.error is not None:
+        metrics["fault"] = recorder.error
+    elif metrics["fault"] is None and master.returncode not in (0, None) and not interrupted:
+        metrics["fault"] = master.exit_message()
+    metrics["stable"] = bool(metrics["stable"] and metrics["fault"] is None)
+    _write_json(out / "metrics.json", metrics)
+    if cause is not None:
+        return UpResult(1, metrics, cause.exit_message())
+    if recorder.error is not None:
+        return UpResult(1, metrics, recorder.error)
     code = 0 if master.returncode == 0 and not interrupted else (130 if interrupted else 1)
     if master.returncode not in (0, None) and not interrupted:
         return UpResult(code, metrics, master.exit_message())
@@ -369,6 +498,21 @@ def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, dura
     if late and not interrupted:
         return UpResult(1, metrics, late)
     return UpResult(code, metrics, "interrupted" if interrupted else "")
+
+
+def _json_safe(value):
+    """NaN and infinities as null (JSON has no such numbers: a strict reader refuses the file)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def _write_json(path: Path, data: dict) -> None:
+    path.write_text(json.dumps(_json_safe(data), indent=2, sort_keys=True, allow_nan=False) + "\n")
 
 
 def _fault_args(s: Scenario, section) -> list[str]:
@@ -467,7 +611,17 @@ def _metrics(s, task, task_obj, scheme, rate, duration, out, series, sup, cpu_ma
                 if "injected_faults" in bus}
     if injected:  # (the bus processes' whole life)
         metrics["injected_faults"] = injected
+        # what the faults did, where a reader looks first: nodes gone bus-off, heartbeats that never came
+        metrics["bus_off"] = {name: faults.get("bus_off", 0) for name, faults in injected.items()}
+        metrics["lost_heartbeats"] = {name: lost_heartbeats(faults) for name, faults in injected.items()}
     return metrics
+
+
+def lost_heartbeats(faults: dict) -> int:
+    """Heartbeat frames (CANopen 0x701-0x77F) that never reached the wire: dropped, or lost to their
+    sender being bus-off (a bus's injected_faults statistics)."""
+    return sum(n for key in ("dropped_per_id", "lost_bus_off_per_id")
+               for ident, n in faults.get(key, {}).items() if 0x701 <= int(ident, 16) <= 0x77F)
 
 
 def up_without_master(s: Scenario, scenario_arg: str, duration: float | None, out: Path, echo=print,

@@ -1,0 +1,76 @@
+"""A fixed-size histogram of durations, for the statistics of the long-running live processes.
+
+The bus process times every frame it delivers and the runners every wake-up and frame: kept as
+lists, those grow by thousands of numbers a second (an hour at 1200 msg/s is tens of millions), and
+their percentiles, recomputed over the whole list at every `hil bus --report`, take longer as the
+run goes on. A `Histogram` takes a sample in constant time and memory: 1 us bins up to 1 ms, then
+bins 1 % wide up to 1000 s (about 2 400 counters in all); the minimum, maximum, count and mean are
+exact, the percentiles exact to a bin (1 us below 1 ms, 1 % above).
+"""
+
+from __future__ import annotations
+
+import math
+
+LINEAR_US = 1000  # 1 us bins below this
+STEP = 1.01  # then each bin 1 % wider than the last
+_LOG_STEP = math.log(STEP)
+TOP_US = 1e9  # 1000 s: everything above goes in the last bin
+_BINS = LINEAR_US + int(math.log(TOP_US / LINEAR_US) / _LOG_STEP) + 2
+
+
+class Histogram:
+    """Durations in seconds (negative ones are counted in the first bin; `min` keeps their value)."""
+
+    __slots__ = ("counts", "n", "total", "min", "max")
+
+    def __init__(self) -> None:
+        self.counts = [0] * _BINS
+        self.n = 0
+        self.total = 0.0
+        self.min = math.inf
+        self.max = -math.inf
+
+    def add(self, seconds: float) -> None:
+        us = seconds * 1e6
+        if us < LINEAR_US:
+            index = int(us) if us > 0.0 else 0
+        elif us < TOP_US:
+            index = LINEAR_US + int(math.log(us / LINEAR_US) / _LOG_STEP)
+        else:
+            index = _BINS - 1
+        self.counts[index] += 1
+        self.n += 1
+        self.total += seconds
+        if seconds < self.min:
+            self.min = seconds
+        if seconds > self.max:
+            self.max = seconds
+
+    append = add  # (where a list of samples was)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def percentile_us(self, q: float) -> float:
+        """The `q` th percentile (0-100) in us: the middle of its bin, within [min, max]."""
+        if not self.n:
+            return 0.0
+        rank = q / 100.0 * self.n
+        seen = 0
+        for index, count in enumerate(self.counts):
+            seen += count
+            if count and seen >= rank:
+                break
+        if index < LINEAR_US:
+            value = index + 0.5
+        else:
+            low = LINEAR_US * STEP ** (index - LINEAR_US)
+            value = low * math.sqrt(STEP)
+        return min(max(value, self.min * 1e6), self.max * 1e6)
+
+    def summary_us(self) -> dict[str, float]:
+        """{"p50", "p99", "max"} in us, as the runtimes report them (zeros when empty)."""
+        if not self.n:
+            return {"p50": 0.0, "p99": 0.0, "max": 0.0}
+        return {"p50": self.percentile_us(50), "p99": self.percentile_us(99), "max": self.max * 1e6}
