@@ -74,12 +74,12 @@ def main() -> int:
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="hil up --set (repeatable)")
     ap.add_argument("--strict", action="store_true",
-                    help="the scenario's heartbeat and watchdog timeouts (default: 2 s and 2.5 s, so that a "
+                    help="the scenario's heartbeat and watchdog timeouts (default: 10 s and 12 s, so that a "
                          "stall of a shared machine does not end the soak; memory, not timing, is measured)")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     if not args.strict:
-        args.overrides = ["master.heartbeat_timeout=2.0", "joints.watchdog_timeout=2.5", *args.overrides]
+        args.overrides = ["master.heartbeat_timeout=10.0", "joints.watchdog_timeout=12.0", *args.overrides]
     out = args.out or Path(tempfile.mkdtemp(prefix="canarm-soak-"))
     out.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, "-m", "hil.cli", "up", "--scenario", args.scenario, "--task", args.task,

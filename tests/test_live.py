@@ -435,6 +435,9 @@ def test_a_child_that_dies_stops_the_run(bus_dir, tmp_path):
     assert proc.returncode not in (0, None)
     assert "joint3 exited with code -9" in stderr + stdout
     assert not socket_path("arm").exists()
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())  # written, with the fault named
+    assert metrics["fault"] == "joint3 exited with code -9 (killed by SIGKILL)" and metrics["fault_process"] == "joint3"
+    assert metrics["stable"] is False
     master_log = (tmp_path / "run" / "logs" / "master.log").read_text()
     assert re.search(r"master: fault: (interrupted|heartbeat lost from joint\(s\) 3)", master_log), master_log
     # --priority and --poll-idle reach every emulated device and bus (held, or refused without root)
