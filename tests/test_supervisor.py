@@ -288,9 +288,7 @@ def test_every_joint_silent_after_a_bus_stall_is_named():
 
 def test_bus_offs_and_lost_heartbeats_are_in_the_metrics(tmp_path):
     from hil import scenario
-    from hil.assemble import arm_model, make_task, surface
     from hil.live.up import Supervisor, _metrics
-    from hil.metrics import truth_series
 
     faults = {"rules": ["drop:0x703:1"], "error_frames": 500, "bus_off": 168, "dropped": 12,
               "dropped_per_id": {"0x183": 2, "0x703": 10}, "lost_bus_off_per_id": {"0x203": 7, "0x705": 10}}
@@ -298,9 +296,7 @@ def test_bus_offs_and_lost_heartbeats_are_in_the_metrics(tmp_path):
     (tmp_path / "bus-arm.json").write_text(json.dumps({"injected_faults": faults}))
     (tmp_path / "master.json").write_text(json.dumps({"fault": None}))
     s = scenario.load("paper-robot")
-    task = make_task(s, "line")
-    series = truth_series(arm_model(s), task, surface(s), np.zeros(0), np.zeros((0, 7)))
-    metrics = _metrics(s, "line", task, "E", 450.0, 1.0, tmp_path, series, Supervisor())
+    metrics = _metrics(s, "line", "E", 450.0, 1.0, tmp_path, {"unit": "m", "rmsd": 0.1}, 0, Supervisor())
     assert metrics["bus_off"] == {"arm": 168} and metrics["lost_heartbeats"] == {"arm": 20}
 
 
@@ -367,3 +363,58 @@ def test_the_master_stream_writes_every_choice_and_keeps_none(tmp_path):
     assert rows[0] == "t,joint,command" and len(rows) == 2001 and rows[1] == "-0.05,0,0"
     assert len((tmp_path / "forces.csv").read_text().splitlines()) == 2001
     assert len(log.states) == 2000 and [e[2] for e in log.events] == [f"event {k}" for k in range(0, 2000, 500)]
+
+
+@pytest.mark.parametrize("task", ["line", "force"])
+def test_the_truth_evaluated_as_the_run_goes_is_the_truth_evaluated_after_it(task):
+    """The streaming recorder (segments dropped once no sample needs them) gives the RMSDs that the
+    whole history gives, evaluated after the run (hil.metrics.rmsd), on segments published out of
+    order by microseconds as live joints do."""
+    from hil import scenario
+    from hil.assemble import arm_model, make_task, start_configuration, surface
+    from hil.live.shmplant import SharedPlant
+    from hil.live.truth import TruthAccumulator, TruthRecorder
+    from hil.metrics import rmsd, sample_times, truth_series
+    from hil.plant import Segment
+
+    s = scenario.load("paper-robot")
+    arm, t = arm_model(s), make_task(s, task)
+    q0 = start_configuration(s, arm)
+    rng = np.random.default_rng(3)
+    plant = SharedPlant(f"canarm-hil-test-stream-{os.getpid()}", 7, create=True)
+    now = [0.0]
+    try:
+        acc = TruthAccumulator(arm, t, surface(s), settle=0.5)
+        streaming = TruthRecorder(plant, sample_period=0.001, on_samples=acc.add, clock=lambda: now[0], margin=0.2,
+                                  batch=0.05)
+        history = [[] for _ in range(7)]
+        starts = np.zeros(7)
+        for step in range(400):  # 2 s of segments, read every 5 ms
+            now[0] = step * 0.005
+            for i in range(7):
+                if rng.random() < 0.6:
+                    t0 = max(0.0, now[0] - rng.uniform(0, 0.004)) - (2e-6 if rng.random() < 0.1 else 0.0)
+                    starts[i] = t0
+                    row = (t0, q0[i] + rng.normal(0, 0.01), rng.normal(0, 0.05), rng.normal(0, 0.05), 5.0)
+                    plant.publish(i, Segment(*row))
+                    history[i].append(row)
+            streaming._read_safely()
+            final = now[0] - streaming.margin
+            if final - streaming.samples * 0.001 >= streaming.batch:
+                streaming._evaluate(final)
+        kept = sum(len(c) for chunks in streaming._chunks for c in chunks)
+        assert kept < 7 * 100  # the old segments are gone (about 1700 were published)
+        streaming.stop()
+        streaming.finish(2.0)
+        times = sample_times(2.0, 0.001)
+        from hil.plant import positions_from_history
+
+        q = positions_from_history([np.array(h) for h in history], times)
+        expected = rmsd(t, truth_series(arm, t, surface(s), times, q), settle=0.5)
+        assert acc.n == len(times) == 2000
+        got = acc.rmsd()
+        assert set(got) == set(expected)
+        for key, value in expected.items():
+            assert got[key] == (value if isinstance(value, str) else pytest.approx(value, rel=1e-9)), key
+    finally:
+        plant.close()

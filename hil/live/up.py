@@ -31,15 +31,13 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from hil.assemble import arm_codec, arm_model, check_rate, make_task, surface
 from hil.live.realtime import master_cpu_split, pin
 from hil.live.shmplant import SharedPlant
 from hil.live.startgate import StartGate, wait_all_ready
-from hil.live.truth import TruthRecorder
+from hil.live.truth import TruthAccumulator, TruthRecorder
 from hil.live.wire import bus_running, socket_path
-from hil.metrics import is_stable, rmsd, sample_times, truth_series
+from hil.metrics import is_stable
 from hil.scenario import Scenario
 from master.schedulers import make_scheduler
 
@@ -416,7 +414,10 @@ def _up(s, scenario_arg, task, task_obj, scheme, rate, duration, out, startup, e
         end = time.monotonic() + 10
         while not plant.published() and time.monotonic() < end:
             time.sleep(0.01)
-        recorder = TruthRecorder(plant)
+        # the truth is evaluated as the run goes: its RMSD's sums are kept, not every segment
+        accumulator = TruthAccumulator(arm_model(s), task_obj, surface(s), s.stability.settle)
+        recorder = TruthRecorder(plant, sample_period=s.sample_period, on_samples=accumulator.add,
+                                 clock=lambda: time.monotonic() - epoch)
         recorder.start()
         last_report = time.monotonic()
         # CPU snapshots at task time 0 and just before the task's end (the master's helpers end with it)
@@ -453,6 +454,7 @@ def _up(s, scenario_arg, task, task_obj, scheme, rate, duration, out, startup, e
                 sup.wait_for(master, 5.0)
         recorder.stop()
         truth_end = min(duration, time.monotonic() - epoch)
+        recorder.finish(truth_end)
         gone += sup.collect()  # before the rest are stopped: who else died unasked (a bus, then its joints)
         sup.stop(nodes)
         sup.stop(buses)
@@ -471,12 +473,8 @@ def _up(s, scenario_arg, task, task_obj, scheme, rate, duration, out, startup, e
 
     # the cause of a failed run: a bus process that died before the processes on it
     cause = next((c for c in gone if c.name.startswith("bus-")), gone[0] if gone else None)
-    times = sample_times(truth_end, s.sample_period)
-    q = recorder.positions(times) if recorder.error is None else None
-    if q is None:  # a joint never published its state (or the recorder lost some): no truth
-        times, q = times[:0], np.zeros((0, len(s.joints.node_ids)))
-    series = truth_series(arm_model(s), task_obj, surface(s), times, q)
-    metrics = _metrics(s, task, task_obj, scheme, rate, duration, out, series, sup, cpu_marks)
+    # (no samples where a joint never published its state: no truth)
+    metrics = _metrics(s, task, scheme, rate, duration, out, accumulator.rmsd(), accumulator.n, sup, cpu_marks)
     metrics["master_fault"] = metrics["fault"]  # the master's own (master.json)
     metrics["fault_process"] = None
     if cause is not None:
@@ -573,7 +571,8 @@ def _task_cpu_percent(marks) -> dict[str, float | None] | None:
             for name, start in cpu0.items()}
 
 
-def _metrics(s, task, task_obj, scheme, rate, duration, out, series, sup, cpu_marks=()) -> dict:
+def _metrics(s, task, scheme, rate, duration, out, truth: dict, samples: int, sup, cpu_marks=()) -> dict:
+    """`truth`: the RMSDs (hil.metrics.rmsd's, or TruthAccumulator's) over `samples` sample times."""
     def load(name):
         path = out / name
         return json.loads(path.read_text()) if path.exists() else {}
@@ -582,7 +581,7 @@ def _metrics(s, task, task_obj, scheme, rate, duration, out, series, sup, cpu_ma
     lifetime = {**{c.name: round(100 * c.cpu_s / c.wall_s, 1) if c.wall_s else None for c in sup.children},
                 "supervisor": _own_cpu_percent(sup)}
     metrics = {"task": task, "scheme": scheme.upper(), "rate": rate, "duration": duration, "scenario": s.name,
-               "runtime": "live", **rmsd(task_obj, series, s.stability.settle)}
+               "runtime": "live", **truth}
     threshold = getattr(s.stability, task)
     metrics.update({
         "stable": bool(master) and is_stable(metrics, threshold, master.get("fault")),
@@ -602,7 +601,7 @@ def _metrics(s, task, task_obj, scheme, rate, duration, out, series, sup, cpu_ma
         "frames": {"arm": arm_bus.get("window_frames"), "sensor": sensor_bus.get("window_frames")},
         "timing_error_us": arm_bus.get("timing_error_us"),
         "sensor_timing_error_us": sensor_bus.get("timing_error_us"),
-        "truth_samples": len(series["t"]),
+        "truth_samples": samples,
         # during the task (start-up imports left out) where /proc allows, else over each whole life
         "cpu_percent": _task_cpu_percent(cpu_marks) or lifetime,
         "cpu_percent_lifetime": lifetime,
