@@ -9,7 +9,9 @@ task time and reads the resident set size (VmRSS, /proc) of every process of the
 `--interval` s: the supervisor, both buses, the joints, the sensor, the master and the master's log
 writer. At the end it prints, per process, the RSS at the first sample of the task and at the
 last, and the growth rate from a straight-line fit over the task's samples (MB per hour); and the
-run's outcome (exit code, achieved rate, deadline misses, fault). It writes every sample to
+run's outcome (exit code, achieved rate, deadline misses, fault).
+The growth rate is a straight line through the samples of the task's second half: the bus
+processes' frame-length cache (hil.timing, 65 536 frames) fills in its first minutes. It writes every sample to
 OUT/soak.json (OUT: --out, default a new temporary directory).
 
 Flat means the lists that grow with every frame are gone from the real-time processes (hil.live.
@@ -139,15 +141,24 @@ def main() -> int:
     if stderr.strip():
         print("stderr: " + stderr.strip().splitlines()[-1])
     growth = {}
-    print(f"{'process':18s} {'RSS first MB':>12s} {'RSS last MB':>12s} {'growth MB/h':>12s}  ({len(during)} samples)")
+    half = args.duration / 2
+    print(f"{'process':18s} {'RSS first MB':>12s} {'at half MB':>11s} {'RSS last MB':>12s} "
+          f"{'2nd half MB/h':>14s}  ({len(during)} samples)")
     for name in pids:
         points = [(s["t"], s["rss_kb"].get(name)) for s in during if s["rss_kb"].get(name) is not None]
         if len(points) < 2:
             continue
         t, kb = np.array(points, dtype=float).T
-        slope = float(np.polyfit(t, kb, 1)[0]) * 3600 / 1024  # MB per hour
-        growth[name] = {"first_mb": kb[0] / 1024, "last_mb": kb[-1] / 1024, "mb_per_hour": slope}
-        print(f"{name:18s} {kb[0] / 1024:12.1f} {kb[-1] / 1024:12.1f} {slope:12.2f}")
+        # the growth rate once warmed up (the bus processes' frame-length cache, hil.timing, fills in
+        # the first minutes): a straight line through the second half's samples
+        late = t >= half
+        if late.sum() < 2:
+            late = t >= t[len(t) // 2]
+        slope = float(np.polyfit(t[late], kb[late], 1)[0]) * 3600 / 1024 if late.sum() >= 2 else float("nan")
+        at_half = kb[late][0] / 1024
+        growth[name] = {"first_mb": kb[0] / 1024, "half_mb": at_half, "last_mb": kb[-1] / 1024,
+                        "mb_per_hour_second_half": slope}
+        print(f"{name:18s} {kb[0] / 1024:12.1f} {at_half:11.1f} {kb[-1] / 1024:12.1f} {slope:14.2f}")
     result["growth"] = growth
     (out / "soak.json").write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {out / 'soak.json'}")

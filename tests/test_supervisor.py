@@ -352,7 +352,7 @@ def test_the_master_stream_writes_every_choice_and_keeps_none(tmp_path):
         master.log.choices.append(c)
         reference.choices.append(c)
         master.log.forces.append((k * 0.001, 2.0))
-        if k % 500 == 0:
+        if k % 500 == 0 or k >= 1700:
             master.log.events.append((c.t, f"event {k}"))
         stream.update()
         assert len(master.log.choices) == 0 and len(master.log.forces) == 0  # nothing kept in memory
@@ -362,7 +362,12 @@ def test_the_master_stream_writes_every_choice_and_keeps_none(tmp_path):
     rows = (tmp_path / "choices.csv").read_text().splitlines()
     assert rows[0] == "t,joint,command" and len(rows) == 2001 and rows[1] == "-0.05,0,0"
     assert len((tmp_path / "forces.csv").read_text().splitlines()) == 2001
-    assert len(log.states) == 2000 and [e[2] for e in log.events] == [f"event {k}" for k in range(0, 2000, 500)]
+    every = [f"event {k}" for k in range(2000) if k % 500 == 0 or k >= 1700]
+    assert len(log.states) == 2000 and [e[2] for e in log.events] == every  # all of them to the log
+    assert stream.events_total == len(every) == 304 and master.log.events == []
+    kept = stream.events()  # for master.json: the first and last 100
+    assert len(kept) == 201 and kept[100] == "... 104 more event(s), every one in the log"
+    assert kept[0].endswith("event 0") and kept[-1].endswith("event 1999")
 
 
 @pytest.mark.parametrize("task", ["line", "force"])

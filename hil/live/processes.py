@@ -11,6 +11,7 @@ import csv
 import json
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -227,7 +228,7 @@ def write_master_outputs(master, runner: NodeRunner, stream: "MasterStream", out
     out.mkdir(parents=True, exist_ok=True)
     duration = master.config.duration
     run = stream.summary()
-    report = {"fault": master.fault, "events": [f"{t:.6f} {text}" for t, text in master.log.events],
+    report = {"fault": master.fault, "events": stream.events(), "event_count": stream.events_total,
               "scheduled": run.scheduled, "achieved_rate": run.scheduled / duration,
               "commands_per_joint": run.commands_per_joint, "sync_frames": run.sync_frames,
               "first_slot": stream.first_slot,
@@ -242,14 +243,19 @@ class MasterStream:
     takes the same memory: each new choice (and measured force) goes to the log (as
     hil.recording.MasterStateWriter writes them), to choices.csv (forces.csv) appended as it comes,
     and into the counts of the run's summary (`MasterLog.summary`'s), then leaves the master's
-    lists. Events (few) stay in the master's log for master.json and are copied to the log once.
-    Without `out` nothing is written, the counts are kept all the same."""
+    lists. Events go to the log likewise; master.json keeps the first and the last EVENTS_KEPT of
+    them (a stalled machine makes one "skipped N slot(s)" event after another: 30 000 in 10
+    minutes). Without `out` nothing is written, the counts are kept all the same."""
+
+    EVENTS_KEPT = 100
 
     def __init__(self, master, log, to_ns, out: Path | None) -> None:
         self.master = master
         self.log = log
         self.to_ns = to_ns
-        self._events = 0
+        self.events_total = 0
+        self._first_events: list[tuple[float, str]] = []
+        self._last_events: deque[tuple[float, str]] = deque(maxlen=self.EVENTS_KEPT)
         self._counts = [0] * master.n
         self._scheduled = self._syncs = 0
         self.first_slot: float | None = None
@@ -293,11 +299,24 @@ class MasterStream:
                 self._forces_csv.writerows([f"{t:.9g}", f"{force:.6g}"] for t, force in forces)
             forces.clear()
         events = master.log.events
-        if len(events) > self._events:
-            if self.log is not None:
-                for t, text in events[self._events:]:
+        if events:
+            for t, text in events:
+                if self.log is not None:
                     self.log.event(self.to_ns(t), t, text)
-            self._events = len(events)
+                if len(self._first_events) < self.EVENTS_KEPT:
+                    self._first_events.append((t, text))
+                else:
+                    self._last_events.append((t, text))
+            self.events_total += len(events)
+            events.clear()
+
+    def events(self) -> list[str]:
+        """The run's events as master.json has them: the first and last EVENTS_KEPT, the number left
+        out between them (every one is in the log)."""
+        left_out = self.events_total - len(self._first_events) - len(self._last_events)
+        return ([f"{t:.6f} {text}" for t, text in self._first_events]
+                + ([f"... {left_out} more event(s), every one in the log"] if left_out else [])
+                + [f"{t:.6f} {text}" for t, text in self._last_events])
 
     def summary(self) -> RunSummary:
         return RunSummary(self._scheduled, list(self._counts), self._syncs)
