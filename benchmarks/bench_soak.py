@@ -7,18 +7,17 @@
 Runs `hil up` on the paper-robot scenario (force task, scheme E, 1200 msg/s) for `--duration` s of
 task time and reads the resident set size (VmRSS, /proc) of every process of the run every
 `--interval` s: the supervisor, both buses, the joints, the sensor, the master and the master's log
-writer. At the end it prints, per process, the RSS at the first sample of the task and at the
-last, and the growth rate from a straight-line fit over the task's samples (MB per hour); and the
-run's outcome (exit code, achieved rate, deadline misses, fault).
-The growth rate is a straight line through the samples of the task's second half: the bus
-processes' frame-length cache (hil.timing, 65 536 frames) fills in its first minutes. It writes every sample to
-OUT/soak.json (OUT: --out, default a new temporary directory).
+writer. At the end it prints, per process, the RSS at the first sample of the task, at its half
+and at its last sample, and the growth rate once warmed up: a straight line through the samples
+of the task's second half, in MB per hour (the bus processes' frame-length cache, hil.timing, 65 536
+frames, fills in the first minutes); and the run's outcome (exit code, achieved rate, deadline
+misses, fault). It writes every sample to OUT/soak.json (OUT: --out, default a new temporary
+directory).
 
-Flat means the lists that grow with every frame are gone from the real-time processes (hil.live.
-histogram, hil.live.processes.MasterStream). The supervisor's truth recorder keeps every joint
-motion segment by design (the exact truth for the RMSD, evaluated after the run): its growth is
-that, and is reported with the others. Uses the per-user socket directory unless CANARM_HIL_DIR is
-set: no other hil up may run on it. Linux only (/proc). Reports figures; asserts nothing.
+By default the master's heartbeat timeout is 10 s and the joints' watchdog 12 s (`--strict`: the
+scenario's), so that a stall of a shared machine does not end the soak: it measures memory, not
+timing. Uses the per-user socket directory unless CANARM_HIL_DIR is set: no other hil up may run
+on it. Linux only (/proc). Reports figures; asserts nothing.
 """
 
 from __future__ import annotations
