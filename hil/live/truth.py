@@ -22,7 +22,7 @@ import threading
 import numpy as np
 
 from hil.live.shmplant import HistoryLost, SharedPlant
-from hil.metrics import truth_series
+from hil.metrics import rmsd, truth_series
 from hil.plant import positions_from_history, segment_positions
 
 
@@ -114,39 +114,37 @@ class TruthRecorder:
 
 
 class TruthAccumulator:
-    """The RMSDs of `hil.metrics.rmsd` from the truth handed over in parts (`add(times, positions)`):
-    sums of squares instead of the series, so that a run of any length takes the same memory."""
+    """The RMSDs of `hil.metrics.rmsd` from the truth handed over in parts (`add(times, positions)`),
+    without keeping the series, so that a run of any length takes the same memory: each part's
+    RMSDs (hil.metrics.rmsd itself) are kept as sums of squares weighted by their samples, each over
+    all the part's samples except `rmsd_settled`, over those at or after `settle`."""
 
     def __init__(self, arm, task, world, settle: float = 0.0) -> None:
         self.arm, self.task, self.world, self.settle = arm, task, world, settle
-        self.n = self.n_settled = 0
-        self._sum = self._sum_settled = self._position = self._orientation = self._elbow = 0.0
+        self.n = 0
+        self._sums: dict[str, list] = {}  # key -> [sum of value^2 * samples, samples]
+        self._fixed: dict = {}  # the unit, settled_from_s
 
     def add(self, times: np.ndarray, positions: np.ndarray) -> None:
         rec = truth_series(self.arm, self.task, self.world, times, positions)
-        err = rec["err"]
-        if self.task.is_force:
-            sq = (self.task.force_target - rec["force"]) ** 2
-        else:
-            sq = np.sum(err ** 2, axis=1)
-        settled = rec["t"] >= self.settle
-        self.n += len(times)
-        self.n_settled += int(settled.sum())
-        self._sum += float(sq.sum())
-        self._sum_settled += float(sq[settled].sum())
-        self._position += float(np.sum(err[:, :3] ** 2))
-        self._orientation += float(np.sum(err[:, 3:6] ** 2))
-        self._elbow += float(np.sum(err[:, 6] ** 2))
+        n, settled = len(times), int(np.sum(rec["t"] >= self.settle))
+        self.n += n
+        for key, value in rmsd(self.task, rec, self.settle).items():
+            if isinstance(value, str) or key == "settled_from_s":
+                self._fixed[key] = value
+                continue
+            total = self._sums.setdefault(key, [0.0, 0])
+            weight = settled if key == "rmsd_settled" else n
+            if weight and math.isfinite(value):
+                total[0] += value * value * weight
+                total[1] += weight
 
-    def rmsd(self) -> dict[str, float]:
+    def rmsd(self) -> dict:
         """What `hil.metrics.rmsd(task, series, settle)` gives for the whole series."""
-        out = {"unit": "N" if self.task.is_force else "m",
-               "rmsd": math.sqrt(self._sum / self.n) if self.n else math.nan}
-        if self.n:
-            out.update(rmsd_position_m=math.sqrt(self._position / self.n),
-                       rmsd_orientation_rad=math.sqrt(self._orientation / self.n),
-                       rmsd_elbow_rad=math.sqrt(self._elbow / self.n))
-        if self.settle > 0:
-            out["rmsd_settled"] = math.sqrt(self._sum_settled / self.n_settled) if self.n_settled else math.nan
-            out["settled_from_s"] = self.settle
+        if not self.n:  # no truth: what the empty series gives
+            empty = truth_series(self.arm, self.task, self.world, np.zeros(0), np.zeros((0, self.arm.n)))
+            return rmsd(self.task, empty, self.settle)
+        out = dict(self._fixed)
+        for key, (total, weight) in self._sums.items():
+            out[key] = math.sqrt(total / weight) if weight else math.nan
         return out
