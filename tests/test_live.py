@@ -708,7 +708,8 @@ def test_hil_up_hands_set_overrides_to_every_process(bus_dir, tmp_path):
     too_fast = up("--set", "joints.turnaround=0.002")  # 450 msg/s no longer fits the bus
     assert too_fast.returncode == 2 and "at most 396 msg/s" in too_fast.stderr
     bad = up("--set", "joints.turnaround=-1")
-    assert bad.returncode == 2 and "joints.turnaround: must be >= 0 (with --set joints.turnaround)" in bad.stderr
+    assert bad.returncode == 2 and "joints.turnaround: -1.0 is out of range" in bad.stderr
+    assert bad.stderr.rstrip().endswith("(with --set joints.turnaround)")
     done = up("--rate", "300", "--set", "joints.turnaround=0.002")
     assert done.returncode == 0, done.stdout + done.stderr
     sent, gaps = {}, []
