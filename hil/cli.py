@@ -525,7 +525,8 @@ def up(scenario_name, task, scheme, rate, duration, startup, out, bridge, priori
         result = up_without_master(s, scenario_name, duration, out, echo=click.echo, bridge=bridge,
                                    priority=priority, poll_idle=poll_idle, overrides=overrides)
         if result.message:
-            click.echo(f"hil up: {result.message}", err=True)
+            click.echo(f"hil: error: {result.message}" if result.exit_code == BAD_INPUT
+                       else f"hil up: {result.message}", err=True)
         sys.exit(result.exit_code)
     if s.master.state == "ideal":
         click.echo("note: live, the master knows only what the state frames tell it "

@@ -629,7 +629,22 @@ def up_without_master(s: Scenario, scenario_arg: str, duration: float | None, ou
     """`hil up --master none`: the buses, the joints and the sensor, and no master, until `duration`
     s have passed (None: until Ctrl-C or SIGTERM), for a master of the user's own (the `canopen`
     package, ros2_canopen through --bridge, a PLC). The joints boot into pre-operational and wait for
-    NMT; their watchdog is armed only in operational. Exit 0 at the end, 1 if a child died."""
+    NMT; their watchdog is armed only in operational. Exit 0 at the end, 1 if a child died, 2 if the
+    buses are taken (claimed as by `up`)."""
+    try:
+        claim = claim_buses(("arm", "sensor"))
+    except BusClaimed as exc:
+        return UpResult(2, message=str(exc))
+    try:
+        return _up_without_master(s, scenario_arg, duration, out, echo, bridge, priority, poll_idle, ready_timeout,
+                                  overrides, claim)
+    finally:
+        for fd in claim:
+            os.close(fd)
+
+
+def _up_without_master(s, scenario_arg, duration, out, echo, bridge, priority, poll_idle, ready_timeout, overrides,
+                       claim) -> UpResult:
     out.mkdir(parents=True, exist_ok=True)
     logdir = out / "logs"
     logdir.mkdir(exist_ok=True)
@@ -639,7 +654,7 @@ def up_without_master(s: Scenario, scenario_arg: str, duration: float | None, ou
                                        f"{socket_path(channel)} (another hil up?)")
     plant_name = f"canarm-hil-{os.getpid()}"
     plant = SharedPlant(plant_name, len(s.joints.node_ids), create=True)
-    sup = Supervisor(echo)
+    sup = Supervisor(echo, keep_fds=claim)
     gate = StartGate()
     stop = False
     failure: Child | None = None
