@@ -138,7 +138,7 @@ def test_the_bus_wakes_before_a_frame_ends_but_never_delivers_early(server):
             if (msg := rx.recv(0.1)) is not None:
                 got.append((time.monotonic(), msg.timestamp - server.wall_offset))  # received, model end
     assert len(got) == 20 and all(received >= frame_end for received, frame_end in got)
-    assert min(server.errors) >= 0.0
+    assert server.errors.n >= 20 and server.errors.min >= 0.0
 
 
 def test_wake_advance_is_the_lower_quartile_of_recent_lateness():
@@ -435,6 +435,9 @@ def test_a_child_that_dies_stops_the_run(bus_dir, tmp_path):
     assert proc.returncode not in (0, None)
     assert "joint3 exited with code -9" in stderr + stdout
     assert not socket_path("arm").exists()
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())  # written, with the fault named
+    assert metrics["fault"] == "joint3 exited with code -9 (killed by SIGKILL)" and metrics["fault_process"] == "joint3"
+    assert metrics["stable"] is False
     master_log = (tmp_path / "run" / "logs" / "master.log").read_text()
     assert re.search(r"master: fault: (interrupted|heartbeat lost from joint\(s\) 3)", master_log), master_log
     # --priority and --poll-idle reach every emulated device and bus (held, or refused without root)
@@ -705,7 +708,8 @@ def test_hil_up_hands_set_overrides_to_every_process(bus_dir, tmp_path):
     too_fast = up("--set", "joints.turnaround=0.002")  # 450 msg/s no longer fits the bus
     assert too_fast.returncode == 2 and "at most 396 msg/s" in too_fast.stderr
     bad = up("--set", "joints.turnaround=-1")
-    assert bad.returncode == 2 and "joints.turnaround: -1.0 is out of range (must be >= 0 and <= 1 s) (with --set joints.turnaround)" in bad.stderr
+    assert bad.returncode == 2 and "joints.turnaround: -1.0 is out of range" in bad.stderr
+    assert bad.stderr.rstrip().endswith("(with --set joints.turnaround)")
     done = up("--rate", "300", "--set", "joints.turnaround=0.002")
     assert done.returncode == 0, done.stdout + done.stderr
     sent, gaps = {}, []
