@@ -4,7 +4,7 @@ every gap over `--gap` ms (the machine, not the probe, stopped for that long).
     .venv/bin/python benchmarks/stall_probe.py --seconds 40 &      # then, meanwhile:
     .venv/bin/hil up --scenario paper-robot --task force --scheme E --rate 1200 --duration 30
 
-Used to tell stalls of the machine from stalls of a process (README, Benchmarks). Bounded in time;
+Used to tell stalls of the machine from stalls of a process (docs/benchmarks.md). Bounded in time;
 no network. Needs the right to SCHED_FIFO for the priority (else it runs at the default one).
 """
 

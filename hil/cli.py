@@ -366,7 +366,7 @@ _poll_idle = click.option("--poll-idle", is_flag=True,
                           help="Hold the CPU wake-up latency at 0 while running (/dev/cpu_dma_latency, needs "
                                "root): idle CPUs poll instead of halting. Less CPU per process and quicker "
                                "wake-ups; the CPUs never sleep, and on a VM the host may stall them "
-                               "(README, Benchmarks).")
+                               "(docs/benchmarks.md).")
 
 
 def scheduling_options(f):

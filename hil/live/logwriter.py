@@ -6,7 +6,7 @@ compresses or writes a chunk.
 batches; a forked child turns them into the same `McapLog` as an in-process log would write (raw
 frames, DBC-decoded channels, the master's state and events). Measured at 1200 msg/s: logging cost
 the master's loop about 10% of a core and, at every 256 KB chunk, a stall of milliseconds (zstd and
-the chunk's message indexes); see README, Benchmarks.
+the chunk's message indexes); see docs/benchmarks.md.
 
 The child ignores SIGINT and SIGTERM (Ctrl-C reaches the whole process group): it ends when the
 pipe does, so it finishes the file even when the master is killed. If the child fails, `error`

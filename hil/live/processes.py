@@ -33,7 +33,7 @@ from master.node import RunSummary
 
 # The master in its run phase reads its frames in one batch this long before each slot, and again at
 # the slot, instead of waking for each frame (hil.live.runner): at 1200 msg/s, 5 points of a core less
-# and slots as punctual as before (README, Benchmarks). Long enough for a batch's few frames.
+# and slots as punctual as before (docs/benchmarks.md). Long enough for a batch's few frames.
 FRAME_BATCH_LEAD = 150e-6
 
 

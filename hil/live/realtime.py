@@ -17,7 +17,7 @@ lives (`hold_cpu_latency`: Linux PM QoS, as cyclictest does). Idle CPUs then pol
 halting, so a woken process runs at once and with warm caches: less CPU per process and quicker
 wake-ups. But the CPUs never sleep while a run lasts (that time is the idle loop's, in no
 process's figure), and on a VM the host may stop the always-busy vCPUs for milliseconds at a time.
-README, Benchmarks, has the figures of both on this project's machine.
+docs/benchmarks.md, has the figures of both on this project's machine.
 
 Every live loop starts with `freeze_heap()`, so that the garbage collector does not stall it.
 
@@ -45,7 +45,7 @@ _latency_fd: int | None = None
 class WakeAdvance:
     """How long before a deadline to set a sleep's timer, so that the wake-up lands on the deadline
     (the rest is waited out on the CPU, see `BusServer.serve`): a wake-up from a timer comes some
-    20-60 us late here (the machine's floor, README, Benchmarks), a frame's delivery with it.
+    20-60 us late here (the machine's floor, docs/benchmarks.md), a frame's delivery with it.
 
     The advance is the `quantile` of the last `window` wake-ups' lateness, at most `limit`: at the
     lower quartile a quarter of the wake-ups come early and wait a few microseconds, the others are
@@ -84,7 +84,7 @@ def freeze_heap() -> None:
     the garbage collector's permanent generation, so that a full collection in the loop scans only
     what the loop made. With all that a process imports (python-can, cantools, numpy, Pinocchio:
     about 45 000 objects) a full collection takes 8-18 ms, and stalled the emulated bus for 16-28 ms
-    in the middle of a run (README, Benchmarks; benchmarks/bench_live.py --floor-only)."""
+    in the middle of a run (docs/benchmarks.md; benchmarks/bench_live.py --floor-only)."""
     gc.collect()
     gc.freeze()
 
