@@ -21,10 +21,17 @@ Beyond the paper:
     F  E with acknowledged commands: u_old is the command a joint last answered (or one sent whose
        answer may still come), not the last one sent. A command lost on the bus leaves its joint
        stale, so F sends it again; E takes it for running. With no loss F chooses as E does.
+    G  E with a hold-aware value (experimental): E's choice of joint, but the step from the joint's
+       running command toward u_k is scaled by g = min(1, 1 / (gamma h_k)), h_k the joint's expected
+       hold (the mean of its last refresh intervals) and gamma the task loop's rate (k_P times the
+       contact stiffness in the force task, `a` in free motion). A command held for h_k in a loop of
+       rate gamma overshoots when gamma h_k > 1; scaled, it does not. Where updates are frequent
+       (gamma h_k <= 1) G sends what E sends. docs/schedulers.md has what it buys.
 """
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -124,8 +131,40 @@ class AcknowledgedOrdering(OptimizedOrdering):
         return Action(k, float(u[k]))
 
 
+class HoldAwareOrdering(OptimizedOrdering):
+    """Scheme G (see the module's doc)."""
+
+    name = "G"
+    smoothing = 0.3  # weight of the newest refresh interval in a joint's expected hold
+
+    def __init__(self, n: int, weights=None) -> None:
+        super().__init__(n, weights)
+        self.hold: np.ndarray | None = None  # expected hold of each joint's command, s
+        self.last = np.full(n, -math.inf)  # when each joint was last sent a command
+
+    @staticmethod
+    def loop_rate(ctx) -> float:
+        """gamma: how fast the task's loop corrects an error (1/s)."""
+        law = ctx.law
+        if law.task.is_force:
+            return law.gains.kp * ctx.config.stiffness_model
+        return law.gains.a
+
+    def next(self, ctx, t):
+        if self.hold is None:
+            self.hold = np.full(self.n, self.n * ctx.slot_period)
+        u, jac = ctx.control(t)
+        k = int(np.argmax(self.scores(u, jac, ctx.u_sent)))
+        if math.isfinite(self.last[k]):
+            self.hold[k] += self.smoothing * (t - self.last[k] - self.hold[k])
+        self.last[k] = t
+        gain = min(1.0, 1.0 / (self.loop_rate(ctx) * self.hold[k])) if self.hold[k] > 0 else 1.0
+        return Action(k, float(ctx.u_sent[k] + gain * (u[k] - ctx.u_sent[k])))
+
+
 SCHEMES = {"A": SequentialSameControl, "B": SequentialUpdatedControl, "C": Synchronized,
-           "D": SynchronizedPredictive, "E": OptimizedOrdering, "F": AcknowledgedOrdering}
+           "D": SynchronizedPredictive, "E": OptimizedOrdering, "F": AcknowledgedOrdering,
+           "G": HoldAwareOrdering}
 PAPER_SCHEMES = ("A", "B", "C", "D", "E")
 
 

@@ -105,7 +105,7 @@ def test_e_weights_scale_rows():
 
 def test_unknown_scheme():
     with pytest.raises(ValueError, match="unknown scheme"):
-        make_scheduler("G", 7)
+        make_scheduler("Z", 7)
 
 
 def test_f_scores_against_what_the_joints_run_not_what_was_sent():
@@ -119,3 +119,40 @@ def test_f_scores_against_what_the_joints_run_not_what_was_sent():
     assert make_scheduler("F", 3).next(ctx, 0.0) == Action(2, 5.0)
     ctx.u_running = lambda t: ctx.u_sent.copy()
     assert make_scheduler("F", 3).next(ctx, 0.0) == Action(1, 1.0)
+
+
+class LoopCtx(Ctx):
+    """Ctx with what scheme G reads of the master: the task's gains and the contact stiffness model."""
+
+    def __init__(self, force: bool, a=5.0, kp=0.0065, stiffness=10_000.0, **kw):
+        super().__init__(**kw)
+        from types import SimpleNamespace
+
+        self.law = SimpleNamespace(task=SimpleNamespace(is_force=force), gains=SimpleNamespace(a=a, kp=kp))
+        self.config = SimpleNamespace(stiffness_model=stiffness)
+
+
+def test_g_chooses_as_e_and_sends_e_s_value_where_updates_are_frequent():
+    # free motion, a = 5/s; at 100 slots/s a joint's hold of 3 slots is 0.03 s: gamma h = 0.15 <= 1
+    e_ctx, g_ctx = Ctx(jac=np.diag([1.0, 2.0, 0.5])), LoopCtx(force=False, jac=np.diag([1.0, 2.0, 0.5]))
+    _, e_actions = run("E", e_ctx, 12)
+    _, g_actions = run("G", g_ctx, 12)
+    assert g_actions == e_actions
+
+
+def test_g_scales_the_step_by_its_hold_in_a_fast_loop():
+    """Force task, gamma = kp * stiffness = 65/s; 3 joints at 10 slots/s: each holds ~0.3 s, so the
+    step toward u is scaled by 1 / (65 * hold)."""
+    ctx = LoopCtx(force=True, n=3, period=0.1)
+    sched = make_scheduler("G", 3)
+    action = sched.next(ctx, 0.0)
+    k = action.joint
+    assert k == 2  # E's choice: the largest |u_k - u_old_k| with J = I
+    assert action.value == pytest.approx(ctx.u(0.0)[k] / (65.0 * 3 * 0.1))  # the first hold: n slots
+    ctx.u_sent[k] = action.value
+    # after one more refresh 0.5 s later the hold estimate moves 30% of the way to 0.5 s
+    sched.last[k] = -0.5
+    second = sched.next(ctx, 0.0)
+    assert second.joint == k
+    hold = 0.3 + 0.3 * (0.5 - 0.3)
+    assert second.value == pytest.approx(ctx.u_sent[k] + (ctx.u(0.0)[k] - ctx.u_sent[k]) / (65.0 * hold))
