@@ -21,12 +21,13 @@ Beyond the paper:
     F  E with acknowledged commands: u_old is the command a joint last answered (or one sent whose
        answer may still come), not the last one sent. A command lost on the bus leaves its joint
        stale, so F sends it again; E takes it for running. With no loss F chooses as E does.
-    G  E with a hold-aware value (experimental): E's choice of joint, but the step from the joint's
-       running command toward u_k is scaled by g = min(1, 1 / (gamma h_k)), h_k the joint's expected
+    G  F with a hold-aware value (experimental): F's choice of joint (E's where nothing is lost), but
+       the step from the joint's running command toward u_k is scaled by g = min(1, 1 / (gamma h_k)),
+       h_k the joint's expected
        hold (the mean of its last refresh intervals) and gamma the task loop's rate (k_P times the
        contact stiffness in the force task, `a` in free motion). A command held for h_k in a loop of
        rate gamma overshoots when gamma h_k > 1; scaled, it does not. Where updates are frequent
-       (gamma h_k <= 1) G sends what E sends. docs/schedulers.md has what it buys.
+       (gamma h_k <= 1) and nothing is lost, G sends what E sends. docs/schedulers.md has what it buys.
 """
 
 from __future__ import annotations
@@ -131,7 +132,7 @@ class AcknowledgedOrdering(OptimizedOrdering):
         return Action(k, float(u[k]))
 
 
-class HoldAwareOrdering(OptimizedOrdering):
+class HoldAwareOrdering(AcknowledgedOrdering):
     """Scheme G (see the module's doc)."""
 
     name = "G"
@@ -154,12 +155,13 @@ class HoldAwareOrdering(OptimizedOrdering):
         if self.hold is None:
             self.hold = np.full(self.n, self.n * ctx.slot_period)
         u, jac = ctx.control(t)
-        k = int(np.argmax(self.scores(u, jac, ctx.u_sent)))
+        running = ctx.u_running(t)
+        k = int(np.argmax(self.scores(u, jac, running)))
         if math.isfinite(self.last[k]):
             self.hold[k] += self.smoothing * (t - self.last[k] - self.hold[k])
         self.last[k] = t
         gain = min(1.0, 1.0 / (self.loop_rate(ctx) * self.hold[k])) if self.hold[k] > 0 else 1.0
-        return Action(k, float(ctx.u_sent[k] + gain * (u[k] - ctx.u_sent[k])))
+        return Action(k, float(running[k] + gain * (u[k] - running[k])))
 
 
 SCHEMES = {"A": SequentialSameControl, "B": SequentialUpdatedControl, "C": Synchronized,

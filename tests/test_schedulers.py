@@ -131,6 +131,9 @@ class LoopCtx(Ctx):
         self.law = SimpleNamespace(task=SimpleNamespace(is_force=force), gains=SimpleNamespace(a=a, kp=kp))
         self.config = SimpleNamespace(stiffness_model=stiffness)
 
+    def u_running(self, t):
+        return self.u_sent  # nothing lost: every command sent is running
+
 
 def test_g_chooses_as_e_and_sends_e_s_value_where_updates_are_frequent():
     # free motion, a = 5/s; at 100 slots/s a joint's hold of 3 slots is 0.03 s: gamma h = 0.15 <= 1
