@@ -258,7 +258,7 @@ def test_shipped_dbc_is_what_the_generator_makes():
 def test_up_runs_a_six_joint_arm_with_six_joint_processes(own_arms, tmp_path, bus_dir):
     out = tmp_path / "run"
     proc = subprocess.run([sys.executable, "-m", "hil.cli", "up", "--scenario", str(own_arms / "ur5.toml"),
-                           "--task", "line", "--scheme", "E", "--rate", "500", "--duration", "3", "--out", str(out),
+                           "--task", "line", "--scheme", "E", "--rate", "500", "--duration", "5", "--out", str(out),
                            "--priority", "none", "--startup", "3"],
                           capture_output=True, text=True, timeout=240, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     assert proc.returncode == 0, proc.stdout + proc.stderr
