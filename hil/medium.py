@@ -70,7 +70,8 @@ class Medium:
         self.faults = faults
         self._counters = ErrorCounters(bitrate) if faults is not None else None
         self._failing = False  # the frame on the wire is hit by an injected error
-        self._retry = None  # its pending entry, to go back in the queue (None if its sender went bus-off)
+        # its pending entry, to go back in the queue (None if its sender went bus-off)
+        self._retry: tuple[int, int, float, can.Message, object] | None = None
         self.stats = BusStats()
         self._pending: list[tuple[int, int, float, can.Message, object]] = []
         self._seq = 0
@@ -78,7 +79,7 @@ class Medium:
         self.last_end = -math.inf
 
     def submit(self, now: float, frame: can.Message, sender: object = None) -> None:
-        if self.faults is not None:
+        if self.faults is not None and self._counters is not None:  # (both or neither)
             if self._counters.off(sender, now):
                 self.stats.lost_bus_off_per_id[frame.arbitration_id] += 1
                 return
@@ -134,6 +135,7 @@ class Medium:
             st.error_frames += 1
             st.errors_per_id[frame.arbitration_id] += 1
             st.busy_time += end - now
+            assert self._counters is not None  # errors are injected only with fault rules, which count them
             if self._counters.failed(sender, end):  # bus-off: this frame and the sender's waiting ones are lost
                 st.bus_off += 1
                 lost = [e for e in self._pending if e[4] is sender]

@@ -76,8 +76,8 @@ class PlantState:
 
     def positions(self, t: float) -> np.ndarray:
         try:
-            return np.array([seg.at(t)[0] for seg in self.segments])
-        except AttributeError:  # a joint has published nothing yet
+            return np.array([seg.at(t)[0] for seg in self.segments])  # type: ignore[union-attr]
+        except AttributeError:  # a joint has published nothing yet (None has no .at; the check is off the hot path)
             return self.state(t)[0]
 
     def positions_many(self, times: np.ndarray) -> np.ndarray:
