@@ -15,6 +15,7 @@ import click
 from hil import scenario as scenarios
 from hil.assemble import RateError
 from hil.kinematics import KinematicsError
+from hil.outputs import OutputError, check_dir, check_file, check_socket
 from hil.live.realtime import POLICIES
 from hil.protocol import ProtocolError
 from hil.scenario import ScenarioError
@@ -60,7 +61,7 @@ def user_errors(fn):
         try:
             return fn(*args, **kwargs)
         except (ScenarioError, ProtocolError, KinematicsError, RateError, LiveError, LogError, StartError,
-                ClusterUnreachable) as exc:
+                ClusterUnreachable, OutputError) as exc:
             click.echo(f"hil: error: {exc}", err=True)
             sys.exit(BAD_INPUT)
 
@@ -175,6 +176,8 @@ def sim(scenario_name, task, scheme, rate, duration, seed, out, overrides, fault
     from hil.simrun import simulate, write_outputs
 
     s = with_arm_faults(load_scenario(scenario_name, parse_overrides(overrides)), faults)
+    if out is not None:
+        check_dir(out, inputs=[s.path], files=("metrics.json", "timeseries.csv", "choices.csv", "log.mcap"))
     t0 = time.perf_counter()
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
@@ -259,6 +262,7 @@ def sweep(scenario_name, task, schemes, rates, duration, jobs, seeds, cluster, o
         overrides = (*overrides, ("arm_bus", "faults", arm_faults))
     s = load_scenario(scenario_name, overrides)
     check_grid(scenario_name, rate_list, overrides)
+    check_dir(out, inputs=[s.path], files=("results.csv", "thresholds.csv", "summary.csv"))
     seed_list = [s.seed + k for k in range(seeds)] if seeds else None
     specs = sweep_specs(scenario_name, task, scheme_list, rate_list, duration, overrides, seed_list)
     client = connect(cluster) if cluster else None
@@ -313,8 +317,9 @@ def paper(scenario_name, rates, duration, jobs, cluster, out) -> None:
     from hil.sweep import check_grid
 
     rate_list = parse_list(rates, float) if rates else PAPER_RATES
-    load_scenario(scenario_name)
+    s = load_scenario(scenario_name)
     check_grid(scenario_name, rate_list)
+    check_dir(out, inputs=[s.path])
     client = connect(cluster) if cluster else None
     if client is not None:
         click.echo(describe(client))
@@ -397,11 +402,21 @@ def _epoch(value, start_fd=None):
 @fault_option("this bus")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the fault draws.")
 @start_fd_option
+@user_errors
 def bus(channel, bitrate, duration, stats, report, window, bridge, priority, poll_idle, faults, seed,
         start_fd) -> None:
     """Run an emulated CAN bus (the local medium) until Ctrl-C."""
     from hil.live.busserver import run_bus
     from hil.live.startgate import StartSignal
+    from hil.live.wire import socket_path
+
+    try:
+        path = socket_path(channel)
+    except OSError as exc:  # the socket directory ($CANARM_HIL_DIR) cannot be made
+        raise OutputError(f"--channel {channel}: no socket directory: {exc}") from None
+    check_socket(path)  # before the run, as --stats: the end of a run must not be lost to a bad path
+    if stats is not None:
+        check_file(stats, "--stats")
 
     if window is not None and not (math.isfinite(window[0]) and math.isfinite(window[1]) and window[0] < window[1]):
         click.echo(f"hil: error: --window {window[0]:g} {window[1]:g}: the window must end after it starts "
@@ -486,6 +501,8 @@ def master_cmd(scenario_name, task, scheme, rate, duration, interface, channel, 
     if no_sensor and make_task(s, task).is_force:
         raise LiveError(f"--no-sensor: the {task} task needs the sensor bus (the measured force is its control "
                         f"input); leave out --no-sensor, or run --task line or osc")
+    if out is not None:
+        check_dir(out, inputs=[s.path], files=("master.json", "choices.csv", "forces.csv", "log.mcap"))
     sensor_bus = None if no_sensor else BusArgs(sensor_interface, sensor_channel, sensor_bitrate, sensor_can_config)
     code = run_master(s, task, scheme.upper(), rate, duration, BusArgs(interface, channel, bitrate, can_config),
                       sensor_bus, _epoch(epoch, start_fd), out, boot_timeout)
@@ -521,6 +538,7 @@ def up(scenario_name, task, scheme, rate, duration, startup, out, bridge, priori
     from hil.live.up import up_without_master
 
     s = with_arm_faults(load_scenario(scenario_name, parse_overrides(overrides)), faults)
+    check_dir(out, inputs=[s.path], files=("metrics.json", "master.json", "choices.csv", "forces.csv", "log.mcap"))
     if master_kind == "none":
         result = up_without_master(s, scenario_name, duration, out, echo=click.echo, bridge=bridge,
                                    priority=priority, poll_idle=poll_idle, overrides=overrides)
@@ -598,11 +616,13 @@ def replay(log, interface, channel, buses, ids, speed, loop) -> None:
 @user_errors
 def report(log, out) -> None:
     """Metrics (JSON) and plots (PNG) from a log, without a bus."""
+    from hil.report import REPORT_FILES
     from hil.report import report as make_report
 
+    check_dir(out, inputs=[log], files=REPORT_FILES)
     metrics, contents = make_report(log, out)
-    if contents.warning:
-        click.echo(f"warning: {contents.warning}", err=True)
+    for text in contents.warnings:
+        click.echo(f"warning: {text}", err=True)
     rmsd = metrics.get("rmsd")
     click.echo(f"{metrics['task']} scheme {metrics['scheme']}: " + ", ".join(f"{k} {v}" for k, v in metrics["frames"].items())
                + " frames" + (f", RMSD {rmsd:.4g} {metrics['unit']} ({metrics['rmsd_source']})" if rmsd is not None else "")
@@ -630,22 +650,38 @@ EXPORT_FORMATS = {"candump": ("CanutilsLogWriter", ".log"), "asc": ("ASCWriter",
 @user_errors
 def log_export(log, fmt, out, buses) -> None:
     """Export a log's frames with python-can's writers (candump, ASC, BLF, CSV)."""
+    import os
+
     import can
 
-    from hil.mcaplog import read_log
+    from hil.mcaplog import LogError, LogStream, iter_frames
 
-    contents = read_log(log)
-    if contents.warning:
-        click.echo(f"warning: {contents.warning}", err=True)
     writer_name, suffix = EXPORT_FORMATS[fmt]
-    out = out or log.with_suffix(suffix)
+    out = check_file(out or log.with_suffix(suffix), inputs=[log])
     wanted = set(parse_list(buses)) if buses else None
+    stream = LogStream(log)
+    # written to a file of its own beside --out, which becomes --out only once complete: a failed
+    # export leaves no half file, and never touches a file --out already names
+    partial = out.with_name(f".{out.name}.{os.getpid()}.partial{suffix}")
     count = 0
-    with getattr(can, writer_name)(str(out)) as writer:
-        for bus, msg in contents.frames:
-            if wanted is None or bus in wanted:
-                writer.on_message_received(msg)
-                count += 1
+    try:
+        with getattr(can, writer_name)(str(partial)) as writer:
+            for bus, msg in iter_frames(stream):
+                if wanted is None or bus in wanted:
+                    writer.on_message_received(msg)
+                    count += 1
+        missing = sorted(wanted - set(stream.buses)) if wanted is not None else []
+        if missing:
+            raise LogError(f"--bus {', '.join(missing)}: {log} has no such bus; its buses: "
+                           f"{', '.join(sorted(stream.buses)) or 'none (no frames)'}")
+        if stream.frames == 0 and not stream.complete:
+            raise LogError(f"{log}: no readable frames (damaged MCAP file: {stream.stopped})")
+        os.replace(partial, out)
+    finally:
+        if partial.exists():
+            partial.unlink()
+    for text in stream.warnings():
+        click.echo(f"warning: {text}", err=True)
     click.echo(f"wrote {count} frames to {out}")
 
 

@@ -20,18 +20,23 @@ that much.
 
 from __future__ import annotations
 
+import heapq
+import json
 import math
 import re
 import struct
 import time
 import warnings
+import zlib
+from io import BytesIO
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
 import can
-from mcap.exceptions import McapError
-from mcap.reader import NonSeekingReader, make_reader
+import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import LIBRARY_IDENTIFIER as MCAP_LIBRARY
 from mcap.writer import CompressionType
@@ -195,6 +200,15 @@ class McapLog:
 
 
 # -- reading ----------------------------------------------------------------------------------
+# Logs are read as a stream of records, in one pass, whether the writer finished them or not: the
+# metadata (the file's second record) and every chunk up to where a killed writer stopped are
+# recovered, a damaged record is skipped (chunks carry a CRC of their contents) and reading goes on
+# with the next one. Only the channels this project reads are decoded.
+
+MAGIC = b"\x89MCAP0\r\n"
+MAX_CHUNK_BYTES = 1 << 30  # a chunk that claims more is damaged (this project writes 256 KB chunks)
+REORDER_FRAMES = 10_000  # frames a streaming reader holds back to hand them out in log-time order
+
 
 @dataclass
 class LogContents:
@@ -203,7 +217,12 @@ class LogContents:
     events: list[tuple[float, str]] = field(default_factory=list)
     metadata: dict[str, str] = field(default_factory=dict)
     complete: bool = True  # False: the writer did not finish (killed); contents are what was recovered
-    warning: str | None = None
+    warnings: list[str] = field(default_factory=list)  # what was damaged, skipped or not finished
+    buses: list[str] = field(default_factory=list)  # every bus with a frame channel, frames or not
+
+    @property
+    def warning(self) -> str | None:
+        return "; ".join(self.warnings) if self.warnings else None
 
 
 def _check_magic(path: Path) -> None:
@@ -212,8 +231,205 @@ def _check_magic(path: Path) -> None:
             head = fh.read(8)
     except OSError as exc:
         raise LogError(f"{path}: cannot read: {exc.strerror}") from exc
-    if head != b"\x89MCAP0\r\n":
+    if head != MAGIC:
         raise LogError(f"{path}: not an MCAP file")
+
+
+class _Damaged(ValueError):
+    pass
+
+
+def _record_stream(body: bytes) -> ReadDataStream:
+    return ReadDataStream(BytesIO(body))
+
+
+def _chunk_data(chunk) -> bytes:
+    """A chunk's records, decompressed and checked against the chunk's size and CRC."""
+    if chunk.uncompressed_size > MAX_CHUNK_BYTES:
+        raise _Damaged(f"claims {chunk.uncompressed_size} bytes")
+    if chunk.compression == "zstd":
+        size = zstandard.frame_content_size(chunk.data)
+        if size not in (-1, chunk.uncompressed_size):
+            raise _Damaged(f"its zstd frame holds {size} bytes, the chunk says {chunk.uncompressed_size}")
+        data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        try:
+            import lz4.frame
+        except ImportError:
+            raise _Damaged("lz4-compressed, and the lz4 package is not installed") from None
+        data = lz4.frame.decompress(chunk.data)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise _Damaged(f"unknown compression {chunk.compression!r}")
+    if len(data) != chunk.uncompressed_size:
+        raise _Damaged(f"{len(data)} bytes, the chunk says {chunk.uncompressed_size}")
+    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise _Damaged("its CRC does not match its contents")
+    return data
+
+
+def _describe(msg: can.Message) -> str:
+    return f"id 0x{msg.arbitration_id:X}, dlc {msg.dlc}"
+
+
+class LogStream:
+    """One pass over a log's records in file order. Iterating yields ``("frame", (bus, msg))``,
+    ``("state", dict)`` and ``("event", (task_time, text))``; `metadata` is set as soon as its record
+    is read (before any message), `complete`, `buses` and `warnings()` are final once iteration ends.
+
+    Raises LogError at once for a file that cannot be read or is not MCAP; damage later in the file
+    ends or skips part of the reading, and `warnings()` says what."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        _check_magic(self.path)
+        self.metadata: dict[str, str] = {}
+        self.complete = False
+        self.buses: list[str] = []
+        self.frames = 0
+        self.last_time: float | None = None
+        self.stopped: str | None = None  # why reading ended before the footer
+        self._schemas: dict[int, object] = {}
+        self._channels: dict[int, object] = {}
+        self._kinds: dict[int, tuple | None] = {}  # channel id -> what it carries, None: not read
+        self._decoders: dict[int, object] = {}
+        self._skipped: dict[str, list] = {}  # what -> [count, the first one's description]
+
+    def _skip(self, what: str, first: str) -> None:
+        entry = self._skipped.setdefault(what, [0, first])
+        entry[0] += 1
+
+    def __iter__(self):
+        size = self.path.stat().st_size
+        with open(self.path, "rb") as fh:
+            fh.seek(len(MAGIC))
+            pos = len(MAGIC)
+            while True:
+                head = fh.read(9)
+                if len(head) < 9:
+                    self.stopped = f"it ends at byte {pos + len(head)}" + (", inside a record" if head else "")
+                    return
+                opcode, length = struct.unpack("<BQ", head)
+                if length > size - pos - 9:
+                    self.stopped = f"it ends inside the record at byte {pos}"
+                    return
+                body = fh.read(length)
+                start, pos = pos, pos + 9 + length
+                if opcode == 0x02:  # footer: the writer finished the file
+                    if fh.read(8) == MAGIC:
+                        self.complete = True
+                    else:
+                        self.stopped = "no MCAP magic after its footer"
+                    return
+                try:
+                    items = self._record(opcode, body)
+                except Exception as exc:  # noqa: BLE001 - a damaged record: skip it, read on
+                    self._skip("damaged record(s)", f"opcode 0x{opcode:02X} at byte {start}: "
+                               f"{exc or type(exc).__name__}")
+                    continue
+                yield from items
+
+    def _record(self, opcode: int, body: bytes) -> list:
+        if opcode == 0x05:
+            return self._message(Message.read(_record_stream(body), len(body)))
+        if opcode == 0x06:
+            data = _chunk_data(Chunk.read(_record_stream(body)))
+            items, pos = [], 0
+            while pos < len(data):
+                if len(data) - pos < 9:
+                    raise _Damaged("a record cut off at its end")
+                inner, length = struct.unpack_from("<BQ", data, pos)
+                if length > len(data) - pos - 9:
+                    raise _Damaged("a record longer than the chunk")
+                if inner in (0x03, 0x04, 0x05):  # schema, channel, message; nothing else goes in a chunk
+                    items += self._record(inner, data[pos + 9:pos + 9 + length])
+                pos += 9 + length
+            return items
+        if opcode == 0x03:
+            schema = Schema.read(_record_stream(body))
+            self._schemas[schema.id] = schema
+        elif opcode == 0x04:
+            channel = Channel.read(_record_stream(body))
+            self._channels[channel.id] = channel
+            self._kinds.pop(channel.id, None)
+        elif opcode == 0x0C:
+            record = Metadata.read(_record_stream(body))
+            if record.name == METADATA_NAME:
+                self.metadata = dict(record.metadata)
+        elif opcode == 0x01:
+            Header.read(_record_stream(body))
+        return []
+
+    def _kind(self, channel_id: int):
+        if channel_id in self._kinds:
+            return self._kinds[channel_id]
+        channel = self._channels.get(channel_id)
+        schema = self._schemas.get(channel.schema_id) if channel is not None else None
+        kind = None
+        if schema is not None:
+            topic = channel.topic
+            if schema.name == FRAME_TYPE:
+                match = re.fullmatch(r"/can/([^/]+)", topic)
+                bus = match.group(1) if match else (topic.strip("/") or "can")
+                kind = ("frame", bus)
+                if bus not in self.buses:
+                    self.buses.append(bus)
+            elif topic == "/master/state" and schema.name == STATE_TYPE:
+                kind = ("state",)
+            elif topic == "/master/events" and schema.name == EVENT_TYPE:
+                kind = ("event",)
+        if kind is not None:
+            try:
+                decoder = DecoderFactory().decoder_for(channel.message_encoding, schema)
+            except Exception as exc:  # noqa: BLE001 - a schema its decoder cannot parse
+                self._skip("channel(s) whose schema does not parse", f"{channel.topic}: {exc}")
+                decoder = None
+            if decoder is None:
+                kind = None
+            else:
+                self._decoders[channel_id] = decoder
+        if channel is not None:
+            self._kinds[channel_id] = kind
+        return kind
+
+    def _message(self, message) -> list:
+        kind = self._kind(message.channel_id)
+        if kind is None:
+            if message.channel_id not in self._channels:
+                self._skip("message(s) of no known channel", f"channel id {message.channel_id}")
+            return []
+        try:
+            decoded = self._decoders[message.channel_id](message.data)
+            if kind[0] == "frame":
+                msg = _frame_of(kind[1], decoded)
+            elif kind[0] == "state":
+                item = {"t": float(decoded.task_time), "joint": int(decoded.joint), "command": float(decoded.command),
+                        "force": float(decoded.force), "task_error": float(decoded.task_error)}
+                return [("state", item)]
+            else:
+                return [("event", (float(decoded.task_time), str(decoded.text)))]
+        except Exception as exc:  # noqa: BLE001 - does not decode as its schema says
+            self._skip("message(s) that do not decode as their schema",
+                       f"{self._channels[message.channel_id].topic}: {exc or type(exc).__name__}")
+            return []
+        if msg.dlc > 8 or msg.arbitration_id > (0x1FFFFFFF if msg.is_extended_id or msg.is_error_frame else 0x7FF):
+            self._skip("frame(s) that are not classical CAN frames",
+                       f"/can/{kind[1]} at t = {msg.timestamp:.6f} s: {_describe(msg)}")
+            return []
+        self.frames += 1
+        self.last_time = msg.timestamp if self.last_time is None else max(self.last_time, msg.timestamp)
+        return [("frame", (kind[1], msg))]
+
+    def warnings(self) -> list[str]:
+        out = []
+        if not self.complete:
+            out.append(f"{self.path}: the writer did not finish the log ({self.stopped}); recovered "
+                       f"{self.frames} frames" + (f" up to t = {self.last_time:.3f} s (log time)"
+                                                  if self.last_time is not None else ""))
+        for what, (count, first) in self._skipped.items():
+            out.append(f"{self.path}: skipped {count} {what} (the first: {first})")
+        return out
 
 
 def _frame_of(bus: str, ros_msg) -> can.Message:
@@ -225,67 +441,138 @@ def _frame_of(bus: str, ros_msg) -> can.Message:
                        data=None if ros_msg.is_rtr else bytes(ros_msg.data)[:dlc], channel=bus, check=False)
 
 
-def read_log(path: str | Path, topics_prefix: str = "/") -> LogContents:
-    """Everything in a log. A log whose writer was killed is read up to its last complete chunk."""
-    path = Path(path)
-    _check_magic(path)
+def read_log(path: str | Path) -> LogContents:
+    """Everything in a log, frames in log-time order. A log whose writer was killed is read up to its
+    last complete chunk; damaged records are skipped (`warnings` says so)."""
+    stream = LogStream(path)
     out = LogContents()
-    try:
-        _read_into(path, out, seeking=True)
-        return out
-    except Exception:  # no footer or summary (killed writer), or damage: read it as a stream
-        out = LogContents(complete=False)
-    try:
-        _read_into(path, out, seeking=False)
-    except Exception as exc:  # the stream ends inside a record: keep what came before
-        out.warning = f"{path}: the writer did not finish the log (it ends with {type(exc).__name__})"
-    if not out.frames and not out.states:
-        raise LogError(f"{path}: no readable messages (damaged MCAP file)")
+    for kind, item in stream:
+        if kind == "frame":
+            out.frames.append(item)
+        elif kind == "state":
+            out.states.append(item)
+        else:
+            out.events.append(item)
+    out.metadata, out.complete, out.buses, out.warnings = stream.metadata, stream.complete, stream.buses, stream.warnings()
+    if not out.frames and not out.states and not stream.complete:
+        raise LogError(f"{stream.path}: no readable messages (damaged MCAP file: {stream.stopped})")
     out.frames.sort(key=lambda item: item[1].timestamp)
-    last = out.frames[-1][1].timestamp if out.frames else None
-    out.warning = ((out.warning or f"{path}: the writer did not finish the log") +
-                   f"; recovered {len(out.frames)} frames" +
-                   (f" up to t = {last:.3f} s (log time)" if last is not None else ""))
     return out
 
 
-def _read_into(path: Path, out: LogContents, seeking: bool) -> None:
-    fh = open(path, "rb")
-    try:
-        reader = (make_reader(fh, decoder_factories=[DecoderFactory()]) if seeking
-                  else NonSeekingReader(fh, decoder_factories=[DecoderFactory()]))
-        if seeking:
-            for record in reader.iter_metadata():
-                if record.name == METADATA_NAME:
-                    out.metadata = dict(record.metadata)
-        for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=seeking):
-            topic = channel.topic
-            if schema is not None and schema.name == FRAME_TYPE:
-                out.frames.append((topic.split("/")[2], _frame_of(topic.split("/")[2], decoded)))
-            elif topic == "/master/state":
-                out.states.append({"t": decoded.task_time, "joint": decoded.joint, "command": decoded.command,
-                                   "force": decoded.force, "task_error": decoded.task_error})
-            elif topic == "/master/events":
-                out.events.append((decoded.task_time, decoded.text))
-        if not seeking:
-            fh.seek(0)
-            for record in NonSeekingReader(fh).iter_metadata():
-                if record.name == METADATA_NAME:
-                    out.metadata = dict(record.metadata)
-    except McapError:
-        raise
-    finally:
-        fh.close()
+def iter_frames(stream: LogStream, hold: int = REORDER_FRAMES) -> Iterator[tuple[str, can.Message]]:
+    """The frames of a log as it is read, (bus, frame), in log-time order wherever no frame is more
+    than `hold` frames out of place in the file (those of this project's writers are not): memory
+    stays bounded whatever the log's length."""
+    held: list = []
+    for seq, (kind, item) in enumerate(stream):
+        if kind != "frame":
+            continue
+        heapq.heappush(held, (item[1].timestamp, seq, item))
+        if len(held) > hold:
+            yield heapq.heappop(held)[2]
+    while held:
+        yield heapq.heappop(held)[2]
+
+
+# -- the run's parameters, from the metadata ------------------------------------------------------
+
+def _finite(text: str) -> float:
+    x = float(text)
+    if not math.isfinite(x):
+        raise ValueError(text)
+    return x
+
+
+def _positive(text: str) -> float:
+    x = _finite(text)
+    if x <= 0:
+        raise ValueError(text)
+    return x
+
+
+def _bitrate(text: str) -> int:
+    x = int(text)
+    if not 1_000 <= x <= 1_000_000:
+        raise ValueError(text)
+    return x
+
+
+def _node_ids(text: str) -> list[int]:
+    ids = [int(x) for x in text.split(",")]
+    if not ids or not all(1 <= i <= 127 for i in ids):
+        raise ValueError(text)
+    return ids
+
+
+def _rules(text: str) -> list[str]:
+    rules = json.loads(text)
+    if not isinstance(rules, list) or not all(isinstance(r, str) for r in rules):
+        raise ValueError(text)
+    return rules
+
+
+# metadata key (or prefix_*) -> (parser, what a value must be)
+METADATA_VALUES = {
+    "rate": (_positive, "a rate > 0 (msg/s)"),
+    "duration": (_positive, "a duration > 0 (s)"),
+    "force_target": (_finite, "a finite number (N)"),
+    "task_time_zero_ns": (int, "an integer (ns)"),
+    "seed": (int, "an integer"),
+    "joint_ids": (_node_ids, "a comma-separated list of node ids 1..127"),
+    "bitrate_*": (_bitrate, "a bit rate of 1000..1000000 bit/s"),
+    "faults_*": (_rules, "a JSON list of fault rules"),
+}
+
+
+def run_values(contents: LogContents, path: str | Path) -> tuple[dict, list[str]]:
+    """The run's parameters from a log's metadata: the values of METADATA_VALUES parsed (bitrate_arm
+    -> int, ...), the others as text. A value that does not parse is left out, with a warning that
+    names the key and the value (the log is still read: nothing in it is lost)."""
+    values, warned = {}, []
+    for key, text in contents.metadata.items():
+        spec = METADATA_VALUES.get(key) or METADATA_VALUES.get(key.split("_")[0] + "_*")
+        if spec is None:
+            values[key] = text
+            continue
+        parse, what = spec
+        try:
+            values[key] = parse(text)
+        except (ValueError, TypeError, OverflowError):
+            shown = text if len(text) <= 60 else text[:57] + "..."
+            warned.append(f"{path}: metadata {key}={shown!r} is not {what}: ignored")
+    return values, warned
 
 
 # -- python-can plugins ------------------------------------------------------------------------
 
-class McapCanWriter(can.io.generic.MessageWriter):
+def _allow_rotation() -> None:
+    """python-can's SizedRotatingLogger (`can.logger --file-size`) accepts only the suffixes in its
+    own list; add ours, so that it rotates .mcap files as it does its own formats."""
+    formats = getattr(can.SizedRotatingLogger, "_supported_formats", None)
+    if isinstance(formats, set):
+        formats.add(".mcap")
+
+
+_allow_rotation()
+
+
+class McapCanWriter(can.io.generic.SizedMessageWriter):
     """python-can writer for ``.mcap`` files (entry point ``can.io.message_writer``):
-    ``python -m can.logger -i hil -c arm -f run.mcap``. Frames go to ``/can/<channel>``."""
+    ``python -m can.logger -i hil -c arm -f run.mcap``. Frames go to ``/can/<channel>``.
+
+    A `SizedMessageWriter`: ``python -m can.logger --file-size N`` starts a new file once `file_size()`
+    (the bytes written, whole chunks) reaches N; each file is a finished MCAP log."""
+
+    CHUNK_BYTES = 64 * 1024  # frames are written in chunks of about this much (uncompressed)
 
     def __init__(self, file, **kwargs) -> None:
-        self.log = McapLog(file, metadata={"writer": "python-can logger"})
+        if kwargs.get("append"):
+            raise ValueError(f"{file}: appending to an MCAP file is not supported")
+        if not isinstance(file, (str, Path)):
+            raise TypeError(f"McapCanWriter writes to a file name, not to {type(file).__name__}")
+        super().__init__(file, **kwargs)
+        self.log = McapLog(file, metadata={"writer": "python-can logger"}, chunk_size=self.CHUNK_BYTES)
         self.default_bus = str(kwargs.get("channel") or "can0")
 
     def on_message_received(self, msg: can.Message) -> None:
@@ -295,24 +582,28 @@ class McapCanWriter(can.io.generic.MessageWriter):
         self.log.close()
 
     def file_size(self) -> int:
-        return self.log.path.stat().st_size
+        return self.log._file.tell() if not self.log.closed else self.log.path.stat().st_size
 
 
 class McapCanReader(can.io.generic.MessageReader):
     """python-can reader for ``.mcap`` files (entry point ``can.io.message_reader``):
-    ``python -m can.player run.mcap``, ``python -m can.logconvert run.mcap run.blf``."""
+    ``python -m can.player run.mcap``, ``python -m can.logconvert run.mcap run.blf``.
+
+    Streams: frames are decoded as they are read, a chunk at a time (see `iter_frames`). What a
+    damaged or unfinished file lacks is told, as a warning, when the iteration ends."""
 
     def __init__(self, file, **kwargs) -> None:
+        name = getattr(file, "name", file)
         try:
-            self.contents = read_log(file)
+            self._stream = LogStream(name)
         except LogError as exc:
             raise ValueError(str(exc)) from exc
-        if self.contents.warning:
-            warnings.warn(self.contents.warning, stacklevel=2)
 
     def __iter__(self) -> Iterator[can.Message]:
-        for _, msg in self.contents.frames:
+        for _, msg in iter_frames(self._stream):
             yield msg
+        for text in self._stream.warnings():
+            warnings.warn(text, stacklevel=2)
 
     def stop(self) -> None:
         pass

@@ -25,8 +25,10 @@ import numpy as np
 
 from hil.live.busopen import open_bus
 from hil.live.realtime import freeze_heap, tighten_timer_slack
-from hil.mcaplog import LogError, read_log
+from hil.mcaplog import LogError, read_log, run_values
 from hil.timing import frame_bits
+
+DEFAULT_BITRATE = 500_000  # of a bus the log gives no (valid) bitrate for
 
 
 def _percentiles(values_s: list[float]) -> dict:
@@ -40,21 +42,27 @@ def _percentiles(values_s: list[float]) -> dict:
 class ReplayPlan:
     frames: list[tuple[str, can.Message, float]]  # bus, frame, send offset (s from the first, at speed 1)
     bitrates: dict[str, int]
-    warning: str | None
+    warnings: list[str]  # what the log lacks or has that is odd, for the user
 
 
 def plan(log: Path, buses=None, ids=None) -> ReplayPlan:
     contents = read_log(log)
-    bitrates = {"arm": int(contents.metadata.get("bitrate_arm", 500_000)),
-                "sensor": int(contents.metadata.get("bitrate_sensor", 500_000))}
+    meta, warned = run_values(contents, log)
+    missing = sorted(set(buses or ()) - set(contents.buses))
+    if missing:
+        raise LogError(f"--bus {', '.join(missing)}: {log} has no such bus; its buses: "
+                       f"{', '.join(sorted(contents.buses)) or 'none (no frames)'}")
+    # the log's bitrates where it has them: a bus opened at another is refused (see hil.live.canbus)
+    bitrates = {key[len("bitrate_"):]: value for key, value in meta.items() if key.startswith("bitrate_")}
     chosen = [(bus, msg) for bus, msg in contents.frames
               if (not buses or bus in buses) and (not ids or msg.arbitration_id in ids) and not msg.is_error_frame]
     if not chosen:
-        raise LogError(f"{log}: no frames to replay (buses {sorted({b for b, _ in contents.frames})})")
-    starts = [msg.timestamp - frame_bits(msg) / bitrates.get(bus, 500_000) for bus, msg in chosen]
+        raise LogError(f"{log}: no frames to replay (buses {', '.join(sorted(contents.buses)) or 'none'}"
+                       + (f", identifiers {', '.join(f'0x{i:X}' for i in sorted(ids))}" if ids else "") + ")")
+    starts = [msg.timestamp - frame_bits(msg) / bitrates.get(bus, DEFAULT_BITRATE) for bus, msg in chosen]
     t0 = min(starts)
     return ReplayPlan([(bus, msg, start - t0) for (bus, msg), start in zip(chosen, starts)], bitrates,
-                      contents.warning)
+                      contents.warnings + warned)
 
 
 def replay(log: Path, interface: str = "hil", channel: str | None = None, buses=None, ids=None,
@@ -62,8 +70,8 @@ def replay(log: Path, interface: str = "hil", channel: str | None = None, buses=
     if speed <= 0:
         raise ValueError("--speed must be > 0")
     p = plan(log, buses, ids)
-    if p.warning:
-        echo(f"warning: {p.warning}")
+    for text in p.warnings:
+        echo(f"warning: {text}")
     bus_names = sorted({bus for bus, _, _ in p.frames})
     if channel is not None and len(bus_names) > 1:
         raise LogError(f"{log}: frames of {len(bus_names)} buses ({', '.join(bus_names)}): choose one with --bus "
@@ -73,8 +81,10 @@ def replay(log: Path, interface: str = "hil", channel: str | None = None, buses=
     echoing: dict[str, bool] = {}  # wait for each frame's echo before the next (see the module's doc)
     try:
         for name in bus_names:
-            targets[name], echoes_own = open_bus({"interface": interface, "channel": channel or name,
-                                                  "bitrate": p.bitrates.get(name, 500_000)}, receive_own=True)
+            config = {"interface": interface, "channel": channel or name}
+            if name in p.bitrates:
+                config["bitrate"] = p.bitrates[name]
+            targets[name], echoes_own = open_bus(config, receive_own=True)
             echoing[name] = echoes_own and interface in ("hil", "socketcan")
     except (can.CanError, OSError, ValueError, RuntimeError) as exc:
         for b in targets.values():
@@ -123,7 +133,7 @@ def replay(log: Path, interface: str = "hil", channel: str | None = None, buses=
                     raise LogError(f"replay stopped after {sent} frames: {exc}") from exc
                 sent_on[bus] += 1
                 lateness.append(time.monotonic() - target)
-                duration = frame_bits(msg) / p.bitrates.get(bus, 500_000)
+                duration = frame_bits(msg) / p.bitrates.get(bus, DEFAULT_BITRATE)
                 scheduled_end[bus].append(unix_start + (k * period + offset) / speed + duration)
                 sent += 1
         time.sleep(0.2)

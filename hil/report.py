@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import matplotlib
@@ -19,19 +20,36 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from cantools.database.errors import DecodeError  # noqa: E402
 
 from hil import figures  # noqa: E402
-from hil.mcaplog import LogContents, read_log  # noqa: E402
+from hil.mcaplog import LogContents, read_log, run_values  # noqa: E402
 from hil.protocol import SensorCodec  # noqa: E402
 from hil.timing import frame_bits  # noqa: E402
 
 
+REPORT_FILES = ("report.json", "task.png", "joint_rates.png")
+DEFAULT_BITRATE = 500_000  # a log without a (valid) bitrate_<bus>: a python-can logger's, say
+
+
+def json_safe(value):
+    """`value` with every NaN or infinity replaced by None: report.json is strict JSON (null)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value
+
+
 def report(log: Path, out: Path) -> tuple[dict, LogContents]:
     contents = read_log(log)
-    meta = contents.metadata
-    joint_ids = [int(x) for x in meta.get("joint_ids", "1,2,3,4,5,6,7").split(",")]
-    zero = int(meta["task_time_zero_ns"]) * 1e-9 if "task_time_zero_ns" in meta else None
-    duration = float(meta["duration"]) if "duration" in meta else None
+    meta, warned = run_values(contents, log)
+    contents.warnings += warned
+    joint_ids = meta.get("joint_ids", [1, 2, 3, 4, 5, 6, 7])
+    zero = meta["task_time_zero_ns"] * 1e-9 if "task_time_zero_ns" in meta else None
+    duration = meta.get("duration")
     by_bus: dict[str, list] = {}
     for bus, msg in contents.frames:
         by_bus.setdefault(bus, []).append(msg)
@@ -47,19 +65,18 @@ def report(log: Path, out: Path) -> tuple[dict, LogContents]:
     counts = [sum(1 for m in in_task if m.arbitration_id == 0x200 + j) for j in joint_ids]
     loads = {}
     for bus, msgs in by_bus.items():
-        bitrate = int(meta.get(f"bitrate_{bus}", 500_000))
-        loads[bus] = sum(frame_bits(m) for m in msgs) / bitrate / span
+        bitrate = meta.get(f"bitrate_{bus}", DEFAULT_BITRATE)
+        loads[bus] = sum(frame_bits(m) for m in msgs if not m.is_error_frame) / bitrate / span
     metrics = {"log": str(log), "complete": contents.complete, "warning": contents.warning,
-               "task": meta.get("task"), "scheme": meta.get("scheme"), "rate": float(meta.get("rate", "nan")),
+               "task": meta.get("task"), "scheme": meta.get("scheme"), "rate": meta.get("rate"),
                "runtime": meta.get("runtime"), "frames": {bus: len(msgs) for bus, msgs in by_bus.items()},
                "span_s": span, "bus_load": loads, "commands_per_joint": counts,
                "command_rate_per_joint": [c / task_span for c in counts],
                "sync_frames": sum(1 for m in in_task if m.arbitration_id == 0x080),
                "events": [f"{t:.6f} {text}" for t, text in contents.events],
-               "injected_faults": {bus: json.loads(meta[f"faults_{bus}"]) for bus in ("arm", "sensor")
-                                   if json.loads(meta.get(f"faults_{bus}", "[]"))}}
+               "injected_faults": {bus: meta[f"faults_{bus}"] for bus in ("arm", "sensor") if meta.get(f"faults_{bus}")}}
     t_force, force = _forces(by_bus.get("sensor", []), zero)
-    target = float(meta.get("force_target", "0"))
+    target = meta.get("force_target", 0.0)
     if meta.get("task") == "force" and len(force):
         mask = (t_force >= t0) & (t_force < t0 + (duration or np.inf))
         metrics.update(rmsd=float(np.sqrt(np.mean((target - force[mask]) ** 2))) if mask.any() else None,
@@ -67,8 +84,9 @@ def report(log: Path, out: Path) -> tuple[dict, LogContents]:
     elif contents.states:
         err = np.array([s["task_error"] for s in contents.states])
         metrics.update(rmsd=float(np.sqrt(np.mean(err ** 2))), unit="m", rmsd_source="master's estimate")
+    metrics = json_safe(metrics)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "report.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    (out / "report.json").write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n")
     _plot_signal(contents, t_force, force, target, meta, out / "task.png")
     _plot_joint_rates(in_task, joint_ids, zero or t_first, out / "joint_rates.png")
     return metrics, contents
@@ -80,7 +98,7 @@ def _forces(frames, zero):
     for msg in frames:
         try:
             value = codec.decode_force(msg)
-        except ValueError:
+        except (ValueError, DecodeError):  # a malformed force frame: not a force
             continue
         if value is not None:
             t.append(msg.timestamp - (zero or 0.0))
