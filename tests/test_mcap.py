@@ -238,3 +238,135 @@ def test_fast_cdr_encoding_equals_the_libraries_encoder(tmp_path):
                           if c.topic.count("/") <= 2)
 
     assert payloads(tmp_path / "ours.mcap") == payloads(tmp_path / "lib.mcap")
+
+
+# -- damaged, unfinished and odd logs -------------------------------------------------------------
+
+def sim_log(tmp_path, task="force", duration="0.3"):
+    result = CliRunner().invoke(main, ["sim", "--task", task, "--scheme", "E", "--rate", "300", "--duration",
+                                       duration, "--out", str(tmp_path / "run")])
+    assert result.exit_code == 0, result.output
+    return tmp_path / "run" / "log.mcap"
+
+
+def test_a_truncated_log_keeps_its_metadata(tmp_path):
+    """The metadata is the file's second record: a log cut anywhere after it still has it, and its
+    report is the force run it was (not an RMSD in metres of a task None)."""
+    data = sim_log(tmp_path).read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    got = read_log(cut)
+    assert not got.complete and got.metadata == read_log(tmp_path / "run" / "log.mcap").metadata
+    result = CliRunner().invoke(main, ["report", str(cut), "--out", str(tmp_path / "rep")])
+    assert result.exit_code == 0, result.output
+    report = json.loads((tmp_path / "rep" / "report.json").read_text())
+    assert report["task"] == "force" and report["scheme"] == "E" and report["rate"] == 300.0
+    assert report["unit"] == "N" and not report["complete"] and "did not finish" in report["warning"]
+
+
+def odd_log(path, metadata, extra_frames=()):
+    log = McapLog(path, metadata, {"arm": CODEC.db})
+    for m in frames(40):
+        log.frame(m, "arm")
+    for m in extra_frames:
+        log.frame(m, "arm")
+    log.master_state(int(1000.01e9), 0.01, 3, 0.25, 20.0, 0.001)
+    log.close()
+    return path
+
+
+GOOD_META = {"task": "line", "scheme": "E", "rate": "300.0", "duration": "0.04", "joint_ids": "1,2,3,4,5,6,7",
+             "bitrate_arm": "500000", "faults_arm": "[]", "task_time_zero_ns": str(int(1000e9))}
+
+
+@pytest.mark.parametrize("key, value", [("rate", "fast"), ("rate", "nan"), ("joint_ids", "a,b"), ("joint_ids", ""),
+                                        ("faults_arm", "{not json"), ("faults_arm", "5"), ("bitrate_arm", "0"),
+                                        ("bitrate_arm", "1e9"), ("duration", "-1"), ("task_time_zero_ns", "soon"),
+                                        ("force_target", "inf")])
+def test_odd_metadata_is_a_named_warning(tmp_path, key, value):
+    log = odd_log(tmp_path / "odd.mcap", {**GOOD_META, key: value})
+    result = CliRunner().invoke(main, ["report", str(log), "--out", str(tmp_path / "rep")])
+    assert result.exit_code == 0 and "Traceback" not in result.output, result.output
+    assert f"warning: {log}: metadata {key}={value!r} is not" in result.output
+    text = (tmp_path / "rep" / "report.json").read_text()
+    report = json.loads(text, parse_constant=lambda c: pytest.fail(f"report.json has {c}"))  # strict JSON
+    assert f"metadata {key}=" in report["warning"]
+    result = CliRunner().invoke(main, ["log", "export", str(log), "--format", "csv", "--out", str(tmp_path / "x.csv")])
+    assert result.exit_code == 0 and "Traceback" not in result.output, result.output
+    from hil.replay import plan
+
+    p = plan(log)
+    assert len(p.frames) == 40 and (key != "bitrate_arm" or "arm" not in p.bitrates)
+    assert any(f"metadata {key}=" in w for w in p.warnings)
+
+
+def test_report_json_has_no_nan_without_metadata(tmp_path):
+    """A python-can logger's log: no metadata at all; unknown values are null, not NaN."""
+    with can.Logger(str(tmp_path / "p.mcap")) as writer:
+        for m in frames(10):
+            m.channel = "arm"
+            writer.on_message_received(m)
+    result = CliRunner().invoke(main, ["report", str(tmp_path / "p.mcap"), "--out", str(tmp_path / "rep")])
+    assert result.exit_code == 0, result.output
+    report = json.loads((tmp_path / "rep" / "report.json").read_text(),
+                        parse_constant=lambda c: pytest.fail(f"report.json has {c}"))
+    assert report["rate"] is None and report["task"] is None
+
+
+@pytest.mark.parametrize("bad", [can.Message(arbitration_id=0x201, dlc=64, data=b"\1" * 8, check=False),
+                                 can.Message(arbitration_id=0xFFFFFFFF, data=b"\1", is_extended_id=True, check=False),
+                                 can.Message(arbitration_id=0x900, data=b"\1", is_extended_id=False, check=False)])
+def test_frames_that_are_not_classical_can_are_skipped_with_a_warning(tmp_path, bad):
+    bad.timestamp = 1000.5
+    log = odd_log(tmp_path / "odd.mcap", GOOD_META, [bad])
+    got = read_log(log)
+    assert len(got.frames) == 40 and "not classical CAN frames" in got.warning
+    assert f"id 0x{bad.arbitration_id:X}, dlc {bad.dlc}" in got.warning
+    for args in (["report", str(log), "--out", str(tmp_path / "rep")],
+                 ["log", "export", str(log), "--format", "blf", "--out", str(tmp_path / "x.blf")],
+                 ["log", "export", str(log), "--format", "asc", "--out", str(tmp_path / "x.asc")]):
+        result = CliRunner().invoke(main, args)
+        assert result.exit_code == 0 and "not classical CAN frames" in result.output, result.output
+    assert len(list(can.LogReader(str(tmp_path / "x.blf")))) == 40
+
+
+def test_export_of_an_unknown_bus_names_it_and_the_buses_present(tmp_path):
+    log = sim_log(tmp_path, duration="0.1")
+    result = CliRunner().invoke(main, ["log", "export", str(log), "--format", "candump", "--bus", "nosuch",
+                                       "--out", str(tmp_path / "x.log")])
+    assert result.exit_code == 2, result.output
+    assert result.output.strip() == f"hil: error: --bus nosuch: {log} has no such bus; its buses: arm, sensor"
+    assert not (tmp_path / "x.log").exists() and not list(tmp_path.glob(".x.log*"))
+    result = CliRunner().invoke(main, ["replay", str(log), "--bus", "nosuch"])
+    assert result.exit_code == 2 and "--bus nosuch" in result.output and "arm, sensor" in result.output
+
+
+def test_a_damaged_chunk_is_skipped_and_the_rest_is_read(tmp_path):
+    path = tmp_path / "many.mcap"
+    log = write(path, frames(3000), flush_interval=0.0, chunk_size=1 << 30)  # a chunk per write
+    log.close()
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x10  # one bit, inside a chunk near the middle
+    (tmp_path / "flipped.mcap").write_bytes(bytes(data))
+    got = read_log(tmp_path / "flipped.mcap")
+    assert got.complete and "skipped 1 damaged record" in got.warning
+    assert 2990 <= len(got.frames) < 3000
+
+
+def test_the_python_can_reader_streams(tmp_path, monkeypatch):
+    """Frames are handed out as chunks are read (held back only to put them in log-time order)."""
+    import hil.mcaplog as mcaplog
+
+    path = tmp_path / "long.mcap"
+    msgs = frames(3000)
+    write(path, msgs[::-1][:50] + msgs[50:], flush_interval=0.0, chunk_size=1 << 30).close()  # 50 out of order
+    chunks = []
+    real = mcaplog._chunk_data
+    monkeypatch.setattr(mcaplog, "_chunk_data", lambda c: chunks.append(1) or real(c))
+    ordered = mcaplog.iter_frames(mcaplog.LogStream(path), hold=100)
+    next(ordered)
+    assert len(chunks) < 200  # of 3000: the first frame comes before the file is read through
+    reader = can.LogReader(str(path))
+    assert isinstance(reader, McapCanReader)
+    got = list(reader)
+    assert [m.timestamp for m in got] == sorted(m.timestamp for m in msgs[50:] + msgs[::-1][:50])
