@@ -43,6 +43,8 @@ from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 from mcap_ros2.decoder import DecoderFactory
 
+from hil.live.canbus import allow_mcap_rotation
+
 FRAME_TYPE = "can_msgs/msg/Frame"
 _TIME_MSGDEF = "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n"
 _SEP = "=" * 80 + "\n"
@@ -546,15 +548,7 @@ def run_values(contents: LogContents, path: str | Path) -> tuple[dict, list[str]
 
 # -- python-can plugins ------------------------------------------------------------------------
 
-def _allow_rotation() -> None:
-    """python-can's SizedRotatingLogger (`can.logger --file-size`) accepts only the suffixes in its
-    own list; add ours, so that it rotates .mcap files as it does its own formats."""
-    formats = getattr(can.SizedRotatingLogger, "_supported_formats", None)
-    if isinstance(formats, set):
-        formats.add(".mcap")
-
-
-_allow_rotation()
+allow_mcap_rotation()
 
 
 class McapCanWriter(can.io.generic.SizedMessageWriter):

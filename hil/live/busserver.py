@@ -30,6 +30,7 @@ from hil.live.busopen import Loopbacks
 from hil.live.histogram import Histogram
 from hil.live.wire import (FILTER, FLAG_EXTENDED, OP_ADD_FILTER, OP_CLEAR_FILTERS, OP_ECHO, RECORD, bus_running,
                            is_control, matches, own_record, pack, socket_path, unpack, unpack_control)
+from hil.live.wire import bus_info
 from hil.live.realtime import WakeAdvance, freeze_heap, raise_priority, tighten_timer_slack
 from hil.live.startgate import StartError, StartSignal
 from hil.medium import Medium, hex_counts
@@ -70,6 +71,7 @@ class Client:
         self.dropped = 0
         self.filters: list[tuple[int, int, bool, bool]] = []  # can_id, mask, check extended, extended
         self.echo = True
+        self.last_arrival = -math.inf  # a client's frames arrive in the order it sent them (its TX FIFO)
 
 
 class BusServer:
@@ -210,6 +212,7 @@ class BusServer:
         self.clients.append(client)
         self._by_sock[sock] = client
         self._clients_changed()
+        self._send(client, bus_info(self.medium.bitrate))  # before any frame: the client checks its bitrate
 
     def _clients_changed(self) -> None:
         self._fds = [self.listener, *self._by_sock] + ([self.bridge] if self.bridge is not None else [])
@@ -247,7 +250,11 @@ class BusServer:
             if msg.is_error_frame or msg.dlc > 8:
                 continue  # error frames are not injected by clients (yet); never crash on input
             sent = msg.timestamp  # CLOCK_MONOTONIC, as `now`
-            self.medium.submit(sent if earliest <= sent <= now else now, msg, client)
+            # a stamp too old is replaced by `now`; the frames after it (stamped later, recent enough)
+            # must not arrive before it, or the bus would reorder the frames of one sender
+            arrival = max(sent if earliest <= sent <= now else now, client.last_arrival)
+            client.last_arrival = arrival
+            self.medium.submit(arrival, msg, client)
         client.buffer = data[usable:]
 
     def _read_bridge(self, now: float) -> None:

@@ -5,8 +5,17 @@
     python -m can.viewer -i hil -c arm
 
 Registered through the ``can.interface`` entry point. The channel is a bus name (its socket lives in
-the per-user socket directory, see hil.live.wire) or a socket path. `bitrate` is accepted for
-python-can compatibility and must match the bus process's, if given.
+the per-user socket directory, see hil.live.wire) or a socket path.
+
+As python-can's interfaces do:
+- `bitrate`, if given, must be the bus's (every bus tells its clients its bitrate when they connect).
+  A real controller at the wrong bitrate would see only error frames and send nothing; here the bus
+  is refused at once, `CanInitializationError` naming both bitrates. Without `bitrate`, any bus goes.
+- `send(msg, timeout)` waits at most `timeout` s for the bus process to take the frame (its socket
+  full: the process stalled, stopped or overloaded), then raises `CanOperationError`; with no timeout
+  it waits as long as it takes.
+- `_detect_available_configs()` (`can.detect_available_configs("hil")`) lists the buses that answer,
+  not the socket files a dead bus left behind.
 """
 
 from __future__ import annotations
@@ -17,7 +26,24 @@ import time
 
 import can
 
-from hil.live.wire import OP_ECHO, RECORD, control, filter_records, pack, socket_path, unpack
+from hil.live.wire import (BUS_INFO, OP_BUS_INFO, OP_ECHO, RECORD, bus_running, control, filter_records, is_control,
+                           pack, socket_path, unpack, unpack_control)
+
+GREETING_TIMEOUT = 5.0  # s to wait for a bus to say its bitrate, when one is given
+
+
+def allow_mcap_rotation() -> None:
+    """python-can's SizedRotatingLogger (`python -m can.logger --file-size N`) takes only the file
+    suffixes of its own list, checked before any writer plugin is loaded; add ``.mcap`` (whose writer,
+    hil.mcaplog.McapCanWriter, is a SizedMessageWriter). Done when this interface or hil.mcaplog is
+    imported: `can.logger -i hil --file-size N -f x.mcap` works; with another interface, a program
+    must import hil.mcaplog first."""
+    formats = getattr(can.SizedRotatingLogger, "_supported_formats", None)
+    if isinstance(formats, set):
+        formats.add(".mcap")
+
+
+allow_mcap_rotation()
 
 
 class EmulatedBus(can.BusABC):
@@ -35,12 +61,49 @@ class EmulatedBus(can.BusABC):
                 f"`hil bus --channel {channel}` or `hil up`") from exc
         self._buffer = b""
         self._pos = 0  # start of the first record in _buffer not yet returned
+        self._unsent = b""  # the rest of a record a send that timed out had begun
         self._own = receive_own_messages
+        self.bus_bitrate: int | None = None  # as the bus said when we connected
         self.channel_info = f"canarm-hil emulated bus {channel!r} ({self._path})"
         self._channel = channel
+        if bitrate is not None:
+            try:
+                self._check_bitrate(int(bitrate))
+            except BaseException:
+                self._sock.close()
+                raise
         super().__init__(channel=channel, **kwargs)
         if not receive_own_messages:
             self._sock.sendall(control(OP_ECHO, b"\0"))
+
+    def _check_bitrate(self, bitrate: int) -> None:
+        """Wait for the bus's greeting (its first record) and refuse a bus at another bitrate."""
+        deadline = time.monotonic() + GREETING_TIMEOUT
+        while self.bus_bitrate is None and len(self._buffer) - self._pos < RECORD.size:
+            remaining = deadline - time.monotonic()
+            readable = select.select([self._sock], [], [], max(0.0, remaining))[0] if remaining > 0 else []
+            if not readable:
+                raise can.CanInitializationError(
+                    f"emulated bus {self._channel!r} ({self._path}) did not answer in {GREETING_TIMEOUT:g} s "
+                    f"(stopped or stalled?)")
+            try:
+                self._read(self._sock.recv(65536))
+            except can.CanOperationError as exc:
+                raise can.CanInitializationError(str(exc)) from None
+        record = self._buffer[self._pos:self._pos + RECORD.size]
+        if is_control(record):  # the greeting; a bus without one (none here) is not checked
+            self._pos += RECORD.size
+            self._control(record)
+        if self.bus_bitrate is not None and self.bus_bitrate != bitrate:
+            raise can.CanInitializationError(
+                f"emulated bus {self._channel!r} runs at {self.bus_bitrate} bit/s, not {bitrate} bit/s as asked "
+                f"(a controller at the wrong bitrate sees only errors); open it with bitrate={self.bus_bitrate} "
+                f"or none")
+
+    def _control(self, record: bytes) -> None:
+        op, _, _, data = unpack_control(record)
+        if op == OP_BUS_INFO:
+            self.bus_bitrate = BUS_INFO.unpack_from(data)[0]
 
     def _apply_filters(self, filters) -> None:
         """Acceptance filters run in the bus process, like a CAN controller's hardware filters."""
@@ -56,10 +119,36 @@ class EmulatedBus(can.BusABC):
         return len(self._buffer) - self._pos >= RECORD.size
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        try:
-            self._sock.sendall(pack(msg, time.monotonic()))  # stamped: the bus times the frame from now
-        except OSError as exc:
-            raise can.CanOperationError(f"emulated bus {self._channel!r}: {exc}") from exc
+        """Hand the frame to the bus process; wait at most `timeout` s (None: as long as it takes) for
+        room in its socket, then raise CanOperationError."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        earlier = len(self._unsent)
+        data = self._unsent + pack(msg, time.monotonic())  # stamped: the bus times the frame from now
+        self._unsent = b""
+        sent = 0
+        while sent < len(data):
+            try:
+                sent += self._sock.send(data[sent:] if sent else data, socket.MSG_DONTWAIT)
+                continue
+            except BlockingIOError:
+                pass
+            except OSError as exc:
+                raise can.CanOperationError(f"emulated bus {self._channel!r}: {exc}") from exc
+            remaining = None if deadline is None else deadline - time.monotonic()
+            if remaining is not None and remaining <= 0:
+                break
+            try:
+                select.select([], [self._sock], [], remaining)
+            except (OSError, ValueError) as exc:
+                raise can.CanOperationError(f"emulated bus {self._channel!r}: {exc}") from exc
+        if sent < len(data):
+            if sent > earlier:  # a record is begun: the stream must go on with its rest
+                self._unsent = data[sent:]
+            else:
+                self._unsent = data[sent:earlier]
+            raise can.CanOperationError(
+                f"emulated bus {self._channel!r}: send timed out after {timeout:g} s, the bus process takes no "
+                f"frames (stopped or stalled?)" + ("; the frame goes with the next send" if sent > earlier else ""))
 
     def _next_buffered(self) -> tuple[can.Message | None, bool]:
         """The next frame for this client from the records already read, and whether the bus
@@ -68,6 +157,9 @@ class EmulatedBus(can.BusABC):
         while len(self._buffer) - self._pos >= size:
             record = self._buffer[self._pos:self._pos + size]
             self._pos += size
+            if is_control(record):  # the bus's greeting
+                self._control(record)
+                continue
             msg, own = unpack(record, self._channel)
             if own and not self._own:
                 continue
@@ -134,4 +226,5 @@ class EmulatedBus(can.BusABC):
     def _detect_available_configs():
         from hil.live.wire import socket_dir
 
-        return [{"interface": "hil", "channel": p.stem} for p in sorted(socket_dir().glob("*.sock"))]
+        return [{"interface": "hil", "channel": p.stem} for p in sorted(socket_dir().glob("*.sock"))
+                if bus_running(str(p))]  # a socket file nobody listens on is a dead bus's

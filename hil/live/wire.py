@@ -18,6 +18,10 @@ Control records (flag 16) configure the client's connection: dlc is the operatio
 acceptance filters, 2 add a filter (data = can_id, can_mask as two little-endian uint32; flag 1:
 extended frames only, arbitration id bit 0 set: the extended flag must match), 3 echo own frames
 (data[0] = 0 or 1). With no filter a client receives every frame, as python-can does.
+
+The bus greets every client with one control record before any frame: operation 4 (bus info),
+data = its bitrate as a little-endian uint32, so that a client opened at another bitrate can be
+refused (hil.live.canbus).
 """
 
 from __future__ import annotations
@@ -31,12 +35,18 @@ import can
 
 RECORD = struct.Struct("<dIBB8s2x")
 FLAG_EXTENDED, FLAG_REMOTE, FLAG_ERROR, FLAG_OWN, FLAG_CONTROL = 1, 2, 4, 8, 16
-OP_CLEAR_FILTERS, OP_ADD_FILTER, OP_ECHO = 1, 2, 3
+OP_CLEAR_FILTERS, OP_ADD_FILTER, OP_ECHO, OP_BUS_INFO = 1, 2, 3, 4
 FILTER = struct.Struct("<II")
+BUS_INFO = struct.Struct("<I")
 
 
 def control(op: int, data: bytes = b"", flags: int = 0, ident: int = 0) -> bytes:
     return RECORD.pack(0.0, ident, FLAG_CONTROL | flags, op, data.ljust(8, b"\0"))
+
+
+def bus_info(bitrate: float) -> bytes:
+    """The greeting a bus sends each client: its bitrate."""
+    return control(OP_BUS_INFO, BUS_INFO.pack(int(round(bitrate))))
 
 
 def filter_records(filters) -> bytes:
