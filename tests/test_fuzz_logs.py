@@ -1,0 +1,160 @@
+"""Fuzz: a real log, truncated and bit-flipped at random offsets, read by `hil report`, `hil log export`,
+`hil replay` (its reading part, and a few replays onto an emulated bus) and python-can's reader.
+
+Each must end with a result (exit 0, warnings allowed) or one `hil: error:` line with exit code 2
+(python-can's reader: frames, or ValueError), never a traceback. Bounded: the whole file runs in
+well under 30 s (max_examples per test; a deadline catches a hang)."""
+
+import tempfile
+import threading
+import warnings
+from datetime import timedelta
+from pathlib import Path
+
+import can
+import pytest
+from click.testing import CliRunner
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from hil.cli import main
+from hil.live.busserver import BusServer
+from hil.mcaplog import LogError
+
+FUZZ = dict(deadline=timedelta(seconds=20), derandomize=False, suppress_health_check=[HealthCheck.too_slow],
+            database=None)
+
+
+@pytest.fixture(scope="module")
+def log_bytes(tmp_path_factory):
+    """One small real log, made once: 1 s of the force task in simulation (both buses, the master's
+    state and events, metadata; about 170 KB in a few chunks)."""
+    out = tmp_path_factory.mktemp("fuzzlog")
+    result = CliRunner().invoke(main, ["sim", "--task", "force", "--scheme", "E", "--rate", "300", "--duration", "1",
+                                       "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    return (out / "log.mcap").read_bytes()
+
+
+@st.composite
+def damage(draw, size):
+    """(cut, flips): the file cut to `cut` bytes (size: not cut) and bits flipped at (offset, bit),
+    offsets uniform over the file (hypothesis's own integers favour the ends)."""
+    rnd = draw(st.randoms(use_true_random=False))
+    cut = size if rnd.random() < 0.5 else (rnd.randrange(0, 16) if rnd.random() < 0.05 else rnd.randrange(16, size))
+    flips = [(rnd.randrange(size), rnd.randrange(8)) for _ in range(rnd.randint(0 if cut < size else 1, 3))]
+    return cut, flips
+
+
+def damaged(data: bytes, cut: int, flips) -> bytes:
+    out = bytearray(data)
+    for offset, bit in flips:
+        out[offset] ^= 1 << bit
+    return bytes(out[:cut])
+
+
+def a_result_or_one_error_line(result, allowed=(0,)):
+    """A clean end: exit 0 (or another allowed code), or 2 with one `hil: error:` line; no traceback."""
+    assert result.exception is None or isinstance(result.exception, SystemExit), (
+        f"{type(result.exception).__name__}: {result.exception}\n{result.output}")
+    assert "Traceback" not in result.output, result.output
+    if result.exit_code == 2:
+        errors = [line for line in result.output.splitlines() if line.startswith("hil: error: ")]
+        assert len(errors) == 1 and result.output.strip().splitlines()[-1] == errors[0], result.output
+    else:
+        assert result.exit_code in allowed, result.output
+
+
+def check_with(data: bytes, case, fn):
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "f.mcap"
+        path.write_bytes(damaged(data, *case))
+        return fn(path, Path(tmp))
+
+
+def test_damage_strategy_changes_the_file(log_bytes):
+    @given(damage(len(log_bytes)))
+    @settings(max_examples=20, **FUZZ)
+    def run(case):
+        assert damaged(log_bytes, *case) != log_bytes
+
+    run()
+
+
+def test_fuzz_report(log_bytes):
+    @given(damage(len(log_bytes)))
+    @settings(max_examples=8, **FUZZ)
+    def run(case):
+        check_with(log_bytes, case, lambda path, tmp: a_result_or_one_error_line(
+            CliRunner().invoke(main, ["report", str(path), "--out", str(tmp / "rep")])))
+
+    run()
+
+
+def test_fuzz_log_export(log_bytes):
+    @given(damage(len(log_bytes)), st.sampled_from(["candump", "asc", "blf", "csv"]))
+    @settings(max_examples=30, **FUZZ)
+    def run(case, fmt):
+        check_with(log_bytes, case, lambda path, tmp: a_result_or_one_error_line(
+            CliRunner().invoke(main, ["log", "export", str(path), "--format", fmt, "--out", str(tmp / "x.out")])))
+
+    run()
+
+
+def test_fuzz_replay_reading(log_bytes):
+    """What `hil replay` reads and schedules before it opens any bus."""
+    from hil.replay import plan
+
+    @given(damage(len(log_bytes)))
+    @settings(max_examples=40, **FUZZ)
+    def run(case):
+        def read(path, tmp):
+            try:
+                p = plan(path)
+            except LogError as exc:
+                assert str(exc).startswith(str(path))
+                return
+            assert all(offset >= 0 for _, _, offset in p.frames)
+
+        check_with(log_bytes, case, read)
+
+    run()
+
+
+def test_fuzz_python_can_reader(log_bytes):
+    @given(damage(len(log_bytes)))
+    @settings(max_examples=40, **FUZZ)
+    def run(case):
+        def read(path, tmp):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # a damaged log says so as a warning
+                try:
+                    frames = list(can.LogReader(str(path)))
+                except ValueError as exc:  # not an MCAP file (python-can's readers raise ValueError)
+                    assert str(path) in str(exc)
+                    return
+            assert all(isinstance(m, can.Message) and 0 <= m.dlc <= 8 for m in frames)
+
+        check_with(log_bytes, case, read)
+
+    run()
+
+
+def test_damaged_logs_replay_onto_an_emulated_bus(log_bytes, bus_dir):
+    """A few damaged logs replayed for real (fast) onto a running emulated bus."""
+    server = BusServer("fz", 1_000_000)  # the arm bus of paper-sim
+    server.open()
+    thread = threading.Thread(target=server.serve, daemon=True)
+    thread.start()
+    try:
+        @given(damage(len(log_bytes)))
+        @settings(max_examples=4, **FUZZ)
+        def run(case):
+            check_with(log_bytes, case, lambda path, tmp: a_result_or_one_error_line(CliRunner().invoke(
+                main, ["replay", str(path), "--bus", "arm", "--channel", "fz", "--speed", "20"])))
+
+        run()
+    finally:
+        server.stop()
+        thread.join(2)
+        server.close()
