@@ -59,15 +59,20 @@ def force_vs_time(series: dict[str, tuple[np.ndarray, np.ndarray]], target: floa
 
 
 def relative_rates(choices, n: int, t_grid: np.ndarray, window: float) -> np.ndarray:
-    """Share of the commands in a centred window that went to each joint: array (len(t_grid), n)."""
-    times = np.array([c[0] for c in choices if c[1] >= 0])
-    joints = np.array([c[1] for c in choices if c[1] >= 0], dtype=int)
-    out = np.zeros((len(t_grid), n))
-    for k, t in enumerate(t_grid):
-        sel = joints[(times >= t - window / 2) & (times < t + window / 2)]
-        if len(sel):
-            out[k] = np.bincount(sel, minlength=n) / len(sel)
-    return out
+    """Share of the commands in a centred window that went to each joint: array (len(t_grid), n).
+    O(commands + grid points x joints), from cumulative counts, so that an hour of commands is quick."""
+    kept = sorted((c[0], c[1]) for c in choices if 0 <= c[1] < n)
+    times = np.array([c[0] for c in kept], dtype=float)
+    joints = np.array([c[1] for c in kept], dtype=int)
+    t_grid = np.asarray(t_grid, dtype=float)
+    counts = np.zeros((len(times) + 1, n))
+    if len(times):
+        counts[1:] = np.cumsum(np.eye(n)[joints], axis=0)  # counts[i, j]: commands to j among the first i
+    lo = np.searchsorted(times, t_grid - window / 2, side="left")
+    hi = np.searchsorted(times, t_grid + window / 2, side="left")
+    in_window = counts[hi] - counts[lo]
+    total = in_window.sum(axis=1, keepdims=True)
+    return np.divide(in_window, total, out=np.zeros((len(t_grid), n)), where=total > 0)
 
 
 def joint_rates(t_grid: np.ndarray, shares: np.ndarray, rate: float, path: Path, steps=(), title=None) -> None:

@@ -30,6 +30,7 @@ from hil.timing import frame_bits  # noqa: E402
 
 REPORT_FILES = ("report.json", "task.png", "joint_rates.png")
 DEFAULT_BITRATE = 500_000  # a log without a (valid) bitrate_<bus>: a python-can logger's, say
+MAX_GRID_POINTS = 5000  # of the joint-rate plot
 
 
 def json_safe(value):
@@ -117,9 +118,15 @@ def _plot_signal(contents, t_force, force, target, meta, path: Path) -> None:
                 label="task error (master's estimate)")
         ax.set_ylabel("task error")
     ax.set_xlabel("task time [s]")
-    ax.set_title(f"{meta.get('task', '?')} task, scheme {meta.get('scheme', '?')} at {meta.get('rate', '?')} msg/s")
+    ax.set_title(f"{_label(meta.get('task'))} task, scheme {_label(meta.get('scheme'))} at {_label(meta.get('rate'))} msg/s")
     ax.legend(loc="upper right")
     figures.save(fig, path, dpi=110)
+
+
+def _label(value) -> str:
+    """A metadata value as plot text: printable ASCII, at most 20 characters ("?" if none)."""
+    text = "".join(ch for ch in str(value if value is not None else "?") if " " <= ch <= "~")
+    return (text[:19] + "~" if len(text) > 20 else text) or "?"
 
 
 def _plot_joint_rates(frames, joint_ids, zero, path: Path, window: float = 0.1) -> None:
@@ -127,7 +134,9 @@ def _plot_joint_rates(frames, joint_ids, zero, path: Path, window: float = 0.1) 
     index = {0x200 + jid: i for i, jid in enumerate(joint_ids)}
     commands = [(m.timestamp - zero, index[m.arbitration_id]) for m in frames if m.arbitration_id in index]
     t = np.array([c[0] for c in commands])
-    grid = np.arange(t.min() + window / 2, t.max() - window / 2, window / 4) if len(t) else np.zeros(0)
+    # a point every quarter window, at most MAX_GRID_POINTS of them (a long log, or a clock jump)
+    step = max(window / 4, (t.max() - t.min()) / MAX_GRID_POINTS) if len(t) else 1.0
+    grid = np.arange(t.min() + window / 2, t.max() - window / 2, step) if len(t) else np.zeros(0)
     shares = figures.relative_rates(commands, len(joint_ids), grid, window)
     figures.joint_rates(grid, shares, 0.0, path,
                         title=f"Relative command rate per joint ({window * 1000:.0f} ms window)")

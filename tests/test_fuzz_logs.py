@@ -158,3 +158,48 @@ def test_damaged_logs_replay_onto_an_emulated_bus(log_bytes, bus_dir):
         server.stop()
         thread.join(2)
         server.close()
+
+
+METADATA_KEYS = ["task", "scheme", "rate", "duration", "seed", "bitrate_arm", "bitrate_sensor", "joint_ids",
+                 "force_target", "faults_arm", "faults_sensor", "task_time_zero_ns", "runtime"]
+odd_text = st.one_of(st.sampled_from(["", "0", "-1", "nan", "inf", "1e400", "fast", "a,b", "1,,2", "[]", "[1]", "{",
+                                      '["error:*:0.5"]', "force", "line", "300.0", "1000000", "4294967296"]),
+                     st.text(max_size=12))
+odd_frame = st.builds(
+    lambda ident, ext, rtr, err, dlc, data, t, bus: (bus, can.Message(
+        timestamp=t, arbitration_id=ident, is_extended_id=ext, is_remote_frame=rtr, is_error_frame=err, dlc=dlc,
+        data=data, check=False)),
+    st.integers(0, 0xFFFFFFFF), st.booleans(), st.booleans(), st.booleans(), st.integers(0, 255),
+    st.binary(max_size=8), st.floats(0, 2e9, allow_nan=False), st.sampled_from(["arm", "sensor", "x"]))
+
+
+def test_fuzz_valid_logs_with_odd_content(tmp_path_factory):
+    """Valid MCAP files whose metadata and frames are anything the format lets through: every reader
+    ends with a result (odd parts named in warnings) or one error line."""
+    from hil.mcaplog import McapLog
+    from hil.replay import plan
+
+    @given(st.dictionaries(st.sampled_from(METADATA_KEYS), odd_text), st.lists(odd_frame, max_size=30),
+           st.lists(st.tuples(st.floats(allow_nan=True), st.integers(-5, 200), st.floats(allow_nan=True)), max_size=5))
+    @settings(max_examples=20, **FUZZ)
+    def run(metadata, frames, states):
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "odd.mcap"
+            log = McapLog(path, metadata)
+            for bus, msg in frames:
+                log.frame(msg, bus)
+            for t, joint, value in states:
+                log.master_state(10**9, t, joint, value, value, value)
+            log.close()
+            a_result_or_one_error_line(CliRunner().invoke(main, ["report", str(path), "--out", f"{tmp}/rep"]))
+            a_result_or_one_error_line(CliRunner().invoke(main, ["log", "export", str(path), "--format", "blf",
+                                                                 "--out", f"{tmp}/x.blf"]))
+            try:
+                plan(path)
+            except LogError:
+                pass
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                assert all(0 <= m.dlc <= 8 for m in can.LogReader(str(path)))
+
+    run()

@@ -370,3 +370,18 @@ def test_the_python_can_reader_streams(tmp_path, monkeypatch):
     assert isinstance(reader, McapCanReader)
     got = list(reader)
     assert [m.timestamp for m in got] == sorted(m.timestamp for m in msgs[50:] + msgs[::-1][:50])
+
+
+def test_report_of_a_log_with_a_clock_jump(tmp_path):
+    """Commands at t = 1000 s and at t = 1.7e9 s (a clock set in between): the joint-rate plot keeps
+    a bounded number of points instead of one every 25 ms over 54 years."""
+    log = McapLog(tmp_path / "jump.mcap", {"joint_ids": "1,2"})
+    for k, t in enumerate((1000.0, 1000.01, 1.7e9, 1.7e9 + 0.01)):
+        msg = CODEC.command(k % 2, 0x0F, 0.0)
+        msg.timestamp = t
+        log.frame(msg, "arm")
+    log.close()
+    result = CliRunner().invoke(main, ["report", str(tmp_path / "jump.mcap"), "--out", str(tmp_path / "rep")])
+    assert result.exit_code == 0, result.output
+    assert sum(json.loads((tmp_path / "rep" / "report.json").read_text())["commands_per_joint"]) >= 3
+    assert (tmp_path / "rep" / "joint_rates.png").stat().st_size
