@@ -155,6 +155,7 @@ def eds(scenario_name, out, overrides) -> None:
     from hil.eds import write_eds
 
     s = load_scenario(scenario_name, parse_overrides(overrides))
+    check_dir(out, inputs=[s.path])
     for path in write_eds(s, out):
         click.echo(f"wrote {path}")
 
@@ -718,6 +719,8 @@ def init_cmd(urdf, out, tool, locks, joints, space, bitrate, force) -> None:
 
     if not urdf.is_file():
         raise click.BadParameter(f"no file {urdf}", param_hint="--urdf")
+    check_file(out, inputs=[urdf])
+    check_file(out.with_suffix(".dbc"), inputs=[urdf])
     try:
         r = init(urdf, out, tool, locks, bitrate, space, tuple(parse_list(joints)) if joints else (), force)
     except InitError as exc:

@@ -82,6 +82,8 @@ def test_sweep_under_a_regular_file_fails_before_running(tmp_path):
     (["master", "--out", "/proc/m", "--duration", "0.1"], "--out /proc/m"),
     (["up", "--out", "/proc/u", "--duration", "0.1"], "--out /proc/u"),
     (["paper", "--out", "/proc/p", "--rates", "100"], "--out /proc/p"),
+    (["eds", "--out", "/proc/e"], "--out /proc/e"),
+    (["init", "--urdf", "{log}", "--out", "{log}"], "is the input"),
 ])
 def test_unwritable_outputs_fail_before_work(args, needle, log, tmp_path, bus_dir):
     args = [a.format(log=log, tmp=tmp_path) for a in args]
