@@ -28,22 +28,11 @@ import can
 
 from hil.live.wire import (BUS_INFO, OP_BUS_INFO, OP_ECHO, RECORD, bus_running, control, filter_records, is_control,
                            pack, socket_path, unpack, unpack_control)
+from hil.rotation import allow_mcap_rotation
 
 GREETING_TIMEOUT = 5.0  # s to wait for a bus to say its bitrate, when one is given
 
-
-def allow_mcap_rotation() -> None:
-    """python-can's SizedRotatingLogger (`python -m can.logger --file-size N`) takes only the file
-    suffixes of its own list, checked before any writer plugin is loaded; add ``.mcap`` (whose writer,
-    hil.mcaplog.McapCanWriter, is a SizedMessageWriter). Done when this interface or hil.mcaplog is
-    imported: `can.logger -i hil --file-size N -f x.mcap` works; with another interface, a program
-    must import hil.mcaplog first."""
-    formats = getattr(can.SizedRotatingLogger, "_supported_formats", None)
-    if isinstance(formats, set):
-        formats.add(".mcap")
-
-
-allow_mcap_rotation()
+allow_mcap_rotation()  # python -m can.logger -i hil -s N -f x.mcap (hil.rotation)
 
 
 class EmulatedBus(can.BusABC):
