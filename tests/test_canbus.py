@@ -142,8 +142,9 @@ def test_can_logger_rotates_mcap_files(bus_dir, tmp_path):
         bus.send_signal(signal.SIGINT)
         bus.communicate(timeout=30)
     assert "Traceback" not in err, err
-    # (python-can renames the full file, then opens the next: stopped in between, there is no next)
-    files = sorted(tmp_path.glob("x_*.mcap")) + ([base] if base.exists() else [])
+    # python-can renames the full file, then opens the next: stopped (Ctrl-C) in between, there is
+    # no next, or an empty one (it was stopped before the writer had started it)
+    files = sorted(tmp_path.glob("x_*.mcap")) + ([base] if base.exists() and base.stat().st_size else [])
     total = []
     for path in files:
         contents = read_log(path)
