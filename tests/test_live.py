@@ -710,7 +710,9 @@ def test_hil_up_hands_set_overrides_to_every_process(bus_dir, tmp_path):
     bad = up("--set", "joints.turnaround=-1")
     assert bad.returncode == 2 and "joints.turnaround: -1.0 is out of range" in bad.stderr
     assert bad.stderr.rstrip().endswith("(with --set joints.turnaround)")
-    done = up("--rate", "300", "--set", "joints.turnaround=0.002")
+    # (generous heartbeat and watchdog timeouts: a stall of a loaded machine is not what this tests)
+    done = up("--rate", "300", "--set", "joints.turnaround=0.002", "--set", "master.heartbeat_timeout=3",
+              "--set", "joints.watchdog_timeout=4")
     assert done.returncode == 0, done.stdout + done.stderr
     sent, gaps = {}, []
     for bus, msg in read_log(tmp_path / "run" / "log.mcap").frames:
