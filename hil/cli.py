@@ -309,9 +309,12 @@ def sweep(scenario_name, task, schemes, rates, duration, jobs, seeds, cluster, o
 @click.option("--jobs", type=click.IntRange(min=1), default=None, help="Worker processes (default: all cores).")
 @click.option("--cluster", default=None, metavar="tcp://HOST:PORT",
               help="Run on the Dask scheduler at this address (default: this machine's cores).")
+@click.option("--seeds", type=click.IntRange(1, 10_000), default=None,
+              help="Run every point with N seeds: a seed column, summary.csv with 95%% confidence intervals, "
+                   "thresholds with their spread, error bars on Figs. 2-4.")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
 @user_errors
-def paper(scenario_name, rates, duration, jobs, cluster, out) -> None:
+def paper(scenario_name, rates, duration, jobs, cluster, seeds, out) -> None:
     """Reproduce the paper's Section IV: CSV files, six figures, summary.json."""
     from hil.cluster import ClusterError, connect, describe
     from hil.paper import PAPER_RATES, reproduce
@@ -327,7 +330,8 @@ def paper(scenario_name, rates, duration, jobs, cluster, out) -> None:
     t0 = time.perf_counter()
     try:
         with progress_bar("paper") as bar:
-            summary = reproduce(scenario_name, out, rate_list, duration, jobs, progress=bar, cluster=client)
+            summary = reproduce(scenario_name, out, rate_list, duration, jobs, progress=bar, cluster=client,
+                                seeds=seeds)
     except ClusterError as exc:
         click.echo(f"hil paper: fault: {exc}", err=True)
         sys.exit(1)

@@ -22,12 +22,22 @@ def save(fig, path: Path, dpi: int = 120) -> None:
     plt.close(fig)
 
 
-def rmsd_vs_rate(rows: list[dict], task: str, path: Path, threshold: float | None = None) -> None:
+def rmsd_vs_rate(rows: list[dict], task: str, path: Path, threshold: float | None = None,
+                 points: list[dict] | None = None) -> None:
+    """RMSD against rate per scheme; with `points` (hil.seeds.point_summary) the seeds' mean with its
+    95% confidence interval as error bars."""
     fig, ax = plt.subplots(figsize=(6, 4))
     unit = "N" if task == "force" else "m"
     for scheme in sorted({r["scheme"] for r in rows if r["task"] == task}):
-        pts = sorted((r["rate"], r["rmsd"]) for r in rows if r["task"] == task and r["scheme"] == scheme)
-        ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", ms=3, label=scheme, color=COLORS.get(scheme))
+        if points is None:
+            pts = sorted((r["rate"], r["rmsd"]) for r in rows if r["task"] == task and r["scheme"] == scheme)
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", ms=3, label=scheme, color=COLORS.get(scheme))
+            continue
+        mine = sorted((p for p in points if p["task"] == task and p["scheme"] == scheme), key=lambda p: p["rate"])
+        mean = np.array([p["rmsd_mean"] for p in mine])
+        err = np.array([[m - p["rmsd_ci95_low"], p["rmsd_ci95_high"] - m] for m, p in zip(mean, mine)]).T
+        ax.errorbar([p["rate"] for p in mine], mean, yerr=err, marker="o", ms=3, capsize=2, label=scheme,
+                    color=COLORS.get(scheme))
     if threshold is not None:
         ax.axhline(threshold, color="grey", ls=":", lw=1, label="stable limit")
     ax.set_xscale("log")

@@ -26,25 +26,39 @@ def _public(row: dict) -> dict:
 
 
 def reproduce(scenario_name: str, out: Path, rates=None, duration: float | None = None, jobs: int | None = None,
-              schemes=None, progress=None, cluster=None) -> dict:
+              schemes=None, progress=None, cluster=None, seeds: int | None = None) -> dict:
+    """The whole study; with `seeds`, every point runs with seeds seed..seed+N-1 (hil.seeds): the
+    CSV files get a seed column, summary.csv the points' confidence intervals, thresholds.csv their
+    spread, Figs. 2-4 error bars; Figs. 5-7 and summary.json's choices stay those of the first seed."""
     s = scenarios.load(scenario_name)
     rates = [float(r) for r in (rates or PAPER_RATES)]
     schemes = list(schemes or PAPER_SCHEMES)
+    seed_list = [s.seed + k for k in range(seeds)] if seeds else [None]
     specs = [RunSpec(scenario_name, task, scheme, rate, duration,
-                     keep_series=task == "force" and rate in FIG_RATES)
-             for task in TASKS for scheme in schemes for rate in rates]
-    extra = [RunSpec(scenario_name, "force", scheme, rate, duration, keep_series=True)
+                     keep_series=task == "force" and rate in FIG_RATES and k == 0, seed=seed)
+             for task in TASKS for scheme in schemes for rate in rates for k, seed in enumerate(seed_list)]
+    extra = [RunSpec(scenario_name, "force", scheme, rate, duration, keep_series=True, seed=seed_list[0])
              for rate in FIG_RATES if rate not in rates for scheme in schemes]
     rows = run_grid(specs + extra, jobs=jobs, progress=progress, cluster=cluster)
     grid_rows, fig_rows = rows[:len(specs)], [r for r in rows if "_series_t" in r]
     out.mkdir(parents=True, exist_ok=True)
     public = [_public(r) for r in grid_rows]
-    write_results(public, out / "results.csv")
-    limits = thresholds(public)
-    write_thresholds(limits, out / "thresholds.csv")
+    write_results(public, out / "results.csv", with_seed=seeds is not None)
+    points = None
+    if seeds is None:
+        limits = thresholds(public)
+        write_thresholds(limits, out / "thresholds.csv")
+    else:
+        from hil.seeds import SPREAD_HEADER, SUMMARY_HEADER, point_summary, threshold_spread
+        from hil.sweep import _write_csv
+
+        limits = threshold_spread(public)
+        _write_csv(limits, SPREAD_HEADER, out / "thresholds.csv")
+        points = point_summary(public)
+        _write_csv(points, SUMMARY_HEADER, out / "summary.csv")
 
     for task, name in zip(TASKS, ("fig2_line.png", "fig3_osc.png", "fig4_force.png")):
-        figures.rmsd_vs_rate(public, task, out / name, threshold=getattr(s.stability, task))
+        figures.rmsd_vs_rate(public, task, out / name, threshold=getattr(s.stability, task), points=points)
 
     world = surface(s)
     steps = world.step_times(max(r["duration"] for r in grid_rows))
@@ -64,7 +78,7 @@ def reproduce(scenario_name: str, out: Path, rates=None, duration: float | None 
         _write_columns(out / "fig7_joint_rates.csv", "t", t_grid, {f"joint{j + 1}": shares[:, j] for j in range(n)})
         fig7 = _fig7_summary(t_grid, shares, steps)
 
-    summary = _summary(public, limits, s, fig7)
+    summary = _summary(public if points is None else [{**p, "rmsd": p["rmsd_mean"]} for p in points], limits, s, fig7)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
     return summary
 

@@ -70,3 +70,29 @@ def test_paper_on_a_tiny_grid_writes_every_output(tmp_path):
         if name.endswith(".png"):
             assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert len((tmp_path / "results.csv").read_text().splitlines()) == 1 + 3 * 5 * 2
+
+
+def test_paper_with_seeds_has_intervals_and_error_bars(tmp_path):
+    from click.testing import CliRunner
+
+    from hil import scenario
+    from hil.cli import main
+
+    noisy = tmp_path / "noisy.toml"
+    noisy.write_text(scenario.resolve("paper-sim").read_text().replace("noise = 0.0", "noise = 0.5", 1)
+                     .replace('urdf = "paper_arm7.urdf"', f'urdf = "{scenario.MODEL_DIR / "paper_arm7.urdf"}"'))
+    out = tmp_path / "paper"
+    result = CliRunner().invoke(main, ["paper", "--scenario", str(noisy), "--rates", "450", "--duration", "0.3",
+                                       "--seeds", "2", "--jobs", "1", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    with open(out / "results.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 3 * 5 * 2 and {r["seed"] for r in rows} == {"0", "1"}
+    with open(out / "summary.csv") as fh:
+        points = list(csv.DictReader(fh))
+    force_e = next(p for p in points if p["task"] == "force" and p["scheme"] == "E")
+    assert float(force_e["rmsd_ci95_low"]) < float(force_e["rmsd_mean"]) < float(force_e["rmsd_ci95_high"])
+    with open(out / "thresholds.csv") as fh:
+        assert "min_stable_rate_low" in fh.readline()
+    for name in ("fig2_line.png", "fig4_force.png", "fig5_force_130.png", "summary.json"):
+        assert (out / name).stat().st_size > 0
