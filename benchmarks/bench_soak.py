@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hil.live.up import child_processes
+
 STARTED = re.compile(r"started (\S+) \(pid (\d+)\)")
 
 
@@ -47,20 +49,6 @@ def rss_kb(pid: int) -> int | None:
     except (OSError, ValueError, IndexError):
         pass
     return None
-
-
-def children(pid: int) -> list[tuple[int, str]]:
-    try:
-        pids = [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
-    except (OSError, ValueError):
-        return []
-    out = []
-    for child in pids:
-        try:
-            out.append((child, Path(f"/proc/{child}/comm").read_text().strip()))
-        except OSError:
-            pass
-    return out
 
 
 def main() -> int:
@@ -117,7 +105,7 @@ def main() -> int:
             time.sleep(min(1.0, max(0.0, next_sample - time.monotonic())))
             continue
         if "master" in pids:
-            for pid, comm in children(pids["master"]):
+            for pid, comm in child_processes(pids["master"]):
                 pids.setdefault(f"master-{comm}", pid)
         sample = {"t": round(time.monotonic() - t_ready, 1),
                   "rss_kb": {name: rss_kb(pid) for name, pid in pids.items()}}

@@ -351,6 +351,10 @@ class JointNode(Node):
             else:
                 self.accel_stop = accel
         v[(index, sub)] = value
+        if index == 0x1005:
+            self.sync_id = value & 0x7FF
+        elif index == 0x1014:
+            self.emcy_id = value
 
     def _pdo_parameter(self, index: int, sub: int, value: int) -> None:
         if self.nmt_state == HB_OPERATIONAL:
@@ -367,6 +371,11 @@ class JointNode(Node):
             if sub == 1:
                 if value & 0x20000000 or (valid and not value & odmod.PDO_INVALID
                                           and value & 0x7FF != v[(comm, 1)] & 0x7FF):
+                    raise SdoAbort(ABORT_INVALID_VALUE)
+                first = odmod.RPDO_COMM if rx else odmod.TPDO_COMM
+                if not value & odmod.PDO_INVALID and any(  # another valid PDO of this direction has that id
+                        other != comm and not v[(other, 1)] & odmod.PDO_INVALID
+                        and v[(other, 1)] & 0x7FF == value & 0x7FF for other in range(first, first + odmod.N_PDO)):
                     raise SdoAbort(ABORT_INVALID_VALUE)
             elif sub == 2 and 241 <= value <= 253:
                 raise SdoAbort(ABORT_INVALID_VALUE)  # reserved, or RTR-only (not offered)
@@ -490,7 +499,7 @@ class JointNode(Node):
             self.warning = True
             self.pending = None
             self._set_target(now, 0.0)
-            out.append(self._emcy(EMCY_COMMUNICATION, REASON_WATCHDOG))
+            out.extend(self._emcy(EMCY_COMMUNICATION, REASON_WATCHDOG))
         if now >= self.limit_deadline:
             # the quick stop starts when the limit was reached: a live runtime may wake the node late
             t_hit = max(self.limit_deadline, self.segment.t0)
@@ -501,7 +510,7 @@ class JointNode(Node):
             self.drive = DriveState.FAULT_REACTION_ACTIVE
             self._set_target(t_hit, 0.0, self.accel_stop)
             self.stop_deadline = self.segment.t_reach
-            out.append(self._emcy(EMCY_POSITION_LIMIT, REASON_POSITION_LIMIT, q))
+            out.extend(self._emcy(EMCY_POSITION_LIMIT, REASON_POSITION_LIMIT, q))
             out.extend(self._tpdo(p, now) for p in self._event_tpdos)
         if now >= self.stop_deadline:
             self.stop_deadline = math.inf
@@ -605,7 +614,7 @@ class JointNode(Node):
             self.stats.bad_frame(FrameError(f"0x{frame.arbitration_id:03X}: expected {pdo.msg.length} data bytes, "
                                             f"got {frame.dlc}"))
             code = EMCY_PDO_LENGTH if frame.dlc < pdo.msg.length else EMCY_PDO_LENGTH_EXCEEDED
-            return [self._emcy(code, REASON_MALFORMED)]
+            return self._emcy(code, REASON_MALFORMED)
         values = pdo.msg.decode(bytes(frame.data), decode_choices=False)
         self._now = now
         if self.watchdog_timeout > 0:
@@ -646,7 +655,7 @@ class JointNode(Node):
             self.stop_deadline = math.inf
         if was is DriveState.FAULT:  # fault reset: the error is gone
             self.error_code = 0
-            out.append(self._emcy(EMCY_NONE, 0))
+            out.extend(self._emcy(EMCY_NONE, 0))
         self._update_limit_deadline(now)
         return out
 
@@ -654,11 +663,11 @@ class JointNode(Node):
         enabled = self.drive is DriveState.OPERATION_ENABLED
         out: list[can.Message] = []
         if not math.isfinite(velocity):
-            out.append(self._emcy(EMCY_VELOCITY, REASON_NOT_FINITE))
+            out.extend(self._emcy(EMCY_VELOCITY, REASON_NOT_FINITE))
             return out
         clamped = abs(velocity) > self.max_velocity
         if clamped and self.config.over_velocity == "reject":
-            out.append(self._emcy(EMCY_VELOCITY, REASON_OUT_OF_RANGE, velocity))
+            out.extend(self._emcy(EMCY_VELOCITY, REASON_OUT_OF_RANGE, velocity))
             return out
         if clamped:
             velocity = math.copysign(self.max_velocity, velocity)
@@ -696,11 +705,15 @@ class JointNode(Node):
         return can.Message(arbitration_id=pdo.cob_id, data=pdo.msg.encode(values, strict=False),
                            is_extended_id=False, channel=self.codec.channel)
 
-    def _emcy(self, code: int, reason: int, detail: float = 0.0) -> can.Message:
+    def _emcy(self, code: int, reason: int, detail: float = 0.0) -> list[can.Message]:
+        """The EMCY frame of an error ([] where 0x1014's bit 31 switches EMCY off); the error is
+        counted and kept (0x1001, 0x603F) either way."""
         self.emcy_sent += 1
         self.last_emcy = (code, reason)
+        if self.emcy_id & 0x80000000:
+            return []
         frame = self.codec.emcy(self.config.index, code, reason, detail if math.isfinite(detail) else 0.0)
         if self.emcy_id != frame.arbitration_id:
             frame.arbitration_id = self.emcy_id & 0x7FF
-        return frame
+        return [frame]
 

@@ -10,7 +10,7 @@ import numpy as np
 from firmware_emu.joint import JointConfig, JointNode
 from firmware_emu.sensor import SensorConfig, SensorNode
 from firmware_emu.world import Surface
-from hil.kinematics import ArmModel, KinematicsError, condition_number, manipulability
+from hil.kinematics import ArmModel, KinematicsError
 from hil.plant import PlantState
 from hil.protocol import ArmCodec, ArmMapping, ProtocolError, SensorCodec
 from hil.scenario import Scenario, ScenarioError
@@ -160,13 +160,6 @@ def check_scenario(s: Scenario) -> None:
     arm_codec(s)
     check_sensor_rate(s, sensor_codec(s))
     start_configuration(s, arm)
-
-
-def start_pose_quality(s: Scenario, arm: ArmModel, q0: np.ndarray) -> dict:
-    """Conditioning of the task Jacobian at the start pose (for `hil init` and `hil show`)."""
-    jac = arm.jacobian(q0)[1]
-    return {"manipulability": manipulability(jac) if arm.m <= arm.n else float("nan"),
-            "condition_number": condition_number(jac)}
 
 
 def check_rate(s: Scenario, codec: ArmCodec, rate: float) -> None:

@@ -231,6 +231,24 @@ class progress_bar:
         return self.progress.__exit__(*exc)
 
 
+def on_cluster(address: str | None, command: str, work):
+    """work(client): on the Dask cluster at `address` (its size and dashboard printed first), or
+    work(None) on this machine; a run that fails on the cluster is a named fault, exit 1."""
+    from hil.cluster import ClusterError, connect, describe
+
+    client = connect(address) if address else None
+    if client is not None:
+        click.echo(describe(client))
+    try:
+        return work(client)
+    except ClusterError as exc:
+        click.echo(f"hil {command}: fault: {exc}", err=True)
+        sys.exit(1)
+    finally:
+        if client is not None:
+            client.close()
+
+
 @main.command()
 @scenario_option
 @task_option
@@ -249,7 +267,6 @@ class progress_bar:
 @user_errors
 def sweep(scenario_name, task, schemes, rates, duration, jobs, seeds, cluster, out, overrides, faults) -> None:
     """Run every (scheme, rate) pair; write results.csv and thresholds.csv."""
-    from hil.cluster import ClusterError, connect, describe
     from hil.sweep import check_grid, run_grid, sweep_specs, thresholds, write_results, write_thresholds
 
     scheme_list = [x.upper() for x in parse_list(schemes)]
@@ -266,19 +283,13 @@ def sweep(scenario_name, task, schemes, rates, duration, jobs, seeds, cluster, o
     check_dir(out, inputs=[s.path], files=("results.csv", "thresholds.csv", "summary.csv"))
     seed_list = [s.seed + k for k in range(seeds)] if seeds else None
     specs = sweep_specs(scenario_name, task, scheme_list, rate_list, duration, overrides, seed_list)
-    client = connect(cluster) if cluster else None
-    if client is not None:
-        click.echo(describe(client))
     t0 = time.perf_counter()
-    try:
+
+    def work(client):
         with progress_bar(f"sweep {task}") as bar:
-            rows = run_grid(specs, jobs=jobs, progress=bar, cluster=client)
-    except ClusterError as exc:
-        click.echo(f"hil sweep: fault: {exc}", err=True)
-        sys.exit(1)
-    finally:
-        if client is not None:
-            client.close()
+            return run_grid(specs, jobs=jobs, progress=bar, cluster=client)
+
+    rows = on_cluster(cluster, "sweep", work)
     out.mkdir(parents=True, exist_ok=True)
     write_results(rows, out / "results.csv", with_seed=seeds is not None)
     written = [out / "results.csv", out / "thresholds.csv"]
@@ -316,7 +327,6 @@ def sweep(scenario_name, task, schemes, rates, duration, jobs, seeds, cluster, o
 @user_errors
 def paper(scenario_name, rates, duration, jobs, cluster, seeds, out) -> None:
     """Reproduce the paper's Section IV: CSV files, six figures, summary.json."""
-    from hil.cluster import ClusterError, connect, describe
     from hil.paper import PAPER_RATES, reproduce
     from hil.sweep import check_grid
 
@@ -324,20 +334,13 @@ def paper(scenario_name, rates, duration, jobs, cluster, seeds, out) -> None:
     s = load_scenario(scenario_name)
     check_grid(scenario_name, rate_list)
     check_dir(out, inputs=[s.path])
-    client = connect(cluster) if cluster else None
-    if client is not None:
-        click.echo(describe(client))
     t0 = time.perf_counter()
-    try:
+
+    def work(client):
         with progress_bar("paper") as bar:
-            summary = reproduce(scenario_name, out, rate_list, duration, jobs, progress=bar, cluster=client,
-                                seeds=seeds)
-    except ClusterError as exc:
-        click.echo(f"hil paper: fault: {exc}", err=True)
-        sys.exit(1)
-    finally:
-        if client is not None:
-            client.close()
+            return reproduce(scenario_name, out, rate_list, duration, jobs, progress=bar, cluster=client, seeds=seeds)
+
+    summary = on_cluster(cluster, "paper", work)
     for task in TASKS:
         lim = summary[task]["min_stable_rate"]
         click.echo(f"{task:5s} stable from: " + ", ".join(f"{k} {v:g}" if v else f"{k} never"
@@ -752,19 +755,35 @@ def show(scenario_name, overrides) -> None:
     click.echo(json.dumps(dataclasses.asdict(s), indent=2, default=str))
 
 
+def run(args=None) -> int:
+    """The command line, with click's own usage errors (an unknown option, a bad value) turned into
+    one `hil: error: ...` line and exit code 2, as every other user error."""
+    try:
+        code = main.main(args=args, prog_name="hil", standalone_mode=False)
+    except click.exceptions.NoArgsIsHelpError as exc:  # `hil` alone: the help, as click prints it
+        click.echo(exc.format_message(), err=True)
+        return exc.exit_code
+    except click.ClickException as exc:
+        click.echo(f"hil: error: {exc.format_message()}", err=True)
+        return exc.exit_code
+    except click.exceptions.Abort:
+        click.echo("hil: aborted", err=True)
+        return 1
+    return code if isinstance(code, int) else 0
+
+
 def entry() -> None:
     """Console entry point. HIL_PROFILE=DIR writes a cProfile file per process into DIR (for developers)."""
     import os
 
     profile_dir = os.environ.get("HIL_PROFILE")
     if not profile_dir:
-        main()
-        return
+        sys.exit(run())
     import cProfile
 
     profiler = cProfile.Profile()
     try:
-        profiler.runcall(main, standalone_mode=False)
+        sys.exit(profiler.runcall(run))
     finally:
         name = "-".join(a.strip("-") for a in sys.argv[1:3]) or "hil"
         profiler.dump_stats(os.path.join(profile_dir, f"{name}-{os.getpid()}.prof"))

@@ -163,7 +163,7 @@ def scenario_text(name: str, urdf_ref: str, dbc_name: str, arm: ArmModel, pose: 
     lines = [
         f"# Scenario for {name}, written by `hil init` from {urdf_ref}.",
         "# Every value can be changed; `hil show --scenario THIS_FILE` checks it as a run would.",
-        f'name = "{name}"',
+        f"name = {_toml_str(name)}",
         "seed = 0",
         "sample_period = 0.001      # s between samples of the true state for the metrics",
         "",
@@ -281,7 +281,7 @@ def init(urdf: Path, out: Path, tool: str | None = None, locked: dict | None = N
         tool = tool or default_tool_frame(full, locked)
         probe = ArmModel(urdf, tool_frame=tool, space="joint", joints=joints, locked=tuple(sorted(locked.items())))
     except KinematicsError as exc:
-        raise InitError(f"{urdf}: {exc}") from exc
+        raise InitError(str(exc) if str(urdf) in str(exc) else f"{urdf}: {exc}") from exc
     space = space or default_space(probe.n)
     if space not in SPACES:
         raise InitError(f"--space {space}: choose from {', '.join(SPACES)}")
@@ -293,7 +293,7 @@ def init(urdf: Path, out: Path, tool: str | None = None, locked: dict | None = N
     try:
         arm = ArmModel(**arm_args)
     except KinematicsError as exc:
-        raise InitError(f"{urdf}: {exc}") from exc
+        raise InitError(str(exc) if str(urdf) in str(exc) else f"{urdf}: {exc}") from exc
     line_length = SIM_DEFAULTS["joint_line_length"] if space == "joint" else SIM_DEFAULTS["line_length"]
     pose = find_start_pose(arm, line_length)
     if space in ("pose", "pose+elbow"):
@@ -309,13 +309,17 @@ def init(urdf: Path, out: Path, tool: str | None = None, locked: dict | None = N
     except ValueError:
         urdf_ref = str(Path(urdf).resolve())
     dbc_text = arm_dbc(range(1, arm.n + 1), velocity_range(max_velocity))
-    dbc_path.write_text(dbc_text)
-    codec = ArmCodec(range(1, arm.n + 1), db=load_dbc(str(dbc_path.resolve())))
-    text = scenario_text(out.stem, urdf_ref, dbc_path.name, arm, pose, locked, bitrate, max_velocity, surface_height,
-                         line_length, 0.0)
-    out.write_text(text)
-    capacity = bus_capacity(load(out), codec)
-    out.write_text(scenario_text(out.stem, urdf_ref, dbc_path.name, arm, pose, locked, bitrate, max_velocity,
-                                 surface_height, line_length, capacity))
-    check_scenario(load(out))  # what every run checks: it must pass as written
+    try:
+        dbc_path.write_text(dbc_text)
+        codec = ArmCodec(range(1, arm.n + 1), db=load_dbc(str(dbc_path.resolve())))
+        out.write_text(scenario_text(out.stem, urdf_ref, dbc_path.name, arm, pose, locked, bitrate, max_velocity,
+                                     surface_height, line_length, 0.0))
+        capacity = bus_capacity(load(out), codec)
+        out.write_text(scenario_text(out.stem, urdf_ref, dbc_path.name, arm, pose, locked, bitrate, max_velocity,
+                                     surface_height, line_length, capacity))
+        check_scenario(load(out))  # what every run checks: it must pass as written
+    except BaseException:
+        for path in (out, dbc_path):  # nothing half-written is left behind
+            path.unlink(missing_ok=True)
+        raise
     return InitResult(out, dbc_path, arm, pose, surface_height, capacity, max_velocity)

@@ -87,8 +87,8 @@ class ControlLaw:
         on a redundant arm (see the module's doc)."""
         damped = jac @ jac.T
         damped[np.diag_indices_from(damped)] += self.gains.damping ** 2
-        pinv = jac.T @ np.linalg.inv(damped)
-        u = pinv @ v_d
-        if self.arm.n > self.arm.m and self.q_rest is not None and self.gains.null_gain:
-            u += (np.eye(self.arm.n) - pinv @ jac) @ (self.gains.null_gain * (self.q_rest - np.asarray(q)))
-        return u
+        if not (self.arm.n > self.arm.m and self.q_rest is not None and self.gains.null_gain):
+            return jac.T @ np.linalg.solve(damped, v_d)
+        pinv = jac.T @ np.linalg.inv(damped)  # J^+ twice: for v_d and for the null-space projector
+        pull = self.gains.null_gain * (self.q_rest - np.asarray(q))
+        return pinv @ v_d + pull - pinv @ (jac @ pull)

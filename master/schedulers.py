@@ -160,7 +160,8 @@ class HoldAwareOrdering(AcknowledgedOrdering):
         if math.isfinite(self.last[k]):
             self.hold[k] += self.smoothing * (t - self.last[k] - self.hold[k])
         self.last[k] = t
-        gain = min(1.0, 1.0 / (self.loop_rate(ctx) * self.hold[k])) if self.hold[k] > 0 else 1.0
+        product = self.loop_rate(ctx) * self.hold[k]
+        gain = min(1.0, 1.0 / product) if product > 0 else 1.0  # (a loop rate of 0: nothing overshoots)
         return Action(k, float(running[k] + gain * (u[k] - running[k])))
 
 

@@ -250,6 +250,26 @@ def test_a_tpdo_remapped_and_made_sync_cyclic_in_pre_operational():
     assert position == round(joint.config.q0 * 1e6) and cia402.state_of(status) is DriveState.OPERATION_ENABLED
 
 
+def test_sync_and_emcy_identifiers_written_by_sdo_take_effect():
+    joint, _ = make_joint(sync_mode=True)
+    assert download(joint, 0x1005, 0, struct.pack("<L", 0x0F0)) == bytes([0x60, 0x05, 0x10, 0, 0, 0, 0, 0])
+    assert 0x0F0 in {f["can_id"] for f in joint.acceptance_filters("arm")}
+    download(joint, 0x1014, 0, struct.pack("<L", 0x0A3))
+    enable(joint)
+    out = joint.on_frame(0.0, can.Message(arbitration_id=0x200 + NID, data=b"\x0f", is_extended_id=False))
+    assert [f.arbitration_id for f in out] == [0x0A3]  # the short command's EMCY, on the new identifier
+    download(joint, 0x1014, 0, struct.pack("<L", 0x80000000 | 0x0A3))  # bit 31: EMCY off
+    out = joint.on_frame(0.1, can.Message(arbitration_id=0x200 + NID, data=b"\x0f", is_extended_id=False))
+    assert out == [] and joint.emcy_sent == 2
+
+
+def test_two_rpdos_cannot_share_an_identifier():
+    joint, _ = make_joint()
+    download(joint, 0x1401, 1, struct.pack("<L", 0x80000000 | 0x300 + NID))  # RPDO2 invalid first
+    response = download(joint, 0x1401, 1, struct.pack("<L", 0x200 + NID))  # RPDO1's identifier, valid
+    assert abort_code(response) == 0x06090030
+
+
 def test_short_command_frames_get_an_emcy():
     joint, _ = make_joint()
     enable(joint)

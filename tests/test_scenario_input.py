@@ -169,3 +169,17 @@ def test_fuzz_any_value_of_any_key_is_an_error_or_a_run(tmp_path, key, value):
         simulate(s, "force", "E", 300, duration=0.02)
     except (ScenarioError, RateError) as exc:
         assert str(path) in str(exc) or "msg/s" in str(exc), exc
+
+
+def test_the_command_line_gives_click_usage_errors_as_one_line_too():
+    """An unknown option or a value click refuses: one `hil: error:` line, exit 2 (the console entry)."""
+    import subprocess
+    import sys
+
+    for args, text in ((["sim", "--rate", "abc"], "Invalid value for '--rate'"),
+                       (["sim", "--no-such-option"], "No such option '--no-such-option'"),
+                       (["init", "--urdf", "/nonexistent.urdf", "--out", "x.toml"], "no file /nonexistent.urdf")):
+        done = subprocess.run([sys.executable, "-m", "hil.cli", *args], capture_output=True, text=True, timeout=60)
+        assert done.returncode == 2, done.stderr
+        assert done.stderr.startswith("hil: error: ") and text in done.stderr and done.stderr.count("\n") == 1, \
+            done.stderr

@@ -63,12 +63,20 @@ class TruthRecorder:
             if self.on_samples is not None:
                 final = self.clock() - self.margin
                 if final - self.samples * self.sample_period >= self.batch:
-                    self._evaluate(final)
+                    self._evaluate_safely(final)
 
     def finish(self, end: float) -> None:
         """After `stop()`: hand over the samples up to `end` (the grid `hil.metrics.sample_times(end)`)."""
         if self.on_samples is not None and self.error is None:
-            self._evaluate(end)
+            self._evaluate_safely(end)
+
+    def _evaluate_safely(self, until: float) -> None:
+        """`_evaluate`, its failure kept as the recorder's named error (the run's metrics say it), not
+        a traceback from a thread."""
+        try:
+            self._evaluate(until)
+        except Exception as exc:  # noqa: BLE001 - any failure of the truth must reach the metrics
+            self.error = f"truth recorder: evaluating the true state failed: {exc!r}"
 
     def _evaluate(self, until: float) -> None:
         """The sample times k * period < `until` not yet handed over, with the true positions there;
@@ -135,7 +143,7 @@ class TruthAccumulator:
                 continue
             total = self._sums.setdefault(key, [0.0, 0])
             weight = settled if key == "rmsd_settled" else n
-            if weight and math.isfinite(value):
+            if weight:  # (a part whose RMSD is NaN or infinite makes the whole one so, as over the series)
                 total[0] += value * value * weight
                 total[1] += weight
 

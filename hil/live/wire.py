@@ -70,9 +70,17 @@ def matches(filters, ident: int, extended: bool) -> bool:
 
 def socket_dir() -> Path:
     """Directory of the bus sockets: $CANARM_HIL_DIR, else a per-user directory under the temp dir."""
+    from hil.outputs import OutputError
+
     env = os.environ.get("CANARM_HIL_DIR")
     path = Path(env) if env else Path(tempfile.gettempdir()) / f"canarm-hil-{os.getuid()}"
-    path.mkdir(mode=0o700, parents=True, exist_ok=True)
+    try:
+        path.mkdir(mode=0o700, parents=True, exist_ok=True)
+    except OSError as exc:
+        where = "$CANARM_HIL_DIR" if env else "the emulated buses' socket directory"
+        raise OutputError(f"{where} {path}: cannot be made ({exc.strerror or exc})") from None
+    if not path.is_dir():
+        raise OutputError(f"{'$CANARM_HIL_DIR ' if env else ''}{path}: not a directory (the emulated buses' sockets go there)")
     return path
 
 
