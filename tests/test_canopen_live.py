@@ -223,8 +223,12 @@ def test_master_less_arm_ends_after_its_duration_and_nobody_faults(bus_dir, tmp_
     assert "is up with no master" in done.stdout and "for 1 s" in done.stdout
     assert "Traceback" not in done.stderr
     for nid in range(1, 8):
-        log = (tmp_path / "run" / "logs" / f"joint{nid}.log").read_text()
-        assert "EMCY" not in log and "Traceback" not in log
+        assert "Traceback" not in (tmp_path / "run" / "logs" / f"joint{nid}.log").read_text()
+    import json
+
+    carried = json.loads((tmp_path / "run" / "bus-arm.json").read_text())["per_id"]  # frames per identifier
+    assert not [ident for ident in carried if 0x081 <= int(ident, 16) <= 0x0FF], carried  # no EMCY (0x80 + id)
+    assert all(carried.get(f"0x{0x700 + nid:03x}", 0) >= 1 for nid in range(1, 8)), carried  # heartbeats
 
 
 def test_the_projects_master_stops_the_arm_when_a_joint_reaches_its_limit(bus_dir, tmp_path):
