@@ -1,0 +1,165 @@
+"""The emulated bus near and above the wire's capacity: what it delivers, how late, at what CPU.
+
+    .venv/bin/python benchmarks/bench_saturation.py                       # the default grid (~4 min)
+    .venv/bin/python benchmarks/bench_saturation.py --bitrates 1000000 --loads 0.96 --clients 8 --duration 10
+
+For every point (bit rate, offered load, receivers) one `hil bus` process runs; two senders (each
+its own process and python-can `Bus(interface="hil")`) offer 8-byte standard frames at half the
+offered rate each, paced on CLOCK_MONOTONIC, identifiers 0x100-0x1FF so that arbitration has work;
+the receivers (one process, one python-can Bus each) count what reaches them. Offered load 1.0 is
+the wire's capacity for exactly these frames (their mean bit-stuffed length, `hil.timing.frame_bits`,
+interframe space included): above it the senders' frames must queue.
+
+Per point: frames sent, delivered (per receiver, the minimum), lost (sent but never delivered to
+some receiver, or still queued at the end), the bus's timing error (end-of-frame delivery against
+the timing model: p50/p99/max from its statistics), the bus load it reports, and the CPU of the bus
+process (% of one core over the run). A sender whose frames the bus cannot take in time sees `send`
+time out (`CanOperationError`), as with python-can's hardware interfaces: counted as `send_timeouts`.
+Reports figures; asserts nothing. Uses a private socket directory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+
+def mean_frame_bits(count: int = 2048) -> float:
+    """Mean exact length of the frames the senders send (the same sequence as SENDER's)."""
+    import can
+
+    from hil.timing import frame_bits
+
+    total = 0
+    for k in range(2):
+        for sent in range(count // 2):
+            ident = 0x100 + (sent * 7 + k) % 0x100
+            total += frame_bits(can.Message(arbitration_id=ident, data=bytes([sent & 0xFF] * 8), is_extended_id=False))
+    return total / count
+
+
+def _cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+SENDER = r"""
+import sys, time, can
+channel, rate, duration, offset, start = sys.argv[1], float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4]), float(sys.argv[5])
+bus = can.Bus(interface="hil", channel=channel)
+sent = timeouts = 0
+period = 1.0 / rate
+while time.monotonic() < start:
+    time.sleep(0.001)
+t_next = start
+end = start + duration
+while True:
+    now = time.monotonic()
+    if now >= end:
+        break
+    if now < t_next:
+        time.sleep(min(t_next - now, 0.002))
+        continue
+    ident = 0x100 + (sent * 7 + offset) % 0x100
+    try:
+        bus.send(can.Message(arbitration_id=ident, data=bytes([sent & 0xFF] * 8), is_extended_id=False), timeout=0.05)
+        sent += 1
+    except can.CanOperationError:
+        timeouts += 1
+    t_next += period
+bus.shutdown()
+print(sent, timeouts)
+"""
+
+RECEIVERS = r"""
+import select, sys, time, can
+channel, count, until = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
+buses = [can.Bus(interface="hil", channel=channel) for _ in range(count)]
+print("ready", flush=True)
+got = [0] * count
+by_fd = {bus.fileno(): i for i, bus in enumerate(buses)}
+while time.monotonic() < until:
+    ready, _, _ = select.select(list(by_fd), [], [], 0.05)
+    for fd in ready:
+        i = by_fd[fd]
+        while buses[i].recv(0) is not None:
+            got[i] += 1
+for bus in buses:
+    bus.shutdown()
+print(" ".join(map(str, got)))
+"""
+
+
+def run_point(bitrate: int, load: float, clients: int, duration: float, workdir: Path) -> dict:
+    env = {**os.environ, "CANARM_HIL_DIR": str(workdir)}
+    channel = f"sat{bitrate // 1000}-{int(load * 100)}-{clients}"
+    stats = workdir / f"{channel}.json"
+    start = time.monotonic() + 3.0  # the senders' common start (the bus and the receivers are up by then)
+    bus = subprocess.Popen([sys.executable, "-m", "hil.cli", "bus", "--channel", channel, "--bitrate", str(bitrate),
+                            "--stats", str(stats), "--priority", "realtime",
+                            "--window", repr(start), repr(start + duration)], env=env,
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    sock = workdir / f"{channel}.sock"
+    deadline = time.monotonic() + 30
+    while not sock.exists():
+        if time.monotonic() > deadline or bus.poll() is not None:
+            raise RuntimeError(f"the bus did not start: {bus.stdout.read() if bus.stdout else ''}")
+        time.sleep(0.05)
+    receivers = subprocess.Popen([sys.executable, "-c", RECEIVERS, channel, str(clients), str(start + duration + 1.0)],
+                                 env=env, stdout=subprocess.PIPE, text=True)
+    assert receivers.stdout is not None and receivers.stdout.readline().strip() == "ready"
+    rate = load * bitrate / mean_frame_bits()
+    senders = [subprocess.Popen([sys.executable, "-c", SENDER, channel, str(rate / 2), str(duration), str(k),
+                                 str(start)], env=env, stdout=subprocess.PIPE, text=True) for k in range(2)]
+    while time.monotonic() < start:
+        time.sleep(0.01)
+    cpu0, t0 = _cpu_seconds(bus.pid), time.monotonic()
+    results = [s.communicate(timeout=duration + 60)[0].split() for s in senders]
+    cpu1, t1 = _cpu_seconds(bus.pid), time.monotonic()
+    got = [int(x) for x in receivers.communicate(timeout=60)[0].split()]
+    bus.send_signal(2)
+    bus.wait(timeout=30)
+    s = json.loads(stats.read_text())
+    sent = sum(int(r[0]) for r in results)
+    return {"bitrate": bitrate, "offered_load": load, "receivers": clients, "offered_fps": round(rate),
+            "sent": sent, "send_timeouts": sum(int(r[1]) for r in results), "delivered_min": min(got),
+            "lost": sent - min(got), "bus_load": round(s.get("window_bus_load") or 0.0, 3),
+            "timing_error_us": s.get("timing_error_us"), "bus_cpu_percent": round(100 * (cpu1 - cpu0) / (t1 - t0), 1)}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--bitrates", default="1000000,500000")
+    ap.add_argument("--loads", default="0.5,0.8,0.96,1.05", help="offered load, fractions of the wire's capacity")
+    ap.add_argument("--clients", default="2,8,16", help="receivers attached")
+    ap.add_argument("--duration", type=float, default=5.0)
+    ap.add_argument("--json", type=Path, default=None, help="also write the rows here")
+    args = ap.parse_args()
+    print(f"# {time.strftime('%Y-%m-%d')} {platform.node()} {os.cpu_count()} cores, python {platform.python_version()}")
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="sat") as tmp:
+        for bitrate in (int(x) for x in args.bitrates.split(",")):
+            for load in (float(x) for x in args.loads.split(",")):
+                for clients in (int(x) for x in args.clients.split(",")):
+                    row = run_point(bitrate, load, clients, args.duration, Path(tmp))
+                    rows.append(row)
+                    te = row["timing_error_us"] or {}
+                    print(f"{bitrate // 1000:5d} kbit/s load {load:4.2f} x{clients:2d}: sent {row['sent']:6d} "
+                          f"(timeouts {row['send_timeouts']}), delivered {row['delivered_min']:6d}, lost {row['lost']:5d}, "
+                          f"bus load {row['bus_load']:.1%}, timing error p50/p99/max {te.get('p50')}/{te.get('p99')}/"
+                          f"{te.get('max')} us, bus CPU {row['bus_cpu_percent']}%", flush=True)
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
