@@ -31,7 +31,6 @@ import time
 from pathlib import Path
 
 
-
 def mean_frame_bits(count: int = 2048) -> float:
     """Mean exact length of the frames the senders send (the same sequence as SENDER's)."""
     import can

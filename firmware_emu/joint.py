@@ -31,15 +31,39 @@ import cantools
 from canopen.objectdictionary import ODVariable
 from canopen.objectdictionary import datatypes as dt
 
-from firmware_emu import cia402, od as odmod
+from firmware_emu import cia402
+from firmware_emu import od as odmod
 from firmware_emu.cia402 import DriveState
-from firmware_emu.sdo import (ABORT_CANNOT_MAP, ABORT_DEVICE_STATE, ABORT_INVALID_VALUE, ABORT_LENGTH_HIGH,
-                              ABORT_LENGTH_LOW, ABORT_NO_OBJECT, ABORT_NO_SUBINDEX, ABORT_PDO_LENGTH,
-                              ABORT_UNSUPPORTED_ACCESS, ABORT_VALUE_HIGH, ABORT_VALUE_LOW, SdoAbort, SdoServer)
+from firmware_emu.sdo import (
+    ABORT_CANNOT_MAP,
+    ABORT_DEVICE_STATE,
+    ABORT_INVALID_VALUE,
+    ABORT_LENGTH_HIGH,
+    ABORT_LENGTH_LOW,
+    ABORT_NO_OBJECT,
+    ABORT_NO_SUBINDEX,
+    ABORT_PDO_LENGTH,
+    ABORT_UNSUPPORTED_ACCESS,
+    ABORT_VALUE_HIGH,
+    ABORT_VALUE_LOW,
+    SdoAbort,
+    SdoServer,
+)
 from hil.node import Node
 from hil.plant import PlantState, Segment
-from hil.protocol import (HB_BOOTUP, HB_OPERATIONAL, HB_PREOPERATIONAL, HB_STOPPED, NMT_PREOP, NMT_RESET_COMM,
-                          NMT_RESET_NODE, NMT_START, NMT_STOP, ArmCodec, FrameError)
+from hil.protocol import (
+    HB_BOOTUP,
+    HB_OPERATIONAL,
+    HB_PREOPERATIONAL,
+    HB_STOPPED,
+    NMT_PREOP,
+    NMT_RESET_COMM,
+    NMT_RESET_NODE,
+    NMT_START,
+    NMT_STOP,
+    ArmCodec,
+    FrameError,
+)
 
 # EMCY error codes (CiA 301/402) and our reason codes (the DBC's value table)
 EMCY_NONE, EMCY_VELOCITY, EMCY_COMMUNICATION, EMCY_PROTOCOL = 0x0000, 0x8400, 0x8100, 0x8200

@@ -8,7 +8,7 @@ worker that dies on the others (`distributed.scheduler.allowed-failures`, 3 by d
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 
 class ClusterUnreachable(ValueError):

@@ -130,7 +130,7 @@ class FaultInjector:
         return self.rng.random() < rule.probability
 
     @classmethod
-    def from_specs(cls, specs: list[str], seed: int | str = 0, task_zero: float | None = 0.0) -> "FaultInjector | None":
+    def from_specs(cls, specs: list[str], seed: int | str = 0, task_zero: float | None = 0.0) -> FaultInjector | None:
         """None when there are no rules (the bus then draws nothing and is exactly as without)."""
         return cls([parse_rule(spec) for spec in specs], seed, task_zero) if specs else None
 

@@ -27,8 +27,15 @@ from pathlib import Path
 import numpy as np
 
 from dbc.generate import arm_dbc, velocity_range
-from hil.kinematics import (SPACES, ArmModel, KinematicsError, condition_number, default_tool_frame,
-                            manipulability, read_urdf)
+from hil.kinematics import (
+    SPACES,
+    ArmModel,
+    KinematicsError,
+    condition_number,
+    default_tool_frame,
+    manipulability,
+    read_urdf,
+)
 
 LIMIT_MARGIN = 0.1  # of each bounded joint's range, kept free at both ends along the whole line
 CANDIDATES = 4000  # random joint configurations scored for the start pose

@@ -28,10 +28,10 @@ import struct
 import time
 import warnings
 import zlib
-from io import BytesIO
+from collections.abc import Iterator
 from dataclasses import dataclass, field
+from io import BytesIO
 from pathlib import Path
-from typing import Iterator
 
 import can
 import zstandard

@@ -22,7 +22,6 @@ import os
 import tempfile
 from pathlib import Path
 
-
 SOCKET_PATH_MAX = 107  # sun_path holds 108 bytes with the final NUL (Linux)
 
 

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from hil import figures
-from hil.assemble import surface
 from hil import scenario as scenarios
+from hil.assemble import surface
 from hil.sweep import RunSpec, run_grid, thresholds, write_results, write_thresholds
 from master.schedulers import PAPER_SCHEMES
 from master.tasks import TASKS

@@ -33,7 +33,7 @@ class Segment:
         """(position, velocity) at time t >= t0."""
         return motion_at(self.t0, self.q0, self.v0, self.target, self.accel, t)
 
-    def retarget(self, t: float, target: float) -> "Segment":
+    def retarget(self, t: float, target: float) -> Segment:
         q, v = self.at(t)
         return Segment(t, q, v, target, self.accel)
 

@@ -49,7 +49,7 @@ class ArmMapping:
     nmt_message: str = "NMT"
 
     @classmethod
-    def from_dict(cls, data: dict) -> "ArmMapping":
+    def from_dict(cls, data: dict) -> ArmMapping:
         names = {f.name for f in fields(cls)}
         unknown = set(data) - names
         if unknown:

@@ -7,8 +7,8 @@ Recording is the runtime's job (it owns files); the master node only keeps its d
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from importlib import metadata as importlib_metadata
-from typing import Callable
 
 from hil.mcaplog import McapLog
 from hil.scenario import Scenario

@@ -27,7 +27,6 @@ from hil.mcaplog import LogContents, read_log, run_values  # noqa: E402
 from hil.protocol import SensorCodec  # noqa: E402
 from hil.timing import frame_bits  # noqa: E402
 
-
 REPORT_FILES = ("report.json", "task.png", "joint_rates.png")
 DEFAULT_BITRATE = 500_000  # a log without a (valid) bitrate_<bus>: a python-can logger's, say
 MAX_GRID_POINTS = 5000  # of the joint-rate plot

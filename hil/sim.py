@@ -9,7 +9,7 @@ order, so a scenario and seed give bit-identical results.
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import can
 

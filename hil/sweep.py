@@ -11,10 +11,10 @@ import csv
 import dataclasses
 import os
 import typing
+from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable
 
 from hil import scenario as scenarios
 from hil.assemble import arm_codec, check_rate

@@ -33,8 +33,17 @@ import numpy as np
 
 from firmware_emu.cia402 import DriveState, state_of
 from hil.node import Node
-from hil.protocol import (CW_ENABLE_OPERATION, CW_FAULT_RESET, CW_SHUTDOWN, CW_SWITCH_ON, HB_OPERATIONAL, NMT_START,
-                          ArmCodec, FrameError, SensorCodec)
+from hil.protocol import (
+    CW_ENABLE_OPERATION,
+    CW_FAULT_RESET,
+    CW_SHUTDOWN,
+    CW_SWITCH_ON,
+    HB_OPERATIONAL,
+    NMT_START,
+    ArmCodec,
+    FrameError,
+    SensorCodec,
+)
 from master.control import ControlLaw
 from master.schedulers import Action, Scheduler
 

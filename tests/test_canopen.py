@@ -14,15 +14,26 @@ import numpy as np
 import pytest
 from canopen.profiles.p402 import State402
 
+from dbc import path as dbc_path
 from firmware_emu import cia402
 from firmware_emu import od as odmod
 from firmware_emu.cia402 import DriveState
 from firmware_emu.joint import EMCY_POSITION_LIMIT, JointConfig, JointNode, limit_crossing
 from firmware_emu.sdo import SdoServer
 from hil.plant import PlantState, Segment
-from hil.protocol import (CW_ENABLE_OPERATION, CW_SHUTDOWN, CW_SWITCH_ON, HB_BOOTUP, HB_OPERATIONAL,
-                          HB_PREOPERATIONAL, NMT_PREOP, NMT_RESET_COMM, NMT_RESET_NODE, NMT_START, ArmCodec)
-from dbc import path as dbc_path
+from hil.protocol import (
+    CW_ENABLE_OPERATION,
+    CW_SHUTDOWN,
+    CW_SWITCH_ON,
+    HB_BOOTUP,
+    HB_OPERATIONAL,
+    HB_PREOPERATIONAL,
+    NMT_PREOP,
+    NMT_RESET_COMM,
+    NMT_RESET_NODE,
+    NMT_START,
+    ArmCodec,
+)
 
 CODEC = ArmCodec(range(1, 8))
 NID = 3
@@ -386,9 +397,9 @@ def test_the_eds_imports_without_warnings_and_its_default_mapping_is_the_dbc(cap
 def test_every_value_of_the_eds_reads_back_as_the_joint_serves_it():
     """The canopen package reads every default, low and high limit of the EDS back as the joint's
     dictionary has it (negative ones too: the package itself writes them in a form no reader parses)."""
-    from hil.assemble import make_joint as make_scenario_joint
     from hil import scenario
     from hil.assemble import arm_codec
+    from hil.assemble import make_joint as make_scenario_joint
 
     s = scenario.load("paper-robot")
     joint = make_scenario_joint(s, 0, arm_codec(s), None, False, np.zeros(7))

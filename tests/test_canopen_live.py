@@ -3,8 +3,8 @@ python-can's `hil` interface to `hil up --master none`."""
 
 import os
 import queue
-import struct
 import signal
+import struct
 import subprocess
 import sys
 import threading
@@ -119,7 +119,7 @@ def test_sdo_nmt_heartbeat_and_a_sync_cyclic_tpdo(arm):
     for command, state in (("OPERATIONAL", 0x05), ("STOPPED", 0x04), ("PRE-OPERATIONAL", 0x7F)):
         node.nmt.state = command
         n0 = len(hb)
-        wait_until(lambda: len(hb) > n0 + 1 and hb[-1][1] == state, what=f"heartbeat {command}")
+        wait_until(lambda n0=n0, state=state: len(hb) > n0 + 1 and hb[-1][1] == state, what=f"heartbeat {command}")
     n0 = len(hb)
     node.nmt.state = "RESET COMMUNICATION"
     wait_until(lambda: any(s == 0x00 for _, s in hb[n0:]), what="a boot-up message")
@@ -148,7 +148,7 @@ def test_sdo_nmt_heartbeat_and_a_sync_cyclic_tpdo(arm):
     assert all(p == position for p, _ in frames)
     assert all(s & 0x4F == 0x40 for _, s in frames)  # switch on disabled
     count = len(frames)
-    node.sdo[0x1017].raw  # a round trip: any TPDO of the last SYNC has arrived by now
+    _ = node.sdo[0x1017].raw  # a round trip: any TPDO of the last SYNC has arrived by now
     time.sleep(0.1)
     assert len(frames) <= count + 1  # no SYNC, no TPDO
 

@@ -8,8 +8,16 @@ from firmware_emu import cia402
 from firmware_emu.cia402 import DriveState
 from firmware_emu.joint import REASON_MALFORMED, REASON_OUT_OF_RANGE, REASON_WATCHDOG, JointConfig, JointNode
 from hil.plant import PlantState, Segment
-from hil.protocol import (CW_ENABLE_OPERATION, CW_SHUTDOWN, CW_SWITCH_ON, HB_BOOTUP, HB_OPERATIONAL,
-                          HB_PREOPERATIONAL, NMT_START, ArmCodec)
+from hil.protocol import (
+    CW_ENABLE_OPERATION,
+    CW_SHUTDOWN,
+    CW_SWITCH_ON,
+    HB_BOOTUP,
+    HB_OPERATIONAL,
+    HB_PREOPERATIONAL,
+    NMT_START,
+    ArmCodec,
+)
 
 CODEC = ArmCodec(range(1, 8))
 

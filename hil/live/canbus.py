@@ -26,8 +26,20 @@ import time
 
 import can
 
-from hil.live.wire import (BUS_INFO, OP_BUS_INFO, OP_ECHO, RECORD, bus_running, control, filter_records, is_control,
-                           pack, socket_path, unpack, unpack_control)
+from hil.live.wire import (
+    BUS_INFO,
+    OP_BUS_INFO,
+    OP_ECHO,
+    RECORD,
+    bus_running,
+    control,
+    filter_records,
+    is_control,
+    pack,
+    socket_path,
+    unpack,
+    unpack_control,
+)
 from hil.rotation import allow_mcap_rotation
 
 GREETING_TIMEOUT = 5.0  # s to wait for a bus to say its bitrate, when one is given

@@ -58,7 +58,7 @@ class Histogram:
             return 0.0
         rank = q / 100.0 * self.n
         seen = 0
-        for index, count in enumerate(self.counts):
+        for index, count in enumerate(self.counts):  # noqa: B007 - index is read after the loop
             seen += count
             if count and seen >= rank:
                 break

@@ -17,19 +17,26 @@ from pathlib import Path
 
 import can
 
-from hil.assemble import (arm_codec, arm_model, make_joint, make_master, make_sensor, make_task, sensor_codec,
-                          start_configuration)
+from hil.assemble import (
+    arm_codec,
+    arm_model,
+    make_joint,
+    make_master,
+    make_sensor,
+    make_task,
+    sensor_codec,
+    start_configuration,
+)
 from hil.live.busopen import OpenedBus, open_bus
+from hil.live.logwriter import ProcessLog
 from hil.live.realtime import WakeAdvance, raise_priority, tighten_timer_slack
 from hil.live.runner import NodeRunner
 from hil.live.shmplant import SharedPlant
 from hil.live.startgate import StartSignal, task_epoch
-from hil.live.logwriter import ProcessLog
-from hil.recording import run_metadata
 from hil.plant import PlantState
+from hil.recording import run_metadata
 from hil.scenario import Scenario
 from master.node import RunSummary
-
 
 # The master in its run phase reads its frames in one batch this long before each slot, and again at
 # the slot, instead of waking for each frame (hil.live.runner): at 1200 msg/s, 5 points of a core less
@@ -223,7 +230,7 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
     return 0 if master.fault is None else 1
 
 
-def write_master_outputs(master, runner: NodeRunner, stream: "MasterStream", out: Path, wall: float) -> None:
+def write_master_outputs(master, runner: NodeRunner, stream: MasterStream, out: Path, wall: float) -> None:
     """master.json (choices.csv and forces.csv were written as the run went, by `stream`)."""
     out.mkdir(parents=True, exist_ok=True)
     duration = master.config.duration
