@@ -11,6 +11,16 @@ to every socket of the group on the host). `Loopbacks` recognises them: a frame 
 LOOPBACK_WINDOW that equals the oldest frame sent and not yet seen (or one of the few after it, where
 a copy was lost). On a valid CAN bus no other node sends a frame with the same identifier, so
 nothing else matches.
+
+The same matcher tells an echo from a received frame on every interface but the emulated bus
+(whose records say which frames are the client's own): python-can's `is_rx` means different things
+on different interfaces. On SocketCAN it is `not MSG_DONTROUTE`, and the kernel sets MSG_DONTROUTE
+on every frame created on the host, not only on the socket's own echoes (those carry MSG_CONFIRM;
+python-can issue #1274), so frames from another process on the same machine (vcan0, or can0 with
+the master and an emulated joint on one host) arrive marked not is_rx. An echo comes back in order
+and soon, but a process may read it late: ECHO_WINDOW is long. A socket opened without
+`receive_own_messages` gets no echo at all (SocketCAN: CAN_RAW_RECV_OWN_MSGS off, python-can's
+default; the kernel still gives the frames to every other socket of the host, CAN_RAW_LOOPBACK).
 """
 
 from __future__ import annotations
@@ -21,12 +31,13 @@ from typing import NamedTuple
 import can
 
 LOOPBACK_WINDOW = 0.1  # s: a frame sent that comes back later than this is not taken for its loopback
+ECHO_WINDOW = 2.0  # s: an echo (receive_own_messages) read later than this is taken for a received frame
 LOOKAHEAD = 8  # copies come back in order; a match this far in means the ones before were lost
 
 
 class OpenedBus(NamedTuple):
     bus: can.BusABC
-    echoes: bool  # the interface hands back the frames this process sends, marked not is_rx
+    echoes: bool  # the interface hands back the frames this process sends (told by Loopbacks, not is_rx)
 
 
 def open_bus(kwargs: dict, receive_own: bool) -> OpenedBus:
@@ -46,8 +57,18 @@ def _frame_key(msg: can.Message) -> tuple:
     return msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.dlc, bytes(msg.data)
 
 
+def marks_own_frames(bus: can.BusABC) -> bool:
+    """Whether the bus's `is_rx` tells its own frames exactly: only the emulated bus (interface
+    `hil`), whose bus process marks the echo of a client's own frame in the record."""
+    from hil.live.canbus import EmulatedBus
+
+    return isinstance(bus, EmulatedBus)
+
+
 class Loopbacks:
-    """The frames sent on a bus that does not echo, to recognise their copies if it loops them back.
+    """The frames sent on a bus, to recognise their copies when it hands them back: the echoes of a
+    bus opened with receive_own_messages (window ECHO_WINDOW), or the loopbacks of a bus that does
+    not echo but loops frames back (udp_multicast; LOOPBACK_WINDOW).
 
     Times are the caller's monotonic clock, in s."""
 

@@ -41,8 +41,11 @@ def open_bridge(spec: str, bitrate: float):
     interface, sep, channel = spec.partition(":")
     if not sep or not interface or not channel:
         raise RuntimeError(f"--bridge wants INTERFACE:CHANNEL (e.g. socketcan:vcan0), got {spec!r}")
+    # SocketCAN: without CAN_RAW_RECV_OWN_MSGS the kernel never hands the bridge its own mirrored
+    # frames, and still gives them to every other socket on the host (candump, a master on vcan0)
+    own = {"receive_own_messages": False} if interface == "socketcan" else {}
     try:
-        bus = can.Bus(interface=interface, channel=channel, bitrate=int(bitrate))
+        bus = can.Bus(interface=interface, channel=channel, bitrate=int(bitrate), **own)
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         raise RuntimeError(f"cannot open the bridge bus {spec}: {exc}") from exc
     try:
@@ -266,11 +269,18 @@ class BusServer:
             self._clients_changed()
 
     def _read_bridge_frames(self, now: float) -> None:
+        """Frames other programs sent on the bridged bus enter the medium's arbitration at the time
+        they were on that bus (its timestamp, where plausible), as a client's frames do. Not `is_rx`:
+        on SocketCAN every frame another process of this host sends comes marked not is_rx; the
+        bridge's own frames do not come back there (no receive_own_messages), and on an interface
+        that loops them back (udp_multicast) the matcher knows them."""
+        earliest = now - self.arrival_window
         while (msg := self.bridge.recv(0)) is not None:
-            if msg.is_error_frame or msg.is_fd or not msg.is_rx or self._bridge_loopbacks.is_loopback(msg, now):
+            if msg.is_error_frame or msg.is_fd or self._bridge_loopbacks.is_loopback(msg, now):
                 continue  # not a frame, or one this bus mirrored there coming back
             self.bridged_in += 1
-            self.medium.submit(now, can.Message(arbitration_id=msg.arbitration_id, data=msg.data,
+            sent = (msg.timestamp or 0.0) - self.wall_offset  # python-can stamps on the wall clock
+            self.medium.submit(sent if earliest <= sent <= now else now, can.Message(arbitration_id=msg.arbitration_id, data=msg.data,
                                                 is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
                                                 dlc=msg.dlc, channel=self.channel), self.bridge)
 

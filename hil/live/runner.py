@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 
 import can
 
-from hil.live.busopen import LOOPBACK_WINDOW, Loopbacks
+from hil.live.busopen import ECHO_WINDOW, LOOPBACK_WINDOW, Loopbacks, marks_own_frames
 from hil.live.histogram import Histogram
 from hil.live.realtime import WakeAdvance, freeze_heap
 from hil.node import Node
@@ -84,7 +84,12 @@ class NodeRunner:
         channels in `log_when_sent` (interfaces that do not echo) it sees the node's frames as they
         are sent instead, stamped with the time of sending; where such an interface hands them back as
         received frames (udp_multicast), those copies (hil.live.busopen.Loopbacks) are neither logged
-        again nor given to the node.
+        again nor given to the node. On every other channel a received frame is the echo of the
+        node's own frame if it equals one the node sent and whose echo is awaited (Loopbacks,
+        ECHO_WINDOW), except on the emulated bus, which marks echoes itself (is_rx): python-can's
+        `is_rx` is no guide on SocketCAN, where every frame created on the host, another process's
+        included, comes marked not is_rx (hil.live.busopen). Frames given to the node and logged as
+        received have is_rx True, echoes and frames logged when sent is_rx False.
         `after_step()` runs after every handled frame or timer (while batching, after the timer
         only). `batch_lead`: see the module's doc (None: every frame is handled as it arrives).
         `wake_advance` (hil.live.realtime.WakeAdvance): set the timer's sleep that much early and
@@ -104,6 +109,9 @@ class NodeRunner:
         self.wake_advance = wake_advance
         self.log_when_sent = frozenset(log_when_sent) if frame_log is not None else frozenset()
         self._loopbacks = {channel: Loopbacks(LOOPBACK_WINDOW) for channel in self.log_when_sent}
+        # the frames sent whose echo may come back, on the buses whose is_rx cannot be trusted
+        self._echoes = {channel: Loopbacks(ECHO_WINDOW) for channel, bus in buses.items()
+                        if channel not in self.log_when_sent and not marks_own_frames(bus)}
         self._unlogged: list[tuple[str, can.Message]] = []  # frames whose logging waits for the timer
         self._batching = False
         self.stats = RunnerStats()
@@ -174,6 +182,8 @@ class NodeRunner:
                 self._log_sent(channel, frame)
             else:
                 self._sent_on[channel] += 1  # its echo is awaited at the end (_drain)
+                if (echoes := self._echoes.get(channel)) is not None:
+                    echoes.sent(frame, time.monotonic())
 
     def _log_sent(self, channel: str, frame: can.Message) -> None:
         """Log a frame just sent on a bus that does not echo, as its echo would be (not is_rx)."""
@@ -188,15 +198,22 @@ class NodeRunner:
 
     def _deliver(self, channel: str, msg: can.Message) -> None:
         cpu = time.thread_time()
-        if channel in self.log_when_sent and self._loopbacks[channel].is_loopback(msg, time.monotonic()):
-            return  # the copy of a frame sent, already logged
+        if channel in self.log_when_sent:
+            if self._loopbacks[channel].is_loopback(msg, time.monotonic()):
+                return  # the copy of a frame sent, already logged
+            own = False  # the interface does not echo: every other frame is another node's
+        elif (echoes := self._echoes.get(channel)) is not None:
+            own = echoes.is_loopback(msg, time.monotonic())  # one of ours, whatever is_rx says
+        else:
+            own = not msg.is_rx  # the emulated bus marks the echoes of a client's own frames
+        msg.is_rx = not own
         msg.channel = channel
         if self.frame_log is not None:
             if self._batching:
                 self._unlogged.append((channel, msg))
             else:
                 self.frame_log(channel, msg)
-        if not msg.is_rx:
+        if own:
             self._echoed_on[channel] += 1
             return  # the echo of our own frame: logged, not an input
         self.stats.received += 1
