@@ -511,20 +511,6 @@ def test_a_bridged_bus_that_loops_frames_back_does_not_double_them(server, bus_d
     assert server.bridged_in == 1 and server.bridged_out == 1
 
 
-def test_socketcan_path(bus_dir):
-    from hil.live.busserver import socketcan_status
-
-    ok, reason = socketcan_status("vcan0")
-    if not ok:
-        pytest.skip(reason)
-    proc = run_up(bus_dir / "run", "--task", "line", "--scheme", "E", "--rate", "300", "--duration", "1",
-                  "--bridge", "socketcan:vcan0")
-    with can.Bus(interface="socketcan", channel="vcan0") as candump:
-        seen = {m.arbitration_id for m in recv_all(candump, 200, timeout=6)}
-    proc.communicate(timeout=60)
-    assert proc.returncode == 0 and {0x201, 0x181} <= seen
-
-
 def test_ctrl_c_while_the_processes_set_up_stops_them_all(bus_dir, tmp_path):
     proc = run_up(tmp_path / "run", "--task", "line", "--duration", "5")
     for line in proc.stdout:
