@@ -221,7 +221,7 @@ def make_master(s: Scenario, task: Task, scheme: str, rate: float, duration: flo
                           heartbeat_period=m.heartbeat_period, heartbeat_timeout=m.heartbeat_timeout,
                           bringup_period=m.bringup_period, stiffness_model=s.world.stiffness,
                           boot_timeout=boot_timeout, max_catch_up=m.max_catch_up, answers=j.respond,
-                          answer_timeout=m.answer_timeout)
+                          answer_timeout=m.answer_timeout, enable_timeout=m.enable_timeout)
     return MasterNode(config, codec, scheduler, law, estimator, scodec)
 
 

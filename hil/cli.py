@@ -536,11 +536,13 @@ def master_cmd(scenario_name, task, scheme, rate, duration, interface, channel, 
               help="Give the master a CPU of its own (the last one allowed), the rest to everything else.")
 @click.option("--master", "master_kind", type=click.Choice(["project", "none"]), default="project", show_default=True,
               help="none: no master; the arm runs until --duration or Ctrl-C for a CANopen master of your own.")
+@click.option("--ready-timeout", type=POSITIVE, default=120.0, show_default=True,
+              help="Seconds every process may take to set itself up (imports, buses): more on a slow machine.")
 @set_option
 @fault_option("the arm bus (added to the scenario's bus.arm.faults)")
 @user_errors
 def up(scenario_name, task, scheme, rate, duration, startup, out, bridge, priority, poll_idle,
-       pin_master, master_kind, overrides, faults) -> None:
+       pin_master, master_kind, ready_timeout, overrides, faults) -> None:
     """Run the emulated arm: buses, one process per joint, the sensor and the master, each its own process."""
     from hil.live.up import up as run_up
     from hil.live.up import up_without_master
@@ -559,7 +561,7 @@ def up(scenario_name, task, scheme, rate, duration, startup, out, bridge, priori
                    "(master.state = \"ideal\" is for simulation)")
     result = run_up(s, scenario_name, task, scheme.upper(), rate, duration, out, startup, echo=click.echo,
                     bridge=bridge, priority=priority, poll_idle=poll_idle, pin_master=pin_master,
-                    overrides=overrides)
+                    ready_timeout=ready_timeout, overrides=overrides)
     m = result.metrics
     if m:
         err = m.get("timing_error_us") or {}

@@ -113,6 +113,8 @@ class MasterSection:
                                      min=0, min_open=True, max=60)
     bringup_period: float = value(0.001, doc="time between bring-up and stop frames", unit="s",
                                   min=1e-5, max=1.0)
+    enable_timeout: float = value(1.0, doc="every joint must reach operation enabled this long after NMT start",
+                                  unit="s", min=0, min_open=True, max=3600)
     max_catch_up: float = value(0.005, doc="live: a slot due longer ago than this (a stall) is skipped",
                                 unit="s", min=0, max=10)
     answer_timeout: float = value(0.002, doc="scheme F takes a command not answered by then for lost", unit="s",

@@ -109,9 +109,12 @@ trap cleanup EXIT
   echo 'echo "socketcan-vm: $(uname -r), $(nproc) CPU(s), network devices: $links(booted in $(cut -d" " -f1 /proc/uptime) s)" >&2'
   printf 'export HOME=%q PATH=%q CI=%q PYTEST_ADDOPTS=%q SOCKETCAN_VM=1\n' "${HOME:-/root}" "$PATH" "${CI:-}" "${PYTEST_ADDOPTS:-}"
   printf 'cd %q || exit 125\n' "$REPO"
+  echo 'SECONDS=0'
   printf '%q ' "$@"
   echo '</dev/null'
-  printf 'echo $? > %q\n' "$WORK/rc"
+  echo 'rc=$?'
+  echo 'echo "socketcan-vm: the command took $(( ${SECONDS} )) s in the guest" >&2'
+  printf 'echo $rc > %q\n' "$WORK/rc"
 } > "$WORK/guest.sh"
 
 VNG_ARGS=(--run "$KERNEL" --cpus "$CPUS" --memory "$MEMORY" --cwd / --rwdir="$REPO" --rwdir="$WORK")
@@ -120,8 +123,10 @@ VNG_ARGS=(--run "$KERNEL" --cpus "$CPUS" --memory "$MEMORY" --cwd / --rwdir="$RE
 say "booting $KERNEL in QEMU ($CPUS CPU(s), $MEMORY$( [ "${SOCKETCAN_VM_KVM:-0}" = 1 ] || echo ', TCG: no KVM'), no network device; at most $TIMEOUT s) to run: $*"
 start=$(date +%s)
 set +e
-PATH="$TOOLS/bin:$PATH" timeout --kill-after=15 "$TIMEOUT" vng "${VNG_ARGS[@]}" --exec "bash $WORK/guest.sh" </dev/null
-vm=$?
+# (through a pipe: QEMU reopens its stdout, which would truncate a file it is redirected to)
+PATH="$TOOLS/bin:$PATH" timeout --kill-after=15 "$TIMEOUT" vng "${VNG_ARGS[@]}" --exec "bash $WORK/guest.sh" \
+  </dev/null 2>&1 | cat
+vm=${PIPESTATUS[0]}
 set -e
 took=$(( $(date +%s) - start ))
 if [ -s "$WORK/rc" ]; then

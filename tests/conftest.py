@@ -52,3 +52,11 @@ def pytest_collection_modifyitems(config, items):
         function = getattr(item, "originalname", None) or item.name.split("[")[0]
         if f"{name}::{function}" in SLOW:
             item.add_marker(pytest.mark.slow)
+
+
+def pytest_ignore_collect(collection_path, config):
+    """With `-m socketcan` only the SocketCAN tests' files are collected: in the VM that runs them
+    (scripts/socketcan-vm.sh, about 20 times slower than the host) importing the others costs a minute."""
+    if config.getoption("markexpr", "") == "socketcan" and collection_path.suffix == ".py":
+        return not collection_path.name.startswith("test_socketcan") or None
+    return None

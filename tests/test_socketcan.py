@@ -8,11 +8,11 @@ vcan0 up; where the kernel has no SocketCAN they skip, saying so. `scripts/socke
 .venv/bin/python -m pytest -m socketcan` runs them in a VM with a Debian kernel (docs/socketcan.md).
 
 Under QEMU without KVM (TCG) the guest runs about 20 times slower than the host, and all its
-processes share one CPU: the VM tests are functional checks with generous timeouts (VM_TIMEOUT),
-no real-time priority (`--priority none`: a SCHED_FIFO process on the only CPU would starve the
-rest), no pinned master (`--no-pin-master`), low rates (100 msg/s) and the scenario's heartbeat and
-watchdog timeouts raised to SLOW_TIMEOUTS, so that a process descheduled for a while is not taken
-for a dead one. Timing is not checked.
+processes share one or two CPUs: the VM tests are functional checks with generous timeouts
+(VM_TIMEOUT), no real-time priority (`--priority none`: a SCHED_FIFO process on the only CPU would
+starve the rest), no pinned master (`--no-pin-master`), low rates (100 msg/s), and the scenario's
+heartbeat, watchdog and enable timeouts raised (SLOW_TIMEOUTS), so that a process descheduled for a
+while is not taken for a dead one. Timing is not checked.
 """
 
 import json
@@ -195,7 +195,8 @@ def test_the_bridge_takes_in_frames_marked_not_rx_and_never_its_own(near_and_far
 # -- on a kernel with SocketCAN (scripts/socketcan-vm.sh runs these in a VM) --------------------------
 
 VM_TIMEOUT = 300  # s for any one process's step: the guest is slow, and its processes share one CPU
-SLOW_TIMEOUTS = ("--set", "master.heartbeat_timeout=10", "--set", "joints.watchdog_timeout=10")
+SLOW_TIMEOUTS = ("--set", "master.heartbeat_timeout=10", "--set", "master.enable_timeout=60",
+                 "--set", "joints.watchdog_timeout=10")
 SLOW = ("--priority", "none")  # no SCHED_FIFO on the VM's one CPU
 
 
@@ -342,6 +343,7 @@ def test_hil_up_bridged_onto_vcan0_shows_candump_the_frames_of_the_log(tmp_path)
     try:
         proc = hil("up", "--scenario", "paper-robot", "--task", "line", "--scheme", "E", "--rate", "100",
                    "--duration", "1", "--startup", "5", "--bridge", "socketcan:vcan0", "--no-pin-master",
+                   "--ready-timeout", str(2 * VM_TIMEOUT),
                    *SLOW, *SLOW_TIMEOUTS, "--out", str(out))
         stdout, stderr = proc.communicate(timeout=3 * VM_TIMEOUT)
     finally:
@@ -366,11 +368,11 @@ def test_frames_cangen_sends_on_vcan0_reach_every_client_of_the_emulated_bus(tmp
     """can-utils' cangen on vcan0, into the bridged emulated bus: every frame reaches both clients,
     in order, once; none goes back onto vcan0."""
     _socketcan_or_skip()
+    dump = Candump()  # (before the bridge: its start marks would enter the emulated bus)
     bus, stats_path = run_bus(tmp_path, bus_dir)
     try:
         with can.Bus(interface="hil", channel="arm") as a, can.Bus(interface="hil", channel="arm") as b:
             time.sleep(0.5)  # both clients accepted before the first frame
-            dump = Candump()
             gen = subprocess.run(["cangen", "vcan0", "-n", "100", "-g", "2", "-I", "123", "-L", "8", "-D", "i"],
                                  capture_output=True, text=True, timeout=VM_TIMEOUT)
             assert gen.returncode == 0, gen.stderr
@@ -379,9 +381,9 @@ def test_frames_cangen_sends_on_vcan0_reach_every_client_of_the_emulated_bus(tmp
                 got[name] = recv_all(client, 101, timeout=60)
                 assert [m.arbitration_id for m in got[name]] == [0x123] * 100
                 assert all(m.is_rx for m in got[name])
-            on_vcan0 = dump.stop()
     finally:
         stop(bus)
+        on_vcan0 = dump.stop()
     assert [key(m) for m in got["a"]] == [key(m) for m in got["b"]] == on_vcan0  # in order; none mirrored back
     assert len({f[3] for f in on_vcan0}) == 100  # (cangen's counter in the data: 100 different frames)
     stats = json.loads(stats_path.read_text())
@@ -420,9 +422,10 @@ def test_a_python_can_socketcan_bus_drives_an_emulated_joint_through_the_bridge(
             wait(0x701)  # the joint's heartbeat: it is up
             wait(0x701, lambda d: d["NMTState"] == 0x05, timeout=30,
                  send=message("NMT", NMT_Command=1, NMT_NodeId=1))  # start: operational
-            for controlword in (0x06, 0x07, 0x0F):  # shutdown, switch on, enable operation
-                state = wait(0x181, send=message("RPDO1_J1", Controlword=controlword, TargetVelocity=0.0), timeout=30)
-            assert state["Statusword"] & 0x6F == 0x27  # operation enabled
+            for controlword in (0x06, 0x07):  # shutdown, switch on: each answered by a state frame
+                wait(0x181, send=message("RPDO1_J1", Controlword=controlword, TargetVelocity=0.0), timeout=30)
+            wait(0x181, lambda d: d["Statusword"] & 0x6F == 0x27, timeout=30,  # enable operation: enabled
+                 send=message("RPDO1_J1", Controlword=0x0F, TargetVelocity=0.0))
             state = wait(0x181, lambda d: d["VelocityActual"] > 0.2, timeout=60,
                          send=message("RPDO1_J1", Controlword=0x0F, TargetVelocity=0.5))
             assert state["Statusword"] & 0x6F == 0x27
