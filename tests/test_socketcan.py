@@ -410,8 +410,8 @@ def test_a_python_can_socketcan_bus_drives_an_emulated_joint_through_the_bridge(
                         master.send(send)
                     msg = master.recv(0.05 if send is not None else 1.0)
                     while msg is not None:
-                        if msg.arbitration_id == ident and ok(db.decode_message(ident, msg.data)):
-                            return db.decode_message(ident, msg.data)
+                        if msg.arbitration_id == ident and ok(db.decode_message(ident, msg.data, decode_choices=False)):
+                            return db.decode_message(ident, msg.data, decode_choices=False)
                         msg = master.recv(0)
                 raise AssertionError(f"no frame 0x{ident:x} as expected within {timeout} s")
 
