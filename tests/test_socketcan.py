@@ -10,9 +10,9 @@ vcan0 up; where the kernel has no SocketCAN they skip, saying so. `scripts/socke
 Under QEMU without KVM (TCG) the guest runs about 20 times slower than the host, and all its
 processes share one or two CPUs: the VM tests are functional checks with generous timeouts
 (VM_TIMEOUT), no real-time priority (`--priority none`: a SCHED_FIFO process on the only CPU would
-starve the rest), no pinned master (`--no-pin-master`), low rates (100 msg/s), and the scenario's
+starve the rest), no pinned master (`--no-pin-master`), low rates (50-100 msg/s), and the scenario's
 heartbeat, watchdog and enable timeouts raised (SLOW_TIMEOUTS), so that a process descheduled for a
-while is not taken for a dead one. Timing is not checked.
+while is not taken for a dead one, and no slot skipped after a stall (master.max_catch_up). Timing is not checked.
 """
 
 import json
@@ -22,6 +22,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import can
@@ -196,7 +197,7 @@ def test_the_bridge_takes_in_frames_marked_not_rx_and_never_its_own(near_and_far
 
 VM_TIMEOUT = 300  # s for any one process's step: the guest is slow, and its processes share one CPU
 SLOW_TIMEOUTS = ("--set", "master.heartbeat_timeout=10", "--set", "master.enable_timeout=60",
-                 "--set", "joints.watchdog_timeout=10")
+                 "--set", "master.max_catch_up=10", "--set", "joints.watchdog_timeout=10")
 SLOW = ("--priority", "none")  # no SCHED_FIFO on the VM's one CPU
 
 
@@ -228,6 +229,7 @@ class Candump:
     def __init__(self):
         self.proc = subprocess.Popen(["candump", "-L", "vcan0"], stdout=subprocess.PIPE, text=True)
         self.frames: list[tuple] = []
+        self.stamps: list[float] = []
         self._marked = threading.Event()
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -252,6 +254,7 @@ class Candump:
                 continue
             if msg != key(self.MARK):
                 self.frames.append(msg)
+                self.stamps.append(float(parts[0].strip("()")))  # the kernel's receive time, in us
 
     def stop(self):
         self.proc.send_signal(signal.SIGINT)
@@ -323,8 +326,13 @@ def test_seven_joints_and_the_master_directly_on_vcan0_complete_a_run(tmp_path):
     assert "master: done" in stdout and "warning" not in stderr, stdout + stderr
     report = json.loads((out / "master.json").read_text())
     assert report["fault"] is None and all(n > 0 for n in report["commands_per_joint"])
-    logged = [key(msg) for bus_name, msg in read_log(out / "log.mcap").frames if bus_name == "arm"]
-    assert logged and contiguous_in(logged, captured)
+    log = [msg for bus_name, msg in read_log(out / "log.mcap").frames if bus_name == "arm"]
+    logged = [key(msg) for msg in log]
+    # the log is in timestamp order, candump's in the order of arrival: with two CPUs sending, a frame
+    # stamped first may arrive second. Both have the kernel's timestamps: the same frames in the log's span.
+    first, last = log[0].timestamp - 2e-6, log[-1].timestamp + 2e-6
+    seen = [f for f, t in zip(captured, dump.stamps) if first <= t <= last]
+    assert len(logged) == len(seen) and Counter(logged) == Counter(seen), (len(logged), len(seen))
     ours = master_ids()
     assert report["received"] == sum(1 for f in logged if f[0] not in ours)  # echoes were not input
     assert report["sent"] == sum(1 for f in logged if f[0] in ours)  # ... and each is logged once
@@ -341,8 +349,8 @@ def test_hil_up_bridged_onto_vcan0_shows_candump_the_frames_of_the_log(tmp_path)
     dump = Candump()
     out = tmp_path / "run"
     try:
-        proc = hil("up", "--scenario", "paper-robot", "--task", "line", "--scheme", "E", "--rate", "100",
-                   "--duration", "1", "--startup", "5", "--bridge", "socketcan:vcan0", "--no-pin-master",
+        proc = hil("up", "--scenario", "paper-robot", "--task", "line", "--scheme", "E", "--rate", "50",
+                   "--duration", "1", "--startup", "10", "--bridge", "socketcan:vcan0", "--no-pin-master",
                    "--ready-timeout", str(2 * VM_TIMEOUT),
                    *SLOW, *SLOW_TIMEOUTS, "--out", str(out))
         stdout, stderr = proc.communicate(timeout=3 * VM_TIMEOUT)
