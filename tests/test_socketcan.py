@@ -12,7 +12,7 @@ processes share one or two CPUs: the VM tests are functional checks with generou
 (VM_TIMEOUT), no real-time priority (`--priority none`: a SCHED_FIFO process on the only CPU would
 starve the rest), no pinned master (`--no-pin-master`), low rates (50-100 msg/s), and the scenario's
 heartbeat, watchdog and enable timeouts raised (SLOW_TIMEOUTS), so that a process descheduled for a
-while is not taken for a dead one, and no slot skipped after a stall (master.max_catch_up). Timing is not checked.
+while is not taken for a dead one (and, for hil up, no slot skipped after a stall: NO_SKIPPED_SLOTS). Timing is not checked.
 """
 
 import json
@@ -197,7 +197,11 @@ def test_the_bridge_takes_in_frames_marked_not_rx_and_never_its_own(near_and_far
 
 VM_TIMEOUT = 300  # s for any one process's step: the guest is slow, and its processes share one CPU
 SLOW_TIMEOUTS = ("--set", "master.heartbeat_timeout=10", "--set", "master.enable_timeout=60",
-                 "--set", "master.max_catch_up=10", "--set", "joints.watchdog_timeout=10")
+                 "--set", "joints.watchdog_timeout=10")
+# hil up fails a run whose first slot came later than 2 slots (the task behind the emulated world):
+# there the master sends every slot, late, instead of skipping those a stall passed. Not on SocketCAN:
+# a master catching up reads nothing meanwhile, and the socket's queue (about 200 frames) overflows.
+NO_SKIPPED_SLOTS = ("--set", "master.max_catch_up=10")
 SLOW = ("--priority", "none")  # no SCHED_FIFO on the VM's one CPU
 
 
@@ -351,7 +355,7 @@ def test_hil_up_bridged_onto_vcan0_shows_candump_the_frames_of_the_log(tmp_path)
     try:
         proc = hil("up", "--scenario", "paper-robot", "--task", "line", "--scheme", "E", "--rate", "50",
                    "--duration", "1", "--startup", "10", "--bridge", "socketcan:vcan0", "--no-pin-master",
-                   "--ready-timeout", str(2 * VM_TIMEOUT),
+                   "--ready-timeout", str(2 * VM_TIMEOUT), *NO_SKIPPED_SLOTS,
                    *SLOW, *SLOW_TIMEOUTS, "--out", str(out))
         stdout, stderr = proc.communicate(timeout=3 * VM_TIMEOUT)
     finally:
