@@ -202,6 +202,8 @@ SLOW_TIMEOUTS = ("--set", "master.heartbeat_timeout=10", "--set", "master.enable
 # there the master sends every slot, late, instead of skipping those a stall passed. Not on SocketCAN:
 # a master catching up reads nothing meanwhile, and the socket's queue (about 200 frames) overflows.
 NO_SKIPPED_SLOTS = ("--set", "master.max_catch_up=10")
+# the sensor's 500 frames/s keep the sensor, its bus and the master busy: a tenth of that is enough here
+SLOW_SENSOR = ("--set", "sensor.rate=50")
 SLOW = ("--priority", "none")  # no SCHED_FIFO on the VM's one CPU
 
 
@@ -354,8 +356,8 @@ def test_hil_up_bridged_onto_vcan0_shows_candump_the_frames_of_the_log(tmp_path)
     out = tmp_path / "run"
     try:
         proc = hil("up", "--scenario", "paper-robot", "--task", "line", "--scheme", "E", "--rate", "50",
-                   "--duration", "1", "--startup", "10", "--bridge", "socketcan:vcan0", "--no-pin-master",
-                   "--ready-timeout", str(2 * VM_TIMEOUT), *NO_SKIPPED_SLOTS,
+                   "--duration", "1", "--startup", "30", "--bridge", "socketcan:vcan0", "--no-pin-master",
+                   "--ready-timeout", str(2 * VM_TIMEOUT), *NO_SKIPPED_SLOTS, *SLOW_SENSOR,
                    *SLOW, *SLOW_TIMEOUTS, "--out", str(out))
         stdout, stderr = proc.communicate(timeout=3 * VM_TIMEOUT)
     finally:
@@ -390,7 +392,8 @@ def test_frames_cangen_sends_on_vcan0_reach_every_client_of_the_emulated_bus(tmp
             assert gen.returncode == 0, gen.stderr
             got = {}
             for name, client in (("a", a), ("b", b)):
-                got[name] = recv_all(client, 101, timeout=60)
+                got[name] = recv_all(client, 100, timeout=60)
+                got[name] += recv_all(client, 1, timeout=1.0)  # and no more
                 assert [m.arbitration_id for m in got[name]] == [0x123] * 100
                 assert all(m.is_rx for m in got[name])
     finally:
