@@ -15,8 +15,8 @@ import click
 from hil import scenario as scenarios
 from hil.assemble import RateError
 from hil.kinematics import KinematicsError
-from hil.outputs import OutputError, check_dir, check_file, check_socket
 from hil.live.realtime import POLICIES
+from hil.outputs import OutputError, check_dir, check_file, check_socket
 from hil.protocol import ProtocolError
 from hil.scenario import ScenarioError
 from master.schedulers import SCHEMES

@@ -8,8 +8,8 @@ import pytest
 ROOT = Path(__file__).parents[1]
 
 
-def test_pyflakes_clean():
-    """Unused imports, undefined names and the like (ruff, configured in pyproject.toml)."""
+def test_ruff_clean():
+    """pyflakes, bugbear, import order and pyupgrade (ruff, configured in pyproject.toml)."""
     ruff = shutil.which("ruff", path=str(Path(sys.executable).parent)) or shutil.which("ruff")
     if ruff is None:
         pytest.skip("ruff is not installed (pip install -e '.[test]' installs it)")

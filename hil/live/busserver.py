@@ -28,11 +28,25 @@ import can
 from hil.faults import FaultInjector, bus_faults
 from hil.live.busopen import Loopbacks
 from hil.live.histogram import Histogram
-from hil.live.wire import (FILTER, FLAG_EXTENDED, OP_ADD_FILTER, OP_CLEAR_FILTERS, OP_ECHO, RECORD, bus_running,
-                           is_control, matches, own_record, pack, socket_path, unpack, unpack_control)
-from hil.live.wire import bus_info
 from hil.live.realtime import WakeAdvance, freeze_heap, raise_priority, tighten_timer_slack
 from hil.live.startgate import StartError, StartSignal
+from hil.live.wire import (
+    FILTER,
+    FLAG_EXTENDED,
+    OP_ADD_FILTER,
+    OP_CLEAR_FILTERS,
+    OP_ECHO,
+    RECORD,
+    bus_info,
+    bus_running,
+    is_control,
+    matches,
+    own_record,
+    pack,
+    socket_path,
+    unpack,
+    unpack_control,
+)
 from hil.medium import Medium, hex_counts
 from hil.timing import max_frame_bits
 
@@ -53,7 +67,7 @@ def open_bridge(spec: str, bitrate: float):
             raise NotImplementedError
     except (NotImplementedError, AttributeError):
         bus.shutdown()
-        raise RuntimeError(f"the bridge bus {spec} has no file descriptor to wait on (use socketcan or hil)")
+        raise RuntimeError(f"the bridge bus {spec} has no file descriptor to wait on (use socketcan or hil)") from None
     return bus
 
 
