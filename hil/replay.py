@@ -23,7 +23,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from hil.live.busopen import open_bus
+from hil.live.busopen import ECHO_WINDOW, Loopbacks, marks_own_frames, open_bus
 from hil.live.realtime import freeze_heap, tighten_timer_slack
 from hil.mcaplog import LogError, read_log, run_values
 from hil.timing import frame_bits
@@ -91,6 +91,10 @@ def replay(log: Path, interface: str = "hil", channel: str | None = None, buses=
             b.shutdown()
         raise LogError(f"cannot open {interface} bus {channel or name}: {exc}") from exc
     echoes: dict[str, list[float]] = {name: [] for name in bus_names}
+    # our own frames told by what was sent, not by is_rx (on SocketCAN every frame of this host comes
+    # marked not is_rx), except on the emulated bus, which marks them itself
+    sent_frames = {name: Loopbacks(ECHO_WINDOW) for name in bus_names}
+    sent_lock = threading.Lock()
     freeze_heap()  # the plan's frames: a full collection while pacing them would stall the replay
     sent_on: dict[str, int] = {name: 0 for name in bus_names}
     stop = threading.Event()
@@ -101,7 +105,14 @@ def replay(log: Path, interface: str = "hil", channel: str | None = None, buses=
                 msg = bus.recv(0.05)
             except can.CanError:
                 return
-            if msg is not None and not msg.is_rx:
+            if msg is None:
+                continue
+            if marks_own_frames(bus):
+                own = not msg.is_rx
+            else:
+                with sent_lock:
+                    own = sent_frames[name].is_loopback(msg, time.monotonic())
+            if own:
                 echoes[name].append(msg.timestamp)
 
     readers = [threading.Thread(target=collect, args=(n, b), daemon=True) for n, b in targets.items()]
@@ -127,6 +138,8 @@ def replay(log: Path, interface: str = "hil", channel: str | None = None, buses=
                         echoing[bus] = False  # this bus does not echo after all: stop waiting
                 out = can.Message(arbitration_id=msg.arbitration_id, data=msg.data, dlc=msg.dlc,
                                   is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame)
+                with sent_lock:  # before the send: its echo may be read before send returns
+                    sent_frames[bus].sent(out, time.monotonic())
                 try:
                     targets[bus].send(out)
                 except can.CanError as exc:
