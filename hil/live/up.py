@@ -99,7 +99,10 @@ def die_with_parent(parent: int, sig: int = signal.SIGTERM):
     """A `preexec_fn` for Popen: the child gets `sig` when `parent` (this process) ends, whatever
     ends it (SIGKILL included), and ends at once if `parent` has already gone by the time it asks
     (the race between fork and prctl). SIGTERM, so that the master still writes what it recorded
-    and a bus removes its socket. Elsewhere than Linux: nothing."""
+    and a bus removes its socket. Elsewhere than Linux: nothing.
+
+    A preexec_fn is safe only while the spawning process has one thread: the supervisor spawns all
+    its children before it starts its truth recorder thread."""
     prctl = _prctl()  # looked up here, before the fork
 
     def in_child() -> None:
