@@ -267,7 +267,7 @@ def on_cluster(address: str | None, command: str, work):
 @user_errors
 def sweep(scenario_name, task, schemes, rates, duration, jobs, seeds, cluster, out, overrides, faults) -> None:
     """Run every (scheme, rate) pair; write results.csv and thresholds.csv."""
-    from hil.sweep import check_grid, run_grid, sweep_specs, thresholds, write_results, write_thresholds
+    from hil.sweep import check_grid, run_grid, sweep_specs
 
     scheme_list = [x.upper() for x in parse_list(schemes)]
     for x in scheme_list:
@@ -290,20 +290,11 @@ def sweep(scenario_name, task, schemes, rates, duration, jobs, seeds, cluster, o
             return run_grid(specs, jobs=jobs, progress=bar, cluster=client)
 
     rows = on_cluster(cluster, "sweep", work)
-    out.mkdir(parents=True, exist_ok=True)
-    write_results(rows, out / "results.csv", with_seed=seeds is not None)
-    written = [out / "results.csv", out / "thresholds.csv"]
-    if seeds is None:
-        limits = thresholds(rows)
-        write_thresholds(limits, out / "thresholds.csv")
-    else:
-        from hil.seeds import SPREAD_HEADER, SUMMARY_HEADER, point_summary, threshold_spread
-        from hil.sweep import _write_csv
+    from hil.seeds import write_grid
 
-        limits = threshold_spread(rows)
-        _write_csv(limits, SPREAD_HEADER, out / "thresholds.csv")
-        _write_csv(point_summary(rows), SUMMARY_HEADER, out / "summary.csv")
-        written.append(out / "summary.csv")
+    out.mkdir(parents=True, exist_ok=True)
+    limits, points = write_grid(rows, out, seeds is not None)
+    written = [out / "results.csv", out / "thresholds.csv"] + ([out / "summary.csv"] if points else [])
     for row in limits:
         rate = row["min_stable_rate"]
         spread = (f" (seeds: {row['min_stable_rate_low']:g}-{row['min_stable_rate_high']:g}, "

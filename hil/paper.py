@@ -11,7 +11,8 @@ import numpy as np
 from hil import figures
 from hil import scenario as scenarios
 from hil.assemble import surface
-from hil.sweep import RunSpec, run_grid, thresholds, write_results, write_thresholds
+from hil.seeds import write_grid
+from hil.sweep import RunSpec, run_grid
 from master.schedulers import PAPER_SCHEMES
 from master.tasks import TASKS
 
@@ -43,19 +44,7 @@ def reproduce(scenario_name: str, out: Path, rates=None, duration: float | None 
     grid_rows, fig_rows = rows[:len(specs)], [r for r in rows if "_series_t" in r]
     out.mkdir(parents=True, exist_ok=True)
     public = [_public(r) for r in grid_rows]
-    write_results(public, out / "results.csv", with_seed=seeds is not None)
-    points = None
-    if seeds is None:
-        limits = thresholds(public)
-        write_thresholds(limits, out / "thresholds.csv")
-    else:
-        from hil.seeds import SPREAD_HEADER, SUMMARY_HEADER, point_summary, threshold_spread
-        from hil.sweep import _write_csv
-
-        limits = threshold_spread(public)
-        _write_csv(limits, SPREAD_HEADER, out / "thresholds.csv")
-        points = point_summary(public)
-        _write_csv(points, SUMMARY_HEADER, out / "summary.csv")
+    limits, points = write_grid(public, out, seeds is not None)
 
     for task, name in zip(TASKS, ("fig2_line.png", "fig3_osc.png", "fig4_force.png")):
         figures.rmsd_vs_rate(public, task, out / name, threshold=getattr(s.stability, task), points=points)

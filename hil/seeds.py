@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import math
 import statistics
+from pathlib import Path
 
-from hil.sweep import min_stable_rate
+from hil.sweep import _write_csv, min_stable_rate, thresholds, write_results, write_thresholds
 
 SUMMARY_HEADER = ["task", "scheme", "rate", "seeds", "rmsd_mean", "rmsd_ci95_low", "rmsd_ci95_high", "unit",
                   "stable_fraction"]
@@ -64,3 +65,17 @@ def threshold_spread(rows: list[dict]) -> list[dict]:
                     "min_stable_rate_high": found[-1] if found else None,
                     "seeds": len(per_seed), "never_stable_seeds": never})
     return out
+
+
+def write_grid(rows: list[dict], out: Path, seeds: bool) -> tuple[list[dict], list[dict] | None]:
+    """results.csv and thresholds.csv of a grid's rows in `out` (a sweep's, the paper's); with `seeds`,
+    a seed column, thresholds with their spread and summary.csv. (thresholds rows, summary rows or None)."""
+    write_results(rows, out / "results.csv", with_seed=seeds)
+    if not seeds:
+        limits = thresholds(rows)
+        write_thresholds(limits, out / "thresholds.csv")
+        return limits, None
+    limits, points = threshold_spread(rows), point_summary(rows)
+    _write_csv(limits, SPREAD_HEADER, out / "thresholds.csv")
+    _write_csv(points, SUMMARY_HEADER, out / "summary.csv")
+    return limits, points
