@@ -135,7 +135,9 @@ def test_the_bus_claim_is_taken_once(bus_dir):
 
 def test_two_hil_up_started_at_once_one_runs_the_other_exits_2_touching_nothing(bus_dir, tmp_path):
     out = tmp_path / "run"
-    args = ["--task", "line", "--rate", "300", "--duration", "1"]
+    # (a longer start-up and generous timeouts: the loser's start competes with the winner's for the CPU)
+    args = ["--task", "line", "--rate", "300", "--duration", "1", "--startup", "3",
+            "--set", "master.heartbeat_timeout=3", "--set", "joints.watchdog_timeout=4"]
     a, b = run_up(out, *args), run_up(out, *args)
     results = [p.communicate(timeout=180) + (p.returncode,) for p in (a, b)]
     codes = sorted(code for _, _, code in results)

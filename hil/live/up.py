@@ -385,11 +385,7 @@ def _up(s, scenario_arg, task, task_obj, scheme, rate, duration, out, startup, e
                                 + "; ".join(f"{b.name}: {b.last_error() or 'no output'}" for b in buses))
             time.sleep(0.01)
         common = ["--scenario", scenario_arg, *[arg for item in overrides for arg in ("--set", item)]]
-        nodes = [sup.spawn(f"joint{nid}", ["joint", "--id", str(nid), "--plant", plant_name, *common, *hardware,
-                                           *(["--sync"] if sync else []), "--channel", "arm"], logdir, gate)
-                 for nid in s.joints.node_ids]
-        nodes.append(sup.spawn("sensor", ["sensor", "--plant", plant_name, *common, *hardware, "--channel", "sensor"],
-                               logdir, gate))
+        nodes = spawn_devices(sup, s, plant_name, common, hardware, sync, logdir, gate)
         master = sup.spawn("master", ["master", *common, "--task", task, "--scheme", scheme, "--rate", repr(rate),
                                       "--duration", repr(duration), "--out", str(out), "--channel", "arm",
                                       "--sensor-channel", "sensor", *_fault_overrides(s)], logdir, gate)
@@ -619,6 +615,18 @@ def _metrics(s, task, scheme, rate, duration, out, truth: dict, samples: int, su
     return metrics
 
 
+def spawn_devices(sup, s: Scenario, plant_name: str, common: list[str], hardware: list[str], sync: bool, logdir,
+                  gate) -> list:
+    """The emulated hardware's processes: one per joint on the arm bus (latching commands until SYNC
+    with `sync`), and the F/T sensor on its own bus; they share the plant `plant_name`."""
+    nodes = [sup.spawn(f"joint{nid}", ["joint", "--id", str(nid), "--plant", plant_name, *common, *hardware,
+                                       *(["--sync"] if sync else []), "--channel", "arm"], logdir, gate)
+             for nid in s.joints.node_ids]
+    nodes.append(sup.spawn("sensor", ["sensor", "--plant", plant_name, *common, *hardware, "--channel", "sensor"],
+                           logdir, gate))
+    return nodes
+
+
 def lost_heartbeats(faults: dict) -> int:
     """Heartbeat frames (CANopen 0x701-0x77F) that never reached the wire: dropped, or lost to their
     sender being bus-off (a bus's injected_faults statistics)."""
@@ -688,11 +696,7 @@ def _up_without_master(s, scenario_arg, duration, out, echo, bridge, priority, p
                     f"{b.name}: {b.last_error() or 'no output'}" for b in (failed or buses)))
             time.sleep(0.01)
         common = ["--scenario", scenario_arg, *[arg for item in overrides for arg in ("--set", item)]]
-        nodes = [sup.spawn(f"joint{nid}", ["joint", "--id", str(nid), "--plant", plant_name, *common, *hardware,
-                                           "--channel", "arm"], logdir, gate)
-                 for nid in s.joints.node_ids]
-        nodes.append(sup.spawn("sensor", ["sensor", "--plant", plant_name, *common, *hardware, "--channel",
-                                          "sensor"], logdir, gate))
+        nodes = spawn_devices(sup, s, plant_name, common, hardware, False, logdir, gate)
 
         def keep_going() -> bool:
             nonlocal failure
