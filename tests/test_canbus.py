@@ -56,7 +56,7 @@ def test_a_bus_at_another_bitrate_is_refused(served):
         can.Bus(interface="hil", channel="b", bitrate=500_000)
     for ok in (250_000, None):
         with can.Bus(interface="hil", channel="b", bitrate=ok) as bus:
-            assert bus.bus_bitrate in (250_000, None)
+            assert bus.bus_bitrate == 250_000
             with can.Bus(interface="hil", channel="b", receive_own_messages=True) as rx:
                 bus.send(frame(0x321))
                 got = rx.recv(5.0)

@@ -8,6 +8,9 @@ Registered through the ``can.interface`` entry point. The channel is a bus name 
 the per-user socket directory, see hil.live.wire) or a socket path.
 
 As python-can's interfaces do:
+- The constructor returns once the bus process has taken the client in (its greeting has arrived), so
+  every frame sent on the bus after `can.Bus(...)` returns reaches it, as on a real bus a controller
+  hears every frame once it is on. A bus that does not greet in 5 s raises `CanInitializationError`.
 - `bitrate`, if given, must be the bus's (every bus tells its clients its bitrate when they connect).
   A real controller at the wrong bitrate would see only error frames and send nothing; here the bus
   is refused at once, `CanInitializationError` naming both bitrates. Without `bitrate`, any bus goes.
@@ -42,7 +45,7 @@ from hil.live.wire import (
 )
 from hil.rotation import allow_mcap_rotation
 
-GREETING_TIMEOUT = 5.0  # s to wait for a bus to say its bitrate, when one is given
+GREETING_TIMEOUT = 5.0  # s to wait for a bus to take a new client in and say its bitrate
 
 allow_mcap_rotation()  # python -m can.logger -i hil -s N -f x.mcap (hil.rotation)
 
@@ -67,18 +70,18 @@ class EmulatedBus(can.BusABC):
         self.bus_bitrate: int | None = None  # as the bus said when we connected
         self.channel_info = f"canarm-hil emulated bus {channel!r} ({self._path})"
         self._channel = channel
-        if bitrate is not None:
-            try:
-                self._check_bitrate(int(bitrate))
-            except BaseException:
-                self._sock.close()
-                raise
+        try:
+            self._greeted(None if bitrate is None else int(bitrate))
+        except BaseException:
+            self._sock.close()
+            raise
         super().__init__(channel=channel, **kwargs)
         if not receive_own_messages:
             self._sock.sendall(control(OP_ECHO, b"\0"))
 
-    def _check_bitrate(self, bitrate: int) -> None:
-        """Wait for the bus's greeting (its first record) and refuse a bus at another bitrate."""
+    def _greeted(self, bitrate: int | None) -> None:
+        """Wait for the bus's greeting (its first record: the client is on the bus from then on) and
+        refuse a bus at another bitrate than `bitrate` (None: any)."""
         deadline = time.monotonic() + GREETING_TIMEOUT
         while self.bus_bitrate is None and len(self._buffer) - self._pos < RECORD.size:
             remaining = deadline - time.monotonic()
@@ -95,7 +98,7 @@ class EmulatedBus(can.BusABC):
         if is_control(record):  # the greeting; a bus without one (none here) is not checked
             self._pos += RECORD.size
             self._control(record)
-        if self.bus_bitrate is not None and self.bus_bitrate != bitrate:
+        if bitrate is not None and self.bus_bitrate is not None and self.bus_bitrate != bitrate:
             raise can.CanInitializationError(
                 f"emulated bus {self._channel!r} runs at {self.bus_bitrate} bit/s, not {bitrate} bit/s as asked "
                 f"(a controller at the wrong bitrate sees only errors); open it with bitrate={self.bus_bitrate} "
