@@ -37,11 +37,11 @@ from pathlib import Path
 
 import numpy as np
 
-from hil import scenario
-from hil.assemble import build_nodes
+from hil.config import scenario
+from hil.config.assemble import build_nodes
 from hil.live.realtime import hold_cpu_latency, raise_priority, release_cpu_latency, tighten_timer_slack
-from hil.simrun import simulate
-from hil.sweep import apply_overrides
+from hil.sim.run import simulate
+from hil.sim.sweep import apply_overrides
 
 
 def _timer_floor() -> None:
@@ -112,7 +112,7 @@ def _collection_time() -> None:
     import gc
 
     import hil.cli  # noqa: F401 - the imports of every hil process
-    from hil.assemble import build_nodes as build  # noqa: F401
+    from hil.config.assemble import build_nodes as build  # noqa: F401
     from hil.live.realtime import freeze_heap
 
     def collect_ms() -> float:

@@ -13,8 +13,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from hil.mcaplog import McapLog, read_log
-from hil.protocol import ArmCodec, SensorCodec
+from hil.core.protocol import ArmCodec, SensorCodec
+from hil.logs.mcaplog import McapLog, read_log
 
 N = 30_000
 

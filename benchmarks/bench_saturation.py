@@ -7,7 +7,7 @@ For every point (bit rate, offered load, receivers) one `hil bus` process runs; 
 its own process and python-can `Bus(interface="hil")`) offer 8-byte standard frames at half the
 offered rate each, paced on CLOCK_MONOTONIC, identifiers 0x100-0x1FF so that arbitration has work;
 the receivers (one process, one python-can Bus each) count what reaches them. Offered load 1.0 is
-the wire's capacity for exactly these frames (their mean bit-stuffed length, `hil.timing.frame_bits`,
+the wire's capacity for exactly these frames (their mean bit-stuffed length, `hil.core.timing.frame_bits`,
 interframe space included): above it the senders' frames must queue.
 
 Per point: frames sent, delivered (per receiver, the minimum), lost (sent but never delivered to
@@ -35,7 +35,7 @@ def mean_frame_bits(count: int = 2048) -> float:
     """Mean exact length of the frames the senders send (the same sequence as SENDER's)."""
     import can
 
-    from hil.timing import frame_bits
+    from hil.core.timing import frame_bits
 
     total = 0
     for k in range(2):

@@ -19,8 +19,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from hil import scenario
-from hil.simrun import simulate
+from hil.config import scenario
+from hil.sim.run import simulate
 
 CASES = [("force", "E", 130.0), ("force", "E", 450.0), ("force", "B", 1000.0), ("osc", "D", 2000.0)]
 

@@ -9,7 +9,7 @@ from importlib import metadata
 from pathlib import Path
 
 HERE = Path(__file__).parent
-sys.path.insert(0, str(HERE / "_ext"))  # scenario_reference: the scenario reference, built from hil.scenario
+sys.path.insert(0, str(HERE / "_ext"))  # scenario_reference: the scenario reference, built from hil.config.scenario
 sys.path.insert(0, str(HERE.parent))  # the project itself, for sphinx-click and scenario_reference
 
 project = "canarm-hil"
@@ -24,7 +24,7 @@ extensions = [
     "myst_parser",  # Markdown pages
     "sphinx_click",  # the CLI reference, from hil.cli's click commands
     "sphinxcontrib.mermaid",  # ```mermaid diagrams, as GitHub renders them
-    "scenario_reference",  # the scenario reference, from hil.scenario's dataclasses
+    "scenario_reference",  # the scenario reference, from hil.config.scenario's dataclasses
 ]
 source_suffix = {".md": "markdown"}
 root_doc = "index"

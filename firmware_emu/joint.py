@@ -49,9 +49,9 @@ from firmware_emu.sdo import (
     SdoAbort,
     SdoServer,
 )
-from hil.node import Node
-from hil.plant import PlantState, Segment
-from hil.protocol import (
+from hil.core.node import Node
+from hil.core.plant import PlantState, Segment
+from hil.core.protocol import (
     HB_BOOTUP,
     HB_OPERATIONAL,
     HB_PREOPERATIONAL,

@@ -23,7 +23,7 @@ import cantools
 from canopen import objectdictionary as cod
 from canopen.objectdictionary import datatypes as dt
 
-from hil.protocol import ArmCodec, ProtocolError
+from hil.core.protocol import ArmCodec, ProtocolError
 
 VENDOR_ID = 0x00000000  # no CiA vendor id: an emulator
 PRODUCT_CODE = 0x00000402

@@ -14,10 +14,10 @@ import can
 import numpy as np
 
 from firmware_emu.world import Surface
-from hil.kinematics import ArmModel
-from hil.node import Node
-from hil.plant import PlantState
-from hil.protocol import HB_OPERATIONAL, SensorCodec
+from hil.arm.kinematics import ArmModel
+from hil.core.node import Node
+from hil.core.plant import PlantState
+from hil.core.protocol import HB_OPERATIONAL, SensorCodec
 
 
 @dataclass(frozen=True)

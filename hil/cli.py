@@ -12,13 +12,13 @@ from pathlib import Path
 
 import click
 
-from hil import scenario as scenarios
-from hil.assemble import RateError
-from hil.kinematics import KinematicsError
+from hil.arm.kinematics import KinematicsError
+from hil.config import scenario as scenarios
+from hil.config.assemble import RateError
+from hil.config.outputs import OutputError, check_dir, check_file, check_socket
+from hil.config.scenario import ScenarioError
+from hil.core.protocol import ProtocolError
 from hil.live.realtime import POLICIES
-from hil.outputs import OutputError, check_dir, check_file, check_socket
-from hil.protocol import ProtocolError
-from hil.scenario import ScenarioError
 from master.schedulers import SCHEMES
 from master.tasks import TASKS
 
@@ -53,10 +53,10 @@ def user_errors(fn):
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        from hil.cluster import ClusterUnreachable
         from hil.live.processes import LiveError
         from hil.live.startgate import StartError
-        from hil.mcaplog import LogError
+        from hil.logs.mcaplog import LogError
+        from hil.sim.cluster import ClusterUnreachable
 
         try:
             return fn(*args, **kwargs)
@@ -70,7 +70,7 @@ def user_errors(fn):
 
 def parse_overrides(items) -> tuple:
     """--set section.key=value -> ((section, key, value), ...), values as TOML scalars."""
-    from hil.scenario import tomllib
+    from hil.config.scenario import tomllib
 
     out = []
     for item in items:
@@ -88,8 +88,8 @@ def parse_overrides(items) -> tuple:
 def load_scenario(name: str, overrides=()):
     """The scenario with its overrides, checked as a run would check it (arm, DBC, start pose) before
     any work starts."""
-    from hil.assemble import check_scenario
-    from hil.sweep import apply_overrides
+    from hil.config.assemble import check_scenario
+    from hil.sim.sweep import apply_overrides
 
     s = apply_overrides(scenarios.load(name), overrides)
     check_scenario(s)
@@ -104,7 +104,7 @@ set_option = click.option("--set", "overrides", multiple=True, metavar="SECTION.
 
 
 def _check_faults(ctx, param, specs):
-    from hil.faults import FaultError, parse_rule
+    from hil.core.faults import FaultError, parse_rule
 
     for spec in specs:
         try:
@@ -152,7 +152,7 @@ def list_scenarios() -> None:
 @user_errors
 def eds(scenario_name, out, overrides) -> None:
     """Write the EDS file of every joint of a scenario (CiA 306, read by any CANopen master)."""
-    from hil.eds import write_eds
+    from hil.config.eds import write_eds
 
     s = load_scenario(scenario_name, parse_overrides(overrides))
     check_dir(out, inputs=[s.path])
@@ -174,7 +174,7 @@ def eds(scenario_name, out, overrides) -> None:
 @user_errors
 def sim(scenario_name, task, scheme, rate, duration, seed, out, overrides, faults) -> None:
     """Run one experiment in deterministic virtual time."""
-    from hil.simrun import simulate, write_outputs
+    from hil.sim.run import simulate, write_outputs
 
     s = with_arm_faults(load_scenario(scenario_name, parse_overrides(overrides)), faults)
     if out is not None:
@@ -234,7 +234,7 @@ class progress_bar:
 def on_cluster(address: str | None, command: str, work):
     """work(client): on the Dask cluster at `address` (its size and dashboard printed first), or
     work(None) on this machine; a run that fails on the cluster is a named fault, exit 1."""
-    from hil.cluster import ClusterError, connect, describe
+    from hil.sim.cluster import ClusterError, connect, describe
 
     client = connect(address) if address else None
     if client is not None:
@@ -267,7 +267,7 @@ def on_cluster(address: str | None, command: str, work):
 @user_errors
 def sweep(scenario_name, task, schemes, rates, duration, jobs, seeds, cluster, out, overrides, faults) -> None:
     """Run every (scheme, rate) pair; write results.csv and thresholds.csv."""
-    from hil.sweep import check_grid, run_grid, sweep_specs
+    from hil.sim.sweep import check_grid, run_grid, sweep_specs
 
     scheme_list = [x.upper() for x in parse_list(schemes)]
     for x in scheme_list:
@@ -290,7 +290,7 @@ def sweep(scenario_name, task, schemes, rates, duration, jobs, seeds, cluster, o
             return run_grid(specs, jobs=jobs, progress=bar, cluster=client)
 
     rows = on_cluster(cluster, "sweep", work)
-    from hil.seeds import write_grid
+    from hil.sim.seeds import write_grid
 
     out.mkdir(parents=True, exist_ok=True)
     limits, points = write_grid(rows, out, seeds is not None)
@@ -318,8 +318,8 @@ def sweep(scenario_name, task, schemes, rates, duration, jobs, seeds, cluster, o
 @user_errors
 def paper(scenario_name, rates, duration, jobs, cluster, seeds, out) -> None:
     """Reproduce the paper's Section IV: CSV files, six figures, summary.json."""
-    from hil.paper import PAPER_RATES, reproduce
-    from hil.sweep import check_grid
+    from hil.sim.paper import PAPER_RATES, reproduce
+    from hil.sim.sweep import check_grid
 
     rate_list = parse_list(rates, float) if rates else PAPER_RATES
     s = load_scenario(scenario_name)
@@ -493,7 +493,7 @@ def master_cmd(scenario_name, task, scheme, rate, duration, interface, channel, 
                sensor_interface, sensor_channel, sensor_bitrate, sensor_can_config, no_sensor, boot_timeout,
                epoch, start_fd, out, overrides) -> None:
     """Run the master (control loop + scheduler) against emulated or real joints."""
-    from hil.assemble import make_task
+    from hil.config.assemble import make_task
     from hil.live.processes import BusArgs, LiveError, run_master
 
     s = load_scenario(scenario_name, parse_overrides(overrides))
@@ -535,8 +535,8 @@ def master_cmd(scenario_name, task, scheme, rate, duration, interface, channel, 
 def up(scenario_name, task, scheme, rate, duration, startup, out, bridge, priority, poll_idle,
        pin_master, master_kind, ready_timeout, overrides, faults) -> None:
     """Run the emulated arm: buses, one process per joint, the sensor and the master, each its own process."""
-    from hil.live.up import up as run_up
-    from hil.live.up import up_without_master
+    from hil.live.supervisor import up as run_up
+    from hil.live.supervisor import up_without_master
 
     s = with_arm_faults(load_scenario(scenario_name, parse_overrides(overrides)), faults)
     check_dir(out, inputs=[s.path], files=("metrics.json", "master.json", "choices.csv", "forces.csv", "log.mcap"))
@@ -598,7 +598,7 @@ def parse_ids(value: str | None):
 @user_errors
 def replay(log, interface, channel, buses, ids, speed, loop) -> None:
     """Put a log's frames back on a bus with their original timing."""
-    from hil.replay import replay as run_replay
+    from hil.live.replay import replay as run_replay
 
     stats = run_replay(log, interface, channel, parse_list(buses) if buses else None, parse_ids(ids), speed, loop,
                        echo=lambda m: click.echo(m, err=True))
@@ -617,8 +617,8 @@ def replay(log, interface, channel, buses, ids, speed, loop) -> None:
 @user_errors
 def report(log, out) -> None:
     """Metrics (JSON) and plots (PNG) from a log, without a bus."""
-    from hil.report import REPORT_FILES
-    from hil.report import report as make_report
+    from hil.logs.report import REPORT_FILES
+    from hil.logs.report import report as make_report
 
     check_dir(out, inputs=[log], files=REPORT_FILES)
     metrics, contents = make_report(log, out)
@@ -655,7 +655,7 @@ def log_export(log, fmt, out, buses) -> None:
 
     import can
 
-    from hil.mcaplog import LogError, LogStream, iter_frames
+    from hil.logs.mcaplog import LogError, LogStream, iter_frames
 
     writer_name, suffix = EXPORT_FORMATS[fmt]
     out = check_file(out or log.with_suffix(suffix), inputs=[log])
@@ -715,7 +715,7 @@ def _parse_locks(ctx, param, items):
 @user_errors
 def init_cmd(urdf, out, tool, locks, joints, space, bitrate, force) -> None:
     """Write a scenario (and its DBC) for your own arm from its URDF, ready for hil sim and hil up."""
-    from hil.init import InitError, init
+    from hil.config.scaffold import InitError, init
 
     if not urdf.is_file():
         raise click.BadParameter(f"no file {urdf}", param_hint="--urdf")

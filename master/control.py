@@ -4,7 +4,7 @@
     v_dz = -(k_P F_e + k_I integral F_e),  F_e = F_d - F   (eq. 15, force task)
     u = J(theta)^-1 v_d                              (J square: m = n, as in the paper)
 
-Where J is not square (hil.kinematics task spaces other than the arm's own size), u is the damped
+Where J is not square (hil.arm.kinematics task spaces other than the arm's own size), u is the damped
 least-squares solution u = J^T (J J^T + lambda^2 I)^-1 v_d (Wampler; Nakamura and Hanafusa): the
 exact least-squares one far from singularities, bounded near them. On a redundant arm (n > m) the
 motion that leaves p unchanged is used to hold the joints near the start pose q_rest:
@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import eigenpy
 import numpy as np
 
-from hil.kinematics import ArmModel, wrap_angle
+from hil.arm.kinematics import ArmModel, wrap_angle
 from master.tasks import Task
 
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hil.plant import PlantState, Segment
+from hil.core.plant import PlantState, Segment
 
 
 class IdealEstimator:

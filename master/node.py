@@ -32,8 +32,8 @@ import can
 import numpy as np
 
 from firmware_emu.cia402 import DriveState, state_of
-from hil.node import Node
-from hil.protocol import (
+from hil.core.node import Node
+from hil.core.protocol import (
     CW_ENABLE_OPERATION,
     CW_FAULT_RESET,
     CW_SHUTDOWN,

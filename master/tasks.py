@@ -7,7 +7,7 @@
 - osc:   the line plus gamma_d = gamma0 + A sin(omega t) (eq. 14: gamma0 = 0.05, A = 0.005, omega = 20).
 - force: the line, with z replaced by force control against the surface (eq. 15).
 
-In the other task spaces (hil.kinematics.SPACES): ``pose`` has all three; ``position`` has line and
+In the other task spaces (hil.arm.kinematics.SPACES): ``pose`` has all three; ``position`` has line and
 force (no orientation to oscillate); ``joint`` moves every joint by L along the same profile (line)
 and oscillates the last joint (osc), and has no force task (no z to control). `task_support` says so.
 """
@@ -40,7 +40,7 @@ class Task:
     osc_amplitude: float = 0.0  # rad, on gamma
     osc_omega: float = 20.0  # rad/s
     force_target: float = 0.0  # N (force task only)
-    space: str = "pose+elbow"  # hil.kinematics.SPACES
+    space: str = "pose+elbow"  # hil.arm.kinematics.SPACES
     unit: str = "m"  # of the free-motion error: m, or in joint space rad (m for prismatic joints, rad|m mixed)
     line_axes: tuple[int, ...] = (1,)  # the coordinates the line moves (y; joint space: all)
     osc_axis: int = 5  # the coordinate that oscillates (gamma; joint space: the last joint)

@@ -13,7 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-from hil.sweep import run_grid, sweep_specs, thresholds
+from hil.sim.sweep import run_grid, sweep_specs, thresholds
 
 RATES = [50, 80, 130, 200, 300, 450, 600, 800, 1000, 1500, 2000]
 SCHEMES = ["A", "B", "C", "D", "E"]

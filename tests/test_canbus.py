@@ -14,7 +14,7 @@ import pytest
 
 from hil.live.busserver import BusServer
 from hil.live.wire import socket_path
-from hil.mcaplog import McapCanWriter, read_log
+from hil.logs.mcaplog import McapCanWriter, read_log
 
 
 def frame(ident=0x123, data=b"\x01\x02"):

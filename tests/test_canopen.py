@@ -20,8 +20,8 @@ from firmware_emu import od as odmod
 from firmware_emu.cia402 import DriveState
 from firmware_emu.joint import EMCY_POSITION_LIMIT, JointConfig, JointNode, limit_crossing
 from firmware_emu.sdo import SdoServer
-from hil.plant import PlantState, Segment
-from hil.protocol import (
+from hil.core.plant import PlantState, Segment
+from hil.core.protocol import (
     CW_ENABLE_OPERATION,
     CW_SHUTDOWN,
     CW_SWITCH_ON,
@@ -340,8 +340,8 @@ def test_over_velocity_clamp_runs_at_the_limit_and_says_so():
 
 
 def test_a_simulated_joint_driven_into_its_limit_stops_the_run_with_a_named_fault(monkeypatch):
-    from hil import assemble, scenario
-    from hil.simrun import simulate
+    from hil.config import assemble, scenario
+    from hil.sim.run import simulate
 
     original = assemble.make_joint
 
@@ -397,9 +397,9 @@ def test_the_eds_imports_without_warnings_and_its_default_mapping_is_the_dbc(cap
 def test_every_value_of_the_eds_reads_back_as_the_joint_serves_it():
     """The canopen package reads every default, low and high limit of the EDS back as the joint's
     dictionary has it (negative ones too: the package itself writes them in a form no reader parses)."""
-    from hil import scenario
-    from hil.assemble import arm_codec
-    from hil.assemble import make_joint as make_scenario_joint
+    from hil.config import scenario
+    from hil.config.assemble import arm_codec
+    from hil.config.assemble import make_joint as make_scenario_joint
 
     s = scenario.load("paper-robot")
     joint = make_scenario_joint(s, 0, arm_codec(s), None, False, np.zeros(7))
@@ -414,8 +414,8 @@ def test_every_value_of_the_eds_reads_back_as_the_joint_serves_it():
 
 
 def test_the_shipped_eds_files_are_what_the_generator_writes(tmp_path):
-    from hil import scenario
-    from hil.eds import SHIPPED, SHIPPED_SCENARIO, write_eds
+    from hil.config import scenario
+    from hil.config.eds import SHIPPED, SHIPPED_SCENARIO, write_eds
 
     written = write_eds(scenario.load(SHIPPED_SCENARIO), tmp_path)
     assert [p.name for p in written] == [f"joint{i}.eds" for i in range(1, 8)]

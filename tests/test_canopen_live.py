@@ -15,7 +15,7 @@ import canopen
 import pytest
 from canopen.profiles.p402 import BaseNode402
 
-from hil.eds import SHIPPED
+from hil.config.eds import SHIPPED
 
 NID = 3
 HB_STATES = {0x00: "INITIALISING", 0x04: "STOPPED", 0x05: "OPERATIONAL", 0x7F: "PRE-OPERATIONAL"}

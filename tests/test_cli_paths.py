@@ -1,4 +1,4 @@
-"""Output paths are checked before any work starts (hil.outputs), and no output replaces an input:
+"""Output paths are checked before any work starts (hil.config.outputs), and no output replaces an input:
 each case is one `hil: error:` line naming the option and the path, exit code 2, nothing written."""
 
 import os
@@ -9,7 +9,7 @@ import pytest
 from click.testing import CliRunner
 
 from hil.cli import main
-from hil.outputs import OutputError, check_dir, check_file, check_socket
+from hil.config.outputs import OutputError, check_dir, check_file, check_socket
 
 
 @pytest.fixture(scope="module")

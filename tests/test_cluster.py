@@ -13,7 +13,7 @@ import pytest
 from click.testing import CliRunner
 
 from hil.cli import main
-from hil.seeds import confidence_interval
+from hil.sim.seeds import confidence_interval
 
 DASK = Path(sys.executable).with_name("dask")
 GRID = ["--task", "line", "--schemes", "B,E", "--rates", "100,300,600", "--duration", "0.5"]

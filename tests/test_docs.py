@@ -66,11 +66,11 @@ def _reference():
 
 
 def test_the_scenario_reference_lists_every_key_of_the_schema():
-    """Every field of hil.scenario's dataclasses, followed from Scenario, is a row of the reference."""
+    """Every field of hil.config.scenario's dataclasses, followed from Scenario, is a row of the reference."""
     import dataclasses
     import typing
 
-    from hil import scenario
+    from hil.config import scenario
 
     text = _reference().reference_markdown()
     pending = [scenario.Scenario]

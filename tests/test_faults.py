@@ -12,12 +12,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil import scenario
-from hil.faults import ERROR_FRAME_BITS, FaultError, FaultInjector, parse_rule
-from hil.mcaplog import read_log
-from hil.medium import Medium
-from hil.simrun import simulate
-from hil.timing import frame_bits
+from hil.config import scenario
+from hil.core.faults import ERROR_FRAME_BITS, FaultError, FaultInjector, parse_rule
+from hil.core.medium import Medium
+from hil.core.timing import frame_bits
+from hil.logs.mcaplog import read_log
+from hil.sim.run import simulate
 
 BITRATE = 500_000
 
@@ -308,7 +308,7 @@ def test_a_node_whose_frames_keep_failing_goes_bus_off_and_comes_back():
 
 
 def test_a_log_of_a_run_with_faults_says_so_in_its_report(tmp_path):
-    from hil.report import report
+    from hil.logs.report import report
 
     s = with_faults(scenario.load("paper-robot"), ["error:*:0.05"])
     simulate(s, "line", "E", 600.0, 0.3, log_path=tmp_path / "log.mcap")

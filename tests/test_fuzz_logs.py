@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 
 from hil.cli import main
 from hil.live.busserver import BusServer
-from hil.mcaplog import LogError
+from hil.logs.mcaplog import LogError
 
 FUZZ = dict(deadline=timedelta(seconds=20), derandomize=False, suppress_health_check=[HealthCheck.too_slow],
             database=None)
@@ -103,7 +103,7 @@ def test_fuzz_log_export(log_bytes):
 
 def test_fuzz_replay_reading(log_bytes):
     """What `hil replay` reads and schedules before it opens any bus."""
-    from hil.replay import plan
+    from hil.live.replay import plan
 
     @given(damage(len(log_bytes)))
     @settings(max_examples=40, **FUZZ)
@@ -176,8 +176,8 @@ odd_frame = st.builds(
 def test_fuzz_valid_logs_with_odd_content(tmp_path_factory):
     """Valid MCAP files whose metadata and frames are anything the format lets through: every reader
     ends with a result (odd parts named in warnings) or one error line."""
-    from hil.mcaplog import McapLog
-    from hil.replay import plan
+    from hil.live.replay import plan
+    from hil.logs.mcaplog import McapLog
 
     @given(st.dictionaries(st.sampled_from(METADATA_KEYS), odd_text), st.lists(odd_frame, max_size=30),
            st.lists(st.tuples(st.floats(allow_nan=True), st.integers(-5, 200), st.floats(allow_nan=True)), max_size=5))

@@ -7,8 +7,8 @@ import pytest
 from firmware_emu import cia402
 from firmware_emu.cia402 import DriveState
 from firmware_emu.joint import REASON_MALFORMED, REASON_OUT_OF_RANGE, REASON_WATCHDOG, JointConfig, JointNode
-from hil.plant import PlantState, Segment
-from hil.protocol import (
+from hil.core.plant import PlantState, Segment
+from hil.core.protocol import (
     CW_ENABLE_OPERATION,
     CW_SHUTDOWN,
     CW_SWITCH_ON,
@@ -204,7 +204,7 @@ def test_plant_history_gives_the_positions_each_segment_gave_at_its_time():
 
 def test_state_frames_saturate_where_their_signals_end():
     """A position or velocity beyond what the DBC signal holds is sent at its limit, not a crash."""
-    from hil.protocol import encodable_range
+    from hil.core.protocol import encodable_range
 
     position = CODEC._state[2].get_signal_by_name("PositionActual")
     assert encodable_range(position) == (-2147.48, 2147.48)
@@ -217,7 +217,7 @@ def test_state_frames_saturate_where_their_signals_end():
 def test_encodable_range_of_signals_without_declared_limits():
     from types import SimpleNamespace
 
-    from hil.protocol import encodable_range
+    from hil.core.protocol import encodable_range
 
     def sig(**kw):
         base = dict(is_float=False, length=8, is_signed=False, scale=0.5, offset=10.0, minimum=None, maximum=None)

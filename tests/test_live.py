@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from hil.live.busserver import BusServer
-from hil.live.up import _task_cpu_percent, late_start
+from hil.live.supervisor import _task_cpu_percent, late_start
 from hil.live.wire import socket_path
 
 
@@ -89,7 +89,7 @@ def test_frames_arrive_in_arbitration_order_with_bus_timestamps(server):
 def test_frames_sent_while_one_is_on_the_wire_are_read_when_it_ends(server):
     """The bus process does not wake for them (they carry their send time); they then go back to
     back in arbitration order, as if read as they came."""
-    from hil.timing import frame_bits
+    from hil.core.timing import frame_bits
 
     with can.Bus(interface="hil", channel="t") as tx, can.Bus(interface="hil", channel="t") as rx:
         time.sleep(0.05)
@@ -107,7 +107,7 @@ def test_frames_sent_while_one_is_on_the_wire_are_read_when_it_ends(server):
 
 @SLOW_BUS
 def test_back_to_back_frames_are_spaced_by_their_duration(server):
-    from hil.timing import frame_bits
+    from hil.core.timing import frame_bits
 
     with can.Bus(interface="hil", channel="t") as tx, can.Bus(interface="hil", channel="t") as rx:
         time.sleep(0.05)
@@ -408,7 +408,7 @@ def test_hil_up_runs_the_arm_as_processes_and_a_python_can_bus_can_listen(bus_di
     assert per_id["0x080"] == metrics["sync_frames"] or per_id["0x080"] >= metrics["sync_frames"]
     assert not socket_path("arm").exists()  # buses closed and cleaned up
     # the master's MCAP log has, in order and content, the frames this process captured from the bus
-    from hil.mcaplog import read_log
+    from hil.logs.mcaplog import read_log
 
     logged = [m for b, m in read_log(out / "log.mcap").frames if b == "arm"]
     lo, hi = logged[0].timestamp, logged[-1].timestamp
@@ -526,8 +526,8 @@ def test_ctrl_c_while_the_processes_set_up_stops_them_all(bus_dir, tmp_path):
 
 
 def test_ctrl_c_stops_everything_commands_zero_and_closes_the_log(bus_dir, tmp_path):
-    from hil.mcaplog import read_log
-    from hil.protocol import ArmCodec
+    from hil.core.protocol import ArmCodec
+    from hil.logs.mcaplog import read_log
 
     out = tmp_path / "run"
     proc = run_up(out, "--task", "line", "--scheme", "E", "--rate", "300", "--duration", "20")
@@ -572,7 +572,7 @@ def test_hil_up_with_a_bridge_that_cannot_be_opened_is_a_clear_error(bus_dir, tm
 
 
 def test_a_childs_last_error_is_its_error_line_not_a_later_warning(tmp_path):
-    from hil.live.up import Child
+    from hil.live.supervisor import Child
 
     log = tmp_path / "bus-arm.log"
     log.write_text("bus 'arm' ...\nhil: error: cannot open the bridge bus x:y: no\nSomeBus was not properly shut down\n")
@@ -583,8 +583,8 @@ def test_a_childs_last_error_is_its_error_line_not_a_later_warning(tmp_path):
 
 def test_a_received_frame_gets_its_bus_time_as_node_time():
     """Live, as in the simulator, a node sees a frame at its end-of-frame time, not when it was read."""
+    from hil.core.node import Node
     from hil.live.runner import NodeRunner
-    from hil.node import Node
 
     epoch = time.monotonic() - 10.0
     runner = NodeRunner(Node(), {}, epoch)
@@ -597,7 +597,7 @@ def test_a_received_frame_gets_its_bus_time_as_node_time():
 
 
 def _segments(seed, count):
-    from hil.plant import Segment
+    from hil.core.plant import Segment
 
     rng = np.random.default_rng(seed)
     t0 = np.cumsum(rng.uniform(1e-4, 3e-3, count)) - 0.1
@@ -609,10 +609,10 @@ def _segments(seed, count):
 def test_shared_plant_crosses_processes_and_the_recorder_keeps_every_segment():
     """Joints publish from another process (starting no resource tracker); the recorder's history
     gives the positions the simulator's plant store gives for the same segments."""
+    from hil.core.plant import PlantState
     from hil.live.shmplant import SharedPlant
     from hil.live.truth import TruthRecorder
-    from hil.metrics import sample_times
-    from hil.plant import PlantState
+    from hil.results.metrics import sample_times
 
     name = f"canarm-hil-test-{os.getpid()}"
     owner = SharedPlant(name, 7, create=True)
@@ -685,7 +685,7 @@ def test_cpu_of_a_process_first_seen_at_the_end_mark_counts_from_zero():
 def test_hil_up_hands_set_overrides_to_every_process(bus_dir, tmp_path):
     """`hil up --set joints.turnaround=0.002`: the joint processes answer 2 ms after a command's end
     (300 us without), the rate check uses it, and a bad value is refused before anything starts."""
-    from hil.mcaplog import read_log
+    from hil.logs.mcaplog import read_log
 
     def up(*args):
         return subprocess.run([sys.executable, "-m", "hil.cli", "up", "--duration", "1", "--task", "line",

@@ -9,7 +9,7 @@ import time
 import pytest
 
 from hil.live.logwriter import ProcessLog, _RecordReader
-from hil.mcaplog import LogError, McapLog, read_log
+from hil.logs.mcaplog import LogError, McapLog, read_log
 from tests.test_mcap import CODEC, frames, same
 
 META = {"task": "force", "scheme": "E"}

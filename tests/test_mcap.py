@@ -12,9 +12,9 @@ import pytest
 from click.testing import CliRunner
 
 from hil.cli import main
+from hil.core.protocol import ArmCodec
 from hil.live.busserver import BusServer
-from hil.mcaplog import LogError, McapCanReader, McapCanWriter, McapLog, read_log
-from hil.protocol import ArmCodec
+from hil.logs.mcaplog import LogError, McapCanReader, McapCanWriter, McapLog, read_log
 
 CODEC = ArmCodec(range(1, 8))
 
@@ -203,7 +203,7 @@ def test_fast_cdr_encoding_equals_the_libraries_encoder(tmp_path):
     from mcap.reader import make_reader
     from mcap_ros2.writer import Writer as Ros2Writer
 
-    from hil.mcaplog import EVENT_MSGDEF, EVENT_TYPE, FRAME_MSGDEF, FRAME_TYPE, STATE_MSGDEF, STATE_TYPE
+    from hil.logs.mcaplog import EVENT_MSGDEF, EVENT_TYPE, FRAME_MSGDEF, FRAME_TYPE, STATE_MSGDEF, STATE_TYPE
 
     cases = [("arm", can.Message(arbitration_id=0x203, data=b"\x0f\x00\x01\x02\x03\x04", is_extended_id=False)),
              ("sensor", can.Message(arbitration_id=0x1ABCDE, data=b"\xff" * 8, is_extended_id=True)),
@@ -293,7 +293,7 @@ def test_odd_metadata_is_a_named_warning(tmp_path, key, value):
     assert f"metadata {key}=" in report["warning"]
     result = CliRunner().invoke(main, ["log", "export", str(log), "--format", "csv", "--out", str(tmp_path / "x.csv")])
     assert result.exit_code == 0 and "Traceback" not in result.output, result.output
-    from hil.replay import plan
+    from hil.live.replay import plan
 
     p = plan(log)
     assert len(p.frames) == 40 and (key != "bitrate_arm" or "arm" not in p.bitrates)
@@ -355,7 +355,7 @@ def test_a_damaged_chunk_is_skipped_and_the_rest_is_read(tmp_path):
 
 def test_the_python_can_reader_streams(tmp_path, monkeypatch):
     """Frames are handed out as chunks are read (held back only to put them in log-time order)."""
-    import hil.mcaplog as mcaplog
+    import hil.logs.mcaplog as mcaplog
 
     path = tmp_path / "long.mcap"
     msgs = frames(3000)

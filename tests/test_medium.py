@@ -1,8 +1,8 @@
 import can
 import pytest
 
-from hil.medium import Medium
-from hil.timing import frame_bits
+from hil.core.medium import Medium
+from hil.core.timing import frame_bits
 
 
 def frame(ident, data=b"\x00"):

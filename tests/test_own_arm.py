@@ -13,12 +13,12 @@ import pytest
 from click.testing import CliRunner
 
 from dbc.generate import arm_dbc
-from hil import scenario
-from hil.assemble import check_scenario
+from hil.arm.kinematics import ArmModel, KinematicsError, default_tool_frame, read_urdf, wrap_angle
 from hil.cli import main
-from hil.kinematics import ArmModel, KinematicsError, default_tool_frame, read_urdf, wrap_angle
-from hil.scenario import ScenarioError
-from hil.simrun import simulate
+from hil.config import scenario
+from hil.config.assemble import check_scenario
+from hil.config.scenario import ScenarioError
+from hil.sim.run import simulate
 from master.control import ControlLaw, Gains
 from master.tasks import Task
 
@@ -271,14 +271,14 @@ def test_up_runs_a_six_joint_arm_with_six_joint_processes(own_arms, tmp_path, bu
 
 def _tight_limits(s, margin=0.005):
     """joints.position_limits of q_start +- margin: the line task drives some joint into one."""
-    from hil.assemble import arm_model, start_configuration
+    from hil.config.assemble import arm_model, start_configuration
 
     q0 = start_configuration(s, arm_model(s))
     return "[" + ", ".join(f"[{float(q) - margin!r}, {float(q) + margin!r}]" for q in q0) + "]"
 
 
 def test_a_joint_driven_into_its_limit_stops_faults_and_is_reported_in_simulation():
-    from hil.sweep import apply_overrides
+    from hil.sim.sweep import apply_overrides
 
     s = scenario.load("paper-sim")
     limits = scenario.tomllib.loads(f"v = {_tight_limits(s)}")["v"]

@@ -8,8 +8,8 @@ import can
 import pytest
 
 import hil.live.runner as runner_module
+from hil.core.node import Node
 from hil.live.runner import NodeRunner
-from hil.node import Node
 
 PERIOD = 0.001  # the node's timer
 LEAD = 150e-6

@@ -5,10 +5,10 @@ import sys
 import pytest
 from click.testing import CliRunner
 
-from hil import scenario
-from hil.assemble import check_scenario
 from hil.cli import main
-from hil.scenario import ScenarioError
+from hil.config import scenario
+from hil.config.assemble import check_scenario
+from hil.config.scenario import ScenarioError
 
 
 def shipped_text(name="paper-sim"):

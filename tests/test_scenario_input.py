@@ -10,11 +10,11 @@ from click.testing import CliRunner
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hil import scenario
-from hil.assemble import RateError, check_scenario
 from hil.cli import main
-from hil.scenario import ScenarioError, tomllib
-from hil.simrun import simulate
+from hil.config import scenario
+from hil.config.assemble import RateError, check_scenario
+from hil.config.scenario import ScenarioError, tomllib
+from hil.sim.run import simulate
 
 ROOT = Path(__file__).parents[1]
 SHIPPED = scenario.resolve("paper-sim").read_text()
@@ -99,7 +99,7 @@ def test_cli_gives_one_line_and_exit_2(tmp_path):
 
 
 def test_tomllib_is_imported_only_where_python_3_10_has_tomli():
-    """pyproject promises Python 3.10, which has no tomllib: one guarded import, in hil/scenario.py."""
+    """pyproject promises Python 3.10, which has no tomllib: one guarded import, in hil/config/scenario.py."""
     for path in [*ROOT.glob("hil/**/*.py"), *ROOT.glob("master/*.py"), *ROOT.glob("firmware_emu/*.py")]:
         tree = ast.parse(path.read_text())
         for node in ast.walk(tree):

@@ -1,12 +1,12 @@
 import numpy as np
 import pytest
 
-from hil import scenario
-from hil.assemble import RateError, build_nodes, bus_capacity
-from hil.medium import Medium
-from hil.protocol import ArmCodec
-from hil.sim import Simulation
-from hil.simrun import STARTUP, simulate
+from hil.config import scenario
+from hil.config.assemble import RateError, build_nodes, bus_capacity
+from hil.core.medium import Medium
+from hil.core.protocol import ArmCodec
+from hil.sim.engine import Simulation
+from hil.sim.run import STARTUP, simulate
 from master.schedulers import SCHEMES
 from master.tasks import TASKS
 
@@ -87,7 +87,7 @@ def test_a_free_motion_task_gives_the_same_result_without_the_sensor():
 
 
 def test_a_singular_jacobian_stops_the_arm_with_a_fault_not_a_crash(monkeypatch):
-    from hil.kinematics import ArmModel
+    from hil.arm.kinematics import ArmModel
 
     real = ArmModel.jacobian
     calls = {"n": 0}

@@ -28,10 +28,10 @@ from pathlib import Path
 import can
 import pytest
 
+from hil.core.node import Node
 from hil.live.busopen import ECHO_WINDOW, Loopbacks, marks_own_frames
 from hil.live.busserver import BusServer, socketcan_status
 from hil.live.runner import NodeRunner
-from hil.node import Node
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -311,7 +311,7 @@ def test_seven_joints_and_the_master_directly_on_vcan0_complete_a_run(tmp_path):
     (python-can marks their frames not is_rx); the master's log has every frame candump saw while it
     ran, its own once (from their echoes), and only the others' frames were its input."""
     _socketcan_or_skip()
-    from hil.mcaplog import read_log
+    from hil.logs.mcaplog import read_log
 
     dump = Candump()
     epoch = str(time.monotonic() + 1.0)
@@ -350,7 +350,7 @@ def test_hil_up_bridged_onto_vcan0_shows_candump_the_frames_of_the_log(tmp_path)
     """`hil up --bridge socketcan:vcan0`: what candump captured on vcan0 is the arm bus's frames
     of the master's log, in order; nothing mirrored out came back in."""
     _socketcan_or_skip()
-    from hil.mcaplog import read_log
+    from hil.logs.mcaplog import read_log
 
     dump = Candump()
     out = tmp_path / "run"

@@ -16,7 +16,7 @@ import can
 import numpy as np
 import pytest
 
-from hil.live.up import BusClaimed, claim_buses, die_with_parent, lost_heartbeats, process_alive
+from hil.live.supervisor import BusClaimed, claim_buses, die_with_parent, lost_heartbeats, process_alive
 from hil.live.wire import socket_path
 
 HIL = [sys.executable, "-m", "hil.cli"]
@@ -79,7 +79,7 @@ def test_a_child_whose_parent_is_gone_before_it_asks_ends_at_once():
 
 
 def test_a_child_gets_sigterm_when_its_parent_is_killed():
-    code = ("import os, subprocess, sys\nfrom hil.live.up import die_with_parent\n"
+    code = ("import os, subprocess, sys\nfrom hil.live.supervisor import die_with_parent\n"
             "p = subprocess.Popen(['sleep', '30'], preexec_fn=die_with_parent(os.getpid()))\n"
             "print(p.pid, flush=True)\nsys.stdin.read()\n")
     parent = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
@@ -181,15 +181,15 @@ def test_sigkill_of_the_arm_bus_is_a_named_fault_and_keeps_what_was_recorded(bus
     assert list(master["lost_buses"]) == ["arm"]
     choices = (out / "choices.csv").read_text().splitlines()
     assert choices[0] == "t,joint,command" and len(choices) > 100  # what the master decided, kept
-    from hil.mcaplog import read_log
+    from hil.logs.mcaplog import read_log
 
     assert len(read_log(out / "log.mcap").frames) > 100
 
 
 def test_a_node_runner_turns_a_lost_bus_into_a_named_fault(bus_dir):
+    from hil.core.node import Node
     from hil.live.busserver import BusServer
     from hil.live.runner import NodeRunner
-    from hil.node import Node
 
     class Ticker(Node):  # sends a frame every millisecond
         def __init__(self):
@@ -248,7 +248,7 @@ def test_a_node_runner_turns_a_lost_bus_into_a_named_fault(bus_dir):
 # -- a child that dies ------------------------------------------------------------------------------
 
 def test_a_dead_child_is_named_from_its_exit():
-    from hil.live.up import Child
+    from hil.live.supervisor import Child
 
     class Log:
         def read_text(self, errors=None):
@@ -279,9 +279,9 @@ def test_contradictory_arguments_are_refused(bus_dir, args, message):
 # -- what the faults did --------------------------------------------------------------------------
 
 def test_every_joint_silent_after_a_bus_stall_is_named():
-    from hil import scenario
     from hil.cli import with_arm_faults
-    from hil.simrun import simulate
+    from hil.config import scenario
+    from hil.sim.run import simulate
 
     s = with_arm_faults(scenario.load("paper-sim"), ["drop:0x701-0x707:1@1-1.6"])  # a stall of the heartbeats
     result = simulate(s, "line", "E", 130.0, 3.0)
@@ -289,8 +289,8 @@ def test_every_joint_silent_after_a_bus_stall_is_named():
 
 
 def test_bus_offs_and_lost_heartbeats_are_in_the_metrics(tmp_path):
-    from hil import scenario
-    from hil.live.up import Supervisor, _metrics
+    from hil.config import scenario
+    from hil.live.supervisor import Supervisor, _metrics
 
     faults = {"rules": ["drop:0x703:1"], "error_frames": 500, "bus_off": 168, "dropped": 12,
               "dropped_per_id": {"0x183": 2, "0x703": 10}, "lost_bus_off_per_id": {"0x203": 7, "0x705": 10}}
@@ -375,14 +375,14 @@ def test_the_master_stream_writes_every_choice_and_keeps_none(tmp_path):
 @pytest.mark.parametrize("task", ["line", "force"])
 def test_the_truth_evaluated_as_the_run_goes_is_the_truth_evaluated_after_it(task):
     """The streaming recorder (segments dropped once no sample needs them) gives the RMSDs that the
-    whole history gives, evaluated after the run (hil.metrics.rmsd), on segments published out of
+    whole history gives, evaluated after the run (hil.results.metrics.rmsd), on segments published out of
     order by microseconds as live joints do."""
-    from hil import scenario
-    from hil.assemble import arm_model, make_task, start_configuration, surface
+    from hil.config import scenario
+    from hil.config.assemble import arm_model, make_task, start_configuration, surface
+    from hil.core.plant import Segment
     from hil.live.shmplant import SharedPlant
     from hil.live.truth import TruthAccumulator, TruthRecorder
-    from hil.metrics import rmsd, sample_times, truth_series
-    from hil.plant import Segment
+    from hil.results.metrics import rmsd, sample_times, truth_series
 
     s = scenario.load("paper-robot")
     arm, t = arm_model(s), make_task(s, task)
@@ -414,7 +414,7 @@ def test_the_truth_evaluated_as_the_run_goes_is_the_truth_evaluated_after_it(tas
         streaming.stop()
         streaming.finish(2.0)
         times = sample_times(2.0, 0.001)
-        from hil.plant import positions_from_history
+        from hil.core.plant import positions_from_history
 
         q = positions_from_history([np.array(h) for h in history], times)
         expected = rmsd(t, truth_series(arm, t, surface(s), times, q), settle=0.5)

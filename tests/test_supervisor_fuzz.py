@@ -40,7 +40,7 @@ def key(msg: can.Message):
 
 
 def test_random_frames_on_the_live_arm_bus_are_survived_and_logged(bus_dir, tmp_path):
-    from hil.mcaplog import read_log
+    from hil.logs.mcaplog import read_log
 
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "up", "--out", str(out), "--priority", "none",

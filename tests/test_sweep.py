@@ -4,7 +4,7 @@ import pytest
 from click.testing import CliRunner
 
 from hil.cli import main
-from hil.sweep import min_stable_rate, thresholds, write_results, write_thresholds
+from hil.sim.sweep import min_stable_rate, thresholds, write_results, write_thresholds
 
 
 def rows(stable_by_rate, task="force", scheme="E"):
@@ -75,8 +75,8 @@ def test_paper_on_a_tiny_grid_writes_every_output(tmp_path):
 def test_paper_with_seeds_has_intervals_and_error_bars(tmp_path):
     from click.testing import CliRunner
 
-    from hil import scenario
     from hil.cli import main
+    from hil.config import scenario
 
     noisy = tmp_path / "noisy.toml"
     noisy.write_text(scenario.resolve("paper-sim").read_text().replace("noise = 0.0", "noise = 0.5", 1)

@@ -3,7 +3,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil.timing import count_stuff_bits, crc15, frame_bits, frame_bits_unstuffed, frame_duration, max_frame_bits
+from hil.core.timing import count_stuff_bits, crc15, frame_bits, frame_bits_unstuffed, frame_duration, max_frame_bits
 
 
 def augmented_crc15(bits):

@@ -19,7 +19,7 @@ import can
 import pytest
 
 import hil.live.busopen as busopen
-from hil.mcaplog import read_log
+from hil.logs.mcaplog import read_log
 
 GROUP = "239.74.163.2"  # an administratively scoped IPv4 group, routed to lo in the namespace
 NETNS_SETUP = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo"

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from firmware_emu.world import Surface
-from hil.metrics import is_stable, rmsd
+from hil.results.metrics import is_stable, rmsd
 from master.tasks import Task
 
 

@@ -1,16 +1,16 @@
-"""The scenario reference, generated from ``hil.scenario``'s dataclasses while the site is built.
+"""The scenario reference, generated from ``hil.config.scenario``'s dataclasses while the site is built.
 
 ``{scenario-reference}`` in a page becomes one table per scenario table: every key, its type, its
 default (or "required"), unit, meaning, range and the checks made when a scenario is loaded. Everything is
 read from the code at build time, so the page cannot go stale:
 
 - keys, types and defaults from ``dataclasses.fields`` and ``typing.get_type_hints``, starting at
-  ``hil.scenario.Scenario`` and following every field whose type is a dataclass;
+  ``hil.config.scenario.Scenario`` and following every field whose type is a dataclass;
 - meanings from a field's ``metadata`` (``doc``, ``help`` or ``meaning``), else from the comment at
   the end of the field's line or on the lines just above it, else from the comment at the end of
-  the key's line in a shipped scenario file (``hil/scenarios/*.toml``);
+  the key's line in a shipped scenario file (``hil/config/scenarios/*.toml``);
 - ranges and choices from a field's ``metadata`` (``min``, ``max``, ``min_open``, ``max_open``,
-  ``choices``, as ``hil.scenario.value`` declares them), or from a module-level table of ranges (a
+  ``choices``, as ``hil.config.scenario.value`` declares them), or from a module-level table of ranges (a
   dict named ``*RANGE*``, ``*LIMIT*`` or ``*BOUND*`` keyed by ``section.key``); and the cross-field
   checks from the ``need(condition, "key", "what")`` calls in ``validate()``;
 - the TOML name of a section from the module's ``FILE_KEYS`` (``arm_bus`` is ``[bus.arm]``).
@@ -33,7 +33,7 @@ import typing
 from docutils import nodes
 from sphinx.util.docutils import SphinxDirective
 
-MODULE = "hil.scenario"
+MODULE = "hil.config.scenario"
 ROOT = "Scenario"
 SKIP = {"path"}  # set by the loader, not a key of the file
 
@@ -62,7 +62,7 @@ def type_name(hint) -> str:
     if isinstance(hint, type) and typing.get_origin(hint) is None:
         return hint.__name__
     text = str(hint)
-    for prefix in ("typing.", "pathlib.", "hil.scenario."):
+    for prefix in ("typing.", "pathlib.", "hil.config.scenario."):
         text = text.replace(prefix, "")
     return text
 
@@ -241,7 +241,7 @@ def number(x) -> str:
 
 def metadata_range(meta) -> str:
     """The range and choices a field's metadata declares (``min``, ``max``, ``min_open``, ``max_open``,
-    ``choices``, as ``hil.scenario.value`` writes them)."""
+    ``choices``, as ``hil.config.scenario.value`` writes them)."""
     parts = []
     choices = meta.get("choices") or ()
     if choices:
@@ -340,7 +340,7 @@ def reference_markdown(module_name: str = MODULE, root_name: str = ROOT) -> str:
             kinds[key] = kind
             queue.append((key, table_cls, what))
     if not any_range:
-        out.insert(0, "Ranges are checked when a scenario is loaded (`hil.scenario.validate`); the "
+        out.insert(0, "Ranges are checked when a scenario is loaded (`hil.config.scenario.validate`); the "
                       "checks could not be read from the code, so only types and defaults are listed.\n")
     return "\n".join(out)
 
@@ -356,7 +356,7 @@ class ScenarioReference(SphinxDirective):
     def parse_text(self, text: str):
         from docutils.statemachine import StringList
 
-        return StringList(text.splitlines(), source="hil.scenario")
+        return StringList(text.splitlines(), source="hil.config.scenario")
 
 
 def setup(app):

@@ -25,7 +25,9 @@ from pathlib import Path
 
 import can
 
-from hil.faults import FaultInjector, bus_faults
+from hil.core.faults import FaultInjector, bus_faults
+from hil.core.medium import Medium, hex_counts
+from hil.core.timing import max_frame_bits
 from hil.live.busopen import Loopbacks
 from hil.live.histogram import Histogram
 from hil.live.realtime import WakeAdvance, freeze_heap, raise_priority, tighten_timer_slack
@@ -47,8 +49,6 @@ from hil.live.wire import (
     unpack,
     unpack_control,
 )
-from hil.medium import Medium, hex_counts
-from hil.timing import max_frame_bits
 
 
 def open_bridge(spec: str, bitrate: float):
@@ -106,7 +106,7 @@ class BusServer:
         self.window = window  # (start, end) on CLOCK_MONOTONIC: bus load and frames counted inside it
         self.window_busy = 0.0
         self.window_frames = 0
-        self.medium = Medium(channel, bitrate, faults)  # faults: injected by the medium (hil.faults)
+        self.medium = Medium(channel, bitrate, faults)  # faults: injected by the medium (hil.core.faults)
         self.arrival_window = max(ARRIVAL_WINDOW, 2 * max_frame_bits(8, is_extended=True) / bitrate)
         self.wake_advance = WakeAdvance()  # the timer for a frame's end is set this much before it
         self.end_wait = 0.0  # s spent on the CPU waiting for frames' ends after an early wake-up
@@ -380,7 +380,7 @@ def run_bus(channel: str, bitrate: float, duration: float | None = None, stats_p
 
     `bridge` is "INTERFACE:CHANNEL" of a python-can bus to mirror, e.g. "socketcan:vcan0". With
     `start` (hil up's start signal), the statistics window is the task's, once it is sent. `faults`:
-    rules to inject (hil.faults), their draws seeded by `seed` and the channel; their time windows
+    rules to inject (hil.core.faults), their draws seeded by `seed` and the channel; their time windows
     count from task time 0 (with `start`, once it is sent) or else from now."""
     # a bad rule fails here, before anything opens
     injector = bus_faults(list(faults), seed, channel, None if start is not None else time.monotonic())

@@ -43,11 +43,11 @@ from hil.live.wire import (
     unpack,
     unpack_control,
 )
-from hil.rotation import allow_mcap_rotation
+from hil.logs.rotation import allow_mcap_rotation
 
 GREETING_TIMEOUT = 5.0  # s to wait for a bus to take a new client in and say its bitrate
 
-allow_mcap_rotation()  # python -m can.logger -i hil -s N -f x.mcap (hil.rotation)
+allow_mcap_rotation()  # python -m can.logger -i hil -s N -f x.mcap (hil.logs.rotation)
 
 
 class EmulatedBus(can.BusABC):

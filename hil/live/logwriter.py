@@ -159,7 +159,7 @@ def _child(read_fd: int, status_fd: int, path: Path, metadata: dict, databases: 
         os.nice(10)  # below the master and the emulated hardware; it only has to keep up on average
     except OSError:
         pass
-    from hil.mcaplog import McapLog
+    from hil.logs.mcaplog import McapLog
 
     try:
         log = McapLog(path, metadata, databases, flush_interval=flush_interval)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import can
 
-from hil.assemble import (
+from hil.config.assemble import (
     arm_codec,
     arm_model,
     make_joint,
@@ -27,15 +27,15 @@ from hil.assemble import (
     sensor_codec,
     start_configuration,
 )
+from hil.config.scenario import Scenario
+from hil.core.plant import PlantState
 from hil.live.busopen import OpenedBus, open_bus
 from hil.live.logwriter import ProcessLog
 from hil.live.realtime import WakeAdvance, raise_priority, tighten_timer_slack
 from hil.live.runner import NodeRunner
 from hil.live.shmplant import SharedPlant
 from hil.live.startgate import StartSignal, task_epoch
-from hil.plant import PlantState
-from hil.recording import run_metadata
-from hil.scenario import Scenario
+from hil.logs.recording import run_metadata
 from master.node import RunSummary
 
 # The master in its run phase reads its frames in one batch this long before each slot, and again at
@@ -139,7 +139,7 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
     tighten_timer_slack()
     task = make_task(s, task_name)
     codec = arm_codec(s)
-    from hil.assemble import check_rate
+    from hil.config.assemble import check_rate
 
     check_rate(s, codec, rate)
     scodec = sensor_codec(s)
@@ -248,7 +248,7 @@ def write_master_outputs(master, runner: NodeRunner, stream: MasterStream, out: 
 class MasterStream:
     """Moves the master's decisions out of its memory as the run goes, so that a run of any length
     takes the same memory: each new choice (and measured force) goes to the log (as
-    hil.recording.MasterStateWriter writes them), to choices.csv (forces.csv) appended as it comes,
+    hil.logs.recording.MasterStateWriter writes them), to choices.csv (forces.csv) appended as it comes,
     and into the counts of the run's summary (`MasterLog.summary`'s), then leaves the master's
     lists. Events go to the log likewise; master.json keeps the first and the last EVENTS_KEPT of
     them (a stalled machine makes one "skipped N slot(s)" event after another: 30 000 in 10

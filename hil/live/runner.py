@@ -32,10 +32,10 @@ from dataclasses import dataclass, field
 
 import can
 
+from hil.core.node import Node
 from hil.live.busopen import ECHO_WINDOW, LOOPBACK_WINDOW, Loopbacks, marks_own_frames
 from hil.live.histogram import Histogram
 from hil.live.realtime import WakeAdvance, freeze_heap
-from hil.node import Node
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""The plant-state store in shared memory: the live counterpart of hil.plant.PlantState.
+"""The plant-state store in shared memory: the live counterpart of hil.core.plant.PlantState.
 
 Each joint process appends its joint's motion segments (t0, q0, v0, target, accel) to its own ring
 in the block whenever they change. The sensor process reads every joint's latest segment; `hil up`'s
@@ -18,7 +18,7 @@ from multiprocessing import resource_tracker, shared_memory
 
 import numpy as np
 
-from hil.plant import Segment, motion_at
+from hil.core.plant import Segment, motion_at
 
 RING = 4096  # segments per joint: a joint changes at most once per command it gets (1200/s at most)
 COLS = 5  # t0, q0, v0, target, accel

@@ -3,7 +3,7 @@
 The joints' motion is exact piecewise segments, so the recorder needs every segment, not samples:
 a thread copies the new ones from each joint's ring every `interval` s (20 wake-ups a second
 instead of the thousand a 1 kHz sampler needs), and the true positions at the sample times are
-evaluated from them as the simulator does (`hil.plant.positions_from_history`).
+evaluated from them as the simulator does (`hil.core.plant.positions_from_history`).
 
 Given `on_samples` (what `hil up` does), the recorder evaluates the truth as the run goes and keeps
 only the segments it still needs: the sample times older than `margin` s (a joint may publish a
@@ -21,9 +21,9 @@ import threading
 
 import numpy as np
 
+from hil.core.plant import positions_from_history, segment_positions
 from hil.live.shmplant import HistoryLost, SharedPlant
-from hil.metrics import rmsd, truth_series
-from hil.plant import positions_from_history, segment_positions
+from hil.results.metrics import rmsd, truth_series
 
 
 class TruthRecorder:
@@ -66,7 +66,7 @@ class TruthRecorder:
                     self._evaluate_safely(final)
 
     def finish(self, end: float) -> None:
-        """After `stop()`: hand over the samples up to `end` (the grid `hil.metrics.sample_times(end)`)."""
+        """After `stop()`: hand over the samples up to `end` (the grid `hil.results.metrics.sample_times(end)`)."""
         if self.on_samples is not None and self.error is None:
             self._evaluate_safely(end)
 
@@ -122,9 +122,9 @@ class TruthRecorder:
 
 
 class TruthAccumulator:
-    """The RMSDs of `hil.metrics.rmsd` from the truth handed over in parts (`add(times, positions)`),
+    """The RMSDs of `hil.results.metrics.rmsd` from the truth handed over in parts (`add(times, positions)`),
     without keeping the series, so that a run of any length takes the same memory: each part's
-    RMSDs (hil.metrics.rmsd itself) are kept as sums of squares weighted by their samples, each over
+    RMSDs (hil.results.metrics.rmsd itself) are kept as sums of squares weighted by their samples, each over
     all the part's samples except `rmsd_settled`, over those at or after `settle`."""
 
     def __init__(self, arm, task, world, settle: float = 0.0) -> None:
@@ -148,7 +148,7 @@ class TruthAccumulator:
                 total[1] += weight
 
     def rmsd(self) -> dict:
-        """What `hil.metrics.rmsd(task, series, settle)` gives for the whole series."""
+        """What `hil.results.metrics.rmsd(task, series, settle)` gives for the whole series."""
         if not self.n:  # no truth: what the empty series gives
             empty = truth_series(self.arm, self.task, self.world, np.zeros(0), np.zeros((0, self.arm.n)))
             return rmsd(self.task, empty, self.settle)

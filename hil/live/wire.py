@@ -70,7 +70,7 @@ def matches(filters, ident: int, extended: bool) -> bool:
 
 def socket_dir() -> Path:
     """Directory of the bus sockets: $CANARM_HIL_DIR, else a per-user directory under the temp dir."""
-    from hil.outputs import OutputError
+    from hil.config.outputs import OutputError
 
     env = os.environ.get("CANARM_HIL_DIR")
     path = Path(env) if env else Path(tempfile.gettempdir()) / f"canarm-hil-{os.getuid()}"

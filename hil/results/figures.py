@@ -24,7 +24,7 @@ def save(fig, path: Path, dpi: int = 120) -> None:
 
 def rmsd_vs_rate(rows: list[dict], task: str, path: Path, threshold: float | None = None,
                  points: list[dict] | None = None) -> None:
-    """RMSD against rate per scheme; with `points` (hil.seeds.point_summary) the seeds' mean with its
+    """RMSD against rate per scheme; with `points` (hil.sim.seeds.point_summary) the seeds' mean with its
     95% confidence interval as error bars."""
     fig, ax = plt.subplots(figsize=(6, 4))
     unit = "N" if task == "force" else "m"

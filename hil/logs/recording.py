@@ -10,8 +10,8 @@ import json
 from collections.abc import Callable
 from importlib import metadata as importlib_metadata
 
-from hil.mcaplog import McapLog
-from hil.scenario import Scenario
+from hil.config.scenario import Scenario
+from hil.logs.mcaplog import McapLog
 
 
 def software_version() -> str:

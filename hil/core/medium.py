@@ -6,10 +6,10 @@ then, for equal base identifiers, standard before extended); frames of equal pri
 submission order. A frame is delivered to every other node at its end-of-frame time, which is also
 its timestamp. Statistics: frames and bits per identifier, busy time, queueing delay.
 
-With a `hil.faults.FaultInjector`, frames can be hit by errors (the failed attempt holds the bus up to
+With a `hil.core.faults.FaultInjector`, frames can be hit by errors (the failed attempt holds the bus up to
 the error and for the error frame; the frame is retransmitted at the next arbitration) or dropped
 before they reach the wire, and a node whose transmissions keep failing goes bus-off for a while
-(`hil.faults.ErrorCounters`). Without one the medium draws nothing.
+(`hil.core.faults.ErrorCounters`). Without one the medium draws nothing.
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 
 import can
 
-from hil.faults import ErrorCounters, FaultInjector
-from hil.timing import frame_bits
+from hil.core.faults import ErrorCounters, FaultInjector
+from hil.core.timing import frame_bits
 
 
 def priority(frame: can.Message) -> int:

@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from firmware_emu.world import Surface
-from hil.kinematics import ArmModel, wrap_angle
+from hil.arm.kinematics import ArmModel, wrap_angle
 from master.tasks import Task
 
 

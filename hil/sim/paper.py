@@ -8,11 +8,11 @@ from pathlib import Path
 
 import numpy as np
 
-from hil import figures
-from hil import scenario as scenarios
-from hil.assemble import surface
-from hil.seeds import write_grid
-from hil.sweep import RunSpec, run_grid
+from hil.config import scenario as scenarios
+from hil.config.assemble import surface
+from hil.results import figures
+from hil.sim.seeds import write_grid
+from hil.sim.sweep import RunSpec, run_grid
 from master.schedulers import PAPER_SCHEMES
 from master.tasks import TASKS
 
@@ -28,7 +28,7 @@ def _public(row: dict) -> dict:
 
 def reproduce(scenario_name: str, out: Path, rates=None, duration: float | None = None, jobs: int | None = None,
               schemes=None, progress=None, cluster=None, seeds: int | None = None) -> dict:
-    """The whole study; with `seeds`, every point runs with seeds seed..seed+N-1 (hil.seeds): the
+    """The whole study; with `seeds`, every point runs with seeds seed..seed+N-1 (hil.sim.seeds): the
     CSV files get a seed column, summary.csv the points' confidence intervals, thresholds.csv their
     spread, Figs. 2-4 error bars; Figs. 5-7 and summary.json's choices stay those of the first seed."""
     s = scenarios.load(scenario_name)

@@ -10,11 +10,11 @@ import numpy as np
 from firmware_emu.joint import JointConfig, JointNode
 from firmware_emu.sensor import SensorConfig, SensorNode
 from firmware_emu.world import Surface
-from hil.kinematics import ArmModel, KinematicsError
-from hil.plant import PlantState
-from hil.protocol import ArmCodec, ArmMapping, ProtocolError, SensorCodec
-from hil.scenario import Scenario, ScenarioError
-from hil.timing import max_frame_bits
+from hil.arm.kinematics import ArmModel, KinematicsError
+from hil.config.scenario import Scenario, ScenarioError
+from hil.core.plant import PlantState
+from hil.core.protocol import ArmCodec, ArmMapping, ProtocolError, SensorCodec
+from hil.core.timing import max_frame_bits
 from master.control import ControlLaw, Gains
 from master.estimator import FrameEstimator, IdealEstimator
 from master.node import MasterConfig, MasterNode

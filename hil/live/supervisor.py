@@ -31,14 +31,14 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hil.assemble import arm_codec, arm_model, check_rate, make_task, surface
+from hil.config.assemble import arm_codec, arm_model, check_rate, make_task, surface
+from hil.config.scenario import Scenario
 from hil.live.realtime import master_cpu_split, pin
 from hil.live.shmplant import SharedPlant
 from hil.live.startgate import StartGate, wait_all_ready
 from hil.live.truth import TruthAccumulator, TruthRecorder
 from hil.live.wire import bus_running, socket_path
-from hil.metrics import is_stable
-from hil.scenario import Scenario
+from hil.results.metrics import is_stable
 from master.schedulers import make_scheduler
 
 HIL = [sys.executable, "-m", "hil.cli"]
@@ -571,7 +571,7 @@ def _task_cpu_percent(marks) -> dict[str, float | None] | None:
 
 
 def _metrics(s, task, scheme, rate, duration, out, truth: dict, samples: int, sup, cpu_marks=()) -> dict:
-    """`truth`: the RMSDs (hil.metrics.rmsd's, or TruthAccumulator's) over `samples` sample times."""
+    """`truth`: the RMSDs (hil.results.metrics.rmsd's, or TruthAccumulator's) over `samples` sample times."""
     def load(name):
         path = out / name
         return json.loads(path.read_text()) if path.exists() else {}

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from dbc.generate import arm_dbc, velocity_range
-from hil.kinematics import (
+from hil.arm.kinematics import (
     SPACES,
     ArmModel,
     KinematicsError,
@@ -270,9 +270,9 @@ class InitResult:
 def init(urdf: Path, out: Path, tool: str | None = None, locked: dict | None = None, bitrate: int = 1_000_000,
          space: str | None = None, joints: tuple[str, ...] = (), force: bool = False) -> InitResult:
     """Write OUT (the scenario) and OUT's stem + .dbc beside it; see the module's doc."""
-    from hil.assemble import bus_capacity, check_scenario
-    from hil.protocol import ArmCodec, load_dbc
-    from hil.scenario import load
+    from hil.config.assemble import bus_capacity, check_scenario
+    from hil.config.scenario import load
+    from hil.core.protocol import ArmCodec, load_dbc
 
     locked = dict(locked or {})
     if out.suffix != ".toml":

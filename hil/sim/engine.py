@@ -13,8 +13,8 @@ from collections.abc import Callable
 
 import can
 
-from hil.medium import Medium
-from hil.node import Node
+from hil.core.medium import Medium
+from hil.core.node import Node
 
 
 class Simulation:

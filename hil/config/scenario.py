@@ -1,6 +1,6 @@
 """Scenarios: every parameter of a run, in one TOML file.
 
-A scenario is named (``paper-sim``: a file shipped in ``hil/scenarios/``) or given as a path. Every
+A scenario is named (``paper-sim``: a file shipped in ``hil/config/scenarios/``) or given as a path. Every
 table and key is checked against the dataclasses below: an unknown key, a missing required key or
 a value of the wrong type is a `ScenarioError` naming the file and the key.
 """
@@ -19,10 +19,11 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from hil.faults import FaultError, parse_rule
+import hil.arm.models
+from hil.core.faults import FaultError, parse_rule
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
-MODEL_DIR = Path(__file__).parent / "models"
+MODEL_DIR = Path(hil.arm.models.__file__).parent  # the shipped URDF arms
 
 
 class ScenarioError(ValueError):
@@ -83,7 +84,7 @@ class JointsSection:
 @dataclass(frozen=True)
 class BusSection:
     bitrate: int = value(doc="bit rate of the bus", unit="bit/s", min=1_000, max=1_000_000)
-    faults: list[str] = value(factory=list, doc='injected faults, "KIND:IDS:PROBABILITY[@START-END]" (hil/faults.py)')
+    faults: list[str] = value(factory=list, doc='injected faults, "KIND:IDS:PROBABILITY[@START-END]" (hil/core/faults.py)')
 
 
 @dataclass(frozen=True)
@@ -171,7 +172,7 @@ class Scenario:
     master: MasterSection = value(MasterSection(), doc="the master's control law and protocol")
     world: WorldSection = value(WorldSection(), doc="the contact surface")
     stability: StabilitySection = value(StabilitySection(), doc="when a run counts as stable")
-    protocol: dict = value(factory=dict, doc="role -> DBC message/signal names (hil/protocol.py ArmMapping)")
+    protocol: dict = value(factory=dict, doc="role -> DBC message/signal names (hil/core/protocol.py ArmMapping)")
     sample_period: float = value(0.001, doc="period of the truth samples for the metrics", unit="s",
                                  min=1e-5, max=1.0)
     path: Path | None = None
@@ -316,7 +317,7 @@ MAX_SAMPLES = 20_000_000  # truth samples of one run (n floats each): about 1 Gi
 def validate(s: Scenario, file: Path) -> None:
     """Range and cross-field checks of a loaded (or overridden) scenario; ScenarioError on the first.
     What needs the URDF or the DBC (the number of joints, frames, limits, signal ranges) is checked
-    when the arm is built (hil.assemble.check_scenario)."""
+    when the arm is built (hil.config.assemble.check_scenario)."""
     def need(cond: bool, key: str, what: str) -> None:
         if not cond:
             raise ScenarioError(f"{file}: {key}: {what}")

@@ -43,7 +43,7 @@ from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 from mcap_ros2.decoder import DecoderFactory
 
-from hil.rotation import allow_mcap_rotation
+from hil.logs.rotation import allow_mcap_rotation
 
 FRAME_TYPE = "can_msgs/msg/Frame"
 _TIME_MSGDEF = "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n"

@@ -2,7 +2,7 @@
 
 `min_stable_rate`: the lowest rate of the grid from which a scheme is stable at that rate and at
 every higher rate of the grid; None when it is not stable at the highest rate. "Stable" is the
-scenario's rule (`[stability]`, see hil/simrun.py).
+scenario's rule (`[stability]`, see hil/sim/run.py).
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
-from hil import scenario as scenarios
-from hil.assemble import arm_codec, check_rate
+from hil.config import scenario as scenarios
+from hil.config.assemble import arm_codec, check_rate
 
 RESULT_HEADER = ["task", "scheme", "rate", "rmsd", "unit", "stable", "bus_load"]
 THRESHOLD_HEADER = ["task", "scheme", "min_stable_rate"]
@@ -56,7 +56,7 @@ def apply_overrides(s, overrides):
 
 
 def run_one(spec: RunSpec) -> dict:
-    from hil.simrun import simulate
+    from hil.sim.run import simulate
 
     s = apply_overrides(scenarios.load(spec.scenario), spec.overrides)
     result = simulate(s, spec.task, spec.scheme, spec.rate, spec.duration, seed=spec.seed)
@@ -76,9 +76,9 @@ def default_jobs() -> int:
 def run_grid(specs: list[RunSpec], jobs: int | None = None,
              progress: Callable[[int, int], None] | None = None, cluster=None) -> list[dict]:
     """Run every spec, on this machine's cores or on a Dask cluster (`cluster`: a client of
-    hil.cluster.connect); results come back in the order of `specs` whatever the finishing order."""
+    hil.sim.cluster.connect); results come back in the order of `specs` whatever the finishing order."""
     if cluster is not None:
-        from hil.cluster import run_on_cluster
+        from hil.sim.cluster import run_on_cluster
 
         return run_on_cluster(specs, cluster, progress)
     jobs = jobs or default_jobs()

@@ -23,10 +23,10 @@ from pathlib import Path
 import can
 import numpy as np
 
+from hil.core.timing import frame_bits
 from hil.live.busopen import ECHO_WINDOW, Loopbacks, marks_own_frames, open_bus
 from hil.live.realtime import freeze_heap, tighten_timer_slack
-from hil.mcaplog import LogError, read_log, run_values
-from hil.timing import frame_bits
+from hil.logs.mcaplog import LogError, read_log, run_values
 
 DEFAULT_BITRATE = 500_000  # of a bus the log gives no (valid) bitrate for
 

@@ -11,14 +11,14 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.assemble import ArmNodes, build_nodes
-from hil.faults import bus_faults
-from hil.mcaplog import McapLog
-from hil.medium import Medium
-from hil.metrics import is_stable, rmsd, sample_times, truth_series
-from hil.recording import MasterStateWriter, run_metadata
-from hil.scenario import Scenario
-from hil.sim import Simulation
+from hil.config.assemble import ArmNodes, build_nodes
+from hil.config.scenario import Scenario
+from hil.core.faults import bus_faults
+from hil.core.medium import Medium
+from hil.logs.mcaplog import McapLog
+from hil.logs.recording import MasterStateWriter, run_metadata
+from hil.results.metrics import is_stable, rmsd, sample_times, truth_series
+from hil.sim.engine import Simulation
 
 STARTUP = 0.05  # s of virtual time before t = 0 for boot-up and the CiA 402 enable sequence
 # with injected faults, time for the master to send lost bring-up steps again (master.bringup_retry)

@@ -1,6 +1,6 @@
 """Runs of a sweep on a Dask distributed cluster (`hil sweep --cluster tcp://HOST:PORT`).
 
-Each run is one Dask task: `hil.sweep.run_one` on a `RunSpec`, so a worker needs this project
+Each run is one Dask task: `hil.sim.sweep.run_one` on a `RunSpec`, so a worker needs this project
 installed (the same version: the results are bit for bit those of a local run) and the scenario's
 files (its TOML, URDF, DBC) at the same path, or a shipped scenario. Dask re-runs the tasks of a
 worker that dies on the others (`distributed.scheduler.allowed-failures`, 3 by default).
@@ -38,7 +38,7 @@ def run_on_cluster(specs: list, client, progress: Callable[[int, int], None] | N
     """Run every spec on the cluster of `client` (see `connect`); results in the order of `specs`."""
     from distributed import as_completed
 
-    from hil.sweep import run_one
+    from hil.sim.sweep import run_one
 
     futures = [client.submit(run_one, spec, pure=False,
                              key=f"hil-run-{i}-{spec.task}-{spec.scheme}-{spec.rate}-{spec.seed}")

@@ -22,7 +22,7 @@ SHIPPED_SCENARIO = "paper-robot"
 def joint_dictionaries(s):
     """(node id, object dictionary) of every joint of scenario `s`, as its emulator builds it (an
     asynchronous scheme: RPDO1 event-driven, profile velocity mode)."""
-    from hil.assemble import arm_codec, make_joint
+    from hil.config.assemble import arm_codec, make_joint
 
     codec = arm_codec(s)
     n = len(s.joints.node_ids)

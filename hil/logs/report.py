@@ -1,7 +1,7 @@
 """`hil report`: metrics and plots from a log alone, without a bus.
 
 - per-joint command counts and rates (RPDO frames on the arm bus), SYNC count;
-- bus load per bus: the frames' exact lengths (hil.timing) at the bitrate in the log's metadata,
+- bus load per bus: the frames' exact lengths (hil.core.timing) at the bitrate in the log's metadata,
   over the time the log spans;
 - RMSD: for the force task, of the measured force (the sensor's force frames, decoded with the DBC)
   against the target, over the task; for free motion, of the master's estimate of the task error
@@ -22,10 +22,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from cantools.database.errors import DecodeError  # noqa: E402
 
-from hil import figures  # noqa: E402
-from hil.mcaplog import LogContents, read_log, run_values  # noqa: E402
-from hil.protocol import SensorCodec  # noqa: E402
-from hil.timing import frame_bits  # noqa: E402
+from hil.core.protocol import SensorCodec  # noqa: E402
+from hil.core.timing import frame_bits  # noqa: E402
+from hil.logs.mcaplog import LogContents, read_log, run_values  # noqa: E402
+from hil.results import figures  # noqa: E402
 
 REPORT_FILES = ("report.json", "task.png", "joint_rates.png")
 DEFAULT_BITRATE = 500_000  # a log without a (valid) bitrate_<bus>: a python-can logger's, say

@@ -12,7 +12,7 @@ import math
 import statistics
 from pathlib import Path
 
-from hil.sweep import _write_csv, min_stable_rate, thresholds, write_results, write_thresholds
+from hil.sim.sweep import _write_csv, min_stable_rate, thresholds, write_results, write_thresholds
 
 SUMMARY_HEADER = ["task", "scheme", "rate", "seeds", "rmsd_mean", "rmsd_ci95_low", "rmsd_ci95_high", "unit",
                   "stable_fraction"]
