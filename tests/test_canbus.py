@@ -73,9 +73,12 @@ def test_the_hil_joint_command_names_the_mismatch(served):
 
 
 def test_send_honours_its_timeout_on_a_stalled_bus(bus_dir):
+    """A send that timed out sent nothing (no partial record, so nothing goes twice when the caller
+    sends the frame again), and every send that returned reaches the other clients (in arbitration
+    order: a client's pending frames compete by identifier, as in a controller's transmit mailboxes)."""
     proc = bus_process("st")
     try:
-        with can.Bus(interface="hil", channel="st") as bus:
+        with can.Bus(interface="hil", channel="st") as bus, can.Bus(interface="hil", channel="st") as rx:
             bus.send(frame(), timeout=5.0)
             os.kill(proc.pid, signal.SIGSTOP)  # the bus process stalls: its socket fills up
             raised = None
@@ -93,10 +96,42 @@ def test_send_honours_its_timeout_on_a_stalled_bus(bus_dir):
                 bus.send(frame(), timeout=0)
             os.kill(proc.pid, signal.SIGCONT)
             bus.send(frame(0x7FF), timeout=30.0)  # the bus reads again: the frame goes
+            expected = [0x123] + [0x100 + j % 0x100 for j in range(k)] + [0x7FF]
+            got = []
+            while len(got) < len(expected):
+                msg = rx.recv(30.0)
+                assert msg is not None, f"{len(got)} of {len(expected)} frames arrived"
+                got.append(msg.arbitration_id)
+            assert sorted(got) == sorted(expected)
+            assert rx.recv(0.2) is None  # and nothing after: the frames that timed out never went
     finally:
         os.kill(proc.pid, signal.SIGCONT)
         proc.send_signal(signal.SIGINT)
         proc.communicate(timeout=30)
+
+
+def test_two_buses_started_at_once_on_one_channel(bus_dir):
+    """Of two `hil bus` started at the same moment on one channel, one serves and the other is
+    refused with one line, exit 2 (neither takes the other's socket)."""
+    cmd = [sys.executable, "-m", "hil.cli", "bus", "--channel", "twice", "--priority", "none"]
+    procs = [subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    try:
+        first = [p.stderr.readline() for p in procs]
+        winners = [p for p, line in zip(procs, first) if "bus 'twice' at" in line]
+        assert len(winners) == 1, first
+        loser = next(p for p in procs if p is not winners[0])
+        rest = loser.stderr.read()
+        assert loser.wait(60) == 2, first + [rest]
+        lines = (first[procs.index(loser)] + rest).strip().splitlines()
+        assert lines == [lines[0]] and lines[0].startswith("hil: error: a bus is already running on"), lines
+        with can.Bus(interface="hil", channel="twice", receive_own_messages=True) as bus:  # the winner serves
+            bus.send(frame(0x55))
+            assert bus.recv(10.0).arbitration_id == 0x55
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+            p.communicate(timeout=30)
 
 
 def test_only_buses_that_answer_are_detected(served, bus_dir):

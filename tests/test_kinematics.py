@@ -6,7 +6,7 @@ import pytest
 from hil.arm.kinematics import ArmModel, KinematicsError, euler_rate_inverse, euler_rate_matrix, wrap_angle
 from hil.arm.urdf_gen import PAPER_ARM_DH, urdf_from_dh
 
-SHIPPED = Path(__file__).parents[1] / "hil" / "models" / "paper_arm7.urdf"
+SHIPPED = Path(__file__).parents[1] / "hil" / "arm" / "models" / "paper_arm7.urdf"
 REF_RPY = (-2.27, -0.17, 0.26)
 
 

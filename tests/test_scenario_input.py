@@ -160,7 +160,7 @@ def _dump(table, prefix="") -> str:
 def test_fuzz_any_value_of_any_key_is_an_error_or_a_run(tmp_path, key, value):
     data = tomllib.loads(SHIPPED)
     _set(data, key, value)
-    data["arm"]["urdf"] = str(ROOT / "hil" / "models" / "paper_arm7.urdf") if key != ("arm", "urdf") else value
+    data["arm"]["urdf"] = str(ROOT / "hil" / "arm" / "models" / "paper_arm7.urdf") if key != ("arm", "urdf") else value
     path = tmp_path / "fuzz.toml"
     path.write_text(_dump(data))
     try:

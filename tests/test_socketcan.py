@@ -98,11 +98,15 @@ def test_an_echo_is_the_frame_sent_whatever_is_rx_says():
 def test_only_the_emulated_bus_is_trusted_to_mark_its_echoes(bus_dir):
     server = BusServer("t", 500_000)
     server.open()
+    serving = threading.Thread(target=server.serve, daemon=True)
+    serving.start()
     try:
         with can.Bus(interface="hil", channel="t") as emulated, can.Bus(interface="virtual", channel="mk") as virtual:
             assert marks_own_frames(emulated) and not marks_own_frames(virtual)
             assert not marks_own_frames(LikeSocketcan(emulated))
     finally:
+        server.stop()
+        serving.join(5)
         server.close()
 
 

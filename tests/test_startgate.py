@@ -115,7 +115,7 @@ def test_a_bad_start_fd_on_the_command_line_is_a_clear_error():
 def test_a_child_that_dies_while_setting_up_stops_the_run(tmp_path, bus_dir, monkeypatch):
     """hil up waits for every process to be ready; one that exits meanwhile is named and the rest stopped."""
     from hil.config.scenario import load as load_scenario
-    from hil.live import up as up_module
+    from hil.live import supervisor as up_module
 
     fake = tmp_path / "fake_hil.py"
     fake.write_text("import sys\n"

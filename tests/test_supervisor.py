@@ -236,8 +236,11 @@ def test_a_node_runner_turns_a_lost_bus_into_a_named_fault(bus_dir):
     # without on_bus_lost the runner stops by itself, and says why
     srv = BusServer("t", 500_000)
     srv.open()
-    bus = can.Bus(interface="hil", channel="t")
-    srv._accept()
+    thread = threading.Thread(target=srv.serve, daemon=True)
+    thread.start()
+    bus = can.Bus(interface="hil", channel="t")  # returns once the bus has taken it in
+    srv.stop()
+    thread.join(5)
     srv.close()
     runner = NodeRunner(Ticker(), {"t": bus}, time.monotonic())
     runner.run(until=30.0)

@@ -14,8 +14,10 @@ nothing off the machine: the socket is a file.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import math
+import os
 import select
 import signal
 import socket
@@ -125,7 +127,17 @@ class BusServer:
 
     # -- life cycle -----------------------------------------------------------------------------
     def open(self) -> None:
+        # The serving lock (flock on SOCKET.lock, held until this process ends) makes "is a bus
+        # here? then take the path" one step: of two buses started at the same moment on one channel
+        # the second is refused, instead of unlinking the first one's socket and serving its own.
+        self._serving = os.open(f"{self.path}.lock", os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
+        try:
+            fcntl.flock(self._serving, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(self._serving)
+            raise RuntimeError(f"a bus is already running on {self.path} (its {self.path}.lock is held)") from None
         if bus_running(str(self.path)):
+            os.close(self._serving)
             raise RuntimeError(f"a bus is already running on {self.path}")
         if self.path.exists():
             self.path.unlink()  # stale socket of a bus that died
@@ -144,6 +156,9 @@ class BusServer:
             self.path.unlink()
         except (OSError, AttributeError):
             pass
+        if getattr(self, "_serving", None) is not None:
+            os.close(self._serving)  # the lock file stays: removing it would let a third bus lock a new one
+            self._serving = None
 
     def stop(self, *_args) -> None:
         self.running = False

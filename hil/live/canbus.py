@@ -16,7 +16,10 @@ As python-can's interfaces do:
   is refused at once, `CanInitializationError` naming both bitrates. Without `bitrate`, any bus goes.
 - `send(msg, timeout)` waits at most `timeout` s for the bus process to take the frame (its socket
   full: the process stalled, stopped or overloaded), then raises `CanOperationError`; with no timeout
-  it waits as long as it takes.
+  it waits as long as it takes. A send that raised sent nothing: Linux's Unix stream sockets take a
+  send of one record (24 bytes) whole or not at all (tests/test_canbus.py checks it), so a caller may
+  send the frame again without its going twice. (Where a kernel took part of a record, the rest would
+  go with the next send, the error saying so.)
 - `_detect_available_configs()` (`can.detect_available_configs("hil")`) lists the buses that answer,
   not the socket files a dead bus left behind.
 """
