@@ -368,11 +368,15 @@ def test_hil_up_runs_the_arm_as_processes_and_a_python_can_bus_can_listen(bus_di
     proc = run_up(out, "--task", "force", "--scheme", "C", "--rate", "400", "--duration", "1.5")
     # attach an ordinary python-can Bus, from this (another) process, once the bus exists
     end = time.monotonic() + 20
-    while not socket_path("arm").exists() and time.monotonic() < end:
-        time.sleep(0.05)
-    time.sleep(0.2)
+    listener = None
+    while listener is None and time.monotonic() < end:  # until the bus takes us in
+        try:
+            listener = can.Bus(interface="hil", channel="arm")
+        except can.CanInitializationError:
+            time.sleep(0.05)
+    assert listener is not None, "the arm bus never came up"
     captured = []
-    with can.Bus(interface="hil", channel="arm") as listener:
+    with listener:
         end = time.monotonic() + 30
         while time.monotonic() < end:  # until hil up closes the bus
             try:
