@@ -291,18 +291,35 @@ def test_every_joint_silent_after_a_bus_stall_is_named():
     assert result.metrics["fault"] == "heartbeat lost from joint(s) 1, 2, 3, 4, 5, 6, 7"
 
 
-def test_bus_offs_and_lost_heartbeats_are_in_the_metrics(tmp_path):
+def test_bus_offs_and_lost_heartbeats_are_in_the_metrics(tmp_path, monkeypatch):
     from hil.config import scenario
     from hil.live.supervisor import Supervisor, _metrics
 
     faults = {"rules": ["drop:0x703:1"], "error_frames": 500, "bus_off": 168, "dropped": 12,
               "dropped_per_id": {"0x183": 2, "0x703": 10}, "lost_bus_off_per_id": {"0x203": 7, "0x705": 10}}
-    assert lost_heartbeats(faults) == 20
+    assert lost_heartbeats(faults, {0x703, 0x705}) == 20
+    assert lost_heartbeats(faults, {0x703}) == 10
     (tmp_path / "bus-arm.json").write_text(json.dumps({"injected_faults": faults}))
     (tmp_path / "master.json").write_text(json.dumps({"fault": None}))
     s = scenario.load("paper-robot")
     metrics = _metrics(s, "line", "E", 450.0, 1.0, tmp_path, {"unit": "m", "rmsd": 0.1}, 0, Supervisor())
     assert metrics["bus_off"] == {"arm": 168} and metrics["lost_heartbeats"] == {"arm": 20}
+    # the heartbeats are the DBC's: a message set with heartbeats elsewhere counts those
+    moved = {**faults, "dropped_per_id": {"0x183": 2}, "lost_bus_off_per_id": {"0x705": 10}}
+    (tmp_path / "bus-arm.json").write_text(json.dumps({"injected_faults": moved}))
+    import hil.live.supervisor as supervisor
+
+    class Codec:
+        def __init__(self, ids):
+            self.ids = ids
+
+        def heartbeat_ids(self):
+            return self.ids
+
+    monkeypatch.setattr(supervisor, "arm_codec", lambda s: Codec({0x183}))
+    monkeypatch.setattr(supervisor, "sensor_codec", lambda s: Codec(set()))
+    metrics = _metrics(s, "line", "E", 450.0, 1.0, tmp_path, {"unit": "m", "rmsd": 0.1}, 0, Supervisor())
+    assert metrics["lost_heartbeats"] == {"arm": 2}
 
 
 # -- long runs: fixed-size statistics ---------------------------------------------------------------

@@ -262,6 +262,10 @@ class ArmCodec:
         ranges = [encodable_range(msg.get_signal_by_name(self.mapping.command_velocity)) for msg in self._command]
         return max(r[0] for r in ranges), min(r[1] for r in ranges)
 
+    def heartbeat_ids(self) -> set[int]:
+        """Identifiers of the heartbeats on this bus: the joints' and the master's."""
+        return {msg.frame_id for msg in [*self._heartbeat, self._master_hb]}
+
     def frame_lengths(self) -> dict[str, int]:
         """Data lengths of the command, state and sync frames (for bus capacity planning)."""
         return {"command": self._command[0].length, "state": self._state[0].length, "sync": self._sync.length}
@@ -289,6 +293,10 @@ class SensorCodec:
         # every value is clamped to its signal's range: skip cantools' range check (hot path)
         return can.Message(arbitration_id=self._force.frame_id, data=self._force.encode(values, strict=False),
                            is_extended_id=False, channel=self.channel)
+
+    def heartbeat_ids(self) -> set[int]:
+        """Identifiers of the heartbeats on this bus: the sensor's."""
+        return {self._hb.frame_id}
 
     def force_length(self) -> int:
         return self._force.length

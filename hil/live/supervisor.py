@@ -31,7 +31,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hil.config.assemble import arm_codec, arm_model, check_rate, make_task, surface
+from hil.config.assemble import arm_codec, arm_model, check_rate, make_task, sensor_codec, surface
 from hil.config.scenario import Scenario
 from hil.live.realtime import master_cpu_split, pin
 from hil.live.shmplant import SharedPlant
@@ -611,7 +611,8 @@ def _metrics(s, task, scheme, rate, duration, out, truth: dict, samples: int, su
         metrics["injected_faults"] = injected
         # what the faults did, where a reader looks first: nodes gone bus-off, heartbeats that never came
         metrics["bus_off"] = {name: faults.get("bus_off", 0) for name, faults in injected.items()}
-        metrics["lost_heartbeats"] = {name: lost_heartbeats(faults) for name, faults in injected.items()}
+        heartbeats = {"arm": arm_codec(s).heartbeat_ids(), "sensor": sensor_codec(s).heartbeat_ids()}
+        metrics["lost_heartbeats"] = {name: lost_heartbeats(faults, heartbeats[name]) for name, faults in injected.items()}
     return metrics
 
 
@@ -627,11 +628,11 @@ def spawn_devices(sup, s: Scenario, plant_name: str, common: list[str], hardware
     return nodes
 
 
-def lost_heartbeats(faults: dict) -> int:
-    """Heartbeat frames (CANopen 0x701-0x77F) that never reached the wire: dropped, or lost to their
-    sender being bus-off (a bus's injected_faults statistics)."""
+def lost_heartbeats(faults: dict, heartbeat_ids: set[int]) -> int:
+    """Heartbeat frames (the identifiers the DBC gives them) that never reached the wire: dropped, or
+    lost to their sender being bus-off (a bus's injected_faults statistics)."""
     return sum(n for key in ("dropped_per_id", "lost_bus_off_per_id")
-               for ident, n in faults.get(key, {}).items() if 0x701 <= int(ident, 16) <= 0x77F)
+               for ident, n in faults.get(key, {}).items() if int(ident, 16) in heartbeat_ids)
 
 
 def up_without_master(s: Scenario, scenario_arg: str, duration: float | None, out: Path, echo=print,
