@@ -385,3 +385,26 @@ def test_report_of_a_log_with_a_clock_jump(tmp_path):
     assert result.exit_code == 0, result.output
     assert sum(json.loads((tmp_path / "rep" / "report.json").read_text())["commands_per_joint"]) >= 3
     assert (tmp_path / "rep" / "joint_rates.png").stat().st_size
+
+
+def test_the_chunk_indexes_wait_on_disk_and_the_summary_is_the_libraries(tmp_path, monkeypatch):
+    """A long log keeps one chunk index per chunk for its summary; they wait in a spool file as the
+    records they will be, not in memory, and the file is byte for byte what mcap's Writer alone
+    writes (read back by mcap's own seeking reader through those indexes)."""
+    from mcap.reader import make_reader
+
+    msgs = frames(3000)
+    spooled = write(tmp_path / "spooled.mcap", msgs, chunk_size=2048)
+    assert spooled._index_spool is not None and list.__len__(spooled._index_spool) == 0  # no objects kept
+    spooled.close()
+    monkeypatch.setattr(McapLog, "spool_chunk_indexes", False)  # the Writer's own list
+    plain = write(tmp_path / "plain.mcap", msgs, chunk_size=2048)
+    assert plain._index_spool is None
+    plain.close()
+    assert (tmp_path / "spooled.mcap").read_bytes() == (tmp_path / "plain.mcap").read_bytes()
+    with open(tmp_path / "spooled.mcap", "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        assert len(summary.chunk_indexes) > 50 and summary.statistics.chunk_count == len(summary.chunk_indexes)
+        times = [m.log_time for _, _, m in reader.iter_messages(topics=["/can/arm"])]
+    assert times == [round(m.timestamp * 1e9) for m in msgs]

@@ -25,6 +25,7 @@ import json
 import math
 import re
 import struct
+import tempfile
 import time
 import warnings
 import zlib
@@ -35,8 +36,8 @@ from pathlib import Path
 
 import can
 import zstandard
-from mcap.data_stream import ReadDataStream
-from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
+from mcap.data_stream import ReadDataStream, RecordBuilder
+from mcap.records import Channel, Chunk, ChunkIndex, Header, Message, Metadata, Schema
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import LIBRARY_IDENTIFIER as MCAP_LIBRARY
 from mcap.writer import CompressionType
@@ -101,14 +102,60 @@ def cdr_frame(ns: int, frame_id_part: bytes, ident: int, rtr: bool, ext: bool, e
             + _FRAME_TAIL.pack(ident, rtr, ext, err, dlc, data))
 
 
+class _ChunkIndexSpool(list):
+    """Where mcap's Writer keeps its chunk indexes until it writes them into the summary at the end:
+    each kept as the record it will be there (about 350 bytes), in a temporary file next to the log
+    once past 1 MB, instead of as a Python object with a dict per chunk (about 5 KB of memory each:
+    tens of MB over an hour of a live log, which finishes a chunk every second or 256 KB). The
+    Writer only appends to its list and iterates it in finish(); the summary is byte for byte the
+    same (tests/test_mcap.py)."""
+
+    def __init__(self, directory: Path) -> None:
+        super().__init__()
+        self._spool = tempfile.SpooledTemporaryFile(max_size=1 << 20, dir=directory)
+        self._count = 0
+
+    def append(self, index: ChunkIndex) -> None:
+        record = RecordBuilder()
+        index.write(record)
+        self._spool.write(record.end())
+        self._count += 1
+
+    def __len__(self) -> int:
+        return self._count
+
+    def __iter__(self):
+        if self._count:
+            self._spool.seek(0)
+            yield _WrittenRecords(self._spool.read())
+
+    def close(self) -> None:
+        self._spool.close()
+
+
+class _WrittenRecords:
+    """Records already serialised, written as they are (what the Writer calls on an index)."""
+
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+
+    def write(self, stream: RecordBuilder) -> None:
+        stream.write(self.data)
+
+
 class McapLog:
     """Writes frames, decoded signals, master state and events to an MCAP file."""
+
+    spool_chunk_indexes = True  # keep the summary's chunk indexes in a spool file (_ChunkIndexSpool)
 
     def __init__(self, path: str | Path, metadata: dict[str, str] | None = None, databases: dict | None = None,
                  flush_interval: float = 1.0, chunk_size: int = 256 * 1024) -> None:
         self.path = Path(path)
         self._file = open(self.path, "wb")
         self._w = McapWriter(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._index_spool = None
+        if self.spool_chunk_indexes and type(getattr(self._w, "_Writer__chunk_indices", None)) is list:  # mcap 1.x
+            self._index_spool = self._w._Writer__chunk_indices = _ChunkIndexSpool(self.path.parent)
         self._w.start(profile="ros2", library=f"canarm-hil; {MCAP_LIBRARY}")
         self._frame_schema = self._schema(FRAME_TYPE, FRAME_MSGDEF)
         self._state_channel = self._channel("/master/state", self._schema(STATE_TYPE, STATE_MSGDEF))
@@ -197,8 +244,12 @@ class McapLog:
     def close(self) -> None:
         if not self.closed:
             self.closed = True
-            self._w.finish()
-            self._file.close()
+            try:
+                self._w.finish()
+            finally:
+                self._file.close()
+                if self._index_spool is not None:
+                    self._index_spool.close()
 
 
 # -- reading ----------------------------------------------------------------------------------
