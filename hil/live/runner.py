@@ -307,98 +307,138 @@ class NodeRunner:
 
     def run(self, until: float = math.inf) -> None:
         """Run until the node is finished, `until` (node time) or an interrupt has been handled."""
-        node = self.node
-        threaded = [ch for ch, fd in self._fds.items() if fd < 0]
-        threads = [threading.Thread(target=self._reader, args=(ch, self.buses[ch]), daemon=True) for ch in threaded]
-        for t in threads:
-            t.start()
-        selectable = [(ch, self.buses[ch], fd) for ch, fd in self._fds.items() if fd >= 0]
-        fds = [fd for _, _, fd in selectable]
-        buffered = {bus for _, bus, _ in selectable if hasattr(bus, "pending")}
-        ready = set(fds)  # read everything once at start
-        lost = 0  # buses lost so far: the ones above are rebuilt without them
+        readers = self._start_readers()
         freeze_heap()
-        may_batch = self.batch_lead is not None and bool(fds) and not threaded
         self._batching = False
-        self._send(node.start(self.now()))
-        interrupt_handled = False
+        self._send(self.node.start(self.now()))
         try:
-            while not node.finished:
-                now = self.now()
-                if now >= until:
-                    break
-                if self.interrupted and not interrupt_handled:
-                    interrupt_handled = True
-                    if self.on_interrupt is None:
-                        break
-                    self.on_interrupt(now)
-                # frames on readable buses (and already buffered by an interface), then due timers
-                for channel, bus, fd in selectable:
-                    if fd in ready or (bus in buffered and bus.pending()):
-                        self._read_or_lose(channel, bus)
-                ready = ()
-                while not self._queue.empty():
-                    channel, item = self._queue.get_nowait()
-                    if isinstance(item, Exception):
-                        self._lose(channel, item)
-                    elif channel not in self.lost:
-                        self._deliver(channel, item)
-                if len(self.lost) != lost:  # a bus is gone: wait on the others only
-                    lost = len(self.lost)
-                    if self.on_bus_lost is None:
-                        break
-                    selectable = [entry for entry in selectable if entry[0] not in self.lost]
-                    fds = [fd for _, _, fd in selectable]
-                    threaded = [ch for ch in threaded if ch not in self.lost]
-                    if not fds:  # batching waits on nothing but the node's timers: not without buses to read
-                        may_batch = self._batching = False
-                    continue
-                wake = node.next_wakeup()
-                now = self.now()
-                if now >= wake:
-                    late = now - wake
-                    self.stats.lateness.append(late)
-                    if late > self.deadline_tolerance:
-                        self.stats.deadline_misses += 1
-                    cpu = time.thread_time()
-                    self._send(node.on_timer(now))
-                    if self._unlogged:
-                        self._log_unlogged()
-                    if self.after_step is not None:
-                        self.after_step()
-                    self.stats.timer_cpu.append(time.thread_time() - cpu)
-                    self._batching = may_batch and node.batch_frames
-                    continue
-                timeout = min(wake - now, until - now, 0.05)
-                if self._batching:
-                    # sleep without watching the buses: until batch_lead before the timer, then until it
-                    lead_at = wake - self.batch_lead
-                    if now < lead_at:
-                        select.select([], [], [], max(0.0, min(lead_at - now, timeout)))
-                    else:
-                        self._sleep_to(wake, now, timeout, [])
-                    ready = set(fds)
-                elif fds and threaded:
-                    ready = set(select.select(fds, [], [], min(max(0.0, timeout), 0.001))[0])
-                elif fds:
-                    ready = self._sleep_to(wake, now, timeout, fds)
-                else:
-                    try:
-                        channel, item = self._queue.get(timeout=max(0.0, timeout))
-                    except queue.Empty:
-                        continue
-                    if isinstance(item, Exception):
-                        self._lose(channel, item)
-                    elif channel not in self.lost:
-                        self._deliver(channel, item)
-            self._batching = False
-            if self.frame_log is not None:
-                self._log_unlogged()
-                self._drain(selectable)
+            self._loop(until)
+            self._shut_down()
         except can.CanError as exc:
             self.error = exc
             raise
         finally:
-            self._stop.set()
-            for t in threads:
-                t.join(timeout=0.5)
+            self._stop_readers(readers)
+
+    def _start_readers(self) -> list[threading.Thread]:
+        """Sort the buses into those read with `select` and those read by a thread of their own
+        (started here), and decide whether the runner may batch frames."""
+        self._threaded = [channel for channel, fd in self._fds.items() if fd < 0]
+        readers = [threading.Thread(target=self._reader, args=(channel, self.buses[channel]), daemon=True)
+                   for channel in self._threaded]
+        for reader in readers:
+            reader.start()
+        self._selectable = [(channel, self.buses[channel], fd) for channel, fd in self._fds.items() if fd >= 0]
+        self._watched_fds = [fd for _, _, fd in self._selectable]
+        self._buffered = {bus for _, bus, _ in self._selectable if hasattr(bus, "pending")}
+        self._lost_seen = 0  # buses lost so far: the lists above are rebuilt without them
+        self._may_batch = self.batch_lead is not None and bool(self._watched_fds) and not self._threaded
+        return readers
+
+    def _loop(self, until: float) -> None:
+        """Until the node is finished or `until`: read and dispatch the frames that came, fire the
+        node's timer when due, else wait for a frame or the timer."""
+        node = self.node
+        ready: set | tuple = set(self._watched_fds)  # read everything once at start
+        interrupt_handled = False
+        while not node.finished:
+            now = self.now()
+            if now >= until:
+                break
+            if self.interrupted and not interrupt_handled:
+                interrupt_handled = True
+                if self.on_interrupt is None:
+                    break
+                self.on_interrupt(now)
+            self._read_frames(ready)
+            ready = ()
+            if len(self.lost) != self._lost_seen:
+                if self.on_bus_lost is None:
+                    break
+                self._forget_lost()
+                continue
+            wake = node.next_wakeup()
+            now = self.now()
+            if now >= wake:
+                self._wake_node(now, wake)
+                continue
+            ready = self._wait(wake, now, min(wake - now, until - now, 0.05))
+
+    def _read_frames(self, ready) -> None:
+        """Hand the node the frames on the readable buses (`ready` fds, and those an interface has
+        already buffered), then those the reader threads have queued."""
+        buffered = self._buffered
+        for channel, bus, fd in self._selectable:
+            if fd in ready or (bus in buffered and bus.pending()):
+                self._read_or_lose(channel, bus)
+        while not self._queue.empty():
+            self._dispatch_queued(*self._queue.get_nowait())
+
+    def _dispatch_queued(self, channel: str, item: can.Message | Exception) -> None:
+        """A reader thread's frame goes to the node, its bus's failure loses the bus."""
+        if isinstance(item, Exception):
+            self._lose(channel, item)
+        elif channel not in self.lost:
+            self._deliver(channel, item)
+
+    def _forget_lost(self) -> None:
+        """A bus is gone: watch the others only."""
+        self._lost_seen = len(self.lost)
+        self._selectable = [entry for entry in self._selectable if entry[0] not in self.lost]
+        self._watched_fds = [fd for _, _, fd in self._selectable]
+        self._threaded = [channel for channel in self._threaded if channel not in self.lost]
+        if not self._watched_fds:  # batching waits on nothing but the node's timers: not without buses to read
+            self._may_batch = self._batching = False
+
+    def _wake_node(self, now: float, wake: float) -> None:
+        """Fire the node's timer (due at `wake`), send what it returns, log the frames batched
+        meanwhile, and count the wake-up's lateness and CPU."""
+        self._record_lateness(now - wake)
+        cpu = time.thread_time()
+        self._send(self.node.on_timer(now))
+        if self._unlogged:
+            self._log_unlogged()
+        if self.after_step is not None:
+            self.after_step()
+        self.stats.timer_cpu.append(time.thread_time() - cpu)
+        self._batching = self._may_batch and self.node.batch_frames
+
+    def _record_lateness(self, late: float) -> None:
+        self.stats.lateness.append(late)
+        if late > self.deadline_tolerance:
+            self.stats.deadline_misses += 1
+
+    def _wait(self, wake: float, now: float, timeout: float) -> set:
+        """Wait at most `timeout` s for the node's timer at `wake` or a frame; the readable fds (a
+        frame a reader thread queued is handed to the node here)."""
+        fds = self._watched_fds
+        if self._batching:
+            # sleep without watching the buses: until batch_lead before the timer, then until it
+            lead_at = wake - self.batch_lead
+            if now < lead_at:
+                select.select([], [], [], max(0.0, min(lead_at - now, timeout)))
+            else:
+                self._sleep_to(wake, now, timeout, [])
+            return set(fds)
+        if fds and self._threaded:
+            return set(select.select(fds, [], [], min(max(0.0, timeout), 0.001))[0])
+        if fds:
+            return self._sleep_to(wake, now, timeout, fds)
+        try:
+            channel, item = self._queue.get(timeout=max(0.0, timeout))
+        except queue.Empty:
+            return set()
+        self._dispatch_queued(channel, item)
+        return set()
+
+    def _shut_down(self) -> None:
+        """The node is done: log the frames still batched and wait for the echoes of its last ones."""
+        self._batching = False
+        if self.frame_log is not None:
+            self._log_unlogged()
+            self._drain(self._selectable)
+
+    def _stop_readers(self, readers: list[threading.Thread]) -> None:
+        self._stop.set()
+        for reader in readers:
+            reader.join(timeout=0.5)
