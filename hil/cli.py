@@ -535,14 +535,13 @@ def master_cmd(scenario_name, task, scheme, rate, duration, interface, channel, 
 def up(scenario_name, task, scheme, rate, duration, startup, out, bridge, priority, poll_idle,
        pin_master, master_kind, ready_timeout, overrides, faults) -> None:
     """Run the emulated arm: buses, one process per joint, the sensor and the master, each its own process."""
-    from hil.live.supervisor import up as run_up
-    from hil.live.supervisor import up_without_master
+    from hil.live.supervisor import run_arm, run_arm_without_master
 
     s = with_arm_faults(load_scenario(scenario_name, parse_overrides(overrides)), faults)
     check_dir(out, inputs=[s.path], files=("metrics.json", "master.json", "choices.csv", "forces.csv", "log.mcap"))
     if master_kind == "none":
-        result = up_without_master(s, scenario_name, duration, out, echo=click.echo, bridge=bridge,
-                                   priority=priority, poll_idle=poll_idle, overrides=overrides)
+        result = run_arm_without_master(s, scenario_name, duration, out, echo=click.echo, bridge=bridge,
+                                        priority=priority, poll_idle=poll_idle, overrides=overrides)
         if result.message:
             click.echo(f"hil: error: {result.message}" if result.exit_code == BAD_INPUT
                        else f"hil up: {result.message}", err=True)
@@ -550,9 +549,9 @@ def up(scenario_name, task, scheme, rate, duration, startup, out, bridge, priori
     if s.master.state == "ideal":
         click.echo("note: live, the master knows only what the state frames tell it "
                    "(master.state = \"ideal\" is for simulation)")
-    result = run_up(s, scenario_name, task, scheme.upper(), rate, duration, out, startup, echo=click.echo,
-                    bridge=bridge, priority=priority, poll_idle=poll_idle, pin_master=pin_master,
-                    ready_timeout=ready_timeout, overrides=overrides)
+    result = run_arm(s, scenario_name, task, scheme.upper(), rate, duration, out, startup, echo=click.echo,
+                     bridge=bridge, priority=priority, poll_idle=poll_idle, pin_master=pin_master,
+                     ready_timeout=ready_timeout, overrides=overrides)
     m = result.metrics
     if m:
         err = m.get("timing_error_us") or {}

@@ -115,7 +115,7 @@ def test_a_bad_start_fd_on_the_command_line_is_a_clear_error():
 def test_a_child_that_dies_while_setting_up_stops_the_run(tmp_path, bus_dir, monkeypatch):
     """hil up waits for every process to be ready; one that exits meanwhile is named and the rest stopped."""
     from hil.config.scenario import load as load_scenario
-    from hil.live import supervisor as up_module
+    from hil.live import supervisor as supervisor_module
 
     fake = tmp_path / "fake_hil.py"
     fake.write_text("import sys\n"
@@ -124,10 +124,10 @@ def test_a_child_that_dies_while_setting_up_stops_the_run(tmp_path, bus_dir, mon
                     "    sys.exit(1)\n"
                     "from hil.cli import entry\n"
                     "entry()\n")
-    monkeypatch.setattr(up_module, "HIL", [sys.executable, str(fake)])
+    monkeypatch.setattr(supervisor_module, "HIL", [sys.executable, str(fake)])
     lines: list[str] = []
-    result = up_module.up(load_scenario("paper-robot"), "paper-robot", "force", "E", 300.0, 2.0, tmp_path / "run",
-                          echo=lines.append, priority="none", pin_master=False)
+    result = supervisor_module.run_arm(load_scenario("paper-robot"), "paper-robot", "force", "E", 300.0, 2.0,
+                                      tmp_path / "run", echo=lines.append, priority="none", pin_master=False)
     assert result.exit_code == 1
     assert result.message == "joint3 exited with code 1: joint 3: cannot open its drive model"
     assert not any("every process is ready" in line for line in lines)

@@ -20,6 +20,7 @@ import can
 from hil.config.assemble import (
     arm_codec,
     arm_model,
+    check_rate,
     make_joint,
     make_master,
     make_sensor,
@@ -39,8 +40,8 @@ from hil.logs.recording import run_metadata
 from master.node import RunSummary
 
 # The master in its run phase reads its frames in one batch this long before each slot, and again at
-# the slot, instead of waking for each frame (hil.live.runner): at 1200 msg/s, 5 points of a core less
-# and slots as punctual as before (docs/benchmarks.md). Long enough for a batch's few frames.
+# the slot, instead of waking for each frame (hil.live.runner; what it saves: docs/benchmarks.md).
+# Long enough for a batch's few frames.
 FRAME_BATCH_LEAD = 150e-6
 
 
@@ -81,21 +82,21 @@ def _plant(name: str | None, n: int):
     return SharedPlant(name, n) if name else PlantState(n)
 
 
-def run_joint(s: Scenario, node_id: int, bus: BusArgs, epoch: float | StartSignal, plant_name: str | None,
+def run_joint(scenario: Scenario, node_id: int, bus: BusArgs, epoch: float | StartSignal, plant_name: str | None,
               sync: bool, priority: str = "realtime", poll_idle: bool = False) -> int:
     """Run one joint; `epoch` is task time 0 on CLOCK_MONOTONIC, or the start signal of `hil up`
     (waited for once the joint is set up, as in every process here)."""
-    if node_id not in s.joints.node_ids:
-        raise LiveError(f"joint id {node_id} is not in the scenario's joints.node_ids {s.joints.node_ids}")
+    if node_id not in scenario.joints.node_ids:
+        raise LiveError(f"joint id {node_id} is not in the scenario's joints.node_ids {scenario.joints.node_ids}")
     tighten_timer_slack()
     print(f"joint {node_id}: {raise_priority('device', priority, poll_idle)}", flush=True)
-    index = s.joints.node_ids.index(node_id)
-    codec = arm_codec(s)
-    q0 = start_configuration(s, arm_model(s))
+    index = scenario.joints.node_ids.index(node_id)
+    codec = arm_codec(scenario)
+    q0 = start_configuration(scenario, arm_model(scenario))
     plant = _plant(plant_name, len(q0))
-    node = make_joint(s, index, codec, plant, sync, q0)
+    node = make_joint(scenario, index, codec, plant, sync, q0)
     epoch = task_epoch(epoch)
-    return _run_on_one_bus(node, codec.channel, bus.open("arm", s.arm_bus.bitrate), epoch, f"joint {node_id}")
+    return _run_on_one_bus(node, codec.channel, bus.open("arm", scenario.arm_bus.bitrate), epoch, f"joint {node_id}")
 
 
 def _run_on_one_bus(node, channel: str, can_bus: can.BusABC, epoch: float, name: str) -> int:
@@ -112,13 +113,13 @@ def _run_on_one_bus(node, channel: str, can_bus: can.BusABC, epoch: float, name:
     return 0
 
 
-def run_sensor(s: Scenario, bus: BusArgs, epoch: float | StartSignal, plant_name: str | None,
+def run_sensor(scenario: Scenario, bus: BusArgs, epoch: float | StartSignal, plant_name: str | None,
                priority: str = "realtime", poll_idle: bool = False) -> int:
     tighten_timer_slack()
     print(f"sensor: {raise_priority('device', priority, poll_idle)}", flush=True)
-    scodec = sensor_codec(s)
-    arm = arm_model(s)
-    plant = _plant(plant_name, len(s.joints.node_ids))
+    scodec = sensor_codec(scenario)
+    arm = arm_model(scenario)
+    plant = _plant(plant_name, len(scenario.joints.node_ids))
     if isinstance(plant, PlantState):
         raise LiveError("the sensor emulator needs the joints' plant state: give --plant (hil up does)")
     epoch = task_epoch(epoch)  # the joints start with it
@@ -127,52 +128,77 @@ def run_sensor(s: Scenario, bus: BusArgs, epoch: float | StartSignal, plant_name
         if time.monotonic() > deadline:
             raise LiveError("no joint published its state within 10 s")
         time.sleep(0.01)
-    node = make_sensor(s, scodec, arm, plant)
-    return _run_on_one_bus(node, scodec.channel, bus.open("sensor", s.sensor_bus.bitrate), epoch, "sensor")
+    node = make_sensor(scenario, scodec, arm, plant)
+    return _run_on_one_bus(node, scodec.channel, bus.open("sensor", scenario.sensor_bus.bitrate), epoch, "sensor")
 
 
-def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: float | None, arm_bus: BusArgs,
-               sensor_bus: BusArgs | None, epoch: float | StartSignal, out: Path | None, boot_timeout: float = 10.0,
-               log_flush: float = 1.0) -> int:
+def run_master(scenario: Scenario, task_name: str, scheme: str, rate: float, duration: float | None,
+               arm_bus: BusArgs, sensor_bus: BusArgs | None, epoch: float | StartSignal, out: Path | None,
+               boot_timeout: float = 10.0, log_flush: float = 1.0) -> int:
     """Run the master; 0 on a clean run, 1 when it stopped the arm on a fault. With `out`, every frame
     it sends or receives goes to out/log.mcap (flushed every `log_flush` s)."""
     tighten_timer_slack()
-    task = make_task(s, task_name)
-    codec = arm_codec(s)
-    from hil.config.assemble import check_rate
-
-    check_rate(s, codec, rate)
-    scodec = sensor_codec(s)
-    arm = arm_model(s)
-    q0 = start_configuration(s, arm)
-    master = make_master(s, task, scheme, rate, duration, codec, scodec, arm, q0, plant=None,
-                         boot_timeout=boot_timeout)
+    master, codec, scodec = _build_master(scenario, task_name, scheme, rate, duration, boot_timeout)
     epoch = task_epoch(epoch)
-    log = None
+    log, to_ns = None, None
     if out is not None:
         # the log writer is forked before the buses are opened: it holds no bus connection, and no
         # thread an interface may start can hold a lock across the fork
-        out.mkdir(parents=True, exist_ok=True)
-        unix_epoch = time.time() - (time.monotonic() - epoch)  # task time 0 in UNIX time
+        log, to_ns = _open_master_log(scenario, master, task_name, scheme, rate, codec, scodec, epoch, out, log_flush)
+    buses, logged_when_sent = _open_master_buses(scenario, codec, scodec, arm_bus, sensor_bus, log)
+    stream = MasterStream(master, log, to_ns, out)
+    runner, wall = _run_master_node(master, buses, logged_when_sent, epoch, rate, log, stream)
+    if out is not None:
+        write_master_outputs(master, runner, stream, out, wall)
+    return _report_master(master, runner, stream, log)
 
-        def to_ns(t: float) -> int:
-            return int(round((unix_epoch + t) * 1e9))
 
-        try:
-            log = ProcessLog(out / "log.mcap", run_metadata(s, "live", task_name, scheme, rate,
-                                                            master.config.duration, "UNIX time ns (bus timestamps)",
-                                                            to_ns(0.0)),
-                             {codec.channel: codec.db, scodec.channel: scodec.db}, flush_interval=log_flush)
-        except OSError as exc:
-            raise LiveError(str(exc)) from exc
-        print(f"master: logging every frame to {out / 'log.mcap'} (writer process {log.pid})", flush=True)
-    # own frames come back as echoes with their bus timestamps, so the log has every frame on the bus;
-    # on an interface without echoes they are logged when sent
+def _build_master(scenario: Scenario, task_name: str, scheme: str, rate: float, duration: float | None,
+                  boot_timeout: float):
+    """The master node for the scenario's arm and task (the rate checked against the bus), with the
+    arm's and the sensor's codecs."""
+    task = make_task(scenario, task_name)
+    codec = arm_codec(scenario)
+    check_rate(scenario, codec, rate)
+    scodec = sensor_codec(scenario)
+    arm = arm_model(scenario)
+    q0 = start_configuration(scenario, arm)
+    master = make_master(scenario, task, scheme, rate, duration, codec, scodec, arm, q0, plant=None,
+                         boot_timeout=boot_timeout)
+    return master, codec, scodec
+
+
+def _open_master_log(scenario: Scenario, master, task_name: str, scheme: str, rate: float, codec, scodec,
+                     epoch: float, out: Path, log_flush: float):
+    """The log writer of out/log.mcap, and the conversion of task time to the log's UNIX time in ns."""
+    out.mkdir(parents=True, exist_ok=True)
+    unix_epoch = time.time() - (time.monotonic() - epoch)  # task time 0 in UNIX time
+
+    def to_ns(t: float) -> int:
+        return int(round((unix_epoch + t) * 1e9))
+
+    try:
+        log = ProcessLog(out / "log.mcap", run_metadata(scenario, "live", task_name, scheme, rate,
+                                                        master.config.duration, "UNIX time ns (bus timestamps)",
+                                                        to_ns(0.0)),
+                         {codec.channel: codec.db, scodec.channel: scodec.db}, flush_interval=log_flush)
+    except OSError as exc:
+        raise LiveError(str(exc)) from exc
+    print(f"master: logging every frame to {out / 'log.mcap'} (writer process {log.pid})", flush=True)
+    return log, to_ns
+
+
+def _open_master_buses(scenario: Scenario, codec, scodec, arm_bus: BusArgs, sensor_bus: BusArgs | None,
+                       log: ProcessLog | None) -> tuple[dict[str, can.BusABC], set[str]]:
+    """The arm bus and (unless None) the sensor bus, with the channels whose interface does not echo
+    the master's frames. Own frames come back as echoes with their bus timestamps, so the log has
+    every frame on the bus; on an interface without echoes they are logged when sent. A bus that
+    cannot be opened closes the others and removes the log (nothing was run)."""
     buses: dict[str, can.BusABC] = {}
     logged_when_sent: set[str] = set()
     try:
-        for channel, args, name, bitrate in ((codec.channel, arm_bus, "arm", s.arm_bus.bitrate),
-                                             (scodec.channel, sensor_bus, "sensor", s.sensor_bus.bitrate)):
+        for channel, args, name, bitrate in ((codec.channel, arm_bus, "arm", scenario.arm_bus.bitrate),
+                                             (scodec.channel, sensor_bus, "sensor", scenario.sensor_bus.bitrate)):
             if args is None:
                 continue
             buses[channel], echoes = args.open_echoing(name, bitrate)
@@ -181,14 +207,20 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
                 print(f"master: the {name} bus's interface does not echo the frames it sends: the log takes "
                       f"them when they are sent, with the time of sending", flush=True)
     except LiveError:
-        for b in buses.values():
-            b.shutdown()
+        for bus in buses.values():
+            bus.shutdown()
         if log is not None:  # nothing was run: no log
             log.close()
             log.path.unlink(missing_ok=True)
         raise
-    stream = MasterStream(master, log, to_ns if log is not None else None, out)
+    return buses, logged_when_sent
 
+
+def _run_master_node(master, buses: dict[str, can.BusABC], logged_when_sent: set[str], epoch: float, rate: float,
+                     log: ProcessLog | None, stream: MasterStream) -> tuple[NodeRunner, float]:
+    """Run the master until it finishes or is stopped (SIGINT/SIGTERM, a bus lost), its decisions
+    streamed out after every step; then the buses are shut down and the log closed. The runner and
+    the run's wall-clock seconds."""
     def after_step() -> None:
         stream.update()
         if log is not None:
@@ -205,14 +237,19 @@ def run_master(s: Scenario, task_name: str, scheme: str, rate: float, duration: 
     try:
         runner.run()
     finally:
-        for b in buses.values():
-            b.shutdown()
+        for bus in buses.values():
+            bus.shutdown()
         stream.update()
         stream.close()
         if log is not None:
             log.close()
-    if out is not None:
-        write_master_outputs(master, runner, stream, out, time.monotonic() - t_wall)
+    return runner, time.monotonic() - t_wall
+
+
+def _report_master(master, runner: NodeRunner, stream: MasterStream, log: ProcessLog | None) -> int:
+    """The run's end on stdout/stderr (the frames the log lacks, the fault or the summary, a log
+    that failed); the exit code: 1 on a fault or a failed log, else 0."""
+    if log is not None:
         for channel, (sent, echoed) in runner.missing_echoes().items():
             print(f"master: warning: the {channel} bus echoed {echoed} of the {sent} frames the master sent: "
                   f"the log lacks the others", file=sys.stderr, flush=True)

@@ -67,40 +67,85 @@ def plan(log: Path, buses=None, ids=None) -> ReplayPlan:
 
 def replay(log: Path, interface: str = "hil", channel: str | None = None, buses=None, ids=None,
            speed: float = 1.0, loop: int = 1, echo=print) -> dict:
+    """Replay `log` (only `buses`, only identifiers `ids`) `loop` times at `speed` onto `interface`
+    (each logged bus onto the channel of its name, or all onto `channel`); the replay's statistics."""
     if speed <= 0:
         raise ValueError("--speed must be > 0")
-    p = plan(log, buses, ids)
-    for text in p.warnings:
+    replay_plan = plan(log, buses, ids)
+    for text in replay_plan.warnings:
         echo(f"warning: {text}")
-    bus_names = sorted({bus for bus, _, _ in p.frames})
+    bus_names = sorted({bus for bus, _, _ in replay_plan.frames})
     if channel is not None and len(bus_names) > 1:
         raise LogError(f"{log}: frames of {len(bus_names)} buses ({', '.join(bus_names)}): choose one with --bus "
                        f"to replay onto --channel {channel}")
     tighten_timer_slack()
+    targets, echoing = open_targets(bus_names, interface, channel, replay_plan.bitrates)
+    collector = EchoCollector(targets)
+    freeze_heap()  # the plan's frames: a full collection while pacing them would stall the replay
+    collector.start()
+    try:
+        paced = send_paced(replay_plan, targets, echoing, collector, speed, loop)
+    finally:
+        collector.stop()
+        for target in targets.values():
+            target.shutdown()
+    end_errors = []
+    for name in bus_names:
+        got, want = collector.echoes[name], paced.scheduled_end[name]
+        if len(got) == len(want):  # only where the bus echoed every frame
+            end_errors += [g - w for g, w in zip(got, want)]
+    return {"frames": paced.sent, "buses": bus_names, "speed": speed, "loops": loop,
+            "send_lateness_us": _percentiles(paced.lateness),
+            "end_of_frame_error_us": _percentiles(end_errors) if end_errors else None}
+
+
+def open_targets(bus_names: list[str], interface: str, channel: str | None,
+                 bitrates: dict[str, int]) -> tuple[dict[str, can.BusABC], dict[str, bool]]:
+    """A bus for every logged bus (at the log's bitrate where it has one), and whether to wait for
+    each frame's echo before the next on it (see the module's doc). LogError if one cannot be opened
+    (the others are shut down)."""
     targets: dict[str, can.BusABC] = {}
-    echoing: dict[str, bool] = {}  # wait for each frame's echo before the next (see the module's doc)
+    echoing: dict[str, bool] = {}
     try:
         for name in bus_names:
             config = {"interface": interface, "channel": channel or name}
-            if name in p.bitrates:
-                config["bitrate"] = p.bitrates[name]
+            if name in bitrates:
+                config["bitrate"] = bitrates[name]
             targets[name], echoes_own = open_bus(config, receive_own=True)
             echoing[name] = echoes_own and interface in ("hil", "socketcan")
     except (can.CanError, OSError, ValueError, RuntimeError) as exc:
-        for b in targets.values():
-            b.shutdown()
+        for target in targets.values():
+            target.shutdown()
         raise LogError(f"cannot open {interface} bus {channel or name}: {exc}") from exc
-    echoes: dict[str, list[float]] = {name: [] for name in bus_names}
-    # our own frames told by what was sent, not by is_rx (on SocketCAN every frame of this host comes
-    # marked not is_rx), except on the emulated bus, which marks them itself
-    sent_frames = {name: Loopbacks(ECHO_WINDOW) for name in bus_names}
-    sent_lock = threading.Lock()
-    freeze_heap()  # the plan's frames: a full collection while pacing them would stall the replay
-    sent_on: dict[str, int] = {name: 0 for name in bus_names}
-    stop = threading.Event()
+    return targets, echoing
 
-    def collect(name: str, bus: can.BusABC) -> None:
-        while not stop.is_set():
+
+class EchoCollector:
+    """One thread per bus that keeps the bus timestamps of the echoes of the replay's own frames.
+    Own frames are told by what was sent, not by is_rx (on SocketCAN every frame of this host comes
+    marked not is_rx), except on the emulated bus, which marks them itself."""
+
+    def __init__(self, targets: dict[str, can.BusABC]) -> None:
+        self.targets = targets
+        self.echoes: dict[str, list[float]] = {name: [] for name in targets}
+        self._sent_frames = {name: Loopbacks(ECHO_WINDOW) for name in targets}
+        self._sent_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._readers = [threading.Thread(target=self._collect, args=(name, bus), daemon=True)
+                         for name, bus in targets.items()]
+
+    def start(self) -> None:
+        for reader in self._readers:
+            reader.start()
+
+    def sent(self, name: str, frame: can.Message) -> None:
+        """Note a frame about to be sent on bus `name` (before the send: its echo may be read before
+        send returns)."""
+        with self._sent_lock:
+            self._sent_frames[name].sent(frame, time.monotonic())
+
+    def _collect(self, name: str, bus: can.BusABC) -> None:
+        while not self._stop.is_set():
             try:
                 msg = bus.recv(0.05)
             except can.CanError:
@@ -110,57 +155,57 @@ def replay(log: Path, interface: str = "hil", channel: str | None = None, buses=
             if marks_own_frames(bus):
                 own = not msg.is_rx
             else:
-                with sent_lock:
-                    own = sent_frames[name].is_loopback(msg, time.monotonic())
+                with self._sent_lock:
+                    own = self._sent_frames[name].is_loopback(msg, time.monotonic())
             if own:
-                echoes[name].append(msg.timestamp)
+                self.echoes[name].append(msg.timestamp)
 
-    readers = [threading.Thread(target=collect, args=(n, b), daemon=True) for n, b in targets.items()]
-    for t in readers:
-        t.start()
-    lateness: list[float] = []
-    scheduled_end: dict[str, list[float]] = {name: [] for name in bus_names}
-    period = (p.frames[-1][2] + 0.001)
+    def stop(self) -> None:
+        self._stop.set()
+        for reader in self._readers:
+            reader.join(1.0)
+
+
+@dataclass
+class Paced:
+    sent: int  # frames sent
+    lateness: list[float]  # s, each send after its time
+    scheduled_end: dict[str, list[float]]  # bus -> UNIX time each frame should have ended on the wire
+
+
+def send_paced(replay_plan: ReplayPlan, targets: dict[str, can.BusABC], echoing: dict[str, bool],
+               collector: EchoCollector, speed: float, loop: int) -> Paced:
+    """Send the plan's frames at their times on one monotonic clock (see the module's doc), `loop`
+    times over; where a bus echoes, each after the previous one's echo. LogError if a send fails."""
+    bus_names = list(targets)
+    sent_on: dict[str, int] = {name: 0 for name in bus_names}
+    echoes = collector.echoes
+    paced = Paced(0, [], {name: [] for name in bus_names})
+    period = (replay_plan.frames[-1][2] + 0.001)
     start = time.monotonic() + 0.05
     unix_start = time.time() + (start - time.monotonic())
-    sent = 0
-    try:
-        for k in range(loop):
-            for bus, msg, offset in p.frames:
-                target = start + (k * period + offset) / speed
-                while (delay := target - time.monotonic()) > 0:
-                    time.sleep(delay)
-                if echoing[bus] and sent_on[bus]:
-                    wait_until = time.monotonic() + 0.05
-                    while len(echoes[bus]) < sent_on[bus] and time.monotonic() < wait_until:
-                        time.sleep(0.0001)
-                    if len(echoes[bus]) < sent_on[bus]:
-                        echoing[bus] = False  # this bus does not echo after all: stop waiting
-                out = can.Message(arbitration_id=msg.arbitration_id, data=msg.data, dlc=msg.dlc,
-                                  is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame)
-                with sent_lock:  # before the send: its echo may be read before send returns
-                    sent_frames[bus].sent(out, time.monotonic())
-                try:
-                    targets[bus].send(out)
-                except can.CanError as exc:
-                    raise LogError(f"replay stopped after {sent} frames: {exc}") from exc
-                sent_on[bus] += 1
-                lateness.append(time.monotonic() - target)
-                duration = frame_bits(msg) / p.bitrates.get(bus, DEFAULT_BITRATE)
-                scheduled_end[bus].append(unix_start + (k * period + offset) / speed + duration)
-                sent += 1
-        time.sleep(0.2)
-    finally:
-        stop.set()
-        for t in readers:
-            t.join(1.0)
-        for b in targets.values():
-            b.shutdown()
-    end_errors = []
-    for name in bus_names:
-        got, want = echoes[name], scheduled_end[name]
-        if len(got) == len(want):  # only where the bus echoed every frame
-            end_errors += [g - w for g, w in zip(got, want)]
-    return {"frames": sent, "buses": bus_names, "speed": speed, "loops": loop,
-            "send_lateness_us": _percentiles(lateness),
-            "end_of_frame_error_us": _percentiles(end_errors) if end_errors else None}
+    for k in range(loop):
+        for bus, msg, offset in replay_plan.frames:
+            target = start + (k * period + offset) / speed
+            while (delay := target - time.monotonic()) > 0:
+                time.sleep(delay)
+            if echoing[bus] and sent_on[bus]:
+                wait_until = time.monotonic() + 0.05
+                while len(echoes[bus]) < sent_on[bus] and time.monotonic() < wait_until:
+                    time.sleep(0.0001)
+                if len(echoes[bus]) < sent_on[bus]:
+                    echoing[bus] = False  # this bus does not echo after all: stop waiting
+            out = can.Message(arbitration_id=msg.arbitration_id, data=msg.data, dlc=msg.dlc,
+                              is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame)
+            collector.sent(bus, out)
+            try:
+                targets[bus].send(out)
+            except can.CanError as exc:
+                raise LogError(f"replay stopped after {paced.sent} frames: {exc}") from exc
+            sent_on[bus] += 1
+            paced.lateness.append(time.monotonic() - target)
+            duration = frame_bits(msg) / replay_plan.bitrates.get(bus, DEFAULT_BITRATE)
+            paced.scheduled_end[bus].append(unix_start + (k * period + offset) / speed + duration)
+            paced.sent += 1
+    time.sleep(0.2)  # the last echoes
+    return paced

@@ -144,13 +144,6 @@ def claim_buses(channels) -> list[int]:
     return fds
 
 
-@dataclass
-class UpResult:
-    exit_code: int
-    metrics: dict = field(default_factory=dict)
-    message: str = ""
-
-
 def process_cpu_s(pid: int | None = None) -> float | None:
     """CPU seconds (user + system) a process has used so far: another one from /proc (Linux), this
     one (all its threads) from getrusage; None where that is not available."""
@@ -290,211 +283,319 @@ class Supervisor:
                 self.wait_for(child, 1.0)
 
 
-def up(s: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, duration: float | None, out: Path,
-       startup: float = 1.0, echo=print, bridge: str | None = None, priority: str = "realtime",
-       pin_master: bool = True, ready_timeout: float = 120.0, poll_idle: bool = False,
-       overrides: tuple[str, ...] = ()) -> UpResult:
-    """Run the arm; return the exit code and the metrics (also written to out/metrics.json).
+@dataclass
+class ArmRunResult:
+    exit_code: int
+    metrics: dict = field(default_factory=dict)
+    message: str = ""
 
-    `s` is the scenario as run; `overrides` (`--set SECTION.KEY=VALUE` texts) are handed to every
-    child that loads it, so that they all run the same. `startup`: seconds from the moment every process is ready (hil.live.startgate) to task time 0,
-    for the master's boot-up and enable sequence; `ready_timeout`: how long processes may take to be
-    ready; `priority` and `poll_idle`: the emulated hardware's scheduling (hil.live.realtime).
+
+class RunWatch:
+    """What ends a run before its time: SIGINT or SIGTERM (`stopped`), or a child that exits unasked
+    (`failure`). A context: the signal handlers are this run's inside it."""
+
+    def __init__(self, supervisor: Supervisor) -> None:
+        self.supervisor = supervisor
+        self.stopped = False
+        self.failure: Child | None = None
+        self._previous_sigint = None
+
+    def __enter__(self) -> RunWatch:
+        self._previous_sigint = signal.getsignal(signal.SIGINT)
+        signal.signal(signal.SIGINT, self._on_signal)
+        signal.signal(signal.SIGTERM, self._on_signal)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        signal.signal(signal.SIGINT, self._previous_sigint)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+    def _on_signal(self, signum, frame) -> None:
+        self.stopped = True
+
+    def keep_going(self) -> bool:
+        """Reap a child that exited (one that exited unasked is the failure); False once the run
+        must stop."""
+        child = self.supervisor.reap()
+        if child is not None and not child.expected_exit:
+            self.failure = child
+        return self.failure is None and not self.stopped
+
+
+def spawn_buses(supervisor: Supervisor, scenario: Scenario, out: Path, hardware: list[str], bridge: str | None,
+                logdir: Path, gate: StartGate) -> list[Child]:
+    """The two bus processes, arm and sensor, each with its injected faults and statistics file; the
+    arm bus mirrored onto `bridge` if given."""
+    return [supervisor.spawn(f"bus-{channel}", ["bus", "--channel", channel, "--bitrate", str(section.bitrate),
+                                                "--stats", str(out / f"bus-{channel}.json"), *hardware,
+                                                *_fault_args(scenario, section),
+                                                *(["--bridge", bridge] if bridge and channel == "arm" else [])],
+                             logdir, gate)
+            for channel, section in (("arm", scenario.arm_bus), ("sensor", scenario.sensor_bus))]
+
+
+def wait_for_bus_sockets(buses: list[Child], timeout: float) -> tuple[bool, list[Child]]:
+    """Wait until the bus processes have opened their sockets: (True, []) once they have, (False, the
+    bus processes that exited, their return codes set) as soon as one exits, (False, []) after
+    `timeout` s."""
+    end = time.monotonic() + timeout
+    while not all(socket_path(channel).exists() for channel in ("arm", "sensor")):
+        failed = [bus for bus in buses if bus.proc.poll() is not None]
+        if failed:
+            for bus in failed:
+                bus.returncode = bus.proc.returncode
+            return False, failed
+        if time.monotonic() > end:
+            return False, []
+        time.sleep(0.01)
+    return True, []
+
+
+def scenario_args(scenario_arg: str, overrides: tuple[str, ...]) -> list[str]:
+    """The arguments that make a child load the scenario as this run has it."""
+    return ["--scenario", scenario_arg, *[arg for item in overrides for arg in ("--set", item)]]
+
+
+def hardware_args(priority: str, poll_idle: bool) -> list[str]:
+    """The emulated hardware's scheduling arguments (hil.live.realtime)."""
+    return ["--priority", priority, *(["--poll-idle"] if poll_idle else [])]
+
+
+def run_arm(scenario: Scenario, scenario_arg: str, task: str, scheme: str, rate: float, duration: float | None,
+            out: Path, startup: float = 1.0, echo=print, bridge: str | None = None, priority: str = "realtime",
+            pin_master: bool = True, ready_timeout: float = 120.0, poll_idle: bool = False,
+            overrides: tuple[str, ...] = ()) -> ArmRunResult:
+    """Run the arm with the project's master; return the exit code and the metrics (also written to
+    out/metrics.json).
+
+    `scenario` is the scenario as run; `overrides` (`--set SECTION.KEY=VALUE` texts) are handed to
+    every child that loads it, so that they all run the same. `startup`: seconds from the moment
+    every process is ready (hil.live.startgate) to task time 0, for the master's boot-up and enable
+    sequence; `ready_timeout`: how long processes may take to be ready; `priority` and `poll_idle`:
+    the emulated hardware's scheduling (hil.live.realtime).
 
     Exit code 2 (nothing started, nothing written): the buses are taken (another `hil up`, or a
     `hil bus` on them). 1: a runtime fault, named in metrics.json's `fault` (written whenever the
     processes were started)."""
-    codec = arm_codec(s)
-    check_rate(s, codec, rate)
-    task_obj = make_task(s, task)
-    duration = s.task.duration if duration is None else duration
-    sync = make_scheduler(scheme, len(s.joints.node_ids)).synchronized
+    codec = arm_codec(scenario)
+    check_rate(scenario, codec, rate)
+    task_model = make_task(scenario, task)
+    duration = scenario.task.duration if duration is None else duration
+    sync = make_scheduler(scheme, len(scenario.joints.node_ids)).synchronized
     try:  # before anything is written: a second hil up must not touch the first one's files
         claim = claim_buses(("arm", "sensor"))
     except BusClaimed as exc:
-        return UpResult(2, message=str(exc))
+        return ArmRunResult(2, message=str(exc))
     try:
         for channel in ("arm", "sensor"):
             if bus_running(channel):
-                return UpResult(2, message=f"an emulated bus {channel!r} is already running on "
-                                           f"{socket_path(channel)} (another hil up, or a hil bus?)")
-        return _up(s, scenario_arg, task, task_obj, scheme, rate, duration, out, startup, echo, bridge, priority,
-                   pin_master, ready_timeout, poll_idle, overrides, sync, claim)
+                return ArmRunResult(2, message=f"an emulated bus {channel!r} is already running on "
+                                               f"{socket_path(channel)} (another hil up, or a hil bus?)")
+        return ArmRun(scenario, scenario_arg, task, task_model, scheme, rate, duration, out, startup, echo, bridge,
+                      priority, pin_master, ready_timeout, poll_idle, overrides, sync, claim).run()
     finally:
         for fd in claim:
             os.close(fd)
 
 
-def _up(s, scenario_arg, task, task_obj, scheme, rate, duration, out, startup, echo, bridge, priority,
-        pin_master, ready_timeout, poll_idle, overrides, sync, claim) -> UpResult:
-    out.mkdir(parents=True, exist_ok=True)
-    logdir = out / "logs"
-    logdir.mkdir(exist_ok=True)
-    plant_name = f"canarm-hil-{os.getpid()}"
-    plant = SharedPlant(plant_name, len(s.joints.node_ids), create=True)
-    sup = Supervisor(echo, keep_fds=claim)
-    # CPU placement waits until just before the task: start-up (imports, bring-up) uses every core
-    placement = master_cpu_split() if pin_master else None
-    previous_cpus = os.sched_getaffinity(0) if placement else None
-    recorder: TruthRecorder | None = None
-    truth_end = 0.0
-    interrupted = False
-    failure: Child | None = None
-    gone: list[Child] = []  # children that exited unasked, in the order seen
-    master = None
-    previous_handler = signal.getsignal(signal.SIGINT)
+class ArmRun:
+    """One run of `run_arm` on claimed buses: spawn the processes, start the task through the start
+    gate, supervise the run, stop every process, write the metrics."""
 
-    def on_sigint(signum, frame):
-        nonlocal interrupted
-        interrupted = True
+    def __init__(self, scenario: Scenario, scenario_arg: str, task: str, task_model, scheme: str, rate: float,
+                 duration: float, out: Path, startup: float, echo, bridge: str | None, priority: str,
+                 pin_master: bool, ready_timeout: float, poll_idle: bool, overrides: tuple[str, ...], sync: bool,
+                 claim: list[int]) -> None:
+        self.scenario, self.scenario_arg = scenario, scenario_arg
+        self.task, self.task_model, self.scheme, self.rate, self.duration = task, task_model, scheme, rate, duration
+        self.out, self.startup, self.echo, self.bridge = out, startup, echo, bridge
+        self.priority, self.poll_idle, self.pin_master = priority, poll_idle, pin_master
+        self.ready_timeout, self.overrides, self.sync, self.claim = ready_timeout, overrides, sync, claim
+        self.recorder: TruthRecorder | None = None
+        self.accumulator: TruthAccumulator | None = None
+        self.master: Child | None = None
+        self.buses: list[Child] = []
+        self.nodes: list[Child] = []
+        self.gone: list[Child] = []  # children that exited unasked, in the order seen
+        self.cpu_marks: list = []  # CPU snapshots at task time 0 and just before the task's end
+        self.epoch = 0.0
 
-    def early(code: int, message: str, process: Child | None = None) -> UpResult:
+    def run(self) -> ArmRunResult:
+        out = self.out
+        out.mkdir(parents=True, exist_ok=True)
+        self.logdir = out / "logs"
+        self.logdir.mkdir(exist_ok=True)
+        self.plant_name = f"canarm-hil-{os.getpid()}"
+        self.plant = SharedPlant(self.plant_name, len(self.scenario.joints.node_ids), create=True)
+        self.supervisor = Supervisor(self.echo, keep_fds=self.claim)
+        # CPU placement waits until just before the task: start-up (imports, bring-up) uses every core
+        self.placement = master_cpu_split() if self.pin_master else None
+        previous_cpus = os.sched_getaffinity(0) if self.placement else None
+        self.watch = RunWatch(self.supervisor)
+        self.gate = StartGate()
+        try:
+            with self.watch:
+                ended = self._spawn() or self._start_task()
+                if ended is not None:
+                    return ended
+                self._supervise()
+                self._stop_processes()
+        finally:
+            if previous_cpus:
+                pin(0, previous_cpus)
+            if self.recorder is not None:
+                self.recorder.stop()
+            # what still runs after a failure: asked to stop (a bus then removes its socket), killed if it does not
+            self.supervisor.stop([child for child in self.supervisor.children if child.returncode is None],
+                                 timeout=2.0)
+            self.plant.close()
+            self.gate.close()
+        return self._results()
+
+    def _ended_early(self, code: int, message: str, process: Child | None = None) -> ArmRunResult:
         """A run that ended before its task: metrics.json names why (unless the user must fix it, 2)."""
         if code != 2:
-            _write_json(out / "metrics.json", {"task": task, "scheme": scheme.upper(), "rate": rate,
-                                               "duration": duration, "scenario": s.name, "runtime": "live",
-                                               "stable": False, "fault": message,
-                                               "fault_process": process.name if process else None})
-        return UpResult(code, message=message)
+            _write_json(self.out / "metrics.json", {"task": self.task, "scheme": self.scheme.upper(), "rate": self.rate,
+                                                    "duration": self.duration, "scenario": self.scenario.name,
+                                                    "runtime": "live", "stable": False, "fault": message,
+                                                    "fault_process": process.name if process else None})
+        return ArmRunResult(code, message=message)
 
-    signal.signal(signal.SIGINT, on_sigint)
-    signal.signal(signal.SIGTERM, on_sigint)
-    gate = StartGate()
-    try:
-        echo(f"hil up: {task} task, scheme {scheme}, {rate:g} msg/s for {duration:g} s (scenario {s.name})")
-        hardware = ["--priority", priority, *(["--poll-idle"] if poll_idle else [])]
-        t_launch = time.monotonic()
-        buses = [sup.spawn("bus-arm", ["bus", "--channel", "arm", "--bitrate", str(s.arm_bus.bitrate),
-                                       "--stats", str(out / "bus-arm.json"), *hardware, *_fault_args(s, s.arm_bus),
-                                       *(["--bridge", bridge] if bridge else [])], logdir, gate),
-                 sup.spawn("bus-sensor", ["bus", "--channel", "sensor", "--bitrate", str(s.sensor_bus.bitrate),
-                                          "--stats", str(out / "bus-sensor.json"), *hardware,
-                                          *_fault_args(s, s.sensor_bus)],
-                           logdir, gate)]
-        end = time.monotonic() + ready_timeout
-        while not all(socket_path(c).exists() for c in ("arm", "sensor")):
-            failed = [b for b in buses if b.proc.poll() is not None]
-            if failed:
-                for b in failed:
-                    b.returncode = b.proc.returncode
-                user_error = any(b.returncode == 2 for b in failed)  # e.g. a --bridge that cannot be opened
-                return early(2 if user_error else 1, "the bus processes did not start: " + "; ".join(
-                    b.exit_message() for b in failed), failed[0])
-            if time.monotonic() > end:
-                return early(1, f"the bus processes did not open their sockets within {ready_timeout:g} s: "
-                                + "; ".join(f"{b.name}: {b.last_error() or 'no output'}" for b in buses))
-            time.sleep(0.01)
-        common = ["--scenario", scenario_arg, *[arg for item in overrides for arg in ("--set", item)]]
-        nodes = spawn_devices(sup, s, plant_name, common, hardware, sync, logdir, gate)
-        master = sup.spawn("master", ["master", *common, "--task", task, "--scheme", scheme, "--rate", repr(rate),
-                                      "--duration", repr(duration), "--out", str(out), "--channel", "arm",
-                                      "--sensor-channel", "sensor", *_fault_overrides(s)], logdir, gate)
+    def _spawn(self) -> ArmRunResult | None:
+        """The buses (awaited until their sockets are open), the joints, the sensor and the master;
+        the run's end if the buses did not start."""
+        scenario, supervisor, out, logdir, gate = self.scenario, self.supervisor, self.out, self.logdir, self.gate
+        self.echo(f"hil up: {self.task} task, scheme {self.scheme}, {self.rate:g} msg/s for {self.duration:g} s "
+                  f"(scenario {scenario.name})")
+        hardware = hardware_args(self.priority, self.poll_idle)
+        self.t_launch = time.monotonic()
+        self.buses = spawn_buses(supervisor, scenario, out, hardware, self.bridge, logdir, gate)
+        opened, failed = wait_for_bus_sockets(self.buses, self.ready_timeout)
+        if failed:
+            user_error = any(bus.returncode == 2 for bus in failed)  # e.g. a --bridge that cannot be opened
+            return self._ended_early(2 if user_error else 1, "the bus processes did not start: " + "; ".join(
+                bus.exit_message() for bus in failed), failed[0])
+        if not opened:
+            return self._ended_early(1, f"the bus processes did not open their sockets within "
+                                        f"{self.ready_timeout:g} s: " + "; ".join(
+                                            f"{bus.name}: {bus.last_error() or 'no output'}" for bus in self.buses))
+        common = scenario_args(self.scenario_arg, self.overrides)
+        self.nodes = spawn_devices(supervisor, scenario, self.plant_name, common, hardware, self.sync, logdir, gate)
+        self.master = supervisor.spawn("master", [
+            "master", *common, "--task", self.task, "--scheme", self.scheme, "--rate", repr(self.rate),
+            "--duration", repr(self.duration), "--out", str(out), "--channel", "arm", "--sensor-channel", "sensor",
+            *_fault_overrides(scenario)], logdir, gate)
+        return None
 
-        # every process sets itself up (imports, models, buses), then task time 0 is fixed `startup` s ahead
-        def keep_going() -> bool:
-            nonlocal failure
-            child = sup.reap()
-            if child is not None and not child.expected_exit:
-                failure = child
-            return failure is None and not interrupted
-
-        not_ready = wait_all_ready(gate, ready_timeout, keep_going)
-        if failure is not None or interrupted or not_ready:
-            sup.stop(sup.children)
-            if failure is not None:
-                return early(1, failure.fault(), failure)
-            if interrupted:
-                return early(130, "interrupted before the task started")
-            return early(1, f"not ready within {ready_timeout:g} s: {', '.join(not_ready)}")
-        epoch = time.monotonic() + startup
-        gate.release(epoch, duration)
-        echo(f"  every process is ready ({time.monotonic() - t_launch:.1f} s after launch); "
-             f"the task starts in {startup:g} s")
+    def _start_task(self) -> ArmRunResult | None:
+        """Every process sets itself up (imports, models, buses), then task time 0 is fixed `startup`
+        s ahead and sent to all; the truth recorder starts. The run's end if a process died, the
+        user interrupted or a process was not ready in time."""
+        watch, supervisor = self.watch, self.supervisor
+        not_ready = wait_all_ready(self.gate, self.ready_timeout, watch.keep_going)
+        if watch.failure is not None or watch.stopped or not_ready:
+            supervisor.stop(supervisor.children)
+            if watch.failure is not None:
+                return self._ended_early(1, watch.failure.fault(), watch.failure)
+            if watch.stopped:
+                return self._ended_early(130, "interrupted before the task started")
+            return self._ended_early(1, f"not ready within {self.ready_timeout:g} s: {', '.join(not_ready)}")
+        self.epoch = epoch = time.monotonic() + self.startup
+        self.gate.release(epoch, self.duration)
+        self.echo(f"  every process is ready ({time.monotonic() - self.t_launch:.1f} s after launch); "
+                  f"the task starts in {self.startup:g} s")
         end = time.monotonic() + 10
-        while not plant.published() and time.monotonic() < end:
+        while not self.plant.published() and time.monotonic() < end:
             time.sleep(0.01)
         # the truth is evaluated as the run goes: its RMSD's sums are kept, not every segment
-        accumulator = TruthAccumulator(arm_model(s), task_obj, surface(s), s.stability.settle)
-        recorder = TruthRecorder(plant, sample_period=s.sample_period, on_samples=accumulator.add,
-                                 clock=lambda: time.monotonic() - epoch)
-        recorder.start()
+        scenario = self.scenario
+        self.accumulator = TruthAccumulator(arm_model(scenario), self.task_model, surface(scenario),
+                                            scenario.stability.settle)
+        self.recorder = TruthRecorder(self.plant, sample_period=scenario.sample_period,
+                                      on_samples=self.accumulator.add, clock=lambda: time.monotonic() - epoch)
+        self.recorder.start()
+        return None
+
+    def _supervise(self) -> None:
+        """Until the master exits: the CPUs placed just before the task, a CPU snapshot at task time 0
+        and just before the end (the master's helpers end with it), the progress every second; on
+        Ctrl-C the master is interrupted, on a child's death the run stops."""
+        master, supervisor, watch, duration = self.master, self.supervisor, self.watch, self.duration
         last_report = time.monotonic()
-        # CPU snapshots at task time 0 and just before the task's end (the master's helpers end with it)
-        cpu_marks = []
         cpu_end = duration - min(0.1, duration / 10)
         while master.returncode is None:
-            t = time.monotonic() - epoch
-            if placement is not None and t >= -0.25:
-                _place(sup, master, placement, echo)
-                placement = None
-            if len(cpu_marks) < 2 and t >= (0.0 if not cpu_marks else cpu_end):
-                cpu_marks.append(sup.cpu_snapshot())
-            if interrupted:
-                echo("hil up: interrupted: stopping the arm")
-                sup.signal(master, signal.SIGINT)
-                sup.wait_for(master, 5.0)
+            t = time.monotonic() - self.epoch
+            if self.placement is not None and t >= -0.25:
+                _place(supervisor, master, self.placement, self.echo)
+                self.placement = None
+            if len(self.cpu_marks) < 2 and t >= (0.0 if not self.cpu_marks else cpu_end):
+                self.cpu_marks.append(supervisor.cpu_snapshot())
+            if watch.stopped:
+                self.echo("hil up: interrupted: stopping the arm")
+                supervisor.signal(master, signal.SIGINT)
+                supervisor.wait_for(master, 5.0)
                 break
-            child = sup.reap()
+            child = supervisor.reap()
             if child is not None and child is not master and not child.expected_exit:
-                failure = child
+                watch.failure = child
                 break
             if child is None:
                 time.sleep(0.02)
             if time.monotonic() - last_report > 1.0:
                 last_report = time.monotonic()
-                t = time.monotonic() - epoch
+                t = time.monotonic() - self.epoch
                 if t > 0:
-                    echo(f"  t = {min(t, duration):5.1f} s  ({recorder.segments} joint motion segments recorded)")
-        if failure is not None:
-            gone.append(failure)
-            # a bus gone: the master finds it lost and stops the arm itself (its fault names the bus)
-            if not (failure.name.startswith("bus-") and sup.wait_for(master, 2.0)):
-                sup.signal(master, signal.SIGINT)
-                sup.wait_for(master, 5.0)
-        recorder.stop()
-        truth_end = min(duration, time.monotonic() - epoch)
-        recorder.finish(truth_end)
-        gone += sup.collect()  # before the rest are stopped: who else died unasked (a bus, then its joints)
-        sup.stop(nodes)
-        sup.stop(buses)
-        sup.wait_helpers()
-    finally:
-        signal.signal(signal.SIGINT, previous_handler)
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
-        if previous_cpus:
-            pin(0, previous_cpus)
-        if recorder is not None:
-            recorder.stop()
-        # what still runs after a failure: asked to stop (a bus then removes its socket), killed if it does not
-        sup.stop([child for child in sup.children if child.returncode is None], timeout=2.0)
-        plant.close()
-        gate.close()
+                    self.echo(f"  t = {min(t, duration):5.1f} s  ({self.recorder.segments} joint motion segments "
+                              f"recorded)")
 
-    # the cause of a failed run: a bus process that died before the processes on it
-    cause = next((c for c in gone if c.name.startswith("bus-")), gone[0] if gone else None)
-    # (no samples where a joint never published its state: no truth)
-    metrics = _metrics(s, task, scheme, rate, duration, out, accumulator.rmsd(), accumulator.n, sup, cpu_marks)
-    metrics["master_fault"] = metrics["fault"]  # the master's own (master.json)
-    metrics["fault_process"] = None
-    if cause is not None:
-        metrics["fault"], metrics["fault_process"] = cause.fault(), cause.name
-    elif metrics["fault"] is None and recorder.error is not None:
-        metrics["fault"] = recorder.error
-    elif metrics["fault"] is None and master.returncode not in (0, None) and not interrupted:
-        metrics["fault"] = master.exit_message()
-    metrics["stable"] = bool(metrics["stable"] and metrics["fault"] is None)
-    _write_json(out / "metrics.json", metrics)
-    if cause is not None:
-        return UpResult(1, metrics, cause.exit_message())
-    if recorder.error is not None:
-        return UpResult(1, metrics, recorder.error)
-    code = 0 if master.returncode == 0 and not interrupted else (130 if interrupted else 1)
-    if master.returncode not in (0, None) and not interrupted:
-        return UpResult(code, metrics, master.exit_message())
-    late = late_start(metrics, rate)
-    if late and not interrupted:
-        return UpResult(1, metrics, late)
-    return UpResult(code, metrics, "interrupted" if interrupted else "")
+    def _stop_processes(self) -> None:
+        """After the master: the truth finished at the run's end, the other children stopped (who
+        died unasked noted first)."""
+        supervisor, master, failure = self.supervisor, self.master, self.watch.failure
+        if failure is not None:
+            self.gone.append(failure)
+            # a bus gone: the master finds it lost and stops the arm itself (its fault names the bus)
+            if not (failure.name.startswith("bus-") and supervisor.wait_for(master, 2.0)):
+                supervisor.signal(master, signal.SIGINT)
+                supervisor.wait_for(master, 5.0)
+        self.recorder.stop()
+        self.recorder.finish(min(self.duration, time.monotonic() - self.epoch))
+        self.gone += supervisor.collect()  # before the rest are stopped: who else died unasked (a bus, then its joints)
+        supervisor.stop(self.nodes)
+        supervisor.stop(self.buses)
+        supervisor.wait_helpers()
+
+    def _results(self) -> ArmRunResult:
+        """metrics.json, with the run's fault: the process that died first (a bus before the
+        processes on it), the truth recorder's error, the master's; and the exit code."""
+        master, recorder, interrupted, rate = self.master, self.recorder, self.watch.stopped, self.rate
+        gone = self.gone
+        # the cause of a failed run: a bus process that died before the processes on it
+        cause = next((child for child in gone if child.name.startswith("bus-")), gone[0] if gone else None)
+        # (no samples where a joint never published its state: no truth)
+        metrics = _metrics(self.scenario, self.task, self.scheme, rate, self.duration, self.out,
+                           self.accumulator.rmsd(), self.accumulator.n, self.supervisor, self.cpu_marks)
+        metrics["master_fault"] = metrics["fault"]  # the master's own (master.json)
+        metrics["fault_process"] = None
+        if cause is not None:
+            metrics["fault"], metrics["fault_process"] = cause.fault(), cause.name
+        elif metrics["fault"] is None and recorder.error is not None:
+            metrics["fault"] = recorder.error
+        elif metrics["fault"] is None and master.returncode not in (0, None) and not interrupted:
+            metrics["fault"] = master.exit_message()
+        metrics["stable"] = bool(metrics["stable"] and metrics["fault"] is None)
+        _write_json(self.out / "metrics.json", metrics)
+        if cause is not None:
+            return ArmRunResult(1, metrics, cause.exit_message())
+        if recorder.error is not None:
+            return ArmRunResult(1, metrics, recorder.error)
+        code = 0 if master.returncode == 0 and not interrupted else (130 if interrupted else 1)
+        if master.returncode not in (0, None) and not interrupted:
+            return ArmRunResult(code, metrics, master.exit_message())
+        late = late_start(metrics, rate)
+        if late and not interrupted:
+            return ArmRunResult(1, metrics, late)
+        return ArmRunResult(code, metrics, "interrupted" if interrupted else "")
 
 
 def _json_safe(value):
@@ -512,18 +613,18 @@ def _write_json(path: Path, data: dict) -> None:
     path.write_text(json.dumps(_json_safe(data), indent=2, sort_keys=True, allow_nan=False) + "\n")
 
 
-def _fault_args(s: Scenario, section) -> list[str]:
+def _fault_args(scenario: Scenario, section) -> list[str]:
     """`hil bus` arguments for a bus section's injected faults, drawn from the scenario's seed."""
     if not section.faults:
         return []
-    return [arg for spec in section.faults for arg in ("--fault", spec)] + ["--seed", str(s.seed)]
+    return [arg for spec in section.faults for arg in ("--fault", spec)] + ["--seed", str(scenario.seed)]
 
 
-def _fault_overrides(s: Scenario) -> list[str]:
+def _fault_overrides(scenario: Scenario) -> list[str]:
     """`--set` arguments that give the master the buses' fault rules as run (`hil up --fault` adds
     to the file's), so that its log's metadata records them."""
-    return [arg for name in ("arm_bus", "sensor_bus") if getattr(s, name).faults
-            for arg in ("--set", f"{name}.faults={json.dumps(getattr(s, name).faults)}")]
+    return [arg for name in ("arm_bus", "sensor_bus") if getattr(scenario, name).faults
+            for arg in ("--set", f"{name}.faults={json.dumps(getattr(scenario, name).faults)}")]
 
 
 def late_start(metrics: dict, rate: float) -> str:
@@ -537,14 +638,14 @@ def late_start(metrics: dict, rate: float) -> str:
     return ""
 
 
-def _place(sup: Supervisor, master: Child, placement: tuple[set[int], set[int]], echo) -> None:
+def _place(supervisor: Supervisor, master: Child, placement: tuple[set[int], set[int]], echo) -> None:
     """The master on its own CPU, every other child and this process on the rest."""
     hardware, own = placement
     moved = pin(master.proc.pid, own)
-    for child in sup.children:
+    for child in supervisor.children:
         if child is not master and child.returncode is None:
             moved = pin(child.proc.pid, hardware) and moved
-    for pid in sup.find_helpers():  # the master's log writer is not part of its control loop
+    for pid in supervisor.find_helpers():  # the master's log writer is not part of its control loop
         moved = pin(pid, hardware) and moved
     moved = pin(0, hardware) and moved
     echo(f"  CPUs: master on {sorted(own)}, buses, devices, supervisor and the master's log writer on "
@@ -552,9 +653,9 @@ def _place(sup: Supervisor, master: Child, placement: tuple[set[int], set[int]],
          + ("" if moved else " (not every process could be moved)"))
 
 
-def _own_cpu_percent(sup) -> float | None:
+def _own_cpu_percent(supervisor: Supervisor) -> float | None:
     """This process's CPU (the supervisor and its truth recorder), over the run."""
-    wall = max((c.wall_s for c in sup.children), default=0.0)
+    wall = max((c.wall_s for c in supervisor.children), default=0.0)
     return round(100 * process_cpu_s() / wall, 1) if wall else None
 
 
@@ -570,18 +671,19 @@ def _task_cpu_percent(marks) -> dict[str, float | None] | None:
             for name, start in cpu0.items()}
 
 
-def _metrics(s, task, scheme, rate, duration, out, truth: dict, samples: int, sup, cpu_marks=()) -> dict:
+def _metrics(scenario: Scenario, task: str, scheme: str, rate: float, duration: float, out: Path, truth: dict,
+             samples: int, supervisor: Supervisor, cpu_marks=()) -> dict:
     """`truth`: the RMSDs (hil.results.metrics.rmsd's, or TruthAccumulator's) over `samples` sample times."""
     def load(name):
         path = out / name
         return json.loads(path.read_text()) if path.exists() else {}
 
     master, arm_bus, sensor_bus = load("master.json"), load("bus-arm.json"), load("bus-sensor.json")
-    lifetime = {**{c.name: round(100 * c.cpu_s / c.wall_s, 1) if c.wall_s else None for c in sup.children},
-                "supervisor": _own_cpu_percent(sup)}
-    metrics = {"task": task, "scheme": scheme.upper(), "rate": rate, "duration": duration, "scenario": s.name,
+    lifetime = {**{c.name: round(100 * c.cpu_s / c.wall_s, 1) if c.wall_s else None for c in supervisor.children},
+                "supervisor": _own_cpu_percent(supervisor)}
+    metrics = {"task": task, "scheme": scheme.upper(), "rate": rate, "duration": duration, "scenario": scenario.name,
                "runtime": "live", **truth}
-    threshold = getattr(s.stability, task)
+    threshold = getattr(scenario.stability, task)
     metrics.update({
         "stable": bool(master) and is_stable(metrics, threshold, master.get("fault")),
         "stable_threshold": threshold,
@@ -611,20 +713,21 @@ def _metrics(s, task, scheme, rate, duration, out, truth: dict, samples: int, su
         metrics["injected_faults"] = injected
         # what the faults did, where a reader looks first: nodes gone bus-off, heartbeats that never came
         metrics["bus_off"] = {name: faults.get("bus_off", 0) for name, faults in injected.items()}
-        heartbeats = {"arm": arm_codec(s).heartbeat_ids(), "sensor": sensor_codec(s).heartbeat_ids()}
-        metrics["lost_heartbeats"] = {name: lost_heartbeats(faults, heartbeats[name]) for name, faults in injected.items()}
+        heartbeats = {"arm": arm_codec(scenario).heartbeat_ids(), "sensor": sensor_codec(scenario).heartbeat_ids()}
+        metrics["lost_heartbeats"] = {name: lost_heartbeats(faults, heartbeats[name])
+                                      for name, faults in injected.items()}
     return metrics
 
 
-def spawn_devices(sup, s: Scenario, plant_name: str, common: list[str], hardware: list[str], sync: bool, logdir,
-                  gate) -> list:
+def spawn_devices(supervisor: Supervisor, scenario: Scenario, plant_name: str, common: list[str], hardware: list[str],
+                  sync: bool, logdir: Path, gate: StartGate) -> list[Child]:
     """The emulated hardware's processes: one per joint on the arm bus (latching commands until SYNC
     with `sync`), and the F/T sensor on its own bus; they share the plant `plant_name`."""
-    nodes = [sup.spawn(f"joint{nid}", ["joint", "--id", str(nid), "--plant", plant_name, *common, *hardware,
-                                       *(["--sync"] if sync else []), "--channel", "arm"], logdir, gate)
-             for nid in s.joints.node_ids]
-    nodes.append(sup.spawn("sensor", ["sensor", "--plant", plant_name, *common, *hardware, "--channel", "sensor"],
-                           logdir, gate))
+    nodes = [supervisor.spawn(f"joint{nid}", ["joint", "--id", str(nid), "--plant", plant_name, *common, *hardware,
+                                              *(["--sync"] if sync else []), "--channel", "arm"], logdir, gate)
+             for nid in scenario.joints.node_ids]
+    nodes.append(supervisor.spawn("sensor", ["sensor", "--plant", plant_name, *common, *hardware, "--channel", "sensor"],
+                                  logdir, gate))
     return nodes
 
 
@@ -635,101 +738,71 @@ def lost_heartbeats(faults: dict, heartbeat_ids: set[int]) -> int:
                for ident, n in faults.get(key, {}).items() if int(ident, 16) in heartbeat_ids)
 
 
-def up_without_master(s: Scenario, scenario_arg: str, duration: float | None, out: Path, echo=print,
-                      bridge: str | None = None, priority: str = "realtime", poll_idle: bool = False,
-                      ready_timeout: float = 120.0, overrides: tuple[str, ...] = ()) -> UpResult:
+def run_arm_without_master(scenario: Scenario, scenario_arg: str, duration: float | None, out: Path, echo=print,
+                           bridge: str | None = None, priority: str = "realtime", poll_idle: bool = False,
+                           ready_timeout: float = 120.0, overrides: tuple[str, ...] = ()) -> ArmRunResult:
     """`hil up --master none`: the buses, the joints and the sensor, and no master, until `duration`
     s have passed (None: until Ctrl-C or SIGTERM), for a master of the user's own (the `canopen`
     package, ros2_canopen through --bridge, a PLC). The joints boot into pre-operational and wait for
     NMT; their watchdog is armed only in operational. Exit 0 at the end, 1 if a child died, 2 if the
-    buses are taken (claimed as by `up`)."""
+    buses are taken (claimed as by `run_arm`)."""
     try:
         claim = claim_buses(("arm", "sensor"))
     except BusClaimed as exc:
-        return UpResult(2, message=str(exc))
+        return ArmRunResult(2, message=str(exc))
     try:
-        return _up_without_master(s, scenario_arg, duration, out, echo, bridge, priority, poll_idle, ready_timeout,
-                                  overrides, claim)
+        return _run_devices(scenario, scenario_arg, duration, out, echo, bridge, priority, poll_idle, ready_timeout,
+                            overrides, claim)
     finally:
         for fd in claim:
             os.close(fd)
 
 
-def _up_without_master(s, scenario_arg, duration, out, echo, bridge, priority, poll_idle, ready_timeout, overrides,
-                       claim) -> UpResult:
+def _run_devices(scenario: Scenario, scenario_arg: str, duration: float | None, out: Path, echo, bridge: str | None,
+                 priority: str, poll_idle: bool, ready_timeout: float, overrides: tuple[str, ...],
+                 claim: list[int]) -> ArmRunResult:
+    """`run_arm_without_master` on claimed buses."""
     out.mkdir(parents=True, exist_ok=True)
     logdir = out / "logs"
     logdir.mkdir(exist_ok=True)
     for channel in ("arm", "sensor"):
         if bus_running(channel):
-            return UpResult(2, message=f"an emulated bus {channel!r} is already running on "
-                                       f"{socket_path(channel)} (another hil up?)")
+            return ArmRunResult(2, message=f"an emulated bus {channel!r} is already running on "
+                                           f"{socket_path(channel)} (another hil up?)")
     plant_name = f"canarm-hil-{os.getpid()}"
-    plant = SharedPlant(plant_name, len(s.joints.node_ids), create=True)
-    sup = Supervisor(echo, keep_fds=claim)
+    plant = SharedPlant(plant_name, len(scenario.joints.node_ids), create=True)
+    supervisor = Supervisor(echo, keep_fds=claim)
     gate = StartGate()
-    stop = False
-    failure: Child | None = None
-    previous_handler = signal.getsignal(signal.SIGINT)
-
-    def on_signal(signum, frame):
-        nonlocal stop
-        stop = True
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    watch = RunWatch(supervisor)
     try:
-        hardware = ["--priority", priority, *(["--poll-idle"] if poll_idle else [])]
-        buses = [sup.spawn(f"bus-{channel}", ["bus", "--channel", channel, "--bitrate", str(section.bitrate),
-                                              "--stats", str(out / f"bus-{channel}.json"), *hardware,
-                                              *_fault_args(s, section),
-                                              *(["--bridge", bridge] if bridge and channel == "arm" else [])],
-                           logdir, gate)
-                 for channel, section in (("arm", s.arm_bus), ("sensor", s.sensor_bus))]
-        end = time.monotonic() + ready_timeout
-        while not all(socket_path(c).exists() for c in ("arm", "sensor")):
-            failed = [b for b in buses if b.proc.poll() is not None]
-            if failed or time.monotonic() > end:
-                for b in failed:
-                    b.returncode = b.proc.returncode
-                user_error = any(b.returncode == 2 for b in failed)
-                return UpResult(2 if user_error else 1, message="the bus processes did not start: " + "; ".join(
-                    f"{b.name}: {b.last_error() or 'no output'}" for b in (failed or buses)))
-            time.sleep(0.01)
-        common = ["--scenario", scenario_arg, *[arg for item in overrides for arg in ("--set", item)]]
-        nodes = spawn_devices(sup, s, plant_name, common, hardware, False, logdir, gate)
-
-        def keep_going() -> bool:
-            nonlocal failure
-            child = sup.reap()
-            if child is not None and not child.expected_exit:
-                failure = child
-            return failure is None and not stop
-
-        not_ready = wait_all_ready(gate, ready_timeout, keep_going)
-        if failure is None and not stop and not not_ready:
-            gate.release(time.monotonic(), duration if duration is not None else 1e9)
-            echo(f"hil up: the arm of {s.name} is up with no master: joints {', '.join(map(str, s.joints.node_ids))} "
-                 f"on bus 'arm' (python-can interface 'hil', channel 'arm'), pre-operational"
-                 + (f", for {duration:g} s" if duration is not None else ", until Ctrl-C"))
-            end = math.inf if duration is None else time.monotonic() + duration
-            while not stop and time.monotonic() < end:
-                child = sup.reap()
-                if child is not None and not child.expected_exit:
-                    failure = child
-                    break
-                if child is None:
+        with watch:
+            hardware = hardware_args(priority, poll_idle)
+            buses = spawn_buses(supervisor, scenario, out, hardware, bridge, logdir, gate)
+            opened, failed = wait_for_bus_sockets(buses, ready_timeout)
+            if not opened:
+                user_error = any(bus.returncode == 2 for bus in failed)
+                return ArmRunResult(2 if user_error else 1, message="the bus processes did not start: " + "; ".join(
+                    f"{bus.name}: {bus.last_error() or 'no output'}" for bus in (failed or buses)))
+            nodes = spawn_devices(supervisor, scenario, plant_name, scenario_args(scenario_arg, overrides), hardware,
+                                  False, logdir, gate)
+            not_ready = wait_all_ready(gate, ready_timeout, watch.keep_going)
+            if watch.failure is None and not watch.stopped and not not_ready:
+                gate.release(time.monotonic(), duration if duration is not None else 1e9)
+                echo(f"hil up: the arm of {scenario.name} is up with no master: joints "
+                     f"{', '.join(map(str, scenario.joints.node_ids))} on bus 'arm' (python-can interface 'hil', "
+                     f"channel 'arm'), pre-operational"
+                     + (f", for {duration:g} s" if duration is not None else ", until Ctrl-C"))
+                end = math.inf if duration is None else time.monotonic() + duration
+                while watch.keep_going() and time.monotonic() < end:
                     time.sleep(0.02)
-        sup.stop(nodes)
-        sup.stop(buses)
-        if failure is None and not_ready and not stop:
-            return UpResult(1, message=f"not ready within {ready_timeout:g} s: {', '.join(not_ready)}")
+            supervisor.stop(nodes)
+            supervisor.stop(buses)
+            if watch.failure is None and not_ready and not watch.stopped:
+                return ArmRunResult(1, message=f"not ready within {ready_timeout:g} s: {', '.join(not_ready)}")
     finally:
-        signal.signal(signal.SIGINT, previous_handler)
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
-        sup.stop([child for child in sup.children if child.returncode is None], timeout=2.0)
+        supervisor.stop([child for child in supervisor.children if child.returncode is None], timeout=2.0)
         plant.close()
         gate.close()
-    if failure is not None:
-        return UpResult(1, message=failure.exit_message())
-    return UpResult(0, message="")
+    if watch.failure is not None:
+        return ArmRunResult(1, message=watch.failure.exit_message())
+    return ArmRunResult(0, message="")
