@@ -8,6 +8,7 @@ import can
 import pytest
 
 import hil.live.runner as runner_module
+import hil.results.timebase as timebase
 from hil.core.node import Node
 from hil.live.runner import NodeRunner
 
@@ -125,6 +126,7 @@ def run(monkeypatch, batch, batch_lead, wake_advance=None, late=1e-6, tick=0.0, 
     clock = Clock(bus, late, tick)
     bus.clock = clock
     monkeypatch.setattr(runner_module, "time", clock)
+    monkeypatch.setattr(timebase, "time", clock)  # the wall clock's offset (hil.results.timebase)
     monkeypatch.setattr(runner_module, "select", clock)
     frozen = []
     monkeypatch.setattr(runner_module, "freeze_heap", lambda: frozen.append(clock.t))  # not pytest's heap

@@ -325,7 +325,7 @@ def test_bus_offs_and_lost_heartbeats_are_in_the_metrics(tmp_path, monkeypatch):
 # -- long runs: fixed-size statistics ---------------------------------------------------------------
 
 def test_the_histogram_gives_percentiles_to_a_bin_in_fixed_memory():
-    from hil.live.histogram import Histogram
+    from hil.results.percentiles import Histogram
 
     rng = np.random.default_rng(7)
     samples = rng.lognormal(np.log(80e-6), 1.2, 50_000)

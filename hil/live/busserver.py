@@ -31,7 +31,6 @@ from hil.core.faults import FaultInjector, bus_faults
 from hil.core.medium import Medium, hex_counts
 from hil.core.timing import max_frame_bits
 from hil.live.busopen import Loopbacks
-from hil.live.histogram import Histogram
 from hil.live.realtime import WakeAdvance, freeze_heap, raise_priority, tighten_timer_slack
 from hil.live.startgate import StartError, StartSignal
 from hil.live.wire import (
@@ -51,6 +50,7 @@ from hil.live.wire import (
     unpack,
     unpack_control,
 )
+from hil.results.percentiles import Histogram
 
 
 def open_bridge(spec: str, bitrate: float):

@@ -37,6 +37,8 @@ from hil.live.runner import NodeRunner
 from hil.live.shmplant import SharedPlant
 from hil.live.startgate import StartSignal, task_epoch
 from hil.logs.recording import run_metadata
+from hil.results.files import ChoicesCsv
+from hil.results.timebase import task_time_to_ns, wall_clock_offset
 from master.node import RunSummary
 
 # The master in its run phase reads its frames in one batch this long before each slot, and again at
@@ -172,11 +174,7 @@ def _open_master_log(scenario: Scenario, master, task_name: str, scheme: str, ra
                      epoch: float, out: Path, log_flush: float):
     """The log writer of out/log.mcap, and the conversion of task time to the log's UNIX time in ns."""
     out.mkdir(parents=True, exist_ok=True)
-    unix_epoch = time.time() - (time.monotonic() - epoch)  # task time 0 in UNIX time
-
-    def to_ns(t: float) -> int:
-        return int(round((unix_epoch + t) * 1e9))
-
+    to_ns = task_time_to_ns(wall_clock_offset() + epoch)  # task time 0 in UNIX time
     try:
         log = ProcessLog(out / "log.mcap", run_metadata(scenario, "live", task_name, scheme, rate,
                                                         master.config.duration, "UNIX time ns (bus timestamps)",
@@ -303,19 +301,15 @@ class MasterStream:
         self._counts = [0] * master.n
         self._scheduled = self._syncs = 0
         self.first_slot: float | None = None
-        self._files = []
-        self._choices_csv = self._forces_csv = None
+        self._forces_file = None
+        self._choices_csv: ChoicesCsv | None = None
+        self._forces_csv = None
         if out is not None:
             out.mkdir(parents=True, exist_ok=True)
-            for name, header in (("choices.csv", ["t", "joint", "command"]), ("forces.csv", ["t", "force"])):
-                fh = open(out / name, "w", newline="")
-                self._files.append(fh)
-                writer = csv.writer(fh, lineterminator="\n")
-                writer.writerow(header)
-                if name == "choices.csv":
-                    self._choices_csv = writer
-                else:
-                    self._forces_csv = writer
+            self._choices_csv = ChoicesCsv(out / "choices.csv")
+            self._forces_file = open(out / "forces.csv", "w", newline="")
+            self._forces_csv = csv.writer(self._forces_file, lineterminator="\n")
+            self._forces_csv.writerow(["t", "force"])
 
     def update(self) -> None:
         master = self.master
@@ -327,7 +321,7 @@ class MasterStream:
                 if log is not None:
                     log.master_state(to_ns(c.t), c.t, c.joint + 1, c.value, c.force, c.task_error)
                 if rows is not None:
-                    rows.writerow([f"{c.t:.9g}", c.joint + 1, f"{c.value:.9g}"])
+                    rows.add(c)
                 if self.first_slot is None and c.t >= 0.0:
                     self.first_slot = c.t
                 if start <= c.t < end:
@@ -366,7 +360,9 @@ class MasterStream:
         return RunSummary(self._scheduled, list(self._counts), self._syncs)
 
     def close(self) -> None:
-        for fh in self._files:
-            fh.close()
-        self._files.clear()
+        if self._choices_csv is not None:
+            self._choices_csv.close()
+        if self._forces_file is not None:
+            self._forces_file.close()
+        self._forces_file = None
         self._choices_csv = self._forces_csv = None

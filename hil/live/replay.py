@@ -21,21 +21,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import can
-import numpy as np
 
 from hil.core.timing import frame_bits
 from hil.live.busopen import ECHO_WINDOW, Loopbacks, marks_own_frames, open_bus
 from hil.live.realtime import freeze_heap, tighten_timer_slack
 from hil.logs.mcaplog import LogError, read_log, run_values
+from hil.results.percentiles import percentiles_us
+from hil.results.timebase import wall_clock_offset
 
 DEFAULT_BITRATE = 500_000  # of a bus the log gives no (valid) bitrate for
-
-
-def _percentiles(values_s: list[float]) -> dict:
-    if not values_s:
-        return {"p50": None, "p99": None, "max": None}
-    us = np.abs(np.array(values_s)) * 1e6
-    return {"p50": float(np.percentile(us, 50)), "p99": float(np.percentile(us, 99)), "max": float(us.max())}
 
 
 @dataclass
@@ -95,8 +89,8 @@ def replay(log: Path, interface: str = "hil", channel: str | None = None, buses=
         if len(got) == len(want):  # only where the bus echoed every frame
             end_errors += [g - w for g, w in zip(got, want)]
     return {"frames": paced.sent, "buses": bus_names, "speed": speed, "loops": loop,
-            "send_lateness_us": _percentiles(paced.lateness),
-            "end_of_frame_error_us": _percentiles(end_errors) if end_errors else None}
+            "send_lateness_us": percentiles_us(paced.lateness),
+            "end_of_frame_error_us": percentiles_us(end_errors) if end_errors else None}
 
 
 def open_targets(bus_names: list[str], interface: str, channel: str | None,
@@ -183,7 +177,7 @@ def send_paced(replay_plan: ReplayPlan, targets: dict[str, can.BusABC], echoing:
     paced = Paced(0, [], {name: [] for name in bus_names})
     period = (replay_plan.frames[-1][2] + 0.001)
     start = time.monotonic() + 0.05
-    unix_start = time.time() + (start - time.monotonic())
+    unix_start = wall_clock_offset() + start
     for k in range(loop):
         for bus, msg, offset in replay_plan.frames:
             target = start + (k * period + offset) / speed

@@ -34,13 +34,14 @@ import can
 
 from hil.core.node import Node
 from hil.live.busopen import ECHO_WINDOW, LOOPBACK_WINDOW, Loopbacks, marks_own_frames
-from hil.live.histogram import Histogram
 from hil.live.realtime import WakeAdvance, freeze_heap
+from hil.results.percentiles import Histogram
+from hil.results.timebase import wall_clock_offset
 
 
 @dataclass
 class RunnerStats:
-    # fixed-size histograms (hil.live.histogram), not lists: a run of any length takes the same memory
+    # fixed-size histograms (hil.results.percentiles), not lists: a run of any length takes the same memory
     lateness: Histogram = field(default_factory=Histogram)  # s, timer wake-ups after their deadline
     timer_cpu: Histogram = field(default_factory=Histogram)  # s of CPU per timer wake-up handled
     frame_cpu: Histogram = field(default_factory=Histogram)  # s of CPU per frame received (and logged, unless batched)
@@ -124,7 +125,7 @@ class NodeRunner:
         self.fault: str | None = None  # the first bus lost, as a named fault
         self._stop = threading.Event()
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
-        self._wall_offset = time.time() - time.monotonic()  # frame timestamps are on the wall clock
+        self._wall_offset = wall_clock_offset()  # frame timestamps are on the wall clock
         self._fds = {}
         for channel, bus in buses.items():
             filters = node.acceptance_filters(channel)

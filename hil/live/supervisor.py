@@ -38,6 +38,7 @@ from hil.live.shmplant import SharedPlant
 from hil.live.startgate import StartGate, wait_all_ready
 from hil.live.truth import TruthAccumulator, TruthRecorder
 from hil.live.wire import bus_running, socket_path
+from hil.results.files import write_metrics
 from hil.results.metrics import is_stable
 from master.schedulers import make_scheduler
 
@@ -455,10 +456,10 @@ class ArmRun:
     def _ended_early(self, code: int, message: str, process: Child | None = None) -> ArmRunResult:
         """A run that ended before its task: metrics.json names why (unless the user must fix it, 2)."""
         if code != 2:
-            _write_json(self.out / "metrics.json", {"task": self.task, "scheme": self.scheme.upper(), "rate": self.rate,
-                                                    "duration": self.duration, "scenario": self.scenario.name,
-                                                    "runtime": "live", "stable": False, "fault": message,
-                                                    "fault_process": process.name if process else None})
+            write_metrics(self.out / "metrics.json", {
+                "task": self.task, "scheme": self.scheme.upper(), "rate": self.rate, "duration": self.duration,
+                "scenario": self.scenario.name, "runtime": "live", "stable": False, "fault": message,
+                "fault_process": process.name if process else None}, nan_as_null=True)
         return ArmRunResult(code, message=message)
 
     def _spawn(self) -> ArmRunResult | None:
@@ -584,7 +585,7 @@ class ArmRun:
         elif metrics["fault"] is None and master.returncode not in (0, None) and not interrupted:
             metrics["fault"] = master.exit_message()
         metrics["stable"] = bool(metrics["stable"] and metrics["fault"] is None)
-        _write_json(self.out / "metrics.json", metrics)
+        write_metrics(self.out / "metrics.json", metrics, nan_as_null=True)
         if cause is not None:
             return ArmRunResult(1, metrics, cause.exit_message())
         if recorder.error is not None:
@@ -596,21 +597,6 @@ class ArmRun:
         if late and not interrupted:
             return ArmRunResult(1, metrics, late)
         return ArmRunResult(code, metrics, "interrupted" if interrupted else "")
-
-
-def _json_safe(value):
-    """NaN and infinities as null (JSON has no such numbers: a strict reader refuses the file)."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    return value
-
-
-def _write_json(path: Path, data: dict) -> None:
-    path.write_text(json.dumps(_json_safe(data), indent=2, sort_keys=True, allow_nan=False) + "\n")
 
 
 def _fault_args(scenario: Scenario, section) -> list[str]:
@@ -726,8 +712,8 @@ def spawn_devices(supervisor: Supervisor, scenario: Scenario, plant_name: str, c
     nodes = [supervisor.spawn(f"joint{nid}", ["joint", "--id", str(nid), "--plant", plant_name, *common, *hardware,
                                               *(["--sync"] if sync else []), "--channel", "arm"], logdir, gate)
              for nid in scenario.joints.node_ids]
-    nodes.append(supervisor.spawn("sensor", ["sensor", "--plant", plant_name, *common, *hardware, "--channel", "sensor"],
-                                  logdir, gate))
+    nodes.append(supervisor.spawn("sensor", ["sensor", "--plant", plant_name, *common, *hardware,
+                                             "--channel", "sensor"], logdir, gate))
     return nodes
 
 

@@ -44,13 +44,13 @@ def _rmsd(task: Task, rec: dict[str, np.ndarray], mask: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(rec["err"][mask] ** 2, axis=1))))
 
 
-def rmsd(task: Task, rec: dict[str, np.ndarray], settle: float = 0.0) -> dict[str, float]:
+def rmsd(task: Task, rec: dict[str, np.ndarray], settle: float = 0.0) -> dict[str, float | str]:
     """RMSDs over the whole run; with `settle` > 0 also `rmsd_settled`, over t >= settle only (whether
     the error has settled after a disturbance)."""
     everything = rec["t"] >= 0.0
     err = rec["err"]
     unit = "N" if task.is_force else task.unit
-    out = {"unit": unit, "rmsd": _rmsd(task, rec, everything)}
+    out: dict[str, float | str] = {"unit": unit, "rmsd": _rmsd(task, rec, everything)}
     if len(err) and task.space != "joint":
         out["rmsd_position_m"] = float(np.sqrt(np.mean(np.sum(err[:, :3] ** 2, axis=1))))
         if err.shape[1] >= 6:

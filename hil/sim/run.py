@@ -4,7 +4,6 @@ and write them (``metrics.json``, ``timeseries.csv``, ``choices.csv``)."""
 from __future__ import annotations
 
 import csv
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,7 +16,9 @@ from hil.core.faults import bus_faults
 from hil.core.medium import Medium
 from hil.logs.mcaplog import McapLog
 from hil.logs.recording import MasterStateWriter, run_metadata
+from hil.results.files import write_choices, write_metrics
 from hil.results.metrics import is_stable, rmsd, sample_times, truth_series
+from hil.results.timebase import task_time_to_ns
 from hil.sim.engine import Simulation
 
 STARTUP = 0.05  # s of virtual time before t = 0 for boot-up and the CiA 402 enable sequence
@@ -56,9 +57,7 @@ def simulate(s: Scenario, task: str, scheme: str, rate: float, duration: float |
     log = state_writer = None
     hook = None
     if log_path is not None:
-        def to_ns(t: float) -> int:
-            return int(round((t + startup) * 1e9))
-
+        to_ns = task_time_to_ns(startup)
         log = McapLog(log_path, run_metadata(s, "simulation", task, scheme, rate, duration,
                                              "ns since the start of the simulation", to_ns(0.0)),
                       {nodes.codec.channel: nodes.codec.db, nodes.sensor_codec.channel: nodes.sensor_codec.db},
@@ -117,7 +116,7 @@ def _g(x: float) -> str:
 
 def write_outputs(result: SimResult, out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    (out / "metrics.json").write_text(json.dumps(result.metrics, indent=2, sort_keys=True) + "\n")
+    write_metrics(out / "metrics.json", result.metrics, nan_as_null=False)
     ser = result.series
     names = result.nodes.arm.coordinates  # the task space's coordinates (x, y, z, ... or q1..qn)
     with open(out / "timeseries.csv", "w", newline="") as fh:
@@ -125,8 +124,4 @@ def write_outputs(result: SimResult, out: Path) -> None:
         w.writerow(["t", *names, *(f"err_{c}" for c in names), "force"])
         for t, p, e, f in zip(ser["t"], ser["p"], ser["err"], ser["force"]):
             w.writerow([_g(t), *map(_g, p), *map(_g, e), _g(f)])
-    with open(out / "choices.csv", "w", newline="") as fh:
-        w = csv.writer(fh, lineterminator="\n")
-        w.writerow(["t", "joint", "command"])  # joint 1..n, 0 = SYNC
-        for c in result.choices:
-            w.writerow([_g(c.t), c.joint + 1, _g(c.value)])
+    write_choices(out / "choices.csv", result.choices)

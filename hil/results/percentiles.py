@@ -1,16 +1,20 @@
-"""A fixed-size histogram of durations, for the statistics of the long-running live processes.
+"""Percentiles of durations, {"p50", "p99", "max"} in us, as every runtime reports them (the bus's
+timing error, the runners' lateness and CPU per wake-up, a replay's send lateness).
 
 The bus process times every frame it delivers and the runners every wake-up and frame: kept as
 lists, those grow by thousands of numbers a second (an hour at 1200 msg/s is tens of millions), and
 their percentiles, recomputed over the whole list at every `hil bus --report`, take longer as the
 run goes on. A `Histogram` takes a sample in constant time and memory: 1 us bins up to 1 ms, then
 bins 1 % wide up to 1000 s (about 2 400 counters in all); the minimum, maximum, count and mean are
-exact, the percentiles exact to a bin (1 us below 1 ms, 1 % above).
+exact, the percentiles exact to a bin (1 us below 1 ms, 1 % above). `percentiles_us` gives the
+same summary, exact, of a list that stays short (a replay's).
 """
 
 from __future__ import annotations
 
 import math
+
+import numpy as np
 
 LINEAR_US = 1000  # 1 us bins below this
 STEP = 1.01  # then each bin 1 % wider than the last
@@ -74,3 +78,11 @@ class Histogram:
         if not self.n:
             return {"p50": 0.0, "p99": 0.0, "max": 0.0}
         return {"p50": self.percentile_us(50), "p99": self.percentile_us(99), "max": self.max * 1e6}
+
+
+def percentiles_us(values_s: list[float]) -> dict[str, float | None]:
+    """{"p50", "p99", "max"} in us of the absolute values of `values_s` (s), exact (None when empty)."""
+    if not values_s:
+        return {"p50": None, "p99": None, "max": None}
+    us = np.abs(np.array(values_s)) * 1e6
+    return {"p50": float(np.percentile(us, 50)), "p99": float(np.percentile(us, 99)), "max": float(us.max())}
