@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 import can
 import cantools
@@ -147,18 +148,20 @@ def limit_crossing(seg: Segment, now: float, lower: float, upper: float) -> floa
     q, v = seg.at(start)
     pieces.append((start, q, seg.target, 0.0, math.inf))
     for t0, q0, v0, c2, length in pieces:
-        hits = []
+        hits: list[float | None] = []
         if upper < math.inf:
             hits.append(first_exceed(q0, v0, c2, upper, length))
         if lower > -math.inf:
             hits.append(first_exceed(-q0, -v0, -c2, -lower, length))
-        hits = [h for h in hits if h is not None]
-        if hits:
-            return t0 + min(hits)
+        found = [h for h in hits if h is not None]
+        if found:
+            return t0 + min(found)
     return math.inf
 
 
 class JointNode(Node):
+    values: dict[tuple[int, int], Any]  # (index, subindex) -> the object's value
+
     def __init__(self, config: JointConfig, codec: ArmCodec, plant: PlantState | None = None) -> None:
         super().__init__()
         if config.over_velocity not in OVER_VELOCITY:
@@ -197,7 +200,8 @@ class JointNode(Node):
     def _reset_values(self, everything: bool) -> None:
         """Object values back to their defaults: all (reset node) or the communication area (reset
         communication); then what they configure."""
-        values = {} if everything else {k: v for k, v in self.values.items() if k[0] >= 0x2000}
+        values: dict[tuple[int, int], Any] = ({} if everything else
+                                              {k: v for k, v in self.values.items() if k[0] >= 0x2000})
         for index in self.od:
             if not everything and index >= 0x2000:
                 continue
@@ -623,7 +627,7 @@ class JointNode(Node):
             self.stats.bad_frame(FrameError(f"0x{frame.arbitration_id:03X}: SDO request with {frame.dlc} data bytes"))
             return []  # CiA 301: an SDO frame has 8 data bytes; others are ignored
         self._now = now
-        self._pending_out: list[can.Message] = []
+        self._pending_out = []
         response = self.sdo.request(bytes(frame.data))
         out = [] if response is None else [can.Message(arbitration_id=SDO_TX + self.config.node_id, data=response,
                                                        is_extended_id=False, channel=self.codec.channel)]

@@ -18,6 +18,7 @@ import io
 import math
 import re
 from dataclasses import dataclass
+from typing import Protocol, cast
 
 import cantools
 from canopen import objectdictionary as cod
@@ -99,6 +100,10 @@ def to_raw(value: float, scale: float, data_type: int) -> int:
     return min(max(round(value / scale), lo), hi)
 
 
+class _WithDefaultText(Protocol):
+    default_raw: str
+
+
 def _var(name, index, subindex=0, data_type=dt.UNSIGNED32, access="rw", default=None, mappable=False,
          relative: str | None = None, low=None, high=None):
     var = cod.ODVariable(name, index, subindex)
@@ -106,7 +111,9 @@ def _var(name, index, subindex=0, data_type=dt.UNSIGNED32, access="rw", default=
     var.access_type = access
     var.pdo_mappable = mappable
     if relative is not None:  # a COB-ID relative to the node id: "$NODEID+0x180"
-        var.default_raw = relative
+        # canopen's EDS reader and writer keep a $NODEID default's text in default_raw, an attribute
+        # ODVariable does not declare
+        cast(_WithDefaultText, var).default_raw = relative
         var.relative = True
     var.default = default
     var.min, var.max = low, high

@@ -63,7 +63,7 @@ class Surface:
             return []
         if self.profile == "bump":
             return [t for t in (self.bump_start, self.bump_end) if t <= t_end]
-        times = []
+        times: list[float] = []
         k = 0
         while True:
             base = 2 * math.pi * (k // 4) + (math.pi / 6, 5 * math.pi / 6, 7 * math.pi / 6, 11 * math.pi / 6)[k % 4]

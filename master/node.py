@@ -208,7 +208,7 @@ class MasterNode(Node):
     def on_frame(self, now: float, frame: can.Message) -> list[can.Message]:
         self.stats.rx += 1
         if self.sensor_codec is not None and frame.channel == self.sensor_codec.channel:
-            self._sensor_frame(now, frame)
+            self._sensor_frame(now, frame, self.sensor_codec)
             return []
         try:
             decoded = self.codec.decode(frame)
@@ -250,9 +250,9 @@ class MasterNode(Node):
                 self.stop(now, f"joint {self.codec.joint_ids[index]}: {reason} (EMCY 0x{code:04X})")
         return []
 
-    def _sensor_frame(self, now: float, frame: can.Message) -> None:
+    def _sensor_frame(self, now: float, frame: can.Message, sensor_codec: SensorCodec) -> None:
         try:
-            force = self.sensor_codec.decode_force(frame)
+            force = sensor_codec.decode_force(frame)
         except FrameError as exc:
             self.stats.bad_frame(exc)
             return
@@ -278,8 +278,8 @@ class MasterNode(Node):
                 ids = ", ".join(str(self.codec.joint_ids[i]) for i, d in enumerate(self.hb_deadline) if d <= silent)
                 self.stop(now, f"heartbeat lost from joint(s) {ids}")
         if self.phase == "boot" and now >= self._enable_deadline:
-            silent = ", ".join(str(self.codec.joint_ids[i]) for i in np.flatnonzero(~self._heard))
-            self.stop(now, f"no heartbeat from joint(s) {silent} within {self.config.boot_timeout:g} s")
+            unheard = ", ".join(str(self.codec.joint_ids[i]) for i in np.flatnonzero(~self._heard))
+            self.stop(now, f"no heartbeat from joint(s) {unheard} within {self.config.boot_timeout:g} s")
         if self.phase == "bringup" and not self._check_ready(now):
             if now >= self._enable_deadline:
                 not_enabled = ", ".join(str(self.codec.joint_ids[i]) for i, d in enumerate(self.drive)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -148,7 +149,8 @@ def _with_reference(arm_args: dict, q: np.ndarray) -> tuple[ArmModel, tuple[floa
     plain = ArmModel(**arm_args)
     plain._fk(q)
     rotation = plain.data.oMf[plain._tool].rotation
-    rpy = tuple(round(float(x), 4) for x in pin.rpy.matrixToRpy(rotation))
+    roll, pitch, yaw = (round(float(x), 4) for x in pin.rpy.matrixToRpy(rotation))
+    rpy = (roll, pitch, yaw)
     return ArmModel(**{**arm_args, "orientation_reference_rpy": rpy}), rpy
 
 
@@ -295,8 +297,8 @@ def init(urdf: Path, out: Path, tool: str | None = None, locked: dict | None = N
     if space == "pose+elbow":
         raise InitError("--space pose+elbow needs the shoulder, elbow and wrist frames: write the scenario with "
                         "--space pose, then set task.space and arm.shoulder_frame, elbow_frame, wrist_frame")
-    arm_args = dict(urdf=urdf, tool_frame=tool, space=space, joints=tuple(probe.joint_names),
-                    locked=tuple(sorted(locked.items())))
+    arm_args: dict[str, Any] = dict(urdf=urdf, tool_frame=tool, space=space, joints=tuple(probe.joint_names),
+                                    locked=tuple(sorted(locked.items())))
     try:
         arm = ArmModel(**arm_args)
     except KinematicsError as exc:

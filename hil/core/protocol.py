@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass, fields
 from functools import lru_cache
 from pathlib import Path
+from typing import cast
 
 import can
 import cantools
@@ -82,7 +83,8 @@ def _parse_dbc(path: str, mtime_ns: int, size: int) -> cantools.database.can.Dat
     """One parse per file version and process (a sweep builds an arm per run; the codecs only read
     the database)."""
     try:
-        db = cantools.database.load_file(path, database_format="dbc")
+        # (a DBC file loads as a CAN database: cantools's return type also names its diagnostics one)
+        db = cast(cantools.database.can.Database, cantools.database.load_file(path, database_format="dbc"))
     except Exception as exc:  # cantools raises several types for bad files
         raise ProtocolError(f"{path}: not a valid DBC file: {exc}") from exc
     seen: dict[tuple[int, bool], str] = {}
@@ -156,7 +158,7 @@ class ArmCodec:
         for msg in [*self._heartbeat, self._master_hb]:
             _check_signals(msg, m.heartbeat_state)
         # identifier -> (kind, joint index, cantools message)
-        self._by_id: dict[int, tuple[str, int, object]] = {}
+        self._by_id: dict[int, tuple[str, int, cantools.database.can.Message]] = {}
         roles = [(kind, index, msg) for kind, msgs in (("command", self._command), ("state", self._state),
                                                       ("emcy", self._emcy), ("heartbeat", self._heartbeat))
                  for index, msg in enumerate(msgs)]
@@ -305,8 +307,9 @@ class SensorCodec:
         return can.Message(arbitration_id=self._hb.frame_id, data=self._hb.encode({self._hb.signals[0].name: state}),
                            is_extended_id=False, channel=self.channel)
 
-    def decode_force(self, frame: can.Message) -> tuple[float, float, float] | None:
-        """Force (N) of a force frame; None for other frames. Raises FrameError for a malformed one."""
+    def decode_force(self, frame: can.Message) -> tuple[float, ...] | None:
+        """Force (N) of a force frame, one value per signal of `mapping.force_signals` (Fx, Fy, Fz);
+        None for other frames. Raises FrameError for a malformed one."""
         if frame.arbitration_id != self._force.frame_id or frame.is_extended_id:
             return None
         if frame.is_remote_frame or frame.dlc != self._force.length:
