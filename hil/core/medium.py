@@ -10,6 +10,11 @@ With a `hil.core.faults.FaultInjector`, frames can be hit by errors (the failed 
 the error and for the error frame; the frame is retransmitted at the next arbitration) or dropped
 before they reach the wire, and a node whose transmissions keep failing goes bus-off for a while
 (`hil.core.faults.ErrorCounters`). Without one the medium draws nothing.
+
+`Medium` is compiled (hil/core/_cmedium.c, built by `pip install`): the simulator and the live bus
+process both use it, so there is one timing model. `ReferenceMedium` is the same medium in Python,
+kept as the reference the compiled one is tested against frame by frame (tests/test_medium_compiled.py);
+nothing else uses it. docs/compiled-core.md says what is compiled and how it is built.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from dataclasses import dataclass, field
 import can
 
 from hil.core.faults import ErrorCounters, FaultInjector
-from hil.core.timing import frame_bits
+from hil.core.timing import _cmedium, reference_frame_bits
 
 
 def priority(frame: can.Message) -> int:
@@ -61,7 +66,42 @@ def hex_counts(counts: Counter) -> dict[str, int]:
     return {f"0x{k:03X}": n for k, n in sorted(counts.items())}
 
 
-class Medium:
+def _record_frame(ident: int, flags: int, dlc: int, data: bytes) -> can.Message:
+    """The can.Message of a frame the compiled medium took in as a wire record (for the fault rules)."""
+    remote = bool(flags & 2)
+    return can.Message(arbitration_id=ident, is_extended_id=bool(flags & 1), is_remote_frame=remote, dlc=dlc,
+                       data=None if remote else data, check=False)
+
+
+class Medium(_cmedium.Medium):
+    """The medium, compiled: what `ReferenceMedium` does, the same times to the last bit.
+
+    Also, for the live bus process (hil.live.busserver), `read_records` (a client's wire records
+    into the queue, without a can.Message each) and `deliver` (the frame that has ended, to every
+    client whose acceptance filters pass it); see hil/core/_cmedium.c."""
+
+    def __init__(self, name: str, bitrate: float, faults: FaultInjector | None = None) -> None:
+        counters = ErrorCounters(bitrate) if faults is not None and bitrate > 0 else None
+        super().__init__(name, float(bitrate), faults, counters, _record_frame)
+
+    @property
+    def _pending(self) -> list[tuple[int, int, float, can.Message, object]]:
+        """The waiting frames as `ReferenceMedium` keeps them, in no order (for tests)."""
+        return self.pending()
+
+    @property
+    def stats(self) -> BusStats:
+        """The statistics so far (a snapshot)."""
+        c = self._counts()
+        return BusStats(frames=c["frames"], bits=c["bits"], busy_time=c["busy_time"], per_id=Counter(c["per_id"]),
+                        max_wait=c["max_wait"], error_frames=c["error_frames"],
+                        errors_per_id=Counter(c["errors_per_id"]), dropped_per_id=Counter(c["dropped_per_id"]),
+                        bus_off=c["bus_off"], lost_bus_off_per_id=Counter(c["lost_bus_off_per_id"]))
+
+
+class ReferenceMedium:
+    """The medium in Python: the reference `Medium` is tested against (tests/test_medium_compiled.py)."""
+
     def __init__(self, name: str, bitrate: float, faults: FaultInjector | None = None) -> None:
         if bitrate <= 0:
             raise ValueError("bitrate must be positive")
@@ -125,7 +165,7 @@ class Medium:
         else:
             entry = heapq.heappop(self._pending)
         _, _, ready, frame, sender = entry
-        bits = frame_bits(frame)
+        bits = reference_frame_bits(frame)
         st = self.stats
         failed = self.faults.error_bits(frame, bits, now) if self.faults is not None else None
         if failed is not None:  # on the wire until the error and its error frame, then retransmitted

@@ -16,6 +16,12 @@ from functools import lru_cache
 
 import can
 
+try:
+    from hil.core import _cmedium
+except ImportError as exc:  # pragma: no cover - a broken installation
+    raise ImportError(f"the compiled medium hil.core._cmedium is not built ({exc}): install the package with "
+                      "./setup-venv.sh or `pip install -e .` (it needs a C compiler and the Python headers)") from exc
+
 CRC15_POLY = 0x4599
 TAIL_BITS = 1 + 1 + 1 + 7 + 3  # CRC delimiter, ACK slot, ACK delimiter, EOF, interframe space
 
@@ -166,8 +172,8 @@ def _frame_bits(arbitration_id: int, is_extended: bool, is_remote: bool, dlc: in
     return _stuffed_length(arbitration_id, is_extended, is_remote, dlc, data) + TAIL_BITS
 
 
-def frame_bits(msg: can.Message) -> int:
-    """Exact number of bit times a classical CAN frame occupies on the wire, interframe space included."""
+def _check(msg: can.Message) -> bytes:
+    """The frame's data on the wire, after checking it is a classical CAN frame that fits its format."""
     if msg.is_fd:
         raise ValueError("CAN FD frames are not modelled")
     dlc = msg.dlc
@@ -177,8 +183,23 @@ def frame_bits(msg: can.Message) -> int:
     if not 0 <= msg.arbitration_id < limit:
         raise ValueError(f"identifier 0x{msg.arbitration_id:X} does not fit "
                          f"{'29' if msg.is_extended_id else '11'} bits")
-    data = b"" if msg.is_remote_frame else bytes(msg.data[:dlc])
-    return _frame_bits(msg.arbitration_id, bool(msg.is_extended_id), bool(msg.is_remote_frame), dlc, data)
+    return b"" if msg.is_remote_frame else bytes(msg.data[:dlc])
+
+
+def frame_bits(msg: can.Message) -> int:
+    """Exact number of bit times a classical CAN frame occupies on the wire, interframe space included.
+
+    Computed by the compiled medium (hil/core/_cmedium.c), the same code the simulator's and the live
+    bus's medium use; `reference_frame_bits` is the Python reference it is tested against."""
+    data = _check(msg)
+    return _cmedium.frame_bits(msg.arbitration_id, bool(msg.is_extended_id), bool(msg.is_remote_frame), msg.dlc, data)
+
+
+def reference_frame_bits(msg: can.Message) -> int:
+    """`frame_bits` in Python (header cache and tables; `frame_bits_unstuffed` with `count_stuff_bits`
+    is the bit-by-bit definition both are tested against)."""
+    data = _check(msg)
+    return _frame_bits(msg.arbitration_id, bool(msg.is_extended_id), bool(msg.is_remote_frame), msg.dlc, data)
 
 
 def max_frame_bits(dlc: int, is_extended: bool = False) -> int:

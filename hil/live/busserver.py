@@ -42,10 +42,6 @@ from hil.live.wire import (
     RECORD,
     bus_info,
     bus_running,
-    is_control,
-    matches,
-    own_record,
-    pack,
     socket_path,
     unpack,
     unpack_control,
@@ -74,6 +70,13 @@ def open_bridge(spec: str, bitrate: float):
 
 
 OUTBOX_LIMIT = 24 * 200_000  # bytes: ~1 minute of a busy bus per client
+# A client's transmit queue, as a CAN controller's (with the host's queue in front of it): at most
+# this many of its frames wait for the bus (or are on the wire). Beyond, the bus stops reading its
+# socket until one has gone out; what it sends meanwhile waits in the socket, whose buffer fills, and
+# its `send` then waits and times out (CanOperationError, as python-can's interfaces do). The frame
+# that enters the queue then arrives when the room came (the end of the client's frame that made it).
+TX_QUEUE = 64
+RECORD_SIZE = RECORD.size
 # A client's frame arrives on the medium when the client sent it (its record's timestamp), not when
 # this process got round to reading it: a bus process that wakes late then shows that lateness as
 # timing error instead of shifting the frame. Stamps older than this, or than two of the longest
@@ -85,12 +88,14 @@ ARRIVAL_WINDOW = 0.1
 class Client:
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
+        self.fd = sock.fileno()  # the compiled medium's delivery writes to it (Medium.deliver)
         self.buffer = b""
         self.outbox = bytearray()  # records the socket could not take yet, in order
         self.dropped = 0
         self.filters: list[tuple[int, int, bool, bool]] = []  # can_id, mask, check extended, extended
         self.echo = True
         self.last_arrival = -math.inf  # a client's frames arrive in the order it sent them (its TX FIFO)
+        self.held = False  # its transmit queue is full: its socket is not read (TX_QUEUE)
 
 
 class BusServer:
@@ -117,7 +122,9 @@ class BusServer:
         self._by_sock: dict[socket.socket, Client] = {}
         self._fds: list = []  # what select() waits on; rebuilt when a client comes or goes
         self._busy_fds: list = []
-        self._recipients: dict[tuple[int, bool], list[Client]] = {}  # (id, extended) -> clients whose filters pass it
+        # id * 2 + extended -> the clients whose filters pass it (filled by Medium.deliver; cleared when
+        # clients or filters change)
+        self._recipients: dict[int, list[Client]] = {}
         self.errors = Histogram()  # s, delivery time minus model end-of-frame time (fixed size: any run's length)
         self.wall_offset = time.time() - time.monotonic()
         self.started = time.monotonic()
@@ -217,25 +224,24 @@ class BusServer:
                 return
 
     def _deliver(self, now: float) -> None:
-        """The frame on the wire, if it has ended by `now`, to every client whose filters pass it."""
-        delivered = self.medium.finish(now)
+        """The frame on the wire, if it has ended by `now`, to every client whose filters pass it (the
+        compiled medium writes its record to their sockets, or their outboxes)."""
+        delivered = self.medium.deliver(now, self.wall_offset, self._recipients, self.clients, OUTBOX_LIMIT)
         if delivered is None:
             return
-        frame, sender = delivered
-        self.errors.append(now - frame.timestamp)
-        frame.timestamp += self.wall_offset
+        sender, end, record, backlog, gone = delivered
+        self.errors.append(now - end)
+        if backlog:
+            self._backlogged = True
+        if gone is not None:
+            for client in gone:
+                if self._by_sock.get(client.sock) is client:
+                    self._drop(client)
         if self.bridge is not None and sender is not self.bridge:
-            self._send_bridge(frame)
-        record = pack(frame)
-        key = (frame.arbitration_id, frame.is_extended_id)
-        recipients = self._recipients.get(key)
-        if recipients is None:
-            recipients = self._recipients[key] = [c for c in self.clients if matches(c.filters, *key)]
-        for client in recipients:
-            if client is not sender:
-                self._send(client, record)
-        if isinstance(sender, Client) and sender.echo and self._by_sock.get(sender.sock) is sender:
-            self._send(sender, own_record(record))
+            self._send_bridge(unpack(record)[0])
+        if isinstance(sender, Client) and sender.held and self._by_sock.get(sender.sock) is sender:
+            sender.last_arrival = max(sender.last_arrival, end)  # its queue had room from the frame's end
+            self._take(sender, now)
 
     def _accept(self) -> None:
         sock, _ = self.listener.accept()
@@ -247,9 +253,15 @@ class BusServer:
         self._send(client, bus_info(self.medium.bitrate))  # before any frame: the client checks its bitrate
 
     def _clients_changed(self) -> None:
-        self._fds = [self.listener, *self._by_sock] + ([self.bridge] if self.bridge is not None else [])
+        self._watch()
         self._busy_fds = [self.bridge] if self.bridge is not None else []  # watched while a frame is on the wire
         self._recipients.clear()
+
+    def _watch(self) -> None:
+        """What select() waits on when the wire is idle: the listener, every client whose transmit
+        queue has room, the bridge."""
+        self._fds = ([self.listener, *(sock for sock, c in self._by_sock.items() if not c.held)]
+                     + ([self.bridge] if self.bridge is not None else []))
 
     def _drop(self, client: Client) -> None:
         self.dropped_by_gone_clients += client.dropped
@@ -261,7 +273,8 @@ class BusServer:
 
     def _read(self, client: Client, now: float) -> None:
         try:
-            chunk = client.sock.recv(65536)
+            # no more than its transmit queue has room for: the rest stays in its socket (TX_QUEUE)
+            chunk = client.sock.recv(RECORD_SIZE * max(1, TX_QUEUE - self.medium.queued_of(client)))
         except (BlockingIOError, InterruptedError):
             return
         except OSError:
@@ -269,25 +282,27 @@ class BusServer:
         if not chunk:
             self._drop(client)
             return
-        data = client.buffer + chunk
-        size = RECORD.size
-        usable = len(data) - len(data) % size
-        earliest = now - self.arrival_window
-        for offset in range(0, usable, size):
-            record = data[offset:offset + size]
-            if is_control(record):
+        client.buffer = client.buffer + chunk if client.buffer else chunk
+        self._take(client, now)
+
+    def _take(self, client: Client, now: float) -> None:
+        """Frames from what `client` sent into the medium, as many as its transmit queue has room for;
+        the rest stays in its buffer, and its socket is not read while the queue is full."""
+        room = TX_QUEUE - self.medium.queued_of(client)
+        data = client.buffer
+        # frames arrive when the client sent them (their stamps, CLOCK_MONOTONIC as `now`) if recent
+        # enough, else now; a stamp too old is replaced by `now`, and the frames after it must not
+        # arrive before it, or the bus would reorder the frames of one sender (hil/core/_cmedium.c)
+        used, client.last_arrival, controls, taken = self.medium.read_records(
+            data, client, now, now - self.arrival_window, client.last_arrival, max(room, 0))
+        client.buffer = data[used:]
+        if controls is not None:
+            for record in controls:
                 self._control(client, record)
-                continue
-            msg, _ = unpack(record, self.channel)
-            if msg.is_error_frame or msg.dlc > 8:
-                continue  # error frames are not injected by clients (yet); never crash on input
-            sent = msg.timestamp  # CLOCK_MONOTONIC, as `now`
-            # a stamp too old is replaced by `now`; the frames after it (stamped later, recent enough)
-            # must not arrive before it, or the bus would reorder the frames of one sender
-            arrival = max(sent if earliest <= sent <= now else now, client.last_arrival)
-            client.last_arrival = arrival
-            self.medium.submit(arrival, msg, client)
-        client.buffer = data[usable:]
+        held = taken >= room
+        if held != client.held:
+            client.held = held
+            self._watch()
 
     def _read_bridge(self, now: float) -> None:
         try:

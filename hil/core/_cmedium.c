@@ -1,0 +1,1024 @@
+/* The CAN medium's hot path in C: exact frame length (bit stuffing over the real bits), arbitration
+ * among the pending frames, the statistics, and, for the live bus process, reading clients' records
+ * into the medium and delivering a frame to every client whose acceptance filters pass it.
+ *
+ * One timing model: hil.core.medium.Medium (the simulator's and the live bus's medium) is this type;
+ * hil.core.medium.ReferenceMedium is the Python reference it is tested against frame by frame
+ * (tests/test_medium_compiled.py). Every time is computed with the same double-precision operations
+ * in the same order as the reference (built with -ffp-contract=off: no fused multiply-add).
+ *
+ * Sans-IO except `deliver`, which writes records to the clients' non-blocking sockets for the bus
+ * process (hil.live.busserver); the simulator never calls it.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <structmember.h>
+
+#include <errno.h>
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+#include <sys/socket.h>
+
+#define CRC15_POLY 0x4599
+#define TAIL_BITS 13 /* CRC delimiter, ACK slot, ACK delimiter, EOF (7), interframe space (3) */
+#define RECORD_SIZE 24
+#define FLAG_EXTENDED 1
+#define FLAG_REMOTE 2
+#define FLAG_ERROR 4
+#define FLAG_OWN 8
+#define FLAG_CONTROL 16
+
+/* ---- exact frame length --------------------------------------------------------------------- */
+
+/* Bit times of a classical CAN frame, SOF to the end of the interframe space: the bits of the
+ * stuffed region (SOF .. CRC sequence, the CRC-15 computed over them), one stuff bit after every
+ * run of 5 equal bits (the stuff bit, the run's complement, starts the next run), then the tail.
+ * `len` data bytes are sent (0 for a remote frame); the caller checked the identifier and dlc. */
+static int
+frame_length(uint32_t ident, int extended, int remote, int dlc, const uint8_t *data, int len)
+{
+    uint8_t bits[1 + 11 + 2 + 18 + 3 + 4 + 64 + 15];
+    int n = 0, i, k;
+#define PUT(value, width) \
+    for (i = (width) - 1; i >= 0; i--) bits[n++] = (uint8_t)(((value) >> i) & 1)
+    bits[n++] = 0; /* SOF */
+    if (extended) {
+        PUT(ident >> 18, 11);
+        bits[n++] = 1; /* SRR */
+        bits[n++] = 1; /* IDE */
+        PUT(ident & 0x3FFFFu, 18);
+        bits[n++] = remote ? 1 : 0;
+        bits[n++] = 0; /* r1 */
+        bits[n++] = 0; /* r0 */
+    } else {
+        PUT(ident, 11);
+        bits[n++] = remote ? 1 : 0;
+        bits[n++] = 0; /* IDE */
+        bits[n++] = 0; /* r0 */
+    }
+    PUT((uint32_t)dlc, 4);
+    if (!remote)
+        for (k = 0; k < len; k++) PUT((uint32_t)data[k], 8);
+    uint32_t crc = 0;
+    for (k = 0; k < n; k++) {
+        uint32_t nxt = bits[k] ^ ((crc >> 14) & 1);
+        crc = (crc << 1) & 0x7FFF;
+        if (nxt) crc ^= CRC15_POLY;
+    }
+    PUT(crc, 15);
+#undef PUT
+    int stuffed = 0, run_bit = bits[0], run_len = 1;
+    for (k = 1; k < n; k++) {
+        if (bits[k] == run_bit) {
+            run_len++;
+        } else {
+            run_bit = bits[k];
+            run_len = 1;
+        }
+        if (run_len == 5) {
+            stuffed++;
+            run_bit = 1 - bits[k];
+            run_len = 1;
+        }
+    }
+    return n + stuffed + TAIL_BITS;
+}
+
+static PyObject *
+py_frame_bits(PyObject *Py_UNUSED(module), PyObject *args)
+{
+    unsigned long long ident;
+    int extended, remote, dlc;
+    Py_buffer data;
+    if (!PyArg_ParseTuple(args, "Kppiy*", &ident, &extended, &remote, &dlc, &data)) return NULL;
+    int bad = dlc < 0 || dlc > 8 || ident >= (extended ? (1ull << 29) : (1ull << 11));
+    int len = remote ? 0 : (int)(data.len < dlc ? data.len : dlc);
+    int bits = bad ? 0 : frame_length((uint32_t)ident, extended, remote, dlc, (const uint8_t *)data.buf, len);
+    PyBuffer_Release(&data);
+    if (bad) {
+        PyErr_SetString(PyExc_ValueError, "frame_bits: identifier or dlc out of range");
+        return NULL;
+    }
+    return PyLong_FromLong(bits);
+}
+
+/* ---- the medium ------------------------------------------------------------------------------ */
+
+typedef struct {
+    uint64_t prio; /* arbitration: lower wins (the 11-bit base identifier first) */
+    uint64_t seq;  /* submission order among equal priorities */
+    double ready;  /* when it was submitted */
+    PyObject *frame;  /* the can.Message submitted, or NULL (a record read by the bus process) */
+    PyObject *sender; /* owned reference (None if none) */
+    uint32_t ident;
+    uint8_t flags; /* FLAG_EXTENDED | FLAG_REMOTE */
+    uint8_t dlc;
+    uint8_t len;     /* data bytes on the wire: min(dlc, len(data)), 0 for a remote frame */
+    uint8_t raw_len; /* data bytes carried in the record (as the frame had them, at most 8) */
+    uint8_t data[8];
+} Entry;
+
+typedef struct {
+    PyObject_HEAD
+    PyObject *name;
+    double bitrate;
+    PyObject *faults;     /* hil.core.faults.FaultInjector or None */
+    PyObject *counters;   /* hil.core.faults.ErrorCounters or None (with faults) */
+    PyObject *make_frame; /* callable(ident, flags, dlc, data) -> can.Message, for record entries */
+    Entry *pending;
+    Py_ssize_t npending, cap;
+    uint64_t seq;
+    int has_current;
+    Entry cur;
+    double cur_start, cur_end;
+    PyObject *current; /* (start, end, frame, sender) or None */
+    int failing;
+    int has_retry;
+    Entry retry;
+    double last_end;
+    /* statistics */
+    unsigned long long frames, bits, error_frames, bus_off, rejected;
+    double busy_time, max_wait;
+    unsigned long long per_std[2048];
+    PyObject *per_ext, *errors_per_id, *dropped_per_id, *lost_bus_off_per_id; /* dicts */
+} MediumObject;
+
+static void
+entry_clear(Entry *e)
+{
+    Py_CLEAR(e->frame);
+    Py_CLEAR(e->sender);
+}
+
+static uint64_t
+priority_of(uint32_t ident, int extended)
+{
+    if (extended) return ((uint64_t)(ident >> 18) << 19) | (1u << 18) | (ident & 0x3FFFFu);
+    return (uint64_t)ident << 19;
+}
+
+static int
+count_id(PyObject *dict, uint32_t ident)
+{
+    PyObject *key = PyLong_FromUnsignedLong(ident);
+    if (key == NULL) return -1;
+    PyObject *old = PyDict_GetItemWithError(dict, key);
+    if (old == NULL && PyErr_Occurred()) {
+        Py_DECREF(key);
+        return -1;
+    }
+    long n = old == NULL ? 0 : PyLong_AsLong(old);
+    PyObject *value = PyLong_FromLong(n + 1);
+    int rc = value == NULL ? -1 : PyDict_SetItem(dict, key, value);
+    Py_XDECREF(value);
+    Py_DECREF(key);
+    return rc;
+}
+
+static int
+Medium_traverse(MediumObject *self, visitproc visit, void *arg)
+{
+    Py_VISIT(self->name);
+    Py_VISIT(self->faults);
+    Py_VISIT(self->counters);
+    Py_VISIT(self->make_frame);
+    Py_VISIT(self->current);
+    for (Py_ssize_t i = 0; i < self->npending; i++) {
+        Py_VISIT(self->pending[i].frame);
+        Py_VISIT(self->pending[i].sender);
+    }
+    if (self->has_current) {
+        Py_VISIT(self->cur.frame);
+        Py_VISIT(self->cur.sender);
+    }
+    if (self->has_retry) {
+        Py_VISIT(self->retry.frame);
+        Py_VISIT(self->retry.sender);
+    }
+    Py_VISIT(self->per_ext);
+    Py_VISIT(self->errors_per_id);
+    Py_VISIT(self->dropped_per_id);
+    Py_VISIT(self->lost_bus_off_per_id);
+    return 0;
+}
+
+static int
+Medium_clear(MediumObject *self)
+{
+    Py_CLEAR(self->name);
+    Py_CLEAR(self->faults);
+    Py_CLEAR(self->counters);
+    Py_CLEAR(self->make_frame);
+    Py_CLEAR(self->current);
+    for (Py_ssize_t i = 0; i < self->npending; i++) entry_clear(&self->pending[i]);
+    self->npending = 0;
+    if (self->has_current) entry_clear(&self->cur);
+    self->has_current = 0;
+    if (self->has_retry) entry_clear(&self->retry);
+    self->has_retry = 0;
+    Py_CLEAR(self->per_ext);
+    Py_CLEAR(self->errors_per_id);
+    Py_CLEAR(self->dropped_per_id);
+    Py_CLEAR(self->lost_bus_off_per_id);
+    return 0;
+}
+
+static void
+Medium_dealloc(MediumObject *self)
+{
+    PyObject_GC_UnTrack(self);
+    Medium_clear(self);
+    PyMem_Free(self->pending);
+    self->pending = NULL;
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static int
+Medium_init(MediumObject *self, PyObject *args, PyObject *kwds)
+{
+    static char *kwlist[] = {"name", "bitrate", "faults", "counters", "make_frame", NULL};
+    PyObject *name, *faults = Py_None, *counters = Py_None, *make_frame = Py_None;
+    double bitrate;
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "Od|OOO", kwlist, &name, &bitrate, &faults, &counters,
+                                     &make_frame))
+        return -1;
+    if (!(bitrate > 0)) {
+        PyErr_SetString(PyExc_ValueError, "bitrate must be positive");
+        return -1;
+    }
+    Medium_clear(self);
+    Py_INCREF(name);
+    self->name = name;
+    self->bitrate = bitrate;
+    Py_INCREF(faults);
+    self->faults = faults;
+    Py_INCREF(counters);
+    self->counters = counters;
+    Py_INCREF(make_frame);
+    self->make_frame = make_frame;
+    Py_INCREF(Py_None);
+    self->current = Py_None;
+    self->seq = 0;
+    self->failing = 0;
+    self->last_end = -INFINITY;
+    self->frames = self->bits = self->error_frames = self->bus_off = self->rejected = 0;
+    self->busy_time = self->max_wait = 0.0;
+    memset(self->per_std, 0, sizeof self->per_std);
+    self->per_ext = PyDict_New();
+    self->errors_per_id = PyDict_New();
+    self->dropped_per_id = PyDict_New();
+    self->lost_bus_off_per_id = PyDict_New();
+    if (!self->per_ext || !self->errors_per_id || !self->dropped_per_id || !self->lost_bus_off_per_id) return -1;
+    return 0;
+}
+
+/* The can.Message of an entry (made for a record entry by make_frame): new reference. */
+static PyObject *
+entry_frame(MediumObject *self, Entry *e)
+{
+    if (e->frame != NULL) {
+        Py_INCREF(e->frame);
+        return e->frame;
+    }
+    if (self->make_frame == Py_None) Py_RETURN_NONE;
+    PyObject *frame = PyObject_CallFunction(self->make_frame, "kiiy#", (unsigned long)e->ident, (int)e->flags,
+                                            (int)e->dlc, (const char *)e->data, (Py_ssize_t)e->len);
+    if (frame == NULL) return NULL;
+    Py_INCREF(frame);
+    e->frame = frame; /* kept: the fault rules see the same frame every time */
+    return frame;
+}
+
+static int
+call_bool(PyObject *obj, const char *method, PyObject *a, double t)
+{
+    PyObject *r = PyObject_CallMethod(obj, method, "Od", a, t);
+    if (r == NULL) return -1;
+    int truth = PyObject_IsTrue(r);
+    Py_DECREF(r);
+    return truth;
+}
+
+/* Queue an entry at `now` (its references are taken over, or released if the frame is lost). */
+static int
+push_entry(MediumObject *self, Entry *e, double now)
+{
+    if (self->faults != Py_None && self->counters != Py_None) {
+        int off = call_bool(self->counters, "off", e->sender, now);
+        if (off < 0) goto fail;
+        if (off) {
+            if (count_id(self->lost_bus_off_per_id, e->ident) < 0) goto fail;
+            entry_clear(e);
+            return 0;
+        }
+        PyObject *frame = entry_frame(self, e);
+        if (frame == NULL) goto fail;
+        int drop = call_bool(self->faults, "drops", frame, now);
+        Py_DECREF(frame);
+        if (drop < 0) goto fail;
+        if (drop) {
+            if (count_id(self->dropped_per_id, e->ident) < 0) goto fail;
+            entry_clear(e);
+            return 0;
+        }
+    }
+    if (self->npending == self->cap) {
+        Py_ssize_t cap = self->cap ? 2 * self->cap : 64;
+        Entry *grown = PyMem_Realloc(self->pending, (size_t)cap * sizeof(Entry));
+        if (grown == NULL) {
+            PyErr_NoMemory();
+            goto fail;
+        }
+        self->pending = grown;
+        self->cap = cap;
+    }
+    e->ready = now;
+    e->seq = self->seq++;
+    self->pending[self->npending++] = *e;
+    return 0;
+fail:
+    entry_clear(e);
+    return -1;
+}
+
+static PyObject *
+Medium_submit(MediumObject *self, PyObject *args, PyObject *kwds)
+{
+    static char *kwlist[] = {"now", "frame", "sender", NULL};
+    double now;
+    PyObject *frame, *sender = Py_None;
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "dO|O", kwlist, &now, &frame, &sender)) return NULL;
+    Entry e;
+    memset(&e, 0, sizeof e);
+    PyObject *v;
+    long long ident;
+    int extended, remote, fd;
+    long dlc;
+    if ((v = PyObject_GetAttrString(frame, "is_fd")) == NULL) return NULL;
+    fd = PyObject_IsTrue(v);
+    Py_DECREF(v);
+    if (fd) {
+        if (fd > 0) PyErr_SetString(PyExc_ValueError, "CAN FD frames are not modelled");
+        return NULL;
+    }
+    if ((v = PyObject_GetAttrString(frame, "dlc")) == NULL) return NULL;
+    dlc = PyLong_AsLong(v);
+    Py_DECREF(v);
+    if (dlc == -1 && PyErr_Occurred()) return NULL;
+    if (dlc < 0 || dlc > 8) return PyErr_Format(PyExc_ValueError, "classical CAN DLC must be 0..8, got %ld", dlc);
+    if ((v = PyObject_GetAttrString(frame, "is_extended_id")) == NULL) return NULL;
+    extended = PyObject_IsTrue(v);
+    Py_DECREF(v);
+    if (extended < 0) return NULL;
+    if ((v = PyObject_GetAttrString(frame, "arbitration_id")) == NULL) return NULL;
+    ident = PyLong_AsLongLong(v);
+    Py_DECREF(v);
+    if (ident == -1 && PyErr_Occurred()) return NULL;
+    if (ident < 0 || ident >= (extended ? (1ll << 29) : (1ll << 11)))
+        return PyErr_Format(PyExc_ValueError, "identifier 0x%llX does not fit %s bits", ident,
+                            extended ? "29" : "11");
+    if ((v = PyObject_GetAttrString(frame, "is_remote_frame")) == NULL) return NULL;
+    remote = PyObject_IsTrue(v);
+    Py_DECREF(v);
+    if (remote < 0) return NULL;
+    if ((v = PyObject_GetAttrString(frame, "data")) == NULL) return NULL;
+    if (v != Py_None) {
+        Py_buffer buf;
+        if (PyObject_GetBuffer(v, &buf, PyBUF_SIMPLE) < 0) {
+            Py_DECREF(v);
+            return NULL;
+        }
+        e.raw_len = (uint8_t)(buf.len < 8 ? buf.len : 8);
+        memcpy(e.data, buf.buf, e.raw_len);
+        PyBuffer_Release(&buf);
+    }
+    Py_DECREF(v);
+    e.ident = (uint32_t)ident;
+    e.flags = (uint8_t)((extended ? FLAG_EXTENDED : 0) | (remote ? FLAG_REMOTE : 0));
+    e.dlc = (uint8_t)dlc;
+    e.len = remote ? 0 : (e.raw_len < dlc ? e.raw_len : (uint8_t)dlc);
+    e.prio = priority_of(e.ident, extended);
+    Py_INCREF(frame);
+    e.frame = frame;
+    Py_INCREF(sender);
+    e.sender = sender;
+    if (push_entry(self, &e, now) < 0) return NULL;
+    Py_RETURN_NONE;
+}
+
+static int
+entry_less(const Entry *a, const Entry *b)
+{
+    return a->prio < b->prio || (a->prio == b->prio && a->seq < b->seq);
+}
+
+static int
+set_current(MediumObject *self, double start, double end)
+{
+    PyObject *frame = self->cur.frame != NULL ? self->cur.frame : Py_None;
+    PyObject *tuple = Py_BuildValue("(ddOO)", start, end, frame, self->cur.sender);
+    if (tuple == NULL) return -1;
+    Py_SETREF(self->current, tuple);
+    self->cur_start = start;
+    self->cur_end = end;
+    self->has_current = 1;
+    return 0;
+}
+
+/* Start the arbitration winner at `now`: 1 if started, 0 if busy or nothing waits, -1 on error. */
+static int
+start_next(MediumObject *self, double now, int back_to_back)
+{
+    if (self->has_current || self->npending == 0) return 0;
+    Py_ssize_t best = -1, i;
+    if (back_to_back) {
+        /* the bus was free from max(last end, first arrival): arbitration among the frames waiting
+         * then (Python's min and max: the first argument unless the second is strictly beyond) */
+        double first = self->pending[0].ready;
+        for (i = 1; i < self->npending; i++)
+            if (self->pending[i].ready < first) first = self->pending[i].ready;
+        double free_from = first > self->last_end ? first : self->last_end;
+        if (free_from < now) now = free_from;
+        for (i = 0; i < self->npending; i++)
+            if (self->pending[i].ready <= now && (best < 0 || entry_less(&self->pending[i], &self->pending[best])))
+                best = i;
+        if (best < 0) return 0; /* (every stamp after `now`: cannot happen, arrivals are at most now) */
+    } else {
+        best = 0;
+        for (i = 1; i < self->npending; i++)
+            if (entry_less(&self->pending[i], &self->pending[best])) best = i;
+    }
+    Entry entry = self->pending[best];
+    self->pending[best] = self->pending[--self->npending];
+    self->cur = entry; /* the references move to the frame on the wire */
+    self->has_current = 1;
+    int bits = frame_length(entry.ident, entry.flags & FLAG_EXTENDED, entry.flags & FLAG_REMOTE, entry.dlc,
+                            entry.data, entry.len);
+    if (self->faults != Py_None) {
+        PyObject *frame = entry_frame(self, &self->cur);
+        if (frame == NULL) return -1;
+        PyObject *failed = PyObject_CallMethod(self->faults, "error_bits", "Oid", frame, bits, now);
+        Py_DECREF(frame);
+        if (failed == NULL) return -1;
+        if (failed != Py_None) { /* on the wire until the error and its error frame, then retried */
+            long nbits = PyLong_AsLong(failed);
+            Py_DECREF(failed);
+            if (nbits == -1 && PyErr_Occurred()) return -1;
+            double end = now + (double)nbits / self->bitrate;
+            if (set_current(self, now, end) < 0) return -1;
+            self->failing = 1;
+            self->error_frames++;
+            if (count_id(self->errors_per_id, entry.ident) < 0) return -1;
+            self->busy_time += end - now;
+            int off = call_bool(self->counters, "failed", self->cur.sender, end);
+            if (off < 0) return -1;
+            if (off) { /* bus-off: this frame and the sender's waiting ones are lost */
+                self->bus_off++;
+                if (count_id(self->lost_bus_off_per_id, entry.ident) < 0) return -1;
+                Py_ssize_t kept = 0;
+                for (i = 0; i < self->npending; i++) {
+                    Entry *e = &self->pending[i];
+                    if (e->sender == self->cur.sender) {
+                        if (count_id(self->lost_bus_off_per_id, e->ident) < 0) return -1;
+                        entry_clear(e);
+                    } else {
+                        self->pending[kept++] = *e;
+                    }
+                }
+                self->npending = kept;
+            } else {
+                self->retry = self->cur;
+                Py_XINCREF(self->retry.frame);
+                Py_XINCREF(self->retry.sender);
+                self->has_retry = 1;
+            }
+            return 1;
+        }
+        Py_DECREF(failed);
+    }
+    if (self->counters != Py_None) {
+        PyObject *r = PyObject_CallMethod(self->counters, "succeeded", "O", self->cur.sender);
+        if (r == NULL) return -1;
+        Py_DECREF(r);
+    }
+    double end = now + (double)bits / self->bitrate;
+    if (set_current(self, now, end) < 0) return -1;
+    double wait = now - entry.ready;
+    self->frames++;
+    self->bits += (unsigned long long)bits;
+    self->busy_time += end - now;
+    if (entry.flags & FLAG_EXTENDED) {
+        if (count_id(self->per_ext, entry.ident) < 0) return -1;
+    } else {
+        self->per_std[entry.ident]++;
+    }
+    if (wait > self->max_wait) self->max_wait = wait;
+    return 1;
+}
+
+static PyObject *
+Medium_try_start(MediumObject *self, PyObject *args, PyObject *kwds)
+{
+    static char *kwlist[] = {"now", "back_to_back", NULL};
+    double now;
+    int back_to_back = 0;
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "d|p", kwlist, &now, &back_to_back)) return NULL;
+    int r = start_next(self, now, back_to_back);
+    if (r < 0) return NULL;
+    return PyBool_FromLong(r);
+}
+
+/* End the frame on the wire if it has ended by `now`: 1 if a frame was carried (its entry moved to
+ * *out, references owned by the caller), 0 if none ended or the attempt failed (it waits again). */
+static int
+end_current(MediumObject *self, double now, Entry *out)
+{
+    if (!self->has_current || self->cur_end > now) return 0;
+    self->has_current = 0;
+    self->last_end = self->cur_end;
+    Py_SETREF(self->current, Py_NewRef(Py_None));
+    if (self->failing) {
+        self->failing = 0;
+        entry_clear(&self->cur);
+        if (self->has_retry) {
+            self->has_retry = 0;
+            Entry e = self->retry;
+            if (self->npending == self->cap) { /* (cannot happen: it left the queue) */
+                Py_ssize_t cap = self->cap ? 2 * self->cap : 64;
+                Entry *grown = PyMem_Realloc(self->pending, (size_t)cap * sizeof(Entry));
+                if (grown == NULL) {
+                    entry_clear(&e);
+                    PyErr_NoMemory();
+                    return -1;
+                }
+                self->pending = grown;
+                self->cap = cap;
+            }
+            self->pending[self->npending++] = e; /* same priority, order and arrival as before */
+        }
+        return 0;
+    }
+    *out = self->cur;
+    return 1;
+}
+
+static PyObject *
+Medium_finish(MediumObject *self, PyObject *arg)
+{
+    double now = PyFloat_AsDouble(arg);
+    if (now == -1.0 && PyErr_Occurred()) return NULL;
+    Entry e;
+    double end = self->cur_end;
+    int r = end_current(self, now, &e);
+    if (r < 0) return NULL;
+    if (r == 0) Py_RETURN_NONE;
+    PyObject *frame = entry_frame(self, &e);
+    if (frame == NULL) {
+        entry_clear(&e);
+        return NULL;
+    }
+    if (frame != Py_None) {
+        PyObject *stamp = PyFloat_FromDouble(end);
+        int rc = stamp == NULL ? -1 : PyObject_SetAttrString(frame, "timestamp", stamp);
+        Py_XDECREF(stamp);
+        if (rc < 0) {
+            Py_DECREF(frame);
+            entry_clear(&e);
+            return NULL;
+        }
+    }
+    PyObject *result = PyTuple_Pack(2, frame, e.sender);
+    Py_DECREF(frame);
+    entry_clear(&e);
+    return result;
+}
+
+static PyObject *
+Medium_next_event(MediumObject *self, PyObject *Py_UNUSED(ignored))
+{
+    return PyFloat_FromDouble(self->has_current ? self->cur_end : INFINITY);
+}
+
+/* ---- the bus process: records in, records out ------------------------------------------------ */
+
+/* read_records(data, sender, now, earliest, last_arrival, limit) -> (used, last_arrival, controls, taken)
+ * The whole 24-byte records of `data` (hil.live.wire), up to `limit` frames (negative: no limit):
+ * control records are returned (in order, or None if there were none) for the caller; frames are
+ * queued, arriving when the client sent them if that stamp lies in [earliest, now], else now, and
+ * never before `last_arrival` (the client's previous frame, or when its queue had room). Error frames
+ * and identifiers too wide for their format are not carried (counted as rejected). `used`: the bytes
+ * read, `taken`: the frames queued. */
+static PyObject *
+Medium_read_records(MediumObject *self, PyObject *args)
+{
+    Py_buffer buf;
+    PyObject *sender;
+    double now, earliest, last_arrival;
+    Py_ssize_t limit = -1, taken = 0, off;
+    if (!PyArg_ParseTuple(args, "y*Oddd|n", &buf, &sender, &now, &earliest, &last_arrival, &limit)) return NULL;
+    const uint8_t *p = (const uint8_t *)buf.buf;
+    Py_ssize_t usable = buf.len - buf.len % RECORD_SIZE;
+    PyObject *controls = NULL;
+    for (off = 0; off < usable && (limit < 0 || taken < limit); off += RECORD_SIZE) {
+        const uint8_t *rec = p + off;
+        uint8_t flags = rec[12];
+        if (flags & FLAG_CONTROL) {
+            if (controls == NULL && (controls = PyList_New(0)) == NULL) goto fail;
+            PyObject *b = PyBytes_FromStringAndSize((const char *)rec, RECORD_SIZE);
+            if (b == NULL || PyList_Append(controls, b) < 0) {
+                Py_XDECREF(b);
+                goto fail;
+            }
+            Py_DECREF(b);
+            continue;
+        }
+        if (flags & FLAG_ERROR) continue; /* error frames are not injected by clients (yet) */
+        double sent;
+        uint32_t ident;
+        memcpy(&sent, rec, 8);
+        memcpy(&ident, rec + 8, 4);
+        int extended = flags & FLAG_EXTENDED, remote = flags & FLAG_REMOTE;
+        if (ident >= (extended ? (1u << 29) : (1u << 11))) {
+            self->rejected++; /* never crash on input */
+            continue;
+        }
+        Entry e;
+        memset(&e, 0, sizeof e);
+        e.ident = ident;
+        e.flags = (uint8_t)(extended | remote);
+        e.dlc = rec[13] < 8 ? rec[13] : 8;
+        e.len = remote ? 0 : e.dlc;
+        e.raw_len = e.len;
+        memcpy(e.data, rec + 14, e.len);
+        e.prio = priority_of(ident, extended);
+        Py_INCREF(sender);
+        e.sender = sender;
+        double arrival = (earliest <= sent && sent <= now) ? sent : now;
+        if (last_arrival > arrival) arrival = last_arrival;
+        last_arrival = arrival;
+        if (push_entry(self, &e, arrival) < 0) goto fail;
+        taken++;
+    }
+    PyBuffer_Release(&buf);
+    if (controls == NULL) {
+        Py_INCREF(Py_None);
+        controls = Py_None;
+    }
+    return Py_BuildValue("(ndNn)", off, last_arrival, controls, taken);
+fail:
+    PyBuffer_Release(&buf);
+    Py_XDECREF(controls);
+    return NULL;
+}
+
+static int
+passes(PyObject *filters, uint32_t ident, int extended)
+{
+    if (!PyList_Check(filters)) return -1;
+    Py_ssize_t n = PyList_GET_SIZE(filters);
+    if (n == 0) return 1;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *f = PyList_GET_ITEM(filters, i); /* (can_id, mask, check extended, extended) */
+        if (!PyTuple_Check(f) || PyTuple_GET_SIZE(f) != 4) return -1;
+        unsigned long long can_id = PyLong_AsUnsignedLongLongMask(PyTuple_GET_ITEM(f, 0));
+        unsigned long long mask = PyLong_AsUnsignedLongLongMask(PyTuple_GET_ITEM(f, 1));
+        int check = PyObject_IsTrue(PyTuple_GET_ITEM(f, 2));
+        int ext = PyObject_IsTrue(PyTuple_GET_ITEM(f, 3));
+        if (PyErr_Occurred()) return -1;
+        if ((ident & mask) == (can_id & mask) && (!check || (ext != 0) == (extended != 0))) return 1;
+    }
+    return 0;
+}
+
+static PyObject *str_outbox, *str_fd, *str_dropped, *str_filters, *str_echo;
+
+/* Send one record to a client, or queue it behind what its socket could not take yet (up to
+ * `limit` bytes, then it is dropped and counted): 0, 1 if it now has a backlog, -1 if its socket
+ * failed (the caller drops it), -2 on a Python error. */
+static int
+send_record(PyObject *client, const char *record, Py_ssize_t limit)
+{
+    PyObject *outbox = PyObject_GetAttr(client, str_outbox);
+    if (outbox == NULL) return -2;
+    if (!PyByteArray_Check(outbox)) {
+        Py_DECREF(outbox);
+        PyErr_SetString(PyExc_TypeError, "client.outbox must be a bytearray");
+        return -2;
+    }
+    Py_ssize_t queued = PyByteArray_GET_SIZE(outbox);
+    int rc = 0;
+    if (queued) {
+        if (queued >= limit) {
+            PyObject *d = PyObject_GetAttr(client, str_dropped);
+            long n = d == NULL ? -1 : PyLong_AsLong(d);
+            PyObject *d1 = n < 0 && PyErr_Occurred() ? NULL : PyLong_FromLong(n + 1);
+            rc = d1 == NULL || PyObject_SetAttr(client, str_dropped, d1) < 0 ? -2 : 0;
+            Py_XDECREF(d);
+            Py_XDECREF(d1);
+        } else {
+            rc = PyByteArray_Resize(outbox, queued + RECORD_SIZE) < 0 ? -2 : 1;
+            if (rc == 1) memcpy(PyByteArray_AS_STRING(outbox) + queued, record, RECORD_SIZE);
+        }
+        Py_DECREF(outbox);
+        return rc;
+    }
+    PyObject *fdobj = PyObject_GetAttr(client, str_fd);
+    long fd = fdobj == NULL ? -1 : PyLong_AsLong(fdobj);
+    Py_XDECREF(fdobj);
+    if (fd < 0) {
+        Py_DECREF(outbox);
+        return PyErr_Occurred() ? -2 : -1;
+    }
+    ssize_t sent;
+    do {
+        sent = send((int)fd, record, RECORD_SIZE, MSG_DONTWAIT | MSG_NOSIGNAL);
+    } while (sent < 0 && errno == EINTR);
+    if (sent < 0) {
+        if (errno != EAGAIN && errno != EWOULDBLOCK) {
+            Py_DECREF(outbox);
+            return -1;
+        }
+        sent = 0;
+    }
+    if (sent < RECORD_SIZE) {
+        Py_ssize_t rest = RECORD_SIZE - sent;
+        if (PyByteArray_Resize(outbox, rest) < 0) rc = -2;
+        else {
+            memcpy(PyByteArray_AS_STRING(outbox), record + sent, (size_t)rest);
+            rc = 1;
+        }
+    }
+    Py_DECREF(outbox);
+    return rc;
+}
+
+static int
+contains_identical(PyObject *list, PyObject *item)
+{
+    Py_ssize_t n = PyList_GET_SIZE(list);
+    for (Py_ssize_t i = 0; i < n; i++)
+        if (PyList_GET_ITEM(list, i) == item) return 1;
+    return 0;
+}
+
+static int
+add_drop(PyObject **drops, PyObject *client)
+{
+    if (*drops == NULL && (*drops = PyList_New(0)) == NULL) return -1;
+    if (contains_identical(*drops, client)) return 0;
+    return PyList_Append(*drops, client);
+}
+
+/* deliver(now, wall_offset, recipients, clients, limit) -> None or (sender, end, record, backlog, drops)
+ * If the frame on the wire has ended by `now`: its record (timestamp: end + wall_offset) to every
+ * client of `clients` whose filters pass it (`recipients`: a cache {ident * 2 + extended: [clients]}
+ * the caller clears when clients or filters change), except its sender, who gets it marked own if it
+ * asked for echoes. `backlog`: some client now has records waiting in its outbox; `drops`: the
+ * clients whose sockets failed (None if none), for the caller to drop. */
+static PyObject *
+Medium_deliver(MediumObject *self, PyObject *args)
+{
+    double now, wall_offset;
+    PyObject *cache, *clients;
+    Py_ssize_t limit;
+    if (!PyArg_ParseTuple(args, "ddO!O!n", &now, &wall_offset, &PyDict_Type, &cache, &PyList_Type, &clients, &limit))
+        return NULL;
+    Entry e;
+    double end = self->cur_end;
+    int r = end_current(self, now, &e);
+    if (r < 0) return NULL;
+    if (r == 0) Py_RETURN_NONE;
+    char record[RECORD_SIZE];
+    double stamp = end + wall_offset;
+    memset(record, 0, sizeof record);
+    memcpy(record, &stamp, 8);
+    memcpy(record + 8, &e.ident, 4);
+    record[12] = (char)e.flags;
+    record[13] = (char)e.dlc;
+    memcpy(record + 14, e.data, e.raw_len);
+    int extended = e.flags & FLAG_EXTENDED;
+    PyObject *key = NULL, *recipients = NULL, *drops = NULL, *result = NULL;
+    int backlog = 0, rc;
+    key = PyLong_FromUnsignedLongLong((unsigned long long)e.ident * 2 + (extended ? 1 : 0));
+    if (key == NULL) goto done;
+    recipients = PyDict_GetItemWithError(cache, key);
+    if (recipients != NULL) {
+        Py_INCREF(recipients);
+    } else {
+        if (PyErr_Occurred() || (recipients = PyList_New(0)) == NULL) goto done;
+        for (Py_ssize_t i = 0; i < PyList_GET_SIZE(clients); i++) {
+            PyObject *c = PyList_GET_ITEM(clients, i);
+            PyObject *filters = PyObject_GetAttr(c, str_filters);
+            if (filters == NULL) goto done;
+            int ok = passes(filters, e.ident, extended);
+            Py_DECREF(filters);
+            if (ok < 0) {
+                if (!PyErr_Occurred()) PyErr_SetString(PyExc_TypeError, "client.filters: a list of 4-tuples");
+                goto done;
+            }
+            if (ok && PyList_Append(recipients, c) < 0) goto done;
+        }
+        if (PyDict_SetItem(cache, key, recipients) < 0) goto done;
+    }
+    for (Py_ssize_t i = 0; i < PyList_GET_SIZE(recipients); i++) {
+        PyObject *c = PyList_GET_ITEM(recipients, i);
+        if (c == e.sender) continue;
+        rc = send_record(c, record, limit);
+        if (rc == -2 || (rc == -1 && add_drop(&drops, c) < 0)) goto done;
+        if (rc == 1) backlog = 1;
+    }
+    if (e.sender != Py_None && contains_identical(clients, e.sender) &&
+        (drops == NULL || !contains_identical(drops, e.sender))) {
+        PyObject *echo = PyObject_GetAttr(e.sender, str_echo);
+        int wants = echo == NULL ? -1 : PyObject_IsTrue(echo);
+        Py_XDECREF(echo);
+        if (wants < 0) goto done;
+        if (wants) {
+            char own[RECORD_SIZE];
+            memcpy(own, record, RECORD_SIZE);
+            own[12] = (char)(own[12] | FLAG_OWN);
+            rc = send_record(e.sender, own, limit);
+            if (rc == -2 || (rc == -1 && add_drop(&drops, e.sender) < 0)) goto done;
+            if (rc == 1) backlog = 1;
+        }
+    }
+    result = Py_BuildValue("(Ody#OO)", e.sender, end, record, (Py_ssize_t)RECORD_SIZE, backlog ? Py_True : Py_False,
+                           drops != NULL ? drops : Py_None);
+done:
+    Py_XDECREF(key);
+    Py_XDECREF(recipients);
+    Py_XDECREF(drops);
+    entry_clear(&e);
+    return result;
+}
+
+/* ---- statistics and state -------------------------------------------------------------------- */
+
+static PyObject *
+Medium_counts(MediumObject *self, PyObject *Py_UNUSED(ignored))
+{
+    PyObject *per_id = PyDict_Copy(self->per_ext);
+    if (per_id == NULL) return NULL;
+    for (uint32_t ident = 0; ident < 2048; ident++) {
+        if (!self->per_std[ident]) continue;
+        PyObject *key = PyLong_FromUnsignedLong(ident);
+        PyObject *old = key == NULL ? NULL : PyDict_GetItemWithError(per_id, key);
+        unsigned long long n = self->per_std[ident] + (old != NULL ? PyLong_AsUnsignedLongLong(old) : 0);
+        PyObject *value = PyLong_FromUnsignedLongLong(n);
+        if (key == NULL || value == NULL || PyErr_Occurred() || PyDict_SetItem(per_id, key, value) < 0) {
+            Py_XDECREF(key);
+            Py_XDECREF(value);
+            Py_DECREF(per_id);
+            return NULL;
+        }
+        Py_DECREF(key);
+        Py_DECREF(value);
+    }
+    return Py_BuildValue("{sKsKsdsdsKsKsKsNsOsOsO}", "frames", self->frames, "bits", self->bits, "busy_time",
+                         self->busy_time, "max_wait", self->max_wait, "error_frames", self->error_frames, "bus_off",
+                         self->bus_off, "rejected", self->rejected, "per_id", per_id, "errors_per_id",
+                         self->errors_per_id, "dropped_per_id", self->dropped_per_id, "lost_bus_off_per_id",
+                         self->lost_bus_off_per_id);
+}
+
+/* queued_of(sender): how many of `sender`'s frames wait for the bus or are on the wire. */
+static PyObject *
+Medium_queued_of(MediumObject *self, PyObject *sender)
+{
+    Py_ssize_t n = self->has_current && self->cur.sender == sender ? 1 : 0;
+    for (Py_ssize_t i = 0; i < self->npending; i++) n += self->pending[i].sender == sender;
+    return PyLong_FromSsize_t(n);
+}
+
+/* The waiting frames as the reference keeps them: (priority, seq, ready, frame, sender), unordered. */
+static PyObject *
+Medium_pending(MediumObject *self, PyObject *Py_UNUSED(ignored))
+{
+    PyObject *list = PyList_New(0);
+    if (list == NULL) return NULL;
+    for (Py_ssize_t i = 0; i < self->npending; i++) {
+        Entry *e = &self->pending[i];
+        PyObject *frame = entry_frame(self, e);
+        PyObject *item = frame == NULL ? NULL
+                                       : Py_BuildValue("(KKdOO)", (unsigned long long)e->prio,
+                                                       (unsigned long long)e->seq, e->ready, frame, e->sender);
+        Py_XDECREF(frame);
+        if (item == NULL || PyList_Append(list, item) < 0) {
+            Py_XDECREF(item);
+            Py_DECREF(list);
+            return NULL;
+        }
+        Py_DECREF(item);
+    }
+    return list;
+}
+
+static PyObject *
+Medium_get_current(MediumObject *self, void *Py_UNUSED(closure))
+{
+    return Py_NewRef(self->current);
+}
+
+static PyObject *
+Medium_get_idle(MediumObject *self, void *Py_UNUSED(closure))
+{
+    return PyBool_FromLong(!self->has_current);
+}
+
+static PyObject *
+Medium_get_failing(MediumObject *self, void *Py_UNUSED(closure))
+{
+    return PyBool_FromLong(self->failing);
+}
+
+static PyObject *
+Medium_get_queued(MediumObject *self, void *Py_UNUSED(closure))
+{
+    return PyLong_FromSsize_t(self->npending);
+}
+
+static PyMethodDef Medium_methods[] = {
+    {"submit", (PyCFunction)(void (*)(void))Medium_submit, METH_VARARGS | METH_KEYWORDS,
+     "submit(now, frame, sender=None): queue a can.Message sent at `now`."},
+    {"try_start", (PyCFunction)(void (*)(void))Medium_try_start, METH_VARARGS | METH_KEYWORDS,
+     "try_start(now, back_to_back=False): start the arbitration winner if the bus is idle."},
+    {"finish", (PyCFunction)Medium_finish, METH_O,
+     "finish(now): (frame, sender) of the frame that ends at or before `now`, else None."},
+    {"next_event", (PyCFunction)Medium_next_event, METH_NOARGS, "End time of the frame on the wire, else inf."},
+    {"read_records", (PyCFunction)Medium_read_records, METH_VARARGS,
+     "read_records(data, sender, now, earliest, last_arrival, limit=-1) -> (used, last_arrival, controls, taken)"},
+    {"queued_of", (PyCFunction)Medium_queued_of, METH_O,
+     "queued_of(sender): the sender's frames waiting for the bus or on the wire."},
+    {"deliver", (PyCFunction)Medium_deliver, METH_VARARGS,
+     "deliver(now, wall_offset, recipients, clients, limit) -> None or (sender, end, record, backlog, drops)"},
+    {"_counts", (PyCFunction)Medium_counts, METH_NOARGS, "The statistics' counters, as a dict."},
+    {"pending", (PyCFunction)Medium_pending, METH_NOARGS,
+     "The waiting frames, (priority, seq, ready, frame, sender) each, in no order (for tests)."},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyMemberDef Medium_members[] = {
+    {"name", T_OBJECT, offsetof(MediumObject, name), READONLY, "the bus's name"},
+    {"bitrate", T_DOUBLE, offsetof(MediumObject, bitrate), READONLY, "bit/s"},
+    {"faults", T_OBJECT, offsetof(MediumObject, faults), READONLY, "the fault injector, or None"},
+    {"last_end", T_DOUBLE, offsetof(MediumObject, last_end), READONLY, "end of the last frame or attempt"},
+    {NULL, 0, 0, 0, NULL},
+};
+
+static PyGetSetDef Medium_getset[] = {
+    {"current", (getter)Medium_get_current, NULL, "(start, end, frame, sender) on the wire, or None", NULL},
+    {"idle", (getter)Medium_get_idle, NULL, "nothing on the wire", NULL},
+    {"failing", (getter)Medium_get_failing, NULL, "the frame on the wire is hit by an injected error", NULL},
+    {"queued", (getter)Medium_get_queued, NULL, "frames waiting for the bus", NULL},
+    {NULL, NULL, NULL, NULL, NULL},
+};
+
+static PyTypeObject MediumType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "hil.core._cmedium.Medium",
+    .tp_basicsize = sizeof(MediumObject),
+    .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_BASETYPE | Py_TPFLAGS_HAVE_GC,
+    .tp_doc = "A CAN bus as a medium (see hil.core.medium).",
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Medium_init,
+    .tp_dealloc = (destructor)Medium_dealloc,
+    .tp_traverse = (traverseproc)Medium_traverse,
+    .tp_clear = (inquiry)Medium_clear,
+    .tp_methods = Medium_methods,
+    .tp_members = Medium_members,
+    .tp_getset = Medium_getset,
+};
+
+static PyMethodDef module_methods[] = {
+    {"frame_bits", py_frame_bits, METH_VARARGS,
+     "frame_bits(ident, extended, remote, dlc, data) -> exact bit times of a classical CAN frame."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef cmedium_module = {
+    PyModuleDef_HEAD_INIT, "hil.core._cmedium", "The CAN medium's hot path, compiled (see hil.core.medium).", -1,
+    module_methods,
+};
+
+PyMODINIT_FUNC
+PyInit__cmedium(void)
+{
+    if (PyType_Ready(&MediumType) < 0) return NULL;
+    if (!(str_outbox = PyUnicode_InternFromString("outbox")) || !(str_fd = PyUnicode_InternFromString("fd")) ||
+        !(str_dropped = PyUnicode_InternFromString("dropped")) ||
+        !(str_filters = PyUnicode_InternFromString("filters")) || !(str_echo = PyUnicode_InternFromString("echo")))
+        return NULL;
+    PyObject *m = PyModule_Create(&cmedium_module);
+    if (m == NULL) return NULL;
+    Py_INCREF(&MediumType);
+    if (PyModule_AddObject(m, "Medium", (PyObject *)&MediumType) < 0) {
+        Py_DECREF(&MediumType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    if (PyModule_AddIntConstant(m, "RECORD_SIZE", RECORD_SIZE) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}
