@@ -16,6 +16,12 @@ the timing model: p50/p99/max from its statistics), the bus load it reports, and
 process (% of one core over the run). A sender whose frames the bus cannot take in time sees `send`
 time out (`CanOperationError`), as with python-can's hardware interfaces: counted as `send_timeouts`.
 Reports figures; asserts nothing. Uses a private socket directory.
+
+Side by side with other trees (each with its own .venv from its ./setup-venv.sh), every point run
+with each in turn, three times:
+
+    .venv/bin/python benchmarks/bench_saturation.py --bitrates 1000000 --loads 0.96,1.05 --clients 8 \\
+        --trees base=/work/wt/base-584ad70,before=/work/wt/ccore-premain,compiled=. --repeat 3
 """
 
 from __future__ import annotations
@@ -52,8 +58,10 @@ def _cpu_seconds(pid: int) -> float:
 
 SENDER = r"""
 import sys, time, can
-channel, rate, duration, offset, start = sys.argv[1], float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4]), float(sys.argv[5])
+channel, rate, duration, offset = sys.argv[1], float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
 bus = can.Bus(interface="hil", channel=channel)
+print("ready", flush=True)
+start = float(sys.stdin.readline())  # the common start, once every process is up
 sent = timeouts = 0
 period = 1.0 / rate
 while time.monotonic() < start:
@@ -72,37 +80,46 @@ while True:
         bus.send(can.Message(arbitration_id=ident, data=bytes([sent & 0xFF] * 8), is_extended_id=False), timeout=0.05)
         sent += 1
     except can.CanOperationError:
-        timeouts += 1
+        timeouts += 1  # its transmit queue full for 50 ms: the frame is not sent
     t_next += period
 bus.shutdown()
 print(sent, timeouts)
 """
 
 RECEIVERS = r"""
-import select, sys, time, can
-channel, count, until = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
+import select, sys, can
+channel, count = sys.argv[1], int(sys.argv[2])
 buses = [can.Bus(interface="hil", channel=channel) for _ in range(count)]
 print("ready", flush=True)
 got = [0] * count
 by_fd = {bus.fileno(): i for i, bus in enumerate(buses)}
-while time.monotonic() < until:
-    ready, _, _ = select.select(list(by_fd), [], [], 0.05)
+stdin = sys.stdin.fileno()
+while True:
+    ready, _, _ = select.select([stdin, *by_fd], [], [], 1.0)
+    if stdin in ready:  # told to stop (its stdin closed): what has reached it is read, then counted
+        break
     for fd in ready:
         i = by_fd[fd]
         while buses[i].recv(0) is not None:
             got[i] += 1
-for bus in buses:
+for i, bus in enumerate(buses):
+    while bus.recv(0.2) is not None:
+        got[i] += 1
     bus.shutdown()
 print(" ".join(map(str, got)))
 """
 
 
-def run_point(bitrate: int, load: float, clients: int, duration: float, workdir: Path) -> dict:
+def run_point(bitrate: int, load: float, clients: int, duration: float, workdir: Path, python: str = sys.executable,
+              margin: float = 6.0) -> dict:
+    """One point; `python`: the interpreter (and so the tree) whose bus, senders and receivers run."""
     env = {**os.environ, "CANARM_HIL_DIR": str(workdir)}
     channel = f"sat{bitrate // 1000}-{int(load * 100)}-{clients}"
     stats = workdir / f"{channel}.json"
-    start = time.monotonic() + 3.0  # the senders' common start (the bus and the receivers are up by then)
-    bus = subprocess.Popen([sys.executable, "-m", "hil.cli", "bus", "--channel", channel, "--bitrate", str(bitrate),
+    stats.unlink(missing_ok=True)
+    # the senders' common start: every process has `margin` s to come up (imports on a loaded machine)
+    start = time.monotonic() + margin
+    bus = subprocess.Popen([python, "-m", "hil.cli", "bus", "--channel", channel, "--bitrate", str(bitrate),
                             "--stats", str(stats), "--priority", "realtime",
                             "--window", repr(start), repr(start + duration)], env=env,
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -112,18 +129,29 @@ def run_point(bitrate: int, load: float, clients: int, duration: float, workdir:
         if time.monotonic() > deadline or bus.poll() is not None:
             raise RuntimeError(f"the bus did not start: {bus.stdout.read() if bus.stdout else ''}")
         time.sleep(0.05)
-    receivers = subprocess.Popen([sys.executable, "-c", RECEIVERS, channel, str(clients), str(start + duration + 1.0)],
-                                 env=env, stdout=subprocess.PIPE, text=True)
-    assert receivers.stdout is not None and receivers.stdout.readline().strip() == "ready"
+    receivers = subprocess.Popen([python, "-c", RECEIVERS, channel, str(clients)], env=env, stdin=subprocess.PIPE,
+                                 stdout=subprocess.PIPE, text=True)
     rate = load * bitrate / mean_frame_bits()
-    senders = [subprocess.Popen([sys.executable, "-c", SENDER, channel, str(rate / 2), str(duration), str(k),
-                                 str(start)], env=env, stdout=subprocess.PIPE, text=True) for k in range(2)]
+    senders = [subprocess.Popen([python, "-c", SENDER, channel, str(rate / 2), str(duration), str(k)], env=env,
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) for k in range(2)]
+    assert receivers.stdout is not None and receivers.stdout.readline().strip() == "ready"
+    for s in senders:
+        assert s.stdout is not None and s.stdout.readline().strip() == "ready"
+    late = time.monotonic() > start - 0.2
+    if late:  # (the bus's statistics window is set): say so rather than report a point that is not one
+        print(f"# {channel}: the processes took more than {margin:g} s to come up; this point is not valid",
+              flush=True)
+    for s in senders:
+        assert s.stdin is not None
+        s.stdin.write(f"{start!r}\n")
+        s.stdin.flush()
     while time.monotonic() < start:
         time.sleep(0.01)
     cpu0, t0 = _cpu_seconds(bus.pid), time.monotonic()
     results = [s.communicate(timeout=duration + 60)[0].split() for s in senders]
     cpu1, t1 = _cpu_seconds(bus.pid), time.monotonic()
-    got = [int(x) for x in receivers.communicate(timeout=60)[0].split()]
+    time.sleep(0.5)  # the frames still queued go out (a full transmit queue is 64 frames: ~8 ms at 1 Mbit/s)
+    got = [int(x) for x in receivers.communicate(input="", timeout=120)[0].split()]
     bus.send_signal(2)
     bus.wait(timeout=30)
     s = json.loads(stats.read_text())
@@ -131,7 +159,16 @@ def run_point(bitrate: int, load: float, clients: int, duration: float, workdir:
     return {"bitrate": bitrate, "offered_load": load, "receivers": clients, "offered_fps": round(rate),
             "sent": sent, "send_timeouts": sum(int(r[1]) for r in results), "delivered_min": min(got),
             "lost": sent - min(got), "bus_load": round(s.get("window_bus_load") or 0.0, 3),
-            "timing_error_us": s.get("timing_error_us"), "bus_cpu_percent": round(100 * (cpu1 - cpu0) / (t1 - t0), 1)}
+            "timing_error_us": s.get("timing_error_us"), "bus_cpu_percent": round(100 * (cpu1 - cpu0) / (t1 - t0), 1),
+            "valid": not late}
+
+
+def _tree_python(spec: str) -> tuple[str, str]:
+    label, _, path = spec.partition("=")
+    python = Path(path or label) / ".venv" / "bin" / "python"
+    if not python.exists():
+        raise SystemExit(f"bench_saturation: error: --trees {spec}: no {python} (run its ./setup-venv.sh)")
+    return (label if path else Path(label).name), str(python)
 
 
 def main() -> int:
@@ -140,21 +177,32 @@ def main() -> int:
     ap.add_argument("--loads", default="0.5,0.8,0.96,1.05", help="offered load, fractions of the wire's capacity")
     ap.add_argument("--clients", default="2,8,16", help="receivers attached")
     ap.add_argument("--duration", type=float, default=5.0)
+    ap.add_argument("--trees", default="", help="LABEL=DIR,... : run every point with each tree's .venv (its bus, "
+                    "senders and receivers), one after the other, side by side (default: this interpreter)")
+    ap.add_argument("--repeat", type=int, default=1, help="run every point this many times (per tree)")
+    ap.add_argument("--margin", type=float, default=6.0, help="s the processes of a point have to come up")
     ap.add_argument("--json", type=Path, default=None, help="also write the rows here")
     args = ap.parse_args()
-    print(f"# {time.strftime('%Y-%m-%d')} {platform.node()} {os.cpu_count()} cores, python {platform.python_version()}")
+    trees = [_tree_python(t) for t in args.trees.split(",") if t] or [("this", sys.executable)]
+    print(f"# {time.strftime('%Y-%m-%d %H:%M')} {platform.node()} {os.cpu_count()} cores, "
+          f"python {platform.python_version()}, load average {os.getloadavg()[0]:.1f}")
     rows = []
     with tempfile.TemporaryDirectory(prefix="sat") as tmp:
         for bitrate in (int(x) for x in args.bitrates.split(",")):
             for load in (float(x) for x in args.loads.split(",")):
                 for clients in (int(x) for x in args.clients.split(",")):
-                    row = run_point(bitrate, load, clients, args.duration, Path(tmp))
-                    rows.append(row)
-                    te = row["timing_error_us"] or {}
-                    print(f"{bitrate // 1000:5d} kbit/s load {load:4.2f} x{clients:2d}: sent {row['sent']:6d} "
-                          f"(timeouts {row['send_timeouts']}), delivered {row['delivered_min']:6d}, lost {row['lost']:5d}, "
-                          f"bus load {row['bus_load']:.1%}, timing error p50/p99/max {te.get('p50')}/{te.get('p99')}/"
-                          f"{te.get('max')} us, bus CPU {row['bus_cpu_percent']}%", flush=True)
+                    for rep in range(args.repeat):
+                        for label, python in trees:
+                            row = {"tree": label, "repeat": rep,
+                                   **run_point(bitrate, load, clients, args.duration, Path(tmp), python, args.margin)}
+                            rows.append(row)
+                            te = row["timing_error_us"] or {}
+                            print(f"{label:>10s} {bitrate // 1000:5d} kbit/s load {load:4.2f} x{clients:2d}: "
+                                  f"sent {row['sent']:6d} (timeouts {row['send_timeouts']}), "
+                                  f"delivered {row['delivered_min']:6d}, lost {row['lost']:5d}, bus load "
+                                  f"{row['bus_load']:.1%}, timing error p50/p99/max {te.get('p50', 0):.1f}/"
+                                  f"{te.get('p99', 0):.1f}/{te.get('max', 0):.0f} us, bus CPU {row['bus_cpu_percent']}%"
+                                  + ("" if row["valid"] else " (not valid)"), flush=True)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2) + "\n")
     return 0
