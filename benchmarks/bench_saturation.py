@@ -111,8 +111,9 @@ print(" ".join(map(str, got)))
 
 
 def run_point(bitrate: int, load: float, clients: int, duration: float, workdir: Path, python: str = sys.executable,
-              margin: float = 6.0) -> dict:
-    """One point; `python`: the interpreter (and so the tree) whose bus, senders and receivers run."""
+              margin: float = 6.0, root: Path | None = None) -> dict:
+    """One point; `python`: the interpreter whose bus, senders and receivers run, in `root` (the tree
+    they import: `python -m` and `-c` put the working directory first on the path)."""
     env = {**os.environ, "CANARM_HIL_DIR": str(workdir)}
     channel = f"sat{bitrate // 1000}-{int(load * 100)}-{clients}"
     stats = workdir / f"{channel}.json"
@@ -122,7 +123,7 @@ def run_point(bitrate: int, load: float, clients: int, duration: float, workdir:
     bus = subprocess.Popen([python, "-m", "hil.cli", "bus", "--channel", channel, "--bitrate", str(bitrate),
                             "--stats", str(stats), "--priority", "realtime",
                             "--window", repr(start), repr(start + duration)], env=env,
-                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=root)
     sock = workdir / f"{channel}.sock"
     deadline = time.monotonic() + 30
     while not sock.exists():
@@ -130,10 +131,10 @@ def run_point(bitrate: int, load: float, clients: int, duration: float, workdir:
             raise RuntimeError(f"the bus did not start: {bus.stdout.read() if bus.stdout else ''}")
         time.sleep(0.05)
     receivers = subprocess.Popen([python, "-c", RECEIVERS, channel, str(clients)], env=env, stdin=subprocess.PIPE,
-                                 stdout=subprocess.PIPE, text=True)
+                                 stdout=subprocess.PIPE, text=True, cwd=root)
     rate = load * bitrate / mean_frame_bits()
     senders = [subprocess.Popen([python, "-c", SENDER, channel, str(rate / 2), str(duration), str(k)], env=env,
-                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) for k in range(2)]
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=root) for k in range(2)]
     assert receivers.stdout is not None and receivers.stdout.readline().strip() == "ready"
     for s in senders:
         assert s.stdout is not None and s.stdout.readline().strip() == "ready"
@@ -163,12 +164,14 @@ def run_point(bitrate: int, load: float, clients: int, duration: float, workdir:
             "valid": not late}
 
 
-def _tree_python(spec: str) -> tuple[str, str]:
+def _tree(spec: str) -> tuple[str, str, Path]:
+    """(label, its interpreter, its root) of a --trees item."""
     label, _, path = spec.partition("=")
-    python = Path(path or label) / ".venv" / "bin" / "python"
+    root = Path(path or label).resolve()
+    python = root / ".venv" / "bin" / "python"
     if not python.exists():
         raise SystemExit(f"bench_saturation: error: --trees {spec}: no {python} (run its ./setup-venv.sh)")
-    return (label if path else Path(label).name), str(python)
+    return (label if path else root.name), str(python), root
 
 
 def main() -> int:
@@ -183,7 +186,7 @@ def main() -> int:
     ap.add_argument("--margin", type=float, default=6.0, help="s the processes of a point have to come up")
     ap.add_argument("--json", type=Path, default=None, help="also write the rows here")
     args = ap.parse_args()
-    trees = [_tree_python(t) for t in args.trees.split(",") if t] or [("this", sys.executable)]
+    trees = [_tree(t) for t in args.trees.split(",") if t] or [("this", sys.executable, Path.cwd())]
     print(f"# {time.strftime('%Y-%m-%d %H:%M')} {platform.node()} {os.cpu_count()} cores, "
           f"python {platform.python_version()}, load average {os.getloadavg()[0]:.1f}")
     rows = []
@@ -192,9 +195,9 @@ def main() -> int:
             for load in (float(x) for x in args.loads.split(",")):
                 for clients in (int(x) for x in args.clients.split(",")):
                     for rep in range(args.repeat):
-                        for label, python in trees:
-                            row = {"tree": label, "repeat": rep,
-                                   **run_point(bitrate, load, clients, args.duration, Path(tmp), python, args.margin)}
+                        for label, python, root in trees:
+                            row = {"tree": label, "repeat": rep, **run_point(bitrate, load, clients, args.duration,
+                                                                              Path(tmp), python, args.margin, root)}
                             rows.append(row)
                             te = row["timing_error_us"] or {}
                             print(f"{label:>10s} {bitrate // 1000:5d} kbit/s load {load:4.2f} x{clients:2d}: "
