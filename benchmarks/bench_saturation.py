@@ -159,7 +159,7 @@ def run_point(bitrate: int, load: float, clients: int, duration: float, workdir:
     sent = sum(int(r[0]) for r in results)
     return {"bitrate": bitrate, "offered_load": load, "receivers": clients, "offered_fps": round(rate),
             "sent": sent, "send_timeouts": sum(int(r[1]) for r in results), "delivered_min": min(got),
-            "lost": sent - min(got), "bus_load": round(s.get("window_bus_load") or 0.0, 3),
+            "lost": sent - min(got), "bus_frames": s.get("frames"), "bus_load": round(s.get("window_bus_load") or 0.0, 3),
             "timing_error_us": s.get("timing_error_us"), "bus_cpu_percent": round(100 * (cpu1 - cpu0) / (t1 - t0), 1),
             "valid": not late}
 

@@ -16,6 +16,8 @@
 
 #include <errno.h>
 #include <math.h>
+#include <poll.h>
+#include <time.h>
 #include <stdint.h>
 #include <string.h>
 #include <sys/socket.h>
@@ -602,33 +604,23 @@ Medium_next_event(MediumObject *self, PyObject *Py_UNUSED(ignored))
 
 /* ---- the bus process: records in, records out ------------------------------------------------ */
 
-/* read_records(data, sender, now, earliest, last_arrival, limit) -> (used, last_arrival, controls, taken)
- * The whole 24-byte records of `data` (hil.live.wire), up to `limit` frames (negative: no limit):
- * control records are returned (in order, or None if there were none) for the caller; frames are
- * queued, arriving when the client sent them if that stamp lies in [earliest, now], else now, and
- * never before `last_arrival` (the client's previous frame, or when its queue had room). Error frames
- * and identifiers too wide for their format are not carried (counted as rejected). `used`: the bytes
- * read, `taken`: the frames queued. */
-static PyObject *
-Medium_read_records(MediumObject *self, PyObject *args)
+/* The whole records of p[0:len], up to `limit` frames (negative: no limit), into the queue (see
+ * read_records); control records appended to *controls (made when first needed). The bytes used, or
+ * -1 on error. */
+static Py_ssize_t
+read_into(MediumObject *self, const uint8_t *p, Py_ssize_t len, PyObject *sender, double now, double earliest,
+          double *last_arrival, Py_ssize_t limit, PyObject **controls, Py_ssize_t *taken)
 {
-    Py_buffer buf;
-    PyObject *sender;
-    double now, earliest, last_arrival;
-    Py_ssize_t limit = -1, taken = 0, off;
-    if (!PyArg_ParseTuple(args, "y*Oddd|n", &buf, &sender, &now, &earliest, &last_arrival, &limit)) return NULL;
-    const uint8_t *p = (const uint8_t *)buf.buf;
-    Py_ssize_t usable = buf.len - buf.len % RECORD_SIZE;
-    PyObject *controls = NULL;
-    for (off = 0; off < usable && (limit < 0 || taken < limit); off += RECORD_SIZE) {
+    Py_ssize_t usable = len - len % RECORD_SIZE, off;
+    for (off = 0; off < usable && (limit < 0 || *taken < limit); off += RECORD_SIZE) {
         const uint8_t *rec = p + off;
         uint8_t flags = rec[12];
         if (flags & FLAG_CONTROL) {
-            if (controls == NULL && (controls = PyList_New(0)) == NULL) goto fail;
+            if (*controls == NULL && (*controls = PyList_New(0)) == NULL) return -1;
             PyObject *b = PyBytes_FromStringAndSize((const char *)rec, RECORD_SIZE);
-            if (b == NULL || PyList_Append(controls, b) < 0) {
+            if (b == NULL || PyList_Append(*controls, b) < 0) {
                 Py_XDECREF(b);
-                goto fail;
+                return -1;
             }
             Py_DECREF(b);
             continue;
@@ -655,21 +647,37 @@ Medium_read_records(MediumObject *self, PyObject *args)
         Py_INCREF(sender);
         e.sender = sender;
         double arrival = (earliest <= sent && sent <= now) ? sent : now;
-        if (last_arrival > arrival) arrival = last_arrival;
-        last_arrival = arrival;
-        if (push_entry(self, &e, arrival) < 0) goto fail;
-        taken++;
+        if (*last_arrival > arrival) arrival = *last_arrival;
+        *last_arrival = arrival;
+        if (push_entry(self, &e, arrival) < 0) return -1;
+        (*taken)++;
     }
+    return off;
+}
+
+/* read_records(data, sender, now, earliest, last_arrival, limit) -> (used, last_arrival, controls, taken)
+ * The whole 24-byte records of `data` (hil.live.wire), up to `limit` frames (negative: no limit):
+ * control records are returned (in order, or None if there were none) for the caller; frames are
+ * queued, arriving when the client sent them if that stamp lies in [earliest, now], else now, and
+ * never before `last_arrival` (the client's previous frame, or when its queue had room). Error frames
+ * and identifiers too wide for their format are not carried (counted as rejected). `used`: the bytes
+ * read, `taken`: the frames queued. */
+static PyObject *
+Medium_read_records(MediumObject *self, PyObject *args)
+{
+    Py_buffer buf;
+    PyObject *sender, *controls = NULL;
+    double now, earliest, last_arrival;
+    Py_ssize_t limit = -1, taken = 0;
+    if (!PyArg_ParseTuple(args, "y*Oddd|n", &buf, &sender, &now, &earliest, &last_arrival, &limit)) return NULL;
+    Py_ssize_t used = read_into(self, (const uint8_t *)buf.buf, buf.len, sender, now, earliest, &last_arrival, limit,
+                                &controls, &taken);
     PyBuffer_Release(&buf);
-    if (controls == NULL) {
-        Py_INCREF(Py_None);
-        controls = Py_None;
+    if (used < 0) {
+        Py_XDECREF(controls);
+        return NULL;
     }
-    return Py_BuildValue("(ndNn)", off, last_arrival, controls, taken);
-fail:
-    PyBuffer_Release(&buf);
-    Py_XDECREF(controls);
-    return NULL;
+    return Py_BuildValue("(ndNn)", used, last_arrival, controls != NULL ? controls : Py_NewRef(Py_None), taken);
 }
 
 static int
@@ -691,7 +699,8 @@ passes(PyObject *filters, uint32_t ident, int extended)
     return 0;
 }
 
-static PyObject *str_outbox, *str_fd, *str_dropped, *str_filters, *str_echo;
+static PyObject *str_outbox, *str_fd, *str_dropped, *str_filters, *str_echo, *str_held, *str_buffer,
+    *str_last_arrival, *str_value, *str_record, *str_add, *str_window;
 
 /* Send one record to a client, or queue it behind what its socket could not take yet (up to
  * `limit` bytes, then it is dropped and counted): 0, 1 if it now has a backlog, -1 if its socket
@@ -770,36 +779,26 @@ add_drop(PyObject **drops, PyObject *client)
     return PyList_Append(*drops, client);
 }
 
-/* deliver(now, wall_offset, recipients, clients, limit) -> None or (sender, end, record, backlog, drops)
- * If the frame on the wire has ended by `now`: its record (timestamp: end + wall_offset) to every
- * client of `clients` whose filters pass it (`recipients`: a cache {ident * 2 + extended: [clients]}
- * the caller clears when clients or filters change), except its sender, who gets it marked own if it
- * asked for echoes. `backlog`: some client now has records waiting in its outbox; `drops`: the
- * clients whose sockets failed (None if none), for the caller to drop. */
-static PyObject *
-Medium_deliver(MediumObject *self, PyObject *args)
+/* The frame on the wire, if it has ended by `now`, to the clients (see Medium_deliver): 1 if one was
+ * delivered (*sender: new reference, *end, record[24]), 0 if none, -1 on error. *backlog set if a
+ * client now has an outbox, failed clients appended to *drops. */
+static int
+deliver_one(MediumObject *self, double now, double wall_offset, PyObject *cache, PyObject *clients, Py_ssize_t limit,
+            PyObject **sender, double *end_out, char *record, int *backlog, PyObject **drops)
 {
-    double now, wall_offset;
-    PyObject *cache, *clients;
-    Py_ssize_t limit;
-    if (!PyArg_ParseTuple(args, "ddO!O!n", &now, &wall_offset, &PyDict_Type, &cache, &PyList_Type, &clients, &limit))
-        return NULL;
     Entry e;
     double end = self->cur_end;
     int r = end_current(self, now, &e);
-    if (r < 0) return NULL;
-    if (r == 0) Py_RETURN_NONE;
-    char record[RECORD_SIZE];
+    if (r <= 0) return r;
     double stamp = end + wall_offset;
-    memset(record, 0, sizeof record);
+    memset(record, 0, RECORD_SIZE);
     memcpy(record, &stamp, 8);
     memcpy(record + 8, &e.ident, 4);
     record[12] = (char)e.flags;
     record[13] = (char)e.dlc;
     memcpy(record + 14, e.data, e.raw_len);
-    int extended = e.flags & FLAG_EXTENDED;
-    PyObject *key = NULL, *recipients = NULL, *drops = NULL, *result = NULL;
-    int backlog = 0, rc;
+    int extended = e.flags & FLAG_EXTENDED, rc, result = -1;
+    PyObject *key = NULL, *recipients = NULL;
     key = PyLong_FromUnsignedLongLong((unsigned long long)e.ident * 2 + (extended ? 1 : 0));
     if (key == NULL) goto done;
     recipients = PyDict_GetItemWithError(cache, key);
@@ -825,11 +824,11 @@ Medium_deliver(MediumObject *self, PyObject *args)
         PyObject *c = PyList_GET_ITEM(recipients, i);
         if (c == e.sender) continue;
         rc = send_record(c, record, limit);
-        if (rc == -2 || (rc == -1 && add_drop(&drops, c) < 0)) goto done;
-        if (rc == 1) backlog = 1;
+        if (rc == -2 || (rc == -1 && add_drop(drops, c) < 0)) goto done;
+        if (rc == 1) *backlog = 1;
     }
     if (e.sender != Py_None && contains_identical(clients, e.sender) &&
-        (drops == NULL || !contains_identical(drops, e.sender))) {
+        (*drops == NULL || !contains_identical(*drops, e.sender))) {
         PyObject *echo = PyObject_GetAttr(e.sender, str_echo);
         int wants = echo == NULL ? -1 : PyObject_IsTrue(echo);
         Py_XDECREF(echo);
@@ -839,18 +838,344 @@ Medium_deliver(MediumObject *self, PyObject *args)
             memcpy(own, record, RECORD_SIZE);
             own[12] = (char)(own[12] | FLAG_OWN);
             rc = send_record(e.sender, own, limit);
-            if (rc == -2 || (rc == -1 && add_drop(&drops, e.sender) < 0)) goto done;
-            if (rc == 1) backlog = 1;
+            if (rc == -2 || (rc == -1 && add_drop(drops, e.sender) < 0)) goto done;
+            if (rc == 1) *backlog = 1;
         }
     }
-    result = Py_BuildValue("(Ody#OO)", e.sender, end, record, (Py_ssize_t)RECORD_SIZE, backlog ? Py_True : Py_False,
-                           drops != NULL ? drops : Py_None);
+    *sender = Py_NewRef(e.sender);
+    *end_out = end;
+    result = 1;
 done:
     Py_XDECREF(key);
     Py_XDECREF(recipients);
-    Py_XDECREF(drops);
     entry_clear(&e);
     return result;
+}
+
+/* deliver(now, wall_offset, recipients, clients, limit) -> None or (sender, end, record, backlog, drops)
+ * If the frame on the wire has ended by `now`: its record (timestamp: end + wall_offset) to every
+ * client of `clients` whose filters pass it (`recipients`: a cache {ident * 2 + extended: [clients]}
+ * the caller clears when clients or filters change), except its sender, who gets it marked own if it
+ * asked for echoes. `backlog`: some client now has records waiting in its outbox; `drops`: the
+ * clients whose sockets failed (None if none), for the caller to drop. */
+static PyObject *
+Medium_deliver(MediumObject *self, PyObject *args)
+{
+    double now, wall_offset, end = 0.0;
+    PyObject *cache, *clients, *sender = NULL, *drops = NULL;
+    Py_ssize_t limit;
+    char record[RECORD_SIZE];
+    int backlog = 0;
+    if (!PyArg_ParseTuple(args, "ddO!O!n", &now, &wall_offset, &PyDict_Type, &cache, &PyList_Type, &clients, &limit))
+        return NULL;
+    int r = deliver_one(self, now, wall_offset, cache, clients, limit, &sender, &end, record, &backlog, &drops);
+    if (r <= 0) {
+        Py_XDECREF(drops);
+        if (r < 0) return NULL;
+        Py_RETURN_NONE;
+    }
+    PyObject *result = Py_BuildValue("(Ndy#ON)", sender, end, record, (Py_ssize_t)RECORD_SIZE,
+                                     backlog ? Py_True : Py_False, drops != NULL ? drops : Py_NewRef(Py_None));
+    return result;
+}
+
+/* ---- the bus process's loop, compiled ---------------------------------------------------------- */
+
+static double
+monotonic(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + (double)ts.tv_nsec * 1e-9;
+}
+
+static int
+get_double_attr(PyObject *obj, PyObject *name, double *out)
+{
+    PyObject *v = PyObject_GetAttr(obj, name);
+    if (v == NULL) return -1;
+    *out = PyFloat_AsDouble(v);
+    Py_DECREF(v);
+    return *out == -1.0 && PyErr_Occurred() ? -1 : 0;
+}
+
+static int
+get_bool_attr(PyObject *obj, PyObject *name)
+{
+    PyObject *v = PyObject_GetAttr(obj, name);
+    if (v == NULL) return -1;
+    int truth = PyObject_IsTrue(v);
+    Py_DECREF(v);
+    return truth;
+}
+
+static int
+set_double_attr(PyObject *obj, PyObject *name, double value)
+{
+    PyObject *v = PyFloat_FromDouble(value);
+    int rc = v == NULL ? -1 : PyObject_SetAttr(obj, name, v);
+    Py_XDECREF(v);
+    return rc;
+}
+
+static int
+event(PyObject *events, const char *kind, PyObject *client, PyObject *data)
+{
+    PyObject *item = Py_BuildValue("(sOO)", kind, client, data != NULL ? data : Py_None);
+    int rc = item == NULL ? -1 : PyList_Append(events, item);
+    Py_XDECREF(item);
+    return rc;
+}
+
+typedef struct {
+    PyObject *server, *clients, *cache, *events, *advance, *errors;
+    double wall_offset, arrival_window;
+    Py_ssize_t limit, tx_queue;
+    double window_busy, end_wait;
+    long window_frames;
+    int backlog;
+} Loop;
+
+/* A client's buffered and readable records into the queue, as far as its transmit queue has room
+ * (`read`: also recv from its socket): BusServer._take and _read. 0, or -1 on error. */
+static int
+take(MediumObject *self, Loop *L, PyObject *client, double now, int read)
+{
+    Py_ssize_t queued = 0;
+    for (Py_ssize_t i = 0; i < self->npending; i++) queued += self->pending[i].sender == client;
+    if (self->has_current && self->cur.sender == client) queued++;
+    Py_ssize_t room = L->tx_queue - queued;
+    if (room < 0) room = 0;
+    PyObject *buffer = PyObject_GetAttr(client, str_buffer);
+    if (buffer == NULL) return -1;
+    if (!PyBytes_Check(buffer)) {
+        Py_DECREF(buffer);
+        PyErr_SetString(PyExc_TypeError, "client.buffer must be bytes");
+        return -1;
+    }
+    Py_ssize_t have = PyBytes_GET_SIZE(buffer), want = read ? RECORD_SIZE * (room > 0 ? room : 1) : 0;
+    uint8_t stack[RECORD_SIZE * 80];
+    uint8_t *data = have + want <= (Py_ssize_t)sizeof stack ? stack : PyMem_Malloc((size_t)(have + want));
+    if (data == NULL) {
+        Py_DECREF(buffer);
+        PyErr_NoMemory();
+        return -1;
+    }
+    memcpy(data, PyBytes_AS_STRING(buffer), (size_t)have);
+    Py_DECREF(buffer);
+    Py_ssize_t len = have;
+    int rc = -1;
+    PyObject *controls = NULL;
+    if (read) {
+        double fd;
+        if (get_double_attr(client, str_fd, &fd) < 0) goto out;
+        ssize_t got;
+        do {
+            got = recv((int)fd, data + have, (size_t)want, MSG_DONTWAIT);
+        } while (got < 0 && errno == EINTR);
+        if (got == 0 || (got < 0 && errno != EAGAIN && errno != EWOULDBLOCK)) { /* gone: the caller drops it */
+            rc = event(L->events, "gone", client, NULL);
+            goto out;
+        }
+        if (got > 0) len += got;
+    }
+    double last_arrival;
+    if (get_double_attr(client, str_last_arrival, &last_arrival) < 0) goto out;
+    Py_ssize_t taken = 0;
+    Py_ssize_t used = read_into(self, data, len, client, now, now - L->arrival_window, &last_arrival, room, &controls,
+                                &taken);
+    if (used < 0) goto out;
+    PyObject *rest = PyBytes_FromStringAndSize((const char *)data + used, len - used);
+    if (rest == NULL || PyObject_SetAttr(client, str_buffer, rest) < 0) {
+        Py_XDECREF(rest);
+        goto out;
+    }
+    Py_DECREF(rest);
+    if (set_double_attr(client, str_last_arrival, last_arrival) < 0) goto out;
+    if (controls != NULL && event(L->events, "control", client, controls) < 0) goto out;
+    if (PyObject_SetAttr(client, str_held, taken >= room ? Py_True : Py_False) < 0) goto out;
+    rc = 0;
+out:
+    Py_XDECREF(controls);
+    if (data != stack) PyMem_Free(data);
+    return rc;
+}
+
+/* Deliver what has ended by `now` (the error into the histogram, a held sender's queue refilled). */
+static int
+loop_deliver(MediumObject *self, Loop *L, double now)
+{
+    PyObject *sender = NULL, *drops = NULL;
+    double end;
+    char record[RECORD_SIZE];
+    int r = deliver_one(self, now, L->wall_offset, L->cache, L->clients, L->limit, &sender, &end, record, &L->backlog,
+                        &drops);
+    if (r <= 0) return r;
+    int rc = -1;
+    PyObject *x = PyFloat_FromDouble(now - end);
+    if (x == NULL) goto out;
+    PyObject *err = PyObject_CallMethodOneArg(L->errors, str_add, x);
+    Py_DECREF(x);
+    if (err == NULL) goto out;
+    Py_DECREF(err);
+    if (drops != NULL) {
+        for (Py_ssize_t i = 0; i < PyList_GET_SIZE(drops); i++)
+            if (event(L->events, "gone", PyList_GET_ITEM(drops, i), NULL) < 0) goto out;
+    }
+    if (sender != Py_None && contains_identical(L->clients, sender) &&
+        (drops == NULL || !contains_identical(drops, sender))) {
+        int held = get_bool_attr(sender, str_held);
+        if (held < 0) goto out;
+        if (held) { /* its queue had room from the frame's end */
+            double last;
+            if (get_double_attr(sender, str_last_arrival, &last) < 0) goto out;
+            if (end > last && set_double_attr(sender, str_last_arrival, end) < 0) goto out;
+            if (take(self, L, sender, now, 0) < 0) goto out;
+        }
+    }
+    rc = 1;
+out:
+    Py_XDECREF(sender);
+    Py_XDECREF(drops);
+    return rc;
+}
+
+/* BusServer._advance: deliver what has ended by `now`, start the next winners back to back. */
+static int
+loop_advance(MediumObject *self, Loop *L, double now)
+{
+    for (;;) {
+        if (loop_deliver(self, L, now) < 0) return -1;
+        int r = start_next(self, now, 1);
+        if (r <= 0) return r;
+        PyObject *window = PyObject_GetAttr(L->server, str_window);
+        if (window == NULL) return -1;
+        if (window != Py_None) {
+            double w0, w1;
+            if (!PyArg_ParseTuple(window, "dd", &w0, &w1)) {
+                Py_DECREF(window);
+                return -1;
+            }
+            if (w0 <= self->cur_start && self->cur_start < w1) {
+                L->window_busy += self->cur_end - self->cur_start;
+                L->window_frames += !self->failing; /* frames carried, not failed attempts */
+            }
+        }
+        Py_DECREF(window);
+        if (self->cur_end > now) return 0;
+    }
+}
+
+/* serve(server, deadline, listener, clients, recipients, limit, tx_queue, arrival_window, wake_advance, errors,
+ *       wall_offset, slice) -> (events, window_busy, window_frames, end_wait, backlog)
+ * BusServer.serve's loop for the common case (no bridge, no client with an outbox), compiled: it
+ * returns to the caller when something needs it (a client to accept or drop, control records, a
+ * backlog), at `deadline`, after `slice` s, or on a signal. events: [(kind, client, data)] with kind
+ * "accept" (client None), "gone" or "control" (data: the records). */
+static PyObject *
+Medium_serve(MediumObject *self, PyObject *args)
+{
+    Loop L;
+    memset(&L, 0, sizeof L);
+    double deadline, slice;
+    long listener;
+    if (!PyArg_ParseTuple(args, "OdlO!O!nndOOdd", &L.server, &deadline, &listener, &PyList_Type, &L.clients,
+                          &PyDict_Type, &L.cache, &L.limit, &L.tx_queue, &L.arrival_window, &L.advance, &L.errors,
+                          &L.wall_offset, &slice))
+        return NULL;
+    if ((L.events = PyList_New(0)) == NULL) return NULL;
+    struct pollfd fds[129];
+    PyObject *owners[129];
+    double until = monotonic() + slice;
+    if (until < deadline) deadline = until;
+    for (;;) {
+        double now = monotonic();
+        if (now >= deadline || PyList_GET_SIZE(L.events) || L.backlog) break;
+        double end = self->has_current ? self->cur_end : INFINITY, advance;
+        if (get_double_attr(L.advance, str_value, &advance) < 0) goto fail;
+        double wake_at = end - advance;
+        double timeout = (wake_at < deadline ? wake_at : deadline) - now;
+        int on_wire = self->has_current, n = 0, ready = 0;
+        if (!on_wire) { /* the listener and every client whose transmit queue has room */
+            fds[n].fd = (int)listener;
+            fds[n].events = POLLIN;
+            owners[n++] = NULL;
+            for (Py_ssize_t i = 0; i < PyList_GET_SIZE(L.clients) && n < 129; i++) {
+                PyObject *c = PyList_GET_ITEM(L.clients, i);
+                int held = get_bool_attr(c, str_held);
+                double fd;
+                if (held < 0) goto fail;
+                if (held) continue;
+                if (get_double_attr(c, str_fd, &fd) < 0) goto fail;
+                fds[n].fd = (int)fd;
+                fds[n].events = POLLIN;
+                owners[n++] = c;
+            }
+        }
+        double wait = timeout < 0 ? 0 : (timeout > 0.2 ? 0.2 : timeout);
+        struct timespec ts = {(time_t)wait, (long)((wait - (double)(time_t)wait) * 1e9)};
+        Py_BEGIN_ALLOW_THREADS /* (hil up's start signal comes in a thread) */
+        ready = ppoll(n ? fds : NULL, (nfds_t)n, &ts, NULL);
+        Py_END_ALLOW_THREADS
+        if (ready < 0) {
+            if (errno != EINTR) {
+                PyErr_SetFromErrno(PyExc_OSError);
+                goto fail;
+            }
+            if (PyErr_CheckSignals() < 0) goto fail;
+            break; /* a signal: the caller looks whether it is to stop */
+        }
+        now = monotonic();
+        if (on_wire && wake_at <= deadline && timeout <= 0.2) {
+            /* the wake-up for the frame's end (set wake_advance before it): if early, wait for it */
+            double woke = now;
+            if (timeout > 0) {
+                PyObject *late = PyFloat_FromDouble(woke - wake_at);
+                PyObject *r = late == NULL ? NULL : PyObject_CallMethodOneArg(L.advance, str_record, late);
+                Py_XDECREF(late);
+                if (r == NULL) goto fail;
+                Py_DECREF(r);
+            }
+            while (now < end) now = monotonic();
+            L.end_wait += now - woke;
+        }
+        if (loop_deliver(self, &L, now) < 0) goto fail; /* its delivery time is the timing error */
+        if (on_wire && !self->has_current) { /* it has ended: what came meanwhile */
+            n = 0;
+            fds[n].fd = (int)listener;
+            fds[n].events = POLLIN;
+            owners[n++] = NULL;
+            for (Py_ssize_t i = 0; i < PyList_GET_SIZE(L.clients) && n < 129; i++) {
+                PyObject *c = PyList_GET_ITEM(L.clients, i);
+                int held = get_bool_attr(c, str_held);
+                double fd;
+                if (held < 0) goto fail;
+                if (held) continue;
+                if (get_double_attr(c, str_fd, &fd) < 0) goto fail;
+                fds[n].fd = (int)fd;
+                fds[n].events = POLLIN;
+                owners[n++] = c;
+            }
+            ready = poll(fds, (nfds_t)n, 0);
+            if (ready < 0) ready = 0;
+        } else if (on_wire) {
+            ready = 0;
+        }
+        for (int i = 0; ready > 0 && i < n; i++) {
+            if (!fds[i].revents) continue;
+            if (owners[i] == NULL) {
+                if (event(L.events, "accept", Py_None, NULL) < 0) goto fail;
+            } else if (take(self, &L, owners[i], now, 1) < 0) {
+                goto fail;
+            }
+        }
+        if (loop_advance(self, &L, monotonic()) < 0) goto fail;
+    }
+    return Py_BuildValue("(NdldO)", L.events, L.window_busy, L.window_frames, L.end_wait,
+                         L.backlog ? Py_True : Py_False);
+fail:
+    Py_DECREF(L.events);
+    return NULL;
 }
 
 /* ---- statistics and state -------------------------------------------------------------------- */
@@ -948,6 +1273,9 @@ static PyMethodDef Medium_methods[] = {
     {"next_event", (PyCFunction)Medium_next_event, METH_NOARGS, "End time of the frame on the wire, else inf."},
     {"read_records", (PyCFunction)Medium_read_records, METH_VARARGS,
      "read_records(data, sender, now, earliest, last_arrival, limit=-1) -> (used, last_arrival, controls, taken)"},
+    {"serve", (PyCFunction)Medium_serve, METH_VARARGS,
+     "serve(server, deadline, listener, clients, recipients, limit, tx_queue, arrival_window, wake_advance, errors, "
+     "wall_offset, slice) -> (events, window_busy, window_frames, end_wait, backlog): the bus process's loop"},
     {"queued_of", (PyCFunction)Medium_queued_of, METH_O,
      "queued_of(sender): the sender's frames waiting for the bus or on the wire."},
     {"deliver", (PyCFunction)Medium_deliver, METH_VARARGS,
@@ -1006,7 +1334,11 @@ PyInit__cmedium(void)
     if (PyType_Ready(&MediumType) < 0) return NULL;
     if (!(str_outbox = PyUnicode_InternFromString("outbox")) || !(str_fd = PyUnicode_InternFromString("fd")) ||
         !(str_dropped = PyUnicode_InternFromString("dropped")) ||
-        !(str_filters = PyUnicode_InternFromString("filters")) || !(str_echo = PyUnicode_InternFromString("echo")))
+        !(str_filters = PyUnicode_InternFromString("filters")) || !(str_echo = PyUnicode_InternFromString("echo")) ||
+        !(str_held = PyUnicode_InternFromString("held")) || !(str_buffer = PyUnicode_InternFromString("buffer")) ||
+        !(str_last_arrival = PyUnicode_InternFromString("last_arrival")) ||
+        !(str_value = PyUnicode_InternFromString("value")) || !(str_record = PyUnicode_InternFromString("record")) ||
+        !(str_add = PyUnicode_InternFromString("add")) || !(str_window = PyUnicode_InternFromString("window")))
         return NULL;
     PyObject *m = PyModule_Create(&cmedium_module);
     if (m == NULL) return NULL;

@@ -77,6 +77,7 @@ OUTBOX_LIMIT = 24 * 200_000  # bytes: ~1 minute of a busy bus per client
 # that enters the queue then arrives when the room came (the end of the client's frame that made it).
 TX_QUEUE = 64
 RECORD_SIZE = RECORD.size
+COMPILED_SLICE = 0.05  # s: the compiled loop returns this often (hil bus --report, stop, the deadline)
 # A client's frame arrives on the medium when the client sent it (its record's timestamp), not when
 # this process got round to reading it: a bus process that wakes late then shows that lateness as
 # timing error instead of shifting the frame. Stamps older than this, or than two of the longest
@@ -131,6 +132,8 @@ class BusServer:
         self.running = True
         self._backlogged = False  # some client has records waiting in its outbox
         self.max_clients = 64
+        # the loop's per-frame work compiled (Medium.serve); False: the same loop in Python (tests)
+        self.compiled_loop = True
 
     # -- life cycle -----------------------------------------------------------------------------
     def open(self) -> None:
@@ -177,6 +180,10 @@ class BusServer:
             now = time.monotonic()
             if now >= deadline:
                 break
+            if self.bridge is None and not self._backlogged and self.compiled_loop:
+                self._serve_compiled(deadline)
+                continue
+            # the loop in Python: with a bridge, or while some client has records waiting in its outbox
             end = self.medium.next_event()
             wake_at = end - self.wake_advance.value
             timeout = min(wake_at, deadline) - now
@@ -209,6 +216,29 @@ class BusServer:
                 elif (client := self._by_sock.get(sock)) is not None:  # not dropped in this round
                     self._read(client, now)
             self._advance(time.monotonic())
+
+    def _serve_compiled(self, deadline: float) -> None:
+        """The loop below, compiled (Medium.serve, hil/core/_cmedium.c), until something needs Python:
+        a client to accept or drop, control records, a backlog; at most COMPILED_SLICE s at a time."""
+        events, busy, frames, end_wait, backlog = self.medium.serve(
+            self, deadline, self.listener.fileno(), self.clients, self._recipients, OUTBOX_LIMIT, TX_QUEUE,
+            self.arrival_window, self.wake_advance, self.errors, self.wall_offset, COMPILED_SLICE)
+        self.window_busy += busy
+        self.window_frames += frames
+        self.end_wait += end_wait
+        if backlog:
+            self._backlogged = True
+        for kind, client, data in events:
+            if kind == "accept":
+                self._accept()
+            elif self._by_sock.get(client.sock) is not client:
+                continue  # dropped already
+            elif kind == "gone":
+                self._drop(client)
+            else:  # "control"
+                for record in data:
+                    self._control(client, record)
+        self._watch()  # (the compiled loop holds and releases clients' transmit queues)
 
     def _advance(self, now: float) -> None:
         """Deliver what has ended by `now` and start the next arbitration winners (back to back)."""
