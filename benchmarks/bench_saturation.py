@@ -59,7 +59,9 @@ def _cpu_seconds(pid: int) -> float:
 SENDER = r"""
 import sys, time, can
 channel, rate, duration, offset = sys.argv[1], float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
-bus = can.Bus(interface="hil", channel=channel)
+# transmit only: a filter no frame of the benchmark passes (a sender that never reads would have the
+# bus queue every frame for it)
+bus = can.Bus(interface="hil", channel=channel, can_filters=[{"can_id": 0x7FF, "can_mask": 0x7FF, "extended": False}])
 print("ready", flush=True)
 start = float(sys.stdin.readline())  # the common start, once every process is up
 sent = timeouts = 0
@@ -159,7 +161,8 @@ def run_point(bitrate: int, load: float, clients: int, duration: float, workdir:
     sent = sum(int(r[0]) for r in results)
     return {"bitrate": bitrate, "offered_load": load, "receivers": clients, "offered_fps": round(rate),
             "sent": sent, "send_timeouts": sum(int(r[1]) for r in results), "delivered_min": min(got),
-            "lost": sent - min(got), "bus_frames": s.get("frames"), "bus_load": round(s.get("window_bus_load") or 0.0, 3),
+            "lost": sent - min(got), "bus_frames": s.get("frames"), "got": got,
+            "dropped_deliveries": s.get("dropped_deliveries"), "bus_load": round(s.get("window_bus_load") or 0.0, 3),
             "timing_error_us": s.get("timing_error_us"), "bus_cpu_percent": round(100 * (cpu1 - cpu0) / (t1 - t0), 1),
             "valid": not late}
 

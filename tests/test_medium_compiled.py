@@ -255,3 +255,53 @@ def test_a_client_whose_socket_is_full_gets_the_rest_from_its_outbox_and_a_gone_
     finally:
         for s in (full_a, full_b, gone_a):
             s.close()
+
+
+# -- the bus process's loop: compiled and in Python ---------------------------------------------------
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled loop", "python loop"])
+def test_both_loops_carry_frames_alike_through_a_full_transmit_queue(bus_dir, monkeypatch, compiled):
+    """At 1 kbit/s (a frame lasts 50-130 ms) with transmit queues of 2 frames: the bus reads a client's
+    socket only as far as its queue has room, so a frame it sent later may go before one it sent
+    earlier with a higher identifier, as on a bus whose controller has two transmit buffers."""
+    import threading
+    import time
+
+    from hil.live import busserver
+
+    monkeypatch.setattr(busserver, "TX_QUEUE", 2)
+    srv = busserver.BusServer("q", 1_000)
+    srv.compiled_loop = compiled
+    srv.open()
+    thread = threading.Thread(target=srv.serve, daemon=True)
+    thread.start()
+    try:
+        with can.Bus(interface="hil", channel="q", receive_own_messages=True) as tx, \
+                can.Bus(interface="hil", channel="q", can_filters=[{"can_id": 0x100, "can_mask": 0x700}]) as rx:
+            tx.send(can.Message(arbitration_id=0x300, data=bytes(8), is_extended_id=False))
+            end = time.monotonic() + 5
+            while srv.medium.current is None and time.monotonic() < end:
+                time.sleep(0.001)
+            assert srv.medium.current is not None  # on the wire for ~130 ms: the rest wait in the socket
+            for ident in (0x1FF, 0x180, 0x120, 0x700):
+                tx.send(can.Message(arbitration_id=ident, data=b"", is_extended_id=False))
+
+            def take(bus, n):
+                got, until = [], time.monotonic() + 10
+                while len(got) < n and time.monotonic() < until:
+                    msg = bus.recv(0.1)
+                    if msg is not None:
+                        got.append(msg)
+                return got
+
+            echoed, received = take(tx, 5), take(rx, 3)
+        # 0x300 on the wire, 0x1FF and 0x180 read when it ends (0x180 wins), then 0x120 (wins over 0x1FF)
+        assert [m.arbitration_id for m in echoed] == [0x300, 0x180, 0x120, 0x1FF, 0x700]
+        assert [m.arbitration_id for m in received] == [0x180, 0x120, 0x1FF]
+        for a, b in zip(echoed, echoed[1:]):  # back to back: each frame ends its length after the last
+            assert b.timestamp - a.timestamp == pytest.approx(frame_bits(b) / 1_000, abs=1e-6)
+        assert srv.medium.stats.frames == 5
+    finally:
+        srv.stop()
+        thread.join(5)
+        srv.close()

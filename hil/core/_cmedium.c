@@ -928,7 +928,7 @@ event(PyObject *events, const char *kind, PyObject *client, PyObject *data)
 }
 
 typedef struct {
-    PyObject *server, *clients, *cache, *events, *advance, *errors;
+    PyObject *server, *clients, *readers, *cache, *events, *advance, *errors;
     double wall_offset, arrival_window;
     Py_ssize_t limit, tx_queue;
     double window_busy, end_wait;
@@ -1020,10 +1020,9 @@ loop_deliver(MediumObject *self, Loop *L, double now)
     Py_DECREF(err);
     if (drops != NULL) {
         for (Py_ssize_t i = 0; i < PyList_GET_SIZE(drops); i++)
-            if (event(L->events, "gone", PyList_GET_ITEM(drops, i), NULL) < 0) goto out;
+            if (event(L->events, "deaf", PyList_GET_ITEM(drops, i), NULL) < 0) goto out;
     }
-    if (sender != Py_None && contains_identical(L->clients, sender) &&
-        (drops == NULL || !contains_identical(drops, sender))) {
+    if (sender != Py_None && contains_identical(L->readers, sender)) {
         int held = get_bool_attr(sender, str_held);
         if (held < 0) goto out;
         if (held) { /* its queue had room from the frame's end */
@@ -1066,12 +1065,83 @@ loop_advance(MediumObject *self, Loop *L, double now)
     }
 }
 
-/* serve(server, deadline, listener, clients, recipients, limit, tx_queue, arrival_window, wake_advance, errors,
- *       wall_offset, slice) -> (events, window_busy, window_frames, end_wait, backlog)
+/* serve(server, deadline, listener, clients, readers, recipients, limit, tx_queue, arrival_window, wake_advance,
+ *       errors, wall_offset, slice) -> (events, window_busy, window_frames, end_wait, backlog)
  * BusServer.serve's loop for the common case (no bridge, no client with an outbox), compiled: it
  * returns to the caller when something needs it (a client to accept or drop, control records, a
  * backlog), at `deadline`, after `slice` s, or on a signal. events: [(kind, client, data)] with kind
- * "accept" (client None), "gone" or "control" (data: the records). */
+ * "accept" (client None), "gone" (its socket ended), "deaf" (its socket failed for writing: deliver
+ * nothing more to it, but read it until it ends) or "control" (data: the records). Frames go to
+ * `clients`; `readers` (the clients and the deaf ones) are read. */
+/* The listener and every reader whose transmit queue has room, from fds[0]: how many, or -1. */
+static int
+add_readers(Loop *L, long listener, struct pollfd *fds, PyObject **owners)
+{
+    int n = 0;
+    fds[n].fd = (int)listener;
+    fds[n].events = POLLIN;
+    owners[n++] = NULL;
+    for (Py_ssize_t i = 0; i < PyList_GET_SIZE(L->readers) && n < 130; i++) {
+        PyObject *c = PyList_GET_ITEM(L->readers, i);
+        int held = get_bool_attr(c, str_held);
+        double fd;
+        if (held < 0) return -1;
+        if (held) continue;
+        if (get_double_attr(c, str_fd, &fd) < 0) return -1;
+        fds[n].fd = (int)fd;
+        fds[n].events = POLLIN;
+        owners[n++] = c;
+    }
+    return n;
+}
+
+/* Every client with records in its outbox, from fds[n] (waiting for room in its socket). */
+static int
+add_writers(Loop *L, struct pollfd *fds, PyObject **owners, int n)
+{
+    int limit = n + 130;
+    for (Py_ssize_t i = 0; i < PyList_GET_SIZE(L->clients) && n < limit; i++) {
+        PyObject *c = PyList_GET_ITEM(L->clients, i);
+        PyObject *outbox = PyObject_GetAttr(c, str_outbox);
+        if (outbox == NULL) return -1;
+        Py_ssize_t size = PyByteArray_Check(outbox) ? PyByteArray_GET_SIZE(outbox) : 0;
+        Py_DECREF(outbox);
+        if (!size) continue;
+        double fd;
+        if (get_double_attr(c, str_fd, &fd) < 0) return -1;
+        fds[n].fd = (int)fd;
+        fds[n].events = POLLOUT;
+        owners[n++] = c;
+    }
+    return n;
+}
+
+/* BusServer._flush: what of a client's outbox its socket takes now. */
+static int
+flush(Loop *L, PyObject *client)
+{
+    PyObject *outbox = PyObject_GetAttr(client, str_outbox);
+    if (outbox == NULL) return -1;
+    int rc = -1;
+    double fd;
+    if (!PyByteArray_Check(outbox) || get_double_attr(client, str_fd, &fd) < 0) goto out;
+    Py_ssize_t size = PyByteArray_GET_SIZE(outbox);
+    ssize_t sent;
+    do {
+        sent = send((int)fd, PyByteArray_AS_STRING(outbox), (size_t)size, MSG_DONTWAIT | MSG_NOSIGNAL);
+    } while (sent < 0 && errno == EINTR);
+    if (sent < 0) {
+        rc = errno == EAGAIN || errno == EWOULDBLOCK ? 0 : event(L->events, "deaf", client, NULL);
+        goto out;
+    }
+    char *buf = PyByteArray_AS_STRING(outbox);
+    memmove(buf, buf + sent, (size_t)(size - sent));
+    rc = PyByteArray_Resize(outbox, size - sent);
+out:
+    Py_DECREF(outbox);
+    return rc;
+}
+
 static PyObject *
 Medium_serve(MediumObject *self, PyObject *args)
 {
@@ -1079,39 +1149,29 @@ Medium_serve(MediumObject *self, PyObject *args)
     memset(&L, 0, sizeof L);
     double deadline, slice;
     long listener;
-    if (!PyArg_ParseTuple(args, "OdlO!O!nndOOdd", &L.server, &deadline, &listener, &PyList_Type, &L.clients,
-                          &PyDict_Type, &L.cache, &L.limit, &L.tx_queue, &L.arrival_window, &L.advance, &L.errors,
-                          &L.wall_offset, &slice))
+    if (!PyArg_ParseTuple(args, "OdlO!O!O!nndOOdd", &L.server, &deadline, &listener, &PyList_Type, &L.clients,
+                          &PyList_Type, &L.readers, &PyDict_Type, &L.cache, &L.limit, &L.tx_queue, &L.arrival_window,
+                          &L.advance, &L.errors, &L.wall_offset, &slice))
         return NULL;
     if ((L.events = PyList_New(0)) == NULL) return NULL;
-    struct pollfd fds[129];
-    PyObject *owners[129];
+    enum { MAXFDS = 2 * 130 };
+    struct pollfd fds[MAXFDS];
+    PyObject *owners[MAXFDS];
     double until = monotonic() + slice;
     if (until < deadline) deadline = until;
     for (;;) {
         double now = monotonic();
-        if (now >= deadline || PyList_GET_SIZE(L.events) || L.backlog) break;
+        if (now >= deadline || PyList_GET_SIZE(L.events)) break;
         double end = self->has_current ? self->cur_end : INFINITY, advance;
         if (get_double_attr(L.advance, str_value, &advance) < 0) goto fail;
         double wake_at = end - advance;
         double timeout = (wake_at < deadline ? wake_at : deadline) - now;
-        int on_wire = self->has_current, n = 0, ready = 0;
-        if (!on_wire) { /* the listener and every client whose transmit queue has room */
-            fds[n].fd = (int)listener;
-            fds[n].events = POLLIN;
-            owners[n++] = NULL;
-            for (Py_ssize_t i = 0; i < PyList_GET_SIZE(L.clients) && n < 129; i++) {
-                PyObject *c = PyList_GET_ITEM(L.clients, i);
-                int held = get_bool_attr(c, str_held);
-                double fd;
-                if (held < 0) goto fail;
-                if (held) continue;
-                if (get_double_attr(c, str_fd, &fd) < 0) goto fail;
-                fds[n].fd = (int)fd;
-                fds[n].events = POLLIN;
-                owners[n++] = c;
-            }
-        }
+        int on_wire = self->has_current, n = 0, n_read = 0, ready = 0;
+        /* idle: the listener and every client whose transmit queue has room; always: the clients
+         * with records waiting in their outbox, for room in their socket */
+        if (!on_wire && (n = add_readers(&L, listener, fds, owners)) < 0) goto fail;
+        n_read = n;
+        if ((n = add_writers(&L, fds, owners, n)) < 0) goto fail;
         double wait = timeout < 0 ? 0 : (timeout > 0.2 ? 0.2 : timeout);
         struct timespec ts = {(time_t)wait, (long)((wait - (double)(time_t)wait) * 1e9)};
         Py_BEGIN_ALLOW_THREADS /* (hil up's start signal comes in a thread) */
@@ -1126,7 +1186,7 @@ Medium_serve(MediumObject *self, PyObject *args)
             break; /* a signal: the caller looks whether it is to stop */
         }
         now = monotonic();
-        if (on_wire && wake_at <= deadline && timeout <= 0.2) {
+        if (on_wire && ready == 0 && wake_at <= deadline && timeout <= 0.2) {
             /* the wake-up for the frame's end (set wake_advance before it): if early, wait for it */
             double woke = now;
             if (timeout > 0) {
@@ -1140,28 +1200,16 @@ Medium_serve(MediumObject *self, PyObject *args)
             L.end_wait += now - woke;
         }
         if (loop_deliver(self, &L, now) < 0) goto fail; /* its delivery time is the timing error */
+        for (int i = n_read; ready > 0 && i < n; i++) /* room in a backlogged client's socket */
+            if (fds[i].revents && flush(&L, owners[i]) < 0) goto fail;
         if (on_wire && !self->has_current) { /* it has ended: what came meanwhile */
-            n = 0;
-            fds[n].fd = (int)listener;
-            fds[n].events = POLLIN;
-            owners[n++] = NULL;
-            for (Py_ssize_t i = 0; i < PyList_GET_SIZE(L.clients) && n < 129; i++) {
-                PyObject *c = PyList_GET_ITEM(L.clients, i);
-                int held = get_bool_attr(c, str_held);
-                double fd;
-                if (held < 0) goto fail;
-                if (held) continue;
-                if (get_double_attr(c, str_fd, &fd) < 0) goto fail;
-                fds[n].fd = (int)fd;
-                fds[n].events = POLLIN;
-                owners[n++] = c;
-            }
+            if ((n = add_readers(&L, listener, fds, owners)) < 0) goto fail;
+            n_read = n;
             ready = poll(fds, (nfds_t)n, 0);
-            if (ready < 0) ready = 0;
         } else if (on_wire) {
             ready = 0;
         }
-        for (int i = 0; ready > 0 && i < n; i++) {
+        for (int i = 0; ready > 0 && i < n_read; i++) {
             if (!fds[i].revents) continue;
             if (owners[i] == NULL) {
                 if (event(L.events, "accept", Py_None, NULL) < 0) goto fail;
@@ -1274,7 +1322,7 @@ static PyMethodDef Medium_methods[] = {
     {"read_records", (PyCFunction)Medium_read_records, METH_VARARGS,
      "read_records(data, sender, now, earliest, last_arrival, limit=-1) -> (used, last_arrival, controls, taken)"},
     {"serve", (PyCFunction)Medium_serve, METH_VARARGS,
-     "serve(server, deadline, listener, clients, recipients, limit, tx_queue, arrival_window, wake_advance, errors, "
+     "serve(server, deadline, listener, clients, readers, recipients, limit, tx_queue, arrival_window, wake_advance, errors, "
      "wall_offset, slice) -> (events, window_busy, window_frames, end_wait, backlog): the bus process's loop"},
     {"queued_of", (PyCFunction)Medium_queued_of, METH_O,
      "queued_of(sender): the sender's frames waiting for the bus or on the wire."},

@@ -119,7 +119,10 @@ class BusServer:
         self.wake_advance = WakeAdvance()  # the timer for a frame's end is set this much before it
         self.end_wait = 0.0  # s spent on the CPU waiting for frames' ends after an early wake-up
         self.path = Path(path) if path else socket_path(channel)
-        self.clients: list[Client] = []
+        self.clients: list[Client] = []  # what the bus delivers to
+        # what it reads from: the clients, and those whose sockets failed for writing (they went away)
+        # until their socket ends: what they sent before they went is still carried
+        self.readers: list[Client] = []
         self._by_sock: dict[socket.socket, Client] = {}
         self._fds: list = []  # what select() waits on; rebuilt when a client comes or goes
         self._busy_fds: list = []
@@ -158,9 +161,10 @@ class BusServer:
         self._clients_changed()
 
     def close(self) -> None:
-        for client in self.clients:
+        for client in self.readers:
             client.sock.close()
         self.clients.clear()
+        self.readers.clear()
         try:
             self.listener.close()
             self.path.unlink()
@@ -180,10 +184,10 @@ class BusServer:
             now = time.monotonic()
             if now >= deadline:
                 break
-            if self.bridge is None and not self._backlogged and self.compiled_loop:
+            if self.bridge is None and self.compiled_loop:
                 self._serve_compiled(deadline)
                 continue
-            # the loop in Python: with a bridge, or while some client has records waiting in its outbox
+            # the loop in Python: with a bridge (the compiled loop does not read python-can buses)
             end = self.medium.next_event()
             wake_at = end - self.wake_advance.value
             timeout = min(wake_at, deadline) - now
@@ -219,15 +223,13 @@ class BusServer:
 
     def _serve_compiled(self, deadline: float) -> None:
         """The loop below, compiled (Medium.serve, hil/core/_cmedium.c), until something needs Python:
-        a client to accept or drop, control records, a backlog; at most COMPILED_SLICE s at a time."""
+        a client to accept or drop, control records; at most COMPILED_SLICE s at a time."""
         events, busy, frames, end_wait, backlog = self.medium.serve(
-            self, deadline, self.listener.fileno(), self.clients, self._recipients, OUTBOX_LIMIT, TX_QUEUE,
+            self, deadline, self.listener.fileno(), self.clients, self.readers, self._recipients, OUTBOX_LIMIT, TX_QUEUE,
             self.arrival_window, self.wake_advance, self.errors, self.wall_offset, COMPILED_SLICE)
         self.window_busy += busy
         self.window_frames += frames
         self.end_wait += end_wait
-        if backlog:
-            self._backlogged = True
         for kind, client, data in events:
             if kind == "accept":
                 self._accept()
@@ -235,10 +237,13 @@ class BusServer:
                 continue  # dropped already
             elif kind == "gone":
                 self._drop(client)
+            elif kind == "deaf":
+                self._deafen(client)
             else:  # "control"
                 for record in data:
                     self._control(client, record)
         self._watch()  # (the compiled loop holds and releases clients' transmit queues)
+        self._backlogged = backlog or any(c.outbox for c in self.clients)
 
     def _advance(self, now: float) -> None:
         """Deliver what has ended by `now` and start the next arbitration winners (back to back)."""
@@ -266,7 +271,7 @@ class BusServer:
         if gone is not None:
             for client in gone:
                 if self._by_sock.get(client.sock) is client:
-                    self._drop(client)
+                    self._deafen(client)
         if self.bridge is not None and sender is not self.bridge:
             self._send_bridge(unpack(record)[0])
         if isinstance(sender, Client) and sender.held and self._by_sock.get(sender.sock) is sender:
@@ -278,6 +283,7 @@ class BusServer:
         sock.setblocking(False)
         client = Client(sock)
         self.clients.append(client)
+        self.readers.append(client)
         self._by_sock[sock] = client
         self._clients_changed()
         self._send(client, bus_info(self.medium.bitrate))  # before any frame: the client checks its bitrate
@@ -299,7 +305,20 @@ class BusServer:
         client.sock.close()
         if client in self.clients:
             self.clients.remove(client)
+        if client in self.readers:
+            self.readers.remove(client)
         self._clients_changed()
+
+    def _deafen(self, client: Client) -> None:
+        """Its socket failed for writing (it went away): nothing more goes to it, but what it sent
+        before it went is still read and carried, until its socket ends (then it is dropped)."""
+        if client in self.clients:
+            self.clients.remove(client)
+            self.dropped_by_gone_clients += client.dropped + len(client.outbox) // RECORD_SIZE
+            client.dropped = 0
+            client.outbox.clear()
+            self._backlogged = any(c.outbox for c in self.clients)
+            self._recipients.clear()
 
     def _read(self, client: Client, now: float) -> None:
         try:
@@ -397,7 +416,7 @@ class BusServer:
         except (BlockingIOError, InterruptedError):
             sent = 0
         except OSError:
-            self._drop(client)
+            self._deafen(client)
             return
         if sent < len(record):
             client.outbox += record[sent:]
@@ -409,7 +428,7 @@ class BusServer:
         except (BlockingIOError, InterruptedError):
             return
         except OSError:
-            self._drop(client)
+            self._deafen(client)
             return
         del client.outbox[:sent]
         self._backlogged = any(c.outbox for c in self.clients)
@@ -422,7 +441,7 @@ class BusServer:
                 "busy_time_s": st.busy_time, "elapsed_s": elapsed, "bus_load": st.busy_time / elapsed,
                 "per_id": hex_counts(st.per_id),
                 "max_wait_s": st.max_wait, "bridged_in": self.bridged_in, "bridged_out": self.bridged_out,
-                "dropped_deliveries": self.dropped_by_gone_clients + sum(c.dropped for c in self.clients),
+                "dropped_deliveries": self.dropped_by_gone_clients + sum(c.dropped for c in self.readers),
                 "bridge_error": self.bridge_error, "wake_advance_us": self.wake_advance.value * 1e6,
                 "end_wait_s": self.end_wait,
                 **({"injected_faults": {"rules": [r.spec for r in self.medium.faults.rules], **st.faults_summary()}}
