@@ -4,17 +4,20 @@
     .venv/bin/python benchmarks/bench_saturation.py --bitrates 1000000 --loads 0.96 --clients 8 --duration 10
 
 For every point (bit rate, offered load, receivers) one `hil bus` process runs; two senders (each
-its own process and python-can `Bus(interface="hil")`) offer 8-byte standard frames at half the
-offered rate each, paced on CLOCK_MONOTONIC, identifiers 0x100-0x1FF so that arbitration has work;
+its own process and python-can `Bus(interface="hil")`, transmit only: a filter no frame passes)
+offer 8-byte standard frames at half the offered rate each, paced on CLOCK_MONOTONIC (when behind,
+back to back), identifiers 0x100-0x1FF so that arbitration has work;
 the receivers (one process, one python-can Bus each) count what reaches them. Offered load 1.0 is
 the wire's capacity for exactly these frames (their mean bit-stuffed length, `hil.core.timing.frame_bits`,
 interframe space included): above it the senders' frames must queue.
 
-Per point: frames sent, delivered (per receiver, the minimum), lost (sent but never delivered to
-some receiver, or still queued at the end), the bus's timing error (end-of-frame delivery against
+Every process is up before the senders' common start (else the point is marked not valid). Per
+point: frames sent, delivered (per receiver, the minimum), lost (sent but not delivered to some
+receiver 0.5 s after the senders stopped, when the receivers read what is left), the bus's timing error (end-of-frame delivery against
 the timing model: p50/p99/max from its statistics), the bus load it reports, and the CPU of the bus
-process (% of one core over the run). A sender whose frames the bus cannot take in time sees `send`
-time out (`CanOperationError`), as with python-can's hardware interfaces: counted as `send_timeouts`.
+process (% of one core over the run). A sender whose frames the bus cannot take in time (its transmit queue full, hil.live.busserver.TX_QUEUE)
+waits in `send`, and after 50 ms it times out (`CanOperationError`), as with python-can's hardware
+interfaces: counted as `send_timeouts`.
 Reports figures; asserts nothing. Uses a private socket directory.
 
 Side by side with other trees (each with its own .venv from its ./setup-venv.sh), every point run

@@ -305,3 +305,36 @@ def test_both_loops_carry_frames_alike_through_a_full_transmit_queue(bus_dir, mo
         srv.stop()
         thread.join(5)
         srv.close()
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled loop", "python loop"])
+def test_what_a_client_sent_before_it_went_away_is_carried(bus_dir, compiled):
+    """A sender that exits with frames still in its socket (its transmit queue full): the bus's next
+    write to it fails, and the bus still reads what it sent, to the end."""
+    import threading
+    import time
+
+    from hil.live import busserver
+
+    srv = busserver.BusServer("g", 125_000)
+    srv.compiled_loop = compiled
+    srv.open()
+    thread = threading.Thread(target=srv.serve, daemon=True)
+    thread.start()
+    try:
+        with can.Bus(interface="hil", channel="g") as rx:
+            tx = can.Bus(interface="hil", channel="g")  # receives every frame, never reads one
+            for n in range(300):
+                tx.send(can.Message(arbitration_id=0x100, data=n.to_bytes(2, "little"), is_extended_id=False),
+                        timeout=10)
+            tx.shutdown()  # with most of them not yet on the wire (~0.3 s of frames)
+            got, until = [], time.monotonic() + 20
+            while len(got) < 300 and time.monotonic() < until:
+                msg = rx.recv(0.2)
+                if msg is not None:
+                    got.append(int.from_bytes(msg.data, "little"))
+        assert got == list(range(300))
+    finally:
+        srv.stop()
+        thread.join(5)
+        srv.close()

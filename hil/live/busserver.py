@@ -10,6 +10,10 @@ time, when the frame ends. The process sets its timer for a frame's end a little
 CPU, so that deliveries are not as late as the machine's wake-ups. The server measures how late
 each delivery is against the model (the timing error) and keeps the bus statistics. It sends
 nothing off the machine: the socket is a file.
+
+The loop's per-frame work runs compiled (`Medium.serve`, hil/core/_cmedium.c, docs/compiled-core.md):
+it comes back here to accept or drop a client and for control records; with a bridge the same loop
+runs in Python. A client has at most TX_QUEUE frames waiting for the bus (its transmit queue).
 """
 
 from __future__ import annotations
