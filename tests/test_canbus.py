@@ -170,6 +170,9 @@ def test_can_logger_rotates_mcap_files(bus_dir, tmp_path):
             while (len(list(tmp_path.glob("x_*.mcap"))) < 2 or not base.exists()) and time.monotonic() < end:
                 tx.send(frame(0x123, sent.to_bytes(4, "little")), timeout=5.0)  # one id: no reordering by arbitration
                 sent += 1
+                # at most ~2000 frames/s: the bus carries them at the wire's rate (its transmit queue
+                # holds the sender to it), and a logger on a loaded machine must keep up with them
+                time.sleep(0.0005)
         assert len(list(tmp_path.glob("x_*.mcap"))) >= 2, f"no rotation after {sent} frames"
     finally:
         logger.send_signal(signal.SIGINT)
