@@ -9,8 +9,7 @@ task time and reads the resident set size (VmRSS, /proc) of every process of the
 `--interval` s: the supervisor, both buses, the joints, the sensor, the master and the master's log
 writer. At the end it prints, per process, the RSS at the first sample of the task, at its half
 and at its last sample, and the growth rate once warmed up: a straight line through the samples
-of the task's second half, in MB per hour (the bus processes' frame-length cache, hil.core.timing, 65 536
-frames, fills in the first minutes); and the run's outcome (exit code, achieved rate, deadline
+of the task's second half, in MB per hour; and the run's outcome (exit code, achieved rate, deadline
 misses, fault). It writes every sample to OUT/soak.json (OUT: --out, default a new temporary
 directory).
 
@@ -136,8 +135,7 @@ def main() -> int:
         if len(points) < 2:
             continue
         t, kb = np.array(points, dtype=float).T
-        # the growth rate once warmed up (the bus processes' frame-length cache, hil.core.timing, fills in
-        # the first minutes): a straight line through the second half's samples
+        # the growth rate once warmed up: a straight line through the second half's samples
         late = t >= half
         if late.sum() < 2:
             late = t >= t[len(t) // 2]
