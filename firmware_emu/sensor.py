@@ -54,7 +54,7 @@ class SensorNode(Node):
         return [self.codec.heartbeat(0)]
 
     def measure(self, t: float) -> float:
-        tool_z = self.arm.tool_position(self.plant.positions(t))[2]
+        tool_z = self.arm.tool_height(self.plant.positions(t))
         force = self.surface.force(t, tool_z)
         if self.config.noise > 0:
             force += self.config.noise * float(self.rng.standard_normal())

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -49,7 +50,36 @@ class Task:
     def is_force(self) -> bool:
         return self.name == "force"
 
+    @cached_property
+    def _start(self) -> list[float]:
+        return [float(x) for x in self.start]
+
+    @cached_property
+    def _distinct_axes(self) -> bool:
+        return len(set(self.line_axes)) == len(self.line_axes)
+
     def reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(p_d(t), dp_d/dt(t)). Computed on Python floats, then made arrays: it runs at every bus slot,
+        and on a few numbers numpy's per-call cost is larger than the arithmetic (the same operations)."""
+        if not self._distinct_axes:  # a coordinate named twice: numpy's fancy-index assignment semantics
+            return self._reference_numpy(t)
+        p = list(self._start)
+        dp = [0.0] * len(p)
+        tau = min(max(t, 0.0), self.line_time)
+        w = math.pi / self.line_time
+        shift = 0.5 * self.line_length * (1.0 - math.cos(w * tau))
+        speed = 0.5 * self.line_length * w * math.sin(w * t) if 0.0 < t < self.line_time else None
+        for k in self.line_axes:
+            p[k] += shift
+            if speed is not None:
+                dp[k] = speed
+        if self.osc_amplitude:
+            k = self.osc_axis
+            p[k] += self.osc_amplitude * math.sin(self.osc_omega * t)
+            dp[k] = self.osc_amplitude * self.osc_omega * math.cos(self.osc_omega * t)
+        return np.array(p), np.array(dp)
+
+    def _reference_numpy(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         p = np.array(self.start, dtype=float)
         dp = np.zeros(len(p))
         tau = min(max(t, 0.0), self.line_time)

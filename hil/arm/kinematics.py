@@ -369,6 +369,11 @@ class ArmModel:
         pin.forwardKinematics(self.model, self.data, q)
         return pin.updateFramePlacement(self.model, self.data, self._tool).translation.copy()
 
+    def tool_height(self, q: np.ndarray) -> float:
+        """`tool_position(q)[2]` (the F/T sensor's question at every sample), without the copy."""
+        pin.forwardKinematics(self.model, self.data, q)
+        return float(pin.updateFramePlacement(self.model, self.data, self._tool).translation[2])
+
     def _task_from_data(self, phi: float | None = None) -> list[float]:
         """p(q) from the frame placements in `self.data`, as m floats (`phi` if already computed).
 

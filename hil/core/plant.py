@@ -59,9 +59,16 @@ class PlantState:
     def __init__(self, n: int, history: bool = False) -> None:
         self.segments: list[Segment | None] = [None] * n
         self.history: list[list[Segment]] | None = [[] for _ in range(n)] if history else None
+        # per joint, what `positions` needs of its segment: (t0, q0, v0, target, accel, ramp, q_ramp, a)
+        self._terms: list[tuple | None] = [None] * n
 
     def publish(self, index: int, segment: Segment) -> None:
         self.segments[index] = segment
+        t0, q0, v0, target, accel = segment.t0, segment.q0, segment.v0, segment.target, segment.accel
+        dv = target - v0
+        ramp = abs(dv) / accel
+        # the terms of motion_at that do not depend on t, computed as it computes them
+        self._terms[index] = (t0, q0, v0, target, ramp, q0 + 0.5 * (v0 + target) * ramp, accel if dv > 0 else -accel)
         if self.history is not None:
             self.history[index].append(segment)
 
@@ -75,10 +82,16 @@ class PlantState:
         return q, v
 
     def positions(self, t: float) -> np.ndarray:
-        try:
-            return np.array([seg.at(t)[0] for seg in self.segments])  # type: ignore[union-attr]
-        except AttributeError:  # a joint has published nothing yet (None has no .at; the check is off the hot path)
-            return self.state(t)[0]
+        """The joints' positions at t: `Segment.at(t)[0]` of each (the same operations, inlined: the
+        sensor and the master read them at every sample and slot)."""
+        out = []
+        for terms in self._terms:
+            if terms is None:  # a joint has published nothing yet (the check is off the hot path)
+                return self.state(t)[0]
+            t0, q0, v0, target, ramp, q_ramp, a = terms
+            dt = t - t0
+            out.append(q0 + v0 * dt + 0.5 * a * dt * dt if dt < ramp else q_ramp + target * (dt - ramp))
+        return np.array(out)
 
     def positions_many(self, times: np.ndarray) -> np.ndarray:
         """(len(times), n) true positions from the history: at each time, the segment published last

@@ -15,6 +15,12 @@ from typing import cast
 
 import can
 import cantools
+from cantools.database.conversion import (
+    IdentityConversion,
+    LinearConversion,
+    LinearIntegerConversion,
+    NamedSignalConversion,
+)
 
 from dbc import path as dbc_path
 
@@ -135,6 +141,105 @@ def encodable_range(signal) -> tuple[float, float]:
     return lo, hi
 
 
+class FastMessage:
+    """A cantools message's `encode` and `decode` for the plain layouts the shipped DBC files and
+    PDO mappings use (little-endian integer signals, linear scaling, no multiplexing), with the
+    bit positions and scalings worked out once: the same bytes and values as cantools, a fraction
+    of its per-call cost (every frame of a run is encoded and decoded). Anything off that path
+    (a missing or unknown signal, a value out of range or not a number, a wrong length, value-table
+    names asked for) is handed to cantools itself, so errors are cantools' own. Other attributes are
+    the message's.
+
+    `fast_message(msg)` gives one where the layout allows it, else the cantools message."""
+
+    def __init__(self, msg) -> None:
+        self.message = msg
+        self.length = msg.length
+        self.name, self.frame_id, self.is_extended_frame = msg.name, msg.frame_id, msg.is_extended_frame
+        self.names = frozenset(sig.name for sig in msg.signals)
+        self._signals = []
+        self._choices = any(sig.conversion.choices for sig in msg.signals)
+        for sig in msg.signals:
+            conv = _plain(sig.conversion)
+            mask = (1 << sig.length) - 1
+            lo, hi = ((-(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1) if sig.is_signed else (0, mask))
+            tol = abs(conv.scale) * 1e-6  # cantools' tolerance of its range check
+            # how cantools scales: 0 identity (round), 1 linear ((v - offset) / scale, rounded), 2 its own method
+            kind = {IdentityConversion: 0, LinearConversion: 1}.get(type(conv), 2)
+            self._signals.append((sig.name, sig.start, mask, sig.is_signed, 1 << (sig.length - 1),
+                                  conv.numeric_scaled_to_raw, lo, hi,
+                                  -math.inf if sig.minimum is None else sig.minimum - tol,
+                                  math.inf if sig.maximum is None else sig.maximum + tol,
+                                  kind, conv.scale, conv.offset))
+        self._order = tuple(sig.name for sig in msg.signals)
+
+    @staticmethod
+    def supports(msg) -> bool:
+        return (not msg.is_container and not msg.is_multiplexed() and msg.length <= 8
+                and all(sig.byte_order == "little_endian" and not sig.is_float
+                        and type(_plain(sig.conversion)) in (IdentityConversion, LinearConversion,
+                                                             LinearIntegerConversion)
+                        and not sig.is_multiplexer and sig.multiplexer_ids is None
+                        for sig in msg.signals))
+
+    def __getattr__(self, name):
+        return getattr(self.message, name)
+
+    def encode(self, data, scaling: bool = True, padding: bool = False, strict: bool = True) -> bytes:
+        if not scaling or padding or type(data) is not dict or (strict and data.keys() != self.names):
+            return self.message.encode(data, scaling=scaling, padding=padding, strict=strict)
+        acc = 0
+        for name, start, mask, _, _, to_raw, lo, hi, vmin, vmax, kind, scale, offset in self._signals:
+            value = data.get(name)
+            if not isinstance(value, (int, float)) or (strict and not vmin <= value <= vmax):
+                return self.message.encode(data, scaling=scaling, padding=padding, strict=strict)
+            # cantools' conversions, inlined (the same operations; see cantools.database.conversion)
+            raw = round(value) if kind == 0 else round((value - offset) / scale) if kind == 1 else to_raw(value)
+            if not lo <= raw <= hi:
+                return self.message.encode(data, scaling=scaling, padding=padding, strict=strict)
+            acc |= (raw & mask) << start
+        return acc.to_bytes(self.length, "little")
+
+    def encode_values(self, values) -> bytes:
+        """`encode` with strict=False of the signals' values in the message's signal order (no dict)."""
+        acc = 0
+        for value, (_, start, mask, _, _, to_raw, lo, hi, _, _, kind, scale, offset) in zip(values, self._signals):
+            if not isinstance(value, (int, float)):
+                return self.encode(dict(zip(self._order, values)), strict=False)
+            raw = round(value) if kind == 0 else round((value - offset) / scale) if kind == 1 else to_raw(value)
+            if not lo <= raw <= hi:
+                return self.encode(dict(zip(self._order, values)), strict=False)
+            acc |= (raw & mask) << start
+        return acc.to_bytes(self.length, "little")
+
+    def decode(self, data: bytes, decode_choices: bool = True, scaling: bool = True,
+               decode_containers: bool = False, allow_truncated: bool = False, allow_excess: bool = True):
+        if len(data) != self.length or not scaling or (decode_choices and self._choices):
+            return self.message.decode(data, decode_choices=decode_choices, scaling=scaling,
+                                       decode_containers=decode_containers, allow_truncated=allow_truncated,
+                                       allow_excess=allow_excess)
+        bits = int.from_bytes(data, "little")
+        out = {}
+        for name, start, mask, signed, sign, _, _, _, _, _, kind, scale, offset in self._signals:
+            raw = (bits >> start) & mask
+            if signed and raw & sign:
+                raw -= mask + 1
+            out[name] = raw if kind == 0 else raw * scale + offset
+        return out
+
+
+def _plain(conversion):
+    """The numeric conversion of a signal (a value table's scaling without the table)."""
+    return conversion._conversion if type(conversion) is NamedSignalConversion else conversion
+
+
+def fast_message(msg):
+    """`FastMessage(msg)` where its layout allows, else `msg` (see FastMessage)."""
+    if isinstance(msg, FastMessage):
+        return msg
+    return FastMessage(msg) if FastMessage.supports(msg) else msg
+
+
 class ArmCodec:
     """Encode and decode the arm bus frames for joints with the given node ids (index 0..n-1)."""
 
@@ -144,13 +249,14 @@ class ArmCodec:
         self.db = db if db is not None else load_dbc(m.dbc, base)
         self.joint_ids = list(joint_ids)
         self.channel = channel
-        self._command = [_message(self.db, m.command_message, i) for i in self.joint_ids]
-        self._state = [_message(self.db, m.state_message, i) for i in self.joint_ids]
-        self._emcy = [_message(self.db, m.emcy_message, i) for i in self.joint_ids]
-        self._heartbeat = [_message(self.db, m.heartbeat_message, i) for i in self.joint_ids]
-        self._master_hb = _message(self.db, m.master_heartbeat_message)
-        self._sync = _message(self.db, m.sync_message)
-        self._nmt = _message(self.db, m.nmt_message)
+        # FastMessage where the layout allows: the same bytes as cantools' encode, faster (hot path)
+        self._command = [fast_message(_message(self.db, m.command_message, i)) for i in self.joint_ids]
+        self._state = [fast_message(_message(self.db, m.state_message, i)) for i in self.joint_ids]
+        self._emcy = [fast_message(_message(self.db, m.emcy_message, i)) for i in self.joint_ids]
+        self._heartbeat = [fast_message(_message(self.db, m.heartbeat_message, i)) for i in self.joint_ids]
+        self._master_hb = fast_message(_message(self.db, m.master_heartbeat_message))
+        self._sync = fast_message(_message(self.db, m.sync_message))
+        self._nmt = fast_message(_message(self.db, m.nmt_message))
         for msg in self._command:
             _check_signals(msg, m.command_control, m.command_velocity)
         for msg in self._state:
@@ -280,13 +386,27 @@ class SensorCodec:
         self.mapping = m = mapping or SensorMapping()
         self.db = load_dbc(m.dbc, base)
         self.channel = channel
-        self._force = _message(self.db, m.force_message)
+        self._force = fast_message(_message(self.db, m.force_message))
         _check_signals(self._force, *m.force_signals)
-        self._hb = _message(self.db, m.heartbeat_message)
+        self._hb = fast_message(_message(self.db, m.heartbeat_message))
         self._force_defaults = {sig.name: 0 for sig in self._force.signals}
         self._force_ranges = {sig.name: (sig.minimum, sig.maximum) for sig in self._force.signals}
+        self._force_slots = None
+        order = [sig.name for sig in self._force.signals]
+        if isinstance(self._force, FastMessage) and m.counter_signal in order:
+            self._force_zeros = [0] * len(order)
+            self._force_slots = [order.index(name) for name in m.force_signals]
+            self._force_clamps = [self._force_ranges[name] for name in m.force_signals]
+            self._counter_slot = order.index(m.counter_signal)
 
     def force(self, fx: float, fy: float, fz: float, counter: int) -> can.Message:
+        if self._force_slots is not None:  # FastMessage: the values in signal order, no dict
+            values = list(self._force_zeros)
+            for i, value, (lo, hi) in zip(self._force_slots, (fx, fy, fz), self._force_clamps):
+                values[i] = min(max(value, lo), hi)
+            values[self._counter_slot] = counter & 0xFF
+            return can.Message(arbitration_id=self._force.frame_id, data=self._force.encode_values(values),
+                               is_extended_id=False, channel=self.channel)
         values = dict(self._force_defaults)
         for name, value in zip(self.mapping.force_signals, (fx, fy, fz)):
             lo, hi = self._force_ranges[name]

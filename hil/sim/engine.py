@@ -4,6 +4,11 @@ Each step advances the clock to the earliest of: a frame ending on a medium, a n
 one instant, frames are delivered first (in medium order), then due timers fire (in node order),
 then every idle medium starts its arbitration winner. Nothing depends on the wall clock or on hash
 order, so a scenario and seed give bit-identical results.
+
+A node is handed only the frames its acceptance filters pass (`Node.acceptance_filters`, as the live
+runtime programs them into its bus): the joints ignore the other joints' traffic, most of the arm
+bus. A node with filters is asked for them again after each frame it is handed (an SDO write that
+remaps a PDO, or an NMT reset, changes them; a timer does not).
 """
 
 from __future__ import annotations
@@ -15,6 +20,31 @@ import can
 
 from hil.core.medium import Medium
 from hil.core.node import Node
+
+
+class _Filter:
+    """A node's acceptance filters on one bus, as python-can matches them: a frame passes if for some
+    filter (id & can_mask) == (can_id & can_mask) and, where the filter says, the id is extended or
+    not. The usual case (exact 11-bit identifiers) is a set look-up."""
+
+    __slots__ = ("given", "filters", "exact")
+
+    def __init__(self, filters: list[dict]) -> None:
+        self.given = filters
+        self.filters = [(f["can_id"], f["can_mask"], f.get("extended")) for f in filters]
+        exact = all(mask == 0x7FF and ext is False for _, mask, ext in self.filters)
+        self.exact = frozenset(cid & 0x7FF for cid, _, _ in self.filters) if exact else None
+
+    def passes(self, frame: can.Message) -> bool:
+        if self.exact is not None:
+            return not frame.is_extended_id and frame.arbitration_id in self.exact
+        fid, ext = frame.arbitration_id, frame.is_extended_id
+        return any((fid & mask) == (cid & mask) and (want is None or want == ext) for cid, mask, want in self.filters)
+
+
+def _filter_of(node: Node, channel: str) -> _Filter | None:
+    filters = node.acceptance_filters(channel)
+    return None if filters is None else _Filter(filters)
 
 
 class Simulation:
@@ -34,12 +64,24 @@ class Simulation:
                     raise ValueError(f"node {node.name} is on bus {channel!r}, which does not exist")
                 self.subscribers[channel].append(node)
         self.events = 0
+        # per medium: [node index, node, its filter there, bus name] of each subscriber
+        self._routes: list[list[list]] = []
 
     def _submit(self, node: Node, frames: list[can.Message]) -> None:
         for frame in frames:
             channel = frame.channel or node.channels[0]
             frame.channel = channel
             self.media[channel].submit(self.now, frame, node)
+
+    def _refilter(self, index: int) -> None:
+        """Ask node `index` again for its filters on each of its buses (after it handled something)."""
+        node = self.nodes[index]
+        for route in self._routes:
+            for entry in route:
+                if entry[0] == index:
+                    filters = node.acceptance_filters(entry[3])
+                    if filters is None or entry[2] is None or filters != entry[2].given:
+                        entry[2] = None if filters is None else _Filter(filters)
 
     def run(self, until: float | None = None) -> None:
         """Run until `done()` holds and the buses are drained, or until `until` / t_end."""
@@ -51,36 +93,61 @@ class Simulation:
                 self._submit(node, node.start(self.now))
             for medium in media:
                 medium.try_start(self.now)
+        # built at every call: a caller may change nodes and subscribers between calls (a node leaves)
+        index = {id(node): i for i, node in enumerate(nodes)}
+        routes = self._routes = [[[index[id(node)], node, _filter_of(node, m.name), m.name]
+                                  for node in self.subscribers[m.name] if id(node) in index] for m in media]
+        refilter = self._refilter
+        submit = self._submit
+        hook = self.frame_hook
+        done = self.done
+        by_medium = list(zip(media, routes))
         # a node's wake-up time changes only when the node itself handles something
-        wake = {node: node.next_wakeup() for node in nodes}
+        wake = [node.next_wakeup() for node in nodes]
+        filtered = [any(entry[2] is not None for route in routes for entry in route if entry[0] == i)
+                    for i in range(len(nodes))]
+        timed = list(enumerate(nodes))
+        t_node = min(wake) if wake else math.inf
         while True:
-            t_bus = min(m.next_event() for m in media)
-            t_node = min(wake.values()) if wake else math.inf
-            t = min(t_bus, t_node)
+            t_bus = min([m.next_event() for m in media]) if media else math.inf
+            t = t_bus if t_bus < t_node else t_node
             if t == math.inf or t > t_stop:
                 if t_stop != math.inf:
                     self.now = t_stop
                 return
-            if self.done is not None and self.done() and all(m.idle and m.queued == 0 for m in media):
+            if done is not None and done() and all(m.idle and m.queued == 0 for m in media):
                 return
             self.now = t
             self.events += 1
+            changed = False
             if t_bus <= t:
-                for medium in media:
+                for medium, route in by_medium:
                     delivered = medium.finish(t)
                     if delivered is None:
                         continue
                     frame, sender = delivered
-                    if self.frame_hook is not None:
-                        self.frame_hook(frame, sender)
-                    for node in self.subscribers[medium.name]:
-                        if node is not sender and node in wake:
-                            self._submit(node, node.on_frame(t, frame))
-                            wake[node] = node.next_wakeup()
+                    if hook is not None:
+                        hook(frame, sender)
+                    for entry in route:
+                        i, node, accept = entry[0], entry[1], entry[2]
+                        if node is sender or (accept is not None and not accept.passes(frame)):
+                            continue
+                        out = node.on_frame(t, frame)
+                        if out:
+                            submit(node, out)
+                        wake[i] = node.next_wakeup()
+                        changed = True
+                        if filtered[i]:
+                            refilter(i)
             if t_node <= t:
-                for node in nodes:
-                    if wake[node] <= t:
-                        self._submit(node, node.on_timer(t))
-                        wake[node] = node.next_wakeup()
+                for i, node in timed:
+                    if wake[i] <= t:
+                        out = node.on_timer(t)
+                        if out:
+                            submit(node, out)
+                        wake[i] = node.next_wakeup()
+                changed = True
+            if changed:
+                t_node = min(wake)
             for medium in media:
                 medium.try_start(t)

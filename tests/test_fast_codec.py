@@ -1,0 +1,109 @@
+"""FastMessage (hil.core.protocol) against cantools itself: the same bytes, values and errors for
+every message of the shipped DBC files and for PDO layouts built as the joints build them."""
+
+from __future__ import annotations
+
+import math
+
+import cantools
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dbc import path as dbc_path
+from hil.core.protocol import ArmCodec, FastMessage, SensorCodec, fast_message
+
+MESSAGES = [msg for name in ("arm.dbc", "sensor.dbc")
+            for msg in cantools.database.load_file(dbc_path(name), database_format="dbc").messages]
+FAST = [fast_message(msg) for msg in MESSAGES]
+
+
+def test_every_shipped_message_has_the_fast_path():
+    assert all(isinstance(m, FastMessage) for m in FAST)
+
+
+def _physical(sig, draw_float, wide: bool):
+    """A physical value: inside the signal's range, or (wide) anywhere, non-finite included."""
+    if wide:
+        return draw_float
+    lo = sig.minimum if sig.minimum is not None else -1e6
+    hi = sig.maximum if sig.maximum is not None else 1e6
+    return lo + (hi - lo) * draw_float
+
+
+def _outcome(fn):
+    try:
+        return "ok", fn()
+    except Exception as exc:  # the same type and message from both
+        return type(exc).__name__, str(exc)
+
+
+@settings(max_examples=300, deadline=None)
+@given(k=st.integers(0, len(MESSAGES) - 1), data=st.data(), wide=st.booleans(), strict=st.booleans(),
+       as_int=st.booleans())
+def test_encode_is_cantools_encode(k, data, wide, strict, as_int):
+    msg, fast = MESSAGES[k], FAST[k]
+    floats = st.floats(allow_nan=True, allow_infinity=True, width=64) if wide else st.floats(0.0, 1.0)
+    values = {}
+    for sig in msg.signals:
+        value = _physical(sig, data.draw(floats), wide)
+        if as_int and math.isfinite(value) and sig.scale == 1:
+            value = int(round(value))
+        values[sig.name] = value
+    if data.draw(st.booleans()) and values:  # a missing or an extra signal now and then
+        if data.draw(st.booleans()):
+            values.pop(next(iter(values)))
+        else:
+            values["NoSuchSignal"] = 1
+    assert _outcome(lambda: fast.encode(dict(values), strict=strict)) == \
+        _outcome(lambda: msg.encode(dict(values), strict=strict))
+    if set(values) == {s.name for s in msg.signals}:
+        ordered = [values[s.name] for s in msg.signals]
+        assert _outcome(lambda: fast.encode_values(ordered)) == _outcome(lambda: msg.encode(dict(values), strict=False))
+
+
+@settings(max_examples=300, deadline=None)
+@given(k=st.integers(0, len(MESSAGES) - 1), payload=st.binary(min_size=0, max_size=9))
+def test_decode_is_cantools_decode(k, payload):
+    msg, fast = MESSAGES[k], FAST[k]
+    if len(payload) >= msg.length:
+        payload = payload[:msg.length]
+    for choices in (False, True):
+        want, got = _outcome(lambda: msg.decode(payload, decode_choices=choices)), \
+            _outcome(lambda: fast.decode(payload, decode_choices=choices))
+        assert got == want
+        if want[0] == "ok":
+            assert [type(v) for v in got[1].values()] == [type(v) for v in want[1].values()]
+
+
+def test_codecs_use_it_and_frames_match_cantools():
+    codec = ArmCodec(range(1, 8))
+    raw = cantools.database.load_file(dbc_path("arm.dbc"), database_format="dbc")
+    frame = codec.command(2, 0x0F, -1.2345678)
+    assert bytes(frame.data) == raw.get_message_by_name("RPDO1_J3").encode(
+        {"Controlword": 0x0F, "TargetVelocity": -1.2345678})
+    frame = codec.state(6, 0x1237, 2.5, -0.75)
+    assert bytes(frame.data) == raw.get_message_by_name("TPDO1_J7").encode(
+        {"Statusword": 0x1237, "PositionActual": 2.5, "VelocityActual": -0.75})
+    assert codec.decode(frame)[2] == raw.get_message_by_name("TPDO1_J7").decode(bytes(frame.data), decode_choices=False)
+    sensor = SensorCodec()
+    sraw = cantools.database.load_file(dbc_path("sensor.dbc"), database_format="dbc").get_message_by_name("FT_Force")
+    frame = sensor.force(0.0, 1.5, 1e9, 300)  # Fz saturates, the counter wraps
+    assert bytes(frame.data) == sraw.encode({"Fx": 0.0, "Fy": 1.5, "Fz": 327.67, "Status": 0, "Counter": 44})
+    assert sensor.decode_force(frame) == (0.0, 1.5, 327.67)
+
+
+def test_layouts_off_the_fast_path_stay_with_cantools():
+    big = cantools.database.can.Message(0x123, "Big", 2, [cantools.database.can.Signal("S", 7, 16, "big_endian")])
+    assert fast_message(big) is big
+    flt = cantools.database.can.Message(0x124, "Flt", 4, [cantools.database.can.Signal(
+        "F", 0, 32, "little_endian", conversion=cantools.database.conversion.BaseConversion.factory(
+            1, 0, None, True))])
+    assert fast_message(flt) is flt
+
+
+def test_unknown_attributes_are_the_messages():
+    fast = FAST[0]
+    assert fast.signals is MESSAGES[0].signals and fast.get_signal_by_name is not None
+    with pytest.raises(AttributeError):
+        fast.no_such_attribute  # noqa: B018
