@@ -108,8 +108,14 @@ class Simulation:
                     for i in range(len(nodes))]
         timed = list(enumerate(nodes))
         t_node = min(wake) if wake else math.inf
+        pair = media if len(media) == 2 else None  # the usual arm + sensor buses: no list per step
         while True:
-            t_bus = min([m.next_event() for m in media]) if media else math.inf
+            if pair is not None:
+                t_bus, t_other = pair[0].next_event(), pair[1].next_event()
+                if t_other < t_bus:
+                    t_bus = t_other
+            else:
+                t_bus = min([m.next_event() for m in media]) if media else math.inf
             t = t_bus if t_bus < t_node else t_node
             if t == math.inf or t > t_stop:
                 if t_stop != math.inf:
@@ -128,10 +134,15 @@ class Simulation:
                     frame, sender = delivered
                     if hook is not None:
                         hook(frame, sender)
+                    fid = -1 if frame.is_extended_id else frame.arbitration_id  # for the exact filters
                     for entry in route:
                         i, node, accept = entry[0], entry[1], entry[2]
-                        if node is sender or (accept is not None and not accept.passes(frame)):
+                        if node is sender:
                             continue
+                        if accept is not None:
+                            exact = accept.exact
+                            if (fid not in exact) if exact is not None else not accept.passes(frame):
+                                continue
                         out = node.on_frame(t, frame)
                         if out:
                             submit(node, out)
