@@ -69,8 +69,8 @@ def test_decode_is_cantools_decode(k, payload):
     if len(payload) >= msg.length:
         payload = payload[:msg.length]
     for choices in (False, True):
-        want, got = _outcome(lambda: msg.decode(payload, decode_choices=choices)), \
-            _outcome(lambda: fast.decode(payload, decode_choices=choices))
+        want = _outcome(lambda c=choices: msg.decode(payload, decode_choices=c))
+        got = _outcome(lambda c=choices: fast.decode(payload, decode_choices=c))
         assert got == want
         if want[0] == "ok":
             assert [type(v) for v in got[1].values()] == [type(v) for v in want[1].values()]

@@ -21,6 +21,8 @@ import can
 from hil.core.medium import Medium
 from hil.core.node import Node
 
+_ANY = object()  # a filter without "extended": standard and extended frames alike
+
 
 class _Filter:
     """A node's acceptance filters on one bus, as python-can matches them: a frame passes if for some
@@ -31,7 +33,7 @@ class _Filter:
 
     def __init__(self, filters: list[dict]) -> None:
         self.given = filters
-        self.filters = [(f["can_id"], f["can_mask"], f.get("extended")) for f in filters]
+        self.filters = [(f["can_id"], f["can_mask"], f["extended"] if "extended" in f else _ANY) for f in filters]
         exact = all(mask == 0x7FF and ext is False for _, mask, ext in self.filters)
         self.exact = frozenset(cid & 0x7FF for cid, _, _ in self.filters) if exact else None
 
@@ -39,7 +41,7 @@ class _Filter:
         if self.exact is not None:
             return not frame.is_extended_id and frame.arbitration_id in self.exact
         fid, ext = frame.arbitration_id, frame.is_extended_id
-        return any((fid & mask) == (cid & mask) and (want is None or want == ext) for cid, mask, want in self.filters)
+        return any((cid ^ fid) & mask == 0 and (want is _ANY or want == ext) for cid, mask, want in self.filters)
 
 
 def _filter_of(node: Node, channel: str) -> _Filter | None:
