@@ -107,3 +107,16 @@ def test_unknown_attributes_are_the_messages():
     assert fast.signals is MESSAGES[0].signals and fast.get_signal_by_name is not None
     with pytest.raises(AttributeError):
         fast.no_such_attribute  # noqa: B018
+
+
+@settings(max_examples=200, deadline=None)
+@given(payload=st.binary(min_size=8, max_size=8))
+def test_force_frames_decode_as_cantools_decodes_them(payload):
+    import can
+
+    sensor = SensorCodec()
+    raw = cantools.database.load_file(dbc_path("sensor.dbc"), database_format="dbc").get_message_by_name("FT_Force")
+    want = raw.decode(payload, decode_choices=False)
+    got = sensor.decode_force(can.Message(arbitration_id=raw.frame_id, is_extended_id=False, data=payload))
+    assert got == tuple(float(want[name]) for name in ("Fx", "Fy", "Fz"))
+    assert all(type(x) is float for x in got)

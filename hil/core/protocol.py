@@ -391,13 +391,18 @@ class SensorCodec:
         self._hb = fast_message(_message(self.db, m.heartbeat_message))
         self._force_defaults = {sig.name: 0 for sig in self._force.signals}
         self._force_ranges = {sig.name: (sig.minimum, sig.maximum) for sig in self._force.signals}
-        self._force_slots = None
+        self._force_slots = self._force_fields = None
         order = [sig.name for sig in self._force.signals]
         if isinstance(self._force, FastMessage) and m.counter_signal in order:
             self._force_zeros = [0] * len(order)
             self._force_slots = [order.index(name) for name in m.force_signals]
             self._force_clamps = [self._force_ranges[name] for name in m.force_signals]
             self._counter_slot = order.index(m.counter_signal)
+        if isinstance(self._force, FastMessage):
+            by_name = {sig[0]: sig for sig in self._force._signals}
+            self._force_fields = [(start, mask, signed, sign, kind, scale, offset)
+                                  for _, start, mask, signed, sign, _, _, _, _, _, kind, scale, offset
+                                  in (by_name[name] for name in m.force_signals)]
 
     def force(self, fx: float, fy: float, fz: float, counter: int) -> can.Message:
         if self._force_slots is not None:  # FastMessage: the values in signal order, no dict
@@ -434,5 +439,16 @@ class SensorCodec:
             return None
         if frame.is_remote_frame or frame.dlc != self._force.length:
             raise FrameError(f"0x{frame.arbitration_id:03X}: expected {self._force.length} data bytes")
-        values = self._force.decode(bytes(frame.data), decode_choices=False)
+        data = bytes(frame.data)
+        if self._force_fields is not None and len(data) == self._force.length:
+            # FastMessage.decode of the three force signals alone (the master reads one per sample)
+            bits = int.from_bytes(data, "little")
+            out = []
+            for start, mask, signed, sign, kind, scale, offset in self._force_fields:
+                raw = (bits >> start) & mask
+                if signed and raw & sign:
+                    raw -= mask + 1
+                out.append(float(raw if kind == 0 else raw * scale + offset))
+            return tuple(out)  # type: ignore[return-value]
+        values = self._force.decode(data, decode_choices=False)
         return tuple(float(values[s]) for s in self.mapping.force_signals)
