@@ -20,6 +20,7 @@ the commanded task-space direction.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import eigenpy
@@ -46,11 +47,34 @@ class ControlLaw:
         self.task = task
         self.gains = gains
         self.max_velocity = np.asarray(max_velocity, dtype=float)
+        self._max_velocity = self.max_velocity.tolist() if self.max_velocity.ndim == 1 else []
         self.q_rest = None if q_rest is None else np.asarray(q_rest, dtype=float)
         self.square = arm.m == arm.n
         self.last_error = 0.0  # |p_d - p| of the last call, z left out in the force task (for logs)
 
     def desired_task_velocity(self, t: float, p: np.ndarray, force: float, integral: float) -> np.ndarray:
+        """v_d of eq. 12 (with eq. 15 in z for the force task). On Python floats: it runs at every
+        bus slot, and on 3- to 7-vectors numpy's per-call cost is larger than the arithmetic; the
+        operations are numpy's elementwise ones, in the same order (float % is numpy's remainder)."""
+        if type(p) is not np.ndarray or p.ndim != 1 or len(p) != len(self.task.start):
+            return self._desired_task_velocity_numpy(t, p, force, integral)
+        p_d, dp_d = self.task.reference(t)
+        err = [a - b for a, b in zip(p_d.tolist(), p.tolist())]
+        for k in range(len(err))[self.arm.angles]:
+            err[k] = (err[k] + math.pi) % (2 * math.pi) - math.pi  # wrap_angle
+        a = self.gains.a
+        v_d = [a * e + d for e, d in zip(err, dp_d.tolist())]
+        is_force = self.task.is_force
+        if is_force:
+            err[2] = 0.0
+        e = np.array(err)
+        self.last_error = float(np.sqrt(e @ e))
+        if is_force:
+            f_err = self.task.force_target - force
+            v_d[2] = -(self.gains.kp * f_err + self.gains.ki * integral)
+        return np.array(v_d)
+
+    def _desired_task_velocity_numpy(self, t: float, p: np.ndarray, force: float, integral: float) -> np.ndarray:
         p_d, dp_d = self.task.reference(t)
         err = p_d - p
         angles = self.arm.angles
@@ -77,7 +101,11 @@ class ControlLaw:
                 u = u.reshape(-1)
         else:
             u = self.damped_least_squares(q, jac, v_d)
-        ratio = (np.abs(u) / self.max_velocity).max()
+        ratios = [abs(x) / m for x, m in zip(u.tolist(), self._max_velocity)] if len(u) == len(self._max_velocity) \
+            else None
+        # numpy's max, on floats (a NaN, from a singular J, propagates as numpy's does)
+        ratio = (np.abs(u) / self.max_velocity).max() if ratios is None or any(r != r for r in ratios) \
+            else max(ratios)
         if ratio > 1.0:
             u = u / ratio
         return u, jac
