@@ -105,7 +105,7 @@ def main() -> None:
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
           f"load average {os.getloadavg()[0]:.1f} at start")
     for name, tree in trees.items():
-        print(f"{name}: {tree}")
+        print(f"{name}: {tree}", flush=True)
     walls: dict = {name: {} for name in trees}
     cpus: dict = {name: {} for name in trees}
     slots: dict = {}
@@ -133,6 +133,7 @@ def main() -> None:
         for _ in range(args.paper):
             for name, tree in trees.items():
                 wall, cpu = paper_run(tree, args.jobs)
+                print(f"  hil paper, {name}: {wall:.1f} s wall, {cpu:.1f} s CPU", flush=True)
                 paper[name].append(wall)
                 paper_cpu[name].append(cpu)
         this, this_cpu = statistics.median(paper["this"]), statistics.median(paper_cpu["this"])
