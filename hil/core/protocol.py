@@ -165,7 +165,7 @@ class FastMessage:
             lo, hi = ((-(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1) if sig.is_signed else (0, mask))
             tol = abs(conv.scale) * 1e-6  # cantools' tolerance of its range check
             # how cantools scales: 0 identity (round), 1 linear ((v - offset) / scale, rounded), 2 its own method
-            kind = {IdentityConversion: 0, LinearConversion: 1}.get(type(conv), 2)
+            kind = 0 if type(conv) is IdentityConversion else 1 if type(conv) is LinearConversion else 2
             self._signals.append((sig.name, sig.start, mask, sig.is_signed, 1 << (sig.length - 1),
                                   conv.numeric_scaled_to_raw, lo, hi,
                                   -math.inf if sig.minimum is None else sig.minimum - tol,
@@ -406,11 +406,11 @@ class SensorCodec:
 
     def force(self, fx: float, fy: float, fz: float, counter: int) -> can.Message:
         if self._force_slots is not None:  # FastMessage: the values in signal order, no dict
-            values = list(self._force_zeros)
+            ordered: list[float] = list(self._force_zeros)
             for i, value, (lo, hi) in zip(self._force_slots, (fx, fy, fz), self._force_clamps):
-                values[i] = min(max(value, lo), hi)
-            values[self._counter_slot] = counter & 0xFF
-            return can.Message(arbitration_id=self._force.frame_id, data=self._force.encode_values(values),
+                ordered[i] = min(max(value, lo), hi)
+            ordered[self._counter_slot] = counter & 0xFF
+            return can.Message(arbitration_id=self._force.frame_id, data=self._force.encode_values(ordered),
                                is_extended_id=False, channel=self.channel)
         values = dict(self._force_defaults)
         for name, value in zip(self.mapping.force_signals, (fx, fy, fz)):
