@@ -8,7 +8,9 @@ broadcast slot. It gets the control law through a context object:
 - ``ctx.predicted_control(t_apply)``: (u, J) for the state and time at which a command will act;
 - ``ctx.u_sent``: the last command sent to each joint (the paper's theta_dot_old);
 - ``ctx.u_running(t)``: what each joint is known or expected to run: the last command it answered,
-  or one sent whose answer may still come (scheme F).
+  or one sent whose answer may still come (scheme F);
+- G-J also read the master's ``law``, ``estimator``, ``t0``, ``force``, ``integral`` and
+  ``config.stiffness_model`` (the model their rollout plays forward; MasterNode has them all).
 
 Schemes (Section IV-A of the paper):
     A  sequential, same control: u computed once per cycle of n slots, u_1..u_n sent in turn.
@@ -21,13 +23,21 @@ Beyond the paper:
     F  E with acknowledged commands: u_old is the command a joint last answered (or one sent whose
        answer may still come), not the last one sent. A command lost on the bus leaves its joint
        stale, so F sends it again; E takes it for running. With no loss F chooses as E does.
-    G  F with a hold-aware value (experimental): F's choice of joint (E's where nothing is lost), but
-       the step from the joint's running command toward u_k is scaled by g = min(1, 1 / (gamma h_k)),
-       h_k the joint's expected
-       hold (the mean of its last refresh intervals) and gamma the task loop's rate (k_P times the
-       contact stiffness in the force task, `a` in free motion). A command held for h_k in a loop of
-       rate gamma overshoots when gamma h_k > 1; scaled, it does not. Where updates are frequent
-       (gamma h_k <= 1) and nothing is lost, G sends what E sends. docs/schedulers.md has what it buys.
+    G  predictive hold: F's choice of joint (E's where nothing is lost), sent the value that minimises
+       the predicted task error over the joint's expected hold: the running command plus g times the
+       step toward u_k, g in (1, 3/4, 1/2, 1/4), each played forward over the hold (the mean of the
+       joint's last refresh intervals, at most 12 slots, in at most 4 steps) with E choosing the other
+       joints' updates meanwhile (master/lookahead.py's model: J held, the joints' acceleration
+       ramps, the contact spring at the height the measured force implies). Where a full step does
+       not overshoot over its hold, G sends what E sends.
+    H  rollout: every joint a candidate with the law's u_k, each played forward 6 slots with E as the
+       base policy; the least predicted task cost is sent (E's choice where costs tie).
+    I  F with an analytic hold-aware value: the step toward u_k scaled by g = min(1, 1 / (gamma h_k)),
+       h_k the joint's expected hold and gamma the task loop's rate (k_P times the contact stiffness
+       in the force task, `a` in free motion). A command held for h_k in a loop of rate gamma
+       overshoots when gamma h_k > 1; scaled, it does not.
+    J  H and G together: every joint, each with g in (1, 1/2), played forward 6 slots.
+docs/schedulers.md has what each buys, and the oracle (hil/sim/oracle.py) that bounds them.
 """
 
 from __future__ import annotations
@@ -36,6 +46,8 @@ import math
 from typing import NamedTuple
 
 import numpy as np
+
+from master.lookahead import Model, rollout
 
 
 class Action(NamedTuple):
@@ -133,9 +145,9 @@ class AcknowledgedOrdering(OptimizedOrdering):
 
 
 class HoldAwareOrdering(AcknowledgedOrdering):
-    """Scheme G (see the module's doc)."""
+    """Scheme I (see the module's doc)."""
 
-    name = "G"
+    name = "I"
     smoothing = 0.3  # weight of the newest refresh interval in a joint's expected hold
 
     def __init__(self, n: int, weights=None) -> None:
@@ -165,9 +177,134 @@ class HoldAwareOrdering(AcknowledgedOrdering):
         return Action(k, float(running[k] + gain * (u[k] - running[k])))
 
 
+class Lookahead(AcknowledgedOrdering):
+    """Scheme H: rollout with E as the base policy (see the module's doc and master/lookahead.py).
+
+    Every joint is a candidate with the control law's u_k (as E would send it); each is played
+    forward `horizon` slots with E after it, and the one of least predicted task cost is sent. E's
+    own choice is the first candidate, so where the costs tie the scheme sends what F sends."""
+
+    name = "H"
+    horizon = 6  # slots played forward
+    substeps = 2  # cost samples per slot
+    position_weight = 0.1  # of the non-force coordinates' error in the force task (see rollout)
+    step_gains: tuple[float, ...] = (1.0,)  # candidate values: running + g (u_k - running)
+    every_joint = True  # candidates: every joint (else E's choice only)
+    max_steps: int | None = 6  # the rollout's steps at most (longer horizons in steps of several slots)
+
+    def observe(self, ctx, t):
+        """(Model, u): the rollout's start from what the master knows, and the law's u now."""
+        law = ctx.law
+        q = ctx.estimator.positions(t)
+        p, jac = law.arm.jacobian(q)
+        tau = t - ctx.t0
+        v_d = law.desired_task_velocity(tau, p, ctx.force, ctx.integral)
+        if law.square:
+            jinv = np.linalg.inv(jac)
+            u = jinv @ v_d
+            ratio = float(np.max(np.abs(u) / law.max_velocity))
+            if ratio > 1.0:
+                u = u / ratio
+        else:
+            damped = jac @ jac.T
+            damped[np.diag_indices_from(damped)] += law.gains.damping ** 2
+            jinv = jac.T @ np.linalg.inv(damped)
+            u = law(tau, q, ctx.force, ctx.integral)[0]
+        velocity, accel = joint_motion(ctx.estimator, t)
+        return Model(jac=jac, jinv=jinv, p=p, velocity=velocity, running=ctx.u_running(t), accel=accel,
+                     max_velocity=law.max_velocity, tau=tau, period=ctx.slot_period, task=law.task,
+                     gains=law.gains, force=ctx.force, integral=ctx.integral,
+                     stiffness=ctx.config.stiffness_model), u
+
+    def candidates(self, u, running, scores):
+        """(joints, values, slots): E's choice first."""
+        first = int(np.argmax(scores))
+        if self.every_joint:
+            order = [first] + [i for i in range(self.n) if i != first]
+        else:
+            order = [first]
+        joints = np.repeat(order, len(self.step_gains))
+        gains = np.tile(self.step_gains, len(order))
+        return joints, running[joints] + gains * (u[joints] - running[joints]), self.horizon
+
+    def next(self, ctx, t):
+        try:
+            model, u = self.observe(ctx, t)
+        except np.linalg.LinAlgError:  # a singular J: the law's non-finite u makes the master stop
+            return AcknowledgedOrdering.next(self, ctx, t)
+        if not np.all(np.isfinite(u)):
+            return Action(0, math.nan)
+        scores = self.scores(u, model.jac, model.running)
+        joints, values, slots = self.candidates(u, model.running, scores)
+        if len(joints) == 1:
+            return Action(int(joints[0]), float(values[0]))
+        costs = rollout(model, joints, values, slots, self.substeps, self.position_weight, self.max_steps)
+        best = int(np.argmin(costs))  # the first of equal costs: E's choice
+        return Action(int(joints[best]), float(values[best]))
+
+
+class PredictiveHold(Lookahead):
+    """Scheme G: E's (F's) joint, sent the value of least predicted task cost over its expected hold.
+
+    The candidate values are the running command plus g (u_k - running), g in `step_gains`; each is
+    played forward over the joint's expected hold (the mean of its last refresh intervals, in slots,
+    at least 1 and at most `horizon`) with E choosing the other joints' updates meanwhile."""
+
+    name = "G"
+    step_gains = (1.0, 0.75, 0.5, 0.25)
+    every_joint = False
+    horizon = 12
+    substeps = 1
+    max_steps = 4
+    smoothing = 0.3  # weight of the newest refresh interval in a joint's expected hold
+
+    def __init__(self, n: int, weights=None) -> None:
+        super().__init__(n, weights)
+        self.hold: np.ndarray | None = None  # expected hold of each joint's command, s
+        self.last = np.full(n, -math.inf)
+
+    def expected_hold(self, ctx, k: int, t: float) -> float:
+        if self.hold is None:
+            self.hold = np.full(self.n, self.n * ctx.slot_period)
+        if math.isfinite(self.last[k]):
+            self.hold[k] += self.smoothing * (t - self.last[k] - self.hold[k])
+        self.last[k] = t
+        return float(self.hold[k])
+
+    def next(self, ctx, t):
+        try:
+            model, u = self.observe(ctx, t)
+        except np.linalg.LinAlgError:
+            return AcknowledgedOrdering.next(self, ctx, t)
+        if not np.all(np.isfinite(u)):
+            return Action(0, math.nan)
+        k = int(np.argmax(self.scores(u, model.jac, model.running)))
+        slots = min(self.horizon, max(1, round(self.expected_hold(ctx, k, t) / ctx.slot_period)))
+        joints = np.full(len(self.step_gains), k)
+        values = model.running[k] + np.asarray(self.step_gains) * (u[k] - model.running[k])
+        costs = rollout(model, joints, values, slots, self.substeps, self.position_weight, self.max_steps)
+        return Action(k, float(values[int(np.argmin(costs))]))
+
+
+class LookaheadHold(Lookahead):
+    """Scheme J: H and G together: every joint, each with the step gains (1, 0.5), played forward
+    `horizon` slots (E's joint with E's value first)."""
+
+    name = "J"
+    step_gains = (1.0, 0.5)
+
+
+def joint_motion(estimator, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """(velocities, accelerations) of the joints as the master's estimator has them: the plant's
+    segments for the ideal estimator, the frame estimator's own model otherwise."""
+    segments = estimator.plant.segments if hasattr(estimator, "plant") else estimator.segments
+    velocity = np.array([seg.at(max(t, seg.t0))[1] for seg in segments])
+    return velocity, np.array([seg.accel for seg in segments])
+
+
 SCHEMES = {"A": SequentialSameControl, "B": SequentialUpdatedControl, "C": Synchronized,
            "D": SynchronizedPredictive, "E": OptimizedOrdering, "F": AcknowledgedOrdering,
-           "G": HoldAwareOrdering}
+           "G": PredictiveHold, "H": Lookahead, "I": HoldAwareOrdering, "J": LookaheadHold}
 PAPER_SCHEMES = ("A", "B", "C", "D", "E")
 
 

@@ -122,7 +122,7 @@ def test_f_scores_against_what_the_joints_run_not_what_was_sent():
 
 
 class LoopCtx(Ctx):
-    """Ctx with what scheme G reads of the master: the task's gains and the contact stiffness model."""
+    """Ctx with what scheme I reads of the master: the task's gains and the contact stiffness model."""
 
     def __init__(self, force: bool, a=5.0, kp=0.0065, stiffness=10_000.0, **kw):
         super().__init__(**kw)
@@ -135,19 +135,19 @@ class LoopCtx(Ctx):
         return self.u_sent  # nothing lost: every command sent is running
 
 
-def test_g_chooses_as_e_and_sends_e_s_value_where_updates_are_frequent():
+def test_i_chooses_as_e_and_sends_e_s_value_where_updates_are_frequent():
     # free motion, a = 5/s; at 100 slots/s a joint's hold of 3 slots is 0.03 s: gamma h = 0.15 <= 1
     e_ctx, g_ctx = Ctx(jac=np.diag([1.0, 2.0, 0.5])), LoopCtx(force=False, jac=np.diag([1.0, 2.0, 0.5]))
     _, e_actions = run("E", e_ctx, 12)
-    _, g_actions = run("G", g_ctx, 12)
+    _, g_actions = run("I", g_ctx, 12)
     assert g_actions == e_actions
 
 
-def test_g_scales_the_step_by_its_hold_in_a_fast_loop():
+def test_i_scales_the_step_by_its_hold_in_a_fast_loop():
     """Force task, gamma = kp * stiffness = 65/s; 3 joints at 10 slots/s: each holds ~0.3 s, so the
     step toward u is scaled by 1 / (65 * hold)."""
     ctx = LoopCtx(force=True, n=3, period=0.1)
-    sched = make_scheduler("G", 3)
+    sched = make_scheduler("I", 3)
     action = sched.next(ctx, 0.0)
     k = action.joint
     assert k == 2  # E's choice: the largest |u_k - u_old_k| with J = I

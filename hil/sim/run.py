@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,17 +37,21 @@ class SimResult:
 
 
 def simulate(s: Scenario, task: str, scheme: str, rate: float, duration: float | None = None,
-             seed: int | None = None, log_path: Path | None = None, with_sensor: bool | None = None) -> SimResult:
+             seed: int | None = None, log_path: Path | None = None, with_sensor: bool | None = None,
+             configure: Callable[[ArmNodes], None] | None = None) -> SimResult:
     """Run one experiment; with `log_path`, record every frame of both buses and the master's state
     to an MCAP log (log time: ns since the start of the simulation, task time 0 at STARTUP, or at
     FAULTY_STARTUP where faults are injected).
 
     The F/T sensor runs when the task reads it or a log is written, unless `with_sensor` says
     otherwise: a free-motion task never reads the force, and the sensor is on its own bus, so
-    leaving it out changes no result and saves a third of a short run's time."""
+    leaving it out changes no result and saves a third of a short run's time. `configure` is called
+    with the nodes before the run starts."""
     if with_sensor is None:
         with_sensor = task == "force" or log_path is not None
     nodes = build_nodes(s, task, scheme, rate, duration, seed, with_sensor=with_sensor, history=True)
+    if configure is not None:  # e.g. hil.sim.oracle, which gives the master a scheduler that sees the plant
+        configure(nodes)
     duration = nodes.master.config.duration
     run_seed = s.seed if seed is None else seed
     arm_bus = Medium(nodes.codec.channel, s.arm_bus.bitrate,

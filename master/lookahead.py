@@ -1,0 +1,131 @@
+"""A short-horizon model of the arm for the lookahead schedulers (master/schedulers.py: G, H, I).
+
+`rollout` plays candidate first commands forward over the next few bus slots, all candidates at
+once (numpy arrays of shape (candidates, n)), and returns each one's predicted task cost. After the
+first slot the base policy is scheme E: every slot the joint whose column of J diag(u - u_old) is
+largest gets the control law's u_k. This is the rollout of Bertsekas (a one-step lookahead with a
+base policy, which does no worse than the base policy where the model is right) and, read as a
+choice among transmissions, a model-predictive scheduler in the sense of the networked-control
+literature (e.g. Walsh, Ye and Bushnell's maximum-error-first is E; the lookahead asks what each
+choice does over the hold that follows).
+
+The model, all of it known to the master:
+- J is held at the decision's configuration over the horizon (a few slots: the arm moves little),
+  so p = p_now + J (q - q_now);
+- every joint ramps at its acceleration toward the command it runs, then holds it (the drive's
+  local controller, hil.core.plant.Segment), evaluated exactly;
+- the force task's contact is a spring of the master's stiffness model k, the surface at the
+  height the measured force implies now, z_s = z + F / k, held (a causal master does not know when
+  the surface steps); `surface` replaces that with a known future (the simulator's oracle);
+- the control law over the horizon is the master's law, eq. 12 / eq. 15, with J held: u = J^-1 v_d,
+  scaled as a whole to the joints' velocity limit; the force integral is integrated as the master
+  does.
+The cost is the squared task error sampled `substeps` times per slot: (F_d - F)^2 plus
+`position_weight` (k e)^2 for the other coordinates' error e in the force task (the force in N
+that e would be worth at the contact's stiffness), |p_d - p|^2 in free motion (the metrics' RMSD).
+
+Sans-IO and pure: nothing here reads a clock or keeps state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class Model:
+    """What the rollout starts from: the state at the decision's time and the task's law."""
+
+    jac: np.ndarray  # (m, n), held over the horizon
+    jinv: np.ndarray  # (n, m): J^-1 (or its damped pseudo-inverse)
+    p: np.ndarray  # (m,) task coordinates now
+    velocity: np.ndarray  # (n,) joint velocities now
+    running: np.ndarray  # (n,) the command each joint runs (ramps toward)
+    accel: np.ndarray  # (n,) rad/s^2
+    max_velocity: np.ndarray  # (n,)
+    tau: float  # task time now
+    period: float  # s between slots
+    task: object  # master.tasks.Task
+    gains: object  # master.control.Gains
+    force: float = 0.0  # N, measured
+    integral: float = 0.0  # N s, the force loop's integral
+    stiffness: float = 10_000.0  # N/m, the contact model
+    surface: Callable[[np.ndarray], np.ndarray] | None = None  # surface height at task times (oracle)
+
+
+def rollout(model: Model, joints: np.ndarray, values: np.ndarray, slots: int, substeps: int = 2,
+            position_weight: float = 0.1, max_steps: int | None = None) -> np.ndarray:
+    """Predicted cost of sending `values[c]` to `joints[c]` now and following E for slots - 1
+    more slots, for every candidate c at once.
+
+    With `max_steps` (a bound on the CPU a decision takes) a horizon of more slots is played in
+    steps of r = ceil(slots / max_steps) slots each, in which the base policy updates the r joints
+    E ranks first at the step's start (instead of one joint a slot, each ranked after the last)."""
+    stride = 1 if max_steps is None or slots <= max_steps else -(-slots // max_steps)
+    period = model.period * stride
+    slots = -(-slots // stride)
+    joints = np.asarray(joints, dtype=int)
+    count = len(joints)
+    rows = np.arange(count)
+    task, gains, jac = model.task, model.gains, model.jac
+    force_task = task.is_force
+    running = np.tile(model.running, (count, 1))
+    running[rows, joints] = values
+    velocity = np.tile(model.velocity, (count, 1))
+    dq = np.zeros_like(running)
+    accel = model.accel
+    h = period / substeps
+    times = model.tau + h * np.arange(1, slots * substeps + 1)
+    p_ref = task.reference_many(times)
+    col_norm = np.sqrt(np.einsum("ij,ij->j", jac, jac))
+    k = model.stiffness
+    force = np.full(count, model.force)
+    integral = np.full(count, model.integral)
+    if force_task:
+        if model.surface is not None:
+            surface = model.surface(times)
+        else:
+            surface = np.full(len(times), model.p[2] + model.force / k)
+        target = task.force_target
+        limit = gains.integral_limit
+    cost = np.zeros(count)
+    for j in range(slots):
+        if j:  # the base policy: E's choice with the law's u at the predicted state
+            p_d, dp_d = task.reference(model.tau + j * period)
+            p = model.p + dq @ jac.T
+            v_d = gains.a * (p_d - p) + dp_d
+            if force_task:
+                v_d[:, 2] = -(gains.kp * (target - force) + gains.ki * integral)
+            u = v_d @ model.jinv.T
+            ratio = np.max(np.abs(u) / model.max_velocity, axis=1)
+            u /= np.maximum(ratio, 1.0)[:, None]
+            scores = np.abs(u - running) * col_norm
+            if stride == 1:
+                best = np.argmax(scores, axis=1)
+                running[rows, best] = u[rows, best]
+            elif stride >= running.shape[1]:
+                running = u
+            else:
+                best = np.argpartition(-scores, stride - 1, axis=1)[:, :stride]
+                np.put_along_axis(running, best, np.take_along_axis(u, best, axis=1), axis=1)
+        for s in range(substeps):
+            dv = running - velocity
+            ramp = np.abs(dv) / accel
+            within = np.minimum(ramp, h)
+            step = np.copysign(accel, dv)
+            dq += velocity * within + 0.5 * step * within * within + running * (h - within)
+            velocity = np.where(ramp > h, velocity + step * h, running)
+            i = j * substeps + s
+            p = model.p + dq @ jac.T
+            err = p_ref[i] - p
+            if force_task:
+                force = k * np.maximum(surface[i] - p[:, 2], 0.0)
+                integral = np.clip(integral + (target - force) * h, -limit, limit)
+                err[:, 2] = 0.0
+                cost += (target - force) ** 2 + position_weight * k * k * np.einsum("ij,ij->i", err, err)
+            else:
+                cost += np.einsum("ij,ij->i", err, err)
+    return cost
