@@ -57,13 +57,14 @@ class Model:
 
 
 def rollout(model: Model, joints: np.ndarray, values: np.ndarray, slots: int, substeps: int = 2,
-            position_weight: float = 0.1, max_steps: int | None = None) -> np.ndarray:
+            position_weight: float = 0.1, max_steps: int | None = None, base_policy: bool = True) -> np.ndarray:
     """Predicted cost of sending `values[c]` to `joints[c]` now and following E for slots - 1
     more slots, for every candidate c at once.
 
     With `max_steps` (a bound on the CPU a decision takes) a horizon of more slots is played in
     steps of r = ceil(slots / max_steps) slots each, in which the base policy updates the r joints
-    E ranks first at the step's start (instead of one joint a slot, each ranked after the last)."""
+    E ranks first at the step's start (instead of one joint a slot, each ranked after the last).
+    Without `base_policy` no joint is updated after the first slot (every other command holds)."""
     stride = 1 if max_steps is None or slots <= max_steps else -(-slots // max_steps)
     period = model.period * stride
     slots = -(-slots // stride)
@@ -93,7 +94,7 @@ def rollout(model: Model, joints: np.ndarray, values: np.ndarray, slots: int, su
         limit = gains.integral_limit
     cost = np.zeros(count)
     for j in range(slots):
-        if j:  # the base policy: E's choice with the law's u at the predicted state
+        if j and base_policy:  # the base policy: E's choice with the law's u at the predicted state
             p_d, dp_d = task.reference(model.tau + j * period)
             p = model.p + dq @ jac.T
             v_d = gains.a * (p_d - p) + dp_d

@@ -28,8 +28,9 @@ Beyond the paper:
        step toward u_k, g in (1, 3/4, 1/2, 1/4), each played forward over the hold (the mean of the
        joint's last refresh intervals, at most 12 slots, in at most 4 steps) with E choosing the other
        joints' updates meanwhile (master/lookahead.py's model: J held, the joints' acceleration
-       ramps, the contact spring at the height the measured force implies). Where a full step does
-       not overshoot over its hold, G sends what E sends.
+       ramps, the contact spring at the height the measured force implies). Another value than u_k
+       only where its predicted cost is 0.3% lower: where a full step does not overshoot over its
+       hold, G sends what E sends.
     H  rollout: every joint a candidate with the law's u_k, each played forward 6 slots with E as the
        base policy; the least predicted task cost is sent (E's choice where costs tie).
     I  F with an analytic hold-aware value: the step toward u_k scaled by g = min(1, 1 / (gamma h_k)),
@@ -191,6 +192,7 @@ class Lookahead(AcknowledgedOrdering):
     step_gains: tuple[float, ...] = (1.0,)  # candidate values: running + g (u_k - running)
     every_joint = True  # candidates: every joint (else E's choice only)
     max_steps: int | None = 6  # the rollout's steps at most (longer horizons in steps of several slots)
+    base_policy = True  # E updates the other joints over the horizon (else their commands hold)
 
     def observe(self, ctx, t):
         """(Model, u): the rollout's start from what the master knows, and the law's u now."""
@@ -238,7 +240,8 @@ class Lookahead(AcknowledgedOrdering):
         joints, values, slots = self.candidates(u, model.running, scores)
         if len(joints) == 1:
             return Action(int(joints[0]), float(values[0]))
-        costs = rollout(model, joints, values, slots, self.substeps, self.position_weight, self.max_steps)
+        costs = rollout(model, joints, values, slots, self.substeps, self.position_weight, self.max_steps,
+                        self.base_policy)
         best = int(np.argmin(costs))  # the first of equal costs: E's choice
         return Action(int(joints[best]), float(values[best]))
 
@@ -248,7 +251,8 @@ class PredictiveHold(Lookahead):
 
     The candidate values are the running command plus g (u_k - running), g in `step_gains`; each is
     played forward over the joint's expected hold (the mean of its last refresh intervals, in slots,
-    at least 1 and at most `horizon`) with E choosing the other joints' updates meanwhile."""
+    at least 1 and at most `horizon`) with E choosing the other joints' updates meanwhile. A value
+    other than u_k is sent only where its predicted cost is lower than u_k's by `margin`."""
 
     name = "G"
     step_gains = (1.0, 0.75, 0.5, 0.25)
@@ -257,6 +261,10 @@ class PredictiveHold(Lookahead):
     substeps = 1
     max_steps = 4
     smoothing = 0.3  # weight of the newest refresh interval in a joint's expected hold
+    # another value replaces u_k only where its predicted cost is lower by this fraction: where the
+    # first slot hardly tells the values apart (a short slot spent on the joint's ramp), the rollout,
+    # which assumes E's full steps after it, would otherwise favour the smallest step every slot
+    margin = 0.003
 
     def __init__(self, n: int, weights=None) -> None:
         super().__init__(n, weights)
@@ -282,8 +290,12 @@ class PredictiveHold(Lookahead):
         slots = min(self.horizon, max(1, round(self.expected_hold(ctx, k, t) / ctx.slot_period)))
         joints = np.full(len(self.step_gains), k)
         values = model.running[k] + np.asarray(self.step_gains) * (u[k] - model.running[k])
-        costs = rollout(model, joints, values, slots, self.substeps, self.position_weight, self.max_steps)
-        return Action(k, float(values[int(np.argmin(costs))]))
+        costs = rollout(model, joints, values, slots, self.substeps, self.position_weight, self.max_steps,
+                        self.base_policy)
+        best = int(np.argmin(costs))
+        if costs[best] > (1.0 - self.margin) * costs[0]:
+            best = 0  # not clearly better than E's value: E's value
+        return Action(k, float(values[best]))
 
 
 class LookaheadHold(Lookahead):
