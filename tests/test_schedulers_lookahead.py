@@ -161,3 +161,19 @@ def test_the_oracle_runs_from_the_truth_and_sees_the_surface_coming():
     times = np.array([0.1, 0.2, 3.0, 3.1])  # the surface steps at 3.04 s (eq. 16)
     np.testing.assert_array_equal(model.surface(times), nodes.surface.z_many(times + nodes.master.t0))
     assert model.surface(np.array([3.0]))[0] != model.surface(np.array([3.1]))[0]
+
+
+def test_g_runs_live(bus_dir, tmp_path):
+    """hil up with scheme G: the emulated arm as processes, the master's scheduler G on the live bus."""
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "hil.cli", "up", "--out", str(out), "--task", "force",
+                           "--scheme", "G", "--rate", "300", "--duration", "1"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["scheme"] == "G" and metrics["fault"] is None
+    assert sum(metrics["commands_per_joint"]) > 200  # the master's slots were scheduled by G
