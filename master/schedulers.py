@@ -29,7 +29,7 @@ Beyond the paper:
        joint's last refresh intervals, at most 12 slots, in at most 4 steps) with E choosing the other
        joints' updates meanwhile (master/lookahead.py's model: J held, the joints' acceleration
        ramps, the contact spring at the height the measured force implies). Another value than u_k
-       only where its predicted cost is 0.3% lower: where a full step does not overshoot over its
+       only where its predicted cost is 0.2% lower: where a full step does not overshoot over its
        hold, G sends what E sends.
     H  rollout: every joint a candidate with the law's u_k, each played forward 6 slots with E as the
        base policy; the least predicted task cost is sent (E's choice where costs tie).
@@ -264,7 +264,7 @@ class PredictiveHold(Lookahead):
     # another value replaces u_k only where its predicted cost is lower by this fraction: where the
     # first slot hardly tells the values apart (a short slot spent on the joint's ramp), the rollout,
     # which assumes E's full steps after it, would otherwise favour the smallest step every slot
-    margin = 0.003
+    margin = 0.002
 
     def __init__(self, n: int, weights=None) -> None:
         super().__init__(n, weights)
