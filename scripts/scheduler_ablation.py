@@ -44,9 +44,17 @@ def run(args) -> dict:
                             step_gains=overrides.get("step_gains")).metrics
     else:
         cls = SCHEMES[scheme]
+        saved = {key: cls.__dict__[key] for key in overrides if key in cls.__dict__}
         for key, value in overrides.items():
             setattr(cls, key, value)
-        m = simulate(s, task, scheme, rate).metrics
+        try:
+            m = simulate(s, task, scheme, rate).metrics
+        finally:  # the worker runs other variants next
+            for key in overrides:
+                if key in saved:
+                    setattr(cls, key, saved[key])
+                else:
+                    delattr(cls, key)
     return {"variant": index, "rate": rate, "stable": m["stable"], "rmsd": m.get("rmsd_settled", m["rmsd"])}
 
 
@@ -61,8 +69,7 @@ def main() -> None:
     rates = [float(r) for r in a.rates.split(",")]
     chosen = [int(i) for i in a.variants.split(",")] if a.variants else range(len(VARIANTS))
     jobs = [(a.scenario, a.task, i, r) for i in chosen for r in rates]
-    # a fresh process per run: the overrides are class attributes
-    with ProcessPoolExecutor(max_workers=a.jobs, max_tasks_per_child=1) as pool:
+    with ProcessPoolExecutor(max_workers=a.jobs) as pool:
         rows = list(pool.map(run, jobs))
     print(f"| variant | stable from | {' | '.join(f'{r:g}' for r in rates)} |")
     print("|---|---|" + "---|" * len(rates))
