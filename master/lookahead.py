@@ -31,8 +31,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from master.control import Gains
+    from master.tasks import Task
 
 
 @dataclass
@@ -48,8 +53,8 @@ class Model:
     max_velocity: np.ndarray  # (n,)
     tau: float  # task time now
     period: float  # s between slots
-    task: object  # master.tasks.Task
-    gains: object  # master.control.Gains
+    task: Task
+    gains: Gains
     force: float = 0.0  # N, measured
     integral: float = 0.0  # N s, the force loop's integral
     stiffness: float = 10_000.0  # N/m, the contact model

@@ -20,7 +20,7 @@ FAST = 1e9  # rad/s^2: a joint reaches its command at once
 
 def linear_arm(jac):
     jac = np.asarray(jac, dtype=float)
-    return SimpleNamespace(m=jac.shape[0], n=jac.shape[1], angles=np.array([], dtype=int),
+    return SimpleNamespace(m=jac.shape[0], n=jac.shape[1], angles=slice(0, 0),
                            jacobian=lambda q: (jac @ q, jac.copy()))
 
 
