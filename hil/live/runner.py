@@ -12,8 +12,7 @@ While the node says `batch_frames` (the master in its run phase), a runner given
 not wake for each frame: it sleeps until `batch_lead` s before the node's next timer, hands the node
 every frame that has arrived, sleeps until the timer, hands it the few that came meanwhile and fires
 the timer; the frames are logged after the timer's frames are sent. Two wake-ups per timer instead
-of one per frame and timer (at 1200 msg/s, 5 points of a core less for the master;
-docs/benchmarks.md).
+of one per frame and timer (what that saves is in docs/benchmarks.md).
 
 With a `wake_advance` (hil.live.realtime.WakeAdvance; every live node has one) the sleep to a timer
 ends that much early and the rest is waited out on the CPU, so that the timer fires on time rather

@@ -17,7 +17,7 @@ from hil.core.faults import bus_faults
 from hil.core.medium import Medium
 from hil.logs.mcaplog import McapLog
 from hil.logs.recording import MasterStateWriter, run_metadata
-from hil.results.files import write_choices, write_metrics
+from hil.results.files import g9, write_choices, write_metrics
 from hil.results.metrics import is_stable, rmsd, sample_times, truth_series
 from hil.results.timebase import task_time_to_ns
 from hil.sim.engine import Simulation
@@ -36,7 +36,7 @@ class SimResult:
     nodes: ArmNodes
 
 
-def simulate(s: Scenario, task: str, scheme: str, rate: float, duration: float | None = None,
+def simulate(scenario: Scenario, task: str, scheme: str, rate: float, duration: float | None = None,
              seed: int | None = None, log_path: Path | None = None, with_sensor: bool | None = None,
              configure: Callable[[ArmNodes], None] | None = None) -> SimResult:
     """Run one experiment; with `log_path`, record every frame of both buses and the master's state
@@ -49,21 +49,21 @@ def simulate(s: Scenario, task: str, scheme: str, rate: float, duration: float |
     with the nodes before the run starts."""
     if with_sensor is None:
         with_sensor = task == "force" or log_path is not None
-    nodes = build_nodes(s, task, scheme, rate, duration, seed, with_sensor=with_sensor, history=True)
+    nodes = build_nodes(scenario, task, scheme, rate, duration, seed, with_sensor=with_sensor, history=True)
     if configure is not None:  # e.g. hil.sim.oracle, which gives the master a scheduler that sees the plant
         configure(nodes)
     duration = nodes.master.config.duration
-    run_seed = s.seed if seed is None else seed
-    arm_bus = Medium(nodes.codec.channel, s.arm_bus.bitrate,
-                     bus_faults(s.arm_bus.faults, run_seed, nodes.codec.channel))
-    sensor_bus = Medium(nodes.sensor_codec.channel, s.sensor_bus.bitrate,
-                        bus_faults(s.sensor_bus.faults, run_seed, nodes.sensor_codec.channel))
+    run_seed = scenario.seed if seed is None else seed
+    arm_bus = Medium(nodes.codec.channel, scenario.arm_bus.bitrate,
+                     bus_faults(scenario.arm_bus.faults, run_seed, nodes.codec.channel))
+    sensor_bus = Medium(nodes.sensor_codec.channel, scenario.sensor_bus.bitrate,
+                        bus_faults(scenario.sensor_bus.faults, run_seed, nodes.sensor_codec.channel))
     startup = STARTUP if arm_bus.faults is None and sensor_bus.faults is None else FAULTY_STARTUP
     log = state_writer = None
     hook = None
     if log_path is not None:
         to_ns = task_time_to_ns(startup)
-        log = McapLog(log_path, run_metadata(s, "simulation", task, scheme, rate, duration,
+        log = McapLog(log_path, run_metadata(scenario, "simulation", task, scheme, rate, duration,
                                              "ns since the start of the simulation", to_ns(0.0)),
                       {nodes.codec.channel: nodes.codec.db, nodes.sensor_codec.channel: nodes.sensor_codec.db},
                       flush_interval=math.inf)
@@ -87,13 +87,13 @@ def simulate(s: Scenario, task: str, scheme: str, rate: float, duration: float |
         state_writer.update()
         log.close()
     # the truth, sampled every sample_period in [0, duration), from the joints' published motion
-    times = sample_times(duration, s.sample_period)
+    times = sample_times(duration, scenario.sample_period)
     series = truth_series(nodes.arm, nodes.task, nodes.surface, times, nodes.plant.positions_many(times))
     master = nodes.master
     run = master.log.summary(master.n, duration, master.t0)
     metrics = {"task": task, "scheme": scheme.upper(), "rate": rate, "duration": duration,
-               "scenario": s.name, "seed": run_seed, **rmsd(nodes.task, series, s.stability.settle)}
-    threshold = getattr(s.stability, task)
+               "scenario": scenario.name, "seed": run_seed, **rmsd(nodes.task, series, scenario.stability.settle)}
+    threshold = getattr(scenario.stability, task)
     metrics.update({
         "stable": is_stable(metrics, threshold, master.fault),
         "stable_threshold": threshold,
@@ -115,18 +115,14 @@ def simulate(s: Scenario, task: str, scheme: str, rate: float, duration: float |
     return SimResult(metrics, series, master.log.choices, nodes)
 
 
-def _g(x: float) -> str:
-    return f"{x:.9g}"
-
-
 def write_outputs(result: SimResult, out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     write_metrics(out / "metrics.json", result.metrics, nan_as_null=False)
-    ser = result.series
+    series = result.series
     names = result.nodes.arm.coordinates  # the task space's coordinates (x, y, z, ... or q1..qn)
     with open(out / "timeseries.csv", "w", newline="") as fh:
-        w = csv.writer(fh, lineterminator="\n")
-        w.writerow(["t", *names, *(f"err_{c}" for c in names), "force"])
-        for t, p, e, f in zip(ser["t"], ser["p"], ser["err"], ser["force"]):
-            w.writerow([_g(t), *map(_g, p), *map(_g, e), _g(f)])
+        writer = csv.writer(fh, lineterminator="\n")
+        writer.writerow(["t", *names, *(f"err_{c}" for c in names), "force"])
+        for t, position, error, force in zip(series["t"], series["p"], series["err"], series["force"]):
+            writer.writerow([g9(t), *map(g9, position), *map(g9, error), g9(force)])
     write_choices(out / "choices.csv", result.choices)
