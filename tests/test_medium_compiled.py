@@ -338,3 +338,52 @@ def test_what_a_client_sent_before_it_went_away_is_carried(bus_dir, compiled):
         srv.stop()
         thread.join(5)
         srv.close()
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_a_sender_whose_frames_a_fault_drops_keeps_sending(tmp_path, compiled):
+    """Frames a fault drops take no room in the sender's transmit queue: after more of them than the
+    queue holds, its next frame is still read and carried (it was held for good before)."""
+    from hil.live.busserver import TX_QUEUE, BusServer
+
+    path = tmp_path / "d.sock"
+    server = BusServer(str(path), 500_000.0, path=path, faults=FaultInjector([parse_rule("drop:0x100:1.0")]))
+    server.compiled_loop = compiled
+    server.open()
+    try:
+        client = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        client.connect(str(path))
+        now = 0.0
+        client.sendall(b"".join(RECORD.pack(now, 0x100, 0, 1, b"a".ljust(8, b"\0")) for _ in range(TX_QUEUE + 6)))
+        client.sendall(RECORD.pack(now, 0x200, 0, 1, b"b".ljust(8, b"\0")))
+        server.serve(0.5)
+        sender = server.readers[0]
+        assert not sender.held and server.medium.queued_of(sender) == 0
+        assert server.medium.stats.frames == 1 and dict(server.medium.stats.dropped_per_id) == {0x100: TX_QUEUE + 6}
+        client.close()
+    finally:
+        server.close()
+
+
+def test_a_bus_refuses_clients_beyond_its_limit(tmp_path):
+    """The bus serves at most MAX_CLIENTS clients at a time; one more is closed at once (its can.Bus
+    fails), not left unread."""
+    from hil.live.busserver import MAX_CLIENTS, BusServer
+
+    path = tmp_path / "m.sock"
+    server = BusServer(str(path), 500_000.0, path=path)
+    server.open()
+    socks = []
+    try:
+        for _ in range(MAX_CLIENTS + 1):
+            sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            sock.connect(str(path))
+            socks.append(sock)
+            server._accept()
+        assert len(server.clients) == MAX_CLIENTS and server.refused_clients == 1
+        socks[-1].settimeout(5.0)
+        assert socks[-1].recv(64) == b""  # closed before any greeting
+    finally:
+        for sock in socks:
+            sock.close()
+        server.close()

@@ -302,7 +302,8 @@ call_bool(PyObject *obj, const char *method, PyObject *a, double t)
     return truth;
 }
 
-/* Queue an entry at `now` (its references are taken over, or released if the frame is lost). */
+/* Queue an entry at `now` (its references are taken over, or released if the frame is lost): 1 if
+ * it was queued, 0 if a fault dropped it or its sender is bus-off, -1 on error. */
 static int
 push_entry(MediumObject *self, Entry *e, double now)
 {
@@ -338,7 +339,7 @@ push_entry(MediumObject *self, Entry *e, double now)
     e->ready = now;
     e->seq = self->seq++;
     self->pending[self->npending++] = *e;
-    return 0;
+    return 1;
 fail:
     entry_clear(e);
     return -1;
@@ -649,8 +650,9 @@ read_into(MediumObject *self, const uint8_t *p, Py_ssize_t len, PyObject *sender
         double arrival = (earliest <= sent && sent <= now) ? sent : now;
         if (*last_arrival > arrival) arrival = *last_arrival;
         *last_arrival = arrival;
-        if (push_entry(self, &e, arrival) < 0) return -1;
-        (*taken)++;
+        int queued = push_entry(self, &e, arrival);
+        if (queued < 0) return -1;
+        *taken += queued; /* a frame a fault dropped, or lost to its sender's bus-off, takes no room */
     }
     return off;
 }
@@ -818,6 +820,8 @@ deliver_one(MediumObject *self, double now, double wall_offset, PyObject *cache,
             }
             if (ok && PyList_Append(recipients, c) < 0) goto done;
         }
+        /* one entry per identifier seen: bounded, or random extended identifiers would grow it */
+        if (PyDict_GET_SIZE(cache) >= 4096) PyDict_Clear(cache);
         if (PyDict_SetItem(cache, key, recipients) < 0) goto done;
     }
     for (Py_ssize_t i = 0; i < PyList_GET_SIZE(recipients); i++) {
@@ -1290,7 +1294,7 @@ Medium_pending(MediumObject *self, PyObject *Py_UNUSED(ignored))
 static PyObject *
 Medium_get_current(MediumObject *self, void *Py_UNUSED(closure))
 {
-    return Py_NewRef(self->current);
+    return Py_NewRef(self->current != NULL ? self->current : Py_None); /* (NULL before __init__) */
 }
 
 static PyObject *

@@ -73,6 +73,7 @@ def open_bridge(spec: str, bitrate: float):
     return bus
 
 
+MAX_CLIENTS = 128  # clients on one bus at a time (hil/core/_cmedium.c polls at most 129 readers)
 OUTBOX_LIMIT = 24 * 200_000  # bytes: ~1 minute of a busy bus per client
 # A client's transmit queue, as a CAN controller's (with the host's queue in front of it): at most
 # this many of its frames wait for the bus (or are on the wire). Beyond, the bus stops reading its
@@ -138,7 +139,8 @@ class BusServer:
         self.started = time.monotonic()
         self.running = True
         self._backlogged = False  # some client has records waiting in its outbox
-        self.max_clients = 64
+        self.max_clients = 64  # the listen() backlog
+        self.refused_clients = 0  # connections beyond MAX_CLIENTS, closed at once
         # the loop's per-frame work compiled (Medium.serve); False: the same loop in Python (tests)
         self.compiled_loop = True
 
@@ -284,6 +286,10 @@ class BusServer:
 
     def _accept(self) -> None:
         sock, _ = self.listener.accept()
+        if len(self.clients) >= MAX_CLIENTS:  # the compiled loop watches at most this many sockets
+            sock.close()  # (the client's can.Bus fails at once: the bus closed before greeting it)
+            self.refused_clients += 1
+            return
         sock.setblocking(False)
         client = Client(sock)
         self.clients.append(client)
