@@ -16,6 +16,7 @@ import time
 import can
 import numpy as np
 import pytest
+from canframes import frame, recv_all
 
 from hil.live.busserver import BusServer
 from hil.live.supervisor import _task_cpu_percent, late_start
@@ -33,19 +34,6 @@ def server(bus_dir, request):
     thread.join(2)
     srv.close()
 
-
-def frame(ident, data=b"\x01"):
-    return can.Message(arbitration_id=ident, data=data, is_extended_id=False)
-
-
-def recv_all(bus, count, timeout=2.0):
-    got = []
-    end = time.monotonic() + timeout
-    while len(got) < count and time.monotonic() < end:
-        msg = bus.recv(0.1)
-        if msg is not None:
-            got.append(msg)
-    return got
 
 
 def test_python_can_interface_is_registered():
@@ -623,7 +611,8 @@ def test_shared_plant_crosses_processes_and_the_recorder_keeps_every_segment():
     reference = PlantState(7, history=True)
     try:
         recorder = TruthRecorder(owner)
-        code = ("import os, sys\nfrom hil.live.shmplant import SharedPlant\nfrom tests.test_live import _segments\n"
+        code = (f"import os, sys\nsys.path.insert(0, {os.path.dirname(__file__)!r})  # (tests/canframes.py)\n"
+                "from hil.live.shmplant import SharedPlant\nfrom tests.test_live import _segments\n"
                 f"p = SharedPlant({name!r}, 7)\n"
                 "for i in range(7):\n    for seg in _segments(i, 500):\n        p.publish(i, seg)\n"
                 "children = open(f'/proc/{os.getpid()}/task/{os.getpid()}/children').read().split()\n"

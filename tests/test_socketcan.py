@@ -27,6 +27,7 @@ from pathlib import Path
 
 import can
 import pytest
+from canframes import frame, recv_all
 
 from hil.core.node import Node
 from hil.live.busopen import ECHO_WINDOW, Loopbacks, marks_own_frames
@@ -35,19 +36,6 @@ from hil.live.runner import NodeRunner
 
 REPO = Path(__file__).resolve().parents[1]
 
-
-def frame(ident, data=b"\x01"):
-    return can.Message(arbitration_id=ident, data=data, is_extended_id=False)
-
-
-def recv_all(bus, count, timeout=2.0):
-    got = []
-    end = time.monotonic() + timeout
-    while len(got) < count and time.monotonic() < end:
-        msg = bus.recv(0.05)
-        if msg is not None:
-            got.append(msg)
-    return got
 
 
 class LikeSocketcan:
