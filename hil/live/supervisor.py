@@ -133,7 +133,7 @@ def claim_buses(channels) -> list[int]:
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
-                owner = os.pread(fd, 32, 0).decode(errors="replace").strip()
+                owner = _lock_owner(fd)
                 raise BusClaimed(f"the emulated bus {channel!r} is in use by another hil up"
                                  + (f" (pid {owner})" if owner else "") + f": {path} is locked") from None
             os.ftruncate(fd, 0)
@@ -282,6 +282,17 @@ class Supervisor:
             if not self.wait_for(child, timeout):
                 child.proc.kill()
                 self.wait_for(child, 1.0)
+
+
+def _lock_owner(fd: int, wait: float = 0.2) -> str:
+    """The pid the holder of a bus lock wrote into it: the holder writes it just after taking the
+    lock, so a claim that lost the race by microseconds waits for it, at most `wait` s ("" then)."""
+    end = time.monotonic() + wait
+    while True:
+        owner = os.pread(fd, 32, 0).decode(errors="replace").strip()
+        if owner or time.monotonic() >= end:
+            return owner
+        time.sleep(0.002)
 
 
 @dataclass
