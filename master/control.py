@@ -12,6 +12,10 @@ u += (I - J^+ J) k_null (q_rest - q), J^+ the same damped pseudo-inverse, so the
 drift over a run (and the schedulers, which see only u and J, are unchanged). The square case keeps
 the exact solve, so the paper's results do not move.
 
+The square case runs compiled (master/_claw.c: the same operations in the same order, to the bit;
+tests/test_compiled_law.py); `reference` is the Python computation it is tested against, and the
+path for everything else (J not square, a coordinate the line moves twice).
+
 Sign of eq. 15: the tool presses down on a surface below it and F is the (positive) contact force,
 so more force needs motion in -z; the paper writes the law for the velocity into the surface.
 The joint velocity vector is scaled down as a whole if any joint would exceed its limit, which keeps
@@ -27,6 +31,7 @@ import eigenpy
 import numpy as np
 
 from hil.arm.kinematics import ArmModel, wrap_angle
+from master._claw import Law
 from master.tasks import Task
 
 
@@ -51,6 +56,23 @@ class ControlLaw:
         self.q_rest = None if q_rest is None else np.asarray(q_rest, dtype=float)
         self.square = arm.m == arm.n
         self.last_error = 0.0  # |p_d - p| of the last call, z left out in the force task (for logs)
+        self._compiled = self._compiled_law()
+
+    def _compiled_law(self) -> Law | None:
+        """master/_claw.c for this law, where it computes what `reference` does: J square and at most
+        16 x 16 (Eigen's LU is blocked above), one velocity limit per joint, every coordinate the line
+        moves named once."""
+        task, arm = self.task, self.arm
+        if not (self.square and arm.n <= 16 and len(self._max_velocity) == arm.n and len(task.start) == arm.m
+                and len(set(task.line_axes)) == len(task.line_axes)):
+            return None
+        angles = range(arm.m)[arm.angles]
+        if angles.step != 1:
+            return None
+        return Law(task._start, list(task.line_axes), task.line_length, task.line_time, task.osc_amplitude,
+                   task.osc_omega, task.osc_axis, task.is_force, task.force_target,
+                   (angles.start, angles.stop) if len(angles) else (0, 0),
+                   (self.gains.a, self.gains.kp, self.gains.ki), self._max_velocity)
 
     def desired_task_velocity(self, t: float, p: np.ndarray, force: float, integral: float) -> np.ndarray:
         """v_d of eq. 12 (with eq. 15 in z for the force task). On Python floats: it runs at every
@@ -91,6 +113,17 @@ class ControlLaw:
     def __call__(self, t: float, q: np.ndarray, force: float = 0.0,
                  integral: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """(u, J): joint velocity command and the Jacobian it was computed with."""
+        compiled = self._compiled
+        if compiled is None:
+            return self.reference(t, q, force, integral)
+        p, jac = self.arm.jacobian(q)
+        u = np.empty(self.arm.n)
+        self.last_error = compiled.command(float(t), p, jac, float(force), float(integral), u)
+        return u, jac
+
+    def reference(self, t: float, q: np.ndarray, force: float = 0.0,
+                  integral: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """`__call__` in Python (numpy, Eigen's LU through eigenpy)."""
         p, jac = self.arm.jacobian(q)
         v_d = self.desired_task_velocity(t, p, force, integral)
         if self.square:

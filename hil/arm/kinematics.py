@@ -20,6 +20,9 @@ Task spaces (`SPACES`), the scenario's `task.space`:
 
 The Jacobian is analytic: Pinocchio's frame Jacobians (LOCAL_WORLD_ALIGNED) for positions and the
 angular velocity, the Euler-rate map for the angles, and the chain rule through atan2 for phi.
+`jacobian` computes it in one compiled call (hil/arm/_cchain.c: the same operations, from the
+Pinocchio model's joint placements) wherever every joint turns or slides along an axis of its frame;
+`jacobian_reference` is the Pinocchio computation it is tested against, and the fallback.
 `task_many` evaluates p for many configurations at once (the simulator's truth samples, after a
 run): the same joint chain, read from the Pinocchio model, in vectorised numpy.
 """
@@ -35,6 +38,8 @@ from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
+
+from hil.arm._cchain import Chain
 
 MAX_JOINTS = 32
 UNBOUNDED = 1e9  # a continuous joint is given these limits (rad) when read as revolute: no limit
@@ -289,6 +294,26 @@ class ArmModel:
         self.lower = np.where(lower <= -UNBOUNDED, -np.inf, lower)
         self.upper = np.where(upper >= UNBOUNDED, np.inf, upper)
         self.velocity_limit = np.array(model.velocityLimit)
+        self._compiled = self._compiled_chain()
+
+    def _compiled_chain(self) -> Chain | None:
+        """The compiled p(q), J(q) (hil/arm/_cchain.c), where every joint is one it computes: a
+        revolute or prismatic joint along x, y or z of its frame (Pinocchio's RX ... PZ)."""
+        if self.space == "joint":
+            return None
+        model = self.model
+        kinds = {f"JointModel{k}": i for i, k in enumerate(("RX", "RY", "RZ", "PX", "PY", "PZ"))}
+        joints = []
+        for j in range(1, model.njoints):
+            kind = kinds.get(model.joints[j].shortname())
+            if kind is None:
+                return None
+            placement = model.jointPlacements[j]
+            joints.append((kind, model.parents[j], model.joints[j].idx_q, placement.rotation.ravel().tolist(),
+                           placement.translation.tolist()))
+        frames = [(model.frames[f].parentJoint, model.frames[f].placement.rotation.ravel().tolist(),
+                   model.frames[f].placement.translation.tolist()) for f in self._frames]
+        return Chain(joints, frames, self.m, self._r_ref_t.ravel().tolist(), list(self._elbow_ref_tuple))
 
     # -- forward kinematics ------------------------------------------------------------------
     def _joint_chain(self) -> list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray, bool]]:
@@ -426,6 +451,17 @@ class ArmModel:
 
     def jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(p(q), J(q)) with J = dp/dq, m x n."""
+        compiled = self._compiled
+        if compiled is not None:
+            p, jac = np.empty(self.m), np.empty((self.m, self.n))
+            compiled.jacobian(q if type(q) is np.ndarray and q.dtype == np.float64 and q.flags.c_contiguous
+                              else np.ascontiguousarray(q, dtype=float), p, jac)
+            return p, jac
+        return self.jacobian_reference(q)
+
+    def jacobian_reference(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`jacobian` computed with Pinocchio's frame Jacobians (the reference the compiled one is
+        tested against, and the path for joints it does not compute)."""
         if self.space == "joint":
             return np.array(q, dtype=float), np.eye(self.n)
         model, data = self.model, self.data

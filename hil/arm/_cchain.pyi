@@ -1,0 +1,17 @@
+"""Type stubs of the compiled chain (hil/arm/_cchain.c)."""
+
+from collections.abc import Sequence
+
+from numpy.typing import ArrayLike, NDArray
+
+Placement = tuple[Sequence[float], Sequence[float]]  # (rotation, row by row; translation)
+
+class Chain:
+    n: int
+    m: int
+
+    def __init__(self, joints: Sequence[tuple[int, int, int, Sequence[float], Sequence[float]]],
+                 frames: Sequence[tuple[int, Sequence[float], Sequence[float]]], m: int,
+                 r_ref_t: Sequence[float], elbow_ref: Sequence[float]) -> None: ...
+    def jacobian(self, q: ArrayLike, p: NDArray, jac: NDArray) -> None: ...
+    def frames(self, q: Sequence[float]) -> list[Placement]: ...
