@@ -347,7 +347,75 @@ static PyTypeObject LawType = {
     .tp_methods = Law_methods,
 };
 
+/* argmax_k |u_k - u_old_k| sqrt(sum_i (w_i J_ik)^2): scheme E's choice (master.schedulers,
+ * OptimizedOrdering.scores then numpy's argmax: the column sums in row order as numpy's einsum
+ * adds them for these shapes, the first largest score, the first NaN if any is NaN) */
+static PyObject *claw_choose(PyObject *module, PyObject *args)
+{
+    (void)module;
+    PyObject *uo, *jo, *oo, *wo;
+    if (!PyArg_ParseTuple(args, "OOOO", &uo, &jo, &oo, &wo))
+        return NULL;
+    Py_ssize_t n = PyObject_Length(uo);
+    if (n < 0)
+        return NULL;
+    if (n < 1 || PyObject_Length(jo) < 1) {
+        PyErr_SetString(PyExc_ValueError, "choose: u and J must not be empty");
+        return NULL;
+    }
+    Py_buffer ub, jb, ob, wb;
+    Py_ssize_t m = PyObject_Length(jo);
+    if (m < 0)
+        return NULL;
+    int weighted = wo != Py_None;
+    if (get_buffer(uo, &ub, n, 0, "u") < 0)
+        return NULL;
+    if (get_buffer(jo, &jb, m * n, 0, "J") < 0) {
+        PyBuffer_Release(&ub);
+        return NULL;
+    }
+    if (get_buffer(oo, &ob, n, 0, "u_old") < 0) {
+        PyBuffer_Release(&ub);
+        PyBuffer_Release(&jb);
+        return NULL;
+    }
+    if (weighted && get_buffer(wo, &wb, m, 0, "weights") < 0) {
+        PyBuffer_Release(&ub);
+        PyBuffer_Release(&jb);
+        PyBuffer_Release(&ob);
+        return NULL;
+    }
+    const double *u = ub.buf, *J = jb.buf, *uold = ob.buf, *w = weighted ? wb.buf : NULL;
+    Py_ssize_t best = 0;
+    double top = 0.0;
+    for (Py_ssize_t k = 0; k < n; k++) {
+        double sum = 0.0;
+        for (Py_ssize_t i = 0; i < m; i++) {
+            double x = w ? w[i] * J[i * n + k] : J[i * n + k];
+            sum += x * x;
+        }
+        double score = fabs(u[k] - uold[k]) * sqrt(sum);
+        if (score != score) {  /* numpy's argmax stops at the first NaN */
+            best = k;
+            break;
+        }
+        if (k == 0 || score > top) {
+            top = score;
+            best = k;
+        }
+    }
+    PyBuffer_Release(&ub);
+    PyBuffer_Release(&jb);
+    PyBuffer_Release(&ob);
+    if (weighted)
+        PyBuffer_Release(&wb);
+    return PyLong_FromSsize_t(best);
+}
+
 static PyMethodDef module_methods[] = {
+    {"choose", claw_choose, METH_VARARGS,
+     "choose(u, J, u_old, weights or None) -> k: scheme E's joint, argmax of |u - u_old| times the column norms "
+     "of W J."},
     {"solve", claw_solve, METH_VARARGS,
      "solve(J, b, x): write J^-1 b into x as eigenpy.PartialPivLU(J).solve(b) computes it (n <= 16)."},
     {NULL, NULL, 0, NULL},

@@ -48,7 +48,13 @@ from typing import NamedTuple
 
 import numpy as np
 
+from master._claw import choose
 from master.lookahead import Model, rollout
+
+
+def _plain(a) -> bool:
+    """A C-contiguous float64 array (what the compiled kernels read)."""
+    return type(a) is np.ndarray and a.dtype == np.float64 and a.flags.c_contiguous
 
 
 class Action(NamedTuple):
@@ -122,15 +128,23 @@ class OptimizedOrdering(Scheduler):
     def __init__(self, n: int, weights=None) -> None:
         super().__init__(n)
         self.weights = None if weights is None else np.asarray(weights, dtype=float)[:, None]
+        self._weights = None if weights is None else np.ascontiguousarray(self.weights[:, 0])
 
     def scores(self, u: np.ndarray, jac: np.ndarray, u_old: np.ndarray) -> np.ndarray:
         """||e_i|| for every joint: column norms of W J diag(u - u_old)."""
         wj = jac if self.weights is None else self.weights * jac
         return np.abs(u - u_old) * np.sqrt(np.einsum("ij,ij->j", wj, wj))
 
+    def choose(self, u: np.ndarray, jac: np.ndarray, u_old: np.ndarray) -> int:
+        """argmax of `scores`, compiled (master/_claw.c, the same operations) for float64 arrays."""
+        if _plain(u) and _plain(jac) and _plain(u_old) and jac.ndim == 2 and jac.shape[1] == len(u) == len(u_old) \
+                and (self._weights is None or len(self._weights) == len(jac)):
+            return choose(u, jac, u_old, self._weights)
+        return int(np.argmax(self.scores(u, jac, u_old)))
+
     def next(self, ctx, t):
         u, jac = ctx.control(t)
-        k = int(np.argmax(self.scores(u, jac, ctx.u_sent)))
+        k = self.choose(u, jac, ctx.u_sent)
         return Action(k, float(u[k]))
 
 
@@ -141,7 +155,7 @@ class AcknowledgedOrdering(OptimizedOrdering):
 
     def next(self, ctx, t):
         u, jac = ctx.control(t)
-        k = int(np.argmax(self.scores(u, jac, ctx.u_running(t))))
+        k = self.choose(u, jac, ctx.u_running(t))
         return Action(k, float(u[k]))
 
 
@@ -169,7 +183,7 @@ class HoldAwareOrdering(AcknowledgedOrdering):
             self.hold = np.full(self.n, self.n * ctx.slot_period)
         u, jac = ctx.control(t)
         running = ctx.u_running(t)
-        k = int(np.argmax(self.scores(u, jac, running)))
+        k = self.choose(u, jac, running)
         if math.isfinite(self.last[k]):
             self.hold[k] += self.smoothing * (t - self.last[k] - self.hold[k])
         self.last[k] = t

@@ -176,3 +176,21 @@ def test_the_joint_space_law_is_compiled_too(tmp_path):
         u, _ = law(0.7, q)
         u_ref, _ = law.reference(0.7, q)
         _agree(u, u_ref, "u")
+
+
+@pytest.mark.parametrize("m, n", [(7, 7), (6, 6), (3, 7), (6, 9), (1, 1)])
+@pytest.mark.parametrize("weighted", [False, True])
+def test_the_compiled_choice_is_e_s_argmax_of_its_scores(m, n, weighted):
+    from master.schedulers import OptimizedOrdering
+
+    rng = np.random.default_rng(m * 31 + n)
+    scheme = OptimizedOrdering(n, weights=rng.uniform(0.5, 2.0, m) if weighted else None)
+    for k in range(300):
+        u, u_old, jac = rng.normal(size=n), rng.normal(size=n), rng.normal(size=(m, n))
+        if k % 5 == 0:
+            u_old[: n // 2] = u[: n // 2]  # ties at 0
+        if k % 7 == 0:
+            u[rng.integers(n)] = np.nan  # a singular J's command
+        assert scheme.choose(u, jac, u_old) == int(np.argmax(scheme.scores(u, jac, u_old)))
+    u = rng.normal(size=n)
+    assert scheme.choose(u, np.asfortranarray(rng.normal(size=(m, n))), u) == 0  # not C-ordered: numpy's path
