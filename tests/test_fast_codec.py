@@ -16,10 +16,14 @@ from hil.core.protocol import ArmCodec, FastMessage, SensorCodec, fast_message
 MESSAGES = [msg for name in ("arm.dbc", "sensor.dbc")
             for msg in cantools.database.load_file(dbc_path(name), database_format="dbc").messages]
 FAST = [fast_message(msg) for msg in MESSAGES]
+PYTHON_LOOP = [FastMessage(msg) for msg in MESSAGES]  # the same, with the Python loop instead of the compiled one
+for _fast in PYTHON_LOOP:
+    _fast._compiled = None
 
 
 def test_every_shipped_message_has_the_fast_path():
     assert all(isinstance(m, FastMessage) for m in FAST)
+    assert all(m._compiled is not None for m in FAST)  # and its compiled loop (hil/core/_ccodec.c)
 
 
 def _physical(sig, draw_float, wide: bool):
@@ -40,9 +44,9 @@ def _outcome(fn):
 
 @settings(max_examples=300, deadline=None)
 @given(k=st.integers(0, len(MESSAGES) - 1), data=st.data(), wide=st.booleans(), strict=st.booleans(),
-       as_int=st.booleans())
-def test_encode_is_cantools_encode(k, data, wide, strict, as_int):
-    msg, fast = MESSAGES[k], FAST[k]
+       as_int=st.booleans(), compiled=st.booleans())
+def test_encode_is_cantools_encode(k, data, wide, strict, as_int, compiled):
+    msg, fast = MESSAGES[k], (FAST if compiled else PYTHON_LOOP)[k]
     floats = st.floats(allow_nan=True, allow_infinity=True, width=64) if wide else st.floats(0.0, 1.0)
     values = {}
     for sig in msg.signals:
@@ -63,9 +67,9 @@ def test_encode_is_cantools_encode(k, data, wide, strict, as_int):
 
 
 @settings(max_examples=300, deadline=None)
-@given(k=st.integers(0, len(MESSAGES) - 1), payload=st.binary(min_size=0, max_size=9))
-def test_decode_is_cantools_decode(k, payload):
-    msg, fast = MESSAGES[k], FAST[k]
+@given(k=st.integers(0, len(MESSAGES) - 1), payload=st.binary(min_size=0, max_size=9), compiled=st.booleans())
+def test_decode_is_cantools_decode(k, payload, compiled):
+    msg, fast = MESSAGES[k], (FAST if compiled else PYTHON_LOOP)[k]
     if len(payload) >= msg.length:
         payload = payload[:msg.length]
     for choices in (False, True):
@@ -120,3 +124,24 @@ def test_force_frames_decode_as_cantools_decodes_them(payload):
     got = sensor.decode_force(can.Message(arbitration_id=raw.frame_id, is_extended_id=False, data=payload))
     assert got == tuple(float(want[name]) for name in ("Fx", "Fy", "Fz"))
     assert all(type(x) is float for x in got)
+
+
+def test_a_64_bit_signal_takes_the_python_loop_and_matches_cantools():
+    sig = cantools.database.can.Signal("Wide", 0, 64, "little_endian", is_signed=False)
+    msg = cantools.database.can.Message(0x125, "Wide", 8, [sig])
+    fast = fast_message(msg)
+    assert isinstance(fast, FastMessage) and fast._compiled is None
+    for value in (0, 1, 2**53 + 1, 2**64 - 1):
+        assert fast.encode({"Wide": value}) == msg.encode({"Wide": value})
+        assert fast.decode(msg.encode({"Wide": value})) == msg.decode(msg.encode({"Wide": value}))
+
+
+def test_large_ints_and_non_finite_values_are_cantools_outcomes():
+    arm = cantools.database.load_file(dbc_path("arm.dbc"), database_format="dbc")
+    msg = arm.get_message_by_name("RPDO1_J1")
+    fast = fast_message(msg)
+    for velocity in (2**60, -2**60, math.inf, -math.inf, math.nan, True, 3):
+        for strict in (True, False):
+            values = {"Controlword": 0x0F, "TargetVelocity": velocity}
+            assert _outcome(lambda: fast.encode(dict(values), strict=strict)) == \
+                _outcome(lambda: msg.encode(dict(values), strict=strict))

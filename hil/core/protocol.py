@@ -23,6 +23,7 @@ from cantools.database.conversion import (
 )
 
 from dbc import path as dbc_path
+from hil.core._ccodec import Layout
 
 # CANopen NMT commands and states, CiA 402 controlwords
 NMT_START, NMT_STOP, NMT_PREOP, NMT_RESET_NODE, NMT_RESET_COMM = 0x01, 0x02, 0x80, 0x81, 0x82
@@ -150,7 +151,11 @@ class FastMessage:
     names asked for) is handed to cantools itself, so errors are cantools' own. Other attributes are
     the message's.
 
-    `fast_message(msg)` gives one where the layout allows it, else the cantools message."""
+    `fast_message(msg)` gives one where the layout allows it, else the cantools message.
+
+    The loop over the signals runs compiled (hil/core/_ccodec.c, the same operations) where every
+    signal has identity or linear scaling and at most 63 bits; the Python loop below is the path
+    for the rest."""
 
     def __init__(self, msg) -> None:
         self.message = msg
@@ -172,6 +177,18 @@ class FastMessage:
                                   math.inf if sig.maximum is None else sig.maximum + tol,
                                   kind, conv.scale, conv.offset))
         self._order = tuple(sig.name for sig in msg.signals)
+        self._compiled = self._layout()
+
+    def _layout(self) -> Layout | None:
+        if any(kind == 2 for *_, kind, _, _ in self._signals):
+            return None
+        try:
+            return Layout(self.length, [(name, start, mask.bit_length(), signed, kind, float(scale), float(offset),
+                                         lo, hi, float(vmin), float(vmax))
+                                        for name, start, mask, signed, _, _, lo, hi, vmin, vmax, kind, scale, offset
+                                        in self._signals])
+        except (ValueError, OverflowError, TypeError):  # a 64-bit signal: the Python loop
+            return None
 
     @staticmethod
     def supports(msg) -> bool:
@@ -188,6 +205,9 @@ class FastMessage:
     def encode(self, data, scaling: bool = True, padding: bool = False, strict: bool = True) -> bytes:
         if not scaling or padding or type(data) is not dict or (strict and data.keys() != self.names):
             return self.message.encode(data, scaling=scaling, padding=padding, strict=strict)
+        if self._compiled is not None:
+            out = self._compiled.encode(data, strict)
+            return self.message.encode(data, scaling=scaling, padding=padding, strict=strict) if out is None else out
         acc = 0
         for name, start, mask, _, _, to_raw, lo, hi, vmin, vmax, kind, scale, offset in self._signals:
             value = data.get(name)
@@ -202,6 +222,9 @@ class FastMessage:
 
     def encode_values(self, values) -> bytes:
         """`encode` with strict=False of the signals' values in the message's signal order (no dict)."""
+        if self._compiled is not None:
+            out = self._compiled.encode_values(values)
+            return self.encode(dict(zip(self._order, values)), strict=False) if out is None else out
         acc = 0
         for value, (_, start, mask, _, _, to_raw, lo, hi, _, _, kind, scale, offset) in zip(values, self._signals):
             if not isinstance(value, (int, float)):
@@ -218,6 +241,8 @@ class FastMessage:
             return self.message.decode(data, decode_choices=decode_choices, scaling=scaling,
                                        decode_containers=decode_containers, allow_truncated=allow_truncated,
                                        allow_excess=allow_excess)
+        if self._compiled is not None:
+            return self._compiled.decode(data)
         bits = int.from_bytes(data, "little")
         out = {}
         for name, start, mask, signed, sign, _, _, _, _, _, kind, scale, offset in self._signals:

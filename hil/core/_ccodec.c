@@ -1,0 +1,257 @@
+/* FastMessage's encode and decode (hil.core.protocol) compiled: the plain DBC layouts every frame
+ * of a run is encoded to or decoded from (little-endian integer signals, identity or linear
+ * scaling, at most 8 bytes).
+ *
+ * A Layout holds each signal's (name, start bit, length, signed, kind, scale, offset, raw range,
+ * physical range with cantools' tolerance). It computes what FastMessage's Python loop computes,
+ * with Python's semantics: round() to even (rint), (value - offset) / scale, an int value compared
+ * and scaled as Python compares and converts it. Wherever that loop hands the message to cantools
+ * (a value that is not a number, out of range) it returns None and FastMessage hands it on, and
+ * it does the same for the cases the loop would get wrong or slowly (a value that is not finite,
+ * an int beyond 2^53), so bytes, values and errors stay cantools' own (tests/test_fast_codec.py
+ * checks that against cantools with hypothesis).
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+
+#define MAX_SIGNALS 64
+#define EXACT_INT (9007199254740992.0) /* 2^53: every int below converts to a double exactly */
+
+typedef struct {
+    PyObject *name;                     /* str */
+    int start, length, is_signed, kind; /* kind 0: identity, 1: linear */
+    uint64_t mask;
+    double scale, offset;
+    long long lo, hi;                   /* raw range */
+    double vmin, vmax;                  /* physical range, cantools' tolerance included (+-inf: none) */
+} Signal;
+
+typedef struct {
+    PyObject_HEAD
+    int length; /* data bytes */
+    int count;
+    Signal sig[MAX_SIGNALS];
+} Layout;
+
+static void clear_signals(Layout *self)
+{
+    for (int k = 0; k < self->count; k++)
+        Py_CLEAR(self->sig[k].name);
+    self->count = 0;
+}
+
+static void Layout_dealloc(Layout *self)
+{
+    clear_signals(self);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static int Layout_init(Layout *self, PyObject *args, PyObject *kwds)
+{
+    static char *kwlist[] = {"length", "signals", NULL};
+    PyObject *signals;
+    int length;
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "iO", kwlist, &length, &signals))
+        return -1;
+    clear_signals(self);
+    if (length < 0 || length > 8) {
+        PyErr_SetString(PyExc_ValueError, "length: 0 to 8 data bytes");
+        return -1;
+    }
+    self->length = length;
+    PyObject *fast = PySequence_Fast(signals, "signals: a sequence");
+    if (fast == NULL)
+        return -1;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(fast);
+    if (n > MAX_SIGNALS) {
+        Py_DECREF(fast);
+        PyErr_Format(PyExc_ValueError, "signals: at most %d", MAX_SIGNALS);
+        return -1;
+    }
+    for (Py_ssize_t k = 0; k < n; k++) {
+        Signal s;
+        PyObject *name;
+        if (!PyArg_ParseTuple(PySequence_Fast_GET_ITEM(fast, k), "UiipiddLLdd;a signal: (name, start, length, "
+                              "signed, kind, scale, offset, raw min, raw max, min, max)", &name, &s.start, &s.length,
+                              &s.is_signed, &s.kind, &s.scale, &s.offset, &s.lo, &s.hi, &s.vmin, &s.vmax)) {
+            Py_DECREF(fast);
+            return -1;
+        }
+        if (s.length < 1 || s.length > 63 || s.start < 0 || s.start + s.length > 8 * length || s.kind < 0
+            || s.kind > 1 || s.lo > s.hi) {
+            Py_DECREF(fast);
+            PyErr_Format(PyExc_ValueError, "signal %zd: 1 to 63 bits inside the %d bytes, kind 0 or 1", k, length);
+            return -1;
+        }
+        s.mask = (UINT64_C(1) << s.length) - 1;
+        s.name = Py_NewRef(name);
+        self->sig[self->count++] = s;
+    }
+    Py_DECREF(fast);
+    return 0;
+}
+
+/* The raw value of `value` for signal s into *raw: 1, or 0 where the Python loop would hand the
+ * message to cantools (or should: see the file's comment); -1 with an exception set. */
+static int raw_of(const Signal *s, PyObject *value, int strict, long long *raw)
+{
+    double x;
+    if (PyFloat_Check(value)) {
+        x = PyFloat_AS_DOUBLE(value);
+    } else if (PyLong_Check(value)) {
+        int overflow;
+        long long v = PyLong_AsLongLongAndOverflow(value, &overflow);
+        if (v == -1 && PyErr_Occurred())
+            return -1;
+        if (overflow || v > (long long)EXACT_INT || v < -(long long)EXACT_INT)
+            return 0;
+        x = (double)v;
+    } else {
+        return 0;
+    }
+    if (!isfinite(x) || (strict && !(s->vmin <= x && x <= s->vmax)))
+        return 0;
+    double r = rint(s->kind == 0 ? x : (x - s->offset) / s->scale);
+    if (!(r >= -EXACT_INT * 1024.0 && r < EXACT_INT * 1024.0)) /* not in [-2^63, 2^63): out of every range */
+        return 0;
+    long long v = (long long)r;
+    if (v < s->lo || v > s->hi)
+        return 0;
+    *raw = v;
+    return 1;
+}
+
+static PyObject *to_bytes(uint64_t acc, int length)
+{
+    unsigned char out[8];
+    for (int k = 0; k < length; k++)
+        out[k] = (unsigned char)(acc >> (8 * k));
+    return PyBytes_FromStringAndSize((const char *)out, length);
+}
+
+static PyObject *Layout_encode(Layout *self, PyObject *args)
+{
+    PyObject *data;
+    int strict;
+    if (!PyArg_ParseTuple(args, "O!p", &PyDict_Type, &data, &strict))
+        return NULL;
+    uint64_t acc = 0;
+    for (int k = 0; k < self->count; k++) {
+        const Signal *s = &self->sig[k];
+        PyObject *value = PyDict_GetItemWithError(data, s->name); /* borrowed */
+        if (value == NULL) {
+            if (PyErr_Occurred())
+                return NULL;
+            Py_RETURN_NONE;
+        }
+        long long raw;
+        int got = raw_of(s, value, strict, &raw);
+        if (got < 0)
+            return NULL;
+        if (got == 0)
+            Py_RETURN_NONE;
+        acc |= ((uint64_t)raw & s->mask) << s->start;
+    }
+    return to_bytes(acc, self->length);
+}
+
+static PyObject *Layout_encode_values(Layout *self, PyObject *values)
+{
+    PyObject *fast = PySequence_Fast(values, "encode_values: a sequence");
+    if (fast == NULL)
+        return NULL;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(fast);
+    if (n > self->count)
+        n = self->count; /* as zip() */
+    uint64_t acc = 0;
+    for (Py_ssize_t k = 0; k < n; k++) {
+        const Signal *s = &self->sig[k];
+        long long raw;
+        int got = raw_of(s, PySequence_Fast_GET_ITEM(fast, k), 0, &raw);
+        if (got <= 0) {
+            Py_DECREF(fast);
+            if (got < 0)
+                return NULL;
+            Py_RETURN_NONE;
+        }
+        acc |= ((uint64_t)raw & s->mask) << s->start;
+    }
+    Py_DECREF(fast);
+    return to_bytes(acc, self->length);
+}
+
+static PyObject *Layout_decode(Layout *self, PyObject *arg)
+{
+    Py_buffer b;
+    if (PyObject_GetBuffer(arg, &b, PyBUF_SIMPLE) < 0)
+        return NULL;
+    if (b.len != self->length) {
+        PyBuffer_Release(&b);
+        PyErr_Format(PyExc_ValueError, "decode: %d data bytes, not %zd", self->length, b.len);
+        return NULL;
+    }
+    uint64_t bits = 0;
+    for (int k = 0; k < self->length; k++)
+        bits |= (uint64_t)((const unsigned char *)b.buf)[k] << (8 * k);
+    PyBuffer_Release(&b);
+    PyObject *out = PyDict_New();
+    if (out == NULL)
+        return NULL;
+    for (int k = 0; k < self->count; k++) {
+        const Signal *s = &self->sig[k];
+        uint64_t u = (bits >> s->start) & s->mask;
+        long long raw = (long long)u;
+        if (s->is_signed && (u >> (s->length - 1)) & 1)
+            raw = (long long)u - (long long)(s->mask + 1);
+        PyObject *value = s->kind == 0 ? PyLong_FromLongLong(raw) : PyFloat_FromDouble((double)raw * s->scale + s->offset);
+        if (value == NULL || PyDict_SetItem(out, s->name, value) < 0) {
+            Py_XDECREF(value);
+            Py_DECREF(out);
+            return NULL;
+        }
+        Py_DECREF(value);
+    }
+    return out;
+}
+
+static PyMethodDef Layout_methods[] = {
+    {"encode", (PyCFunction)Layout_encode, METH_VARARGS,
+     "encode(values: dict, strict) -> bytes, or None where cantools must encode it (see the module)."},
+    {"encode_values", (PyCFunction)Layout_encode_values, METH_O,
+     "encode_values(values in signal order) -> bytes (strict=False), or None where cantools must."},
+    {"decode", (PyCFunction)Layout_decode, METH_O, "decode(data of the message's length) -> {signal: value}."},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject LayoutType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "hil.core._ccodec.Layout",
+    .tp_doc = "Layout(length, signals): a plain DBC message layout, encoded and decoded as FastMessage does.",
+    .tp_basicsize = sizeof(Layout),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Layout_init,
+    .tp_dealloc = (destructor)Layout_dealloc,
+    .tp_methods = Layout_methods,
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "hil.core._ccodec", "FastMessage's encode and decode, compiled (see hil.core.protocol).",
+    -1, NULL, NULL, NULL, NULL, NULL,
+};
+
+PyMODINIT_FUNC PyInit__ccodec(void)
+{
+    if (PyType_Ready(&LayoutType) < 0)
+        return NULL;
+    PyObject *mod = PyModule_Create(&module);
+    if (mod == NULL)
+        return NULL;
+    if (PyModule_AddObjectRef(mod, "Layout", (PyObject *)&LayoutType) < 0) {
+        Py_DECREF(mod);
+        return NULL;
+    }
+    return mod;
+}
