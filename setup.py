@@ -1,8 +1,10 @@
-"""The compiled parts of the package: the CAN medium's hot path (hil/core/_cmedium.c, docs/compiled-core.md),
-the DBC codecs' plain layouts (hil/core/_ccodec.c), and the master's per-slot work: the arm's task Jacobian (hil/arm/_cchain.c) and the control law
-(master/_claw.c), docs/simulation.md.
+"""The compiled parts of the package (C with the CPython API), each with its Python reference:
+- hil/core/_cmedium.c: the CAN medium's hot path (docs/compiled-core.md);
+- hil/core/_ccodec.c: the DBC codecs' plain layouts;
+- hil/arm/_cchain.c and master/_claw.c: the master's per-slot work, the task Jacobian and the control law;
+- firmware_emu/_climit.c: the joints' limit timer (docs/simulation.md).
 
-Everything else is in pyproject.toml; `pip install -e .` (./setup-venv.sh) builds the extension
+Everything else is in pyproject.toml; `pip install -e .` (./setup-venv.sh) builds the extensions
 with the machine's C compiler and Python headers.
 """
 
@@ -17,4 +19,5 @@ setup(ext_modules=[
     Extension("hil.core._ccodec", ["hil/core/_ccodec.c"], extra_compile_args=FLAGS),
     Extension("hil.arm._cchain", ["hil/arm/_cchain.c"], extra_compile_args=FLAGS),
     Extension("master._claw", ["master/_claw.c"], extra_compile_args=FLAGS),
+    Extension("firmware_emu._climit", ["firmware_emu/_climit.c"], extra_compile_args=FLAGS),
 ])

@@ -32,7 +32,7 @@ import cantools
 from canopen.objectdictionary import ODVariable
 from canopen.objectdictionary import datatypes as dt
 
-from firmware_emu import cia402
+from firmware_emu import _climit, cia402
 from firmware_emu import od as odmod
 from firmware_emu.cia402 import DriveState
 from firmware_emu.sdo import (
@@ -137,7 +137,13 @@ def first_exceed(c0: float, c1: float, c2: float, limit: float, length: float) -
 
 def limit_crossing(seg: Segment, now: float, lower: float, upper: float) -> float:
     """The first time >= now at which the segment is at or beyond a position limit and moving outward
-    (inf if never): in its constant-acceleration phase, then its constant-velocity phase."""
+    (inf if never), compiled (firmware_emu/_climit.c: `limit_crossing_reference`'s operations)."""
+    return _climit.limit_crossing(seg.t0, seg.q0, seg.v0, seg.target, seg.accel, now, lower, upper)
+
+
+def limit_crossing_reference(seg: Segment, now: float, lower: float, upper: float) -> float:
+    """`limit_crossing` in Python: in the segment's constant-acceleration phase, then its
+    constant-velocity phase, the first time each limit is reached moving outward."""
     t_ramp = seg.t_reach
     a = seg.accel if seg.target > seg.v0 else -seg.accel
     pieces = []

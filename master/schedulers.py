@@ -128,7 +128,7 @@ class OptimizedOrdering(Scheduler):
     def __init__(self, n: int, weights=None) -> None:
         super().__init__(n)
         self.weights = None if weights is None else np.asarray(weights, dtype=float)[:, None]
-        self._weights = None if weights is None else np.ascontiguousarray(self.weights[:, 0])
+        self._weights = None if weights is None else np.ascontiguousarray(weights, dtype=float)
 
     def scores(self, u: np.ndarray, jac: np.ndarray, u_old: np.ndarray) -> np.ndarray:
         """||e_i|| for every joint: column norms of W J diag(u - u_old)."""

@@ -143,5 +143,5 @@ def test_large_ints_and_non_finite_values_are_cantools_outcomes():
     for velocity in (2**60, -2**60, math.inf, -math.inf, math.nan, True, 3):
         for strict in (True, False):
             values = {"Controlword": 0x0F, "TargetVelocity": velocity}
-            assert _outcome(lambda: fast.encode(dict(values), strict=strict)) == \
-                _outcome(lambda: msg.encode(dict(values), strict=strict))
+            assert _outcome(lambda v=values, s=strict: fast.encode(dict(v), strict=s)) == \
+                _outcome(lambda v=values, s=strict: msg.encode(dict(v), strict=s))
