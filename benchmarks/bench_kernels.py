@@ -1,0 +1,70 @@
+"""The compiled per-slot pieces against their Python references, per call (docs/simulation.md).
+
+    .venv/bin/python benchmarks/bench_kernels.py
+
+Times each call with timeit (the minimum of three repeats) on the paper-sim arm: p(q) and J(q), the
+square control law with its J, scheme E's choice, FastMessage's encode and decode, a joint's limit
+crossing. A benchmark: it prints figures and asserts nothing.
+"""
+
+from __future__ import annotations
+
+import os
+import timeit
+
+import numpy as np
+
+from firmware_emu.joint import limit_crossing, limit_crossing_reference
+from hil.config import scenario
+from hil.config.assemble import build_nodes
+from hil.core.plant import Segment
+from hil.core.protocol import ArmCodec
+
+
+def per_call(fn, number: int = 20000) -> float:
+    """µs per call: the minimum of three timeit repeats."""
+    return min(timeit.repeat(fn, number=number, repeat=3)) / number * 1e6
+
+
+def python_loop(fast, fn) -> float:
+    """`per_call(fn)` with FastMessage's Python loop instead of the compiled one."""
+    compiled, fast._compiled = fast._compiled, None
+    try:
+        return per_call(fn)
+    finally:
+        fast._compiled = compiled
+
+
+def main() -> None:
+    nodes = build_nodes(scenario.load("paper-sim"), "force", "E", 1000.0, None, None, with_sensor=False)
+    law, scheme = nodes.master.law, nodes.master.scheduler
+    q = np.linspace(-0.5, 0.5, law.arm.n)
+    u, jac = law(1.0, q, 10.0, 0.1)
+    old = np.zeros(law.arm.n)
+    seg = Segment(0.0, 0.1, 0.2, -0.5, 5.0)
+    codec = ArmCodec(range(1, 8))
+    command, state = codec._command[0], codec._state[0]
+    values = {"Controlword": 15, "TargetVelocity": 0.123}
+    data = bytes(codec.state(0, 0x1237, 0.5, 0.1).data)
+    j_ref = per_call(lambda: law.arm.jacobian_reference(q), 5000)
+    rows = [
+        ("p(q), J(q)", per_call(lambda: law.arm.jacobian(q)), j_ref),
+        ("control law with J", per_call(lambda: law(1.0, q, 10.0, 0.1)),
+         per_call(lambda: law.reference(1.0, q, 10.0, 0.1)) - per_call(lambda: law.arm.jacobian(q)) + j_ref),
+        ("E's choice", per_call(lambda: scheme.choose(u, jac, old)),
+         per_call(lambda: int(np.argmax(scheme.scores(u, jac, old))))),
+        ("FastMessage.encode", per_call(lambda: command.encode(values)),
+         python_loop(command, lambda: command.encode(values))),
+        ("FastMessage.decode", per_call(lambda: state.decode(data, decode_choices=False)),
+         python_loop(state, lambda: state.decode(data, decode_choices=False))),
+        ("limit crossing", per_call(lambda: limit_crossing(seg, 0.01, -2.0, 2.0)),
+         per_call(lambda: limit_crossing_reference(seg, 0.01, -2.0, 2.0))),
+    ]
+    print(f"load average {os.getloadavg()[0]:.1f}")
+    print(f"{'piece':24s} {'compiled us':>12s} {'reference us':>13s} {'ratio':>6s}")
+    for name, fast, ref in rows:
+        print(f"{name:24s} {fast:12.2f} {ref:13.2f} {ref / fast:6.1f}")
+
+
+if __name__ == "__main__":
+    main()
