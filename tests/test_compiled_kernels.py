@@ -63,6 +63,15 @@ def test_the_shipped_arm_s_jacobian_is_pinocchio_s_to_the_bit(name):
         _agree(jac, jac_ref, "J")
 
 
+@pytest.mark.parametrize("name", ["paper-sim", "paper-robot"])
+def test_the_tool_position_is_pinocchio_s_to_the_bit(name):
+    arm = build_nodes(scenario.load(name), "force", "E", 450.0, None, None, with_sensor=False).arm
+    for q in _configurations(arm, 500, seed=2):
+        reference = arm.tool_position_reference(q)
+        assert np.array_equal(arm.tool_position(q), reference)  # no BLAS product on this path
+        assert arm.tool_height(q) == reference[2] and arm.tool_height(list(q)) == reference[2]
+
+
 ARMS = {
     "panda": dict(urdf=PANDA, tool_frame="panda_link8", locked=(("panda_finger_joint1", 0.0),
                                                                  ("panda_finger_joint2", 0.0))),

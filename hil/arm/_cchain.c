@@ -392,10 +392,40 @@ static PyObject *se3_tuple(const SE3 *x)
                          x->r[8], x->p[0], x->p[1], x->p[2]);
 }
 
+/* q (n numbers) from a float64 buffer or any sequence of numbers */
+static int read_q(const Chain *self, PyObject *arg, double *q)
+{
+    if (PyObject_CheckBuffer(arg)) {
+        Py_buffer b;
+        if (PyObject_GetBuffer(arg, &b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) == 0) {
+            int ok = b.format && !strcmp(b.format, "d") && b.len == (Py_ssize_t)sizeof(double) * self->n;
+            if (ok)
+                memcpy(q, b.buf, sizeof(double) * self->n);
+            PyBuffer_Release(&b);
+            if (ok)
+                return 0;
+        } else {
+            PyErr_Clear();
+        }
+    }
+    return read_doubles(arg, q, self->n, "q");
+}
+
+static PyObject *Chain_tool_position(Chain *self, PyObject *arg)
+{
+    double q[MAX_JOINTS];
+    if (read_q(self, arg, q) < 0)
+        return NULL;
+    SE3 o[MAX_JOINTS + 1], of[MAX_FRAMES];
+    double jv[3 * MAX_JOINTS], jw[3 * MAX_JOINTS];
+    forward(self, q, o, of, jv, jw);
+    return Py_BuildValue("(ddd)", of[0].p[0], of[0].p[1], of[0].p[2]);
+}
+
 static PyObject *Chain_frames(Chain *self, PyObject *arg)
 {
     double q[MAX_JOINTS];
-    if (read_doubles(arg, q, self->n, "q") < 0)
+    if (read_q(self, arg, q) < 0)
         return NULL;
     SE3 o[MAX_JOINTS + 1], of[MAX_FRAMES];
     double jv[3 * MAX_JOINTS], jw[3 * MAX_JOINTS];
@@ -412,6 +442,8 @@ static PyObject *Chain_frames(Chain *self, PyObject *arg)
 }
 
 static PyMethodDef Chain_methods[] = {
+    {"tool_position", (PyCFunction)Chain_tool_position, METH_O,
+     "tool_position(q) -> (x, y, z): the tool frame's origin at q, as Pinocchio's forward kinematics gives it."},
     {"frames", (PyCFunction)Chain_frames, METH_O,
      "frames(q): the task frames' world placements [(rotation row by row, translation), ...] at q."},
     {"jacobian", (PyCFunction)Chain_jacobian, METH_VARARGS,

@@ -391,11 +391,19 @@ class ArmModel:
         pin.framesForwardKinematics(self.model, self.data, q)
 
     def tool_position(self, q: np.ndarray) -> np.ndarray:
+        if self._compiled is not None:  # the same forward kinematics, compiled (hil/arm/_cchain.c)
+            return np.array(self._compiled.tool_position(q))
+        return self.tool_position_reference(q)
+
+    def tool_position_reference(self, q: np.ndarray) -> np.ndarray:
+        """`tool_position` with Pinocchio's forward kinematics."""
         pin.forwardKinematics(self.model, self.data, q)
         return pin.updateFramePlacement(self.model, self.data, self._tool).translation.copy()
 
     def tool_height(self, q: np.ndarray) -> float:
-        """`tool_position(q)[2]` (the F/T sensor's question at every sample), without the copy."""
+        """`tool_position(q)[2]` (the F/T sensor's question at every sample), without the array."""
+        if self._compiled is not None:
+            return self._compiled.tool_position(q)[2]
         pin.forwardKinematics(self.model, self.data, q)
         return float(pin.updateFramePlacement(self.model, self.data, self._tool).translation[2])
 
