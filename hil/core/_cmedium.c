@@ -15,6 +15,7 @@
 #include <structmember.h>
 
 #include <errno.h>
+#include <limits.h>
 #include <math.h>
 #include <poll.h>
 #include <time.h>
@@ -90,10 +91,20 @@ frame_length(uint32_t ident, int extended, int remote, int dlc, const uint8_t *d
 static PyObject *
 py_frame_bits(PyObject *Py_UNUSED(module), PyObject *args)
 {
-    unsigned long long ident;
+    PyObject *ident_obj;
     int extended, remote, dlc;
     Py_buffer data;
-    if (!PyArg_ParseTuple(args, "Kppiy*", &ident, &extended, &remote, &dlc, &data)) return NULL;
+    if (!PyArg_ParseTuple(args, "O!ppiy*", &PyLong_Type, &ident_obj, &extended, &remote, &dlc, &data)) return NULL;
+    /* (not "K", which takes the identifier modulo 2**64: 2**64 + 5 would be frame 5) */
+    unsigned long long ident = PyLong_AsUnsignedLongLong(ident_obj);
+    if (ident == (unsigned long long)-1 && PyErr_Occurred()) {
+        if (!PyErr_ExceptionMatches(PyExc_OverflowError)) {
+            PyBuffer_Release(&data);
+            return NULL;
+        }
+        PyErr_Clear(); /* negative or beyond 64 bits: out of range, below */
+        ident = ULLONG_MAX;
+    }
     int bad = dlc < 0 || dlc > 8 || ident >= (extended ? (1ull << 29) : (1ull << 11));
     int len = remote ? 0 : (int)(data.len < dlc ? data.len : dlc);
     int bits = bad ? 0 : frame_length((uint32_t)ident, extended, remote, dlc, (const uint8_t *)data.buf, len);
@@ -136,6 +147,7 @@ typedef struct {
     double cur_start, cur_end;
     PyObject *current; /* (start, end, frame, sender) or None */
     int failing;
+    int in_callback; /* inside a fault injector's, error counters' or make_frame's call: no re-entry */
     int has_retry;
     Entry retry;
     double last_end;
@@ -153,6 +165,29 @@ entry_clear(Entry *e)
     Py_CLEAR(e->sender);
 }
 
+/* The methods that change the medium refuse a call from inside the Python it calls (the fault
+ * injector, the error counters, make_frame: start_next holds the winner's index across them) and a
+ * medium whose __init__ has not run. 0, or -1 with RuntimeError. */
+static int
+check_init(MediumObject *self)
+{
+    if (self->per_ext != NULL) return 0;
+    PyErr_SetString(PyExc_RuntimeError, "Medium.__init__ has not been called");
+    return -1;
+}
+
+static int
+check_usable(MediumObject *self)
+{
+    if (check_init(self) < 0) return -1;
+    if (self->in_callback) {
+        PyErr_SetString(PyExc_RuntimeError,
+                        "the medium cannot be driven from inside its fault injector, error counters or make_frame");
+        return -1;
+    }
+    return 0;
+}
+
 static uint64_t
 priority_of(uint32_t ident, int extended)
 {
@@ -160,19 +195,25 @@ priority_of(uint32_t ident, int extended)
     return (uint64_t)ident << 19;
 }
 
+/* One more frame of `ident` in a per-identifier count: 0, or -1 with the exception (a MemoryError:
+ * the dicts are the medium's own, _counts hands out copies, so every value is an int this made). */
 static int
 count_id(PyObject *dict, uint32_t ident)
 {
     PyObject *key = PyLong_FromUnsignedLong(ident);
     if (key == NULL) return -1;
-    PyObject *old = PyDict_GetItemWithError(dict, key);
-    if (old == NULL && PyErr_Occurred()) {
-        Py_DECREF(key);
-        return -1;
+    int rc = -1;
+    PyObject *value = NULL, *old = PyDict_GetItemWithError(dict, key);
+    if (old == NULL && PyErr_Occurred()) goto out;
+    unsigned long long n = old == NULL ? 0 : PyLong_AsUnsignedLongLong(old);
+    if (n == (unsigned long long)-1 && PyErr_Occurred()) goto out;
+    if (n == ULLONG_MAX) {
+        PyErr_SetString(PyExc_OverflowError, "a per-identifier count overflowed");
+        goto out;
     }
-    long n = old == NULL ? 0 : PyLong_AsLong(old);
-    PyObject *value = PyLong_FromLong(n + 1);
-    int rc = value == NULL ? -1 : PyDict_SetItem(dict, key, value);
+    if ((value = PyLong_FromUnsignedLongLong(n + 1)) == NULL) goto out;
+    rc = PyDict_SetItem(dict, key, value);
+out:
     Py_XDECREF(value);
     Py_DECREF(key);
     return rc;
@@ -249,6 +290,10 @@ Medium_init(MediumObject *self, PyObject *args, PyObject *kwds)
         PyErr_SetString(PyExc_ValueError, "bitrate must be positive");
         return -1;
     }
+    if (self->in_callback) { /* (start_next holds an entry of the queue this would free) */
+        PyErr_SetString(PyExc_RuntimeError, "the medium cannot be reset from inside its own callbacks");
+        return -1;
+    }
     Medium_clear(self);
     Py_INCREF(name);
     self->name = name;
@@ -275,6 +320,16 @@ Medium_init(MediumObject *self, PyObject *args, PyObject *kwds)
     return 0;
 }
 
+/* A time argument: NaN is refused (every comparison with it is false: a NaN `now` would end the
+ * frame on the wire at once, start one at NaN, and poison last_end). 0, or -1 with ValueError. */
+static int
+check_time(const char *method, const char *arg, double t)
+{
+    if (!isnan(t)) return 0;
+    PyErr_Format(PyExc_ValueError, "%s: %s must be a number, got nan", method, arg);
+    return -1;
+}
+
 /* The can.Message of an entry (made for a record entry by make_frame): new reference. */
 static PyObject *
 entry_frame(MediumObject *self, Entry *e)
@@ -284,8 +339,10 @@ entry_frame(MediumObject *self, Entry *e)
         return e->frame;
     }
     if (self->make_frame == Py_None) Py_RETURN_NONE;
+    self->in_callback++;
     PyObject *frame = PyObject_CallFunction(self->make_frame, "kiiy#", (unsigned long)e->ident, (int)e->flags,
                                             (int)e->dlc, (const char *)e->data, (Py_ssize_t)e->len);
+    self->in_callback--;
     if (frame == NULL) return NULL;
     Py_INCREF(frame);
     e->frame = frame; /* kept: the fault rules see the same frame every time */
@@ -293,22 +350,44 @@ entry_frame(MediumObject *self, Entry *e)
 }
 
 static int
-call_bool(PyObject *obj, const char *method, PyObject *a, double t)
+call_bool(MediumObject *self, PyObject *obj, const char *method, PyObject *a, double t)
 {
+    self->in_callback++;
     PyObject *r = PyObject_CallMethod(obj, method, "Od", a, t);
+    self->in_callback--;
     if (r == NULL) return -1;
     int truth = PyObject_IsTrue(r);
     Py_DECREF(r);
     return truth;
 }
 
+/* Room for one more entry in the queue: 0, or -1 with MemoryError (the queue unchanged). */
+static int
+reserve(MediumObject *self)
+{
+    if (self->npending < self->cap) return 0;
+    Py_ssize_t cap = self->cap ? 2 * self->cap : 64;
+    Entry *grown = cap > PY_SSIZE_T_MAX / (Py_ssize_t)sizeof(Entry) ? NULL
+                                                                   : PyMem_Realloc(self->pending, (size_t)cap * sizeof(Entry));
+    if (grown == NULL) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    self->pending = grown;
+    self->cap = cap;
+    return 0;
+}
+
 /* Queue an entry at `now` (its references are taken over, or released if the frame is lost): 1 if
- * it was queued, 0 if a fault dropped it or its sender is bus-off, -1 on error. */
+ * it was queued, 0 if a fault dropped it or its sender is bus-off, -1 on error (it is not queued:
+ * the room for it is made before the fault rules are asked, so an error after their answer is
+ * only a count of a lost frame that could not be made). */
 static int
 push_entry(MediumObject *self, Entry *e, double now)
 {
+    if (reserve(self) < 0) goto fail;
     if (self->faults != Py_None && self->counters != Py_None) {
-        int off = call_bool(self->counters, "off", e->sender, now);
+        int off = call_bool(self, self->counters, "off", e->sender, now);
         if (off < 0) goto fail;
         if (off) {
             if (count_id(self->lost_bus_off_per_id, e->ident) < 0) goto fail;
@@ -317,7 +396,7 @@ push_entry(MediumObject *self, Entry *e, double now)
         }
         PyObject *frame = entry_frame(self, e);
         if (frame == NULL) goto fail;
-        int drop = call_bool(self->faults, "drops", frame, now);
+        int drop = call_bool(self, self->faults, "drops", frame, now);
         Py_DECREF(frame);
         if (drop < 0) goto fail;
         if (drop) {
@@ -325,16 +404,6 @@ push_entry(MediumObject *self, Entry *e, double now)
             entry_clear(e);
             return 0;
         }
-    }
-    if (self->npending == self->cap) {
-        Py_ssize_t cap = self->cap ? 2 * self->cap : 64;
-        Entry *grown = PyMem_Realloc(self->pending, (size_t)cap * sizeof(Entry));
-        if (grown == NULL) {
-            PyErr_NoMemory();
-            goto fail;
-        }
-        self->pending = grown;
-        self->cap = cap;
     }
     e->ready = now;
     e->seq = self->seq++;
@@ -352,6 +421,7 @@ Medium_submit(MediumObject *self, PyObject *args, PyObject *kwds)
     double now;
     PyObject *frame, *sender = Py_None;
     if (!PyArg_ParseTupleAndKeywords(args, kwds, "dO|O", kwlist, &now, &frame, &sender)) return NULL;
+    if (check_usable(self) < 0 || check_time("submit", "now", now) < 0) return NULL;
     Entry e;
     memset(&e, 0, sizeof e);
     PyObject *v;
@@ -416,20 +486,17 @@ entry_less(const Entry *a, const Entry *b)
     return a->prio < b->prio || (a->prio == b->prio && a->seq < b->seq);
 }
 
-static int
-set_current(MediumObject *self, double start, double end)
-{
-    PyObject *frame = self->cur.frame != NULL ? self->cur.frame : Py_None;
-    PyObject *tuple = Py_BuildValue("(ddOO)", start, end, frame, self->cur.sender);
-    if (tuple == NULL) return -1;
-    Py_SETREF(self->current, tuple);
-    self->cur_start = start;
-    self->cur_end = end;
-    self->has_current = 1;
-    return 0;
-}
-
-/* Start the arbitration winner at `now`: 1 if started, 0 if busy or nothing waits, -1 on error. */
+/* Start the arbitration winner at `now`: 1 if started, 0 if busy or nothing waits, -1 on error.
+ *
+ * Exceptions (docs/compiled-core.md, "Review findings"): every call that can fail or that runs Python
+ * (the frame made for a record, the fault injector's error_bits, the error counters' failed or
+ * succeeded, the tuple of `current`) comes before the medium changes. If one raises, the exception
+ * propagates and the medium is as it was: the frame still waits in the queue with its arrival and
+ * order, nothing is counted, the bus is idle, and a later try_start arbitrates again (calling the
+ * injector again: what its own draws and the counters' state are is up to them). Once the winner
+ * has left the queue only the per-identifier counts can fail (a MemoryError growing their dicts):
+ * then the frame is on the wire (or lost to bus-off) as it would be, every frame is in one place,
+ * the exception propagates, and the failed count is one short. */
 static int
 start_next(MediumObject *self, double now, int back_to_back)
 {
@@ -452,72 +519,101 @@ start_next(MediumObject *self, double now, int back_to_back)
         for (i = 1; i < self->npending; i++)
             if (entry_less(&self->pending[i], &self->pending[best])) best = i;
     }
-    Entry entry = self->pending[best];
-    self->pending[best] = self->pending[--self->npending];
-    self->cur = entry; /* the references move to the frame on the wire */
-    self->has_current = 1;
-    int bits = frame_length(entry.ident, entry.flags & FLAG_EXTENDED, entry.flags & FLAG_REMOTE, entry.dlc,
-                            entry.data, entry.len);
+    /* (the callbacks below cannot change the queue: the medium refuses calls from inside them) */
+    Entry *win = &self->pending[best];
+    int bits = frame_length(win->ident, win->flags & FLAG_EXTENDED, win->flags & FLAG_REMOTE, win->dlc, win->data,
+                            win->len);
+    int failing = 0, off = 0;
+    double end = now + (double)bits / self->bitrate;
+    PyObject *tuple = NULL;
     if (self->faults != Py_None) {
-        PyObject *frame = entry_frame(self, &self->cur);
+        PyObject *frame = entry_frame(self, win); /* (kept in the entry, which stays queued if we fail) */
         if (frame == NULL) return -1;
+        self->in_callback++;
         PyObject *failed = PyObject_CallMethod(self->faults, "error_bits", "Oid", frame, bits, now);
+        self->in_callback--;
         Py_DECREF(frame);
         if (failed == NULL) return -1;
         if (failed != Py_None) { /* on the wire until the error and its error frame, then retried */
             long nbits = PyLong_AsLong(failed);
             Py_DECREF(failed);
             if (nbits == -1 && PyErr_Occurred()) return -1;
-            double end = now + (double)nbits / self->bitrate;
-            if (set_current(self, now, end) < 0) return -1;
-            self->failing = 1;
-            self->error_frames++;
-            if (count_id(self->errors_per_id, entry.ident) < 0) return -1;
-            self->busy_time += end - now;
-            int off = call_bool(self->counters, "failed", self->cur.sender, end);
-            if (off < 0) return -1;
-            if (off) { /* bus-off: this frame and the sender's waiting ones are lost */
-                self->bus_off++;
-                if (count_id(self->lost_bus_off_per_id, entry.ident) < 0) return -1;
-                Py_ssize_t kept = 0;
-                for (i = 0; i < self->npending; i++) {
-                    Entry *e = &self->pending[i];
-                    if (e->sender == self->cur.sender) {
-                        if (count_id(self->lost_bus_off_per_id, e->ident) < 0) return -1;
-                        entry_clear(e);
-                    } else {
-                        self->pending[kept++] = *e;
-                    }
-                }
-                self->npending = kept;
-            } else {
-                self->retry = self->cur;
-                Py_XINCREF(self->retry.frame);
-                Py_XINCREF(self->retry.sender);
-                self->has_retry = 1;
+            if (nbits <= 0) {
+                PyErr_Format(PyExc_ValueError, "error_bits must return None or a positive number of bits, got %ld",
+                             nbits);
+                return -1;
             }
-            return 1;
+            end = now + (double)nbits / self->bitrate;
+            failing = 1;
+        } else {
+            Py_DECREF(failed);
         }
-        Py_DECREF(failed);
     }
-    if (self->counters != Py_None) {
-        PyObject *r = PyObject_CallMethod(self->counters, "succeeded", "O", self->cur.sender);
-        if (r == NULL) return -1;
+    tuple = Py_BuildValue("(ddOO)", now, end, win->frame != NULL ? win->frame : Py_None, win->sender);
+    if (tuple == NULL) return -1;
+    if (failing) {
+        off = call_bool(self, self->counters, "failed", win->sender, end);
+        if (off < 0) goto fail;
+    } else if (self->counters != Py_None) {
+        self->in_callback++;
+        PyObject *r = PyObject_CallMethod(self->counters, "succeeded", "O", win->sender);
+        self->in_callback--;
+        if (r == NULL) goto fail;
         Py_DECREF(r);
     }
-    double end = now + (double)bits / self->bitrate;
-    if (set_current(self, now, end) < 0) return -1;
+    /* the medium changes from here: nothing below leaves a frame in two places or in none */
+    Entry entry = *win;
+    self->pending[best] = self->pending[--self->npending];
+    self->cur = entry; /* the references move to the frame on the wire */
+    self->has_current = 1;
+    Py_SETREF(self->current, tuple);
+    self->cur_start = now;
+    self->cur_end = end;
+    int rc = 1;
+    if (failing) {
+        self->failing = 1;
+        self->error_frames++;
+        self->busy_time += end - now;
+        if (count_id(self->errors_per_id, entry.ident) < 0) rc = -1;
+        if (off) { /* bus-off: this frame and the sender's waiting ones are lost */
+            self->bus_off++;
+            if (rc == 1 && count_id(self->lost_bus_off_per_id, entry.ident) < 0) rc = -1;
+            /* every entry is either kept or released, whatever the counts do (a count that fails
+             * stops the counting, not the compaction: one entry in two places would be released
+             * twice) */
+            Py_ssize_t kept = 0;
+            for (i = 0; i < self->npending; i++) {
+                Entry *e = &self->pending[i];
+                if (e->sender == self->cur.sender) {
+                    if (rc == 1 && count_id(self->lost_bus_off_per_id, e->ident) < 0) rc = -1;
+                    entry_clear(e);
+                } else {
+                    self->pending[kept++] = *e;
+                }
+            }
+            self->npending = kept;
+        } else {
+            self->retry = self->cur;
+            Py_XINCREF(self->retry.frame);
+            Py_XINCREF(self->retry.sender);
+            self->has_retry = 1;
+        }
+        return rc;
+    }
     double wait = now - entry.ready;
     self->frames++;
     self->bits += (unsigned long long)bits;
     self->busy_time += end - now;
+    if (wait > self->max_wait) self->max_wait = wait;
     if (entry.flags & FLAG_EXTENDED) {
-        if (count_id(self->per_ext, entry.ident) < 0) return -1;
+        if (count_id(self->per_ext, entry.ident) < 0) rc = -1;
     } else {
         self->per_std[entry.ident]++;
     }
-    if (wait > self->max_wait) self->max_wait = wait;
-    return 1;
+    return rc;
+fail:
+    Py_DECREF(tuple);
+    return -1;
 }
 
 static PyObject *
@@ -527,17 +623,22 @@ Medium_try_start(MediumObject *self, PyObject *args, PyObject *kwds)
     double now;
     int back_to_back = 0;
     if (!PyArg_ParseTupleAndKeywords(args, kwds, "d|p", kwlist, &now, &back_to_back)) return NULL;
+    if (check_usable(self) < 0 || check_time("try_start", "now", now) < 0) return NULL;
     int r = start_next(self, now, back_to_back);
     if (r < 0) return NULL;
     return PyBool_FromLong(r);
 }
 
 /* End the frame on the wire if it has ended by `now`: 1 if a frame was carried (its entry moved to
- * *out, references owned by the caller), 0 if none ended or the attempt failed (it waits again). */
+ * *out, references owned by the caller), 0 if none ended or the attempt failed (it waits again), -1
+ * with MemoryError if the failed attempt's frame found no room back in the queue: then nothing
+ * changed (it is still on the wire, and a later call ends it). */
 static int
 end_current(MediumObject *self, double now, Entry *out)
 {
     if (!self->has_current || self->cur_end > now) return 0;
+    /* (frames submitted during the failed attempt may have filled the queue it left) */
+    if (self->failing && self->has_retry && reserve(self) < 0) return -1;
     self->has_current = 0;
     self->last_end = self->cur_end;
     Py_SETREF(self->current, Py_NewRef(Py_None));
@@ -546,19 +647,7 @@ end_current(MediumObject *self, double now, Entry *out)
         entry_clear(&self->cur);
         if (self->has_retry) {
             self->has_retry = 0;
-            Entry e = self->retry;
-            if (self->npending == self->cap) { /* (cannot happen: it left the queue) */
-                Py_ssize_t cap = self->cap ? 2 * self->cap : 64;
-                Entry *grown = PyMem_Realloc(self->pending, (size_t)cap * sizeof(Entry));
-                if (grown == NULL) {
-                    entry_clear(&e);
-                    PyErr_NoMemory();
-                    return -1;
-                }
-                self->pending = grown;
-                self->cap = cap;
-            }
-            self->pending[self->npending++] = e; /* same priority, order and arrival as before */
+            self->pending[self->npending++] = self->retry; /* same priority, order and arrival as before */
         }
         return 0;
     }
@@ -566,33 +655,39 @@ end_current(MediumObject *self, double now, Entry *out)
     return 1;
 }
 
+/* finish(now): what can fail (the frame made for a record, its timestamp, the result) is done
+ * before the frame leaves the wire, so an exception leaves it there for a later call. */
 static PyObject *
 Medium_finish(MediumObject *self, PyObject *arg)
 {
     double now = PyFloat_AsDouble(arg);
     if (now == -1.0 && PyErr_Occurred()) return NULL;
+    if (check_usable(self) < 0 || check_time("finish", "now", now) < 0) return NULL;
     Entry e;
     double end = self->cur_end;
-    int r = end_current(self, now, &e);
-    if (r < 0) return NULL;
-    if (r == 0) Py_RETURN_NONE;
-    PyObject *frame = entry_frame(self, &e);
-    if (frame == NULL) {
-        entry_clear(&e);
-        return NULL;
-    }
-    if (frame != Py_None) {
-        PyObject *stamp = PyFloat_FromDouble(end);
-        int rc = stamp == NULL ? -1 : PyObject_SetAttrString(frame, "timestamp", stamp);
-        Py_XDECREF(stamp);
-        if (rc < 0) {
-            Py_DECREF(frame);
-            entry_clear(&e);
-            return NULL;
+    PyObject *result = NULL;
+    if (self->has_current && !(self->cur_end > now) && !self->failing) {
+        PyObject *frame = entry_frame(self, &self->cur);
+        if (frame == NULL) return NULL;
+        if (frame != Py_None) {
+            PyObject *stamp = PyFloat_FromDouble(end);
+            int rc = stamp == NULL ? -1 : PyObject_SetAttrString(frame, "timestamp", stamp);
+            Py_XDECREF(stamp);
+            if (rc < 0) {
+                Py_DECREF(frame);
+                return NULL;
+            }
         }
+        result = PyTuple_Pack(2, frame, self->cur.sender);
+        Py_DECREF(frame);
+        if (result == NULL) return NULL;
     }
-    PyObject *result = PyTuple_Pack(2, frame, e.sender);
-    Py_DECREF(frame);
+    int r = end_current(self, now, &e);
+    if (r <= 0) {
+        Py_XDECREF(result); /* (r < 0: a failed attempt, so no result was made) */
+        if (r < 0) return NULL;
+        Py_RETURN_NONE;
+    }
     entry_clear(&e);
     return result;
 }
@@ -606,14 +701,16 @@ Medium_next_event(MediumObject *self, PyObject *Py_UNUSED(ignored))
 /* ---- the bus process: records in, records out ------------------------------------------------ */
 
 /* The whole records of p[0:len], up to `limit` frames (negative: no limit), into the queue (see
- * read_records); control records appended to *controls (made when first needed). The bytes used, or
- * -1 on error. */
-static Py_ssize_t
+ * read_records); control records appended to *controls (made when first needed). 0, or -1 on error;
+ * *used: the bytes read, on error up to the record that failed (it is not taken: the caller keeps
+ * it unread, with the rest). */
+static int
 read_into(MediumObject *self, const uint8_t *p, Py_ssize_t len, PyObject *sender, double now, double earliest,
-          double *last_arrival, Py_ssize_t limit, PyObject **controls, Py_ssize_t *taken)
+          double *last_arrival, Py_ssize_t limit, PyObject **controls, Py_ssize_t *taken, Py_ssize_t *used)
 {
     Py_ssize_t usable = len - len % RECORD_SIZE, off;
     for (off = 0; off < usable && (limit < 0 || *taken < limit); off += RECORD_SIZE) {
+        *used = off;
         const uint8_t *rec = p + off;
         uint8_t flags = rec[12];
         if (flags & FLAG_CONTROL) {
@@ -649,12 +746,13 @@ read_into(MediumObject *self, const uint8_t *p, Py_ssize_t len, PyObject *sender
         e.sender = sender;
         double arrival = (earliest <= sent && sent <= now) ? sent : now;
         if (*last_arrival > arrival) arrival = *last_arrival;
-        *last_arrival = arrival;
         int queued = push_entry(self, &e, arrival);
         if (queued < 0) return -1;
+        *last_arrival = arrival;
         *taken += queued; /* a frame a fault dropped, or lost to its sender's bus-off, takes no room */
     }
-    return off;
+    *used = off;
+    return 0;
 }
 
 /* read_records(data, sender, now, earliest, last_arrival, limit) -> (used, last_arrival, controls, taken)
@@ -672,10 +770,17 @@ Medium_read_records(MediumObject *self, PyObject *args)
     double now, earliest, last_arrival;
     Py_ssize_t limit = -1, taken = 0;
     if (!PyArg_ParseTuple(args, "y*Oddd|n", &buf, &sender, &now, &earliest, &last_arrival, &limit)) return NULL;
-    Py_ssize_t used = read_into(self, (const uint8_t *)buf.buf, buf.len, sender, now, earliest, &last_arrival, limit,
-                                &controls, &taken);
+    if (check_usable(self) < 0 || check_time("read_records", "now", now) < 0 ||
+        check_time("read_records", "earliest", earliest) < 0 ||
+        check_time("read_records", "last_arrival", last_arrival) < 0) {
+        PyBuffer_Release(&buf);
+        return NULL;
+    }
+    Py_ssize_t used = 0;
+    int rc = read_into(self, (const uint8_t *)buf.buf, buf.len, sender, now, earliest, &last_arrival, limit,
+                       &controls, &taken, &used);
     PyBuffer_Release(&buf);
-    if (used < 0) {
+    if (rc < 0) {
         Py_XDECREF(controls);
         return NULL;
     }
@@ -872,6 +977,8 @@ Medium_deliver(MediumObject *self, PyObject *args)
     int backlog = 0;
     if (!PyArg_ParseTuple(args, "ddO!O!n", &now, &wall_offset, &PyDict_Type, &cache, &PyList_Type, &clients, &limit))
         return NULL;
+    if (check_usable(self) < 0 || check_time("deliver", "now", now) < 0) return NULL;
+    if (!isfinite(wall_offset)) return PyErr_Format(PyExc_ValueError, "deliver: wall_offset must be finite");
     int r = deliver_one(self, now, wall_offset, cache, clients, limit, &sender, &end, record, &backlog, &drops);
     if (r <= 0) {
         Py_XDECREF(drops);
@@ -985,10 +1092,29 @@ take(MediumObject *self, Loop *L, PyObject *client, double now, int read)
     }
     double last_arrival;
     if (get_double_attr(client, str_last_arrival, &last_arrival) < 0) goto out;
-    Py_ssize_t taken = 0;
-    Py_ssize_t used = read_into(self, data, len, client, now, now - L->arrival_window, &last_arrival, room, &controls,
-                                &taken);
-    if (used < 0) goto out;
+    Py_ssize_t taken = 0, used = 0;
+    if (read_into(self, data, len, client, now, now - L->arrival_window, &last_arrival, room, &controls, &taken,
+                  &used) < 0) {
+        /* what was taken stays taken; the record that failed and the rest (what was received
+         * included) stay in the client's buffer, the control records read meanwhile in front of
+         * them (they act only once serve returns, so that is no reordering): nothing is lost or
+         * taken twice, and serve raises */
+        PyObject *type, *value, *tb;
+        PyErr_Fetch(&type, &value, &tb);
+        PyObject *rest = PyBytes_FromStringAndSize(NULL, (controls ? PyList_GET_SIZE(controls) : 0) * RECORD_SIZE +
+                                                             len - used);
+        if (rest != NULL) {
+            char *q = PyBytes_AS_STRING(rest);
+            for (Py_ssize_t i = 0; controls != NULL && i < PyList_GET_SIZE(controls); i++, q += RECORD_SIZE)
+                memcpy(q, PyBytes_AS_STRING(PyList_GET_ITEM(controls, i)), RECORD_SIZE);
+            memcpy(q, data + used, (size_t)(len - used));
+            if (PyObject_SetAttr(client, str_buffer, rest) == 0) set_double_attr(client, str_last_arrival, last_arrival);
+            Py_DECREF(rest);
+        }
+        PyErr_Clear(); /* (the first exception is the one to raise) */
+        PyErr_Restore(type, value, tb);
+        goto out;
+    }
     PyObject *rest = PyBytes_FromStringAndSize((const char *)data + used, len - used);
     if (rest == NULL || PyObject_SetAttr(client, str_buffer, rest) < 0) {
         Py_XDECREF(rest);
@@ -1157,6 +1283,21 @@ Medium_serve(MediumObject *self, PyObject *args)
                           &PyList_Type, &L.readers, &PyDict_Type, &L.cache, &L.limit, &L.tx_queue, &L.arrival_window,
                           &L.advance, &L.errors, &L.wall_offset, &slice))
         return NULL;
+    /* refused at the boundary: a NaN deadline or slice compares false with everything (the loop
+     * would never end on time), -inf returns at once, and a transmit queue beyond any real one would
+     * overflow the size of the read buffer */
+    if (check_usable(self) < 0) return NULL;
+    if (isnan(deadline) || deadline == -INFINITY)
+        return PyErr_Format(PyExc_ValueError, "serve: deadline must be a time or +inf, got %R",
+                            PyTuple_GET_ITEM(args, 1));
+    if (!(slice >= 0) || !isfinite(slice))
+        return PyErr_Format(PyExc_ValueError, "serve: slice must be a finite number of s >= 0, got %R",
+                            PyTuple_GET_ITEM(args, 12));
+    if (!isfinite(L.wall_offset) || isnan(L.arrival_window))
+        return PyErr_Format(PyExc_ValueError, "serve: wall_offset and arrival_window must be numbers");
+    if (L.tx_queue < 1 || L.tx_queue > 1 << 16)
+        return PyErr_Format(PyExc_ValueError, "serve: tx_queue must be 1 .. 65536, got %zd", L.tx_queue);
+    if (L.limit < 0) return PyErr_Format(PyExc_ValueError, "serve: limit must be >= 0, got %zd", L.limit);
     if ((L.events = PyList_New(0)) == NULL) return NULL;
     enum { MAXFDS = 2 * 130 };
     struct pollfd fds[MAXFDS];
@@ -1232,31 +1373,43 @@ fail:
 
 /* ---- statistics and state -------------------------------------------------------------------- */
 
+/* The statistics' counters as a dict of new objects: the per-identifier dicts are copies (a caller
+ * that changes them changes nothing here). */
 static PyObject *
 Medium_counts(MediumObject *self, PyObject *Py_UNUSED(ignored))
 {
-    PyObject *per_id = PyDict_Copy(self->per_ext);
+    if (check_init(self) < 0) return NULL;
+    PyObject *per_id = PyDict_Copy(self->per_ext), *key = NULL, *value = NULL;
     if (per_id == NULL) return NULL;
     for (uint32_t ident = 0; ident < 2048; ident++) {
         if (!self->per_std[ident]) continue;
-        PyObject *key = PyLong_FromUnsignedLong(ident);
-        PyObject *old = key == NULL ? NULL : PyDict_GetItemWithError(per_id, key);
-        unsigned long long n = self->per_std[ident] + (old != NULL ? PyLong_AsUnsignedLongLong(old) : 0);
-        PyObject *value = PyLong_FromUnsignedLongLong(n);
-        if (key == NULL || value == NULL || PyErr_Occurred() || PyDict_SetItem(per_id, key, value) < 0) {
-            Py_XDECREF(key);
-            Py_XDECREF(value);
-            Py_DECREF(per_id);
-            return NULL;
-        }
-        Py_DECREF(key);
-        Py_DECREF(value);
+        if ((key = PyLong_FromUnsignedLong(ident)) == NULL) goto fail;
+        PyObject *old = PyDict_GetItemWithError(per_id, key); /* (an extended frame of the same number) */
+        if (old == NULL && PyErr_Occurred()) goto fail;
+        unsigned long long n = old != NULL ? PyLong_AsUnsignedLongLong(old) : 0;
+        if (n == (unsigned long long)-1 && PyErr_Occurred()) goto fail;
+        if ((value = PyLong_FromUnsignedLongLong(self->per_std[ident] + n)) == NULL) goto fail;
+        if (PyDict_SetItem(per_id, key, value) < 0) goto fail;
+        Py_CLEAR(key);
+        Py_CLEAR(value);
     }
-    return Py_BuildValue("{sKsKsdsdsKsKsKsNsOsOsO}", "frames", self->frames, "bits", self->bits, "busy_time",
+    PyObject *errors = PyDict_Copy(self->errors_per_id);
+    PyObject *dropped = errors == NULL ? NULL : PyDict_Copy(self->dropped_per_id);
+    PyObject *lost = dropped == NULL ? NULL : PyDict_Copy(self->lost_bus_off_per_id);
+    if (lost == NULL) {
+        Py_XDECREF(errors);
+        Py_XDECREF(dropped);
+        goto fail;
+    }
+    return Py_BuildValue("{sKsKsdsdsKsKsKsNsNsNsN}", "frames", self->frames, "bits", self->bits, "busy_time",
                          self->busy_time, "max_wait", self->max_wait, "error_frames", self->error_frames, "bus_off",
-                         self->bus_off, "rejected", self->rejected, "per_id", per_id, "errors_per_id",
-                         self->errors_per_id, "dropped_per_id", self->dropped_per_id, "lost_bus_off_per_id",
-                         self->lost_bus_off_per_id);
+                         self->bus_off, "rejected", self->rejected, "per_id", per_id, "errors_per_id", errors,
+                         "dropped_per_id", dropped, "lost_bus_off_per_id", lost);
+fail:
+    Py_XDECREF(key);
+    Py_XDECREF(value);
+    Py_DECREF(per_id);
+    return NULL;
 }
 
 /* queued_of(sender): how many of `sender`'s frames wait for the bus or are on the wire. */

@@ -149,10 +149,15 @@ class FaultInjector:
 
 
 class ErrorCounters:
-    """Each sending node's transmit error counter, and which nodes are bus-off until when."""
+    """Each sending node's transmit error counter, and which nodes are bus-off until when.
+
+    Only what differs from a fresh node is kept: a counter that is back at 0 has no entry (nor has a
+    node that just went bus-off: it starts again at 0), and a node that has recovered has no
+    bus-off time, so a bus whose clients come and go keeps no entry per client that ever failed a
+    frame. `forget` drops a node that has left."""
 
     def __init__(self, bitrate: float) -> None:
-        self.tec: dict[object, int] = {}
+        self.tec: dict[object, int] = {}  # the nodes whose counter is above 0
         self.off_until: dict[object, float] = {}
         self.recovery = BUS_OFF_RECOVERY_BITS / bitrate
 
@@ -161,7 +166,7 @@ class ErrorCounters:
         it bus-off."""
         tec = self.tec.get(sender, 0) + TEC_ERROR
         if tec > BUS_OFF_ABOVE:
-            self.tec[sender] = 0
+            self.tec.pop(sender, None)  # back at 0 when it recovers
             self.off_until[sender] = end + self.recovery
             return True
         self.tec[sender] = tec
@@ -169,8 +174,10 @@ class ErrorCounters:
 
     def succeeded(self, sender: object) -> None:
         tec = self.tec.get(sender, 0)
-        if tec:
+        if tec > TEC_SUCCESS:
             self.tec[sender] = tec - TEC_SUCCESS
+        elif tec:
+            del self.tec[sender]
 
     def off(self, sender: object, now: float) -> bool:
         """Whether `sender` is bus-off at `now` (it recovers once the time has passed)."""
@@ -181,6 +188,12 @@ class ErrorCounters:
             del self.off_until[sender]
             return False
         return True
+
+    def forget(self, sender: object) -> None:
+        """`sender` has left the bus for good (nothing of it waits or is on the wire): its counter
+        and bus-off time go (were it to come back, it would start as a fresh node)."""
+        self.tec.pop(sender, None)
+        self.off_until.pop(sender, None)
 
 
 def bus_faults(specs: list[str], seed: int, channel: str, task_zero: float | None = 0.0) -> FaultInjector | None:

@@ -83,6 +83,20 @@ class Medium(_cmedium.Medium):
     def __init__(self, name: str, bitrate: float, faults: FaultInjector | None = None) -> None:
         counters = ErrorCounters(bitrate) if faults is not None and bitrate > 0 else None
         super().__init__(name, float(bitrate), faults, counters, _record_frame)
+        self._counters = counters
+        self._leaving: set[object] = set()  # senders gone whose frames the bus still carries
+
+    def forget(self, sender: object) -> None:
+        """`sender` has left the bus (the bus process drops a client whose socket ended): its error
+        counter goes once nothing of it waits for the bus or is on the wire (what it sent before it
+        went is still carried, and counted as before); so does that of any sender that left before
+        it and whose last frame has gone since."""
+        if self._counters is None:
+            return
+        self._leaving.add(sender)
+        for gone in [s for s in self._leaving if not self.queued_of(s)]:
+            self._counters.forget(gone)
+            self._leaving.discard(gone)
 
     @property
     def _pending(self) -> list[tuple[int, int, float, can.Message, object]]:

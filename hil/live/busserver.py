@@ -311,6 +311,7 @@ class BusServer:
 
     def _drop(self, client: Client) -> None:
         self.dropped_by_gone_clients += client.dropped
+        self.medium.forget(client)  # its error counter, once its last frame is carried
         self._by_sock.pop(client.sock, None)
         client.sock.close()
         if client in self.clients:
