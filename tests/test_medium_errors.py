@@ -139,6 +139,13 @@ def test_the_medium_refuses_to_be_driven_from_inside_its_callbacks():
         _cmedium.Medium.__new__(_cmedium.Medium).submit(0.0, frame(0x100))
 
 
+def test_fault_rules_come_with_error_counters():
+    with pytest.raises(ValueError, match="both or neither"):
+        _cmedium.Medium("arm", BITRATE, Injector(), None)
+    with pytest.raises(ValueError, match="both or neither"):
+        _cmedium.Medium("arm", BITRATE, None, ErrorCounters(BITRATE))
+
+
 def test_error_bits_must_be_a_positive_number_of_bits():
     faults = Injector(bits=0)
     medium = medium_with(faults, Counters(BITRATE))
@@ -265,6 +272,29 @@ SWEEP = textwrap.dedent("""
             assert (sys.getrefcount(A), sys.getrefcount(B)) == base, (name, k)
         assert raised >= 1, (name, raised)
         print(name, raised)
+
+    from hil.core import _cmedium
+    from hil.core.faults import ErrorCounters
+    raised = 0
+    for k in range(40):  # __init__: a medium half made is not used (a count into a NULL dict crashed)
+        m = Medium.__new__(Medium)
+        _testcapi.set_nomemory(k, 0)
+        try:
+            _cmedium.Medium.__init__(m, "arm", 1e6, FailA(), ErrorCounters(1e6))
+        except MemoryError:
+            raised += 1
+        finally:
+            _testcapi.remove_mem_hooks()
+        try:
+            m.submit(0.0, msg(0x300), A)
+            m.try_start(0.0)
+            assert m.stats.error_frames == 1, k
+        except RuntimeError as e:
+            assert "__init__" in str(e), k
+        del m
+        gc.collect()
+        assert (sys.getrefcount(A), sys.getrefcount(B)) == base, ("init", k)
+    assert raised >= 4, raised
     print("ok")
 """)
 

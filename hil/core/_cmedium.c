@@ -290,6 +290,10 @@ Medium_init(MediumObject *self, PyObject *args, PyObject *kwds)
         PyErr_SetString(PyExc_ValueError, "bitrate must be positive");
         return -1;
     }
+    if ((faults == Py_None) != (counters == Py_None)) { /* (the fault rules count what they do) */
+        PyErr_SetString(PyExc_ValueError, "faults and counters: both or neither");
+        return -1;
+    }
     if (self->in_callback) { /* (start_next holds an entry of the queue this would free) */
         PyErr_SetString(PyExc_RuntimeError, "the medium cannot be reset from inside its own callbacks");
         return -1;
@@ -316,7 +320,14 @@ Medium_init(MediumObject *self, PyObject *args, PyObject *kwds)
     self->errors_per_id = PyDict_New();
     self->dropped_per_id = PyDict_New();
     self->lost_bus_off_per_id = PyDict_New();
-    if (!self->per_ext || !self->errors_per_id || !self->dropped_per_id || !self->lost_bus_off_per_id) return -1;
+    if (!self->per_ext || !self->errors_per_id || !self->dropped_per_id || !self->lost_bus_off_per_id) {
+        /* none, or a count would be made into a NULL dict later: the medium is not initialised */
+        Py_CLEAR(self->per_ext);
+        Py_CLEAR(self->errors_per_id);
+        Py_CLEAR(self->dropped_per_id);
+        Py_CLEAR(self->lost_bus_off_per_id);
+        return -1;
+    }
     return 0;
 }
 
