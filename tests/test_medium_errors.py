@@ -253,12 +253,13 @@ SWEEP = textwrap.dedent("""
     A, B = Sender("a"), Sender("b")
     base = sys.getrefcount(A), sys.getrefcount(B)
     for name, scenario in (("bus_off", bus_off), ("full_queue", full_queue)):
-        raised = 0
-        for k in range(400):
+        raised = done = 0
+        for k in range(1000):
             m, call, want = scenario()
             _testcapi.set_nomemory(k, 0)
             try:
                 call()
+                done += 1
             except MemoryError:
                 raised += 1
             finally:
@@ -270,6 +271,8 @@ SWEEP = textwrap.dedent("""
             del m, call, got
             gc.collect()
             assert (sys.getrefcount(A), sys.getrefcount(B)) == base, (name, k)
+            if done >= 3:  # the call makes fewer allocations than k: so it does for every k after
+                break
         assert raised >= 1, (name, raised)
         print(name, raised)
 
@@ -501,6 +504,14 @@ def test_the_medium_forgets_a_sender_once_its_last_frame_is_carried():
     assert medium._counters.tec == {} and medium._leaving == set()
 
 
+def serve_until(server, done, timeout=10.0):
+    import time
+
+    until = time.monotonic() + timeout
+    while not done() and time.monotonic() < until:
+        server.serve(0.02)
+
+
 def test_a_bus_forgets_a_client_that_went_bus_off_and_left(tmp_path):
     """A live bus: a client whose frames all fail goes bus-off and leaves; its socket ends and the
     bus drops it: its error counter and bus-off time go with it."""
@@ -513,10 +524,10 @@ def test_a_bus_forgets_a_client_that_went_bus_off_and_left(tmp_path):
         client = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         client.connect(str(path))
         client.sendall(RECORD.pack(0.0, 0x100, 0, 1, b"a".ljust(8, b"\0")))
-        server.serve(0.5)
+        serve_until(server, lambda: server.medium.stats.bus_off)
         assert server.medium.stats.bus_off == 1 and len(server.medium._counters.off_until) == 1
         client.close()
-        server.serve(0.5)
+        serve_until(server, lambda: not server.readers)
         assert server.readers == [] and server.clients == []
         assert server.medium._counters.tec == {} and server.medium._counters.off_until == {}
     finally:
@@ -530,3 +541,65 @@ def test_frame_bits_refuses_an_identifier_beyond_its_format_not_wrapped(ident):
     with pytest.raises(ValueError, match="out of range"):
         _cmedium.frame_bits(ident, False, False, 0, b"")
     assert _cmedium.frame_bits(5, False, False, 0, b"") == frame_bits(frame(5, b""))
+
+
+def fake_client(sock, **attrs):
+    client = type("Client", (), {})()
+    client.fd, client.buffer, client.outbox, client.dropped = sock.fileno(), b"", bytearray(), 0
+    client.filters, client.echo, client.last_arrival, client.held = [], False, -math.inf, False
+    client.__dict__.update(attrs)
+    return client
+
+
+@pytest.mark.parametrize("fd", [2**40, -1])
+def test_serve_refuses_a_client_fd_that_is_no_file_descriptor(listener, fd):
+    """(It was read as a double and cast to int: 2**40 was undefined, -1 silently never polled.)"""
+    a, b = socket.socketpair()
+    try:
+        with pytest.raises(ValueError, match=f"client.fd must be a file descriptor, got {fd}"):
+            serve(Medium("arm", BITRATE), listener, clients=[fake_client(a, fd=fd)])
+    finally:
+        a.close()
+        b.close()
+
+
+def test_serve_says_what_is_wrong_with_a_client_outbox_that_is_no_bytearray(listener):
+    """A client's outbox replaced by bytes while serve waits for room in its socket (here by the
+    timing error's histogram, called as the frame on the wire is delivered): TypeError (flush
+    returned an error with no exception set: SystemError)."""
+    import time
+
+    a, b = socket.socketpair()
+    try:
+        client = fake_client(a)
+        client.outbox = bytearray(RECORD.size)  # a backlog: serve waits for room in its socket
+
+        class Swapping(Errors):
+            def add(self, x):
+                client.outbox = bytes(RECORD.size)
+
+        medium = Medium("arm", 1e6)
+        medium.submit(0.0, frame(0x100), "other")
+        medium.try_start(time.monotonic() - 1.0)  # on the wire, ended a second ago
+        with pytest.raises(TypeError, match="outbox must be a bytearray"):
+            medium.serve(Server(), math.inf, listener.fileno(), [client], [client], {}, 1 << 16, 64, 1e-3, Advance(),
+                         Swapping(), 0.0, 0.05)
+    finally:
+        a.close()
+        b.close()
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf])
+def test_serve_refuses_a_wake_advance_that_is_not_finite(listener, value):
+    advance = Advance()
+    advance.value = value
+    medium = Medium("arm", BITRATE)
+    with pytest.raises(ValueError, match=f"wake_advance.value must be finite, got {value}"):
+        medium.serve(Server(), math.inf, listener.fileno(), [], [], {}, 1 << 16, 64, 1e-3, advance, Errors(), 0.0,
+                     0.05)
+
+
+def test_serve_refuses_a_listener_that_is_no_file_descriptor(listener):
+    with pytest.raises(ValueError, match="listener must be a file descriptor"):
+        Medium("arm", BITRATE).serve(Server(), math.inf, 2**40, [], [], {}, 1 << 16, 64, 1e-3, Advance(), Errors(),
+                                     0.0, 0.05)

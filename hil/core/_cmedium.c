@@ -853,8 +853,9 @@ send_record(PyObject *client, const char *record, Py_ssize_t limit)
     PyObject *fdobj = PyObject_GetAttr(client, str_fd);
     long fd = fdobj == NULL ? -1 : PyLong_AsLong(fdobj);
     Py_XDECREF(fdobj);
-    if (fd < 0) {
+    if (fd < 0 || fd > INT_MAX) {
         Py_DECREF(outbox);
+        if (fd > INT_MAX) PyErr_Format(PyExc_ValueError, "client.fd must be a file descriptor, got %ld", fd);
         return PyErr_Occurred() ? -2 : -1;
     }
     ssize_t sent;
@@ -1031,6 +1032,24 @@ get_bool_attr(PyObject *obj, PyObject *name)
     return truth;
 }
 
+/* A client's socket, `fd`: 0, or -1 with ValueError if it is no file descriptor (it was read as a
+ * double and cast: a value beyond an int was undefined, and a negative one was silently not polled). */
+static int
+get_fd_attr(PyObject *client, int *out)
+{
+    PyObject *v = PyObject_GetAttr(client, str_fd);
+    if (v == NULL) return -1;
+    long fd = PyLong_AsLong(v);
+    Py_DECREF(v);
+    if (fd == -1 && PyErr_Occurred()) return -1;
+    if (fd < 0 || fd > INT_MAX) {
+        PyErr_Format(PyExc_ValueError, "client.fd must be a file descriptor, got %ld", fd);
+        return -1;
+    }
+    *out = (int)fd;
+    return 0;
+}
+
 static int
 set_double_attr(PyObject *obj, PyObject *name, double value)
 {
@@ -1089,11 +1108,11 @@ take(MediumObject *self, Loop *L, PyObject *client, double now, int read)
     int rc = -1;
     PyObject *controls = NULL;
     if (read) {
-        double fd;
-        if (get_double_attr(client, str_fd, &fd) < 0) goto out;
+        int fd;
+        if (get_fd_attr(client, &fd) < 0) goto out;
         ssize_t got;
         do {
-            got = recv((int)fd, data + have, (size_t)want, MSG_DONTWAIT);
+            got = recv(fd, data + have, (size_t)want, MSG_DONTWAIT);
         } while (got < 0 && errno == EINTR);
         if (got == 0 || (got < 0 && errno != EAGAIN && errno != EWOULDBLOCK)) { /* gone: the caller drops it */
             rc = event(L->events, "gone", client, NULL);
@@ -1224,12 +1243,11 @@ add_readers(Loop *L, long listener, struct pollfd *fds, PyObject **owners)
     owners[n++] = NULL;
     for (Py_ssize_t i = 0; i < PyList_GET_SIZE(L->readers) && n < 130; i++) {
         PyObject *c = PyList_GET_ITEM(L->readers, i);
-        int held = get_bool_attr(c, str_held);
-        double fd;
+        int held = get_bool_attr(c, str_held), fd;
         if (held < 0) return -1;
         if (held) continue;
-        if (get_double_attr(c, str_fd, &fd) < 0) return -1;
-        fds[n].fd = (int)fd;
+        if (get_fd_attr(c, &fd) < 0) return -1;
+        fds[n].fd = fd;
         fds[n].events = POLLIN;
         owners[n++] = c;
     }
@@ -1248,9 +1266,9 @@ add_writers(Loop *L, struct pollfd *fds, PyObject **owners, int n)
         Py_ssize_t size = PyByteArray_Check(outbox) ? PyByteArray_GET_SIZE(outbox) : 0;
         Py_DECREF(outbox);
         if (!size) continue;
-        double fd;
-        if (get_double_attr(c, str_fd, &fd) < 0) return -1;
-        fds[n].fd = (int)fd;
+        int fd;
+        if (get_fd_attr(c, &fd) < 0) return -1;
+        fds[n].fd = fd;
         fds[n].events = POLLOUT;
         owners[n++] = c;
     }
@@ -1263,13 +1281,16 @@ flush(Loop *L, PyObject *client)
 {
     PyObject *outbox = PyObject_GetAttr(client, str_outbox);
     if (outbox == NULL) return -1;
-    int rc = -1;
-    double fd;
-    if (!PyByteArray_Check(outbox) || get_double_attr(client, str_fd, &fd) < 0) goto out;
+    int rc = -1, fd;
+    if (!PyByteArray_Check(outbox)) { /* (it returned -1 with no exception set: SystemError) */
+        PyErr_SetString(PyExc_TypeError, "client.outbox must be a bytearray");
+        goto out;
+    }
+    if (get_fd_attr(client, &fd) < 0) goto out;
     Py_ssize_t size = PyByteArray_GET_SIZE(outbox);
     ssize_t sent;
     do {
-        sent = send((int)fd, PyByteArray_AS_STRING(outbox), (size_t)size, MSG_DONTWAIT | MSG_NOSIGNAL);
+        sent = send(fd, PyByteArray_AS_STRING(outbox), (size_t)size, MSG_DONTWAIT | MSG_NOSIGNAL);
     } while (sent < 0 && errno == EINTR);
     if (sent < 0) {
         rc = errno == EAGAIN || errno == EWOULDBLOCK ? 0 : event(L->events, "deaf", client, NULL);
@@ -1309,6 +1330,8 @@ Medium_serve(MediumObject *self, PyObject *args)
     if (L.tx_queue < 1 || L.tx_queue > 1 << 16)
         return PyErr_Format(PyExc_ValueError, "serve: tx_queue must be 1 .. 65536, got %zd", L.tx_queue);
     if (L.limit < 0) return PyErr_Format(PyExc_ValueError, "serve: limit must be >= 0, got %zd", L.limit);
+    if (listener < 0 || listener > INT_MAX)
+        return PyErr_Format(PyExc_ValueError, "serve: listener must be a file descriptor, got %ld", listener);
     if ((L.events = PyList_New(0)) == NULL) return NULL;
     enum { MAXFDS = 2 * 130 };
     struct pollfd fds[MAXFDS];
@@ -1320,6 +1343,14 @@ Medium_serve(MediumObject *self, PyObject *args)
         if (now >= deadline || PyList_GET_SIZE(L.events)) break;
         double end = self->has_current ? self->cur_end : INFINITY, advance;
         if (get_double_attr(L.advance, str_value, &advance) < 0) goto fail;
+        if (!isfinite(advance)) { /* (NaN: never woken for a frame's end; inf: a spin to it) */
+            PyObject *v = PyFloat_FromDouble(advance);
+            if (v != NULL) {
+                PyErr_Format(PyExc_ValueError, "serve: wake_advance.value must be finite, got %R", v);
+                Py_DECREF(v);
+            }
+            goto fail;
+        }
         double wake_at = end - advance;
         double timeout = (wake_at < deadline ? wake_at : deadline) - now;
         int on_wire = self->has_current, n = 0, n_read = 0, ready = 0;
