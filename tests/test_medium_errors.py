@@ -603,3 +603,25 @@ def test_serve_refuses_a_listener_that_is_no_file_descriptor(listener):
     with pytest.raises(ValueError, match="listener must be a file descriptor"):
         Medium("arm", BITRATE).serve(Server(), math.inf, 2**40, [], [], {}, 1 << 16, 64, 1e-3, Advance(), Errors(),
                                      0.0, 0.05)
+
+
+def test_a_frame_whose_recipients_cannot_be_worked_out_stays_on_the_wire():
+    """deliver reads the clients' filters before the frame leaves the wire: a client whose filters
+    are not a list gets TypeError, and once they are, a later deliver carries the frame."""
+    a, b = socket.socketpair()
+    try:
+        client = fake_client(a, filters="not a list")
+        medium = Medium("arm", 1e6)
+        medium.submit(0.0, frame(0x100), "other")
+        medium.try_start(0.0)
+        end = medium.next_event()
+        with pytest.raises(TypeError, match="filters"):
+            medium.deliver(end, 0.0, {}, [client], 1 << 16)
+        assert medium.current is not None and medium.next_event() == end
+        client.filters = []
+        sender, stamp, record, backlog, drops = medium.deliver(end, 0.0, {}, [client], 1 << 16)
+        assert (sender, stamp, backlog, drops) == ("other", end, False, None)
+        assert b.recv(64) == record and medium.idle
+    finally:
+        a.close()
+        b.close()

@@ -906,19 +906,15 @@ deliver_one(MediumObject *self, double now, double wall_offset, PyObject *cache,
             PyObject **sender, double *end_out, char *record, int *backlog, PyObject **drops)
 {
     Entry e;
+    memset(&e, 0, sizeof e); /* (released at `done`: nothing until the frame has left the wire) */
     double end = self->cur_end;
-    int r = end_current(self, now, &e);
-    if (r <= 0) return r;
-    double stamp = end + wall_offset;
-    memset(record, 0, RECORD_SIZE);
-    memcpy(record, &stamp, 8);
-    memcpy(record + 8, &e.ident, 4);
-    record[12] = (char)e.flags;
-    record[13] = (char)e.dlc;
-    memcpy(record + 14, e.data, e.raw_len);
-    int extended = e.flags & FLAG_EXTENDED, rc, result = -1;
+    if (!self->has_current || self->cur_end > now) return 0;
+    if (self->failing) return end_current(self, now, &e); /* a failed attempt: 0 (it waits again) or -1 */
+    /* who gets it is worked out while it is still on the wire: if reading a client's filters fails,
+     * the frame stays there for a later call */
+    int extended = self->cur.flags & FLAG_EXTENDED, rc, result = -1;
     PyObject *key = NULL, *recipients = NULL;
-    key = PyLong_FromUnsignedLongLong((unsigned long long)e.ident * 2 + (extended ? 1 : 0));
+    key = PyLong_FromUnsignedLongLong((unsigned long long)self->cur.ident * 2 + (extended ? 1 : 0));
     if (key == NULL) goto done;
     recipients = PyDict_GetItemWithError(cache, key);
     if (recipients != NULL) {
@@ -929,7 +925,7 @@ deliver_one(MediumObject *self, double now, double wall_offset, PyObject *cache,
             PyObject *c = PyList_GET_ITEM(clients, i);
             PyObject *filters = PyObject_GetAttr(c, str_filters);
             if (filters == NULL) goto done;
-            int ok = passes(filters, e.ident, extended);
+            int ok = passes(filters, self->cur.ident, extended);
             Py_DECREF(filters);
             if (ok < 0) {
                 if (!PyErr_Occurred()) PyErr_SetString(PyExc_TypeError, "client.filters: a list of 4-tuples");
@@ -941,6 +937,17 @@ deliver_one(MediumObject *self, double now, double wall_offset, PyObject *cache,
         if (PyDict_GET_SIZE(cache) >= 4096) PyDict_Clear(cache);
         if (PyDict_SetItem(cache, key, recipients) < 0) goto done;
     }
+    if (end_current(self, now, &e) != 1) { /* (cannot happen: it has ended and did not fail) */
+        PyErr_SetString(PyExc_SystemError, "deliver: the frame on the wire did not end");
+        goto done;
+    }
+    double stamp = end + wall_offset;
+    memset(record, 0, RECORD_SIZE);
+    memcpy(record, &stamp, 8);
+    memcpy(record + 8, &e.ident, 4);
+    record[12] = (char)e.flags;
+    record[13] = (char)e.dlc;
+    memcpy(record + 14, e.data, e.raw_len);
     for (Py_ssize_t i = 0; i < PyList_GET_SIZE(recipients); i++) {
         PyObject *c = PyList_GET_ITEM(recipients, i);
         if (c == e.sender) continue;
