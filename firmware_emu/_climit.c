@@ -71,6 +71,10 @@ static PyObject *limit_crossing(PyObject *module, PyObject *const *args, Py_ssiz
             return NULL;
     }
     double t0 = x[0], q0 = x[1], v0 = x[2], target = x[3], accel = x[4], now = x[5], lower = x[6], upper = x[7];
+    if (accel == 0.0) { /* the reference's Segment.t_reach divides by it */
+        PyErr_SetString(PyExc_ZeroDivisionError, "float division by zero");
+        return NULL;
+    }
     double t_ramp = t0 + fabs(target - v0) / accel;  /* Segment.t_reach */
     double a = target > v0 ? accel : -accel;
     double p_t0[2], p_q0[2], p_v0[2], p_c2[2], p_len[2];

@@ -66,8 +66,11 @@ static int Law_init(Law *self, PyObject *args, PyObject *kwds)
     if (!PyArg_ParseTupleAndKeywords(args, kwds, "OOddddipd(ii)(ddd)O", kwlist, &start, &axes, &self->line_length,
                                      &self->line_time, &self->osc_amplitude, &self->osc_omega, &self->osc_axis,
                                      &self->is_force, &self->force_target, &lo, &hi, &self->a, &self->kp, &self->ki,
-                                     &maxv))
+                                     &maxv)) {
+        self->n = 0;
         return -1;
+    }
+    self->n = 0; /* not usable until every field is read and checked (set last): a failed __init__ leaves it so */
     Py_ssize_t n = PySequence_Length(start);
     if (n < 0)
         return -1;
@@ -75,7 +78,6 @@ static int Law_init(Law *self, PyObject *args, PyObject *kwds)
         PyErr_Format(PyExc_ValueError, "start: 1 to %d coordinates, not %zd", MAX_LU, n);
         return -1;
     }
-    self->n = (int)n;
     if (read_doubles(start, self->start, n, "start") < 0 || read_doubles(maxv, self->max_velocity, n, "max_velocity") < 0)
         return -1;
     PyObject *fast = PySequence_Fast(axes, "line_axes");
@@ -109,8 +111,13 @@ static int Law_init(Law *self, PyObject *args, PyObject *kwds)
     }
     self->angles_lo = lo;
     self->angles_hi = hi;
+    self->n = (int)n;
     return 0;
 }
+
+/* Python's min(a, b) and max(a, b) of two floats: the first unless the second is strictly smaller/larger */
+static inline double py_min(double a, double b) { return b < a ? b : a; }
+static inline double py_max(double a, double b) { return b > a ? b : a; }
 
 /* Python's float % (Objects/floatobject.c, float_rem) */
 static double py_mod(double vx, double wx)
@@ -143,7 +150,7 @@ static int get_buffer(PyObject *o, Py_buffer *b, Py_ssize_t count, int writable,
  * Eigen's triangular_solve_matrix does them for a one-column right-hand side: panels of SOLVE_PANEL
  * columns, inside a panel x_r -= x_i l_ri one by one, below it x_r -= (the panel's sum, in column
  * order); the upper solve multiplies by 1 / u_ii. Checked to the bit against eigenpy for n = 1..16
- * (tests/test_compiled_law.py). */
+ * (tests/test_compiled_kernels.py). */
 #define SOLVE_PANEL 4
 
 static void lu_solve(int n, const double *J, const double *b, double *x)
@@ -179,7 +186,7 @@ static void lu_solve(int n, const double *J, const double *b, double *x)
             for (int r = k + 1; r < n; r++)
                 lu[c * n + r] -= lu[k * n + r] * lu[c * n + k];
     }
-    memcpy(x, b, sizeof(double) * n);
+    memmove(x, b, sizeof(double) * n);
     for (int k = 0; k < n; k++)
         if (perm[k] != k) {
             double t = x[k];
@@ -254,6 +261,10 @@ static PyObject *Law_command(Law *self, PyObject *args)
     if (!PyArg_ParseTuple(args, "dOOddO", &t, &po, &jo, &force, &integral, &uo))
         return NULL;
     int n = self->n;
+    if (n == 0) {
+        PyErr_SetString(PyExc_RuntimeError, "Law is not initialised");
+        return NULL;
+    }
     Py_buffer pb, jb, ub;
     if (get_buffer(po, &pb, n, 0, "p") < 0)
         return NULL;
@@ -273,7 +284,7 @@ static PyObject *Law_command(Law *self, PyObject *args)
     double pd[MAX_N], dpd[MAX_N];
     memcpy(pd, self->start, sizeof(double) * n);
     memset(dpd, 0, sizeof(double) * n);
-    double tau = fmin(fmax(t, 0.0), self->line_time);  /* min(max(t, 0.0), T) */
+    double tau = py_min(py_max(t, 0.0), self->line_time);  /* min(max(t, 0.0), T), NaN kept as Python does */
     double w = M_PI / self->line_time;
     double shift = 0.5 * self->line_length * (1.0 - cos(w * tau));
     int moving = 0.0 < t && t < self->line_time;
@@ -313,6 +324,13 @@ static PyObject *Law_command(Law *self, PyObject *args)
     double ratio = -INFINITY;
     int nan = 0;
     for (int k = 0; k < n; k++) {
+        if (self->max_velocity[k] == 0.0) { /* the reference's abs(u) / 0.0 */
+            PyBuffer_Release(&pb);
+            PyBuffer_Release(&jb);
+            PyBuffer_Release(&ub);
+            PyErr_SetString(PyExc_ZeroDivisionError, "float division by zero");
+            return NULL;
+        }
         double v = fabs(x[k]) / self->max_velocity[k];
         if (v != v)
             nan = 1;

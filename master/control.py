@@ -66,8 +66,10 @@ class ControlLaw:
         if not (self.square and arm.n <= 16 and len(self._max_velocity) == arm.n and len(task.start) == arm.m
                 and len(set(task.line_axes)) == len(task.line_axes)):
             return None
+        axes_inside = all(0 <= k < arm.m for k in task.line_axes) and (
+            not task.osc_amplitude or 0 <= task.osc_axis < arm.m) and (not task.is_force or arm.m >= 3)
         angles = range(arm.m)[arm.angles]
-        if angles.step != 1:
+        if angles.step != 1 or not axes_inside:  # (the reference raises IndexError at its first call)
             return None
         return Law(task._start, list(task.line_axes), task.line_length, task.line_time, task.osc_amplitude,
                    task.osc_omega, task.osc_axis, task.is_force, task.force_target,

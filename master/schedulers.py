@@ -138,7 +138,7 @@ class OptimizedOrdering(Scheduler):
     def choose(self, u: np.ndarray, jac: np.ndarray, u_old: np.ndarray) -> int:
         """argmax of `scores`, compiled (master/_claw.c, the same operations) for float64 arrays."""
         if _plain(u) and _plain(jac) and _plain(u_old) and jac.ndim == 2 and jac.shape[1] == len(u) == len(u_old) \
-                and (self._weights is None or len(self._weights) == len(jac)):
+                and len(jac) > 0 and (self._weights is None or len(self._weights) == len(jac)):
             return choose(u, jac, u_old, self._weights)
         return int(np.argmax(self.scores(u, jac, u_old)))
 

@@ -6,6 +6,7 @@ machines (numpy's OpenBLAS on AVX-512) it rounds as fused multiply-adds, and the
 path must agree to the bit (that is what keeps `hil paper`'s files unchanged). On a machine whose
 BLAS rounds otherwise the tests ask for 1e-12 instead, and say so."""
 
+import math
 from fractions import Fraction
 
 import eigenpy
@@ -203,3 +204,91 @@ def test_the_compiled_choice_is_e_s_argmax_of_its_scores(m, n, weighted):
         assert scheme.choose(u, jac, u_old) == int(np.argmax(scheme.scores(u, jac, u_old)))
     u = rng.normal(size=n)
     assert scheme.choose(u, np.asfortranarray(rng.normal(size=(m, n))), u) == 0  # not C-ordered: numpy's path
+
+
+# -- what a review of the C found: each is now as the reference, or refused ---------------------
+
+def _law_args(**changes):
+    args = dict(start=[0.0] * 3, line_axes=[0], line_length=0.1, line_time=2.0, osc_amplitude=0.0, osc_omega=1.0,
+                osc_axis=0, is_force=False, force_target=0.0, angles=(0, 0), gains=(5.0, 0.002, 0.01),
+                max_velocity=[1.0] * 3)
+    return {**args, **changes}
+
+
+def test_a_failed_reinit_or_no_init_leaves_the_compiled_objects_unusable():
+    from hil.arm._cchain import Chain
+    from hil.core._ccodec import Layout
+    from master._claw import Law
+
+    law = Law(**_law_args())
+    with pytest.raises(ValueError):
+        law.__init__(**_law_args(osc_amplitude=1.0, osc_axis=100000))
+    with pytest.raises(RuntimeError, match="not initialised"):
+        law.command(0.5, np.zeros(3), np.eye(3), 0.0, 0.0, np.empty(3))
+    with pytest.raises(RuntimeError, match="not initialised"):
+        Law.__new__(Law).command(0.5, np.zeros(0), np.zeros(0), 0.0, 0.0, np.empty(0))
+
+    chain = ArmModel(space="position", **ARMS["ur5"])._compiled  # its own (the scenarios' arms are shared)
+    with pytest.raises(ValueError):
+        chain.__init__([(2, 0, 0, [1.0, 0, 0, 0, 1, 0, 0, 0, 1], [0.0] * 3)] * 2, [(2, [1.0], [0.0] * 3)], 3,
+                       [1.0, 0, 0, 0, 1, 0, 0, 0, 1], [0.0, 0.0, -1.0])
+    for c in (chain, Chain.__new__(Chain)):
+        with pytest.raises(RuntimeError, match="not initialised"):
+            c.jacobian(np.zeros(0), np.empty(0), np.empty(0))
+        with pytest.raises(RuntimeError, match="not initialised"):
+            c.tool_position([])
+
+    layout = Layout(2, [("a", 0, 8, False, 0, 1.0, 0.0, 0, 255, -math.inf, math.inf)])
+    with pytest.raises(ValueError):
+        layout.__init__(2, [("a", 0, 8, False, 0, 1.0, 0.0, 0, 255, -math.inf, math.inf),
+                            ("b", 2**31 - 10, 20, False, 0, 1.0, 0.0, 0, 2**20 - 1, -math.inf, math.inf)])
+    assert layout.decode(b"\x07\x00") == {}  # no signals left from either call
+
+    class Name(str):
+        pass
+
+    with pytest.raises(ValueError, match="a str name"):
+        Layout(1, [(Name("a"), 0, 8, False, 0, 1.0, 0.0, 0, 255, -math.inf, math.inf)])
+
+
+def test_degenerate_inputs_raise_as_the_reference_does():
+    from master._claw import Law
+
+    law = Law(**_law_args(max_velocity=[1.0, 0.0, 1.0]))
+    with pytest.raises(ZeroDivisionError):
+        law.command(0.5, np.zeros(3), np.eye(3), 0.0, 0.0, np.empty(3))
+    from hil.arm._cchain import Chain
+
+    eye = [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0]
+    # seven z joints stacked on z, the elbow on the shoulder-wrist line: the reference's
+    # 1.0 / (x * x + y * y) in _elbow_jacobian divides by zero
+    straight = Chain([(2, j, j, eye, [0.0, 0.0, 0.3]) for j in range(7)],
+                     [(7, eye, [0, 0, 0.1]), (1, eye, [0, 0, 0]), (3, eye, [0, 0, 0]), (5, eye, [0, 0, 0])], 7, eye,
+                     [0.0, 0.0, 1.0])
+    with pytest.raises(ZeroDivisionError):
+        straight.jacobian(np.zeros(7), np.empty(7), np.empty((7, 7)))
+    from firmware_emu.joint import limit_crossing, limit_crossing_reference
+    from hil.core.plant import Segment
+
+    for fn in (limit_crossing, limit_crossing_reference):
+        with pytest.raises(ZeroDivisionError):
+            fn(Segment(0.0, 0.0, 0.0, 1.0, 0.0), 0.0, -1.0, 1.0)
+
+
+def test_a_nan_time_gives_what_the_reference_gives():
+    law = build_nodes(scenario.load("paper-sim"), "line", "E", 450.0, None, None, with_sensor=False).master.law
+    q = _configurations(law.arm, 1)[0]
+    u, _ = law(math.nan, q)
+    u_ref, _ = law.reference(math.nan, q)
+    assert np.array_equal(np.isnan(u), np.isnan(u_ref)) and np.isnan(u).all()
+
+
+def test_overlapping_outputs_are_refused():
+    arm = ArmModel(PANDA, tool_frame="panda_link8", space="position",
+                   locked=(("panda_finger_joint1", 0.0), ("panda_finger_joint2", 0.0)))
+    buf = np.empty(3 + 21)
+    with pytest.raises(ValueError, match="overlap"):
+        arm._compiled.jacobian(np.zeros(7), buf[:3], buf[2:23].reshape(3, 7))
+    x = np.arange(4.0)
+    solve(np.eye(3), x[:3], x[1:])  # b and x overlap: read before written
+    assert np.array_equal(x[1:], [0.0, 1.0, 2.0])

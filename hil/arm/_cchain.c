@@ -164,6 +164,7 @@ static int Chain_init(Chain *self, PyObject *args, PyObject *kwds)
     int m;
     if (!PyArg_ParseTupleAndKeywords(args, kwds, "OOiOO", kwlist, &joints, &frames, &m, &rref, &eref))
         return -1;
+    self->n = 0; /* not usable until every field is read (set last): a failed __init__ leaves it so */
     if (m != 3 && m != 6 && m != 7) {
         PyErr_SetString(PyExc_ValueError, "m: 3, 6 or 7 task coordinates");
         return -1;
@@ -179,9 +180,6 @@ static int Chain_init(Chain *self, PyObject *args, PyObject *kwds)
         PyErr_SetString(PyExc_ValueError, "frames: the tool's (and for m = 7 the shoulder's, elbow's and wrist's)");
         return -1;
     }
-    self->n = (int)n;
-    self->m = m;
-    self->nframes = (int)nf;
     for (Py_ssize_t j = 0; j < n; j++) {
         PyObject *item = PySequence_GetItem(joints, j), *rot, *trans;
         int kind, parent, iq;
@@ -218,9 +216,22 @@ static int Chain_init(Chain *self, PyObject *args, PyObject *kwds)
             return -1;
         self->fparent[f] = parent;
     }
-    if (read_doubles(rref, self->rref_t, 9, "r_ref_t (9 numbers, row by row)") < 0)
+    if (read_doubles(rref, self->rref_t, 9, "r_ref_t (9 numbers, row by row)") < 0
+        || read_doubles(eref, self->eref, 3, "elbow_ref (3 numbers)") < 0)
         return -1;
-    return read_doubles(eref, self->eref, 3, "elbow_ref (3 numbers)");
+    self->m = m;
+    self->nframes = (int)nf;
+    self->n = (int)n;
+    return 0;
+}
+
+static int check_ready(const Chain *self)
+{
+    if (self->n == 0) {
+        PyErr_SetString(PyExc_RuntimeError, "Chain is not initialised");
+        return -1;
+    }
+    return 0;
 }
 
 /* the LOCAL_WORLD_ALIGNED Jacobian rows of frame f: lin (3 x n) and, if ang, ang (3 x n) */
@@ -283,7 +294,7 @@ static void forward(const Chain *self, const double *q, SE3 *o, SE3 *of, double 
 static PyObject *Chain_jacobian(Chain *self, PyObject *args)
 {
     PyObject *qo, *po, *jo;
-    if (!PyArg_ParseTuple(args, "OOO", &qo, &po, &jo))
+    if (!PyArg_ParseTuple(args, "OOO", &qo, &po, &jo) || check_ready(self) < 0)
         return NULL;
     int n = self->n, m = self->m;
     Py_buffer qb, pb, jb;
@@ -303,6 +314,10 @@ static PyObject *Chain_jacobian(Chain *self, PyObject *args)
     if (strcmp(fq, "d") || strcmp(fp, "d") || strcmp(fj, "d") || qb.len != (Py_ssize_t)(sizeof(double) * n)
         || pb.len != (Py_ssize_t)(sizeof(double) * m) || jb.len != (Py_ssize_t)(sizeof(double) * m * n)) {
         PyErr_Format(PyExc_ValueError, "jacobian(q, p, J): float64 arrays of %d, %d and %d x %d", n, m, m, n);
+        goto done;
+    }
+    if ((char *)pb.buf < (char *)jb.buf + jb.len && (char *)jb.buf < (char *)pb.buf + pb.len) {
+        PyErr_SetString(PyExc_ValueError, "jacobian(q, p, J): p and J overlap");
         goto done;
     }
     const double *q = qb.buf;
@@ -346,6 +361,10 @@ static PyObject *Chain_jacobian(Chain *self, PyObject *args)
     const double *s = of[1].p, *el = of[2].p, *wr = of[3].p;
     double dx = wr[0] - s[0], dy = wr[1] - s[1], dz = wr[2] - s[2];
     double nd = sqrt(dx * dx + dy * dy + dz * dz);
+    if (nd == 0.0) { /* shoulder and wrist at one point: the reference divides by zero too */
+        PyErr_SetString(PyExc_ZeroDivisionError, "float division by zero");
+        goto done;
+    }
     double n0 = dx / nd, n1 = dy / nd, n2 = dz / nd;
     double ev[3] = {el[0] - s[0], el[1] - s[1], el[2] - s[2]};
     double rx = self->eref[0], ry = self->eref[1], rz = self->eref[2];
@@ -355,6 +374,10 @@ static PyObject *Chain_jacobian(Chain *self, PyObject *args)
     double x = rx * ev[0] + ry * ev[1] + rz * ev[2] - rn * en;
     double y = n0 * cc[0] + n1 * cc[1] + n2 * cc[2];
     p[6] = atan2(y, x);
+    if (x * x + y * y == 0.0) { /* the elbow on the shoulder-wrist axis: no angle, as in the reference */
+        PyErr_SetString(PyExc_ZeroDivisionError, "float division by zero");
+        goto done;
+    }
     double k = 1.0 / (x * x + y * y);
     double ge[3] = {(x * (n1 * rz - n2 * ry) - y * (rx - rn * n0)) * k,
                     (x * (n2 * rx - n0 * rz) - y * (ry - rn * n1)) * k,
@@ -414,7 +437,7 @@ static int read_q(const Chain *self, PyObject *arg, double *q)
 static PyObject *Chain_tool_position(Chain *self, PyObject *arg)
 {
     double q[MAX_JOINTS];
-    if (read_q(self, arg, q) < 0)
+    if (check_ready(self) < 0 || read_q(self, arg, q) < 0)
         return NULL;
     SE3 o[MAX_JOINTS + 1], of[MAX_FRAMES];
     double jv[3 * MAX_JOINTS], jw[3 * MAX_JOINTS];
@@ -425,7 +448,7 @@ static PyObject *Chain_tool_position(Chain *self, PyObject *arg)
 static PyObject *Chain_frames(Chain *self, PyObject *arg)
 {
     double q[MAX_JOINTS];
-    if (read_q(self, arg, q) < 0)
+    if (check_ready(self) < 0 || read_q(self, arg, q) < 0)
         return NULL;
     SE3 o[MAX_JOINTS + 1], of[MAX_FRAMES];
     double jv[3 * MAX_JOINTS], jw[3 * MAX_JOINTS];

@@ -55,12 +55,11 @@ static int Layout_init(Layout *self, PyObject *args, PyObject *kwds)
     int length;
     if (!PyArg_ParseTupleAndKeywords(args, kwds, "iO", kwlist, &length, &signals))
         return -1;
-    clear_signals(self);
+    clear_signals(self); /* a failed __init__ leaves no signals */
     if (length < 0 || length > 8) {
         PyErr_SetString(PyExc_ValueError, "length: 0 to 8 data bytes");
         return -1;
     }
-    self->length = length;
     PyObject *fast = PySequence_Fast(signals, "signals: a sequence");
     if (fast == NULL)
         return -1;
@@ -70,26 +69,32 @@ static int Layout_init(Layout *self, PyObject *args, PyObject *kwds)
         PyErr_Format(PyExc_ValueError, "signals: at most %d", MAX_SIGNALS);
         return -1;
     }
+    Signal parsed[MAX_SIGNALS];
     for (Py_ssize_t k = 0; k < n; k++) {
         Signal s;
         PyObject *name;
         if (!PyArg_ParseTuple(PySequence_Fast_GET_ITEM(fast, k), "UiipiddLLdd;a signal: (name, start, length, "
                               "signed, kind, scale, offset, raw min, raw max, min, max)", &name, &s.start, &s.length,
-                              &s.is_signed, &s.kind, &s.scale, &s.offset, &s.lo, &s.hi, &s.vmin, &s.vmax)) {
+                              &s.is_signed, &s.kind, &s.scale, &s.offset, &s.lo, &s.hi, &s.vmin, &s.vmax)
+            || !PyUnicode_CheckExact(name) || s.length < 1 || s.length > 63 || s.start < 0
+            || s.start > 8 * length - s.length || s.kind < 0 || s.kind > 1 || s.lo > s.hi) {
+            if (!PyErr_Occurred())
+                PyErr_Format(PyExc_ValueError, "signal %zd: a str name, 1 to 63 bits inside the %d bytes, kind 0 or 1",
+                             k, length);
+            for (Py_ssize_t j = 0; j < k; j++)
+                Py_DECREF(parsed[j].name);
             Py_DECREF(fast);
-            return -1;
-        }
-        if (s.length < 1 || s.length > 63 || s.start < 0 || s.start + s.length > 8 * length || s.kind < 0
-            || s.kind > 1 || s.lo > s.hi) {
-            Py_DECREF(fast);
-            PyErr_Format(PyExc_ValueError, "signal %zd: 1 to 63 bits inside the %d bytes, kind 0 or 1", k, length);
             return -1;
         }
         s.mask = (UINT64_C(1) << s.length) - 1;
         s.name = Py_NewRef(name);
-        self->sig[self->count++] = s;
+        parsed[k] = s;
     }
     Py_DECREF(fast);
+    for (Py_ssize_t k = 0; k < n; k++)
+        self->sig[k] = parsed[k];
+    self->length = length;
+    self->count = (int)n;
     return 0;
 }
 
@@ -204,7 +209,7 @@ static PyObject *Layout_decode(Layout *self, PyObject *arg)
         uint64_t u = (bits >> s->start) & s->mask;
         long long raw = (long long)u;
         if (s->is_signed && (u >> (s->length - 1)) & 1)
-            raw = (long long)u - (long long)(s->mask + 1);
+            raw = -(long long)(s->mask - u) - 1; /* u - 2^length, without overflowing */
         PyObject *value = s->kind == 0 ? PyLong_FromLongLong(raw) : PyFloat_FromDouble((double)raw * s->scale + s->offset);
         if (value == NULL || PyDict_SetItem(out, s->name, value) < 0) {
             Py_XDECREF(value);

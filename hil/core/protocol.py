@@ -180,7 +180,8 @@ class FastMessage:
         self._compiled = self._layout()
 
     def _layout(self) -> Layout | None:
-        if any(kind == 2 for *_, kind, _, _ in self._signals):
+        # (beyond 52 bits an int scale's product is exact in Python and rounded in C: the Python loop)
+        if any(kind == 2 or mask.bit_length() > 52 for _, _, mask, *_, kind, _, _ in self._signals):
             return None
         try:
             return Layout(self.length, [(name, start, mask.bit_length(), signed, kind, float(scale), float(offset),
