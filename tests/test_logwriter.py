@@ -53,8 +53,8 @@ def test_records_split_anywhere_between_reads_parse_the_same():
         def __init__(self):
             self.calls = []
 
-        def frame(self, msg, bus):
-            self.calls.append(("F", bus, msg.arbitration_id, bytes(msg.data), msg.timestamp))
+        def frame_fields(self, timestamp, bus, ident, extended, remote, error, dlc, data):
+            self.calls.append(("F", bus, ident, b"" if remote else data[:dlc], timestamp))
 
         def master_state(self, *args):
             self.calls.append(("S", *args))

@@ -408,3 +408,89 @@ def test_the_chunk_indexes_wait_on_disk_and_the_summary_is_the_libraries(tmp_pat
         assert len(summary.chunk_indexes) > 50 and summary.statistics.chunk_count == len(summary.chunk_indexes)
         times = [m.log_time for _, _, m in reader.iter_messages(topics=["/can/arm"])]
     assert times == [round(m.timestamp * 1e9) for m in msgs]
+
+
+def _mixed_frames(n):
+    """Commands and state answers (decoded channels), with remote, error, extended and unknown frames."""
+    msgs = frames(n)
+    for k in range(7, n, 50):
+        msgs[k] = can.Message(timestamp=msgs[k].timestamp, arbitration_id=0x701, is_remote_frame=True, dlc=1,
+                              is_extended_id=False)
+    for k in range(17, n, 50):
+        msgs[k] = can.Message(timestamp=msgs[k].timestamp, arbitration_id=0x1ABCDE, data=b"\x01\x02",
+                              is_extended_id=True)
+    for k in range(27, n, 50):
+        msgs[k] = can.Message(timestamp=msgs[k].timestamp, arbitration_id=0x123, is_error_frame=True, dlc=0)
+    for k in range(37, n, 50):  # a known id with a wrong length: logged raw, not decoded
+        msgs[k] = can.Message(timestamp=msgs[k].timestamp, arbitration_id=msgs[k].arbitration_id, data=b"\x01",
+                              is_extended_id=False)
+    return msgs
+
+
+def test_messages_added_directly_give_the_writers_file_byte_for_byte(tmp_path, monkeypatch):
+    """McapLog adds its messages to the chunk itself (McapLog._add); the file is what mcap's
+    Writer.add_message writes, over many chunks, with decoded channels, states and events."""
+    msgs = _mixed_frames(3000)
+
+    def log_all(path):
+        log = write(path, msgs, chunk_size=4096)
+        for k in range(50):  # out of order in time, as the master's state records can be
+            log.master_state(int((1002 - k * 1e-3) * 1e9), 2.0 - k * 1e-3, k % 7, 0.1 * k, 20.0, 0.0)
+        log.close()
+        return log
+
+    fast = log_all(tmp_path / "fast.mcap")
+    assert fast._fast is not None
+    monkeypatch.setattr(McapLog, "fast_messages", False)
+    plain = log_all(tmp_path / "plain.mcap")
+    assert plain._fast is None
+    assert (tmp_path / "fast.mcap").read_bytes() == (tmp_path / "plain.mcap").read_bytes()
+    got = read_log(tmp_path / "fast.mcap")
+    assert got.complete and len(got.frames) == 3000 and len(got.states) == 51
+
+
+def test_frame_fields_log_what_frame_logs(tmp_path):
+    """The live log writer logs a wire record's fields (McapLog.frame_fields) without making a
+    can.Message; the log is the one McapLog.frame writes for hil.live.wire.unpack's message."""
+    from hil.live.wire import RECORD, pack, unpack
+
+    msgs = _mixed_frames(500)
+    records = [pack(m) for m in msgs]
+    by_message = McapLog(tmp_path / "message.mcap", {"task": "line"}, {"arm": CODEC.db})
+    by_fields = McapLog(tmp_path / "fields.mcap", {"task": "line"}, {"arm": CODEC.db})
+    for record in records:
+        by_message.frame(unpack(record)[0], "arm")
+        ts, ident, flags, dlc, data = RECORD.unpack(record)
+        by_fields.frame_fields(ts, "arm", ident, bool(flags & 1), bool(flags & 2), bool(flags & 4), dlc, data)
+    by_message.close()
+    by_fields.close()
+    assert (tmp_path / "message.mcap").read_bytes() == (tmp_path / "fields.mcap").read_bytes()
+
+
+def test_the_decoded_channels_hold_cantools_values(tmp_path):
+    """The log decodes known frames with FastMessage; every decoded value is cantools' own."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from hil.logs.mcaplog import snake
+
+    msgs = _mixed_frames(700)
+    write(tmp_path / "a.mcap", msgs).close()
+    expected = []
+    for m in msgs:
+        if m.is_remote_frame or m.is_error_frame or m.is_extended_id:
+            continue
+        dbc = CODEC.db.get_message_by_frame_id(m.arbitration_id)
+        if len(m.data) != dbc.length:
+            continue
+        values = dbc.decode(bytes(m.data), decode_choices=False)  # cantools itself
+        expected.append((dbc.name, {snake(s.name): float(values[s.name]) for s in dbc.signals}))
+    got = []
+    with open(tmp_path / "a.mcap", "rb") as fh:
+        for _, channel, message, decoded in make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            if channel.topic.count("/") == 3:
+                fields = {k: getattr(decoded, k) for k in decoded.__slots__ if k != "stamp"}
+                got.append((message.log_time, channel.topic.rsplit("/", 1)[1], fields))
+    got.sort(key=lambda row: row[0])
+    assert len(got) == len(expected) > 600
+    assert [(name, fields) for _, name, fields in got] == expected

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import can
 
-from hil.live.wire import RECORD, pack, unpack
+from hil.live.wire import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, RECORD, pack
 
 _CHANNEL = struct.Struct("<BH")
 _STATE = struct.Struct("<qdiddd")
@@ -205,13 +205,16 @@ class _RecordReader:
         data = self.pending + chunk if self.pending else chunk
         pos, end = 0, len(data)
         frame_size = 2 + RECORD.size
+        record, frame = RECORD.unpack_from, self.log.frame_fields
         while pos < end:
             tag = data[pos]
             if tag == 0x46:  # F
                 if end - pos < frame_size:
                     break
-                msg, _ = unpack(data[pos + 2:pos + frame_size])
-                self.log.frame(msg, self.channels[data[pos + 1]])
+                # the fields of the wire record (hil.live.wire.unpack's frame, without a can.Message)
+                timestamp, ident, flags, dlc, payload = record(data, pos + 2)
+                frame(timestamp, self.channels[data[pos + 1]], ident, bool(flags & FLAG_EXTENDED),
+                      bool(flags & FLAG_REMOTE), bool(flags & FLAG_ERROR), dlc, payload)
                 pos += frame_size
             elif tag == 0x53:  # S
                 if end - pos < 1 + _STATE.size:

@@ -37,13 +37,15 @@ from pathlib import Path
 import can
 import zstandard
 from mcap.data_stream import ReadDataStream, RecordBuilder
-from mcap.records import Channel, Chunk, ChunkIndex, Header, Message, Metadata, Schema
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, ChunkIndex, Header, Message, MessageIndex, Metadata, Schema
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import LIBRARY_IDENTIFIER as MCAP_LIBRARY
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 from mcap_ros2.decoder import DecoderFactory
 
+from hil.core.protocol import fast_message
 from hil.logs.rotation import allow_mcap_rotation
 
 FRAME_TYPE = "can_msgs/msg/Frame"
@@ -86,6 +88,7 @@ _TIME = struct.Struct("<iI")
 _FRAME_TAIL = struct.Struct("<I???B8s")  # id, is_rtr, is_extended, is_error, dlc, data[8]
 _STATE = struct.Struct("<iIdi4xddd")  # stamp, task_time, joint, (pad to 8), command, force, task_error
 _EVENT_HEAD = struct.Struct("<iIdI")  # stamp, task_time, text length
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # an MCAP Message record: opcode, length, channel, sequence, log, publish
 
 
 def _cdr_string_at(text: str, offset: int) -> bytes:
@@ -147,6 +150,7 @@ class McapLog:
     """Writes frames, decoded signals, master state and events to an MCAP file."""
 
     spool_chunk_indexes = True  # keep the summary's chunk indexes in a spool file (_ChunkIndexSpool)
+    fast_messages = True  # add messages to the chunk directly (_fast_path), not through Writer.add_message
 
     def __init__(self, path: str | Path, metadata: dict[str, str] | None = None, databases: dict | None = None,
                  flush_interval: float = 1.0, chunk_size: int = 256 * 1024) -> None:
@@ -157,6 +161,7 @@ class McapLog:
         if self.spool_chunk_indexes and type(getattr(self._w, "_Writer__chunk_indices", None)) is list:  # mcap 1.x
             self._index_spool = self._w._Writer__chunk_indices = _ChunkIndexSpool(self.path.parent)
         self._w.start(profile="ros2", library=f"canarm-hil; {MCAP_LIBRARY}")
+        self._fast = self._fast_path() if self.fast_messages else None
         self._frame_schema = self._schema(FRAME_TYPE, FRAME_MSGDEF)
         self._state_channel = self._channel("/master/state", self._schema(STATE_TYPE, STATE_MSGDEF))
         self._event_channel = self._channel("/master/events", self._schema(EVENT_TYPE, EVENT_MSGDEF))
@@ -170,6 +175,53 @@ class McapLog:
         if metadata:
             self._w.add_metadata(METADATA_NAME, {k: str(v) for k, v in metadata.items()})
 
+    def _fast_path(self):
+        """What `_add` needs to do Writer.add_message's work itself (mcap 1.x, chunked): the writer's
+        statistics, its chunk builder, the chunk size and the method that finishes a chunk; None
+        where the Writer is not laid out so (`_add` then calls add_message). The file is byte for byte
+        the same either way (tests/test_mcap.py); this saves the Message object and the seven
+        stream writes of each record, about half the live log writer's time per message."""
+        w = self._w
+        try:
+            stats, builder = w._Writer__statistics, w._Writer__chunk_builder
+            chunk_size, finish = w._Writer__chunk_size, w._Writer__finalize_chunk
+            builder.record_writer._buffer.tell  # noqa: B018 - the attributes _add uses
+            builder.message_indices, builder.num_messages, stats.channel_message_counts  # noqa: B018
+        except AttributeError:
+            return None
+        if builder is None:
+            return None
+        return stats, builder, chunk_size, finish
+
+    def _add(self, channel: int, ns: int, payload: bytes) -> None:
+        """Writer.add_message(channel, log_time=ns, publish_time=ns, data=payload), sequence 0."""
+        fast = self._fast
+        if fast is None:
+            self._w.add_message(channel, log_time=ns, data=payload, publish_time=ns)
+            return
+        stats, builder, chunk_size, finish = fast
+        # the statistics and the chunk's times and message index, as Writer and ChunkBuilder keep them
+        if stats.message_count == 0 or ns < stats.message_start_time:
+            stats.message_start_time = ns
+        if ns > stats.message_end_time:
+            stats.message_end_time = ns
+        stats.channel_message_counts[channel] += 1
+        stats.message_count += 1
+        if builder.num_messages == 0 or ns < builder.message_start_time:
+            builder.message_start_time = ns
+        if ns > builder.message_end_time:
+            builder.message_end_time = ns
+        index = builder.message_indices.get(channel)
+        if not index:
+            index = builder.message_indices[channel] = MessageIndex(channel_id=channel, records=[])
+        buffer = builder.record_writer._buffer  # (a new one after every chunk)
+        index.records.append((ns, buffer.tell()))
+        builder.num_messages += 1
+        buffer.write(_MESSAGE_HEAD.pack(Opcode.MESSAGE, 22 + len(payload), channel, 0, ns, ns))
+        buffer.write(payload)
+        if buffer.tell() > chunk_size:
+            finish()
+
     def _schema(self, name: str, msgdef: str) -> int:
         return self._w.register_schema(name, SchemaEncoding.ROS2, msgdef.encode())
 
@@ -179,37 +231,52 @@ class McapLog:
     # -- writing ------------------------------------------------------------------------------
     def frame(self, msg: can.Message, bus: str, log_time_ns: int | None = None) -> None:
         ns = int(round(msg.timestamp * 1e9)) if log_time_ns is None else log_time_ns
+        remote = bool(msg.is_remote_frame)
+        self._frame(ns, bus, msg.arbitration_id, remote, bool(msg.is_extended_id), bool(msg.is_error_frame),
+                    msg.dlc, bytes(msg.data) if not remote else b"")
+
+    def frame_fields(self, timestamp: float, bus: str, ident: int, extended: bool, remote: bool, error: bool,
+                     dlc: int, data: bytes) -> None:
+        """`frame` of the frame these fields make (as hil.live.wire.unpack makes it: dlc at most 8,
+        data the first dlc bytes, none for a remote frame), without making a can.Message: the live
+        log writer's path, one call per frame."""
+        dlc = min(dlc, 8)
+        self._frame(int(round(timestamp * 1e9)), bus, ident, remote, extended, error, dlc,
+                    b"" if remote else data[:dlc])
+
+    def _frame(self, ns: int, bus: str, ident: int, remote: bool, extended: bool, error: bool, dlc: int,
+               data: bytes) -> None:
         channel = self._bus_channels.get(bus)
         if channel is None:
             channel = (self._channel(f"/can/{bus}", self._frame_schema), _cdr_string_at(bus, 8))
             self._bus_channels[bus] = channel
-        data = bytes(msg.data) if not msg.is_remote_frame else b""
-        self._w.add_message(channel[0], log_time=ns, publish_time=ns, data=cdr_frame(
-            ns, channel[1], msg.arbitration_id, bool(msg.is_remote_frame), bool(msg.is_extended_id),
-            bool(msg.is_error_frame), msg.dlc, data.ljust(8, b"\0")[:8]))
+        self._add(channel[0], ns, cdr_frame(ns, channel[1], ident, remote, extended, error, dlc,
+                                            data.ljust(8, b"\0")[:8]))
         self.frames += 1
-        self._write_decoded(msg, bus, ns, data)
+        if not remote and not error:
+            self._write_decoded(bus, ident, extended, ns, data)
         self.maybe_flush()
 
-    def _write_decoded(self, msg: can.Message, bus: str, ns: int, data: bytes) -> None:
+    def _write_decoded(self, bus: str, ident: int, extended: bool, ns: int, data: bytes) -> None:
         db = self._databases.get(bus)
-        if db is None or msg.is_remote_frame or msg.is_error_frame:
+        if db is None:
             return
-        key = (bus, msg.arbitration_id, bool(msg.is_extended_id))
+        key = (bus, ident, extended)
         entry = self._decoded.get(key, ())
         if entry == ():
             entry = None
             try:
-                dbc_msg = db.get_message_by_frame_id(msg.arbitration_id)
+                dbc_msg = db.get_message_by_frame_id(ident)
             except KeyError:
                 dbc_msg = None
-            if dbc_msg is not None and dbc_msg.is_extended_frame == bool(msg.is_extended_id):
+            if dbc_msg is not None and dbc_msg.is_extended_frame == extended:
                 names = [sig.name for sig in dbc_msg.signals]
                 msgdef = ("builtin_interfaces/Time stamp\n" + "".join(f"float64 {snake(n)}\n" for n in names)
                           + _SEP + _TIME_MSGDEF)
                 schema = self._schema(f"canarm_hil/msg/{type_name(dbc_msg.name)}", msgdef)
                 channel = self._channel(f"/can/{bus}/{dbc_msg.name}", schema)
-                entry = (dbc_msg, names, channel, struct.Struct("<iI" + "d" * len(names)))
+                # FastMessage's decode where the layout allows it: cantools' values, a fraction of its cost
+                entry = (fast_message(dbc_msg), names, channel, struct.Struct("<iI" + "d" * len(names)))
             self._decoded[key] = entry
         if entry is None:
             return
@@ -222,18 +289,18 @@ class McapLog:
             return
         payload = _CDR_LE + packer.pack(ns // 1_000_000_000, ns % 1_000_000_000,
                                         *(float(values.get(n, math.nan)) for n in names))
-        self._w.add_message(channel, log_time=ns, publish_time=ns, data=payload)
+        self._add(channel, ns, payload)
 
     def master_state(self, ns: int, task_time: float, joint: int, command: float, force: float,
                      task_error: float) -> None:
         payload = _CDR_LE + _STATE.pack(ns // 1_000_000_000, ns % 1_000_000_000, task_time, joint, command, force,
                                         task_error)
-        self._w.add_message(self._state_channel, log_time=ns, publish_time=ns, data=payload)
+        self._add(self._state_channel, ns, payload)
 
     def event(self, ns: int, task_time: float, text: str) -> None:
         raw = text.encode() + b"\0"
         payload = _CDR_LE + _EVENT_HEAD.pack(ns // 1_000_000_000, ns % 1_000_000_000, task_time, len(raw)) + raw
-        self._w.add_message(self._event_channel, log_time=ns, publish_time=ns, data=payload)
+        self._add(self._event_channel, ns, payload)
 
     def maybe_flush(self) -> None:
         now = time.monotonic()
