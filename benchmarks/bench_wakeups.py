@@ -123,6 +123,8 @@ def one_run(args, tree: str | None) -> dict:
     return {"rows": rows, "hardware": hardware, "master+log": master,
             "task hardware": sum(v or 0.0 for k, v in task_cpu.items() if k.startswith(("bus-", "joint", "sensor"))),
             "task master+log": sum(v or 0.0 for k, v in task_cpu.items() if k.startswith("master")),
+            "master+log us/slot": (1e4 * sum(v or 0.0 for k, v in task_cpu.items() if k.startswith("master"))
+                                   / metrics["achieved_rate"]) if metrics.get("achieved_rate") else None,
             "error": metrics.get("timing_error_us") or {}, "lost": lost, "rate": metrics.get("achieved_rate"),
             "fault": metrics.get("fault"), "slot cpu": (metrics.get("master_timer_cpu_us") or {}).get("p50"),
             "frame cpu": (metrics.get("master_frame_cpu_us") or {}).get("p50"), "code": up.returncode}
@@ -153,6 +155,10 @@ def report(label: str, runs: list[dict]) -> dict[str, float]:
         if values:
             medians[f"timing error {pct}"] = statistics.median(values)
             print(f"  timing error {pct} (us): {_fmt(values)}")
+    values = [run["master+log us/slot"] for run in runs if run["master+log us/slot"] is not None]
+    if values:  # (a master that skipped slots on a busy machine did less work)
+        medians["master+log us/slot"] = statistics.median(values)
+        print(f"  master+log CPU per slot achieved (us): {_fmt(values)}")
     for key in ("slot cpu", "frame cpu"):
         values = [run[key] for run in runs if run[key] is not None]
         if values:
@@ -188,7 +194,8 @@ def main() -> int:
     if args.against:
         base, new = medians[trees[0]], medians[None]
         print("\nratio this / against (medians):")
-        for key in ("hardware", "master+log", "task hardware", "task master+log", "timing error p99",
+        for key in ("hardware", "master+log", "task hardware", "task master+log", "master+log us/slot",
+                    "timing error p99",
                     "master slot cpu", "master frame cpu", *(k for k in new if k.endswith("wake-ups"))):
             if base.get(key) and key in new:
                 print(f"  {key}: {new[key]:.1f} / {base[key]:.1f} = {new[key] / base[key]:.2f}")

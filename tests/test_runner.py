@@ -32,13 +32,15 @@ class Clock:
 
     # time
     def monotonic(self):
+        now = self.t
         self.t += self.tick
-        return self.t
+        return now
 
     def time(self):
         return self.t + 1000.0
 
     def thread_time(self):
+        self.cpu_reads = getattr(self, "cpu_reads", 0) + 1
         return 0.0
 
     # select
@@ -118,7 +120,8 @@ class TimerNode(Node):
         return [can.Message(arbitration_id=0x201, data=bytes(8), channel="arm")]
 
 
-def run(monkeypatch, batch, batch_lead, wake_advance=None, late=1e-6, tick=0.0, log_when_sent=(), loopback=False):
+def run(monkeypatch, batch, batch_lead, wake_advance=None, late=1e-6, tick=1e-8, log_when_sent=(), loopback=False,
+        measure_cpu=True):
     epoch = 100.0
     # three frames per timer period, at uneven times, for 20 periods
     arrivals = [epoch + k * PERIOD + offset for k in range(20) for offset in OFFSETS]
@@ -139,13 +142,14 @@ def run(monkeypatch, batch, batch_lead, wake_advance=None, late=1e-6, tick=0.0, 
         clock.order.append("log")
 
     r = NodeRunner(node, {"arm": bus}, epoch, frame_log=frame_log, batch_lead=batch_lead,
-                   wake_advance=wake_advance, log_when_sent=set(log_when_sent))
+                   wake_advance=wake_advance, log_when_sent=set(log_when_sent), measure_cpu=measure_cpu)
     r.stats.lateness = []  # every sample, here (a run keeps them in a fixed-size histogram)
     end = 20 * PERIOD - 1e-9
     clock.draining_from = epoch + end
     r.run(until=end)
     assert frozen == [pytest.approx(epoch, abs=1e-5)]  # the start-up heap is frozen once, before the loop
     node.lateness = r.stats.lateness
+    node.stats_of_run = r.stats
     return node, clock, logged, bus
 
 
@@ -165,21 +169,51 @@ def test_every_frame_reaches_the_node_before_the_next_timer_with_its_bus_time(mo
     assert len(logged) == 60
 
 
-def test_batching_wakes_twice_per_timer_instead_of_once_per_frame(monkeypatch):
+def test_batching_wakes_once_per_timer_instead_of_once_per_frame(monkeypatch):
     _, plain, _, _ = run(monkeypatch, False, LEAD)
     node, batched, logged, bus = run(monkeypatch, True, LEAD)
     plain_sleeps, batched_sleeps = plain.sleeps, batched.sleeps
     assert len(plain_sleeps) >= 4 * 19  # a wake-up for every frame and every timer
     assert all(watched for watched, _ in plain_sleeps)
-    assert len(batched_sleeps) <= 2 * 20 + 1  # two per timer
+    assert len(batched_sleeps) <= 20 + 1  # one per timer: the rest of the lead is waited out on the CPU
     assert not any(watched for watched, _ in batched_sleeps)  # the buses are only polled
-    # the first sleep of each period ends LEAD before the timer
+    # each sleep ends the lead (batch_lead until the first window of batches is full) before the timer
     lead_wakes = [s for _, s in batched_sleeps if s > LEAD + 1e-5]
     assert len(lead_wakes) >= 19 and all(math.isclose(s, PERIOD - LEAD, abs_tol=5e-6) for s in lead_wakes[1:])
+    timers = [t for kind, t in node.seen if kind == "timer"]
+    assert timers == pytest.approx([k * PERIOD for k in range(20)])
+    assert max(node.lateness[1:]) < 1e-6  # on time: the lead was waited out, not slept
     # frames are logged only after the timer's frame went out, and none is lost
     text = " ".join(batched.order)
     assert "frame log" not in text[:text.rindex("send")] and len(logged) == 60  # (the run's end logs the rest)
     assert "frame log" in " ".join(plain.order)  # without batching each frame is logged as it comes
+
+
+def test_the_batch_lead_becomes_what_handing_over_the_batch_takes(monkeypatch):
+    """After a window of batches the lead is their handling time's upper decile plus BATCH_MARGIN:
+    on a clock that moves 1 us per reading (a batch takes some microseconds), the sleeps end that
+    much before the timer instead of batch_lead, and the timers still fire on time."""
+    monkeypatch.setattr(runner_module, "BATCH_WINDOW", 8)
+    node, clock, logged, _ = run(monkeypatch, True, LEAD, tick=1e-6)
+    leads = [PERIOD - s for _, s in clock.sleeps if s > 1e-4][10:]  # after the first window (8 batches)
+    handled = max(leads) - runner_module.BATCH_MARGIN
+    assert leads and all(lead < LEAD / 2 for lead in leads) and 0 < handled < 40e-6
+    late = node.lateness[1:]
+    assert min(late) >= 0.0 and max(late) < 10e-6  # a few of the clock's ticks
+    assert len([kind for kind, _ in node.seen if kind == "frame"]) == 60 and len(logged) == 60
+
+
+@pytest.mark.parametrize("batch", [False, True])
+def test_a_runner_told_not_to_measure_cpu_reads_no_cpu_clock_and_runs_the_same(monkeypatch, batch):
+    """The emulated devices' runners (measure_cpu=False) read no CPU clock; the node sees what it
+    sees with the figures kept, and the timers' lateness is still counted."""
+    measured, clock, logged, _ = run(monkeypatch, batch, LEAD)
+    assert clock.cpu_reads >= 2 * 80 and measured.stats_of_run.frame_cpu.n == 60
+    plain, clock, plain_logged, _ = run(monkeypatch, batch, LEAD, measure_cpu=False)
+    assert getattr(clock, "cpu_reads", 0) == 0
+    assert plain.stats_of_run.frame_cpu.n == plain.stats_of_run.timer_cpu.n == 0
+    assert plain.seen == measured.seen and len(plain_logged) == len(logged) == 60
+    assert len(plain.lateness) == len(measured.lateness) == 20
 
 
 def test_a_node_that_answers_frames_is_never_batched(monkeypatch):
@@ -196,7 +230,10 @@ def test_a_wake_advance_makes_the_timer_fire_on_time(monkeypatch, batch):
     from hil.live.realtime import WakeAdvance
 
     node, *_ = run(monkeypatch, batch, LEAD, late=30e-6, tick=1e-7)
-    assert min(node.lateness[1:]) > 29e-6  # the first timer is due at once
+    if batch:  # the lead's rest is waited out on the CPU: on time even without an advance
+        assert 0.0 <= min(node.lateness[1:]) and max(node.lateness[1:]) < 2e-6
+    else:
+        assert min(node.lateness[1:]) > 29e-6  # the first timer is due at once
     for advance in (40e-6, 20e-6):
         node, *_ = run(monkeypatch, batch, LEAD, WakeAdvance(initial=advance, window=10**9), late=30e-6,
                        tick=1e-7)
@@ -204,7 +241,7 @@ def test_a_wake_advance_makes_the_timer_fire_on_time(monkeypatch, batch):
         assert len(frames) == 60  # every frame still reaches the node
         late = node.lateness[1:]
         assert min(late) >= 0.0  # never early
-        if advance > 30e-6:  # early enough: on time, to the clock's tick
+        if advance > 30e-6 or batch:  # early enough (or the lead's rest waited out): on time, to the tick
             assert max(late) < 2e-6
         else:  # 10 us late instead of 30
             assert all(math.isclose(t, 10e-6, abs_tol=2e-6) for t in late)

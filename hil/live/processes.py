@@ -104,7 +104,7 @@ def run_joint(scenario: Scenario, node_id: int, bus: BusArgs, epoch: float | Sta
 def _run_on_one_bus(node, channel: str, can_bus: can.BusABC, epoch: float, name: str) -> int:
     """Run a node on one bus until SIGINT/SIGTERM (or it finishes); 1 if its bus was lost."""
     try:
-        runner = NodeRunner(node, {channel: can_bus}, epoch, wake_advance=WakeAdvance())
+        runner = NodeRunner(node, {channel: can_bus}, epoch, wake_advance=WakeAdvance(), measure_cpu=False)
         runner.install_signal_handlers()
         runner.run()
     finally:

@@ -9,10 +9,13 @@ does. Every timer wake-up's lateness is recorded; one later than `deadline_toler
 miss.
 
 While the node says `batch_frames` (the master in its run phase), a runner given `batch_lead` does
-not wake for each frame: it sleeps until `batch_lead` s before the node's next timer, hands the node
-every frame that has arrived, sleeps until the timer, hands it the few that came meanwhile and fires
-the timer; the frames are logged after the timer's frames are sent. Two wake-ups per timer instead
-of one per frame and timer (what that saves is in docs/benchmarks.md).
+not wake for each frame: it sleeps until a lead before the node's next timer, hands the node every
+frame that has arrived, waits out the rest of the lead on the CPU, hands it the few that came
+meanwhile and fires the timer; the frames are logged after the timer's frames are sent. One wake-up
+per timer instead of one per frame and timer. The lead is what handing over the batch took (the
+upper decile of the last BATCH_WINDOW batches, `batch_lead_tracker`) plus BATCH_MARGIN, at most `batch_lead`
+(also the lead until the first window is full): long enough that the timer fires on time, short
+enough that little is spent waiting. Figures: docs/benchmarks.md.
 
 With a `wake_advance` (hil.live.realtime.WakeAdvance; every live node has one) the sleep to a timer
 ends that much early and the rest is waited out on the CPU, so that the timer fires on time rather
@@ -74,11 +77,23 @@ def _connection_lost(exc: BaseException) -> bool:
     return isinstance(exc.__cause__ or exc.__context__, ConnectionError)
 
 
+BATCH_MARGIN = 20e-6  # s added to the batch's handling time in the lead (hil.live.runner's doc)
+BATCH_WINDOW = 64  # batches over which the lead's handling time is taken
+
+
+def batch_lead_tracker(batch_lead: float) -> WakeAdvance:
+    """The lead's handling time: the upper decile of the last BATCH_WINDOW batches' handling times,
+    at most `batch_lead` less BATCH_MARGIN, which it is until the first window is full."""
+    limit = max(0.0, batch_lead - BATCH_MARGIN)
+    return WakeAdvance(initial=limit, quantile=0.9, window=BATCH_WINDOW, limit=limit)
+
+
 class NodeRunner:
     def __init__(self, node: Node, buses: dict[str, can.BusABC], epoch: float,
                  deadline_tolerance: float = 0.001, on_interrupt=None, frame_log=None, after_step=None,
                  batch_lead: float | None = None, wake_advance: WakeAdvance | None = None,
-                 log_when_sent: set[str] | frozenset = frozenset(), on_bus_lost=None) -> None:
+                 log_when_sent: set[str] | frozenset = frozenset(), on_bus_lost=None,
+                 measure_cpu: bool = True) -> None:
         """`frame_log(channel, frame)` sees every frame received, including the echoes of the node's
         own frames (buses opened with receive_own_messages), which are not given to the node. On the
         channels in `log_when_sent` (interfaces that do not echo) it sees the node's frames as they
@@ -97,7 +112,9 @@ class NodeRunner:
         A bus whose connection fails (its bus process died: "connection reset") is lost: the runner
         stops reading and sending on it, sets `fault` ("bus arm lost: connection reset") and calls
         `on_bus_lost(now, channel, fault)` (the master stops the arm and finishes); without one it
-        stops running. It never raises for a lost bus."""
+        stops running. It never raises for a lost bus. `measure_cpu=False` leaves the CPU figures
+        of `stats` (timer_cpu, frame_cpu) empty: two system calls fewer per wake-up for a node
+        whose figures nobody reads (the emulated devices)."""
         self.node = node
         self.frame_log = frame_log
         self.after_step = after_step
@@ -114,12 +131,15 @@ class NodeRunner:
                         if channel not in self.log_when_sent and not marks_own_frames(bus)}
         self._unlogged: list[tuple[str, can.Message]] = []  # frames whose logging waits for the timer
         self._batching = False
+        self._handling = batch_lead_tracker(batch_lead) if batch_lead is not None else None
+        self._batch_woke: float | None = None  # when the lead's sleep ended, until the batch is handed over
         self.stats = RunnerStats()
         self._sent_on = {channel: 0 for channel in buses}
         self._echoed_on = {channel: 0 for channel in buses}
         self.interrupted = False
         self.error: Exception | None = None
         self.on_bus_lost = on_bus_lost
+        self._cpu = time.thread_time if measure_cpu else None
         self.lost: dict[str, str] = {}  # channel -> why its bus was lost
         self.fault: str | None = None  # the first bus lost, as a named fault
         self._stop = threading.Event()
@@ -197,7 +217,8 @@ class NodeRunner:
             self.frame_log(channel, frame)
 
     def _deliver(self, channel: str, msg: can.Message) -> None:
-        cpu = time.thread_time()
+        clock = self._cpu
+        cpu = clock() if clock is not None else 0.0
         if channel in self.log_when_sent:
             if self._loopbacks[channel].is_loopback(msg, time.monotonic()):
                 return  # the copy of a frame sent, already logged
@@ -220,7 +241,8 @@ class NodeRunner:
         self._send(self.node.on_frame(self.frame_time(msg, self.now()), msg))
         if self.after_step is not None and not self._batching:
             self.after_step()
-        self.stats.frame_cpu.append(time.thread_time() - cpu)
+        if clock is not None:
+            self.stats.frame_cpu.append(clock() - cpu)
 
     def _lose(self, channel: str, exc: BaseException) -> None:
         """The bus of `channel` is gone: name the fault, tell the node's owner (or stop)."""
@@ -394,13 +416,16 @@ class NodeRunner:
         """Fire the node's timer (due at `wake`), send what it returns, log the frames batched
         meanwhile, and count the wake-up's lateness and CPU."""
         self._record_lateness(now - wake)
-        cpu = time.thread_time()
+        self._batch_woke = None  # (a lead's sleep that ended after the timer: its batch is not timed)
+        clock = self._cpu
+        cpu = clock() if clock is not None else 0.0
         self._send(self.node.on_timer(now))
         if self._unlogged:
             self._log_unlogged()
         if self.after_step is not None:
             self.after_step()
-        self.stats.timer_cpu.append(time.thread_time() - cpu)
+        if clock is not None:
+            self.stats.timer_cpu.append(clock() - cpu)
         self._batching = self._may_batch and self.node.batch_frames
 
     def _record_lateness(self, late: float) -> None:
@@ -413,13 +438,7 @@ class NodeRunner:
         frame a reader thread queued is handed to the node here)."""
         fds = self._watched_fds
         if self._batching:
-            # sleep without watching the buses: until batch_lead before the timer, then until it
-            lead_at = wake - self.batch_lead
-            if now < lead_at:
-                select.select([], [], [], max(0.0, min(lead_at - now, timeout)))
-            else:
-                self._sleep_to(wake, now, timeout, [])
-            return set(fds)
+            return self._wait_batching(wake, now, timeout, fds)
         if fds and self._threaded:
             return set(select.select(fds, [], [], min(max(0.0, timeout), 0.001))[0])
         if fds:
@@ -430,6 +449,35 @@ class NodeRunner:
             return set()
         self._dispatch_queued(channel, item)
         return set()
+
+    def _wait_batching(self, wake: float, now: float, timeout: float, fds: list) -> set:
+        """While batching (the module's doc): sleep, without watching the buses, until the lead
+        before the timer at `wake` (the sleep set early by the wake advance); once the batch read
+        then has been handed over, wait out the rest on the CPU. Every bus is read after either."""
+        handling, advance = self._handling, self.wake_advance
+        early = advance.value if advance is not None else 0.0
+        lead = handling.value + BATCH_MARGIN
+        if self._batch_woke is not None:  # the batch is handed over: how long that took sets the next leads
+            handling.record(now - self._batch_woke)
+            self._batch_woke = None
+            spin = wake - now <= lead + early
+        else:
+            spin = now >= wake - lead
+        if not spin:
+            target = wake - lead - early
+            if target - now > timeout:  # woken by the timeout, before the lead
+                select.select([], [], [], max(0.0, timeout))
+                return set(fds)
+            if target > now:
+                select.select([], [], [], target - now)
+            woke = self.now()
+            if advance is not None and target > now:
+                advance.record(woke - target)
+            self._batch_woke = woke
+            return set(fds)
+        while now < wake:  # the rest of the lead, on the CPU
+            now = self.now()
+        return set(fds)
 
     def _shut_down(self) -> None:
         """The node is done: log the frames still batched and wait for the echoes of its last ones."""
