@@ -217,8 +217,6 @@ class NodeRunner:
             self.frame_log(channel, frame)
 
     def _deliver(self, channel: str, msg: can.Message) -> None:
-        clock = self._cpu
-        cpu = clock() if clock is not None else 0.0
         if channel in self.log_when_sent:
             if self._loopbacks[channel].is_loopback(msg, time.monotonic()):
                 return  # the copy of a frame sent, already logged
@@ -229,6 +227,8 @@ class NodeRunner:
             own = not msg.is_rx  # the emulated bus marks the echoes of a client's own frames
         msg.is_rx = not own
         msg.channel = channel
+        clock = self._cpu if not own else None  # (an echo's handling is not timed: one system call less)
+        cpu = clock() if clock is not None else 0.0
         if self.frame_log is not None:
             if self._batching:
                 self._unlogged.append((channel, msg))
