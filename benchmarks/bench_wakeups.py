@@ -117,10 +117,11 @@ def one_run(args, tree: str | None) -> dict:
             answers = sum(v for k, v in per_id.items() if 0x181 <= int(k, 16) <= 0x1FF)
             lost = commands - answers
     rows.pop("helper", None)
+    needs = traffic_needs(metrics, args.duration)
     hardware = sum(cpu for name, (_, _, cpu) in rows.items() if name.startswith(HARDWARE))
     master = sum(cpu for name, (_, _, cpu) in rows.items() if name in MASTER)
     task_cpu = metrics.get("cpu_percent") or {}
-    return {"rows": rows, "hardware": hardware, "master+log": master,
+    return {"rows": rows, "needs": needs, "hardware": hardware, "master+log": master,
             "task hardware": sum(v or 0.0 for k, v in task_cpu.items() if k.startswith(("bus-", "joint", "sensor"))),
             "task master+log": sum(v or 0.0 for k, v in task_cpu.items() if k.startswith("master")),
             "master+log us/slot": (1e4 * sum(v or 0.0 for k, v in task_cpu.items() if k.startswith("master"))
@@ -128,6 +129,26 @@ def one_run(args, tree: str | None) -> dict:
             "error": metrics.get("timing_error_us") or {}, "lost": lost, "rate": metrics.get("achieved_rate"),
             "fault": metrics.get("fault"), "slot cpu": (metrics.get("master_timer_cpu_us") or {}).get("p50"),
             "frame cpu": (metrics.get("master_frame_cpu_us") or {}).get("p50"), "code": up.returncode}
+
+
+def traffic_needs(metrics: dict, duration: float) -> dict[str, float]:
+    """The wake-ups per second the run's traffic needs, by process (paper-robot, unsynchronized):
+    a joint wakes for each command it gets and for its answer (300 us later), for the master's
+    heartbeat frame and for its own heartbeat; the sensor for each sample and its heartbeat; the
+    master once per slot and for its heartbeat (the frames it gets wait for the next slot)."""
+    from hil.config import scenario
+
+    s = scenario.load("paper-robot")
+    needs: dict[str, float] = {}
+    per_joint = metrics.get("commands_per_joint") or []
+    sync = (metrics.get("sync_frames") or 0) / duration
+    for k, commands in enumerate(per_joint):
+        needs[f"joint {s.joints.node_ids[k]}"] = (2 * commands / duration + 1 / s.joints.heartbeat_period
+                                                  + 1 / s.master.heartbeat_period + sync)
+    needs["sensor sensor"] = s.sensor.rate + 1 / s.sensor.heartbeat_period
+    if metrics.get("achieved_rate"):
+        needs["master"] = metrics["achieved_rate"] + 1 / s.master.heartbeat_period
+    return needs
 
 
 def _fmt(values: list[float], digits: int = 0) -> str:
@@ -138,7 +159,7 @@ def _fmt(values: list[float], digits: int = 0) -> str:
 def report(label: str, runs: list[dict]) -> dict[str, float]:
     """Print one tree's runs (medians, each run in brackets); the medians, by figure."""
     print(f"\n{label} ({len(runs)} run(s); median [each run]):")
-    print(f"{'process':>14s} {'wake-ups/s':>26s} {'preempted/s':>26s} {'CPU %':>26s}")
+    print(f"{'process':>14s} {'wake-ups/s':>26s} {'traffic needs':>14s} {'preempted/s':>26s} {'CPU %':>26s}")
     medians: dict[str, float] = {}
     names = sorted({name for run in runs for name in run["rows"]})
     for name in names:
@@ -146,7 +167,9 @@ def report(label: str, runs: list[dict]) -> dict[str, float]:
         vol, invol, cpu = ([row[i] for row in have] for i in range(3))
         medians[f"{name} wake-ups"] = statistics.median(vol)
         medians[f"{name} CPU"] = statistics.median(cpu)
-        print(f"{name:>14s} {_fmt(vol):>26s} {_fmt(invol):>26s} {_fmt(cpu, 1):>26s}")
+        need = [run["needs"][name] for run in runs if name in run.get("needs", {})]
+        need_text = f"{statistics.median(need):.0f}" if need else "-"
+        print(f"{name:>14s} {_fmt(vol):>26s} {need_text:>14s} {_fmt(invol):>26s} {_fmt(cpu, 1):>26s}")
     for key in ("hardware", "master+log", "task hardware", "task master+log"):
         medians[key] = statistics.median(run[key] for run in runs)
         print(f"{key:>16s} CPU %: {_fmt([run[key] for run in runs], 1)}")
