@@ -128,7 +128,8 @@ def one_run(args, tree: str | None) -> dict:
                                    / metrics["achieved_rate"]) if metrics.get("achieved_rate") else None,
             "error": metrics.get("timing_error_us") or {}, "lost": lost, "rate": metrics.get("achieved_rate"),
             "fault": metrics.get("fault"), "slot cpu": (metrics.get("master_timer_cpu_us") or {}).get("p50"),
-            "frame cpu": (metrics.get("master_frame_cpu_us") or {}).get("p50"), "code": up.returncode}
+            "frame cpu": (metrics.get("master_frame_cpu_us") or {}).get("p50"),
+            "slot lateness": (metrics.get("master_timer_lateness_us") or {}).get("p50"), "code": up.returncode}
 
 
 def traffic_needs(metrics: dict, duration: float) -> dict[str, float]:
@@ -182,7 +183,7 @@ def report(label: str, runs: list[dict]) -> dict[str, float]:
     if values:  # (a master that skipped slots on a busy machine did less work)
         medians["master+log us/slot"] = statistics.median(values)
         print(f"  master+log CPU per slot achieved (us): {_fmt(values)}")
-    for key in ("slot cpu", "frame cpu"):
+    for key in ("slot cpu", "frame cpu", "slot lateness"):
         values = [run[key] for run in runs if run[key] is not None]
         if values:
             medians[f"master {key}"] = statistics.median(values)
@@ -219,7 +220,7 @@ def main() -> int:
         print("\nratio this / against (medians):")
         for key in ("hardware", "master+log", "task hardware", "task master+log", "master+log us/slot",
                     "timing error p99",
-                    "master slot cpu", "master frame cpu", *(k for k in new if k.endswith("wake-ups"))):
+                    "master slot cpu", "master frame cpu", "master slot lateness", *(k for k in new if k.endswith("wake-ups"))):
             if base.get(key) and key in new:
                 print(f"  {key}: {new[key]:.1f} / {base[key]:.1f} = {new[key] / base[key]:.2f}")
     print(f"# load average at the end {loads[0]:.1f} {loads[1]:.1f} {loads[2]:.1f}")
