@@ -41,9 +41,9 @@ from hil.results.files import ChoicesCsv
 from hil.results.timebase import task_time_to_ns, wall_clock_offset
 from master.node import RunSummary
 
-# The master in its run phase reads its frames in one batch this long before each slot, and again at
-# the slot, instead of waking for each frame (hil.live.runner; what it saves: docs/benchmarks.md).
-# Long enough for a batch's few frames.
+# The master in its run phase reads its frames in one batch at most this long before each slot (the
+# lead adapts to what handing over a batch takes), and again at the slot, waking once per slot
+# instead of for each frame (hil.live.runner; what it saves: docs/benchmarks.md).
 FRAME_BATCH_LEAD = 150e-6
 
 
