@@ -1,6 +1,6 @@
 """The compiled parts of the package (C with the CPython API), each with its Python reference:
 - hil/core/_cmedium.c: the CAN medium's hot path (docs/compiled-core.md);
-- hil/core/_ccodec.c: the DBC codecs' plain layouts;
+- hil/core/_ccodec.c: the DBC codecs' plain layouts; hil/core/_cplant.c: the joints' positions at a time;
 - hil/arm/_cchain.c and master/_claw.c: the master's per-slot work, the task Jacobian and the control law;
 - firmware_emu/_climit.c: the joints' limit timer (docs/simulation.md).
 
@@ -17,6 +17,7 @@ FLAGS = ["-O2", "-std=gnu11", "-ffp-contract=off", "-fno-fast-math", "-Wall", "-
 setup(ext_modules=[
     Extension("hil.core._cmedium", ["hil/core/_cmedium.c"], extra_compile_args=FLAGS),
     Extension("hil.core._ccodec", ["hil/core/_ccodec.c"], extra_compile_args=FLAGS),
+    Extension("hil.core._cplant", ["hil/core/_cplant.c"], extra_compile_args=FLAGS),
     Extension("hil.arm._cchain", ["hil/arm/_cchain.c"], extra_compile_args=FLAGS),
     Extension("master._claw", ["master/_claw.c"], extra_compile_args=FLAGS),
     Extension("firmware_emu._climit", ["firmware_emu/_climit.c"], extra_compile_args=FLAGS),

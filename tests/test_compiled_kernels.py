@@ -292,3 +292,18 @@ def test_overlapping_outputs_are_refused():
     x = np.arange(4.0)
     solve(np.eye(3), x[:3], x[1:])  # b and x overlap: read before written
     assert np.array_equal(x[1:], [0.0, 1.0, 2.0])
+
+
+def test_the_compiled_plant_positions_are_the_reference_s():
+    from hil.core.plant import PlantState, Segment
+
+    rng = np.random.default_rng(11)
+    plant = PlantState(7)
+    with pytest.raises(RuntimeError, match="has published no state"):  # as before: a joint with no segment
+        plant.positions(0.0)
+    for _ in range(300):
+        i = int(rng.integers(7))
+        plant.publish(i, Segment(rng.uniform(0, 1), rng.normal(), rng.normal(), rng.normal(), rng.uniform(0.1, 10)))
+        if all(s is not None for s in plant.segments):
+            t = rng.uniform(0, 3)
+            assert np.array_equal(plant.positions(t), plant.positions_reference(t))

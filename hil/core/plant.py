@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hil.core._cplant import Terms
+
 
 @dataclass(frozen=True)
 class Segment:
@@ -59,8 +61,9 @@ class PlantState:
     def __init__(self, n: int, history: bool = False) -> None:
         self.segments: list[Segment | None] = [None] * n
         self.history: list[list[Segment]] | None = [[] for _ in range(n)] if history else None
-        # per joint, what `positions` needs of its segment: (t0, q0, v0, target, accel, ramp, q_ramp, a)
+        # per joint, what `positions` needs of its segment: (t0, q0, v0, target, ramp, q_ramp, a)
         self._terms: list[tuple | None] = [None] * n
+        self._compiled = Terms(n) if 1 <= n <= 32 else None  # the same terms, evaluated compiled
 
     def publish(self, index: int, segment: Segment) -> None:
         self.segments[index] = segment
@@ -68,7 +71,10 @@ class PlantState:
         dv = target - v0
         ramp = abs(dv) / accel
         # the terms of motion_at that do not depend on t, computed as it computes them
-        self._terms[index] = (t0, q0, v0, target, ramp, q0 + 0.5 * (v0 + target) * ramp, accel if dv > 0 else -accel)
+        terms = self._terms[index] = (t0, q0, v0, target, ramp, q0 + 0.5 * (v0 + target) * ramp,
+                                      accel if dv > 0 else -accel)
+        if self._compiled is not None:
+            self._compiled.set(index, *terms)
         if self.history is not None:
             self.history[index].append(segment)
 
@@ -82,8 +88,16 @@ class PlantState:
         return q, v
 
     def positions(self, t: float) -> np.ndarray:
-        """The joints' positions at t: `Segment.at(t)[0]` of each (the same operations, inlined: the
-        sensor and the master read them at every sample and slot)."""
+        """The joints' positions at t: `Segment.at(t)[0]` of each (the same operations, inlined and
+        compiled in hil/core/_cplant.c: the sensor and the master read them at every sample and slot)."""
+        if self._compiled is not None:
+            out_array = np.empty(len(self._terms))
+            if self._compiled.positions(t, out_array):
+                return out_array
+        return self.positions_reference(t)
+
+    def positions_reference(self, t: float) -> np.ndarray:
+        """`positions` in Python."""
         out = []
         for terms in self._terms:
             if terms is None:  # a joint has published nothing yet (the check is off the hot path)

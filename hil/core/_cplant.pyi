@@ -1,0 +1,9 @@
+"""Types of the compiled plant terms (hil/core/_cplant.c); hil.core.plant documents them."""
+
+from numpy.typing import NDArray
+
+class Terms:
+    def __init__(self, n: int) -> None: ...
+    def set(self, index: int, t0: float, q0: float, v0: float, target: float, ramp: float, q_ramp: float,
+            a: float) -> None: ...
+    def positions(self, t: float, out: NDArray) -> bool: ...
