@@ -4,7 +4,7 @@
 
 Times each call with timeit (the minimum of three repeats) on the paper-sim arm: p(q) and J(q), the
 square control law with its J, scheme E's choice, FastMessage's encode and decode, a joint's limit
-crossing. A benchmark: it prints figures and asserts nothing.
+crossing, the joints' positions from their segments, the tool's position. A benchmark: it prints figures and asserts nothing.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numpy as np
 from firmware_emu.joint import limit_crossing, limit_crossing_reference
 from hil.config import scenario
 from hil.config.assemble import build_nodes
-from hil.core.plant import Segment
+from hil.core.plant import PlantState, Segment
 from hil.core.protocol import ArmCodec
 
 
@@ -42,6 +42,9 @@ def main() -> None:
     u, jac = law(1.0, q, 10.0, 0.1)
     old = np.zeros(law.arm.n)
     seg = Segment(0.0, 0.1, 0.2, -0.5, 5.0)
+    plant = PlantState(law.arm.n)
+    for i in range(law.arm.n):
+        plant.publish(i, Segment(0.0, 0.1 * i, 0.2, -0.5, 5.0))
     codec = ArmCodec(range(1, 8))
     command, state = codec._command[0], codec._state[0]
     values = {"Controlword": 15, "TargetVelocity": 0.123}
@@ -59,6 +62,9 @@ def main() -> None:
          python_loop(state, lambda: state.decode(data, decode_choices=False))),
         ("limit crossing", per_call(lambda: limit_crossing(seg, 0.01, -2.0, 2.0)),
          per_call(lambda: limit_crossing_reference(seg, 0.01, -2.0, 2.0))),
+        ("plant positions", per_call(lambda: plant.positions(0.3)), per_call(lambda: plant.positions_reference(0.3))),
+        ("tool position", per_call(lambda: law.arm.tool_height(q)),
+         per_call(lambda: law.arm.tool_position_reference(q)[2])),
     ]
     print(f"load average {os.getloadavg()[0]:.1f}")
     print(f"{'piece':24s} {'compiled us':>12s} {'reference us':>13s} {'ratio':>6s}")
