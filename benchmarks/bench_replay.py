@@ -4,7 +4,7 @@
     .venv/bin/python benchmarks/bench_replay.py --trees base=/work/wt/base-584ad70,now=. --repeat 3
 
 The log: `hil sim --task force --scheme E --rate 450` of the paper-sim scenario (both buses, arm and
-sensor, at 1 Mbit/s; 5 s, about 10 000 frames), made once by the first tree and replayed by every
+sensor, at 1 Mbit/s; 5 s, about 10 000 frames), made once by this tree and replayed by every
 tree (each with its own .venv, from its ./setup-venv.sh). Per run: two `hil bus` processes (arm and
 sensor at 1 Mbit/s, private socket directory), one recorder process (a python-can Bus on each, as
 any listener would be), then `hil replay LOG`, run as a user would run it (an ordinary process).
@@ -27,6 +27,8 @@ Reported per run (all p50/p99/max of absolute values, us):
   on the bus minus the first recorded frame's, against the same difference in the log, over both
   buses on one clock (no start offset in it: the first frame's own error is taken out);
 - frames: sent by the replay, recorded (per bus), in the log's order and with its data (yes/no);
+  with the timed path, how far ahead of its start the replay handed the latest frame over, how many
+  it handed over after their start time, and how many the buses read after it (`timed_late`);
 - CPU of the replay process (user+system over its whole life, % of one core over its wall time)
   and of each bus process during the replay; the buses' own timing error (delivery against their
   model, from their statistics).
@@ -87,8 +89,12 @@ print(json.dumps([(bus, offset + frame_bits(msg) / p.bitrates.get(bus, DEFAULT_B
                    bytes(msg.data).hex()) for bus, msg, offset in p.frames]))
 """
 
-LINE = re.compile(r"replayed (\d+) frames.*send lateness p50 (\d+) us, p99 (\d+) us, max (\d+) us"
-                  r"(?:; end-of-frame error vs log p50 (\d+) us, p99 (\d+) us, max (\d+) us)?")
+N = r"([\d.]+)"
+LINE = re.compile(rf"replayed (\d+) frames.*send lateness p50 {N} us, p99 {N} us, max {N} us"
+                  rf"(?:; end-of-frame error vs log p50 {N} us, p99 {N} us, max {N} us)?")
+
+
+TIMED = re.compile(r"handed over at least [\d.]+ ms ahead, \d+ late")
 
 
 def _cpu_seconds(pid: int) -> float:
@@ -159,7 +165,7 @@ def run_once(python: str, root: Path, log: Path, log_frames: list, workdir: Path
     m = LINE.search(out)
     if m is None:
         raise RuntimeError(f"hil replay printed no figures: {out!r}")
-    fig = [int(x) if x is not None else None for x in m.groups()]
+    fig = [float(x) if x is not None else None for x in m.groups()]
     got = json.loads(recorded.read_text())
     # the log's frames per bus, in order, against what the recorder saw on each bus
     in_order = True
@@ -173,7 +179,7 @@ def run_once(python: str, root: Path, log: Path, log_frames: list, workdir: Path
     merged.sort(key=lambda x: x[1])
     spacing = [(stamp - merged[0][0]) - (end - merged[0][1]) for stamp, end in merged] if merged else []
     bus_stats = {name: json.loads((workdir / f"{name}.json").read_text()) for name in BUSES}
-    return {"frames_sent": fig[0], "frames_in_log": len(log_frames),
+    return {"frames_sent": int(fig[0]), "frames_in_log": len(log_frames),
             "recorded": {name: len(got.get(name, [])) for name in BUSES}, "log_order_and_data": in_order,
             "send_lateness_us": {"p50": fig[1], "p99": fig[2], "max": fig[3]},
             "end_of_frame_error_us": {"p50": fig[4], "p99": fig[5], "max": fig[6]},
@@ -184,6 +190,7 @@ def run_once(python: str, root: Path, log: Path, log_frames: list, workdir: Path
             "bus_timing_error_us": {name: bus_stats[name].get("timing_error_us") for name in BUSES},
             "timed_late": {name: bus_stats[name].get("timed_late") for name in BUSES},
             "clock_drift_us": round((offset_at_end - offset_at_start) * 1e6, 1),
+            "handed_over": (TIMED.search(out).group(0) if TIMED.search(out) else "when due (no timed frames)"),
             "replay_output": out.strip().splitlines()[-1]}
 
 
@@ -210,8 +217,9 @@ def main() -> int:
     rows = []
     with tempfile.TemporaryDirectory(prefix="replay") as tmp:
         work = Path(tmp)
-        log = args.log or make_log(trees[0][1], trees[0][2], work / "sim")
-        frames = json.loads(subprocess.run([trees[0][1], "-c", LOG_FRAMES, str(log)], cwd=trees[0][2], check=True,
+        here = Path(__file__).resolve().parents[1]  # the log, and its frames as planned, by this tree
+        log = args.log or make_log(sys.executable, here, work / "sim")
+        frames = json.loads(subprocess.run([sys.executable, "-c", LOG_FRAMES, str(log)], cwd=here, check=True,
                                            capture_output=True, text=True).stdout)
         print(f"# log {log if args.log else 'hil sim --task force --scheme E --rate 450 (paper-sim)'}: "
               f"{len(frames)} frames, {frames[-1][1]:.2f} s")
@@ -227,7 +235,8 @@ def main() -> int:
                       f"replay CPU {row['replay_cpu_percent']}% ({row['replay_cpu_s']} s in {row['replay_wall_s']} s); "
                       f"bus CPU {'/'.join(str(v) for v in row['bus_cpu_percent'].values())}%; bus timing error p99 "
                       f"{'/'.join(str(round((v or {}).get('p99') or 0, 1)) for v in row['bus_timing_error_us'].values())} us; "
-                      f"clock drift {row['clock_drift_us']} us", flush=True)
+                      f"clock drift {row['clock_drift_us']} us; {row['handed_over']}, timed_late on the buses "
+                      f"{'/'.join(str(v) for v in row['timed_late'].values())}", flush=True)
     print("# medians over the runs")
     for label, _, _ in trees:
         mine = [r for r in rows if r["tree"] == label]

@@ -42,6 +42,8 @@ def replay(log, interface, channel, buses, ids, speed, loop) -> None:
     eof = stats["end_of_frame_error_us"]
     if eof:
         line += f"; end-of-frame error vs log p50 {eof['p50']:.0f} us, p99 {eof['p99']:.0f} us, max {eof['max']:.0f} us"
+    if stats.get("timed"):  # handed to the bus ahead of their start times (hil.live.replay)
+        line += f"; timed: handed over at least {stats['least_ahead_s'] * 1e3:.1f} ms ahead, {stats['late']} late"
     click.echo(line)
 
 

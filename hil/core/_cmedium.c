@@ -26,11 +26,13 @@
 #define CRC15_POLY 0x4599
 #define TAIL_BITS 13 /* CRC delimiter, ACK slot, ACK delimiter, EOF (7), interframe space (3) */
 #define RECORD_SIZE 24
+#define TIMED_AHEAD 10.0 /* s: a start time further ahead than this is not trusted (the frame goes at once) */
 #define FLAG_EXTENDED 1
 #define FLAG_REMOTE 2
 #define FLAG_ERROR 4
 #define FLAG_OWN 8
 #define FLAG_CONTROL 16
+#define FLAG_AT 32 /* client to bus: start the frame at its stamp, not before (hil.live.wire) */
 
 /* ---- exact frame length --------------------------------------------------------------------- */
 
@@ -130,6 +132,7 @@ typedef struct {
     uint8_t len;     /* data bytes on the wire: min(dlc, len(data)), 0 for a remote frame */
     uint8_t raw_len; /* data bytes carried in the record (as the frame had them, at most 8) */
     uint8_t data[8];
+    uint8_t timed; /* handed with its start time (FLAG_AT): kept in its sender's order (start_next) */
 } Entry;
 
 typedef struct {
@@ -153,6 +156,7 @@ typedef struct {
     double last_end;
     /* statistics */
     unsigned long long frames, bits, error_frames, bus_off, rejected;
+    unsigned long long timed_late; /* FLAG_AT records read after their start time */
     double busy_time, max_wait;
     unsigned long long per_std[2048];
     PyObject *per_ext, *errors_per_id, *dropped_per_id, *lost_bus_off_per_id; /* dicts */
@@ -497,7 +501,32 @@ entry_less(const Entry *a, const Entry *b)
     return a->prio < b->prio || (a->prio == b->prio && a->seq < b->seq);
 }
 
-/* Start the arbitration winner at `now`: 1 if started, 0 if busy or nothing waits, -1 on error.
+/* A frame handed with its start time (FLAG_AT) waits for its sender's earlier such frames: a timed
+ * sender (hil replay) keeps its order even when its frames come late and wait together. */
+static int
+timed_behind(MediumObject *self, const Entry *e)
+{
+    if (!e->timed) return 0;
+    for (Py_ssize_t j = 0; j < self->npending; j++) {
+        const Entry *o = &self->pending[j];
+        if (o->timed && o->sender == e->sender && o->seq < e->seq) return 1;
+    }
+    return 0;
+}
+
+/* The earliest time a waiting frame may start (INFINITY if none waits): a frame handed with a start
+ * time in the future waits for it (the serve loop sets its timer for it). */
+static double
+earliest_ready(MediumObject *self)
+{
+    double t = INFINITY;
+    for (Py_ssize_t i = 0; i < self->npending; i++)
+        if (self->pending[i].ready < t) t = self->pending[i].ready;
+    return t;
+}
+
+/* Start the arbitration winner at `now`: 1 if started, 0 if busy or nothing waits (or nothing before
+ * its start time, FLAG_AT), -1 on error.
  *
  * Exceptions (docs/compiled-core.md, "Review findings"): every call that can fail or that runs Python
  * (the frame made for a record, the fault injector's error_bits, the error counters' failed or
@@ -522,9 +551,10 @@ start_next(MediumObject *self, double now, int back_to_back)
         double free_from = first > self->last_end ? first : self->last_end;
         if (free_from < now) now = free_from;
         for (i = 0; i < self->npending; i++)
-            if (self->pending[i].ready <= now && (best < 0 || entry_less(&self->pending[i], &self->pending[best])))
+            if (self->pending[i].ready <= now && (best < 0 || entry_less(&self->pending[i], &self->pending[best]))
+                && !timed_behind(self, &self->pending[i]))
                 best = i;
-        if (best < 0) return 0; /* (every stamp after `now`: cannot happen, arrivals are at most now) */
+        if (best < 0) return 0; /* every frame waits for its start time (FLAG_AT) */
     } else {
         best = 0;
         for (i = 1; i < self->npending; i++)
@@ -756,6 +786,14 @@ read_into(MediumObject *self, const uint8_t *p, Py_ssize_t len, PyObject *sender
         Py_INCREF(sender);
         e.sender = sender;
         double arrival = (earliest <= sent && sent <= now) ? sent : now;
+        if (flags & FLAG_AT) { /* to start at `sent`: later if it is to come, at once (and late) if it has passed */
+            e.timed = 1;
+            if (sent > now && sent - now <= TIMED_AHEAD)
+                arrival = sent;
+            else if (sent <= now)
+                self->timed_late++;
+            if (*last_arrival >= arrival) arrival = nextafter(*last_arrival, INFINITY); /* after the previous one */
+        }
         if (*last_arrival > arrival) arrival = *last_arrival;
         int queued = push_entry(self, &e, arrival);
         if (queued < 0) return -1;
@@ -1359,6 +1397,7 @@ Medium_serve(MediumObject *self, PyObject *args)
             goto fail;
         }
         double wake_at = end - advance;
+        if (!self->has_current && self->npending) wake_at = earliest_ready(self); /* a frame's start time */
         double timeout = (wake_at < deadline ? wake_at : deadline) - now;
         int on_wire = self->has_current, n = 0, n_read = 0, ready = 0;
         /* idle: the listener and every client whose transmit queue has room; always: the clients
@@ -1545,6 +1584,8 @@ static PyMemberDef Medium_members[] = {
     {"bitrate", T_DOUBLE, offsetof(MediumObject, bitrate), READONLY, "bit/s"},
     {"faults", T_OBJECT, offsetof(MediumObject, faults), READONLY, "the fault injector, or None"},
     {"last_end", T_DOUBLE, offsetof(MediumObject, last_end), READONLY, "end of the last frame or attempt"},
+    {"timed_late", T_ULONGLONG, offsetof(MediumObject, timed_late), READONLY,
+     "frames handed with a start time (FLAG_AT) that had passed when the bus read them"},
     {NULL, 0, 0, 0, NULL},
 };
 

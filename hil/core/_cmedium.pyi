@@ -11,6 +11,7 @@ class Medium:
     bitrate: float
     faults: Any
     last_end: float
+    timed_late: int  # frames handed with a start time (hil.live.wire FLAG_AT) read after it
     def __init__(self, name: str, bitrate: float, faults: Any = None, counters: Any = None,
                  make_frame: Any = None) -> None: ...
     @property

@@ -196,6 +196,8 @@ class BusServer:
             # the loop in Python: with a bridge (the compiled loop does not read python-can buses)
             end = self.medium.next_event()
             wake_at = end - self.wake_advance.value
+            if self.medium.current is None and self.medium.queued:  # timed frames wait for their time
+                wake_at = min(p[2] for p in self.medium.pending())
             timeout = min(wake_at, deadline) - now
             # While a frame is on the wire, nothing a client sends can change it, and what they send
             # carries its send time: the clients' sockets are read when it ends, one wake-up instead
@@ -454,7 +456,7 @@ class BusServer:
                 "max_wait_s": st.max_wait, "bridged_in": self.bridged_in, "bridged_out": self.bridged_out,
                 "dropped_deliveries": self.dropped_by_gone_clients + sum(c.dropped for c in self.readers),
                 "bridge_error": self.bridge_error, "wake_advance_us": self.wake_advance.value * 1e6,
-                "end_wait_s": self.end_wait,
+                "end_wait_s": self.end_wait, "timed_late": self.medium.timed_late,
                 **({"injected_faults": {"rules": [r.spec for r in self.medium.faults.rules], **st.faults_summary()}}
                    if self.medium.faults is not None else {}),
                 **({"window_s": self.window[1] - self.window[0], "window_frames": self.window_frames,

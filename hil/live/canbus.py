@@ -34,6 +34,7 @@ import can
 
 from hil.live.wire import (
     BUS_INFO,
+    FEATURE_TIMED,
     OP_BUS_INFO,
     OP_ECHO,
     RECORD,
@@ -71,6 +72,7 @@ class EmulatedBus(can.BusABC):
         self._unsent = b""  # the rest of a record a send that timed out had begun
         self._own = receive_own_messages
         self.bus_bitrate: int | None = None  # as the bus said when we connected
+        self.timed_sends = False  # the bus takes frames to start at a given time (send_at)
         self.channel_info = f"canarm-hil emulated bus {channel!r} ({self._path})"
         self._channel = channel
         try:
@@ -111,6 +113,7 @@ class EmulatedBus(can.BusABC):
         op, _, _, data = unpack_control(record)
         if op == OP_BUS_INFO:
             self.bus_bitrate = BUS_INFO.unpack_from(data)[0]
+            self.timed_sends = bool(data[BUS_INFO.size] & FEATURE_TIMED)
 
     def _apply_filters(self, filters) -> None:
         """Acceptance filters run in the bus process, like a CAN controller's hardware filters."""
@@ -128,9 +131,21 @@ class EmulatedBus(can.BusABC):
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Hand the frame to the bus process; wait at most `timeout` s (None: as long as it takes) for
         room in its socket, then raise CanOperationError."""
+        self._send_record(pack(msg, time.monotonic()), timeout)  # stamped: the bus times the frame from now
+
+    def send_at(self, msg: can.Message, start: float, timeout: float | None = None) -> None:
+        """Hand the frame to the bus ahead of its time, to start on the wire at `start`
+        (CLOCK_MONOTONIC), not before; if `start` has passed when the bus reads it, at once (counted
+        late in the bus statistics). The frames of one client keep the order they were handed in.
+        Only where the bus says it takes timed frames (`timed_sends`); `timeout` as for send()."""
+        if not self.timed_sends:
+            raise can.CanOperationError(f"emulated bus {self._channel!r} takes no timed frames (an older bus process)")
+        self._send_record(pack(msg, start, at=True), timeout)
+
+    def _send_record(self, record: bytes, timeout: float | None) -> None:
         deadline = None if timeout is None else time.monotonic() + timeout
         earlier = len(self._unsent)
-        data = self._unsent + pack(msg, time.monotonic())  # stamped: the bus times the frame from now
+        data = self._unsent + record
         self._unsent = b""
         sent = 0
         while sent < len(data):

@@ -1,16 +1,25 @@
 """`hil replay`: put a log's frames back on a bus with their original timing.
 
-All frames are scheduled on one monotonic clock: frame i is sent at
+All frames are scheduled on one monotonic clock: frame i is to start at
 start + (its original start-of-frame time - the first frame's) / speed, its start-of-frame time
 being its end-of-frame timestamp minus its duration at the log's bitrate, so that on the emulated
-medium it ends when it ended in the log. Reported: how late each send was (the replay's own timing
-error) and, where the bus echoes frames with their end-of-frame time (the emulated medium), how far
-those end times were from the log's.
+medium it ends when it ended in the log. Reported: how late each frame was handed to the bus (the
+replay's own timing error) and, where the bus echoes frames with their end-of-frame time (the
+emulated medium), how far those end times were from the log's.
 
-Where the bus echoes frames, at most one replayed frame per bus is in flight: a frame is sent only
-after the previous one's echo came back. On schedule this changes nothing (the echo arrives by the
-next frame's start time); when the replay runs late, it keeps the log's order instead of letting
-frames that queue up together be reordered by arbitration.
+Onto the emulated bus (`hil`, a bus process that takes timed frames), every frame is handed over
+LEAD s ahead of its start time, with that time (`EmulatedBus.send_at`): the bus process enters it
+into arbitration at that time, so that where it lands on the wire is the bus's timing, not this
+process's wake-ups'. The frames are handed over in batches (a wake-up every BATCH s, not one per
+frame). A frame handed over after its start time (this process stalled for more than LEAD - BATCH)
+goes at once and is counted late (by the bus: `timed_late` in its statistics; here: the send
+lateness). The bus keeps a timed sender's frames in the order they were handed over.
+
+Onto other interfaces (SocketCAN, ...), each frame is sent at its time. Where the bus echoes frames,
+at most one replayed frame per bus is in flight: a frame is sent only after the previous one's echo
+came back. On schedule this changes nothing (the echo arrives by the next frame's start time); when
+the replay runs late, it keeps the log's order instead of letting frames that queue up together be
+reordered by arbitration.
 """
 
 from __future__ import annotations
@@ -30,6 +39,8 @@ from hil.results.percentiles import percentiles_us
 from hil.results.timebase import wall_clock_offset
 
 DEFAULT_BITRATE = 500_000  # of a bus the log gives no (valid) bitrate for
+LEAD = 0.02  # s: how long before its start time a frame is handed to a bus that takes timed frames
+BATCH = 0.005  # s: the frames due within this much after the first are handed over at one wake-up
 
 
 @dataclass
@@ -77,8 +88,12 @@ def replay(log: Path, interface: str = "hil", channel: str | None = None, buses=
     collector = EchoCollector(targets)
     freeze_heap()  # the plan's frames: a full collection while pacing them would stall the replay
     collector.start()
+    timed = all(getattr(target, "timed_sends", False) for target in targets.values())
     try:
-        paced = send_paced(replay_plan, targets, echoing, collector, speed, loop)
+        if timed:
+            paced = send_timed(replay_plan, targets, speed, loop)
+        else:
+            paced = send_paced(replay_plan, targets, echoing, collector, speed, loop)
     finally:
         collector.stop()
         for target in targets.values():
@@ -88,7 +103,8 @@ def replay(log: Path, interface: str = "hil", channel: str | None = None, buses=
         got, want = collector.echoes[name], paced.scheduled_end[name]
         if len(got) == len(want):  # only where the bus echoed every frame
             end_errors += [g - w for g, w in zip(got, want)]
-    return {"frames": paced.sent, "buses": bus_names, "speed": speed, "loops": loop,
+    return {"frames": paced.sent, "buses": bus_names, "speed": speed, "loops": loop, "timed": timed,
+            "late": sum(late > 0 for late in paced.lateness), "least_ahead_s": paced.least_ahead,
             "send_lateness_us": percentiles_us(paced.lateness),
             "end_of_frame_error_us": percentiles_us(end_errors) if end_errors else None}
 
@@ -163,8 +179,53 @@ class EchoCollector:
 @dataclass
 class Paced:
     sent: int  # frames sent
-    lateness: list[float]  # s, each send after its time
+    lateness: list[float]  # s, each send after its time (timed: after its start time, 0 if before)
     scheduled_end: dict[str, list[float]]  # bus -> UNIX time each frame should have ended on the wire
+    least_ahead: float | None = None  # s, timed: the shortest time a frame was handed over before its start
+
+
+def send_timed(replay_plan: ReplayPlan, targets: dict[str, can.BusABC], speed: float, loop: int) -> Paced:
+    """Hand the plan's frames to buses that take timed frames, each LEAD s before its start time (the
+    module's doc), `loop` times over. LogError if a send fails."""
+    paced = Paced(0, [], {name: [] for name in targets})
+    period = (replay_plan.frames[-1][2] + 0.001)
+    start = time.monotonic() + 0.05
+    unix_start = wall_clock_offset() + start
+    bitrates = replay_plan.bitrates
+    frames = replay_plan.frames
+    count = len(frames)
+    lateness, scheduled_end = paced.lateness, paced.scheduled_end
+    for k in range(loop):
+        i = 0
+        while i < count:
+            first = start + (k * period + frames[i][2]) / speed  # the next frame's start time
+            while (delay := first - LEAD + BATCH - time.monotonic()) > 0:
+                time.sleep(delay)
+            horizon = time.monotonic() + LEAD  # every frame to start before then, now
+            while i < count:
+                bus, msg, offset = frames[i]
+                at = start + (k * period + offset) / speed
+                if at > horizon and at > first:
+                    break
+                out = can.Message(arbitration_id=msg.arbitration_id, data=msg.data, dlc=msg.dlc,
+                                  is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame)
+                try:
+                    targets[bus].send_at(out, at)
+                except can.CanError as exc:
+                    raise LogError(f"replay stopped after {paced.sent} frames: {exc}") from exc
+                ahead = at - time.monotonic()
+                lateness.append(max(0.0, -ahead))
+                if paced.least_ahead is None or ahead < paced.least_ahead:
+                    paced.least_ahead = ahead
+                duration = frame_bits(msg) / bitrates.get(bus, DEFAULT_BITRATE)
+                scheduled_end[bus].append(unix_start + (k * period + offset) / speed + duration)
+                paced.sent += 1
+                i += 1
+    last = start + (loop - 1) * period / speed + frames[-1][2] / speed
+    while (delay := last - time.monotonic()) > 0:  # the frames handed ahead go out
+        time.sleep(delay)
+    time.sleep(0.2)  # the last echoes
+    return paced
 
 
 def send_paced(replay_plan: ReplayPlan, targets: dict[str, can.BusABC], echoing: dict[str, bool],

@@ -6,10 +6,10 @@ frame, in both directions, is one 24-byte record:
     float64 timestamp (s): bus to client, the frame's end-of-frame time on the bus (time.time()
             clock, as python-can timestamps are); client to bus, when the client sent it, on
             CLOCK_MONOTONIC (time.monotonic(), which no clock adjustment moves; the frame's
-            arrival, see BusServer)
+            arrival, see BusServer); with flag 32, when the frame is to start (below)
     uint32  arbitration id
     uint8   flags: 1 extended id, 2 remote frame, 4 error frame, 8 own (an echo of the client's frame),
-            16 control (client to bus only, see below)
+            16 control (client to bus only, see below), 32 timed (client to bus only, see below)
     uint8   dlc
     8 bytes data
     2 bytes padding
@@ -21,7 +21,13 @@ extended frames only, arbitration id bit 0 set: the extended flag must match), 3
 
 The bus greets every client with one control record before any frame: operation 4 (bus info),
 data = its bitrate as a little-endian uint32, so that a client opened at another bitrate can be
-refused (hil.live.canbus).
+refused (hil.live.canbus), then a byte of features: bit 0, the bus takes timed frames.
+
+A timed frame (flag 32, `EmulatedBus.send_at`; what `hil replay` sends) is handed to the bus ahead
+of its time: its timestamp is when it is to start on the wire (CLOCK_MONOTONIC). The bus enters it
+into arbitration at that time, not before, so that its timing is the bus's own and not the
+sender's wake-up's; one whose time has passed when the bus reads it goes at once (counted late in
+the bus statistics, `timed_late`). A sender's frames keep the order it sent them in.
 """
 
 from __future__ import annotations
@@ -34,10 +40,11 @@ from pathlib import Path
 import can
 
 RECORD = struct.Struct("<dIBB8s2x")
-FLAG_EXTENDED, FLAG_REMOTE, FLAG_ERROR, FLAG_OWN, FLAG_CONTROL = 1, 2, 4, 8, 16
+FLAG_EXTENDED, FLAG_REMOTE, FLAG_ERROR, FLAG_OWN, FLAG_CONTROL, FLAG_AT = 1, 2, 4, 8, 16, 32
 OP_CLEAR_FILTERS, OP_ADD_FILTER, OP_ECHO, OP_BUS_INFO = 1, 2, 3, 4
 FILTER = struct.Struct("<II")
 BUS_INFO = struct.Struct("<I")
+FEATURE_TIMED = 1  # bus info's features byte (data[4]): the bus takes timed frames (FLAG_AT)
 
 
 def control(op: int, data: bytes = b"", flags: int = 0, ident: int = 0) -> bytes:
@@ -45,8 +52,8 @@ def control(op: int, data: bytes = b"", flags: int = 0, ident: int = 0) -> bytes
 
 
 def bus_info(bitrate: float) -> bytes:
-    """The greeting a bus sends each client: its bitrate."""
-    return control(OP_BUS_INFO, BUS_INFO.pack(int(round(bitrate))))
+    """The greeting a bus sends each client: its bitrate and features."""
+    return control(OP_BUS_INFO, BUS_INFO.pack(int(round(bitrate))) + bytes((FEATURE_TIMED,)))
 
 
 def filter_records(filters) -> bytes:
@@ -91,10 +98,11 @@ def socket_path(channel: str) -> Path:
     return socket_dir() / f"{channel}.sock"
 
 
-def pack(msg: can.Message, timestamp: float | None = None) -> bytes:
-    """The record of a frame, with `timestamp` (default: the frame's own)."""
+def pack(msg: can.Message, timestamp: float | None = None, at: bool = False) -> bytes:
+    """The record of a frame, with `timestamp` (default: the frame's own); `at`: a timed frame, to
+    start at `timestamp` (CLOCK_MONOTONIC)."""
     flags = ((FLAG_EXTENDED if msg.is_extended_id else 0) | (FLAG_REMOTE if msg.is_remote_frame else 0)
-             | (FLAG_ERROR if msg.is_error_frame else 0))
+             | (FLAG_ERROR if msg.is_error_frame else 0) | (FLAG_AT if at else 0))
     stamp = (msg.timestamp or 0.0) if timestamp is None else timestamp
     return RECORD.pack(stamp, msg.arbitration_id, flags, msg.dlc, bytes(msg.data).ljust(8, b"\0"))
 
