@@ -175,3 +175,42 @@ def test_replay_onto_live_buses_delivers_every_frame_in_the_logs_order(tmp_path,
     assert re.search(rf"replayed {len(logged)} frames of arm, sensor at x{speed}; send lateness p50 \d+ us.*"
                      r"; end-of-frame error vs log p50 \d+ us.*; timed: handed over at least [\d.]+ ms ahead, \d+ late",
                      stdout), stdout
+
+
+def test_onto_a_bus_without_timed_frames_the_replay_sends_each_when_due(tmp_path, bus_dir, monkeypatch):
+    """A bus process that does not say it takes timed frames (an older one: a greeting without the
+    features byte) gets each frame when it is due, as every other interface does; still in order."""
+    import hil.live.busserver as busserver
+    from hil.live.wire import BUS_INFO, OP_BUS_INFO, control
+
+    monkeypatch.setattr(busserver, "bus_info", lambda bitrate: control(OP_BUS_INFO, BUS_INFO.pack(int(bitrate))))
+    result = CliRunner().invoke(main, ["sim", "--task", "line", "--scheme", "B", "--rate", "300", "--duration", "0.2",
+                                       "--out", str(tmp_path / "run")])
+    assert result.exit_code == 0, result.output
+    logged = [m for b, m in read_log(tmp_path / "run" / "log.mcap").frames if b == "arm"]
+    server = BusServer("old", 1_000_000)
+    server.open()
+    thread = threading.Thread(target=server.serve, daemon=True)
+    thread.start()
+    captured = []
+    try:
+        with can.Bus(interface="hil", channel="old") as capture:
+            assert not capture.timed_sends
+            with pytest.raises(can.CanOperationError, match="takes no timed frames"):
+                capture.send_at(frame(0x100), time.monotonic())
+            proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "replay", str(tmp_path / "run" / "log.mcap"),
+                                     "--bus", "arm", "--channel", "old"],
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            end = time.monotonic() + 30
+            while len(captured) < len(logged) and time.monotonic() < end:
+                msg = capture.recv(0.2)
+                if msg is not None:
+                    captured.append(msg)
+            stdout, stderr = proc.communicate(timeout=30)
+    finally:
+        server.stop()
+        thread.join(2)
+        server.close()
+    assert proc.returncode == 0, stderr
+    assert [(m.arbitration_id, bytes(m.data)) for m in captured] == [(m.arbitration_id, bytes(m.data)) for m in logged]
+    assert "end-of-frame error vs log" in stdout and "timed:" not in stdout
