@@ -78,15 +78,15 @@ def test_other_senders_frames_still_arbitrate_against_timed_ones():
 
 
 def test_a_timed_frame_whose_time_has_passed_goes_at_once_and_is_counted_late():
+    """Not at its time (the bus had not got it then: it would be on the wire before it was sent), and
+    not lost: when the bus reads it."""
     medium = Medium("arm", 1e6)
-    # its time passed, within the bus's arrival window: as an ordinary frame stamped then
     medium.read_records(timed(frame(0x100), 1.95), "c", 2.0, 1.9, -float("inf"))
     assert medium.timed_late == 1
-    assert run_all(medium, 2.0)[0][0] == 1.95
-    # long past (before the window): it arrives now; nothing is lost
-    medium.read_records(timed(frame(0x101), 0.5), "c", 3.0, 2.9, -float("inf"))
-    assert medium.timed_late == 2
-    assert run_all(medium, 3.0) == [(3.0, 3.0 + frame_bits(frame(0x101)) / 1e6, 0x101)]
+    assert run_all(medium, 2.0) == [(2.0, 2.0 + frame_bits(frame(0x100)) / 1e6, 0x100)]
+    medium.read_records(timed(frame(0x101), 0.5) + timed(frame(0x102), 3.5), "c", 3.0, 2.9, -float("inf"))
+    assert medium.timed_late == 2  # (the second is on time)
+    assert [(start, ident) for start, _, ident in run_all(medium, 3.6)] == [(3.0, 0x101), (3.5, 0x102)]
 
 
 def test_a_start_time_too_far_ahead_is_not_trusted():

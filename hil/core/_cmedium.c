@@ -786,12 +786,11 @@ read_into(MediumObject *self, const uint8_t *p, Py_ssize_t len, PyObject *sender
         Py_INCREF(sender);
         e.sender = sender;
         double arrival = (earliest <= sent && sent <= now) ? sent : now;
-        if (flags & FLAG_AT) { /* to start at `sent`: later if it is to come, at once (and late) if it has passed */
+        if (flags & FLAG_AT) { /* to start at `sent`: then if it is to come, else at once (late if it has passed:
+                                * not at `sent`, when the bus had not got it) */
             e.timed = 1;
-            if (sent > now && sent - now <= TIMED_AHEAD)
-                arrival = sent;
-            else if (sent <= now)
-                self->timed_late++;
+            arrival = sent > now && sent - now <= TIMED_AHEAD ? sent : now;
+            self->timed_late += sent <= now;
             if (*last_arrival >= arrival) arrival = nextafter(*last_arrival, INFINITY); /* after the previous one */
         }
         if (*last_arrival > arrival) arrival = *last_arrival;

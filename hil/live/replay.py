@@ -39,8 +39,8 @@ from hil.results.percentiles import percentiles_us
 from hil.results.timebase import wall_clock_offset
 
 DEFAULT_BITRATE = 500_000  # of a bus the log gives no (valid) bitrate for
-LEAD = 0.02  # s: how long before its start time a frame is handed to a bus that takes timed frames
-BATCH = 0.005  # s: the frames due within this much after the first are handed over at one wake-up
+LEAD = 0.05  # s: how long before its start time a frame is handed to a bus that takes timed frames
+BATCH = 0.01  # s: the frames due within this much after the first are handed over at one wake-up
 
 
 @dataclass
@@ -189,7 +189,7 @@ def send_timed(replay_plan: ReplayPlan, targets: dict[str, can.BusABC], speed: f
     module's doc), `loop` times over. LogError if a send fails."""
     paced = Paced(0, [], {name: [] for name in targets})
     period = (replay_plan.frames[-1][2] + 0.001)
-    start = time.monotonic() + 0.05
+    start = time.monotonic() + LEAD  # (the first frames are handed over at once)
     unix_start = wall_clock_offset() + start
     bitrates = replay_plan.bitrates
     frames = replay_plan.frames
