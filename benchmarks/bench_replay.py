@@ -241,7 +241,7 @@ def main() -> int:
     for label, _, _ in trees:
         mine = [r for r in rows if r["tree"] == label]
 
-        def med(key, sub):
+        def med(key, sub, mine=mine):
             values = [r[key][sub] for r in mine if r[key][sub] is not None]
             return statistics.median(values) if values else None
 
