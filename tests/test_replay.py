@@ -49,6 +49,7 @@ def test_a_timed_frame_does_not_start_before_its_time():
     used, last, controls, taken = medium.read_records(timed(frame(0x100), 1.5), "c", 1.0, 0.9, -float("inf"))
     assert (used, last, controls, taken) == (RECORD.size, 1.5, None, 1)
     assert medium.timed_late == 0 and medium.queued_of("c") == 1  # it waits in the sender's transmit queue
+    assert medium.next_ready() == 1.5  # when the bus process sets its timer for
     assert not medium.try_start(1.0, back_to_back=True) and not medium.try_start(1.4999, back_to_back=True)
     # the bus process may look later than 1.5: the frame still starts at 1.5 in the medium's time
     assert medium.try_start(1.6, back_to_back=True)

@@ -739,6 +739,12 @@ Medium_next_event(MediumObject *self, PyObject *Py_UNUSED(ignored))
     return PyFloat_FromDouble(self->has_current ? self->cur_end : INFINITY);
 }
 
+static PyObject *
+Medium_next_ready(MediumObject *self, PyObject *Py_UNUSED(ignored))
+{
+    return PyFloat_FromDouble(earliest_ready(self));
+}
+
 /* ---- the bus process: records in, records out ------------------------------------------------ */
 
 /* The whole records of p[0:len], up to `limit` frames (negative: no limit), into the queue (see
@@ -1563,6 +1569,8 @@ static PyMethodDef Medium_methods[] = {
     {"finish", (PyCFunction)Medium_finish, METH_O,
      "finish(now): (frame, sender) of the frame that ends at or before `now`, else None."},
     {"next_event", (PyCFunction)Medium_next_event, METH_NOARGS, "End time of the frame on the wire, else inf."},
+    {"next_ready", (PyCFunction)Medium_next_ready, METH_NOARGS,
+     "The earliest time a waiting frame may start (inf if none waits; a timed frame's start time)."},
     {"read_records", (PyCFunction)Medium_read_records, METH_VARARGS,
      "read_records(data, sender, now, earliest, last_arrival, limit=-1) -> (used, last_arrival, controls, taken)"},
     {"serve", (PyCFunction)Medium_serve, METH_VARARGS,

@@ -197,7 +197,7 @@ class BusServer:
             end = self.medium.next_event()
             wake_at = end - self.wake_advance.value
             if self.medium.current is None and self.medium.queued:  # timed frames wait for their time
-                wake_at = min(p[2] for p in self.medium.pending())
+                wake_at = self.medium.next_ready()
             timeout = min(wake_at, deadline) - now
             # While a frame is on the wire, nothing a client sends can change it, and what they send
             # carries its send time: the clients' sockets are read when it ends, one wake-up instead
