@@ -104,7 +104,7 @@ def replay(log: Path, interface: str = "hil", channel: str | None = None, buses=
         if len(got) == len(want):  # only where the bus echoed every frame
             end_errors += [g - w for g, w in zip(got, want)]
     return {"frames": paced.sent, "buses": bus_names, "speed": speed, "loops": loop, "timed": timed,
-            "late": sum(late > 0 for late in paced.lateness), "least_ahead_s": paced.least_ahead,
+            "late": sum(late > 0 for late in paced.lateness) if timed else None, "least_ahead_s": paced.least_ahead,
             "send_lateness_us": percentiles_us(paced.lateness),
             "end_of_frame_error_us": percentiles_us(end_errors) if end_errors else None}
 
