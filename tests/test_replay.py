@@ -180,7 +180,8 @@ def test_replay_onto_live_buses_delivers_every_frame_in_the_logs_order(tmp_path,
 
 def test_onto_a_bus_without_timed_frames_the_replay_sends_each_when_due(tmp_path, bus_dir, monkeypatch):
     """A bus process that does not say it takes timed frames (an older one: a greeting without the
-    features byte) gets each frame when it is due, as every other interface does; still in order."""
+    features byte) gets each frame when it is due, as every other interface does; every frame (its
+    order there rests on the echoes' timing: tests/test_mcap.py replays at x0.1 for it)."""
     import hil.live.busserver as busserver
     from hil.live.wire import BUS_INFO, OP_BUS_INFO, control
 
@@ -213,5 +214,6 @@ def test_onto_a_bus_without_timed_frames_the_replay_sends_each_when_due(tmp_path
         thread.join(2)
         server.close()
     assert proc.returncode == 0, stderr
-    assert [(m.arbitration_id, bytes(m.data)) for m in captured] == [(m.arbitration_id, bytes(m.data)) for m in logged]
+    assert sorted((m.arbitration_id, bytes(m.data)) for m in captured) == \
+        sorted((m.arbitration_id, bytes(m.data)) for m in logged)
     assert "end-of-frame error vs log" in stdout and "timed:" not in stdout
