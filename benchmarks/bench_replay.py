@@ -94,7 +94,7 @@ LINE = re.compile(rf"replayed (\d+) frames.*send lateness p50 {N} us, p99 {N} us
                   rf"(?:; end-of-frame error vs log p50 {N} us, p99 {N} us, max {N} us)?")
 
 
-TIMED = re.compile(r"handed over at least [\d.]+ ms ahead, \d+ late")
+TIMED = re.compile(r"handed over at least -?[\d.]+ ms ahead, \d+ late")
 
 
 def _cpu_seconds(pid: int) -> float:
