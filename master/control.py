@@ -13,7 +13,7 @@ drift over a run (and the schedulers, which see only u and J, are unchanged). Th
 the exact solve, so the paper's results do not move.
 
 The square case runs compiled (master/_claw.c: the same operations in the same order, to the bit;
-tests/test_compiled_law.py); `reference` is the Python computation it is tested against, and the
+tests/test_compiled_kernels.py); `reference` is the Python computation it is tested against, and the
 path for everything else (J not square, a coordinate the line moves twice).
 
 Sign of eq. 15: the tool presses down on a surface below it and F is the (positive) contact force,
