@@ -15,6 +15,7 @@
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include "../hil/_cargs.h"
 #include <math.h>
 #include <string.h>
 
@@ -35,27 +36,6 @@ typedef struct {
     double a, kp, ki;           /* gains */
     double max_velocity[MAX_N];
 } Law;
-
-static int read_doubles(PyObject *seq, double *out, Py_ssize_t count, const char *what)
-{
-    PyObject *fast = PySequence_Fast(seq, what);
-    if (fast == NULL)
-        return -1;
-    if (PySequence_Fast_GET_SIZE(fast) != count) {
-        PyErr_Format(PyExc_ValueError, "%s: expected %zd numbers", what, count);
-        Py_DECREF(fast);
-        return -1;
-    }
-    for (Py_ssize_t k = 0; k < count; k++) {
-        out[k] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(fast, k));
-        if (out[k] == -1.0 && PyErr_Occurred()) {
-            Py_DECREF(fast);
-            return -1;
-        }
-    }
-    Py_DECREF(fast);
-    return 0;
-}
 
 static int Law_init(Law *self, PyObject *args, PyObject *kwds)
 {
@@ -130,18 +110,6 @@ static double py_mod(double vx, double wx)
         mod = copysign(0.0, wx);
     }
     return mod;
-}
-
-static int get_buffer(PyObject *o, Py_buffer *b, Py_ssize_t count, int writable, const char *what)
-{
-    if (PyObject_GetBuffer(o, b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0)) < 0)
-        return -1;
-    if (strcmp(b->format ? b->format : "B", "d") || b->len != (Py_ssize_t)sizeof(double) * count) {
-        PyErr_Format(PyExc_ValueError, "%s: a float64 array of %zd", what, count);
-        PyBuffer_Release(b);
-        return -1;
-    }
-    return 0;
 }
 
 /* x = J^-1 b as eigenpy's PartialPivLU(J).solve(b) computes it (Eigen 3, a dynamic matrix of size

@@ -22,6 +22,7 @@
 #define PY_SSIZE_T_CLEAN
 #define _GNU_SOURCE
 #include <Python.h>
+#include "../_cargs.h"
 #include <math.h>
 #include <string.h>
 
@@ -126,27 +127,6 @@ static double py_hypot(double a, double b)
     double v = PyFloat_AsDouble(r);
     Py_DECREF(r);
     return v;
-}
-
-static int read_doubles(PyObject *seq, double *out, Py_ssize_t count, const char *what)
-{
-    PyObject *fast = PySequence_Fast(seq, what);
-    if (fast == NULL)
-        return -1;
-    if (PySequence_Fast_GET_SIZE(fast) != count) {
-        PyErr_Format(PyExc_ValueError, "%s: expected %zd numbers", what, count);
-        Py_DECREF(fast);
-        return -1;
-    }
-    for (Py_ssize_t k = 0; k < count; k++) {
-        out[k] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(fast, k));
-        if (out[k] == -1.0 && PyErr_Occurred()) {
-            Py_DECREF(fast);
-            return -1;
-        }
-    }
-    Py_DECREF(fast);
-    return 0;
 }
 
 /* (rotation 9, translation 3) -> SE3 */
