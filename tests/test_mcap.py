@@ -494,3 +494,32 @@ def test_the_decoded_channels_hold_cantools_values(tmp_path):
     got.sort(key=lambda row: row[0])
     assert len(got) == len(expected) > 600
     assert [(name, fields) for _, name, fields in got] == expected
+
+
+def test_a_log_interrupted_while_it_starts_is_a_finished_empty_log(tmp_path, monkeypatch):
+    """Ctrl-C while python-can's logger opens its next file (a rotation) lands in McapLog's
+    constructor: the file is left finished, with its metadata and no messages, not cut after its
+    header; a log dropped without close() is finished when collected."""
+    schema = McapLog._schema
+    calls = []
+
+    def interrupted(self, *args):
+        calls.append(args)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return schema(self, *args)
+
+    monkeypatch.setattr(McapLog, "_schema", interrupted)
+    path = tmp_path / "next.mcap"
+    with pytest.raises(KeyboardInterrupt):
+        McapLog(path, metadata={"writer": "python-can logger"})
+    monkeypatch.setattr(McapLog, "_schema", schema)
+    contents = read_log(path)
+    assert contents.complete and contents.metadata == {"writer": "python-can logger"} and not contents.frames
+
+    dropped = tmp_path / "dropped.mcap"
+    log = McapLog(dropped, metadata={"writer": "test"})
+    log.frame(can.Message(arbitration_id=0x123, data=b"\x01", timestamp=1.0), "arm")
+    del log
+    contents = read_log(dropped)
+    assert contents.complete and len(contents.frames) == 1

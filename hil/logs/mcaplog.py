@@ -156,24 +156,45 @@ class McapLog:
                  flush_interval: float = 1.0, chunk_size: int = 256 * 1024) -> None:
         self.path = Path(path)
         self._file = open(self.path, "wb")
-        self._w = McapWriter(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._index_spool = None
-        if self.spool_chunk_indexes and type(getattr(self._w, "_Writer__chunk_indices", None)) is list:  # mcap 1.x
-            self._index_spool = self._w._Writer__chunk_indices = _ChunkIndexSpool(self.path.parent)
-        self._w.start(profile="ros2", library=f"canarm-hil; {MCAP_LIBRARY}")
-        self._fast = self._fast_path() if self.fast_messages else None
-        self._frame_schema = self._schema(FRAME_TYPE, FRAME_MSGDEF)
-        self._state_channel = self._channel("/master/state", self._schema(STATE_TYPE, STATE_MSGDEF))
-        self._event_channel = self._channel("/master/events", self._schema(EVENT_TYPE, EVENT_MSGDEF))
-        self._bus_channels: dict[str, tuple[int, bytes]] = {}  # bus -> channel id, encoded frame_id
-        self._databases = databases or {}  # bus name -> cantools database
-        self._decoded: dict[tuple[str, int, bool], tuple | None] = {}
-        self.flush_interval = flush_interval
-        self._last_flush = time.monotonic()
-        self.frames = 0
         self.closed = False
-        if metadata:
-            self._w.add_metadata(METADATA_NAME, {k: str(v) for k, v in metadata.items()})
+        started = with_metadata = False
+        try:
+            self._w = McapWriter(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+            if self.spool_chunk_indexes and type(getattr(self._w, "_Writer__chunk_indices", None)) is list:  # mcap 1.x
+                self._index_spool = self._w._Writer__chunk_indices = _ChunkIndexSpool(self.path.parent)
+            self._w.start(profile="ros2", library=f"canarm-hil; {MCAP_LIBRARY}")
+            started = True
+            self._fast = self._fast_path() if self.fast_messages else None
+            self._frame_schema = self._schema(FRAME_TYPE, FRAME_MSGDEF)
+            self._state_channel = self._channel("/master/state", self._schema(STATE_TYPE, STATE_MSGDEF))
+            self._event_channel = self._channel("/master/events", self._schema(EVENT_TYPE, EVENT_MSGDEF))
+            self._bus_channels: dict[str, tuple[int, bytes]] = {}  # bus -> channel id, encoded frame_id
+            self._databases = databases or {}  # bus name -> cantools database
+            self._decoded: dict[tuple[str, int, bool], tuple | None] = {}
+            self.flush_interval = flush_interval
+            self._last_flush = time.monotonic()
+            self.frames = 0
+            if metadata:
+                self._w.add_metadata(METADATA_NAME, {k: str(v) for k, v in metadata.items()})
+            with_metadata = True
+        except BaseException:
+            # interrupted (Ctrl-C while python-can's logger starts its next file) or failed half way:
+            # leave a finished, empty log with its metadata, not a file that ends after its header
+            self._abandon(started, None if with_metadata else metadata)
+            raise
+
+    def _abandon(self, started: bool, metadata: dict[str, str] | None) -> None:
+        self.closed = True
+        try:
+            if started:
+                if metadata:
+                    self._w.add_metadata(METADATA_NAME, {k: str(v) for k, v in metadata.items()})
+                self._w.finish()
+        finally:
+            self._file.close()
+            if self._index_spool is not None:
+                self._index_spool.close()
 
     def _fast_path(self):
         """What `_add` needs to do Writer.add_message's work itself (mcap 1.x, chunked): the writer's
@@ -307,6 +328,15 @@ class McapLog:
         if now - self._last_flush >= self.flush_interval:
             self._w.flush()
             self._last_flush = now
+
+    def __del__(self) -> None:
+        # a log dropped without close() (its owner interrupted between making it and keeping it) is
+        # still finished when it is collected, so that what it holds stays readable
+        if getattr(self, "closed", True) is False and hasattr(self, "frames"):
+            try:
+                self.close()
+            except Exception:  # (at interpreter exit the modules it needs may be gone)
+                pass
 
     def close(self) -> None:
         if not self.closed:
