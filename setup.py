@@ -17,7 +17,7 @@ FLAGS = ["-O2", "-std=gnu11", "-ffp-contract=off", "-fno-fast-math", "-Wall", "-
 setup(ext_modules=[
     Extension("hil.core._cmedium", ["hil/core/_cmedium.c"], extra_compile_args=FLAGS),
     Extension("hil.core._ccodec", ["hil/core/_ccodec.c"], extra_compile_args=FLAGS),
-    Extension("hil.core._cplant", ["hil/core/_cplant.c"], extra_compile_args=FLAGS),
+    Extension("hil.core._cplant", ["hil/core/_cplant.c"], depends=["hil/_cargs.h"], extra_compile_args=FLAGS),
     Extension("hil.arm._cchain", ["hil/arm/_cchain.c"], depends=["hil/_cargs.h"], extra_compile_args=FLAGS),
     Extension("master._claw", ["master/_claw.c"], depends=["hil/_cargs.h"], extra_compile_args=FLAGS),
     Extension("firmware_emu._climit", ["firmware_emu/_climit.c"], extra_compile_args=FLAGS),

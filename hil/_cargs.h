@@ -1,4 +1,4 @@
-/* Reading the compiled pieces' arguments (hil/arm/_cchain.c, master/_claw.c): numbers from a
+/* Reading the compiled pieces' arguments (hil/arm/_cchain.c, master/_claw.c, hil/core/_cplant.c): numbers from a
  * Python sequence, and float64 arrays through the buffer protocol. Included by each C source. */
 #ifndef HIL_CARGS_H
 #define HIL_CARGS_H

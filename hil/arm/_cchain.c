@@ -414,25 +414,31 @@ static int read_q(const Chain *self, PyObject *arg, double *q)
     return read_doubles(arg, q, self->n, "q");
 }
 
-static PyObject *Chain_tool_position(Chain *self, PyObject *arg)
+/* the task frames' placements of[] at the q given as `arg`; -1 with an exception */
+static int frames_at(Chain *self, PyObject *arg, SE3 *of)
 {
     double q[MAX_JOINTS];
     if (check_ready(self) < 0 || read_q(self, arg, q) < 0)
-        return NULL;
-    SE3 o[MAX_JOINTS + 1], of[MAX_FRAMES];
+        return -1;
+    SE3 o[MAX_JOINTS + 1];
     double jv[3 * MAX_JOINTS], jw[3 * MAX_JOINTS];
     forward(self, q, o, of, jv, jw);
+    return 0;
+}
+
+static PyObject *Chain_tool_position(Chain *self, PyObject *arg)
+{
+    SE3 of[MAX_FRAMES];
+    if (frames_at(self, arg, of) < 0)
+        return NULL;
     return Py_BuildValue("(ddd)", of[0].p[0], of[0].p[1], of[0].p[2]);
 }
 
 static PyObject *Chain_frames(Chain *self, PyObject *arg)
 {
-    double q[MAX_JOINTS];
-    if (check_ready(self) < 0 || read_q(self, arg, q) < 0)
+    SE3 of[MAX_FRAMES];
+    if (frames_at(self, arg, of) < 0)
         return NULL;
-    SE3 o[MAX_JOINTS + 1], of[MAX_FRAMES];
-    double jv[3 * MAX_JOINTS], jw[3 * MAX_JOINTS];
-    forward(self, q, o, of, jv, jw);
     PyObject *out = PyList_New(self->nframes);
     for (int f = 0; out != NULL && f < self->nframes; f++) {
         PyObject *item = se3_tuple(&of[f]);

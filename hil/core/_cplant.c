@@ -8,6 +8,7 @@
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include "../_cargs.h"
 #include <string.h>
 
 #define MAX_JOINTS 32
@@ -78,13 +79,8 @@ static PyObject *Terms_positions(Terms *self, PyObject *const *args, Py_ssize_t 
         if (!self->known[i])
             Py_RETURN_FALSE;
     Py_buffer b;
-    if (PyObject_GetBuffer(args[1], &b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | PyBUF_WRITABLE) < 0)
+    if (get_buffer(args[1], &b, n, 1, "positions: out") < 0)
         return NULL;
-    if (strcmp(b.format ? b.format : "B", "d") || b.len != (Py_ssize_t)sizeof(double) * n) {
-        PyBuffer_Release(&b);
-        PyErr_Format(PyExc_ValueError, "positions: out must be a float64 array of %d", n);
-        return NULL;
-    }
     double *out = b.buf;
     for (int i = 0; i < n; i++) {
         const double *x = self->terms[i]; /* t0, q0, v0, target, ramp, q_ramp, a */
