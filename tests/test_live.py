@@ -388,7 +388,7 @@ def test_hil_up_runs_the_arm_as_processes_and_a_python_can_bus_can_listen(bus_di
         assert key in metrics, key
     assert metrics["fault"] is None and metrics["unit"] == "N"
     assert isinstance(metrics["skipped_slots"], int)
-    assert metrics["first_slot"] == 0.0  # every process was set up before task time 0 (the start handshake)
+    assert metrics["task_start"] == 0.0  # every process was set up before task time 0 (the start handshake)
     assert all(n > 0 for n in metrics["commands_per_joint"])
     assert metrics["sync_frames"] > 0 and metrics["frames"]["arm"] > 0 and metrics["frames"]["sensor"] > 0
     assert set(metrics["timing_error_us"]) == {"p50", "p99", "max"}
@@ -659,10 +659,10 @@ def test_a_recorder_that_falls_a_ring_behind_says_so():
         plant.close()
 
 
-@pytest.mark.parametrize("first, fault, late", [(0.0, None, False), (0.004, None, False), (0.25, None, True),
+@pytest.mark.parametrize("start, fault, late", [(0.0, None, False), (0.004, None, False), (0.25, None, True),
                                                 (None, None, True), (None, "no heartbeat from joint(s) 3", False)])
-def test_a_master_late_for_the_task_fails_the_run(first, fault, late):
-    message = late_start({"first_slot": first, "fault": fault}, rate=450.0)
+def test_a_master_late_for_the_task_fails_the_run(start, fault, late):
+    message = late_start({"task_start": start, "fault": fault}, rate=450.0)
     assert bool(message) is late
     if late:
         assert "give a longer --startup" in message

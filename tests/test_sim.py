@@ -125,6 +125,23 @@ def test_a_master_woken_long_after_a_slot_skips_the_passed_slots():
     assert master.skipped_slots == 24  # what master.json reports at the end
 
 
+def test_a_master_stalled_over_its_first_slots_still_starts_its_task_at_0():
+    """A master in its run phase before t = 0 that is woken 20 ms after it (a loaded machine) skips
+    the first slots as in any stall; its task started at 0, so `hil up` does not call it late."""
+    from hil.live.supervisor import late_start
+
+    nodes = build_nodes(SIM, "line", "E", 400, duration=0.5)
+    media = [Medium("arm", SIM.arm_bus.bitrate), Medium("sensor", SIM.sensor_bus.bitrate)]
+    Simulation(nodes.all, media, t_start=-STARTUP, t_end=3.0).run(until=-0.001)
+    master = nodes.master
+    assert master.phase == "run" and master._next_slot == 0.0 and not master.log.choices
+    master.on_timer(0.0201)
+    assert master.skipped_slots == 8 and master.t0 == 0.0
+    first = master.log.choices[0].t
+    assert first == pytest.approx(0.02)
+    assert late_start({"task_start": master.t0, "first_slot": first, "fault": None}, rate=400) == ""
+
+
 def test_an_arm_enabled_after_task_time_0_starts_the_task_at_its_beginning():
     """A master that sees the arm enabled only after t = 0 (started by hand against a real arm, or
     slow drives) starts the task there, at its beginning, instead of jumping into its middle."""

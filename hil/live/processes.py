@@ -274,6 +274,7 @@ def write_master_outputs(master, runner: NodeRunner, stream: MasterStream, out: 
               "scheduled": run.scheduled, "achieved_rate": run.scheduled / duration,
               "commands_per_joint": run.commands_per_joint, "sync_frames": run.sync_frames,
               "first_slot": stream.first_slot,
+              "task_start": master.t0 if stream.first_slot is not None else None,
               "skipped_slots": master.skipped_slots, "lost_buses": runner.lost,
               "malformed_frames": master.stats.malformed, "unknown_frames": master.stats.unknown,
               "wall_s": wall, **runner.stats.summary()}

@@ -625,12 +625,14 @@ def _fault_overrides(scenario: Scenario) -> list[str]:
 
 
 def late_start(metrics: dict, rate: float) -> str:
-    """Why a run did not run the task from t = 0 (the master entered its run phase late), or ""."""
-    first = metrics.get("first_slot")
-    if metrics.get("fault") is None and (first is None or first > 2.0 / rate):
-        if first is None:
+    """Why a run did not run the task from t = 0 (the master entered its run phase late), or "".
+    A master that entered it in time but stalled over its first slots skipped them, as it would
+    any other slots of a stall (`skipped_slots`): its task still started at 0."""
+    start = metrics.get("task_start")
+    if metrics.get("fault") is None and (start is None or start > 2.0 / rate):
+        if start is None:
             return "the master never reached its run phase in the task's time (give a longer --startup)"
-        return (f"the master's first slot came at t = {first:.3f} s, not 0: its task ran that much behind the "
+        return (f"the master's task started at t = {start:.3f} s, not 0: it ran that much behind the "
                 f"emulated world and the truth (give a longer --startup)")
     return ""
 
@@ -693,7 +695,8 @@ def _metrics(scenario: Scenario, task: str, scheme: str, rate: float, duration: 
         "master_timer_cpu_us": master.get("timer_cpu_us"),  # CPU per slot / heartbeat wake-up
         "master_frame_cpu_us": master.get("frame_cpu_us"),  # CPU per frame received (batched: its logging in the slot)
         "fault": master.get("fault"),
-        "first_slot": master.get("first_slot"),  # s of task time: 0 unless the master was late for the task
+        "task_start": master.get("task_start"),  # s of task time: 0 unless the master was late for the task
+        "first_slot": master.get("first_slot"),  # s of task time: later than task_start after a stall there
         "events": master.get("events", []),
         "bus_load": arm_bus.get("window_bus_load"),
         "frames": {"arm": arm_bus.get("window_frames"), "sensor": sensor_bus.get("window_frames")},
