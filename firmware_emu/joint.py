@@ -231,6 +231,7 @@ class JointNode(Node):
         v = self.values
         self.sync_id = v[(0x1005, 0)] & 0x7FF
         self.emcy_id = v[(0x1014, 0)]
+        self._filters: list[dict] | None = None  # made again from the identifiers below when asked
         self.rpdos: dict[int, _Pdo] = {}
         self.tpdos: list[_Pdo] = []
         for comm in [odmod.RPDO_COMM + k for k in range(odmod.N_PDO)] + [odmod.TPDO_COMM + k for k in range(odmod.N_PDO)]:
@@ -387,6 +388,7 @@ class JointNode(Node):
         v[(index, sub)] = value
         if index == 0x1005:
             self.sync_id = value & 0x7FF
+            self._filters = None
         elif index == 0x1014:
             self.emcy_id = value
 
@@ -483,8 +485,11 @@ class JointNode(Node):
                    self.stop_deadline, self.event_deadline)
 
     def acceptance_filters(self, channel: str) -> list[dict] | None:
-        ids = [self._nmt_id, self.sync_id, self._master_hb_id, SDO_RX + self.config.node_id, *self.rpdos]
-        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in dict.fromkeys(ids)]
+        """The same list while the identifiers it is made of stay (a runtime asks after every frame)."""
+        if self._filters is None:
+            ids = [self._nmt_id, self.sync_id, self._master_hb_id, SDO_RX + self.config.node_id, *self.rpdos]
+            self._filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in dict.fromkeys(ids)]
+        return self._filters
 
     def on_frame(self, now: float, frame: can.Message) -> list[can.Message]:
         self.stats.rx += 1

@@ -3,6 +3,9 @@
 It samples at a fixed rate: reads the arm's true joint positions from the plant store, computes the
 tool height with the arm model and the contact force with the world model, adds optional Gaussian
 noise (seeded, so runs stay reproducible), and sends one force frame per sample.
+
+On the simulator's plant store, the sample runs compiled (firmware_emu/_csensor.c: the same
+operations as `measure` and `SensorCodec.force`, in their order); `measure` is its reference.
 """
 
 from __future__ import annotations
@@ -18,6 +21,13 @@ from hil.arm.kinematics import ArmModel
 from hil.core.node import Node
 from hil.core.plant import PlantState
 from hil.core.protocol import HB_OPERATIONAL, SensorCodec
+
+try:
+    from firmware_emu import _csensor
+except ImportError:  # not built: the Python sample
+    _csensor = None  # type: ignore[assignment]
+
+_PROFILES = {"steps": 0, "bump": 1}
 
 
 @dataclass(frozen=True)
@@ -45,6 +55,22 @@ class SensorNode(Node):
         self.next_sample = math.inf
         self.next_heartbeat = math.inf
         self.counter = 0
+        self._sampler = self._compiled_sampler()
+
+    def _compiled_sampler(self):
+        """The compiled sample where its parts are compiled (the plant's terms, the arm's chain, the
+        force message's layout) and the surface's profile is known; else None (`measure`)."""
+        terms = self.plant._compiled if _csensor is not None and isinstance(self.plant, PlantState) else None
+        encoding = self.codec.force_encoding()
+        s = self.surface
+        if terms is None or self.arm._compiled is None or encoding is None or s.profile not in _PROFILES:
+            return None
+        try:
+            return _csensor.Sampler(terms, self.arm._compiled, np.empty(self.arm.n),
+                                    (s.height, s.step, s.omega, s.stiffness, _PROFILES[s.profile], s.bump_start,
+                                     s.bump_end), self.config.noise, self.rng.standard_normal, *encoding)
+        except (TypeError, ValueError, OverflowError):  # a value the C types cannot hold (a range of None)
+            return None
 
     def start(self, now: float) -> list[can.Message]:
         self.t_first = now + self.config.phase + 1.0 / self.config.rate
@@ -73,7 +99,9 @@ class SensorNode(Node):
     def on_timer(self, now: float) -> list[can.Message]:
         out = []
         if now >= self.next_sample:
-            out.append(self.codec.force(0.0, 0.0, self.measure(now), self.counter))
+            data = self._sampler.sample(now, self.counter) if self._sampler is not None else None
+            out.append(self.codec.force_frame(data) if data is not None
+                       else self.codec.force(0.0, 0.0, self.measure(now), self.counter))
             self.counter += 1
             self.next_sample = self.t_first + self.counter / self.config.rate
         if now >= self.next_heartbeat:

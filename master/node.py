@@ -130,7 +130,8 @@ class MasterNode(Node):
         self._unanswered: list[tuple[float, float] | None] = [None] * self.n  # (command, answer deadline)
         self.latched = np.zeros(self.n)
         self.drive = [DriveState.SWITCH_ON_DISABLED] * self.n
-        self.hb_deadline = [math.inf] * self.n  # a list: read at every wake-up, numpy is slower on 7 floats
+        self.hb_deadline = [math.inf] * self.n  # a list: numpy is slower on 7 floats
+        self._hb_first = math.inf  # min(hb_deadline), read at every wake-up: kept as the deadlines change
         self._heard = np.zeros(self.n, dtype=bool)  # joints heard during boot
         self.force = 0.0
         self.integral = 0.0
@@ -182,6 +183,7 @@ class MasterNode(Node):
         """Every joint has been heard: NMT start, then the enable sequence."""
         self.phase = "bringup"
         self.hb_deadline = [now + self.config.heartbeat_timeout] * self.n
+        self._hb_first = min(self.hb_deadline)
         for cw in (CW_SHUTDOWN, CW_SWITCH_ON, CW_ENABLE_OPERATION):
             self._queue.extend(self.codec.command(i, cw, 0.0) for i in range(self.n))
         self._next_queued = now + self.config.bringup_period
@@ -201,7 +203,7 @@ class MasterNode(Node):
     def next_wakeup(self) -> float:
         if self.phase == "done":
             return math.inf
-        hb = min(self.hb_deadline) if self.phase in ("bringup", "run") else math.inf
+        hb = self._hb_first if self.phase in ("bringup", "run") else math.inf
         retry = self._next_retry if self.phase == "bringup" else math.inf
         return min(self._next_hb, self._next_queued, self._next_slot, hb, self._enable_deadline, retry)
 
@@ -236,6 +238,7 @@ class MasterNode(Node):
                 self._check_ready(now)
         elif kind == "heartbeat":
             self.hb_deadline[index] = now + self.config.heartbeat_timeout
+            self._hb_first = min(self.hb_deadline)
             if self.phase == "boot":
                 self._heard[index] = True
                 if self._heard.all():
@@ -273,7 +276,7 @@ class MasterNode(Node):
             out.append(self.codec.master_heartbeat(HB_OPERATIONAL))
             self._next_hb = now + self.config.heartbeat_period if self.phase != "stop" else math.inf
         if self.phase in ("bringup", "run"):
-            if min(self.hb_deadline) <= now:  # named: every joint silent for over half the timeout (a bus stall)
+            if self._hb_first <= now:  # named: every joint silent for over half the timeout (a bus stall)
                 silent = now + 0.5 * self.config.heartbeat_timeout
                 ids = ", ".join(str(self.codec.joint_ids[i]) for i, d in enumerate(self.hb_deadline) if d <= silent)
                 self.stop(now, f"heartbeat lost from joint(s) {ids}")

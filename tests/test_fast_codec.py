@@ -121,9 +121,13 @@ def test_force_frames_decode_as_cantools_decodes_them(payload):
     sensor = SensorCodec()
     raw = cantools.database.load_file(dbc_path("sensor.dbc"), database_format="dbc").get_message_by_name("FT_Force")
     want = raw.decode(payload, decode_choices=False)
-    got = sensor.decode_force(can.Message(arbitration_id=raw.frame_id, is_extended_id=False, data=payload))
+    frame = can.Message(arbitration_id=raw.frame_id, is_extended_id=False, data=payload)
+    assert sensor._force_names is not None  # the compiled layout's decode
+    got = sensor.decode_force(frame)
     assert got == tuple(float(want[name]) for name in ("Fx", "Fy", "Fz"))
     assert all(type(x) is float for x in got)
+    sensor._force_names = None  # the Python loop over the three signals
+    assert sensor.decode_force(frame) == got
 
 
 def test_a_64_bit_signal_takes_the_python_loop_and_matches_cantools():

@@ -424,6 +424,8 @@ class SensorCodec:
             self._force_slots = [order.index(name) for name in m.force_signals]
             self._force_clamps = [self._force_ranges[name] for name in m.force_signals]
             self._counter_slot = order.index(m.counter_signal)
+        self._force_names = tuple(m.force_signals) if isinstance(self._force, FastMessage) and \
+            self._force._compiled is not None and len(m.force_signals) == 3 else None
         if isinstance(self._force, FastMessage):
             by_name = {sig[0]: sig for sig in self._force._signals}
             self._force_fields = [(start, mask, signed, sign, kind, scale, offset)
@@ -447,6 +449,19 @@ class SensorCodec:
         return can.Message(arbitration_id=self._force.frame_id, data=self._force.encode(values, strict=False),
                            is_extended_id=False, channel=self.channel)
 
+    def force_encoding(self):
+        """What a compiled sampler needs to encode force frames as `force` does: (compiled layout,
+        FastMessage.encode_values, signal count, slots of Fx/Fy/Fz, their (min, max), counter slot);
+        None where `force` takes cantools' path."""
+        if self._force_slots is None or self._force._compiled is None:
+            return None
+        return (self._force._compiled, self._force.encode_values, len(self._force_zeros), tuple(self._force_slots),
+                tuple(self._force_clamps), self._counter_slot)
+
+    def force_frame(self, data: bytes) -> can.Message:
+        """The force frame of encoded `data`."""
+        return can.Message(arbitration_id=self._force.frame_id, data=data, is_extended_id=False, channel=self.channel)
+
     def heartbeat_ids(self) -> set[int]:
         """Identifiers of the heartbeats on this bus: the sensor's."""
         return {self._hb.frame_id}
@@ -466,6 +481,10 @@ class SensorCodec:
         if frame.is_remote_frame or frame.dlc != self._force.length:
             raise FrameError(f"0x{frame.arbitration_id:03X}: expected {self._force.length} data bytes")
         data = bytes(frame.data)
+        if self._force_names is not None and len(data) == self._force.length:  # compiled: FastMessage.decode's
+            values = self._force._compiled.decode(data)
+            x, y, z = self._force_names
+            return float(values[x]), float(values[y]), float(values[z])
         if self._force_fields is not None and len(data) == self._force.length:
             # FastMessage.decode of the three force signals alone (the master reads one per sample)
             bits = int.from_bytes(data, "little")

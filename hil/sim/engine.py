@@ -21,6 +21,11 @@ import can
 from hil.core.medium import Medium
 from hil.core.node import Node
 
+try:
+    from hil.sim import _cengine
+except ImportError:  # not built (a source tree without `pip install -e .`): the Python loop
+    _cengine = None  # type: ignore[assignment]
+
 _ANY = object()  # a filter without "extended": standard and extended frames alike
 
 
@@ -59,6 +64,7 @@ class Simulation:
         self.t_end = t_end
         self.frame_hook = frame_hook
         self.done = done
+        self.compiled = True  # the compiled event loop where it is built; False: the Python one (its reference)
         self.subscribers: dict[str, list[Node]] = {name: [] for name in self.media}
         for node in self.nodes:
             for channel in node.channels:
@@ -68,6 +74,7 @@ class Simulation:
         self.events = 0
         # per medium: [node index, node, its filter there, bus name] of each subscriber
         self._routes: list[list[list]] = []
+        self._entries: list[list[list]] = []  # per node index: its entries in _routes
 
     def _submit(self, node: Node, frames: list[can.Message]) -> None:
         for frame in frames:
@@ -78,12 +85,13 @@ class Simulation:
     def _refilter(self, index: int) -> None:
         """Ask node `index` again for its filters on each of its buses (after it handled something)."""
         node = self.nodes[index]
-        for route in self._routes:
-            for entry in route:
-                if entry[0] == index:
-                    filters = node.acceptance_filters(entry[3])
-                    if filters is None or entry[2] is None or filters != entry[2].given:
-                        entry[2] = None if filters is None else _Filter(filters)
+        for entry in self._entries[index]:
+            filters = node.acceptance_filters(entry[3])
+            accept = entry[2]
+            if accept is not None and filters is accept.given:  # the node's same list: unchanged
+                continue
+            if filters is None or accept is None or filters != accept.given:
+                entry[2] = None if filters is None else _Filter(filters)
 
     def run(self, until: float | None = None) -> None:
         """Run until `done()` holds and the buses are drained, or until `until` / t_end."""
@@ -99,15 +107,24 @@ class Simulation:
         index = {id(node): i for i, node in enumerate(nodes)}
         routes = self._routes = [[[index[id(node)], node, _filter_of(node, m.name), m.name]
                                   for node in self.subscribers[m.name] if id(node) in index] for m in media]
+        self._entries = [[entry for route in routes for entry in route if entry[0] == i] for i in range(len(nodes))]
+        wake = [node.next_wakeup() for node in nodes]  # a node's wake-up changes only when it handles something
+        filtered = [any(entry[2] is not None for route in routes for entry in route if entry[0] == i)
+                    for i in range(len(nodes))]
+        if _cengine is not None and self.compiled:
+            _cengine.loop(self, media, routes, nodes, wake, filtered, t_stop, self.done, self.frame_hook)
+        else:
+            self._loop_reference(media, routes, wake, filtered, t_stop)
+
+    def _loop_reference(self, media: list[Medium], routes: list[list[list]], wake: list[float],
+                        filtered: list[bool], t_stop: float) -> None:
+        """The event loop in Python (hil/sim/_cengine.c is the same loop compiled)."""
+        nodes = self.nodes
         refilter = self._refilter
         submit = self._submit
         hook = self.frame_hook
         done = self.done
         by_medium = list(zip(media, routes))
-        # a node's wake-up time changes only when the node itself handles something
-        wake = [node.next_wakeup() for node in nodes]
-        filtered = [any(entry[2] is not None for route in routes for entry in route if entry[0] == i)
-                    for i in range(len(nodes))]
         timed = list(enumerate(nodes))
         t_node = min(wake) if wake else math.inf
         pair = media if len(media) == 2 else None  # the usual arm + sensor buses: no list per step

@@ -1,0 +1,424 @@
+/* The simulator's event loop (hil.sim.engine.Simulation.run), compiled: the same steps in the same
+ * order as the Python loop it is beside (Simulation._run_reference), with the nodes, the media and the
+ * acceptance filters still Python objects called through their methods. What goes is the interpreter's
+ * cost of the loop itself: at every event, the earliest of the media's frame ends and the nodes'
+ * wake-ups, the delivery of a finished frame to each subscriber its filters pass, the due timers and
+ * the hand-over of the frames the nodes send to their media. About a fifth of a run's time was that.
+ *
+ * loop(sim, media, routes, nodes, wake, filtered, t_stop, done, hook): sim.events counts the steps
+ *   media: the Medium objects, in order; routes: per medium, its subscribers' entries
+ *   [node index, node, filter or None, bus name] (read afresh at every frame: sim._refilter replaces
+ *   a filter); wake: the nodes' next_wakeup() values; filtered: per node, whether it has filters
+ *   (sim._refilter(i) is called after each frame handed to it). sim.now is set at every event, as the
+ *   Python loop does; sim.media maps a frame's channel to its medium.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+
+static PyObject *s_on_frame, *s_on_timer, *s_next_wakeup, *s_next_event, *s_finish, *s_try_start, *s_submit,
+    *s_channel, *s_channels, *s_now, *s_media, *s_refilter, *s_exact, *s_passes, *s_is_extended_id,
+    *s_arbitration_id, *s_idle, *s_queued, *s_events;
+
+typedef struct {
+    Py_ssize_t n_nodes, n_media;
+    PyObject **on_frame, **on_timer, **next_wakeup; /* bound methods, per node */
+    PyObject **next_event, **finish, **try_start;    /* bound methods, per medium */
+    double *wake;
+    char *filtered; /* per node: has acceptance filters */
+} Loop;
+
+static void loop_free(Loop *L)
+{
+    for (Py_ssize_t i = 0; i < L->n_nodes; i++) {
+        if (L->on_frame) Py_XDECREF(L->on_frame[i]);
+        if (L->on_timer) Py_XDECREF(L->on_timer[i]);
+        if (L->next_wakeup) Py_XDECREF(L->next_wakeup[i]);
+    }
+    for (Py_ssize_t k = 0; k < L->n_media; k++) {
+        if (L->next_event) Py_XDECREF(L->next_event[k]);
+        if (L->finish) Py_XDECREF(L->finish[k]);
+        if (L->try_start) Py_XDECREF(L->try_start[k]);
+    }
+    PyMem_Free(L->on_frame);
+    PyMem_Free(L->on_timer);
+    PyMem_Free(L->next_wakeup);
+    PyMem_Free(L->next_event);
+    PyMem_Free(L->finish);
+    PyMem_Free(L->try_start);
+    PyMem_Free(L->wake);
+    PyMem_Free(L->filtered);
+}
+
+/* a float from a call's result (the result released); -1 with an exception */
+static int as_double(PyObject *result, double *out)
+{
+    if (result == NULL)
+        return -1;
+    double v = PyFloat_AsDouble(result);
+    Py_DECREF(result);
+    if (v == -1.0 && PyErr_Occurred())
+        return -1;
+    *out = v;
+    return 0;
+}
+
+/* min as Python's min() takes it over floats: the first unless a later one is smaller */
+static double min_of(const double *v, Py_ssize_t n)
+{
+    double m = v[0];
+    for (Py_ssize_t k = 1; k < n; k++)
+        if (v[k] < m)
+            m = v[k];
+    return m;
+}
+
+/* Simulation._submit: each frame to the medium of its channel (the sender's first bus if it names
+ * none), stamped with that channel */
+static int submit(PyObject *media_by_name, PyObject *node, PyObject *frames, PyObject *now)
+{
+    PyObject *it = PyObject_GetIter(frames);
+    if (it == NULL)
+        return -1;
+    PyObject *frame;
+    while ((frame = PyIter_Next(it)) != NULL) {
+        PyObject *channel = PyObject_GetAttr(frame, s_channel);
+        int named = channel == NULL ? -1 : PyObject_IsTrue(channel);
+        if (named == 0) {
+            Py_DECREF(channel);
+            PyObject *channels = PyObject_GetAttr(node, s_channels);
+            channel = channels == NULL ? NULL : PySequence_GetItem(channels, 0);
+            Py_XDECREF(channels);
+        }
+        PyObject *result = NULL;
+        if (named >= 0 && channel != NULL && PyObject_SetAttr(frame, s_channel, channel) == 0) {
+            PyObject *medium = PyObject_GetItem(media_by_name, channel);
+            if (medium != NULL) {
+                PyObject *args[4] = {medium, now, frame, node};
+                result = PyObject_VectorcallMethod(s_submit, args, 4 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+                Py_DECREF(medium);
+            }
+        }
+        Py_XDECREF(channel);
+        Py_DECREF(frame);
+        if (result == NULL) {
+            Py_DECREF(it);
+            return -1;
+        }
+        Py_DECREF(result);
+    }
+    Py_DECREF(it);
+    return PyErr_Occurred() ? -1 : 0;
+}
+
+/* `out` of a node's handler: submitted if it holds anything; -1 with an exception */
+static int hand_over(PyObject *media_by_name, PyObject *node, PyObject *out, PyObject *now)
+{
+    if (out == NULL)
+        return -1;
+    int any = PyObject_IsTrue(out);
+    int rc = any < 0 ? -1 : (any ? submit(media_by_name, node, out, now) : 0);
+    Py_DECREF(out);
+    return rc;
+}
+
+/* whether `accept` (an engine _Filter, or None) passes the frame whose exact-filter key is fid */
+static int passes(PyObject *accept, PyObject *frame, PyObject *fid)
+{
+    if (accept == Py_None)
+        return 1;
+    PyObject *exact = PyObject_GetAttr(accept, s_exact);
+    if (exact == NULL)
+        return -1;
+    int ok;
+    if (exact != Py_None) {
+        ok = PySet_Contains(exact, fid);
+    } else {
+        PyObject *args[2] = {accept, frame};
+        PyObject *r = PyObject_VectorcallMethod(s_passes, args, 2 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+        ok = r == NULL ? -1 : PyObject_IsTrue(r);
+        Py_XDECREF(r);
+    }
+    Py_DECREF(exact);
+    return ok;
+}
+
+/* the medium's finished frame (if any) to every subscriber but its sender that its filters pass */
+static int deliver(Loop *L, PyObject *sim, PyObject *media_by_name, PyObject *route, PyObject *delivered,
+                   PyObject *hook, PyObject *tobj, int *changed)
+{
+    if (!PyTuple_Check(delivered) || PyTuple_GET_SIZE(delivered) != 2) {
+        PyErr_SetString(PyExc_TypeError, "Medium.finish: expected (frame, sender) or None");
+        return -1;
+    }
+    PyObject *frame = PyTuple_GET_ITEM(delivered, 0), *sender = PyTuple_GET_ITEM(delivered, 1);
+    if (hook != Py_None) {
+        PyObject *args[2] = {frame, sender};
+        PyObject *r = PyObject_Vectorcall(hook, args, 2, NULL);
+        if (r == NULL)
+            return -1;
+        Py_DECREF(r);
+    }
+    PyObject *ext = PyObject_GetAttr(frame, s_is_extended_id);
+    int is_ext = ext == NULL ? -1 : PyObject_IsTrue(ext);
+    Py_XDECREF(ext);
+    if (is_ext < 0)
+        return -1;
+    PyObject *fid = is_ext ? PyLong_FromLong(-1) : PyObject_GetAttr(frame, s_arbitration_id);
+    if (fid == NULL)
+        return -1;
+    int rc = 0;
+    Py_ssize_t n = PyList_GET_SIZE(route);
+    for (Py_ssize_t k = 0; k < n && rc == 0; k++) {
+        PyObject *entry = PyList_GET_ITEM(route, k);
+        if (!PyList_Check(entry) || PyList_GET_SIZE(entry) < 3) {
+            PyErr_SetString(PyExc_TypeError, "route entry: [index, node, filter, bus]");
+            rc = -1;
+            break;
+        }
+        Py_ssize_t i = PyLong_AsSsize_t(PyList_GET_ITEM(entry, 0));
+        if (i == -1 && PyErr_Occurred()) {
+            rc = -1;
+            break;
+        }
+        if (i < 0 || i >= L->n_nodes) {
+            PyErr_SetString(PyExc_IndexError, "route entry: node index");
+            rc = -1;
+            break;
+        }
+        PyObject *node = PyList_GET_ITEM(entry, 1);
+        if (node == sender)
+            continue;
+        Py_INCREF(node);
+        int ok = passes(PyList_GET_ITEM(entry, 2), frame, fid);
+        if (ok > 0) {
+            PyObject *args[2] = {tobj, frame};
+            rc = hand_over(media_by_name, node, PyObject_Vectorcall(L->on_frame[i], args, 2, NULL), tobj);
+            if (rc == 0)
+                rc = as_double(PyObject_CallNoArgs(L->next_wakeup[i]), &L->wake[i]);
+            *changed = 1;
+            if (rc == 0 && L->filtered[i]) { /* its filters may have changed: sim._refilter(i) */
+                PyObject *index = PyLong_FromSsize_t(i);
+                PyObject *args2[2] = {sim, index};
+                PyObject *r = index == NULL ? NULL
+                    : PyObject_VectorcallMethod(s_refilter, args2, 2 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+                Py_XDECREF(index);
+                if (r == NULL)
+                    rc = -1;
+                Py_XDECREF(r);
+            }
+        } else if (ok < 0) {
+            rc = -1;
+        }
+        Py_DECREF(node);
+    }
+    Py_DECREF(fid);
+    return rc;
+}
+
+/* done() and every medium idle with nothing queued */
+static int finished(Loop *L, PyObject *done, PyObject *media)
+{
+    if (done == Py_None)
+        return 0;
+    PyObject *r = PyObject_CallNoArgs(done);
+    int d = r == NULL ? -1 : PyObject_IsTrue(r);
+    Py_XDECREF(r);
+    if (d <= 0)
+        return d;
+    for (Py_ssize_t k = 0; k < L->n_media; k++) {
+        PyObject *m = PyList_GET_ITEM(media, k);
+        PyObject *idle = PyObject_GetAttr(m, s_idle);
+        int ok = idle == NULL ? -1 : PyObject_IsTrue(idle);
+        Py_XDECREF(idle);
+        if (ok <= 0)
+            return ok;
+        PyObject *queued = PyObject_GetAttr(m, s_queued);
+        if (queued == NULL)
+            return -1;
+        PyObject *zero = PyLong_FromLong(0);
+        ok = zero == NULL ? -1 : PyObject_RichCompareBool(queued, zero, Py_EQ);
+        Py_XDECREF(zero);
+        Py_DECREF(queued);
+        if (ok <= 0)
+            return ok;
+    }
+    return 1;
+}
+
+static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)module;
+    if (nargs != 9) {
+        PyErr_SetString(PyExc_TypeError, "loop(sim, media, routes, nodes, wake, filtered, t_stop, done, hook)");
+        return NULL;
+    }
+    PyObject *sim = args[0], *media = args[1], *routes = args[2], *nodes = args[3], *wake_in = args[4];
+    PyObject *filtered = args[5], *done = args[7], *hook = args[8];
+    double t_stop = PyFloat_AsDouble(args[6]);
+    if (t_stop == -1.0 && PyErr_Occurred())
+        return NULL;
+    if (!PyList_Check(media) || !PyList_Check(routes) || !PyList_Check(nodes) || !PyList_Check(wake_in)
+        || !PyList_Check(filtered) || PyList_GET_SIZE(routes) != PyList_GET_SIZE(media)
+        || PyList_GET_SIZE(wake_in) != PyList_GET_SIZE(nodes) || PyList_GET_SIZE(filtered) != PyList_GET_SIZE(nodes)) {
+        PyErr_SetString(PyExc_TypeError,
+                        "loop: media, routes (one per medium), nodes, wake and filtered (one per node) as lists");
+        return NULL;
+    }
+    for (Py_ssize_t k = 0; k < PyList_GET_SIZE(routes); k++)
+        if (!PyList_Check(PyList_GET_ITEM(routes, k))) {
+            PyErr_SetString(PyExc_TypeError, "loop: each route a list");
+            return NULL;
+        }
+    PyObject *media_by_name = PyObject_GetAttr(sim, s_media);
+    if (media_by_name == NULL)
+        return NULL;
+    Loop L = {0};
+    L.n_nodes = PyList_GET_SIZE(nodes);
+    L.n_media = PyList_GET_SIZE(media);
+    size_t nn = (size_t)(L.n_nodes ? L.n_nodes : 1), nm = (size_t)(L.n_media ? L.n_media : 1);
+    L.on_frame = PyMem_Calloc(nn, sizeof(PyObject *));
+    L.on_timer = PyMem_Calloc(nn, sizeof(PyObject *));
+    L.next_wakeup = PyMem_Calloc(nn, sizeof(PyObject *));
+    L.next_event = PyMem_Calloc(nm, sizeof(PyObject *));
+    L.finish = PyMem_Calloc(nm, sizeof(PyObject *));
+    L.try_start = PyMem_Calloc(nm, sizeof(PyObject *));
+    L.wake = PyMem_Calloc(nn, sizeof(double));
+    L.filtered = PyMem_Calloc(nn, 1);
+    double *t_media = PyMem_Calloc(nm, sizeof(double));
+    long long events = 0;
+    int rc = 0;
+    PyObject *tobj = NULL;
+    if (!L.on_frame || !L.on_timer || !L.next_wakeup || !L.next_event || !L.finish || !L.try_start || !L.wake || !L.filtered || !t_media) {
+        PyErr_NoMemory();
+        rc = -1;
+    }
+    for (Py_ssize_t i = 0; rc == 0 && i < L.n_nodes; i++) {
+        PyObject *node = PyList_GET_ITEM(nodes, i);
+        if (!(L.on_frame[i] = PyObject_GetAttr(node, s_on_frame)) || !(L.on_timer[i] = PyObject_GetAttr(node, s_on_timer))
+            || !(L.next_wakeup[i] = PyObject_GetAttr(node, s_next_wakeup))
+            || as_double(Py_NewRef(PyList_GET_ITEM(wake_in, i)), &L.wake[i]) < 0)
+            rc = -1;
+        int f = rc ? 0 : PyObject_IsTrue(PyList_GET_ITEM(filtered, i));
+        if (f < 0)
+            rc = -1;
+        L.filtered[i] = (char)(f > 0);
+    }
+    for (Py_ssize_t k = 0; rc == 0 && k < L.n_media; k++) {
+        PyObject *m = PyList_GET_ITEM(media, k);
+        if (!(L.next_event[k] = PyObject_GetAttr(m, s_next_event)) || !(L.finish[k] = PyObject_GetAttr(m, s_finish))
+            || !(L.try_start[k] = PyObject_GetAttr(m, s_try_start)))
+            rc = -1;
+    }
+    double t_node = L.n_nodes ? min_of(L.wake, L.n_nodes) : INFINITY;
+    while (rc == 0) {
+        for (Py_ssize_t k = 0; k < L.n_media && rc == 0; k++)
+            rc = as_double(PyObject_CallNoArgs(L.next_event[k]), &t_media[k]);
+        if (rc)
+            break;
+        double t_bus = L.n_media ? min_of(t_media, L.n_media) : INFINITY;
+        double t = t_bus < t_node ? t_bus : t_node;
+        if (t == INFINITY || t > t_stop) {
+            if (t_stop != INFINITY) {
+                PyObject *stop = PyFloat_FromDouble(t_stop);
+                rc = stop == NULL ? -1 : PyObject_SetAttr(sim, s_now, stop);
+                Py_XDECREF(stop);
+            }
+            break;
+        }
+        int fin = finished(&L, done, media);
+        if (fin != 0) {
+            rc = fin < 0 ? -1 : 0;
+            break;
+        }
+        Py_XDECREF(tobj);
+        tobj = PyFloat_FromDouble(t);
+        if (tobj == NULL || PyObject_SetAttr(sim, s_now, tobj) < 0) {
+            rc = -1;
+            break;
+        }
+        events++;
+        int changed = 0;
+        if (t_bus <= t) {
+            for (Py_ssize_t k = 0; k < L.n_media && rc == 0; k++) {
+                PyObject *delivered = PyObject_CallOneArg(L.finish[k], tobj);
+                if (delivered == NULL) {
+                    rc = -1;
+                } else {
+                    if (delivered != Py_None)
+                        rc = deliver(&L, sim, media_by_name, PyList_GET_ITEM(routes, k), delivered, hook, tobj, &changed);
+                    Py_DECREF(delivered);
+                }
+            }
+        }
+        if (rc == 0 && t_node <= t) {
+            for (Py_ssize_t i = 0; i < L.n_nodes && rc == 0; i++) {
+                if (L.wake[i] <= t) {
+                    PyObject *node = PyList_GET_ITEM(nodes, i);
+                    Py_INCREF(node);
+                    rc = hand_over(media_by_name, node, PyObject_CallOneArg(L.on_timer[i], tobj), tobj);
+                    if (rc == 0)
+                        rc = as_double(PyObject_CallNoArgs(L.next_wakeup[i]), &L.wake[i]);
+                    Py_DECREF(node);
+                }
+            }
+            changed = 1;
+        }
+        if (rc)
+            break;
+        if (changed)
+            t_node = min_of(L.wake, L.n_nodes);
+        for (Py_ssize_t k = 0; k < L.n_media && rc == 0; k++) {
+            PyObject *r = PyObject_CallOneArg(L.try_start[k], tobj);
+            if (r == NULL)
+                rc = -1;
+            Py_XDECREF(r);
+        }
+    }
+    Py_XDECREF(tobj);
+    PyMem_Free(t_media);
+    loop_free(&L);
+    Py_DECREF(media_by_name);
+    /* sim.events counts the steps taken, also when a node raised */
+    PyObject *et, *ev, *tb;
+    PyErr_Fetch(&et, &ev, &tb);
+    PyObject *before = PyObject_GetAttr(sim, s_events), *count = PyLong_FromLongLong(events);
+    PyObject *after = before && count ? PyNumber_Add(before, count) : NULL;
+    int set = after ? PyObject_SetAttr(sim, s_events, after) : -1;
+    Py_XDECREF(before);
+    Py_XDECREF(count);
+    Py_XDECREF(after);
+    if (et != NULL) {
+        if (set < 0)
+            PyErr_Clear();
+        PyErr_Restore(et, ev, tb);
+        return NULL;
+    }
+    if (set < 0)
+        return NULL;
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef methods[] = {
+    {"loop", (PyCFunction)(void (*)(void))engine_loop, METH_FASTCALL,
+     "loop(sim, media, routes, nodes, wake, filtered, t_stop, done, hook): Simulation.run's loop"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module_def = {PyModuleDef_HEAD_INIT, "_cengine", NULL, -1, methods};
+
+PyMODINIT_FUNC PyInit__cengine(void)
+{
+    struct { PyObject **slot; const char *name; } names[] = {
+        {&s_on_frame, "on_frame"}, {&s_on_timer, "on_timer"}, {&s_next_wakeup, "next_wakeup"},
+        {&s_next_event, "next_event"}, {&s_finish, "finish"}, {&s_try_start, "try_start"}, {&s_submit, "submit"},
+        {&s_channel, "channel"}, {&s_channels, "channels"}, {&s_now, "now"}, {&s_media, "media"},
+        {&s_refilter, "_refilter"}, {&s_exact, "exact"}, {&s_passes, "passes"},
+        {&s_is_extended_id, "is_extended_id"}, {&s_arbitration_id, "arbitration_id"}, {&s_idle, "idle"},
+        {&s_queued, "queued"}, {&s_events, "events"},
+    };
+    for (size_t k = 0; k < sizeof(names) / sizeof(names[0]); k++)
+        if ((*names[k].slot = PyUnicode_InternFromString(names[k].name)) == NULL)
+            return NULL;
+    return PyModule_Create(&module_def);
+}

@@ -1,0 +1,135 @@
+"""The simulator's compiled event loop (hil/sim/_cengine.c) against its Python reference
+(Simulation._loop_reference): the same deliveries at the same times to the same nodes, the same
+steps, on random traffic with random acceptance filters and on whole runs with bus faults."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import can
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import hil.sim.engine as engine
+from hil.config import scenario
+from hil.core.medium import Medium
+from hil.core.node import Node
+from hil.sim.engine import Simulation
+from hil.sim.run import simulate
+
+pytestmark = pytest.mark.skipif(engine._cengine is None, reason="the compiled event loop is not built")
+
+
+class Chatter(Node):
+    """Sends its (time, bus, id, extended, dlc) frames when due; answers each frame it is handed
+    whose id is in `answers` with one of its own on the same bus a little later; switches its filters
+    to `then` after the second frame it is handed. Records what it is handed, with the time."""
+
+    def __init__(self, name, channels, frames, filters, then, answers):
+        super().__init__()
+        self.name, self.channels = name, tuple(channels)
+        self.frames = sorted(frames)
+        self.filters, self.then, self.answers = filters, then, set(answers)
+        self.seen: list[tuple] = []
+        self.replies: list[tuple] = []
+
+    def acceptance_filters(self, channel):
+        return self.filters
+
+    def next_wakeup(self):
+        due = [f[0] for f in self.frames[:1]] + [r[0] for r in self.replies[:1]]
+        return min(due) if due else math.inf
+
+    def on_frame(self, now, frame):
+        self.seen.append((now, frame.channel, frame.arbitration_id, frame.is_extended_id, bytes(frame.data)))
+        if len(self.seen) == 2 and self.then is not None:
+            self.filters = self.then
+        if frame.arbitration_id in self.answers:
+            self.replies.append((now + 1e-5, frame.channel, 0x700 + len(self.seen) % 64, False, 2))
+            self.replies.sort()
+        return []
+
+    def on_timer(self, now):
+        out = []
+        for queue in (self.frames, self.replies):
+            while queue and queue[0][0] <= now:
+                _, bus, fid, ext, dlc = queue.pop(0)
+                # an unnamed channel goes on the node's first bus (the engine's rule)
+                out.append(can.Message(arbitration_id=fid, is_extended_id=ext, data=bytes(range(dlc)),
+                                       channel=None if bus == self.channels[0] and fid % 2 else bus))
+        return out
+
+
+frame = st.tuples(st.floats(0.0, 0.02), st.sampled_from(["a", "b"]), st.integers(0, 0x7FF), st.booleans(),
+                  st.integers(0, 8))
+a_filter = st.fixed_dictionaries({"can_id": st.integers(0, 0x7FF), "can_mask": st.sampled_from([0x7FF, 0x700, 0])},
+                                 optional={"extended": st.booleans()})
+filters = st.one_of(st.none(), st.lists(a_filter, min_size=1, max_size=3))
+node = st.tuples(st.lists(frame, max_size=12), filters, filters, st.lists(st.integers(0, 0x7FF), max_size=3))
+
+
+def _run(specs, compiled, t_end, hook_log):
+    nodes = [Chatter(f"n{i}", ["a", "b"] if i % 2 else ["b", "a"], frames, flt, then, answers)
+             for i, (frames, flt, then, answers) in enumerate(specs)]
+    media = [Medium("a", 500_000), Medium("b", 1_000_000)]
+    sim = Simulation(nodes, media, t_end=t_end,
+                     frame_hook=lambda f, sender: hook_log.append((f.timestamp, f.channel, f.arbitration_id,
+                                                                    sender.name)))
+    sim.compiled = compiled
+    sim.run(until=0.005)  # two calls: the second picks up where the first stopped
+    sim.run()
+    return sim, nodes, media
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(node, min_size=1, max_size=4), st.sampled_from([math.inf, 0.012]))
+def test_random_traffic_is_delivered_the_same(specs, t_end):
+    log_c, log_py = [], []
+    sim_c, nodes_c, media_c = _run(specs, True, t_end, log_c)
+    sim_py, nodes_py, media_py = _run(specs, False, t_end, log_py)
+    assert log_c == log_py
+    assert [n.seen for n in nodes_c] == [n.seen for n in nodes_py]
+    assert (sim_c.now, sim_c.events) == (sim_py.now, sim_py.events)
+    assert [m.stats.frames for m in media_c] == [m.stats.frames for m in media_py]
+
+
+class Failing(Node):
+    name = "failing"
+    channels = ("a",)
+
+    def __init__(self, at):
+        super().__init__()
+        self.at = at
+
+    def next_wakeup(self):
+        return self.at
+
+    def on_timer(self, now):
+        raise RuntimeError(f"node failed at {now}")
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_a_node_that_raises_stops_the_loop_with_its_error(compiled):
+    sim = Simulation([Failing(0.25)], [Medium("a", 1e6)])
+    sim.compiled = compiled
+    with pytest.raises(RuntimeError, match="node failed at 0.25"):
+        sim.run()
+    assert sim.now == 0.25 and sim.events == 1
+
+
+@pytest.mark.parametrize("task, scheme, rate, faults", [
+    ("force", "E", 450.0, ["error:*:0.02", "drop:0x181-0x187:0.1"]),
+    ("line", "B", 300.0, ["drop:0x201-0x207:0.05"]),
+    ("force", "D", 130.0, []),
+])
+def test_whole_runs_are_the_same_with_either_loop(monkeypatch, task, scheme, rate, faults):
+    sim = scenario.load("paper-sim")
+    sim = dataclasses.replace(sim, arm_bus=dataclasses.replace(sim.arm_bus, faults=faults))
+    compiled = simulate(sim, task, scheme, rate, duration=1.0)
+    monkeypatch.setattr(engine, "_cengine", None)
+    reference = simulate(sim, task, scheme, rate, duration=1.0)
+    assert compiled.metrics == reference.metrics
+    np.testing.assert_array_equal(np.asarray(compiled.choices), np.asarray(reference.choices))

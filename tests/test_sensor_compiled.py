@@ -1,0 +1,95 @@
+"""The F/T sensor's compiled sample (firmware_emu/_csensor.c) against its Python reference
+(SensorNode.measure and SensorCodec.force): the same frame to the byte, noise draws included."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from firmware_emu import sensor as sensor_module
+from firmware_emu.sensor import SensorConfig, SensorNode
+from firmware_emu.world import Surface
+from hil.config import scenario
+from hil.config.assemble import build_nodes
+from hil.core.plant import PlantState, Segment
+
+pytestmark = pytest.mark.skipif(sensor_module._csensor is None, reason="the compiled sample is not built")
+
+NODES = build_nodes(scenario.load("paper-sim"), "force", "E", 450)
+
+
+def _pair(surface: Surface, noise: float, plant: PlantState):
+    config = SensorConfig(noise=noise, seed=7)
+    compiled = SensorNode(config, NODES.sensor_codec, NODES.arm, plant, surface)
+    reference = SensorNode(config, NODES.sensor_codec, NODES.arm, plant, surface)
+    reference._sampler = None
+    assert compiled._sampler is not None
+    return compiled, reference
+
+
+def _frame(node: SensorNode, t: float) -> bytes:
+    node.t_first, node.next_sample, node.next_heartbeat = 0.0, -math.inf, math.inf
+    (frame,) = node.on_timer(t)
+    return bytes(frame.data)
+
+
+surfaces = st.builds(Surface, height=st.floats(-0.5, 1.5), step=st.sampled_from([0.0, 0.001, 0.3]),
+                     omega=st.floats(0.0, 50.0), stiffness=st.floats(0.0, 1e7),
+                     profile=st.sampled_from(["steps", "bump"]), bump_start=st.floats(0.0, 1.0),
+                     bump_end=st.floats(0.0, 2.0))
+segments = st.lists(st.tuples(st.floats(-1.0, 0.0), st.floats(-3.0, 3.0), st.floats(-2.0, 2.0), st.floats(-2.0, 2.0),
+                              st.floats(0.1, 50.0)), min_size=7, max_size=7)
+
+
+@settings(max_examples=150, deadline=None)
+@given(surfaces, st.sampled_from([0.0, 0.5]), segments, st.lists(st.floats(0.0, 3.0), min_size=1, max_size=8))
+def test_the_compiled_sample_is_the_reference_frame(surface, noise, segs, times):
+    plant = PlantState(7)
+    for i, seg in enumerate(segs):
+        plant.publish(i, Segment(*seg))
+    compiled, reference = _pair(surface, noise, plant)
+    for k, t in enumerate(sorted(times + [surface.bump_start, surface.bump_end])):  # the bump's edges too
+        compiled.counter = reference.counter = k * 97  # the counter wraps at 256
+        assert _frame(compiled, t) == _frame(reference, t)
+        value, expected = compiled._sampler.force(t), reference.measure(t)  # the value, before its encoding
+        assert value == expected or (math.isnan(value) and math.isnan(expected))
+
+
+def test_forces_beyond_the_signal_range_are_clamped_alike():
+    plant = PlantState(7)
+    for i in range(7):
+        plant.publish(i, Segment(0.0, 0.3, 0.0, 0.0, 1.0))
+    for stiffness in (1e12, -1e12):
+        compiled, reference = _pair(Surface(height=5.0, stiffness=stiffness), 0.0, plant)
+        assert _frame(compiled, 0.5) == _frame(reference, 0.5)
+    compiled, reference = _pair(Surface(height=5.0, stiffness=math.nan), 0.0, plant)
+    for node in (compiled, reference):  # a NaN force: cantools refuses it on either path
+        with pytest.raises(ValueError, match="NaN"):
+            _frame(node, 0.5)
+
+
+def test_before_every_joint_has_published_the_python_path_answers_and_no_noise_is_drawn():
+    plant = PlantState(7)
+    plant.publish(0, Segment(0.0, 0.1, 0.0, 0.0, 1.0))
+    compiled, reference = _pair(Surface(), 0.5, plant)
+    state = compiled.rng.bit_generator.state
+    assert compiled._sampler.sample(0.1, 0) is None
+    assert compiled.rng.bit_generator.state == state
+    for i in range(1, 7):
+        plant.publish(i, Segment(0.0, 0.1 * i, 0.0, 0.0, 1.0))
+    assert _frame(compiled, 0.2) == _frame(reference, 0.2)
+
+
+def test_a_sensor_on_another_plant_store_samples_in_python():
+    """The live runtime's plant is shared memory, not PlantState: `measure` answers there."""
+
+    class OtherPlant:
+        def positions(self, t):
+            return np.zeros(7)
+
+    node = SensorNode(SensorConfig(), NODES.sensor_codec, NODES.arm, OtherPlant(), Surface())
+    assert node._sampler is None and len(_frame(node, 0.1)) == NODES.sensor_codec.force_length()
