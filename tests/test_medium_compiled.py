@@ -387,3 +387,18 @@ def test_a_bus_refuses_clients_beyond_its_limit(tmp_path):
         for sock in socks:
             sock.close()
         server.close()
+
+
+def test_submit_and_try_start_take_keywords_and_refuse_bad_arguments():
+    """The positional calls of a run take a fast path; the keyword forms and the errors are Python's."""
+    medium = Medium("a", 1e6)
+    medium.submit(now=0, frame=can.Message(arbitration_id=1, data=b"1", is_extended_id=False), sender="x")
+    medium.submit(0.0, can.Message(arbitration_id=2, data=b"1", is_extended_id=False))
+    assert medium.try_start(now=0, back_to_back=False) and medium.queued == 1
+    assert medium.finish(1.0)[1] == "x"
+    with pytest.raises(TypeError, match="real number"):
+        medium.submit("0", can.Message())
+    with pytest.raises(TypeError, match="now"):
+        medium.try_start()
+    with pytest.raises(TypeError):
+        medium.submit(0.0, can.Message(), None, "extra")

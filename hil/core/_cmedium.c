@@ -429,13 +429,14 @@ fail:
     return -1;
 }
 
+/* the can.Message attributes read at every submit (interned once: a name made from a C string at
+ * every call was a measurable share of a simulated run) */
+static PyObject *attr_is_fd, *attr_dlc, *attr_is_extended_id, *attr_arbitration_id, *attr_is_remote_frame, *attr_data,
+    *attr_timestamp;
+
 static PyObject *
-Medium_submit(MediumObject *self, PyObject *args, PyObject *kwds)
+submit_frame(MediumObject *self, double now, PyObject *frame, PyObject *sender)
 {
-    static char *kwlist[] = {"now", "frame", "sender", NULL};
-    double now;
-    PyObject *frame, *sender = Py_None;
-    if (!PyArg_ParseTupleAndKeywords(args, kwds, "dO|O", kwlist, &now, &frame, &sender)) return NULL;
     if (check_usable(self) < 0 || check_time("submit", "now", now) < 0) return NULL;
     Entry e;
     memset(&e, 0, sizeof e);
@@ -443,34 +444,34 @@ Medium_submit(MediumObject *self, PyObject *args, PyObject *kwds)
     long long ident;
     int extended, remote, fd;
     long dlc;
-    if ((v = PyObject_GetAttrString(frame, "is_fd")) == NULL) return NULL;
+    if ((v = PyObject_GetAttr(frame, attr_is_fd)) == NULL) return NULL;
     fd = PyObject_IsTrue(v);
     Py_DECREF(v);
     if (fd) {
         if (fd > 0) PyErr_SetString(PyExc_ValueError, "CAN FD frames are not modelled");
         return NULL;
     }
-    if ((v = PyObject_GetAttrString(frame, "dlc")) == NULL) return NULL;
+    if ((v = PyObject_GetAttr(frame, attr_dlc)) == NULL) return NULL;
     dlc = PyLong_AsLong(v);
     Py_DECREF(v);
     if (dlc == -1 && PyErr_Occurred()) return NULL;
     if (dlc < 0 || dlc > 8) return PyErr_Format(PyExc_ValueError, "classical CAN DLC must be 0..8, got %ld", dlc);
-    if ((v = PyObject_GetAttrString(frame, "is_extended_id")) == NULL) return NULL;
+    if ((v = PyObject_GetAttr(frame, attr_is_extended_id)) == NULL) return NULL;
     extended = PyObject_IsTrue(v);
     Py_DECREF(v);
     if (extended < 0) return NULL;
-    if ((v = PyObject_GetAttrString(frame, "arbitration_id")) == NULL) return NULL;
+    if ((v = PyObject_GetAttr(frame, attr_arbitration_id)) == NULL) return NULL;
     ident = PyLong_AsLongLong(v);
     Py_DECREF(v);
     if (ident == -1 && PyErr_Occurred()) return NULL;
     if (ident < 0 || ident >= (extended ? (1ll << 29) : (1ll << 11)))
         return PyErr_Format(PyExc_ValueError, "identifier 0x%llX does not fit %s bits", ident,
                             extended ? "29" : "11");
-    if ((v = PyObject_GetAttrString(frame, "is_remote_frame")) == NULL) return NULL;
+    if ((v = PyObject_GetAttr(frame, attr_is_remote_frame)) == NULL) return NULL;
     remote = PyObject_IsTrue(v);
     Py_DECREF(v);
     if (remote < 0) return NULL;
-    if ((v = PyObject_GetAttrString(frame, "data")) == NULL) return NULL;
+    if ((v = PyObject_GetAttr(frame, attr_data)) == NULL) return NULL;
     if (v != Py_None) {
         Py_buffer buf;
         if (PyObject_GetBuffer(v, &buf, PyBUF_SIMPLE) < 0) {
@@ -493,6 +494,43 @@ Medium_submit(MediumObject *self, PyObject *args, PyObject *kwds)
     e.sender = sender;
     if (push_entry(self, &e, now) < 0) return NULL;
     Py_RETURN_NONE;
+}
+
+/* the keyword form of a vectorcall, as PyArg_ParseTupleAndKeywords takes it: new references */
+static int
+as_tuple_and_dict(PyObject *const *args, Py_ssize_t nargs, PyObject *kwnames, PyObject **tuple, PyObject **dict)
+{
+    *dict = NULL;
+    *tuple = PyTuple_New(nargs);
+    if (*tuple == NULL) return -1;
+    for (Py_ssize_t k = 0; k < nargs; k++) PyTuple_SET_ITEM(*tuple, k, Py_NewRef(args[k]));
+    if (kwnames == NULL) return 0;
+    if ((*dict = PyDict_New()) == NULL) goto fail;
+    for (Py_ssize_t k = 0; k < PyTuple_GET_SIZE(kwnames); k++)
+        if (PyDict_SetItem(*dict, PyTuple_GET_ITEM(kwnames, k), args[nargs + k]) < 0) goto fail;
+    return 0;
+fail:
+    Py_CLEAR(*tuple);
+    Py_CLEAR(*dict);
+    return -1;
+}
+
+/* submit(now, frame, sender=None): positional arguments without a tuple (every frame of a run) */
+static PyObject *
+Medium_submit(MediumObject *self, PyObject *const *args, size_t nargsf, PyObject *kwnames)
+{
+    Py_ssize_t nargs = PyVectorcall_NARGS(nargsf);
+    if (kwnames == NULL && (nargs == 2 || nargs == 3) && PyFloat_CheckExact(args[0]))
+        return submit_frame(self, PyFloat_AS_DOUBLE(args[0]), args[1], nargs == 3 ? args[2] : Py_None);
+    static char *kwlist[] = {"now", "frame", "sender", NULL};
+    double now;
+    PyObject *frame, *sender = Py_None, *tuple, *dict;
+    if (as_tuple_and_dict(args, nargs, kwnames, &tuple, &dict) < 0) return NULL;
+    int ok = PyArg_ParseTupleAndKeywords(tuple, dict, "dO|O", kwlist, &now, &frame, &sender);
+    PyObject *r = ok ? submit_frame(self, now, frame, sender) : NULL;
+    Py_DECREF(tuple);
+    Py_XDECREF(dict);
+    return r;
 }
 
 static int
@@ -658,12 +696,22 @@ fail:
 }
 
 static PyObject *
-Medium_try_start(MediumObject *self, PyObject *args, PyObject *kwds)
+Medium_try_start(MediumObject *self, PyObject *const *args, size_t nargsf, PyObject *kwnames)
 {
-    static char *kwlist[] = {"now", "back_to_back", NULL};
+    Py_ssize_t nargs = PyVectorcall_NARGS(nargsf);
     double now;
     int back_to_back = 0;
-    if (!PyArg_ParseTupleAndKeywords(args, kwds, "d|p", kwlist, &now, &back_to_back)) return NULL;
+    if (kwnames == NULL && nargs == 1 && PyFloat_CheckExact(args[0])) {
+        now = PyFloat_AS_DOUBLE(args[0]); /* try_start(now): after every event of a run */
+    } else {
+        static char *kwlist[] = {"now", "back_to_back", NULL};
+        PyObject *tuple, *dict;
+        if (as_tuple_and_dict(args, nargs, kwnames, &tuple, &dict) < 0) return NULL;
+        int ok = PyArg_ParseTupleAndKeywords(tuple, dict, "d|p", kwlist, &now, &back_to_back);
+        Py_DECREF(tuple);
+        Py_XDECREF(dict);
+        if (!ok) return NULL;
+    }
     if (check_usable(self) < 0 || check_time("try_start", "now", now) < 0) return NULL;
     int r = start_next(self, now, back_to_back);
     if (r < 0) return NULL;
@@ -712,7 +760,7 @@ Medium_finish(MediumObject *self, PyObject *arg)
         if (frame == NULL) return NULL;
         if (frame != Py_None) {
             PyObject *stamp = PyFloat_FromDouble(end);
-            int rc = stamp == NULL ? -1 : PyObject_SetAttrString(frame, "timestamp", stamp);
+            int rc = stamp == NULL ? -1 : PyObject_SetAttr(frame, attr_timestamp, stamp);
             Py_XDECREF(stamp);
             if (rc < 0) {
                 Py_DECREF(frame);
@@ -1562,9 +1610,9 @@ Medium_get_queued(MediumObject *self, void *Py_UNUSED(closure))
 }
 
 static PyMethodDef Medium_methods[] = {
-    {"submit", (PyCFunction)(void (*)(void))Medium_submit, METH_VARARGS | METH_KEYWORDS,
+    {"submit", (PyCFunction)(void (*)(void))Medium_submit, METH_FASTCALL | METH_KEYWORDS,
      "submit(now, frame, sender=None): queue a can.Message sent at `now`."},
-    {"try_start", (PyCFunction)(void (*)(void))Medium_try_start, METH_VARARGS | METH_KEYWORDS,
+    {"try_start", (PyCFunction)(void (*)(void))Medium_try_start, METH_FASTCALL | METH_KEYWORDS,
      "try_start(now, back_to_back=False): start the arbitration winner if the bus is idle."},
     {"finish", (PyCFunction)Medium_finish, METH_O,
      "finish(now): (frame, sender) of the frame that ends at or before `now`, else None."},
@@ -1640,7 +1688,12 @@ PyInit__cmedium(void)
         !(str_held = PyUnicode_InternFromString("held")) || !(str_buffer = PyUnicode_InternFromString("buffer")) ||
         !(str_last_arrival = PyUnicode_InternFromString("last_arrival")) ||
         !(str_value = PyUnicode_InternFromString("value")) || !(str_record = PyUnicode_InternFromString("record")) ||
-        !(str_add = PyUnicode_InternFromString("add")) || !(str_window = PyUnicode_InternFromString("window")))
+        !(str_add = PyUnicode_InternFromString("add")) || !(str_window = PyUnicode_InternFromString("window")) ||
+        !(attr_is_fd = PyUnicode_InternFromString("is_fd")) || !(attr_dlc = PyUnicode_InternFromString("dlc")) ||
+        !(attr_is_extended_id = PyUnicode_InternFromString("is_extended_id")) ||
+        !(attr_arbitration_id = PyUnicode_InternFromString("arbitration_id")) ||
+        !(attr_is_remote_frame = PyUnicode_InternFromString("is_remote_frame")) ||
+        !(attr_data = PyUnicode_InternFromString("data")) || !(attr_timestamp = PyUnicode_InternFromString("timestamp")))
         return NULL;
     PyObject *m = PyModule_Create(&cmedium_module);
     if (m == NULL) return NULL;

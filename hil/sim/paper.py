@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,7 @@ from hil.config import scenario as scenarios
 from hil.config.assemble import surface
 from hil.results import figures
 from hil.sim.seeds import write_grid
-from hil.sim.sweep import RunSpec, run_grid
+from hil.sim.sweep import RunSpec, default_jobs, run_grid
 from master.schedulers import PAPER_SCHEMES
 from master.tasks import TASKS
 
@@ -46,14 +47,14 @@ def reproduce(scenario_name: str, out: Path, rates=None, duration: float | None 
     public = [_public(r) for r in grid_rows]
     limits, points = write_grid(public, out, seeds is not None)
 
-    for task, name in zip(TASKS, ("fig2_line.png", "fig3_osc.png", "fig4_force.png")):
-        figures.rmsd_vs_rate(public, task, out / name, threshold=getattr(s.stability, task), points=points)
+    plots = [(figures.rmsd_vs_rate, (public, task, out / name), {"threshold": getattr(s.stability, task), "points": points})
+             for task, name in zip(TASKS, ("fig2_line.png", "fig3_osc.png", "fig4_force.png"))]
 
     world = surface(s)
     steps = world.step_times(max(r["duration"] for r in grid_rows))
     for rate, name in zip(FIG_RATES, ("fig5_force_130", "fig6_force_450")):
         series = {r["scheme"]: (r["_series_t"], r["_series_force"]) for r in fig_rows if r["rate"] == rate}
-        figures.force_vs_time(series, s.task.force_target, rate, out / f"{name}.png", steps=steps)
+        plots.append((figures.force_vs_time, (series, s.task.force_target, rate, out / f"{name}.png"), {"steps": steps}))
         _write_columns(out / f"{name}.csv", "t", next(iter(series.values()))[0],
                        {f"force_{k}": v[1] for k, v in sorted(series.items())})
 
@@ -63,13 +64,26 @@ def reproduce(scenario_name: str, out: Path, rates=None, duration: float | None 
         t_grid = np.round(np.arange(FIG7_WINDOW[0], FIG7_WINDOW[1] + 1e-9, 0.005), 6)
         n = len(s.joints.node_ids)
         shares = figures.relative_rates(e_450["_choices"], n, t_grid, window=0.1)
-        figures.joint_rates(t_grid, shares, FIG7_RATE, out / "fig7_joint_rates.png", steps=steps)
+        plots.append((figures.joint_rates, (t_grid, shares, FIG7_RATE, out / "fig7_joint_rates.png"), {"steps": steps}))
         _write_columns(out / "fig7_joint_rates.csv", "t", t_grid, {f"joint{j + 1}": shares[:, j] for j in range(n)})
         fig7 = _fig7_summary(t_grid, shares, steps)
 
+    _draw(plots, jobs or default_jobs())
     summary = _summary(public if points is None else [{**p, "rmsd": p["rmsd_mean"]} for p in points], limits, s, fig7)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
     return summary
+
+
+def _draw(plots: list, jobs: int) -> None:
+    """The figures, (function, args, kwargs) each, on `jobs` processes: each is a few tenths of a
+    second of matplotlib, and drawn one after the other they were a sixth of `hil paper`'s time."""
+    if jobs == 1 or len(plots) < 2:
+        for draw, args, kwargs in plots:
+            draw(*args, **kwargs)
+        return
+    with ProcessPoolExecutor(max_workers=min(jobs, len(plots))) as pool:
+        for future in [pool.submit(draw, *args, **kwargs) for draw, args, kwargs in plots]:
+            future.result()
 
 
 def _write_columns(path: Path, first: str, t, columns: dict) -> None:
