@@ -2,6 +2,7 @@
 - hil/core/_cmedium.c: the CAN medium's hot path (docs/compiled-core.md);
 - hil/core/_ccodec.c: the DBC codecs' plain layouts; hil/core/_cplant.c: the joints' positions at a time;
 - hil/arm/_cchain.c and master/_claw.c: the master's per-slot work, the task Jacobian and the control law;
+  master/_clookahead.c: the lookahead schedulers' rollout (G, H, J);
 - firmware_emu/_climit.c: the joints' limit timer; firmware_emu/_csensor.c: the F/T sensor's sample;
   hil/sim/_cengine.c: the simulator's event loop (docs/simulation.md).
 
@@ -21,6 +22,7 @@ setup(ext_modules=[
     Extension("hil.core._cplant", ["hil/core/_cplant.c"], depends=["hil/_cargs.h"], extra_compile_args=FLAGS),
     Extension("hil.arm._cchain", ["hil/arm/_cchain.c"], depends=["hil/_cargs.h"], extra_compile_args=FLAGS),
     Extension("master._claw", ["master/_claw.c"], depends=["hil/_cargs.h"], extra_compile_args=FLAGS),
+    Extension("master._clookahead", ["master/_clookahead.c"], depends=["hil/_cargs.h"], extra_compile_args=FLAGS),
     Extension("firmware_emu._climit", ["firmware_emu/_climit.c"], extra_compile_args=FLAGS),
     Extension("firmware_emu._csensor", ["firmware_emu/_csensor.c"], extra_compile_args=FLAGS),
     Extension("hil.sim._cengine", ["hil/sim/_cengine.c"], extra_compile_args=FLAGS),

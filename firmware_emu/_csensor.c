@@ -11,7 +11,8 @@
  *   FastMessage's encode_values (called with the values where the layout leaves them to cantools); slots: the signal
  *   index of Fx, Fy, Fz; clamps: their (min, max); counter_slot: the counter's signal index.
  * sample(t, counter) -> the frame's data bytes, or None before every joint has published its motion
- *   (the Python path answers then; nothing was drawn from the noise generator).
+ *   or where the surface's sine is asked for a non-finite angle (the Python path answers then, or
+ *   raises as it does; nothing was drawn from the noise generator).
  * force(t) -> the force sample's value alone (what SensorNode.measure gives), or None.
  *
  * Each step is the Python expression's, in its order: the tool height from the chain, the surface
@@ -133,6 +134,8 @@ static double surface_z(const Sampler *s, double t)
  * drawn), or -1 with an exception */
 static int measure(Sampler *self, PyObject *t_obj, double t, double *force)
 {
+    if (self->step != 0.0 && self->profile == 0 && !isfinite(self->omega * t))
+        return 0; /* math.sin refuses it (ValueError): the Python path raises that, nothing drawn */
     PyObject *pargs[3] = {self->terms, t_obj, self->q};
     PyObject *known = PyObject_VectorcallMethod(s_positions, pargs, 3 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
     if (known == NULL)

@@ -24,7 +24,10 @@ The cost is the squared task error sampled `substeps` times per slot: (F_d - F)^
 `position_weight` (k e)^2 for the other coordinates' error e in the force task (the force in N
 that e would be worth at the contact's stiffness), |p_d - p|^2 in free motion (the metrics' RMSD).
 
-Sans-IO and pure: nothing here reads a clock or keeps state.
+Sans-IO and pure: nothing here reads a clock or keeps state. The rollout runs compiled
+(master/_clookahead.c: the same operations in the same order, to the bit where numpy's BLAS rounds as
+this machine's does; tests/test_lookahead_compiled.py); `rollout_reference` is the Python it is
+tested against.
 """
 
 from __future__ import annotations
@@ -34,6 +37,11 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
+
+try:
+    from master import _clookahead
+except ImportError:  # not built: the Python rollout
+    _clookahead = None  # type: ignore[assignment]
 
 if TYPE_CHECKING:
     from master.control import Gains
@@ -63,6 +71,56 @@ class Model:
 
 def rollout(model: Model, joints: np.ndarray, values: np.ndarray, slots: int, substeps: int = 2,
             position_weight: float = 0.1, max_steps: int | None = None, base_policy: bool = True) -> np.ndarray:
+    """`rollout_reference`, compiled where it can be: 2 to 8 task coordinates, 2 to 32 joints and 2 to
+    256 candidates (with one row or column numpy's products go to other BLAS kernels, which round
+    otherwise; the schedulers roll out two candidates or more)."""
+    m, n = model.jac.shape
+    count = len(joints)
+    if _clookahead is None or not (2 <= m <= 8 and 2 <= n <= 32 and 2 <= count <= 256) or slots < 1 or substeps < 1:
+        return rollout_reference(model, joints, values, slots, substeps, position_weight, max_steps, base_policy)
+    stride = 1 if max_steps is None or slots <= max_steps else -(-slots // max_steps)
+    period = model.period * stride
+    slots = -(-slots // stride)
+    task, gains = model.task, model.gains
+    h = period / substeps
+    times = model.tau + h * np.arange(1, slots * substeps + 1)
+    p_ref = np.ascontiguousarray(task.reference_many(times), dtype=float)
+    col_norm = np.sqrt(np.einsum("ij,ij->j", model.jac, model.jac))
+    references = [task.reference(model.tau + j * period) for j in range(1, slots)] if base_policy else []
+    pd = np.zeros((slots, m))
+    dpd = np.zeros((slots, m))
+    for j, (p_d, dp_d) in enumerate(references, start=1):
+        pd[j], dpd[j] = p_d, dp_d
+    k = model.stiffness
+    surface = None
+    if task.is_force:
+        surface = model.surface(times) if model.surface is not None else np.full(len(times), model.p[2] + model.force / k)
+        surface = np.ascontiguousarray(surface, dtype=float)
+    def f64(x) -> np.ndarray:
+        return np.ascontiguousarray(x, dtype=float)
+
+    cost = np.empty(count)
+    _clookahead.rollout(f64(model.jac), f64(model.jinv), f64(model.p), f64(model.velocity), f64(model.running),
+                        f64(model.accel), f64(model.max_velocity), col_norm, [int(x) for x in np.asarray(joints)],
+                        f64(values), p_ref, pd, dpd, surface,
+                        (slots, substeps, stride, base_policy, task.is_force, gains.a, gains.kp, gains.ki,
+                         task.force_target, gains.integral_limit, k, model.force, model.integral, h,
+                         position_weight * k * k), cost)
+    return cost
+
+
+def _squares(err: np.ndarray) -> np.ndarray:
+    """Each row's sum of squares, column after column (an order the compiled rollout repeats; einsum's
+    depends on the SIMD width numpy picks)."""
+    total = err[:, 0] * err[:, 0]
+    for q in range(1, err.shape[1]):
+        total = total + err[:, q] * err[:, q]
+    return total
+
+
+def rollout_reference(model: Model, joints: np.ndarray, values: np.ndarray, slots: int, substeps: int = 2,
+                      position_weight: float = 0.1, max_steps: int | None = None,
+                      base_policy: bool = True) -> np.ndarray:
     """Predicted cost of sending `values[c]` to `joints[c]` now and following E for slots - 1
     more slots, for every candidate c at once.
 
@@ -114,8 +172,8 @@ def rollout(model: Model, joints: np.ndarray, values: np.ndarray, slots: int, su
                 running[rows, best] = u[rows, best]
             elif stride >= running.shape[1]:
                 running = u
-            else:
-                best = np.argpartition(-scores, stride - 1, axis=1)[:, :stride]
+            else:  # the `stride` joints of largest score, ties to the lower index (a stable sort)
+                best = np.argsort(-scores, axis=1, kind="stable")[:, :stride]
                 np.put_along_axis(running, best, np.take_along_axis(u, best, axis=1), axis=1)
         for s in range(substeps):
             dv = running - velocity
@@ -131,7 +189,7 @@ def rollout(model: Model, joints: np.ndarray, values: np.ndarray, slots: int, su
                 force = k * np.maximum(surface[i] - p[:, 2], 0.0)
                 integral = np.clip(integral + (target - force) * h, -limit, limit)
                 err[:, 2] = 0.0
-                cost += (target - force) ** 2 + position_weight * k * k * np.einsum("ij,ij->i", err, err)
+                cost += (target - force) ** 2 + position_weight * k * k * _squares(err)
             else:
-                cost += np.einsum("ij,ij->i", err, err)
+                cost += _squares(err)
     return cost

@@ -71,13 +71,14 @@ filters = st.one_of(st.none(), st.lists(a_filter, min_size=1, max_size=3))
 node = st.tuples(st.lists(frame, max_size=12), filters, filters, st.lists(st.integers(0, 0x7FF), max_size=3))
 
 
-def _run(specs, compiled, t_end, hook_log):
+def _run(specs, compiled, t_end, hook_log, done_after=None):
     nodes = [Chatter(f"n{i}", ["a", "b"] if i % 2 else ["b", "a"], frames, flt, then, answers)
              for i, (frames, flt, then, answers) in enumerate(specs)]
     media = [Medium("a", 500_000), Medium("b", 1_000_000)]
     sim = Simulation(nodes, media, t_end=t_end,
                      frame_hook=lambda f, sender: hook_log.append((f.timestamp, f.channel, f.arbitration_id,
-                                                                    sender.name)))
+                                                                    sender.name, sim.events)),
+                     done=None if done_after is None else lambda: len(hook_log) >= done_after)
     sim.compiled = compiled
     sim.run(until=0.005)  # two calls: the second picks up where the first stopped
     sim.run()
@@ -85,11 +86,13 @@ def _run(specs, compiled, t_end, hook_log):
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.lists(node, min_size=1, max_size=4), st.sampled_from([math.inf, 0.012]))
-def test_random_traffic_is_delivered_the_same(specs, t_end):
+@given(st.lists(node, min_size=1, max_size=4), st.sampled_from([math.inf, 0.012]),
+       st.one_of(st.none(), st.integers(0, 12)))
+def test_random_traffic_is_delivered_the_same(specs, t_end, done_after):
+    """...with the step count as the frame hook reads it, and a `done` that holds after some frames."""
     log_c, log_py = [], []
-    sim_c, nodes_c, media_c = _run(specs, True, t_end, log_c)
-    sim_py, nodes_py, media_py = _run(specs, False, t_end, log_py)
+    sim_c, nodes_c, media_c = _run(specs, True, t_end, log_c, done_after)
+    sim_py, nodes_py, media_py = _run(specs, False, t_end, log_py, done_after)
     assert log_c == log_py
     assert [n.seen for n in nodes_c] == [n.seen for n in nodes_py]
     assert (sim_c.now, sim_c.events) == (sim_py.now, sim_py.events)
@@ -133,3 +136,61 @@ def test_whole_runs_are_the_same_with_either_loop(monkeypatch, task, scheme, rat
     reference = simulate(sim, task, scheme, rate, duration=1.0)
     assert compiled.metrics == reference.metrics
     np.testing.assert_array_equal(np.asarray(compiled.choices), np.asarray(reference.choices))
+
+
+class Ticker(Node):
+    """Sends 0x100 at each of its wake times on bus "x"; records what it is handed. `act(node)` runs
+    at its timer: a callback that changes the simulation's lists."""
+
+    channels = ("x",)
+
+    def __init__(self, name, times, act=None):
+        super().__init__()
+        self.name, self.times, self.act, self.seen = name, list(times), act, []
+
+    def next_wakeup(self):
+        return self.times[0] if self.times else math.inf
+
+    def on_frame(self, now, frame):
+        self.seen.append((now, frame.arbitration_id))
+        return []
+
+    def on_timer(self, now):
+        self.times.pop(0)
+        if self.act is not None:
+            self.act(self)
+        return [can.Message(arbitration_id=0x100, data=b"\x01", is_extended_id=False, channel="x")]
+
+
+def _changing_run(change: str, compiled: bool):
+    hooks: list = []
+    other = Ticker("c", [])
+    running: list[Simulation] = []
+
+    def act(node):
+        sim = running[0]
+        if change == "clear nodes":
+            sim.nodes.clear()
+        elif change == "replace a node":
+            sim.nodes[1] = other
+        else:
+            sim._routes[0].clear()
+
+    a, b = Ticker("a", [1.0], act), Ticker("b", [1.0, 1.5])
+    sim = Simulation([a, b], [Medium("x", 1e6)], frame_hook=lambda f, s: hooks.append((f.timestamp, s.name)))
+    running.append(sim)
+    sim.compiled = compiled
+    sim.run(until=2.0)
+    return hooks, a.seen, b.seen, other.seen, sim.events
+
+
+@pytest.mark.parametrize("change", ["clear nodes", "replace a node", "clear a route"])
+def test_a_callback_that_changes_the_lists_of_a_running_simulation(change):
+    """The compiled loop works on copies of the node and route lists, as the Python loop works on a
+    snapshot of the nodes: a node leaving from a callback cannot crash it (it did, reading a cleared
+    list); the nodes of the run go on being driven as in the Python loop."""
+    compiled, reference = _changing_run(change, True), _changing_run(change, False)
+    if change == "clear a route":  # the Python loop stops handing out that frame midway; both go on
+        assert compiled[0] == reference[0]
+    else:
+        assert compiled == reference

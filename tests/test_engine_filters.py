@@ -92,3 +92,24 @@ def test_filters_are_asked_again_after_a_frame():
     (seen,) = _run(frames, Listener("switch", [{"can_id": 0x100, "can_mask": 0x7FF, "extended": False}],
                                     then=[{"can_id": 0x200, "can_mask": 0x7FF, "extended": False}]))
     assert seen == [(0x100, False), (0x200, False)]
+
+
+def test_an_equal_new_filter_list_keeps_the_identity_check():
+    """A node that makes its (unchanged) filters anew, as a joint does after an NMT reset, is asked,
+    compared once, and from then on recognised by its list alone."""
+
+    class Remaker(Listener):
+        def acceptance_filters(self, channel):
+            return [dict(f) for f in self.filters] if self.remake else self.filters
+
+    node = Remaker("r", [{"can_id": 0x100, "can_mask": 0x7FF, "extended": False}])
+    node.remake = False
+    sim = Simulation([Talker([(0.0, 0x100, False)]), node], [Medium("a", 1e6)])
+    sim.run()
+    entry = sim._entries[1][0]
+    first = entry[2]
+    node.remake = True
+    fresh = node.acceptance_filters("a")
+    node.acceptance_filters = lambda channel: fresh
+    sim._refilter(1)
+    assert entry[2] is first and first.given is fresh

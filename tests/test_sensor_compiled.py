@@ -93,3 +93,15 @@ def test_a_sensor_on_another_plant_store_samples_in_python():
 
     node = SensorNode(SensorConfig(), NODES.sensor_codec, NODES.arm, OtherPlant(), Surface())
     assert node._sampler is None and len(_frame(node, 0.1)) == NODES.sensor_codec.force_length()
+
+
+def test_a_surface_sine_of_a_non_finite_angle_raises_as_the_reference_does():
+    plant = PlantState(7)
+    for i in range(7):
+        plant.publish(i, Segment(0.0, 0.3, 0.0, 0.0, 1.0))
+    compiled, reference = _pair(Surface(omega=math.inf), 0.5, plant)
+    state = compiled.rng.bit_generator.state
+    assert compiled._sampler.sample(0.5, 0) is None and compiled.rng.bit_generator.state == state
+    for node in (compiled, reference):
+        with pytest.raises(ValueError, match="math domain error"):
+            _frame(node, 0.5)

@@ -70,6 +70,13 @@ def test_paper_on_a_tiny_grid_writes_every_output(tmp_path):
         if name.endswith(".png"):
             assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert len((tmp_path / "results.csv").read_text().splitlines()) == 1 + 3 * 5 * 2
+    # one process: the runs and the figures (drawn one after the other) byte for byte the same
+    serial = tmp_path / "serial"
+    result = CliRunner().invoke(main, ["paper", "--rates", "130,450", "--duration", "0.4", "--jobs", "1",
+                                       "--out", str(serial)])
+    assert result.exit_code == 0, result.output
+    for path in sorted(serial.iterdir()):
+        assert path.read_bytes() == (tmp_path / path.name).read_bytes(), path.name
 
 
 def test_paper_with_seeds_has_intervals_and_error_bars(tmp_path):

@@ -9,8 +9,11 @@
  *   media: the Medium objects, in order; routes: per medium, its subscribers' entries
  *   [node index, node, filter or None, bus name] (read afresh at every frame: sim._refilter replaces
  *   a filter); wake: the nodes' next_wakeup() values; filtered: per node, whether it has filters
- *   (sim._refilter(i) is called after each frame handed to it). sim.now is set at every event, as the
- *   Python loop does; sim.media maps a frame's channel to its medium.
+ *   (sim._refilter(i) is called after each frame handed to it). sim.now and sim.events are set at
+ *   every event, as the Python loop sets them; sim.media maps a frame's channel to its medium. The
+ *   caller hands copies of its node and route lists (a callback may change the originals); the
+ *   nodes' and media's methods are looked up once a call. Times are floats (a node's int wake-up
+ *   time is handed back as a float).
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -190,7 +193,9 @@ static int deliver(Loop *L, PyObject *sim, PyObject *media_by_name, PyObject *ro
         if (node == sender)
             continue;
         Py_INCREF(node);
-        int ok = passes(PyList_GET_ITEM(entry, 2), frame, fid);
+        PyObject *accept = Py_NewRef(PyList_GET_ITEM(entry, 2));
+        int ok = passes(accept, frame, fid);
+        Py_DECREF(accept);
         if (ok > 0) {
             PyObject *args[2] = {tobj, frame};
             rc = hand_over(media_by_name, node, PyObject_Vectorcall(L->on_frame[i], args, 2, NULL), tobj);
@@ -286,10 +291,16 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
     L.wake = PyMem_Calloc(nn, sizeof(double));
     L.filtered = PyMem_Calloc(nn, 1);
     double *t_media = PyMem_Calloc(nm, sizeof(double));
-    long long events = 0;
+    long long events = 0, events0 = 0;
     int rc = 0;
+    PyObject *before = PyObject_GetAttr(sim, s_events); /* the steps counted by earlier calls */
+    events0 = before == NULL ? -1 : PyLong_AsLongLong(before);
+    Py_XDECREF(before);
+    if (events0 == -1 && PyErr_Occurred())
+        rc = -1;
     PyObject *tobj = NULL;
-    if (!L.on_frame || !L.on_timer || !L.next_wakeup || !L.next_event || !L.finish || !L.try_start || !L.wake || !L.filtered || !t_media) {
+    if (rc == 0 && (!L.on_frame || !L.on_timer || !L.next_wakeup || !L.next_event || !L.finish || !L.try_start
+                    || !L.wake || !L.filtered || !t_media)) {
         PyErr_NoMemory();
         rc = -1;
     }
@@ -338,6 +349,13 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
             break;
         }
         events++;
+        PyObject *count = PyLong_FromLongLong(events0 + events);
+        if (count == NULL || PyObject_SetAttr(sim, s_events, count) < 0) {
+            Py_XDECREF(count);
+            rc = -1;
+            break;
+        }
+        Py_DECREF(count);
         int changed = 0;
         if (t_bus <= t) {
             for (Py_ssize_t k = 0; k < L.n_media && rc == 0; k++) {
@@ -379,22 +397,7 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
     PyMem_Free(t_media);
     loop_free(&L);
     Py_DECREF(media_by_name);
-    /* sim.events counts the steps taken, also when a node raised */
-    PyObject *et, *ev, *tb;
-    PyErr_Fetch(&et, &ev, &tb);
-    PyObject *before = PyObject_GetAttr(sim, s_events), *count = PyLong_FromLongLong(events);
-    PyObject *after = before && count ? PyNumber_Add(before, count) : NULL;
-    int set = after ? PyObject_SetAttr(sim, s_events, after) : -1;
-    Py_XDECREF(before);
-    Py_XDECREF(count);
-    Py_XDECREF(after);
-    if (et != NULL) {
-        if (set < 0)
-            PyErr_Clear();
-        PyErr_Restore(et, ev, tb);
-        return NULL;
-    }
-    if (set < 0)
+    if (rc)
         return NULL;
     Py_RETURN_NONE;
 }

@@ -92,6 +92,8 @@ class Simulation:
                 continue
             if filters is None or accept is None or filters != accept.given:
                 entry[2] = None if filters is None else _Filter(filters)
+            else:  # an equal new list: the same filter, and the node's list to compare with from now on
+                accept.given = filters
 
     def run(self, until: float | None = None) -> None:
         """Run until `done()` holds and the buses are drained, or until `until` / t_end."""
@@ -111,8 +113,11 @@ class Simulation:
         wake = [node.next_wakeup() for node in nodes]  # a node's wake-up changes only when it handles something
         filtered = [any(entry[2] is not None for route in routes for entry in route if entry[0] == i)
                     for i in range(len(nodes))]
-        if _cengine is not None and self.compiled:
-            _cengine.loop(self, media, routes, nodes, wake, filtered, t_stop, self.done, self.frame_hook)
+        if _cengine is not None and self.compiled and type(self)._submit is Simulation._submit:
+            # copies: a callback may change self.nodes or a route while the loop runs (as the Python
+            # loop's snapshot and iterators allow); the entries themselves stay shared (_refilter)
+            _cengine.loop(self, media, [list(route) for route in routes], list(nodes), wake, filtered, t_stop,
+                          self.done, self.frame_hook)
         else:
             self._loop_reference(media, routes, wake, filtered, t_stop)
 

@@ -68,7 +68,8 @@ def reproduce(scenario_name: str, out: Path, rates=None, duration: float | None 
         _write_columns(out / "fig7_joint_rates.csv", "t", t_grid, {f"joint{j + 1}": shares[:, j] for j in range(n)})
         fig7 = _fig7_summary(t_grid, shares, steps)
 
-    _draw(plots, jobs or default_jobs())
+    # forked drawers; not beside a Dask client's threads (a fork of a threaded process can hang)
+    _draw(plots, 1 if cluster is not None else jobs or default_jobs())
     summary = _summary(public if points is None else [{**p, "rmsd": p["rmsd_mean"]} for p in points], limits, s, fig7)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
     return summary
