@@ -78,35 +78,45 @@ def rollout(model: Model, joints: np.ndarray, values: np.ndarray, slots: int, su
     count = len(joints)
     if _clookahead is None or not (2 <= m <= 8 and 2 <= n <= 32 and 2 <= count <= 256) or slots < 1 or substeps < 1:
         return rollout_reference(model, joints, values, slots, substeps, position_weight, max_steps, base_policy)
-    stride = 1 if max_steps is None or slots <= max_steps else -(-slots // max_steps)
-    period = model.period * stride
-    slots = -(-slots // stride)
-    task, gains = model.task, model.gains
-    h = period / substeps
-    times = model.tau + h * np.arange(1, slots * substeps + 1)
-    p_ref = np.ascontiguousarray(task.reference_many(times), dtype=float)
-    col_norm = np.sqrt(np.einsum("ij,ij->j", model.jac, model.jac))
-    references = [task.reference(model.tau + j * period) for j in range(1, slots)] if base_policy else []
-    pd = np.zeros((slots, m))
+    task, gains, k = model.task, model.gains, model.stiffness
+    stride, period, slots, h, times, p_ref, col_norm, surface = _horizon(model, slots, substeps, max_steps)
+    pd = np.zeros((slots, m))  # the task's reference at each slot's start, for the base policy
     dpd = np.zeros((slots, m))
-    for j, (p_d, dp_d) in enumerate(references, start=1):
-        pd[j], dpd[j] = p_d, dp_d
-    k = model.stiffness
-    surface = None
-    if task.is_force:
-        surface = model.surface(times) if model.surface is not None else np.full(len(times), model.p[2] + model.force / k)
-        surface = np.ascontiguousarray(surface, dtype=float)
-    def f64(x) -> np.ndarray:
-        return np.ascontiguousarray(x, dtype=float)
-
+    for j in range(1, slots if base_policy else 1):
+        pd[j], dpd[j] = task.reference(model.tau + j * period)
     cost = np.empty(count)
-    _clookahead.rollout(f64(model.jac), f64(model.jinv), f64(model.p), f64(model.velocity), f64(model.running),
-                        f64(model.accel), f64(model.max_velocity), col_norm, [int(x) for x in np.asarray(joints)],
-                        f64(values), p_ref, pd, dpd, surface,
+    _clookahead.rollout(_f64(model.jac), _f64(model.jinv), _f64(model.p), _f64(model.velocity),
+                        _f64(model.running), _f64(model.accel), _f64(model.max_velocity), _f64(col_norm),
+                        [int(x) for x in np.asarray(joints)], _f64(values), _f64(p_ref), pd, dpd,
+                        None if surface is None else _f64(surface),
                         (slots, substeps, stride, base_policy, task.is_force, gains.a, gains.kp, gains.ki,
                          task.force_target, gains.integral_limit, k, model.force, model.integral, h,
                          position_weight * k * k), cost)
     return cost
+
+
+def _f64(x) -> np.ndarray:
+    return np.ascontiguousarray(x, dtype=float)
+
+
+def _horizon(model: Model, slots: int, substeps: int, max_steps: int | None):
+    """(stride, period, slots, h, times, p_ref, col_norm, surface) of a rollout: its steps of
+    `stride` slots, the substeps' times and the task's reference there, J's column norms, and the
+    surface height at the substeps (force task; else None)."""
+    stride = 1 if max_steps is None or slots <= max_steps else -(-slots // max_steps)
+    period = model.period * stride
+    slots = -(-slots // stride)
+    h = period / substeps
+    times = model.tau + h * np.arange(1, slots * substeps + 1)
+    p_ref = model.task.reference_many(times)
+    col_norm = np.sqrt(np.einsum("ij,ij->j", model.jac, model.jac))
+    surface = None
+    if model.task.is_force:
+        if model.surface is not None:
+            surface = model.surface(times)
+        else:
+            surface = np.full(len(times), model.p[2] + model.force / model.stiffness)
+    return stride, period, slots, h, times, p_ref, col_norm, surface
 
 
 def _squares(err: np.ndarray) -> np.ndarray:
@@ -128,9 +138,7 @@ def rollout_reference(model: Model, joints: np.ndarray, values: np.ndarray, slot
     steps of r = ceil(slots / max_steps) slots each, in which the base policy updates the r joints
     E ranks first at the step's start (instead of one joint a slot, each ranked after the last).
     Without `base_policy` no joint is updated after the first slot (every other command holds)."""
-    stride = 1 if max_steps is None or slots <= max_steps else -(-slots // max_steps)
-    period = model.period * stride
-    slots = -(-slots // stride)
+    stride, period, slots, h, times, p_ref, col_norm, surface = _horizon(model, slots, substeps, max_steps)
     joints = np.asarray(joints, dtype=int)
     count = len(joints)
     rows = np.arange(count)
@@ -141,18 +149,10 @@ def rollout_reference(model: Model, joints: np.ndarray, values: np.ndarray, slot
     velocity = np.tile(model.velocity, (count, 1))
     dq = np.zeros_like(running)
     accel = model.accel
-    h = period / substeps
-    times = model.tau + h * np.arange(1, slots * substeps + 1)
-    p_ref = task.reference_many(times)
-    col_norm = np.sqrt(np.einsum("ij,ij->j", jac, jac))
     k = model.stiffness
     force = np.full(count, model.force)
     integral = np.full(count, model.integral)
     if force_task:
-        if model.surface is not None:
-            surface = model.surface(times)
-        else:
-            surface = np.full(len(times), model.p[2] + model.force / k)
         target = task.force_target
         limit = gains.integral_limit
     cost = np.zeros(count)
