@@ -25,9 +25,9 @@
 #include <math.h>
 #include <string.h>
 
-#define MAX_N 32
+#define MAX_N 31 /* numpy's dgemm rounds x @ M.T as an fma chain up to 31 summed terms (master.lookahead._compilable) */
 #define MAX_M 8
-#define MAX_C 256
+#define MAX_C 64
 
 static inline double np_minimum(double a, double b) { return (a != a || b != b) ? NAN : (a < b ? a : b); }
 static inline double np_maximum(double a, double b) { return (a != a || b != b) ? NAN : (a > b ? a : b); }
@@ -93,8 +93,8 @@ static PyObject *lookahead_rollout(PyObject *module, PyObject *args)
     if (count < 0)
         return NULL;
     if (ndim != 2 || m < 1 || m > MAX_M || n < 1 || n > MAX_N || count < 1 || count > MAX_C || slots < 1
-        || substeps < 1 || stride < 1 || (force_task && m < 3)) {
-        PyErr_SetString(PyExc_ValueError, "rollout: a 1..8 x 1..32 Jacobian, 1..256 candidates, slots, substeps and "
+        || substeps < 1 || stride < 1 || slots > 1000000 / substeps || (force_task && m < 3)) {
+        PyErr_SetString(PyExc_ValueError, "rollout: a 1..8 x 1..31 Jacobian, 1..64 candidates, slots, substeps and "
                                           "stride >= 1 (the force task with z as coordinate 2)");
         return NULL;
     }

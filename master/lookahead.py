@@ -71,15 +71,17 @@ class Model:
 
 def rollout(model: Model, joints: np.ndarray, values: np.ndarray, slots: int, substeps: int = 2,
             position_weight: float = 0.1, max_steps: int | None = None, base_policy: bool = True) -> np.ndarray:
-    """`rollout_reference`, compiled where it can be: 2 to 8 task coordinates, 2 to 32 joints and 2 to
-    256 candidates (with one row or column numpy's products go to other BLAS kernels, which round
-    otherwise; the schedulers roll out two candidates or more)."""
-    m, n = model.jac.shape
-    count = len(joints)
-    if _clookahead is None or not (2 <= m <= 8 and 2 <= n <= 32 and 2 <= count <= 256) or slots < 1 or substeps < 1:
+    """`rollout_reference`, compiled where its products are the ones numpy rounds as the compiled
+    path does (`_compilable`: 2 to 8 task coordinates, 2 to 31 joints, 2 to 64 candidates) and its
+    inputs are what the reference reads them as; else the reference."""
+    if not _compilable(model, joints, values, slots, substeps, max_steps):
         return rollout_reference(model, joints, values, slots, substeps, position_weight, max_steps, base_policy)
+    m = model.jac.shape[0]
+    count = len(joints)
     task, gains, k = model.task, model.gains, model.stiffness
     stride, period, slots, h, times, p_ref, col_norm, surface = _horizon(model, slots, substeps, max_steps)
+    if surface is not None and np.shape(surface) != (len(times),):  # a surface model of other samples
+        return rollout_reference(model, joints, values, slots, substeps, position_weight, max_steps, base_policy)
     pd = np.zeros((slots, m))  # the task's reference at each slot's start, for the base policy
     dpd = np.zeros((slots, m))
     for j in range(1, slots if base_policy else 1):
@@ -93,6 +95,28 @@ def rollout(model: Model, joints: np.ndarray, values: np.ndarray, slots: int, su
                          task.force_target, gains.integral_limit, k, model.force, model.integral, h,
                          position_weight * k * k), cost)
     return cost
+
+
+def _compilable(model: Model, joints, values, slots: int, substeps: int, max_steps: int | None) -> bool:
+    """Whether the compiled rollout computes what the reference does for these inputs.
+
+    Sizes: numpy hands `x @ M.T` to OpenBLAS's dgemm, which on this machine kind rounds it as a fused
+    multiply-add chain while the summed dimension is at most 31 (the joints) and with one row or
+    column goes to other kernels (tests/test_lookahead_compiled.py probes every size allowed here).
+    Inputs: float64 arrays of the model's shapes (the reference would broadcast, or compute in
+    float32, or refuse), one value per candidate, a horizon of a bounded length."""
+    if _clookahead is None or np.ndim(model.jac) != 2:
+        return False
+    m, n = model.jac.shape
+    count = len(joints)
+    if not (2 <= m <= 8 and 2 <= n <= 31 and 2 <= count <= 64 and 1 <= slots and 1 <= substeps
+            and slots * substeps <= 100_000 and (max_steps is None or max_steps >= 1)):
+        return False
+    shapes = ((model.jac, (m, n)), (model.jinv, (n, m)), (model.p, (m,)), (model.velocity, (n,)),
+              (model.running, (n,)), (model.accel, (n,)), (model.max_velocity, (n,)))
+    if not all(isinstance(x, np.ndarray) and x.dtype == np.float64 and x.shape == shape for x, shape in shapes):
+        return False
+    return np.shape(values) == (count,) and np.ndim(joints) == 1
 
 
 def _f64(x) -> np.ndarray:
