@@ -6,7 +6,6 @@ rounds its small products as fused multiply-add chains (this project's machines;
 from __future__ import annotations
 
 import dataclasses
-from fractions import Fraction
 
 import numpy as np
 import pytest
@@ -19,12 +18,9 @@ from hil.config.assemble import build_nodes
 from hil.sim.run import simulate
 from master.control import Gains
 from master.lookahead import Model, rollout, rollout_reference
+from tests.test_compiled_kernels import _fma
 
 pytestmark = pytest.mark.skipif(lookahead._clookahead is None, reason="the compiled rollout is not built")
-
-
-def _fma(a: float, b: float, c: float) -> float:
-    return float(Fraction(a) * Fraction(b) + Fraction(c))
 
 
 def _products_fuse() -> bool:
