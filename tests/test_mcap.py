@@ -15,6 +15,7 @@ from hil.cli import main
 from hil.core.protocol import ArmCodec
 from hil.live.busserver import BusServer
 from hil.logs.mcaplog import LogError, McapCanReader, McapCanWriter, McapLog, read_log
+from tests.canframes import recv_all
 
 CODEC = ArmCodec(range(1, 8))
 
@@ -148,18 +149,13 @@ def test_replay_onto_the_emulated_bus_matches_the_log(tmp_path, bus_dir):
     server.open()
     thread = threading.Thread(target=server.serve, daemon=True)
     thread.start()
-    captured = []
     try:
         with can.Bus(interface="hil", channel="rp") as capture:
             # slowed down 10x: the replay's own lateness (~0.1 ms) stays far below the gaps between frames
             proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "replay", str(tmp_path / "run" / "log.mcap"),
                                      "--bus", "arm", "--channel", "rp", "--speed", "0.1"],
                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            end = time.monotonic() + 30
-            while len(captured) < len(logged) and time.monotonic() < end:
-                msg = capture.recv(0.2)
-                if msg is not None:
-                    captured.append(msg)
+            captured = recv_all(capture, len(logged), timeout=30)
             stdout, stderr = proc.communicate(timeout=30)
     finally:
         server.stop()

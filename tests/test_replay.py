@@ -21,6 +21,7 @@ from hil.core.timing import frame_bits
 from hil.live.busserver import BusServer
 from hil.live.wire import RECORD, pack
 from hil.logs.mcaplog import read_log
+from tests.canframes import recv_all
 
 
 def frame(ident: int, data: bytes = b"\x01\x02") -> can.Message:
@@ -196,7 +197,6 @@ def test_onto_a_bus_without_timed_frames_the_replay_sends_each_when_due(tmp_path
     server.open()
     thread = threading.Thread(target=server.serve, daemon=True)
     thread.start()
-    captured = []
     try:
         with can.Bus(interface="hil", channel="old") as capture:
             assert not capture.timed_sends
@@ -205,11 +205,7 @@ def test_onto_a_bus_without_timed_frames_the_replay_sends_each_when_due(tmp_path
             proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "replay", str(tmp_path / "run" / "log.mcap"),
                                      "--bus", "arm", "--channel", "old"],
                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            end = time.monotonic() + 30
-            while len(captured) < len(logged) and time.monotonic() < end:
-                msg = capture.recv(0.2)
-                if msg is not None:
-                    captured.append(msg)
+            captured = recv_all(capture, len(logged), timeout=30)
             stdout, stderr = proc.communicate(timeout=30)
     finally:
         server.stop()
