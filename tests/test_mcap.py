@@ -383,15 +383,22 @@ def test_report_of_a_log_with_a_clock_jump(tmp_path):
     assert (tmp_path / "rep" / "joint_rates.png").stat().st_size
 
 
-def test_the_chunk_indexes_wait_on_disk_and_the_summary_is_the_libraries(tmp_path, monkeypatch):
+@pytest.mark.parametrize("memory_bytes", [None, 1000])
+def test_the_chunk_indexes_wait_on_disk_and_the_summary_is_the_libraries(tmp_path, monkeypatch, memory_bytes):
     """A long log keeps one chunk index per chunk for its summary; they wait in a spool file as the
     records they will be, not in memory, and the file is byte for byte what mcap's Writer alone
-    writes (read back by mcap's own seeking reader through those indexes)."""
+    writes (read back by mcap's own seeking reader through those indexes). With a small memory
+    bound the records move to the spool's file."""
     from mcap.reader import make_reader
 
+    from hil.logs.mcaplog import _ChunkIndexSpool
+
+    if memory_bytes is not None:
+        monkeypatch.setattr(_ChunkIndexSpool, "MEMORY_BYTES", memory_bytes)
     msgs = frames(3000)
     spooled = write(tmp_path / "spooled.mcap", msgs, chunk_size=2048)
     assert spooled._index_spool is not None and list.__len__(spooled._index_spool) == 0  # no objects kept
+    assert (spooled._index_spool._file is not None) == (memory_bytes is not None)
     spooled.close()
     monkeypatch.setattr(McapLog, "spool_chunk_indexes", False)  # the Writer's own list
     plain = write(tmp_path / "plain.mcap", msgs, chunk_size=2048)

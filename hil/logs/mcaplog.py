@@ -28,6 +28,7 @@ import struct
 import tempfile
 import time
 import warnings
+import weakref
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -113,15 +114,28 @@ class _ChunkIndexSpool(list):
     Writer only appends to its list and iterates it in finish(); the summary is byte for byte the
     same (tests/test_mcap.py)."""
 
+    MEMORY_BYTES = 1 << 20  # kept in memory up to this much, then in the file
+
     def __init__(self, directory: Path) -> None:
         super().__init__()
-        self._spool = tempfile.SpooledTemporaryFile(max_size=1 << 20, dir=directory)
+        self._directory = directory
+        self._memory = bytearray()
+        self._file = None  # tempfile.TemporaryFile once past MEMORY_BYTES
         self._count = 0
 
     def append(self, index: ChunkIndex) -> None:
         record = RecordBuilder()
         index.write(record)
-        self._spool.write(record.end())
+        if self._file is None:
+            self._memory += record.end()
+            if len(self._memory) > self.MEMORY_BYTES:
+                # an OS-level file object (no Python finalizer: tempfile.SpooledTemporaryFile has one,
+                # and a Ctrl-C that lands while a finalizer runs is reported as ignored, and lost)
+                self._file = tempfile.TemporaryFile(dir=self._directory)
+                self._file.write(self._memory)
+                self._memory = bytearray()
+        else:
+            self._file.write(record.end())
         self._count += 1
 
     def __len__(self) -> int:
@@ -129,11 +143,15 @@ class _ChunkIndexSpool(list):
 
     def __iter__(self):
         if self._count:
-            self._spool.seek(0)
-            yield _WrittenRecords(self._spool.read())
+            if self._file is None:
+                yield _WrittenRecords(bytes(self._memory))
+            else:
+                self._file.seek(0)
+                yield _WrittenRecords(self._file.read())
 
     def close(self) -> None:
-        self._spool.close()
+        if self._file is not None:
+            self._file.close()
 
 
 class _WrittenRecords:
@@ -178,6 +196,12 @@ class McapLog:
             if metadata:
                 self._w.add_metadata(METADATA_NAME, {k: str(v) for k, v in metadata.items()})
             with_metadata = True
+            # a log dropped without close() (its owner interrupted between making it and keeping it)
+            # is still finished when it is collected, so that what it holds stays readable. A
+            # finalizer detached by close(), not a __del__: a closed log then runs no Python when it
+            # is collected (python-can's logger drops one at every rotation), and so no Ctrl-C can
+            # land in it and be lost ("Exception ignored in ...")
+            self._finalizer = weakref.finalize(self, _finish_dropped, self._w, self._file, self._index_spool)
         except BaseException:
             # interrupted (Ctrl-C while python-can's logger starts its next file) or failed half way:
             # leave a finished, empty log with its metadata, not a file that ends after its header
@@ -329,24 +353,28 @@ class McapLog:
             self._w.flush()
             self._last_flush = now
 
-    def __del__(self) -> None:
-        # a log dropped without close() (its owner interrupted between making it and keeping it) is
-        # still finished when it is collected, so that what it holds stays readable
-        if getattr(self, "closed", True) is False and hasattr(self, "frames"):
-            try:
-                self.close()
-            except Exception:  # (at interpreter exit the modules it needs may be gone)
-                pass
-
     def close(self) -> None:
         if not self.closed:
             self.closed = True
+            self._finalizer.detach()
             try:
                 self._w.finish()
             finally:
                 self._file.close()
                 if self._index_spool is not None:
                     self._index_spool.close()
+
+
+def _finish_dropped(writer: McapWriter, file, index_spool: _ChunkIndexSpool | None) -> None:
+    """McapLog.close for a log collected unclosed (its finalizer)."""
+    try:
+        writer.finish()
+    except Exception:  # (at interpreter exit the modules it needs may be gone)
+        pass
+    finally:
+        file.close()
+        if index_spool is not None:
+            index_spool.close()
 
 
 # -- reading ----------------------------------------------------------------------------------
