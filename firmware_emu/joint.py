@@ -33,6 +33,11 @@ from canopen.objectdictionary import ODVariable
 from canopen.objectdictionary import datatypes as dt
 
 from firmware_emu import _climit, cia402
+
+try:
+    from firmware_emu import _cjoint
+except ImportError:  # not built (a source tree without `pip install -e .`): the Python path alone
+    _cjoint = None  # type: ignore[assignment]
 from firmware_emu import od as odmod
 from firmware_emu.cia402 import DriveState
 from firmware_emu.sdo import (
@@ -168,8 +173,12 @@ def limit_crossing_reference(seg: Segment, now: float, lower: float, upper: floa
 class JointNode(Node):
     values: dict[tuple[int, int], Any]  # (index, subindex) -> the object's value
 
-    def __init__(self, config: JointConfig, codec: ArmCodec, plant: PlantState | None = None) -> None:
+    def __init__(self, config: JointConfig, codec: ArmCodec, plant: PlantState | None = None,
+                 compiled: bool = True) -> None:
+        """`compiled`: the steady command and its answer run compiled where built (firmware_emu/_cjoint.c;
+        False: in Python alone, the reference the compiled path is tested against)."""
         super().__init__()
+        self.compiled = compiled
         if config.over_velocity not in OVER_VELOCITY:
             raise ValueError(f"over_velocity must be one of {', '.join(OVER_VELOCITY)}, not {config.over_velocity!r}")
         self.config = config
@@ -253,6 +262,41 @@ class JointNode(Node):
         self.event_period = min(timers) / 1000 if timers else 0.0
         self.event_deadline = (self._now + self.event_period if self.event_period and self.nmt_state == HB_OPERATIONAL
                                else math.inf)
+        self._fast = self._compiled_fast()
+
+    def _compiled_fast(self):
+        """The compiled steady path for this PDO configuration (firmware_emu/_cjoint.c), or None: the
+        command part where an RPDO maps the controlword and the target velocity alone, the answer part
+        where the event-driven TPDOs are one that maps the statusword, position and velocity alone, each
+        with a compiled layout; a SYNC where no TPDO is SYNC-cyclic. Everything else, and every state off
+        the steady path, stays in Python."""
+        if _cjoint is None or not self.compiled:
+            return None
+        rpdo = next((p for p in self.rpdos.values() if p.valid and p.controlword is not None and p.target is not None
+                     and not p.others and getattr(p.msg, "_compiled", None) is not None), None)
+        tpdo = self._event_tpdos[0] if len(self._event_tpdos) == 1 else None
+        if tpdo is not None and (tpdo.status is None or tpdo.position is None or tpdo.velocity is None or tpdo.others
+                                 or getattr(tpdo.msg, "_compiled", None) is None):
+            tpdo = None
+
+        plant = self.plant
+        kind = 0 if plant is None else 1 if type(plant) is PlantState else 2
+        c = self.config
+        return _cjoint.Fast(
+            rpdo_id=rpdo.cob_id if rpdo else -1, rpdo_len=rpdo.msg.length if rpdo else 0,
+            rpdo_layout=rpdo.msg._compiled if rpdo else None, cw_name=rpdo.controlword if rpdo else None,
+            tv_name=rpdo.target if rpdo else None, tpdo_id=tpdo.cob_id if tpdo else -1,
+            tpdo_layout=tpdo.msg._compiled if tpdo else None, status_name=tpdo.status if tpdo else None,
+            pos_name=tpdo.position[0] if tpdo else None, pos_lo=tpdo.position[1] if tpdo else 0.0,
+            pos_hi=tpdo.position[2] if tpdo else 0.0, vel_name=tpdo.velocity[0] if tpdo else None,
+            vel_lo=tpdo.velocity[1] if tpdo else 0.0, vel_hi=tpdo.velocity[2] if tpdo else 0.0,
+            enabled=DriveState.OPERATION_ENABLED, segment_type=Segment, message_type=can.Message,
+            channel=self.codec.channel, index=c.index, operational=HB_OPERATIONAL, respond=c.respond,
+            reject=c.over_velocity == "reject", answers=bool(self._event_tpdos), sync_answers=bool(self._sync_tpdos),
+            turnaround=c.turnaround,
+            plant_kind=kind, plant=plant, segments=plant.segments if kind == 1 else None,
+            terms=plant._terms if kind == 1 else None, compiled_terms=plant._compiled if kind == 1 else None,
+            history=plant.history if kind == 1 else None)
 
     def _pdo_message(self, comm: int, cob_id: int, entries: tuple[int, ...], rx: bool):
         """The cantools message of a PDO with these mapping entries and its fields (signal name,
@@ -492,6 +536,10 @@ class JointNode(Node):
         return self._filters
 
     def on_frame(self, now: float, frame: can.Message) -> list[can.Message]:
+        if self._fast is not None:
+            steady = self._fast.command(self, now, frame)
+            if steady is not None:
+                return steady
         self.stats.rx += 1
         fid = frame.arbitration_id
         if frame.is_extended_id:
@@ -524,6 +572,10 @@ class JointNode(Node):
         return []
 
     def on_timer(self, now: float) -> list[can.Message]:
+        if self._fast is not None:
+            answers = self._fast.answer(self, now)
+            if answers is not None:
+                return answers
         self._now = now
         out: list[can.Message] = []
         while self.responses and self.responses[0] <= now:

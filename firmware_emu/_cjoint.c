@@ -1,0 +1,868 @@
+/* An emulated joint's steady state, compiled (firmware_emu.joint.JointNode): the target-velocity
+ * command while the drive is enabled, and the answer to it. In a simulated run they were a third
+ * of the time, in some fifteen Python calls each (decode, CiA 402 state, clamp, segment, plant,
+ * limit timer, statusword, encode, frame).
+ *
+ * Fast(...) is made by JointNode._compiled_fast for the PDO configuration of the moment (made again
+ * whenever _build_pdos runs); see there for its arguments. Its two methods read and write the
+ * node's own attributes (its instance dict), so the Python node stays the one state:
+ *
+ * command(node, now, frame) -> the frames JointNode.on_frame sends for `frame` ([]), or None where
+ *   anything is off the steady path, and then nothing has been changed and on_frame goes on in
+ *   Python. The steady path: the command RPDO (the controlword and the target velocity, nothing
+ *   else mapped, a compiled layout), a data frame of its length; NMT operational; the drive in
+ *   operation enabled and the controlword the last one and one that keeps it there; a finite
+ *   target velocity (above the limit only with over_velocity "clamp"); the segment's and the
+ *   accelerations' numbers and `now` Python floats, the accelerations not zero.
+ *   A SYNC (the node's sync_id, not an RPDO's, at most one data byte) while NMT operational, with no
+ *   target latched and no SYNC-cyclic TPDO, is taken too: the watchdog fed, nothing sent.
+ * answer(node, now) -> the frames JointNode.on_timer sends at `now`, or None (nothing changed) unless
+ *   the only things due are answers (the deque `responses`), the event-driven TPDO is the answer
+ *   PDO alone (statusword, position, velocity, nothing else, a compiled layout that encodes the
+ *   values) and the drive is in operation enabled.
+ *
+ * Every number is computed with the Python expression's double operations, in its order (setup.py
+ * compiles without contraction): hil.core.plant.motion_at, Segment.retarget, PlantState.publish's
+ * terms, _climit.h's crossing, min(max(x, lo), hi) as Python's min and max pick. The new Segment
+ * is the dataclass, its fields set in their order as its __init__ sets them.
+ * tests/test_joint_compiled.py drives a compiled and a Python joint with the same random frames
+ * and compares every frame sent and the whole state after each.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+
+#include "_climit.h"
+
+static PyObject *s_arbitration_id, *s_is_extended_id, *s_is_remote_frame, *s_dlc, *s_data, *s_channel;
+static PyObject *s_nmt_state, *s_drive, *s_last_cw, *s_watchdog_timeout, *s_watchdog_deadline, *s_max_velocity;
+static PyObject *s_sync_mode, *s_accel_up, *s_accel_down, *s_segment, *s_lower, *s_upper, *s_limit_deadline;
+static PyObject *s_responses, *s_stats, *s_rx, *s_tx, *s_now, *s_target, *s_warning, *s_clamped, *s_pending;
+static PyObject *s_commands_applied, *s_acyclic_due, *s_next_heartbeat, *s_stop_deadline, *s_event_deadline;
+static PyObject *s_t0, *s_q0, *s_v0, *s_accel, *s_decode, *s_encode, *s_set, *s_publish, *s_append, *s_popleft;
+static PyObject *s_sync_id, *s_rpdos, *s_message_kwnames, *empty_tuple;
+
+typedef struct {
+    PyObject_HEAD
+    long rpdo_id, tpdo_id; /* -1: that part is not compiled */
+    Py_ssize_t rpdo_len;
+    PyObject *rpdo_layout, *cw_name, *tv_name;
+    PyObject *tpdo_layout, *status_name, *pos_name, *vel_name;
+    double pos_lo, pos_hi, vel_lo, vel_hi;
+    PyObject *enabled, *segment_type, *message_type, *channel, *index;
+    long operational;
+    int respond, reject, answers, sync_answers, plant_kind; /* plant_kind 0: none, 1: a PlantState (inlined), 2: publish() */
+    double turnaround;
+    PyObject *plant, *segments, *terms, *compiled_terms, *history;
+} Fast;
+
+static int Fast_traverse(Fast *self, visitproc visit, void *arg)
+{
+    Py_VISIT(self->rpdo_layout);
+    Py_VISIT(self->tpdo_layout);
+    Py_VISIT(self->enabled);
+    Py_VISIT(self->segment_type);
+    Py_VISIT(self->message_type);
+    Py_VISIT(self->plant);
+    Py_VISIT(self->segments);
+    Py_VISIT(self->terms);
+    Py_VISIT(self->compiled_terms);
+    Py_VISIT(self->history);
+    return 0;
+}
+
+static int Fast_clear(Fast *self)
+{
+    Py_CLEAR(self->rpdo_layout);
+    Py_CLEAR(self->cw_name);
+    Py_CLEAR(self->tv_name);
+    Py_CLEAR(self->tpdo_layout);
+    Py_CLEAR(self->status_name);
+    Py_CLEAR(self->pos_name);
+    Py_CLEAR(self->vel_name);
+    Py_CLEAR(self->enabled);
+    Py_CLEAR(self->segment_type);
+    Py_CLEAR(self->message_type);
+    Py_CLEAR(self->channel);
+    Py_CLEAR(self->index);
+    Py_CLEAR(self->plant);
+    Py_CLEAR(self->segments);
+    Py_CLEAR(self->terms);
+    Py_CLEAR(self->compiled_terms);
+    Py_CLEAR(self->history);
+    return 0;
+}
+
+static void Fast_dealloc(Fast *self)
+{
+    PyObject_GC_UnTrack(self);
+    Fast_clear(self);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static int Fast_init(Fast *self, PyObject *args, PyObject *kwds)
+{
+    static char *kwlist[] = {"rpdo_id", "rpdo_len", "rpdo_layout", "cw_name", "tv_name", "tpdo_id", "tpdo_layout",
+                             "status_name", "pos_name", "pos_lo", "pos_hi", "vel_name", "vel_lo", "vel_hi", "enabled",
+                             "segment_type", "message_type", "channel", "index", "operational", "respond", "reject",
+                             "answers", "sync_answers", "turnaround", "plant_kind", "plant", "segments", "terms", "compiled_terms",
+                             "history", NULL};
+    PyObject *rpdo_layout, *cw_name, *tv_name, *tpdo_layout, *status_name, *pos_name, *vel_name, *enabled;
+    PyObject *segment_type, *message_type, *channel, *index, *plant, *segments, *terms, *compiled_terms, *history;
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "lnOOOlOOOddOddOOOOOlppppdiOOOOO", kwlist, &self->rpdo_id,
+                                     &self->rpdo_len, &rpdo_layout, &cw_name, &tv_name, &self->tpdo_id, &tpdo_layout,
+                                     &status_name, &pos_name, &self->pos_lo, &self->pos_hi, &vel_name, &self->vel_lo,
+                                     &self->vel_hi, &enabled, &segment_type, &message_type, &channel, &index,
+                                     &self->operational, &self->respond, &self->reject, &self->answers,
+                                     &self->sync_answers, &self->turnaround, &self->plant_kind, &plant, &segments, &terms, &compiled_terms,
+                                     &history))
+        return -1;
+    if (self->plant_kind < 0 || self->plant_kind > 2) {
+        PyErr_SetString(PyExc_ValueError, "plant_kind: 0, 1 or 2");
+        return -1;
+    }
+    if (self->plant_kind == 1 && (!PyList_Check(segments) || !PyList_Check(terms))) {
+        PyErr_SetString(PyExc_TypeError, "a PlantState's segments and terms: lists");
+        return -1;
+    }
+    if (!PyType_Check(segment_type)) {
+        PyErr_SetString(PyExc_TypeError, "segment_type: a class");
+        return -1;
+    }
+    Fast_clear(self);
+    PyObject **slots[] = {&self->rpdo_layout, &self->cw_name, &self->tv_name, &self->tpdo_layout, &self->status_name,
+                          &self->pos_name, &self->vel_name, &self->enabled, &self->segment_type, &self->message_type,
+                          &self->channel, &self->index, &self->plant, &self->segments, &self->terms,
+                          &self->compiled_terms, &self->history};
+    PyObject *given[] = {rpdo_layout, cw_name, tv_name, tpdo_layout, status_name, pos_name, vel_name, enabled,
+                         segment_type, message_type, channel, index, plant, segments, terms, compiled_terms, history};
+    for (size_t k = 0; k < sizeof(given) / sizeof(given[0]); k++) {
+        Py_INCREF(given[k]);
+        *slots[k] = given[k];
+    }
+    return 0;
+}
+
+/* d[key] as a double into out: 1, or 0 where it is not a Python float (or missing), -1 on error */
+static int exact_float(PyObject *d, PyObject *key, double *out)
+{
+    PyObject *o = PyDict_GetItemWithError(d, key);
+    if (o == NULL)
+        return PyErr_Occurred() ? -1 : 0;
+    if (!PyFloat_CheckExact(o))
+        return 0;
+    *out = PyFloat_AS_DOUBLE(o);
+    return 1;
+}
+
+/* d[key] as a double (a float or an int, as Python's arithmetic takes it): 1, 0 (neither), -1 */
+static int number(PyObject *d, PyObject *key, double *out)
+{
+    PyObject *o = PyDict_GetItemWithError(d, key);
+    if (o == NULL)
+        return PyErr_Occurred() ? -1 : 0;
+    if (PyFloat_CheckExact(o)) {
+        *out = PyFloat_AS_DOUBLE(o);
+        return 1;
+    }
+    if (!PyLong_CheckExact(o))
+        return 0;
+    *out = PyLong_AsDouble(o);
+    if (*out == -1.0 && PyErr_Occurred()) {
+        PyErr_Clear();
+        return 0; /* too large for a double: Python's path */
+    }
+    return 1;
+}
+
+/* an int attribute of the frame; -1 with *ok = 0 where it is not an int */
+static long frame_long(PyObject *frame, PyObject *name, int *ok)
+{
+    PyObject *o = PyObject_GetAttr(frame, name);
+    if (o == NULL) {
+        *ok = -1;
+        return 0;
+    }
+    long value = PyLong_Check(o) ? PyLong_AsLong(o) : -1;
+    if (value == -1 && PyErr_Occurred()) {
+        PyErr_Clear();
+        *ok = 0;
+    } else
+        *ok = PyLong_Check(o) ? 1 : 0;
+    Py_DECREF(o);
+    return value;
+}
+
+/* the frame's flag; -1 on error */
+static int frame_flag(PyObject *frame, PyObject *name)
+{
+    PyObject *o = PyObject_GetAttr(frame, name);
+    if (o == NULL)
+        return -1;
+    int value = PyObject_IsTrue(o);
+    Py_DECREF(o);
+    return value;
+}
+
+/* obj.name += by (an int attribute) */
+static int add_to(PyObject *obj, PyObject *name, long by)
+{
+    PyObject *o = PyObject_GetAttr(obj, name);
+    if (o == NULL)
+        return -1;
+    PyObject *step = PyLong_FromLong(by);
+    PyObject *sum = step == NULL ? NULL : PyNumber_Add(o, step);
+    Py_DECREF(o);
+    Py_XDECREF(step);
+    if (sum == NULL)
+        return -1;
+    int rc = PyObject_SetAttr(obj, name, sum);
+    Py_DECREF(sum);
+    return rc;
+}
+
+/* d[key] = a new float; -1 on error */
+static int set_float(PyObject *d, PyObject *key, double value)
+{
+    PyObject *o = PyFloat_FromDouble(value);
+    if (o == NULL)
+        return -1;
+    int rc = PyDict_SetItem(d, key, o);
+    Py_DECREF(o);
+    return rc;
+}
+
+/* a Segment(t0, q0, v0, target, accel) of the node's segment class, as its dataclass __init__ makes it */
+static PyObject *new_segment(Fast *self, PyObject *t0, double q0, double v0, PyObject *target, PyObject *accel)
+{
+    PyTypeObject *type = (PyTypeObject *)self->segment_type;
+    PyObject *seg = type->tp_new(type, empty_tuple, NULL);
+    if (seg == NULL)
+        return NULL;
+    PyObject *q = PyFloat_FromDouble(q0), *v = PyFloat_FromDouble(v0);
+    if (q == NULL || v == NULL || PyObject_GenericSetAttr(seg, s_t0, t0) < 0 || PyObject_GenericSetAttr(seg, s_q0, q) < 0
+        || PyObject_GenericSetAttr(seg, s_v0, v) < 0 || PyObject_GenericSetAttr(seg, s_target, target) < 0
+        || PyObject_GenericSetAttr(seg, s_accel, accel) < 0) {
+        Py_XDECREF(q);
+        Py_XDECREF(v);
+        Py_DECREF(seg);
+        return NULL;
+    }
+    Py_DECREF(q);
+    Py_DECREF(v);
+    return seg;
+}
+
+/* PlantState.publish(index, seg) of the segment (t0, q0, v0, target, accel) */
+static int publish(Fast *self, PyObject *seg, double t0, double q0, double v0, double target, double accel)
+{
+    if (self->plant_kind == 2) {
+        PyObject *args[] = {self->plant, self->index, seg};
+        PyObject *r = PyObject_VectorcallMethod(s_publish, args, 3 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+        Py_XDECREF(r);
+        return r == NULL ? -1 : 0;
+    }
+    Py_ssize_t i = PyLong_AsSsize_t(self->index);
+    if (i == -1 && PyErr_Occurred())
+        return -1;
+    if (i < 0 || i >= PyList_GET_SIZE(self->segments) || i >= PyList_GET_SIZE(self->terms)) {
+        PyErr_SetString(PyExc_IndexError, "joint index beyond the plant store");
+        return -1;
+    }
+    Py_INCREF(seg);
+    PyList_SetItem(self->segments, i, seg);
+    double dv = target - v0;
+    double ramp = fabs(dv) / accel;
+    double x[7] = {t0, q0, v0, target, ramp, q0 + 0.5 * (v0 + target) * ramp, dv > 0 ? accel : -accel};
+    PyObject *terms = PyTuple_New(7);
+    if (terms == NULL)
+        return -1;
+    for (int k = 0; k < 7; k++) {
+        PyObject *o = PyFloat_FromDouble(x[k]);
+        if (o == NULL) {
+            Py_DECREF(terms);
+            return -1;
+        }
+        PyTuple_SET_ITEM(terms, k, o);
+    }
+    PyList_SetItem(self->terms, i, terms); /* steals */
+    if (self->compiled_terms != Py_None) {
+        PyObject *args[9] = {self->compiled_terms, self->index};
+        for (int k = 0; k < 7; k++)
+            args[2 + k] = PyTuple_GET_ITEM(terms, k);
+        PyObject *r = PyObject_VectorcallMethod(s_set, args, 9 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+        if (r == NULL)
+            return -1;
+        Py_DECREF(r);
+    }
+    if (self->history != Py_None) {
+        PyObject *mine = PyObject_GetItem(self->history, self->index);
+        if (mine == NULL)
+            return -1;
+        int rc = PyList_Check(mine) ? PyList_Append(mine, seg) : -1;
+        if (rc < 0 && !PyErr_Occurred())
+            PyErr_SetString(PyExc_TypeError, "a plant history: lists");
+        Py_DECREF(mine);
+        if (rc < 0)
+            return -1;
+    }
+    return 0;
+}
+
+/* the node's instance dict (new reference) */
+static PyObject *dict_of(PyObject *node)
+{
+    PyObject *d = PyObject_GenericGetDict(node, NULL);
+    if (d != NULL && !PyDict_Check(d)) {
+        Py_DECREF(d);
+        PyErr_SetString(PyExc_TypeError, "a node with a plain instance dict");
+        return NULL;
+    }
+    return d;
+}
+
+static int is_true(PyObject *d, PyObject *key)
+{
+    PyObject *o = PyDict_GetItemWithError(d, key);
+    if (o == NULL)
+        return PyErr_Occurred() ? -1 : 0;
+    return PyObject_IsTrue(o);
+}
+
+#define FALLBACK(d)     \
+    do {                \
+        Py_DECREF(d);   \
+        Py_RETURN_NONE; \
+    } while (0)
+#define FAIL(d)       \
+    do {              \
+        Py_XDECREF(d); \
+        return NULL;  \
+    } while (0)
+
+/* JointNode._sync for a SYNC while NMT operational with no target latched and no SYNC-cyclic TPDO:
+ * the watchdog fed, nothing sent; None for anything else (or any other frame) */
+static PyObject *sync_frame(Fast *self, PyObject *node, PyObject *now_obj, PyObject *frame, long fid)
+{
+    if (self->sync_answers)
+        Py_RETURN_NONE;
+    PyObject *d = dict_of(node);
+    if (d == NULL)
+        return NULL;
+    PyObject *sync_id = PyDict_GetItemWithError(d, s_sync_id), *rpdos = PyDict_GetItemWithError(d, s_rpdos);
+    if (sync_id == NULL || rpdos == NULL || !PyLong_CheckExact(sync_id) || !PyDict_CheckExact(rpdos)) {
+        if (PyErr_Occurred())
+            FAIL(d);
+        FALLBACK(d);
+    }
+    long want = PyLong_AsLong(sync_id);
+    if (want == -1 && PyErr_Occurred())
+        FAIL(d);
+    if (fid != want)
+        FALLBACK(d);
+    PyObject *key = PyLong_FromLong(fid);
+    int is_rpdo = key == NULL ? -1 : PyDict_Contains(rpdos, key);
+    Py_XDECREF(key);
+    if (is_rpdo < 0)
+        FAIL(d);
+    int ok, ext = frame_flag(frame, s_is_extended_id), remote = frame_flag(frame, s_is_remote_frame);
+    long dlc = frame_long(frame, s_dlc, &ok);
+    if (ext < 0 || remote < 0 || ok < 0)
+        FAIL(d);
+    if (is_rpdo || ext || remote || !ok || dlc > 1)
+        FALLBACK(d);
+    PyObject *nmt = PyDict_GetItemWithError(d, s_nmt_state), *pending = PyDict_GetItemWithError(d, s_pending);
+    if (nmt == NULL || pending == NULL || !PyLong_CheckExact(nmt)) {
+        if (PyErr_Occurred())
+            FAIL(d);
+        FALLBACK(d);
+    }
+    long nmt_state = PyLong_AsLong(nmt);
+    if (nmt_state == -1 && PyErr_Occurred())
+        FAIL(d);
+    double watchdog;
+    int got = number(d, s_watchdog_timeout, &watchdog);
+    if (got < 0)
+        FAIL(d);
+    if (nmt_state != self->operational || pending != Py_None || !got)
+        FALLBACK(d);
+    PyObject *stats = PyDict_GetItemWithError(d, s_stats);
+    if (stats == NULL) {
+        if (!PyErr_Occurred())
+            PyErr_SetString(PyExc_AttributeError, "stats");
+        FAIL(d);
+    }
+    if (add_to(stats, s_rx, 1) < 0 || (watchdog > 0 && set_float(d, s_watchdog_deadline,
+                                                                   PyFloat_AS_DOUBLE(now_obj) + watchdog) < 0))
+        FAIL(d);
+    Py_DECREF(d);
+    return PyList_New(0);
+}
+
+static PyObject *Fast_command(Fast *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "command(node, now, frame)");
+        return NULL;
+    }
+    PyObject *node = args[0], *now_obj = args[1], *frame = args[2];
+    if (!PyFloat_CheckExact(now_obj))
+        Py_RETURN_NONE;
+    int ok;
+    long fid = frame_long(frame, s_arbitration_id, &ok);
+    if (ok < 0)
+        return NULL;
+    if (!ok)
+        Py_RETURN_NONE;
+    if (fid != self->rpdo_id)
+        return sync_frame(self, node, now_obj, frame, fid);
+    int ext = frame_flag(frame, s_is_extended_id), remote = frame_flag(frame, s_is_remote_frame);
+    if (ext < 0 || remote < 0)
+        return NULL;
+    long dlc = frame_long(frame, s_dlc, &ok);
+    if (ok < 0)
+        return NULL;
+    if (ext || remote || !ok || dlc != self->rpdo_len)
+        Py_RETURN_NONE;
+    double now = PyFloat_AS_DOUBLE(now_obj);
+
+    PyObject *d = dict_of(node);
+    if (d == NULL)
+        return NULL;
+    /* the node's state: NMT operational, operation enabled */
+    PyObject *nmt = PyDict_GetItemWithError(d, s_nmt_state);
+    if (nmt == NULL || !PyLong_CheckExact(nmt)) {
+        if (PyErr_Occurred())
+            FAIL(d);
+        FALLBACK(d);
+    }
+    long nmt_state = PyLong_AsLong(nmt);
+    if (nmt_state == -1 && PyErr_Occurred())
+        FAIL(d);
+    PyObject *drive = PyDict_GetItemWithError(d, s_drive);
+    if (drive == NULL && PyErr_Occurred())
+        FAIL(d);
+    if (nmt_state != self->operational || drive != self->enabled)
+        FALLBACK(d);
+
+    /* the frame's values, as the layout decodes them */
+    PyObject *data = PyObject_GetAttr(frame, s_data);
+    if (data == NULL)
+        FAIL(d);
+    Py_ssize_t length = PyObject_Length(data);
+    if (length < 0) {
+        Py_DECREF(data);
+        FAIL(d);
+    }
+    if (length != self->rpdo_len) {
+        Py_DECREF(data);
+        FALLBACK(d);
+    }
+    PyObject *bytes = PyBytes_FromObject(data);
+    Py_DECREF(data);
+    if (bytes == NULL)
+        FAIL(d);
+    PyObject *call[] = {self->rpdo_layout, bytes};
+    PyObject *values = PyObject_VectorcallMethod(s_decode, call, 2 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+    Py_DECREF(bytes);
+    if (values == NULL)
+        FAIL(d);
+    if (!PyDict_Check(values)) {
+        Py_DECREF(values);
+        FALLBACK(d);
+    }
+    PyObject *cw_obj = PyDict_GetItemWithError(values, self->cw_name);
+    PyObject *tv_obj = PyDict_GetItemWithError(values, self->tv_name);
+    if (cw_obj == NULL || tv_obj == NULL || !PyLong_CheckExact(cw_obj)
+        || !(PyFloat_CheckExact(tv_obj) || PyLong_CheckExact(tv_obj))) {
+        Py_DECREF(values);
+        if (PyErr_Occurred())
+            FAIL(d);
+        FALLBACK(d);
+    }
+    long cw = PyLong_AsLong(cw_obj);
+    double velocity = PyFloat_AsDouble(tv_obj); /* float(values[target]) */
+    Py_DECREF(values);
+    if ((cw == -1 || velocity == -1.0) && PyErr_Occurred()) {
+        PyErr_Clear();
+        FALLBACK(d);
+    }
+    /* the controlword: the last one, and one that keeps operation enabled (cia402.next_state) */
+    PyObject *last = PyDict_GetItemWithError(d, s_last_cw);
+    if (last == NULL || !PyLong_CheckExact(last)) {
+        if (PyErr_Occurred())
+            FAIL(d);
+        FALLBACK(d);
+    }
+    long last_cw = PyLong_AsLong(last);
+    if (last_cw == -1 && PyErr_Occurred()) {
+        PyErr_Clear();
+        FALLBACK(d);
+    }
+    long command = cw & 0x0F;
+    int stays = (cw & 0x80) || ((cw & 0x06) == 0x06 && command != 0x06 && command != 0x0E && command != 0x07);
+    if (cw != last_cw || !stays || !isfinite(velocity))
+        FALLBACK(d);
+    /* the velocity limit */
+    double max_velocity;
+    int got = number(d, s_max_velocity, &max_velocity);
+    if (got <= 0) {
+        if (got < 0)
+            FAIL(d);
+        FALLBACK(d);
+    }
+    int clamped = fabs(velocity) > max_velocity;
+    if (clamped && self->reject)
+        FALLBACK(d);
+    if (clamped)
+        velocity = copysign(max_velocity, velocity);
+    int sync_mode = is_true(d, s_sync_mode);
+    if (sync_mode < 0)
+        FAIL(d);
+    double watchdog;
+    got = number(d, s_watchdog_timeout, &watchdog);
+    if (got <= 0) {
+        if (got < 0)
+            FAIL(d);
+        FALLBACK(d);
+    }
+    /* _set_target's numbers, unless the target is latched for the next SYNC */
+    PyObject *seg = NULL, *seg_accel = NULL;
+    double t0 = 0, q0 = 0, v0 = 0, target = 0, accel = 0, up = 0, down = 0, lower = 0, upper = 0, limit_deadline = 0;
+    if (!sync_mode) {
+        seg = PyDict_GetItemWithError(d, s_segment);
+        if (seg == NULL) {
+            if (PyErr_Occurred())
+                FAIL(d);
+            FALLBACK(d);
+        }
+        if (Py_TYPE(seg) != (PyTypeObject *)self->segment_type)
+            FALLBACK(d);
+        PyObject *sd = dict_of(seg);
+        if (sd == NULL)
+            FAIL(d);
+        int g[5] = {exact_float(sd, s_t0, &t0), exact_float(sd, s_q0, &q0), exact_float(sd, s_v0, &v0),
+                    exact_float(sd, s_target, &target), exact_float(sd, s_accel, &accel)};
+        seg_accel = PyDict_GetItemWithError(sd, s_accel); /* borrowed from the segment, which the node holds */
+        Py_DECREF(sd);
+        for (int k = 0; k < 5; k++)
+            if (g[k] <= 0) {
+                if (g[k] < 0)
+                    FAIL(d);
+                FALLBACK(d);
+            }
+        int ga = exact_float(d, s_accel_up, &up), gd = exact_float(d, s_accel_down, &down);
+        int gl = number(d, s_lower, &lower), gu = number(d, s_upper, &upper);
+        int gdl = number(d, s_limit_deadline, &limit_deadline);
+        if (ga < 0 || gd < 0 || gl < 0 || gu < 0 || gdl < 0)
+            FAIL(d);
+        if (!ga || !gd || !gl || !gu || !gdl || up == 0.0 || down == 0.0 || accel == 0.0)
+            FALLBACK(d);
+    }
+
+    /* on the steady path: the changes, in JointNode's order */
+    PyObject *stats = PyDict_GetItemWithError(d, s_stats);
+    if (stats == NULL) {
+        if (!PyErr_Occurred())
+            PyErr_SetString(PyExc_AttributeError, "stats");
+        FAIL(d);
+    }
+    if (add_to(stats, s_rx, 1) < 0 || PyDict_SetItem(d, s_now, now_obj) < 0)
+        FAIL(d);
+    if (watchdog > 0 && set_float(d, s_watchdog_deadline, now + watchdog) < 0)
+        FAIL(d);
+    PyObject *velocity_obj = PyFloat_FromDouble(velocity);
+    if (velocity_obj == NULL)
+        FAIL(d);
+    if (PyDict_SetItem(d, s_target, velocity_obj) < 0 || PyDict_SetItem(d, s_warning, Py_False) < 0
+        || PyDict_SetItem(d, s_clamped, clamped ? Py_True : Py_False) < 0) {
+        Py_DECREF(velocity_obj);
+        FAIL(d);
+    }
+    if (sync_mode) {
+        if (PyDict_SetItem(d, s_pending, velocity_obj) < 0) {
+            Py_DECREF(velocity_obj);
+            FAIL(d);
+        }
+    } else {
+        /* _set_target(now, velocity): the acceleration, then Segment.retarget or a new segment */
+        double q, v, chosen = up;
+        motion_at(t0, q0, v0, target, accel, now, &q, &v);
+        if (up != down)
+            chosen = fabs(velocity) > fabs(v) && velocity * v >= 0 ? up : down;
+        PyObject *accel_obj = chosen == accel ? (Py_INCREF(seg_accel), seg_accel) : PyFloat_FromDouble(chosen);
+        PyObject *new_seg = accel_obj == NULL ? NULL : new_segment(self, now_obj, q, v, velocity_obj, accel_obj);
+        Py_XDECREF(accel_obj);
+        if (new_seg == NULL) {
+            Py_DECREF(velocity_obj);
+            FAIL(d);
+        }
+        double new_accel = chosen == accel ? accel : chosen;
+        int rc = PyDict_SetItem(d, s_segment, new_seg);
+        if (rc == 0 && self->plant_kind)
+            rc = publish(self, new_seg, now, q, v, velocity, new_accel);
+        Py_DECREF(new_seg);
+        if (rc == 0 && (limit_deadline != INFINITY || upper < INFINITY || lower > -INFINITY)) {
+            /* _update_limit_deadline(now), in operation enabled */
+            double deadline = (upper < INFINITY || lower > -INFINITY)
+                                  ? crossing(now, q, v, velocity, new_accel, now, lower, upper)
+                                  : INFINITY;
+            rc = set_float(d, s_limit_deadline, deadline);
+        }
+        if (rc == 0)
+            rc = add_to(node, s_commands_applied, 1);
+        if (rc < 0) {
+            Py_DECREF(velocity_obj);
+            FAIL(d);
+        }
+    }
+    Py_DECREF(velocity_obj);
+    if (self->respond) {
+        if (self->answers) {
+            PyObject *responses = PyDict_GetItemWithError(d, s_responses);
+            if (responses == NULL) {
+                if (!PyErr_Occurred())
+                    PyErr_SetString(PyExc_AttributeError, "responses");
+                FAIL(d);
+            }
+            PyObject *due = PyFloat_FromDouble(now + self->turnaround);
+            if (due == NULL)
+                FAIL(d);
+            PyObject *call2[] = {responses, due};
+            PyObject *r = PyObject_VectorcallMethod(s_append, call2, 2 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+            Py_DECREF(due);
+            if (r == NULL)
+                FAIL(d);
+            Py_DECREF(r);
+        }
+        if (PyDict_SetItem(d, s_acyclic_due, Py_True) < 0)
+            FAIL(d);
+    }
+    Py_DECREF(d);
+    return PyList_New(0);
+}
+
+/* 1 where now >= d[key] (the deadline is due), 0 where not; -1 on error; 2 where it is no number */
+static int due(PyObject *d, PyObject *key, double now)
+{
+    double value;
+    int got = number(d, key, &value);
+    if (got <= 0)
+        return got < 0 ? -1 : 2;
+    return now >= value;
+}
+
+static PyObject *Fast_answer(Fast *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "answer(node, now)");
+        return NULL;
+    }
+    PyObject *node = args[0], *now_obj = args[1];
+    if (self->tpdo_id < 0 || !PyFloat_CheckExact(now_obj))
+        Py_RETURN_NONE;
+    double now = PyFloat_AS_DOUBLE(now_obj);
+    PyObject *d = dict_of(node);
+    if (d == NULL)
+        return NULL;
+    PyObject *responses = PyDict_GetItemWithError(d, s_responses);
+    if (responses == NULL) {
+        if (PyErr_Occurred())
+            FAIL(d);
+        FALLBACK(d);
+    }
+    Py_ssize_t pending = PyObject_Length(responses);
+    if (pending < 0)
+        FAIL(d);
+    if (pending == 0)
+        FALLBACK(d);
+    /* the answers due, in order (the deque is in time order: answers are appended as commands come) */
+    Py_ssize_t count = 0;
+    for (; count < pending; count++) {
+        PyObject *t = PySequence_GetItem(responses, count);
+        if (t == NULL)
+            FAIL(d);
+        int is_float = PyFloat_CheckExact(t);
+        double when = is_float ? PyFloat_AS_DOUBLE(t) : 0.0;
+        Py_DECREF(t);
+        if (!is_float)
+            FALLBACK(d);
+        if (!(when <= now))
+            break;
+    }
+    if (count == 0)
+        FALLBACK(d);
+    /* nothing else due */
+    PyObject *keys[] = {s_next_heartbeat, s_watchdog_deadline, s_limit_deadline, s_stop_deadline, s_event_deadline};
+    for (int k = 0; k < 5; k++) {
+        int is_due = due(d, keys[k], now);
+        if (is_due < 0)
+            FAIL(d);
+        if (is_due)
+            FALLBACK(d);
+    }
+    PyObject *drive = PyDict_GetItemWithError(d, s_drive);
+    if (drive == NULL && PyErr_Occurred())
+        FAIL(d);
+    if (drive != self->enabled)
+        FALLBACK(d);
+    int warning = is_true(d, s_warning), clamped = is_true(d, s_clamped);
+    if (warning < 0 || clamped < 0)
+        FAIL(d);
+    PyObject *seg = PyDict_GetItemWithError(d, s_segment);
+    if (seg == NULL || Py_TYPE(seg) != (PyTypeObject *)self->segment_type) {
+        if (PyErr_Occurred())
+            FAIL(d);
+        FALLBACK(d);
+    }
+    PyObject *sd = dict_of(seg);
+    if (sd == NULL)
+        FAIL(d);
+    double t0, q0, v0, target, accel;
+    int g[5] = {number(sd, s_t0, &t0), number(sd, s_q0, &q0), number(sd, s_v0, &v0), number(sd, s_target, &target),
+                number(sd, s_accel, &accel)};
+    Py_DECREF(sd);
+    for (int k = 0; k < 5; k++)
+        if (g[k] <= 0) {
+            if (g[k] < 0)
+                FAIL(d);
+            FALLBACK(d);
+        }
+    if (accel == 0.0)
+        FALLBACK(d);
+    /* _tpdo: statusword, position and velocity clamped to what their signals carry, encoded */
+    double q, v;
+    motion_at(t0, q0, v0, target, accel, now, &q, &v);
+    long status = 0x0027 | 0x0200 | (warning ? 0x80 : 0) | (v == target ? 0x400 : 0) | (clamped ? 0x800 : 0);
+    double pos = self->pos_lo > q ? self->pos_lo : q, vel = self->vel_lo > v ? self->vel_lo : v;
+    pos = self->pos_hi < pos ? self->pos_hi : pos;
+    vel = self->vel_hi < vel ? self->vel_hi : vel;
+    PyObject *values = PyDict_New();
+    PyObject *sw = PyLong_FromLong(status), *po = PyFloat_FromDouble(pos), *vo = PyFloat_FromDouble(vel);
+    int rc = (values == NULL || sw == NULL || po == NULL || vo == NULL) ? -1 : 0;
+    if (rc == 0)
+        rc = PyDict_SetItem(values, self->status_name, sw);
+    if (rc == 0)
+        rc = PyDict_SetItem(values, self->pos_name, po);
+    if (rc == 0)
+        rc = PyDict_SetItem(values, self->vel_name, vo);
+    Py_XDECREF(sw);
+    Py_XDECREF(po);
+    Py_XDECREF(vo);
+    if (rc < 0) {
+        Py_XDECREF(values);
+        FAIL(d);
+    }
+    PyObject *call[] = {self->tpdo_layout, values, Py_False};
+    PyObject *encoded = PyObject_VectorcallMethod(s_encode, call, 3 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+    Py_DECREF(values);
+    if (encoded == NULL)
+        FAIL(d);
+    if (!PyBytes_Check(encoded)) { /* left to cantools: the Python path */
+        Py_DECREF(encoded);
+        FALLBACK(d);
+    }
+    /* on the steady path: the answers popped, one frame each */
+    PyObject *out = PyList_New(count);
+    PyObject *fid = PyLong_FromLong(self->tpdo_id);
+    if (out == NULL || fid == NULL || PyDict_SetItem(d, s_now, now_obj) < 0) {
+        Py_XDECREF(out);
+        Py_XDECREF(fid);
+        Py_DECREF(encoded);
+        FAIL(d);
+    }
+    for (Py_ssize_t k = 0; k < count; k++) {
+        PyObject *call2[] = {responses};
+        PyObject *r = PyObject_VectorcallMethod(s_popleft, call2, 1 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+        PyObject *margs[] = {fid, encoded, Py_False, self->channel};
+        PyObject *frame = r == NULL ? NULL : PyObject_Vectorcall(self->message_type, margs, 0, s_message_kwnames);
+        Py_XDECREF(r);
+        if (frame == NULL) {
+            Py_DECREF(out);
+            Py_DECREF(fid);
+            Py_DECREF(encoded);
+            FAIL(d);
+        }
+        PyList_SET_ITEM(out, k, frame);
+    }
+    Py_DECREF(fid);
+    Py_DECREF(encoded);
+    PyObject *stats = PyDict_GetItemWithError(d, s_stats);
+    if (stats == NULL) {
+        if (!PyErr_Occurred())
+            PyErr_SetString(PyExc_AttributeError, "stats");
+        Py_DECREF(out);
+        FAIL(d);
+    }
+    if (add_to(stats, s_tx, (long)count) < 0) {
+        Py_DECREF(out);
+        FAIL(d);
+    }
+    Py_DECREF(d);
+    return out;
+}
+
+static PyMethodDef Fast_methods[] = {
+    {"command", (PyCFunction)(void (*)(void))Fast_command, METH_FASTCALL,
+     "command(node, now, frame) -> the frames on_frame sends for a steady command, or None (nothing changed)"},
+    {"answer", (PyCFunction)(void (*)(void))Fast_answer, METH_FASTCALL,
+     "answer(node, now) -> the frames on_timer sends when only answers are due, or None (nothing changed)"},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject FastType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "firmware_emu._cjoint.Fast",
+    .tp_basicsize = sizeof(Fast),
+    .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_HAVE_GC,
+    .tp_doc = "An emulated joint's steady command and answer, compiled (see the module's source).",
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Fast_init,
+    .tp_dealloc = (destructor)Fast_dealloc,
+    .tp_traverse = (traverseproc)Fast_traverse,
+    .tp_clear = (inquiry)Fast_clear,
+    .tp_methods = Fast_methods,
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "firmware_emu._cjoint", "An emulated joint's steady state, compiled.", -1,
+    NULL, NULL, NULL, NULL, NULL,
+};
+
+PyMODINIT_FUNC PyInit__cjoint(void)
+{
+    struct {
+        PyObject **slot;
+        const char *name;
+    } names[] = {
+        {&s_arbitration_id, "arbitration_id"}, {&s_is_extended_id, "is_extended_id"},
+        {&s_is_remote_frame, "is_remote_frame"}, {&s_dlc, "dlc"}, {&s_data, "data"}, {&s_channel, "channel"},
+        {&s_nmt_state, "nmt_state"}, {&s_drive, "drive"}, {&s_last_cw, "_last_cw"},
+        {&s_watchdog_timeout, "watchdog_timeout"}, {&s_watchdog_deadline, "watchdog_deadline"},
+        {&s_max_velocity, "max_velocity"}, {&s_sync_mode, "sync_mode"}, {&s_accel_up, "accel_up"},
+        {&s_accel_down, "accel_down"}, {&s_segment, "segment"}, {&s_lower, "lower"}, {&s_upper, "upper"},
+        {&s_limit_deadline, "limit_deadline"}, {&s_responses, "responses"}, {&s_stats, "stats"}, {&s_rx, "rx"},
+        {&s_tx, "tx"}, {&s_now, "_now"}, {&s_target, "target"}, {&s_warning, "warning"}, {&s_clamped, "clamped"},
+        {&s_pending, "pending"}, {&s_commands_applied, "commands_applied"}, {&s_acyclic_due, "_acyclic_due"},
+        {&s_next_heartbeat, "next_heartbeat"}, {&s_stop_deadline, "stop_deadline"},
+        {&s_event_deadline, "event_deadline"}, {&s_t0, "t0"}, {&s_q0, "q0"}, {&s_v0, "v0"}, {&s_accel, "accel"},
+        {&s_decode, "decode"}, {&s_encode, "encode"}, {&s_set, "set"}, {&s_publish, "publish"},
+        {&s_append, "append"}, {&s_popleft, "popleft"}, {&s_sync_id, "sync_id"}, {&s_rpdos, "rpdos"},
+    };
+    for (size_t k = 0; k < sizeof(names) / sizeof(names[0]); k++)
+        if ((*names[k].slot = PyUnicode_InternFromString(names[k].name)) == NULL)
+            return NULL;
+    s_message_kwnames = Py_BuildValue("(ssss)", "arbitration_id", "data", "is_extended_id", "channel");
+    empty_tuple = PyTuple_New(0);
+    if (s_message_kwnames == NULL || empty_tuple == NULL || PyType_Ready(&FastType) < 0)
+        return NULL;
+    PyObject *m = PyModule_Create(&module);
+    if (m == NULL)
+        return NULL;
+    Py_INCREF(&FastType);
+    if (PyModule_AddObject(m, "Fast", (PyObject *)&FastType) < 0) {
+        Py_DECREF(&FastType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}

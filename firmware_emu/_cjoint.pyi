@@ -1,0 +1,9 @@
+"""Types of an emulated joint's compiled steady state (firmware_emu/_cjoint.c); JointNode._compiled_fast
+makes it and documents its arguments."""
+
+import can
+
+class Fast:
+    def __init__(self, **arguments: object) -> None: ...
+    def command(self, node: object, now: float, frame: can.Message) -> list[can.Message] | None: ...
+    def answer(self, node: object, now: float) -> list[can.Message] | None: ...
