@@ -14,8 +14,9 @@
  *   operation enabled and the controlword the last one and one that keeps it there; a finite
  *   target velocity (above the limit only with over_velocity "clamp"); the segment's and the
  *   accelerations' numbers and `now` Python floats, the accelerations not zero.
- *   A SYNC (the node's sync_id, not an RPDO's, at most one data byte) while NMT operational, with no
- *   target latched and no SYNC-cyclic TPDO, is taken too: the watchdog fed, nothing sent.
+ *   A SYNC (the node's sync_id, not an RPDO's, at most one data byte) while NMT operational with no
+ *   SYNC-cyclic TPDO is taken too: the watchdog fed, a latched target applied if the drive is in
+ *   operation enabled (as the command does it), nothing sent.
  * answer(node, now) -> the frames JointNode.on_timer sends at `now`, or None (nothing changed) unless
  *   the only things due are answers (the deque `responses`), the event-driven TPDO is the answer
  *   PDO alone (statusword, position, velocity, nothing else, a compiled layout that encodes the
@@ -340,8 +341,74 @@ static int is_true(PyObject *d, PyObject *key)
         return NULL;  \
     } while (0)
 
-/* JointNode._sync for a SYNC while NMT operational with no target latched and no SYNC-cyclic TPDO:
- * the watchdog fed, nothing sent; None for anything else (or any other frame) */
+/* what _set_target needs of the node, read and checked before anything is changed */
+typedef struct {
+    PyObject *seg_accel; /* the segment's accel object (borrowed: the node holds the segment) */
+    double t0, q0, v0, target, accel, up, down, lower, upper, limit_deadline;
+} Retarget;
+
+/* 1 with r filled, 0 where the node's numbers are not all Python floats (or an acceleration is zero:
+ * Python raises), -1 on error */
+static int retarget_prepare(Fast *self, PyObject *d, Retarget *r)
+{
+    PyObject *seg = PyDict_GetItemWithError(d, s_segment);
+    if (seg == NULL)
+        return PyErr_Occurred() ? -1 : 0;
+    if (Py_TYPE(seg) != (PyTypeObject *)self->segment_type)
+        return 0;
+    PyObject *sd = dict_of(seg);
+    if (sd == NULL)
+        return -1;
+    int g[5] = {exact_float(sd, s_t0, &r->t0), exact_float(sd, s_q0, &r->q0), exact_float(sd, s_v0, &r->v0),
+                exact_float(sd, s_target, &r->target), exact_float(sd, s_accel, &r->accel)};
+    r->seg_accel = PyDict_GetItemWithError(sd, s_accel);
+    Py_DECREF(sd);
+    for (int k = 0; k < 5; k++)
+        if (g[k] <= 0)
+            return g[k];
+    int ga = exact_float(d, s_accel_up, &r->up), gd = exact_float(d, s_accel_down, &r->down);
+    int gl = number(d, s_lower, &r->lower), gu = number(d, s_upper, &r->upper);
+    int gdl = number(d, s_limit_deadline, &r->limit_deadline);
+    if (ga < 0 || gd < 0 || gl < 0 || gu < 0 || gdl < 0)
+        return -1;
+    if (!ga || !gd || !gl || !gu || !gdl || r->up == 0.0 || r->down == 0.0 || r->accel == 0.0)
+        return 0;
+    return 1;
+}
+
+/* _set_target(now, velocity) in operation enabled and the commands_applied += 1 after it: the
+ * acceleration, then Segment.retarget or a new segment, published, the limit timer; 0 or -1 */
+static int retarget_apply(Fast *self, PyObject *node, PyObject *d, const Retarget *r, PyObject *now_obj, double now,
+                          PyObject *velocity_obj, double velocity)
+{
+    double q, v, chosen = r->up;
+    motion_at(r->t0, r->q0, r->v0, r->target, r->accel, now, &q, &v);
+    if (r->up != r->down)
+        chosen = fabs(velocity) > fabs(v) && velocity * v >= 0 ? r->up : r->down;
+    PyObject *accel_obj = chosen == r->accel ? (Py_INCREF(r->seg_accel), r->seg_accel) : PyFloat_FromDouble(chosen);
+    PyObject *new_seg = accel_obj == NULL ? NULL : new_segment(self, now_obj, q, v, velocity_obj, accel_obj);
+    Py_XDECREF(accel_obj);
+    if (new_seg == NULL)
+        return -1;
+    double new_accel = chosen == r->accel ? r->accel : chosen;
+    int rc = PyDict_SetItem(d, s_segment, new_seg); /* the old segment, and r->seg_accel, may go now */
+    if (rc == 0 && self->plant_kind)
+        rc = publish(self, new_seg, now, q, v, velocity, new_accel);
+    Py_DECREF(new_seg);
+    if (rc == 0 && (r->limit_deadline != INFINITY || r->upper < INFINITY || r->lower > -INFINITY)) {
+        /* _update_limit_deadline(now), in operation enabled */
+        double deadline = (r->upper < INFINITY || r->lower > -INFINITY)
+                              ? crossing(now, q, v, velocity, new_accel, now, r->lower, r->upper)
+                              : INFINITY;
+        rc = set_float(d, s_limit_deadline, deadline);
+    }
+    if (rc == 0)
+        rc = add_to(node, s_commands_applied, 1);
+    return rc;
+}
+
+/* JointNode._sync for a SYNC while NMT operational with no SYNC-cyclic TPDO: the watchdog fed, a
+ * latched target applied (in operation enabled), nothing sent; None for anything else */
 static PyObject *sync_frame(Fast *self, PyObject *node, PyObject *now_obj, PyObject *frame, long fid)
 {
     if (self->sync_answers)
@@ -372,7 +439,8 @@ static PyObject *sync_frame(Fast *self, PyObject *node, PyObject *now_obj, PyObj
     if (is_rpdo || ext || remote || !ok || dlc > 1)
         FALLBACK(d);
     PyObject *nmt = PyDict_GetItemWithError(d, s_nmt_state), *pending = PyDict_GetItemWithError(d, s_pending);
-    if (nmt == NULL || pending == NULL || !PyLong_CheckExact(nmt)) {
+    PyObject *drive = PyDict_GetItemWithError(d, s_drive);
+    if (nmt == NULL || pending == NULL || drive == NULL || !PyLong_CheckExact(nmt)) {
         if (PyErr_Occurred())
             FAIL(d);
         FALLBACK(d);
@@ -384,8 +452,20 @@ static PyObject *sync_frame(Fast *self, PyObject *node, PyObject *now_obj, PyObj
     int got = number(d, s_watchdog_timeout, &watchdog);
     if (got < 0)
         FAIL(d);
-    if (nmt_state != self->operational || pending != Py_None || !got)
+    if (nmt_state != self->operational || !got)
         FALLBACK(d);
+    /* a latched target is applied in operation enabled (a Python float, as latched) */
+    Retarget rt;
+    if (pending != Py_None) {
+        if (drive != self->enabled || !PyFloat_CheckExact(pending))
+            FALLBACK(d);
+        got = retarget_prepare(self, d, &rt);
+        if (got <= 0) {
+            if (got < 0)
+                FAIL(d);
+            FALLBACK(d);
+        }
+    }
     PyObject *stats = PyDict_GetItemWithError(d, s_stats);
     if (stats == NULL) {
         if (!PyErr_Occurred())
@@ -395,6 +475,16 @@ static PyObject *sync_frame(Fast *self, PyObject *node, PyObject *now_obj, PyObj
     if (add_to(stats, s_rx, 1) < 0 || (watchdog > 0 && set_float(d, s_watchdog_deadline,
                                                                    PyFloat_AS_DOUBLE(now_obj) + watchdog) < 0))
         FAIL(d);
+    if (pending != Py_None) {
+        Py_INCREF(pending);
+        int rc = retarget_apply(self, node, d, &rt, now_obj, PyFloat_AS_DOUBLE(now_obj), pending,
+                                PyFloat_AS_DOUBLE(pending));
+        if (rc == 0)
+            rc = PyDict_SetItem(d, s_pending, Py_None);
+        Py_DECREF(pending);
+        if (rc < 0)
+            FAIL(d);
+    }
     Py_DECREF(d);
     return PyList_New(0);
 }
@@ -527,37 +617,14 @@ static PyObject *Fast_command(Fast *self, PyObject *const *args, Py_ssize_t narg
         FALLBACK(d);
     }
     /* _set_target's numbers, unless the target is latched for the next SYNC */
-    PyObject *seg = NULL, *seg_accel = NULL;
-    double t0 = 0, q0 = 0, v0 = 0, target = 0, accel = 0, up = 0, down = 0, lower = 0, upper = 0, limit_deadline = 0;
+    Retarget rt;
     if (!sync_mode) {
-        seg = PyDict_GetItemWithError(d, s_segment);
-        if (seg == NULL) {
-            if (PyErr_Occurred())
+        got = retarget_prepare(self, d, &rt);
+        if (got <= 0) {
+            if (got < 0)
                 FAIL(d);
             FALLBACK(d);
         }
-        if (Py_TYPE(seg) != (PyTypeObject *)self->segment_type)
-            FALLBACK(d);
-        PyObject *sd = dict_of(seg);
-        if (sd == NULL)
-            FAIL(d);
-        int g[5] = {exact_float(sd, s_t0, &t0), exact_float(sd, s_q0, &q0), exact_float(sd, s_v0, &v0),
-                    exact_float(sd, s_target, &target), exact_float(sd, s_accel, &accel)};
-        seg_accel = PyDict_GetItemWithError(sd, s_accel); /* borrowed from the segment, which the node holds */
-        Py_DECREF(sd);
-        for (int k = 0; k < 5; k++)
-            if (g[k] <= 0) {
-                if (g[k] < 0)
-                    FAIL(d);
-                FALLBACK(d);
-            }
-        int ga = exact_float(d, s_accel_up, &up), gd = exact_float(d, s_accel_down, &down);
-        int gl = number(d, s_lower, &lower), gu = number(d, s_upper, &upper);
-        int gdl = number(d, s_limit_deadline, &limit_deadline);
-        if (ga < 0 || gd < 0 || gl < 0 || gu < 0 || gdl < 0)
-            FAIL(d);
-        if (!ga || !gd || !gl || !gu || !gdl || up == 0.0 || down == 0.0 || accel == 0.0)
-            FALLBACK(d);
     }
 
     /* on the steady path: the changes, in JointNode's order */
@@ -585,33 +652,7 @@ static PyObject *Fast_command(Fast *self, PyObject *const *args, Py_ssize_t narg
             FAIL(d);
         }
     } else {
-        /* _set_target(now, velocity): the acceleration, then Segment.retarget or a new segment */
-        double q, v, chosen = up;
-        motion_at(t0, q0, v0, target, accel, now, &q, &v);
-        if (up != down)
-            chosen = fabs(velocity) > fabs(v) && velocity * v >= 0 ? up : down;
-        PyObject *accel_obj = chosen == accel ? (Py_INCREF(seg_accel), seg_accel) : PyFloat_FromDouble(chosen);
-        PyObject *new_seg = accel_obj == NULL ? NULL : new_segment(self, now_obj, q, v, velocity_obj, accel_obj);
-        Py_XDECREF(accel_obj);
-        if (new_seg == NULL) {
-            Py_DECREF(velocity_obj);
-            FAIL(d);
-        }
-        double new_accel = chosen == accel ? accel : chosen;
-        int rc = PyDict_SetItem(d, s_segment, new_seg);
-        if (rc == 0 && self->plant_kind)
-            rc = publish(self, new_seg, now, q, v, velocity, new_accel);
-        Py_DECREF(new_seg);
-        if (rc == 0 && (limit_deadline != INFINITY || upper < INFINITY || lower > -INFINITY)) {
-            /* _update_limit_deadline(now), in operation enabled */
-            double deadline = (upper < INFINITY || lower > -INFINITY)
-                                  ? crossing(now, q, v, velocity, new_accel, now, lower, upper)
-                                  : INFINITY;
-            rc = set_float(d, s_limit_deadline, deadline);
-        }
-        if (rc == 0)
-            rc = add_to(node, s_commands_applied, 1);
-        if (rc < 0) {
+        if (retarget_apply(self, node, d, &rt, now_obj, now, velocity_obj, velocity) < 0) {
             Py_DECREF(velocity_obj);
             FAIL(d);
         }

@@ -206,10 +206,10 @@ def test_the_steady_path_is_taken():
     hits = {"command": 0, "answer": 0, "sync": 0}
     steps = [("command", CW_ENABLE_OPERATION, v) for v in (100, -250, 3000, 0)]
     steps = [s for step in steps for s in (step, ("wake", 0, 0), ("advance", 0.001, 0), ("sync", 0, 0))]
-    for respond in (True, False):
+    for respond, sync_mode in ((True, False), (False, False), (True, True)):  # SYNC applies the latched target
         _run(JointConfig(node_id=NID, index=INDEX, accel=10.0, max_velocity=2.0, upper=0.5, lower=-0.5,
-                         respond=respond, over_velocity="clamp"), steps, hits)
-    assert hits == {"command": 8, "answer": 4, "sync": 8}
+                         respond=respond, sync_mode=sync_mode, over_velocity="clamp"), steps, hits)
+    assert hits == {"command": 12, "answer": 8, "sync": 12}
 
 
 def test_commands_off_the_steady_path_leave_everything_to_python():
@@ -230,6 +230,9 @@ def test_commands_off_the_steady_path_leave_everything_to_python():
     joint._last_cw = 0x07  # (not reached by frames: the last controlword is what brought the drive here)
     assert fast.command(joint, 0.0, _command(0x07, 100)) is None  # the last one, but it leaves operation enabled
     joint._last_cw = CW_ENABLE_OPERATION
+    joint.pending, joint.drive = 0.5, DriveState.SWITCHED_ON  # (frames clear a latched target on leaving)
+    assert fast.command(joint, 0.0, CODEC.sync()) is None  # a latched target outside operation enabled
+    joint.pending, joint.drive = None, DriveState.OPERATION_ENABLED
     assert _state(joint) == before
     assert fast.command(joint, 0.0, frame) == []
     assert _state(joint) != before
