@@ -221,16 +221,12 @@ static int deliver(Loop *L, PyObject *sim, PyObject *media_by_name, PyObject *ro
     return rc;
 }
 
-/* done() and every medium idle with nothing queued */
+/* every medium idle with nothing queued, and done(): asked only then (it is a predicate, and the
+ * media are cheaper to ask: most steps have a frame on a bus) */
 static int finished(Loop *L, PyObject *done, PyObject *media)
 {
     if (done == Py_None)
         return 0;
-    PyObject *r = PyObject_CallNoArgs(done);
-    int d = r == NULL ? -1 : PyObject_IsTrue(r);
-    Py_XDECREF(r);
-    if (d <= 0)
-        return d;
     for (Py_ssize_t k = 0; k < L->n_media; k++) {
         PyObject *m = PyList_GET_ITEM(media, k);
         PyObject *idle = PyObject_GetAttr(m, s_idle);
@@ -248,7 +244,10 @@ static int finished(Loop *L, PyObject *done, PyObject *media)
         if (ok <= 0)
             return ok;
     }
-    return 1;
+    PyObject *r = PyObject_CallNoArgs(done);
+    int d = r == NULL ? -1 : PyObject_IsTrue(r);
+    Py_XDECREF(r);
+    return d;
 }
 
 static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t nargs)

@@ -96,7 +96,8 @@ class Simulation:
                 accept.given = filters
 
     def run(self, until: float | None = None) -> None:
-        """Run until `done()` holds and the buses are drained, or until `until` / t_end."""
+        """Run until `done()` holds and the buses are drained, or until `until` / t_end (`done`, a predicate
+        without side effects, is asked only when the buses are drained)."""
         t_stop = self.t_end if until is None else min(until, self.t_end)
         media = list(self.media.values())
         nodes = self.nodes
@@ -145,7 +146,7 @@ class Simulation:
                 if t_stop != math.inf:
                     self.now = t_stop
                 return
-            if done is not None and done() and all(m.idle and m.queued == 0 for m in media):
+            if done is not None and all(m.idle and m.queued == 0 for m in media) and done():  # (done: a predicate)
                 return
             self.now = t
             self.events += 1
