@@ -83,6 +83,29 @@ def test_third_party_arms_load_their_chain_and_jacobians_match_finite_difference
         assert np.max(np.abs(diff)) <= 1e-12
 
 
+@pytest.mark.parametrize("urdf, tool", [(PANDA, "panda_hand_tcp"), (UR5, "tool0"), (KINOVA, "j2s6s200_end_effector"),
+                                        (None, "tool")])
+def test_the_batched_truth_is_the_same_with_the_constant_products_merged(urdf, tool, tmp_path):
+    """The truth samples multiply each stack of rotations by a constant matrix as one product of all
+    rows (hil.arm.kinematics._times_constant) where that gives the N small products' numbers to the
+    bit, as a probe at first use found: here it must, on arms of every joint type."""
+    from hil.arm import kinematics
+
+    if urdf is None:
+        urdf = tmp_path / "mixed.urdf"
+        urdf.write_text(chain_urdf(["revolute", "prismatic", "continuous", "revolute", "prismatic", "revolute"]))
+    assert kinematics._stack_merges_exactly()
+    arm = ArmModel(urdf, tool_frame=tool, space="pose")
+    qs = np.random.default_rng(4).uniform(-2.5, 2.5, (3000, arm.n))
+    merged = arm.task_many(qs)
+    kinematics._MERGES[0] = False
+    try:
+        stacked = arm.task_many(qs)
+    finally:
+        kinematics._MERGES[0] = True
+    assert np.array_equal(merged, stacked)
+
+
 def test_panda_fingers_are_left_out_and_limits_come_from_the_urdf():
     arm = ArmModel(PANDA, tool_frame="panda_hand_tcp", space="pose")
     assert arm.joint_names == [f"panda_joint{i}" for i in range(1, 8)]

@@ -91,6 +91,32 @@ def wrap_angle(x):
     return (np.asarray(x) + math.pi) % (2 * math.pi) - math.pi
 
 
+def _times_constant(stack: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """`stack @ m` for a stack of 3 x 3 matrices (N, 3, 3) and one matrix (3, 3) or vector (3,), as one
+    product of the (3N, 3) rows instead of N small ones (a third of the truth samples' time)."""
+    return (stack.reshape(-1, 3) @ m).reshape(stack.shape[:-1] + m.shape[1:])
+
+
+_MERGES: list[bool] = []
+
+
+def _stack_merges_exactly() -> bool:
+    """Whether `_times_constant` gives `stack @ m`'s numbers to the bit here (numpy's BLAS rounds a
+    product the same whatever the number of rows: checked once per process on random stacks of
+    several sizes; where it does not, the N small products are kept)."""
+    if not _MERGES:
+        rng = np.random.default_rng(20261215)
+        ok = True
+        for count in (1, 3, 7, 64, 1000, 5001):
+            stack = rng.normal(size=(count, 3, 3)) * rng.uniform(0.1, 10.0, size=(count, 1, 1))
+            for m in (rng.normal(size=(3, 3)), rng.normal(size=3), np.eye(3)):
+                ok = ok and np.array_equal(stack @ m, _times_constant(stack, m))
+            eye = np.broadcast_to(np.eye(3), (count, 3, 3))
+            ok = ok and np.array_equal(eye @ m, _times_constant(eye, m))
+        _MERGES.append(ok)
+    return _MERGES[0]
+
+
 def read_urdf(path: Path) -> pin.Model:
     """The URDF's whole kinematic tree as a Pinocchio model; continuous joints are read as revolute
     joints without limits, so that every 1-DoF joint has one coordinate (Pinocchio gives a
@@ -341,25 +367,26 @@ class ArmModel:
         """World placements (rotations (N, 3, 3), translations (N, 3)) of the task's frames for N
         configurations at once, by the same chain Pinocchio walks."""
         count = len(qs)
+        times = _times_constant if _stack_merges_exactly() else np.matmul
         rot = {0: np.broadcast_to(np.eye(3), (count, 3, 3))}
         pos = {0: np.zeros((count, 3))}
         for j, (parent, iq, r_place, t_place, axis, prismatic) in enumerate(self._chain, start=1):
             value = qs[:, iq]
-            pos[j] = pos[parent] + rot[parent] @ t_place
+            pos[j] = pos[parent] + times(rot[parent], t_place)
             if prismatic:
-                rot[j] = rot[parent] @ r_place
-                pos[j] = pos[j] + (rot[j] @ axis) * value[:, None]
+                rot[j] = times(rot[parent], r_place)
+                pos[j] = pos[j] + times(rot[j], axis) * value[:, None]
                 continue
             k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
             angle = value[:, None, None]
             r_joint = np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)  # Rodrigues
-            rot[j] = rot[parent] @ r_place @ r_joint
+            rot[j] = times(rot[parent], r_place) @ r_joint
         out = {}
         for fid in self._frames:
             frame = self.model.frames[fid]
             parent = frame.parentJoint
-            out[fid] = (rot[parent] @ frame.placement.rotation,
-                        pos[parent] + rot[parent] @ frame.placement.translation)
+            out[fid] = (times(rot[parent], frame.placement.rotation),
+                        pos[parent] + times(rot[parent], frame.placement.translation))
         return out
 
     def task_many(self, qs: np.ndarray) -> np.ndarray:
