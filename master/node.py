@@ -31,6 +31,7 @@ from typing import NamedTuple
 import can
 import numpy as np
 
+from firmware_emu import cia402
 from firmware_emu.cia402 import DriveState, state_of
 from hil.core.node import Node
 from hil.core.protocol import (
@@ -45,9 +46,15 @@ from hil.core.protocol import (
     SensorCodec,
 )
 from master.control import ControlLaw
+from master.estimator import IdealEstimator
 from master.schedulers import Action, Scheduler
 
 FAULT_STATES = (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE)
+
+try:
+    from master import _cmaster
+except ImportError:  # not built (a source tree without `pip install -e .`): the Python path alone
+    _cmaster = None  # type: ignore[assignment]
 # EMCY codes after which the joint goes on running (it holds its target or ramps to zero and reports it
 # in its statusword): logged; any other EMCY in the run phase stops the arm with a fault
 EMCY_NOT_FATAL = frozenset({0x0000, 0x8100, 0x8200, 0x8210, 0x8220, 0x8400})
@@ -111,7 +118,9 @@ class MasterNode(Node):
     name = "master"
 
     def __init__(self, config: MasterConfig, codec: ArmCodec, scheduler: Scheduler, law: ControlLaw,
-                 estimator, sensor_codec: SensorCodec | None = None) -> None:
+                 estimator, sensor_codec: SensorCodec | None = None, compiled: bool = True) -> None:
+        """`compiled`: the run phase's state and force frames handled compiled where built
+        (master/_cmaster.c; False: in Python alone, the reference it is tested against)."""
         super().__init__()
         self.config = config
         self.codec = codec
@@ -145,6 +154,38 @@ class MasterNode(Node):
         self._enable_deadline = math.inf
         self.skipped_slots = 0
         self.t0 = 0.0  # node time of the task's start (its first slot)
+        self._fast = self._compiled_frames() if compiled else None
+
+    def _compiled_frames(self):
+        """The compiled run-phase frames and slot bookkeeping (master/_cmaster.c), or None: the joints'
+        state frames whose messages have a compiled layout, the force frame where the sensor codec
+        decodes it by its compiled layout (and the force task's integral constants are floats), and
+        the command frames where every joint's has a compiled layout."""
+        if _cmaster is None:
+            return None
+        codec, sc, m = self.codec, self.sensor_codec, self.codec.mapping
+        states = {msg.frame_id: (i, msg._compiled, msg.length) for i, msg in enumerate(codec._state)
+                  if getattr(msg, "_compiled", None) is not None and not msg.is_extended_frame}
+        limit, target = self.law.gains.integral_limit, self.law.task.force_target
+        integrate = self.law.task.is_force
+        force = (sc is not None and sc._force_names is not None and not sc._force.is_extended_frame
+                 and (not integrate or type(limit) is float and type(target) is float))
+        commands = [(msg.frame_id, msg._compiled) for msg in codec._command
+                    if getattr(msg, "_compiled", None) is not None and not msg.is_extended_frame]
+        if len(commands) != len(codec._command):
+            commands = []  # every joint's command compiled, or none
+        if not states and not force and not commands:
+            return None
+        return _cmaster.Fast(
+            sensor_channel=sc.channel if sc is not None else None, states=states, status_name=m.state_status,
+            pos_name=m.state_position, vel_name=m.state_velocity, by_4f=cia402._BY_4F, by_6f=cia402._BY_6F,
+            faults=FAULT_STATES, force_id=sc._force.frame_id if force else -1,
+            force_len=sc._force.length if force else 0, force_layout=sc._force._compiled if force else None,
+            force_name=sc._force_names[2] if force else None, tell_estimator=type(self.estimator) is not IdealEstimator,
+            integrate=integrate, integral_limit=float(limit), force_target=float(target), commands=commands,
+            cw_name=m.command_control, tv_name=m.command_velocity, controlword=CW_ENABLE_OPERATION,
+            choice_type=Choice, message_type=can.Message, arm_channel=codec.channel,
+            answer_timeout=float(self.config.answer_timeout), synchronized=self.scheduler.synchronized)
 
     # -- context for the schedulers ------------------------------------------------------------
     def control(self, t: float):
@@ -208,6 +249,10 @@ class MasterNode(Node):
         return min(self._next_hb, self._next_queued, self._next_slot, hb, self._enable_deadline, retry)
 
     def on_frame(self, now: float, frame: can.Message) -> list[can.Message]:
+        if self._fast is not None:
+            steady = self._fast.frame(self, now, frame)
+            if steady is not None:
+                return steady
         self.stats.rx += 1
         if self.sensor_codec is not None and frame.channel == self.sensor_codec.channel:
             self._sensor_frame(now, frame, self.sensor_codec)
@@ -349,6 +394,10 @@ class MasterNode(Node):
 
     def _run_slot(self, t: float) -> can.Message:
         action: Action = self.scheduler.next(self, t)
+        if self._fast is not None:
+            frame = self._fast.slot(self, t, action)
+            if frame is not None:
+                return frame
         self.log.choices.append(Choice(t, action.joint, action.value, self.force, self.law.last_error))
         if action.joint < 0:
             for i in range(self.n):

@@ -1,0 +1,8 @@
+"""Types of the master's compiled run-phase frames (master/_cmaster.c); MasterNode._compiled_frames makes
+it and documents its arguments."""
+
+import can
+
+class Fast:
+    def __init__(self, **arguments: object) -> None: ...
+    def frame(self, node: object, now: float, frame: can.Message) -> list[can.Message] | None: ...

@@ -1,0 +1,226 @@
+"""The master's compiled run-phase frames (master/_cmaster.c) against the Python master it shortcuts:
+two masters, one compiled and one not (`MasterNode(..., compiled=False)`), are given the same random
+state, force and other frames in random phases; what they send and their whole state after each
+frame (estimator and log included) must be the same, to the bit."""
+
+from __future__ import annotations
+
+import math
+
+import can
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hil.config import scenario
+from hil.config.assemble import build_nodes
+from hil.core.plant import Segment
+from master import node as node_module
+from master.estimator import FrameEstimator, IdealEstimator
+from master.node import MasterNode
+from master.schedulers import Action, make_scheduler
+
+pytestmark = pytest.mark.skipif(node_module._cmaster is None, reason="the compiled master frames are not built")
+
+SCENARIO = scenario.load("paper-sim")
+NODES = {task: build_nodes(SCENARIO, task, "E", 450) for task in ("force", "line")}
+STATUSWORDS = [0x0627, 0x0627, 0x0627, 0x0227, 0x0A27, 0x0027, 0x0021, 0x0023, 0x0007, 0x0040, 0x0008, 0x0218,
+               0x0238, 0x000F, 0x022F, 0x0000, 0x0060]
+
+
+def _plain(value):
+    if isinstance(value, can.Message):
+        return ("frame", _key(value))
+    if isinstance(value, float):
+        return ("float", repr(value))
+    if isinstance(value, np.ndarray):
+        return ("array", value.dtype.str, value.shape, [_plain(float(x)) if value.dtype.kind == "f" else x
+                                                      for x in value.ravel().tolist()])
+    if isinstance(value, Segment):
+        return ("Segment", [_plain(v) for v in vars(value).values()])
+    if isinstance(value, (list, tuple)):
+        return (type(value).__name__, [_plain(v) for v in value])
+    if isinstance(value, dict):
+        return ("dict", [(_plain(k), _plain(v)) for k, v in value.items()])
+    if hasattr(value, "__dataclass_fields__") or isinstance(value, (FrameEstimator,)):
+        return (type(value).__name__, _plain(vars(value)))
+    return value
+
+
+SKIP = {"_fast", "codec", "sensor_codec", "scheduler", "law", "config"}
+
+
+def _state(master: MasterNode) -> dict:
+    out = {k: _plain(v) for k, v in vars(master).items() if k not in SKIP and k != "estimator"}
+    est = master.estimator
+    out["estimator"] = _plain(vars(est)) if isinstance(est, FrameEstimator) else type(est).__name__
+    return out
+
+
+def _pair(task: str, estimator: str):
+    nodes = NODES[task]
+    template = nodes.master
+    masters = []
+    for compiled in (True, False):
+        est = (IdealEstimator(nodes.plant) if estimator == "ideal"
+               else FrameEstimator(np.zeros(7), SCENARIO.joints.acceleration))
+        master = MasterNode(template.config, nodes.codec, make_scheduler("E", 7), template.law, est,
+                            nodes.sensor_codec, compiled=compiled)
+        master.start(0.0)
+        master.phase = "run"
+        masters.append(master)
+    assert masters[0]._fast is not None and masters[1]._fast is None
+    return nodes, masters
+
+
+def _key(f: can.Message) -> tuple:
+    return (f.arbitration_id, f.is_extended_id, f.dlc, bytes(f.data), f.channel)
+
+
+def _reshape(frame: can.Message, how: str) -> can.Message:
+    data = bytes(frame.data)
+    kw = dict(arbitration_id=frame.arbitration_id, data=data, is_extended_id=False, channel=frame.channel)
+    if how == "short":
+        kw["data"] = data[:-1]
+    elif how == "long":
+        kw["data"] = data + b"\0"
+    elif how == "remote":
+        kw.update(is_remote_frame=True, dlc=len(data), data=None)
+    elif how == "error":
+        kw["is_error_frame"] = True
+    elif how == "extended":
+        kw["is_extended_id"] = True
+    elif how == "dlc":  # a dlc that is not the data's length
+        kw["dlc"] = len(data) - 1
+    elif how == "channel":
+        kw["channel"] = "elsewhere"
+    return can.Message(**kw)
+
+
+actions = st.one_of(
+    st.tuples(st.just("state"), st.integers(0, 6), st.sampled_from(STATUSWORDS) | st.integers(0, 0xFFFF),
+              st.floats(-4.0, 4.0), st.floats(-3.0, 3.0), st.sampled_from(["ok"] * 6 + ["short", "long", "remote",
+                                                                                     "error", "extended", "channel",
+                                                                                     "dlc"])),
+    st.tuples(st.just("force"), st.just(0), st.integers(0, 255), st.floats(-100.0, 100.0),
+              st.floats(-5.0, 60.0), st.sampled_from(["ok"] * 6 + ["short", "remote", "error", "extended", "dlc"])),
+    st.tuples(st.just("sent"), st.integers(0, 6), st.just(0), st.floats(-2.0, 2.0), st.just(0.0), st.just("")),
+    st.tuples(st.just("other"), st.integers(0, 6), st.sampled_from(["heartbeat", "emcy", "unknown", "sensor_hb"]),
+              st.just(0.0), st.just(0.0), st.just("")),
+    st.tuples(st.just("phase"), st.just(0), st.sampled_from(["run", "run", "run", "bringup", "stop"]), st.just(0.0),
+              st.just(0.0), st.just("")),
+    st.tuples(st.just("advance"), st.just(0), st.just(0), st.floats(0.0, 0.01), st.just(0.0), st.just("")),
+)
+
+
+def _run(task: str, estimator: str, steps) -> dict:
+    nodes, (compiled, reference) = _pair(task, estimator)
+    codec, sensor = nodes.codec, nodes.sensor_codec
+    hits = {"state": 0, "force": 0}
+    now = 0.01
+    for kind, index, a, x, y, how in steps:
+        if kind == "advance":
+            now += x
+            continue
+        if kind == "sent":
+            for m in (compiled, reference):
+                m._unanswered[index] = (x, now + 0.002)
+            continue
+        if kind == "phase":
+            for m in (compiled, reference):
+                m.phase = a
+            continue
+        if kind == "state":
+            frame = _reshape(codec.state(index, a, x, y), how)
+        elif kind == "force":
+            frame = _reshape(sensor.force(0.5, -0.25, x, a), how)
+        elif a == "heartbeat":
+            frame = codec.heartbeat(index, 0x05)
+        elif a == "emcy":
+            frame = codec.emcy(index, 0x8400, 1, 3.0)
+        elif a == "sensor_hb":
+            frame = sensor.heartbeat(0x05)
+        else:
+            frame = can.Message(arbitration_id=0x6F0, data=b"\1\2", is_extended_id=False, channel=codec.channel)
+        steady = compiled._fast.frame(compiled, now, frame)
+        if steady is not None:
+            hits[kind] += 1
+            out_c = steady
+        else:
+            out_c = compiled.on_frame(now, frame)
+        out_r = reference.on_frame(now, frame)
+        assert [_key(f) for f in out_c] == [_key(f) for f in out_r]
+        assert _state(compiled) == _state(reference)
+    return hits
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.sampled_from(["force", "line"]), st.sampled_from(["ideal", "frames"]), st.lists(actions, max_size=60))
+def test_the_compiled_master_frames_are_the_python_masters(task, estimator, steps):
+    _run(task, estimator, steps)
+
+
+def test_the_run_phase_frames_take_the_compiled_path():
+    steps = [("sent", 2, 0, 0.3, 0.0, ""), ("state", 2, 0x0627, 0.1, 0.2, "ok"), ("advance", 0, 0, 0.001, 0.0, ""),
+             ("force", 0, 1, 9.5, 0.0, "ok"), ("advance", 0, 0, 0.001, 0.0, ""), ("force", 0, 2, 10.5, 0.0, "ok"),
+             ("state", 4, 0x0238, 0.1, 0.2, "ok"),  # a fault: Python's (the arm is stopped)
+             ("state", 3, 0x0627, 0.1, 0.2, "ok")]
+    hits = _run("force", "frames", steps)
+    assert hits == {"state": 1, "force": 2}  # after the fault the master is stopping: Python's
+
+
+def test_the_force_integral_is_clamped_as_pythons_min_and_max():
+    nodes, (compiled, reference) = _pair("force", "ideal")
+    limit = compiled.law.gains.integral_limit
+    for m in (compiled, reference):
+        m._last_force_t, m.integral = 0.0, limit - 1e-9
+    for t, force in ((0.5, -1e6), (1.0, 1e6), (1.5, 0.0), (9.0, 0.0)):
+        frame = nodes.sensor_codec.force(0.0, 0.0, force, 1)
+        compiled.on_frame(t, frame)
+        reference.on_frame(t, frame)
+        assert _state(compiled) == _state(reference)
+
+
+def _slot_pair(scheme: str, estimator: str):
+    nodes = NODES["force"]
+    template = nodes.master
+    masters = []
+    for compiled in (True, False):
+        est = (IdealEstimator(nodes.plant) if estimator == "ideal"
+               else FrameEstimator(np.zeros(7), SCENARIO.joints.acceleration))
+        master = MasterNode(template.config, nodes.codec, make_scheduler(scheme, 7), template.law, est,
+                            nodes.sensor_codec, compiled=compiled)
+        master.start(0.0)
+        master.phase = "run"
+        masters.append(master)
+    return masters
+
+
+slot_actions = st.tuples(st.integers(-1, 6), st.floats(-2.0, 2.0) | st.sampled_from([math.nan, math.inf, -math.inf]),
+                         st.floats(0.0, 0.01), st.floats(0.0, 50.0))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.sampled_from(["E", "C"]), st.sampled_from(["ideal", "frames"]), st.lists(slot_actions, max_size=30))
+def test_the_compiled_slot_is_the_python_slot(scheme, estimator, steps):
+    """_run_slot after the scheduler's choice (a command, SYNC, a non-finite value) on both masters."""
+    compiled, reference = _slot_pair(scheme, estimator)
+    t = 0.0
+    for joint, value, dt, force in steps:
+        t += dt
+        action = Action(joint, value)
+        for m in (compiled, reference):
+            m.scheduler.next = lambda ctx, t_slot, a=action: a
+            m.force, m.law.last_error = force, dt  # (the law is shared: its last error set for both alike)
+        out_c, out_r = compiled._run_slot(t), reference._run_slot(t)
+        assert _key(out_c) == _key(out_r)
+        assert _state(compiled) == _state(reference)
+
+
+def test_a_command_slot_takes_the_compiled_path():
+    compiled, _ = _slot_pair("E", "frames")
+    assert compiled._fast.slot(compiled, 0.5, Action(3, 0.25)) is not None
+    assert compiled._fast.slot(compiled, 0.5, Action(-1, 0.0)) is None  # SYNC: Python's
+    assert compiled._fast.slot(compiled, 0.5, Action(3, math.nan)) is None  # a non-finite command stops the arm
+    assert compiled._fast.slot(compiled, 0.5, Action(3, 1e9)) is None  # beyond the signal: cantools' error
