@@ -103,3 +103,19 @@ def test_paper_with_seeds_has_intervals_and_error_bars(tmp_path):
         assert "min_stable_rate_low" in fh.readline()
     for name in ("fig2_line.png", "fig4_force.png", "fig5_force_130.png", "summary.json"):
         assert (out / name).stat().st_size > 0
+
+
+def test_a_sweep_loads_its_scenario_once_and_again_when_the_file_changes(tmp_path):
+    from hil.config.scenario import SCENARIO_DIR
+    from hil.sim.sweep import RunSpec, _scenario
+
+    path = tmp_path / "mine.toml"
+    text = (SCENARIO_DIR / "paper-sim.toml").read_text()
+    path.write_text(text)
+    spec = RunSpec(str(path), "line", "E", 450.0)
+    first = _scenario(spec)
+    assert _scenario(spec) is first and first.task.duration == 5.0
+    path.write_text(text.replace("duration = 5.0 ", "duration = 2.5 "))
+    assert _scenario(spec).task.duration == 2.5
+    over = RunSpec(str(path), "line", "E", 450.0, overrides=(("task", "duration", 1.0),))
+    assert _scenario(over).task.duration == 1.0 and _scenario(spec).task.duration == 2.5

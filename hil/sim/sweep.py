@@ -55,10 +55,32 @@ def apply_overrides(s, overrides):
     return s
 
 
+_LOADED: dict[tuple, scenarios.Scenario] = {}
+
+
+def _scenario(spec: RunSpec) -> scenarios.Scenario:
+    """The spec's scenario with its overrides, loaded once per process while its file's text stays the
+    same (a sweep's runs share it: a scenario is frozen; parsing and checking it for every run was 2%
+    of `hil paper`, reading the text is a hundredth of that)."""
+    file = scenarios.resolve(spec.scenario)
+    try:
+        text = file.read_bytes()
+    except OSError:
+        return apply_overrides(scenarios.load(spec.scenario), spec.overrides)  # (load names the error)
+    key = (str(file.resolve()), text, spec.overrides)
+    s = _LOADED.get(key)
+    if s is None:
+        s = apply_overrides(scenarios.load(spec.scenario), spec.overrides)
+        if len(_LOADED) >= 16:
+            _LOADED.clear()
+        _LOADED[key] = s
+    return s
+
+
 def run_one(spec: RunSpec) -> dict:
     from hil.sim.run import simulate
 
-    s = apply_overrides(scenarios.load(spec.scenario), spec.overrides)
+    s = _scenario(spec)
     result = simulate(s, spec.task, spec.scheme, spec.rate, spec.duration, seed=spec.seed)
     row = dict(result.metrics)
     if spec.keep_series:
