@@ -26,10 +26,13 @@
 #define MAX_SIGNALS 64
 
 static PyObject *s_positions, *s_tool_position, *s_encode_values;
+static PyObject *s_next_sample, *s_next_heartbeat, *s_counter, *s_t_first, *s_stats, *s_tx, *s_message_kwnames;
 
 typedef struct {
     PyObject_HEAD
     PyObject *terms, *chain, *q, *normal, *layout, *fallback;
+    PyObject *frame_id, *channel, *message_type; /* bind(): the force frame's; NULL before */
+    double rate;
     double height, step, omega, stiffness, bump_start, bump_end, noise;
     int profile, count, counter_slot, slots[3];
     double lo[3], hi[3];
@@ -43,6 +46,7 @@ static int Sampler_traverse(Sampler *self, visitproc visit, void *arg)
     Py_VISIT(self->normal);
     Py_VISIT(self->layout);
     Py_VISIT(self->fallback);
+    Py_VISIT(self->message_type);
     return 0;
 }
 
@@ -54,6 +58,9 @@ static int Sampler_clear(Sampler *self)
     Py_CLEAR(self->normal);
     Py_CLEAR(self->layout);
     Py_CLEAR(self->fallback);
+    Py_CLEAR(self->frame_id);
+    Py_CLEAR(self->channel);
+    Py_CLEAR(self->message_type);
     return 0;
 }
 
@@ -246,10 +253,125 @@ static PyObject *Sampler_sample(Sampler *self, PyObject *const *args, Py_ssize_t
     return data;
 }
 
+
+static PyObject *Sampler_bind(Sampler *self, PyObject *args)
+{
+    PyObject *frame_id, *channel, *message_type;
+    double rate;
+    if (!PyArg_ParseTuple(args, "O!OOd", &PyLong_Type, &frame_id, &channel, &message_type, &rate))
+        return NULL;
+    Py_INCREF(frame_id);
+    Py_INCREF(channel);
+    Py_INCREF(message_type);
+    Py_XSETREF(self->frame_id, frame_id);
+    Py_XSETREF(self->channel, channel);
+    Py_XSETREF(self->message_type, message_type);
+    self->rate = rate;
+    Py_RETURN_NONE;
+}
+
+/* d[key] as a double (a float or an int): 1, 0 (neither, or missing), -1 */
+static int number_of(PyObject *d, PyObject *key, double *out)
+{
+    PyObject *o = PyDict_GetItemWithError(d, key);
+    if (o == NULL)
+        return PyErr_Occurred() ? -1 : 0;
+    if (PyFloat_CheckExact(o)) {
+        *out = PyFloat_AS_DOUBLE(o);
+        return 1;
+    }
+    if (!PyLong_CheckExact(o))
+        return 0;
+    *out = PyLong_AsDouble(o);
+    if (*out == -1.0 && PyErr_Occurred()) {
+        PyErr_Clear();
+        return 0;
+    }
+    return 1;
+}
+
+/* SensorNode.on_timer when a sample is due and the heartbeat is not: the force frame, the counter
+ * and the next sample time (t_first + counter / rate); None (nothing changed, nothing drawn) for
+ * anything else, or where `sample` leaves the frame to Python */
+static PyObject *Sampler_step(Sampler *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "step(node, now)");
+        return NULL;
+    }
+    PyObject *node = args[0], *now = args[1];
+    if (self->message_type == NULL || !PyFloat_CheckExact(now))
+        Py_RETURN_NONE;
+    PyObject *d = PyObject_GenericGetDict(node, NULL);
+    if (d == NULL)
+        return NULL;
+    PyObject *out = NULL;
+    double next_sample, next_heartbeat;
+    int a = number_of(d, s_next_sample, &next_sample), b = number_of(d, s_next_heartbeat, &next_heartbeat);
+    PyObject *counter = PyDict_GetItemWithError(d, s_counter), *t_first = PyDict_GetItemWithError(d, s_t_first);
+    PyObject *stats = PyDict_GetItemWithError(d, s_stats);
+    if (a < 0 || b < 0 || PyErr_Occurred())
+        goto end;
+    double t = PyFloat_AS_DOUBLE(now);
+    if (!a || !b || counter == NULL || t_first == NULL || stats == NULL || !PyLong_CheckExact(counter)
+        || !PyFloat_CheckExact(t_first) || !(t >= next_sample) || t >= next_heartbeat) {
+        out = Py_NewRef(Py_None);
+        goto end;
+    }
+    long k = PyLong_AsLong(counter);
+    if (k == -1 && PyErr_Occurred()) {
+        PyErr_Clear();
+        out = Py_NewRef(Py_None);
+        goto end;
+    }
+    Py_INCREF(counter);
+    PyObject *sargs[2] = {now, counter};
+    PyObject *data = Sampler_sample(self, sargs, 2);
+    Py_DECREF(counter);
+    if (data == NULL)
+        goto end;
+    if (data == Py_None) {
+        out = data;
+        goto end;
+    }
+    PyObject *margs[] = {self->frame_id, data, Py_False, self->channel};
+    PyObject *frame = PyObject_Vectorcall(self->message_type, margs, 0, s_message_kwnames);
+    Py_DECREF(data);
+    if (frame == NULL)
+        goto end;
+    out = PyList_New(1);
+    if (out == NULL) {
+        Py_DECREF(frame);
+        goto end;
+    }
+    PyList_SET_ITEM(out, 0, frame);
+    /* self.counter += 1; self.next_sample = self.t_first + self.counter / self.config.rate */
+    PyObject *next = PyLong_FromLong(k + 1);
+    PyObject *when = PyFloat_FromDouble(PyFloat_AS_DOUBLE(t_first) + (double)(k + 1) / self->rate);
+    PyObject *tx = PyObject_GetAttr(stats, s_tx), *one = PyLong_FromLong(1);
+    PyObject *sum = (tx == NULL || one == NULL) ? NULL : PyNumber_Add(tx, one);
+    int bad = next == NULL || when == NULL || sum == NULL || PyDict_SetItem(d, s_counter, next) < 0
+              || PyDict_SetItem(d, s_next_sample, when) < 0 || PyObject_SetAttr(stats, s_tx, sum) < 0;
+    Py_XDECREF(next);
+    Py_XDECREF(when);
+    Py_XDECREF(tx);
+    Py_XDECREF(one);
+    Py_XDECREF(sum);
+    if (bad)
+        Py_CLEAR(out);
+end:
+    Py_DECREF(d);
+    return out;
+}
+
 static PyMethodDef Sampler_methods[] = {
     {"sample", (PyCFunction)(void (*)(void))Sampler_sample, METH_FASTCALL,
      "sample(t, counter) -> the force frame's data, or None for the Python path"},
     {"force", (PyCFunction)Sampler_force, METH_O, "force(t) -> the measured force (N), or None (as sample)"},
+    {"bind", (PyCFunction)Sampler_bind, METH_VARARGS,
+     "bind(frame_id, channel, message_type, rate): what step needs to make the force frame"},
+    {"step", (PyCFunction)(void (*)(void))Sampler_step, METH_FASTCALL,
+     "step(node, now) -> on_timer's frames when only a sample is due, or None for the Python path"},
     {NULL, NULL, 0, NULL},
 };
 
@@ -273,7 +395,14 @@ PyMODINIT_FUNC PyInit__csensor(void)
 {
     if ((s_positions = PyUnicode_InternFromString("positions")) == NULL
         || (s_tool_position = PyUnicode_InternFromString("tool_position")) == NULL
-        || (s_encode_values = PyUnicode_InternFromString("encode_values")) == NULL)
+        || (s_encode_values = PyUnicode_InternFromString("encode_values")) == NULL
+        || (s_next_sample = PyUnicode_InternFromString("next_sample")) == NULL
+        || (s_next_heartbeat = PyUnicode_InternFromString("next_heartbeat")) == NULL
+        || (s_counter = PyUnicode_InternFromString("counter")) == NULL
+        || (s_t_first = PyUnicode_InternFromString("t_first")) == NULL
+        || (s_stats = PyUnicode_InternFromString("stats")) == NULL
+        || (s_tx = PyUnicode_InternFromString("tx")) == NULL
+        || (s_message_kwnames = Py_BuildValue("(ssss)", "arbitration_id", "data", "is_extended_id", "channel")) == NULL)
         return NULL;
     if (PyType_Ready(&SamplerType) < 0)
         return NULL;

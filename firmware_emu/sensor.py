@@ -56,6 +56,8 @@ class SensorNode(Node):
         self.next_heartbeat = math.inf
         self.counter = 0
         self._sampler = self._compiled_sampler()
+        if self._sampler is not None:  # its step makes on_timer's frame when only a sample is due
+            self._sampler.bind(codec._force.frame_id, codec.channel, can.Message, float(config.rate))
 
     def _compiled_sampler(self):
         """The compiled sample where its parts are compiled (the plant's terms, the arm's chain, the
@@ -97,6 +99,10 @@ class SensorNode(Node):
         return []
 
     def on_timer(self, now: float) -> list[can.Message]:
+        if self._sampler is not None:
+            steady = self._sampler.step(self, now)
+            if steady is not None:
+                return steady
         out = []
         if now >= self.next_sample:
             data = self._sampler.sample(now, self.counter) if self._sampler is not None else None

@@ -105,3 +105,45 @@ def test_a_surface_sine_of_a_non_finite_angle_raises_as_the_reference_does():
     for node in (compiled, reference):
         with pytest.raises(ValueError, match="math domain error"):
             _frame(node, 0.5)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.sampled_from([0.0, 0.5]), st.sampled_from([1000.0, 1000, 250.0]), st.sampled_from([0.0, 0.05]),
+       st.lists(st.tuples(st.sampled_from(["wake", "wake", "wake", "early", "late"]), st.floats(0.0, 0.003)),
+                max_size=40))
+def test_the_compiled_step_is_on_timers_python(noise, rate, heartbeat, steps):
+    """SensorNode.on_timer with the sampler's step (a sample due, no heartbeat) and without it: the same
+    frames, counter, next sample time, statistics and noise generator state at every wake-up."""
+    plant = PlantState(7)
+    for i in range(7):
+        plant.publish(i, Segment(0.0, 0.2 * i - 0.4, 0.1, -0.3, 5.0))
+    config = SensorConfig(noise=noise, seed=7, rate=rate, heartbeat_period=heartbeat)
+    compiled = SensorNode(config, NODES.sensor_codec, NODES.arm, plant, Surface())
+    reference = SensorNode(config, NODES.sensor_codec, NODES.arm, plant, Surface())
+    reference._sampler = None
+
+    def state(node):
+        return (node.counter, repr(node.next_sample), repr(node.next_heartbeat), node.stats.tx,
+                node.rng.bit_generator.state)
+
+    out_c, out_r = compiled.start(0.0), reference.start(0.0)
+    now = 0.0
+    for how, dt in steps:
+        wake = compiled.next_wakeup()
+        now = wake if how == "wake" else max(0.0, wake - dt) if how == "early" else wake + dt
+        out_c, out_r = compiled.on_timer(now), reference.on_timer(now)
+        assert [(f.arbitration_id, bytes(f.data), f.channel, f.is_extended_id) for f in out_c] == \
+               [(f.arbitration_id, bytes(f.data), f.channel, f.is_extended_id) for f in out_r]
+        assert state(compiled) == state(reference)
+
+
+def test_a_due_sample_takes_the_compiled_step():
+    plant = PlantState(7)
+    for i in range(7):
+        plant.publish(i, Segment(0.0, 0.1 * i, 0.0, 0.0, 1.0))
+    node = SensorNode(SensorConfig(heartbeat_period=0.1), NODES.sensor_codec, NODES.arm, plant, Surface())
+    node.start(0.0)
+    assert node._sampler.step(node, node.next_sample - 1e-6) is None  # not due
+    (frame,) = node._sampler.step(node, node.next_sample)
+    assert node.counter == 1 and frame.arbitration_id == NODES.sensor_codec._force.frame_id
+    assert node._sampler.step(node, node.next_heartbeat) is None  # the heartbeat too: Python's
