@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import can
 import cantools
@@ -170,6 +170,38 @@ def limit_crossing_reference(seg: Segment, now: float, lower: float, upper: floa
     return math.inf
 
 
+class _Dictionary(NamedTuple):
+    codec: ArmCodec
+    od: Any  # canopen ObjectDictionary
+    layout: odmod.Layout
+    defaults: tuple[tuple[tuple[int, int], Any], ...]  # ((index, subindex), default) in the dictionary's order
+    messages: dict  # _pdo_message's results for this dictionary
+
+
+_DICTIONARIES: dict[tuple, _Dictionary] = {}
+
+
+def _dictionary(config: JointConfig, codec: ArmCodec) -> _Dictionary:
+    """The object dictionary of a joint with `config` on the bus `codec` describes, built once per
+    process and shared by the joints with that configuration (a sweep's runs): a joint reads its
+    dictionary and never changes it (the values are the joint's own `values`), and building it, its
+    defaults and its PDOs' messages was a tenth of a short run."""
+    key = (config, id(codec))
+    entry = _DICTIONARIES.get(key)
+    if entry is None or entry.codec is not codec:
+        od, layout = odmod.build(config, codec)
+        found = []
+        for index in od:
+            obj = od[index]
+            for var in ([obj] if isinstance(obj, ODVariable) else obj.subindices.values()):
+                found.append(((index, var.subindex), var.default))
+        defaults = tuple(found)
+        if len(_DICTIONARIES) >= 256:
+            _DICTIONARIES.clear()
+        entry = _DICTIONARIES[key] = _Dictionary(codec, od, layout, defaults, {})
+    return entry
+
+
 class JointNode(Node):
     values: dict[tuple[int, int], Any]  # (index, subindex) -> the object's value
 
@@ -186,7 +218,8 @@ class JointNode(Node):
         self.plant = plant
         self.name = f"joint{config.node_id}"
         self.channels = (codec.channel,)
-        self.od, self.layout = odmod.build(config, codec)
+        self._dictionary = _dictionary(config, codec)
+        self.od, self.layout = self._dictionary.od, self._dictionary.layout
         self.sdo = SdoServer(self)
         self._nmt_id, self._master_hb_id = codec.frame_id("nmt"), codec.frame_id("master_heartbeat")
         self._hb_frame_id = codec._heartbeat[config.index].frame_id
@@ -215,14 +248,11 @@ class JointNode(Node):
     def _reset_values(self, everything: bool) -> None:
         """Object values back to their defaults: all (reset node) or the communication area (reset
         communication); then what they configure."""
-        values: dict[tuple[int, int], Any] = ({} if everything else
-                                              {k: v for k, v in self.values.items() if k[0] >= 0x2000})
-        for index in self.od:
-            if not everything and index >= 0x2000:
-                continue
-            entry = self.od[index]
-            for var in ([entry] if isinstance(entry, ODVariable) else entry.subindices.values()):
-                values[(index, var.subindex)] = var.default
+        if everything:
+            values: dict[tuple[int, int], Any] = dict(self._dictionary.defaults)
+        else:
+            values = {k: v for k, v in self.values.items() if k[0] >= 0x2000}
+            values.update((key, default) for key, default in self._dictionary.defaults if key[0] < 0x2000)
         self.values = values
         c = self.config
         if everything:
@@ -301,7 +331,15 @@ class JointNode(Node):
     def _pdo_message(self, comm: int, cob_id: int, entries: tuple[int, ...], rx: bool):
         """The cantools message of a PDO with these mapping entries and its fields (signal name,
         index, subindex, lowest and highest value): the DBC's own message for the default mapping,
-        else one built from the mapping (the DBC's signal, with its scaling, for the objects it has)."""
+        else one built from the mapping (the DBC's signal, with its scaling, for the objects it has);
+        made once per dictionary (cantools' messages are not changed by encoding and decoding)."""
+        key = (comm, cob_id, entries, rx)
+        made = self._dictionary.messages.get(key)
+        if made is None:
+            made = self._dictionary.messages[key] = self._make_pdo_message(comm, cob_id, entries, rx)
+        return made
+
+    def _make_pdo_message(self, comm: int, cob_id: int, entries: tuple[int, ...], rx: bool):
         lay = self.layout
         default = lay.rpdo1 if comm == odmod.RPDO_COMM else lay.tpdo1 if comm == odmod.TPDO_COMM else None
         default_entries = lay.rpdo1_entries if comm == odmod.RPDO_COMM else lay.tpdo1_entries

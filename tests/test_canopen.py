@@ -261,6 +261,25 @@ def test_a_tpdo_remapped_and_made_sync_cyclic_in_pre_operational():
     assert position == round(joint.config.q0 * 1e6) and cia402.state_of(status) is DriveState.OPERATION_ENABLED
 
 
+def test_joints_of_one_configuration_share_their_dictionary_but_not_its_values_or_mapping():
+    """A sweep's runs build each joint's object dictionary once (firmware_emu.joint._dictionary): what
+    one joint is written by SDO stays its own."""
+    remapped, _ = make_joint()
+    assert download(remapped, 0x1017, 0, struct.pack("<H", 250))[0] == 0x60
+    assert download(remapped, 0x1801, 1, struct.pack("<L", 0x80000280 + NID))[0] == 0x60
+    assert download(remapped, 0x1A01, 0, b"\0")[0] == 0x60
+    assert download(remapped, 0x1A01, 1, struct.pack("<L", 0x60640020))[0] == 0x60
+    assert download(remapped, 0x1A01, 0, b"\1")[0] == 0x60
+    assert download(remapped, 0x1801, 1, struct.pack("<L", 0x280 + NID))[0] == 0x60
+    fresh, _ = make_joint()
+    assert fresh.od is remapped.od  # shared
+    assert remapped.values[(0x1017, 0)] == 250 and fresh.values[(0x1017, 0)] == 100
+    assert remapped.tpdos[1].valid and not fresh.tpdos[1].valid
+    assert remapped.values[(0x1A01, 1)] == 0x60640020 and fresh.values == make_joint()[0].values
+    other = JointNode(dataclasses.replace(fresh.config, q0=0.25), CODEC, PlantState(7))
+    assert other.od is not fresh.od  # another configuration: its own
+
+
 def test_sync_and_emcy_identifiers_written_by_sdo_take_effect():
     joint, _ = make_joint(sync_mode=True)
     assert download(joint, 0x1005, 0, struct.pack("<L", 0x0F0)) == bytes([0x60, 0x05, 0x10, 0, 0, 0, 0, 0])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 
@@ -13,7 +14,7 @@ from firmware_emu.world import Surface
 from hil.arm.kinematics import ArmModel, KinematicsError
 from hil.config.scenario import Scenario, ScenarioError
 from hil.core.plant import PlantState
-from hil.core.protocol import ArmCodec, ArmMapping, ProtocolError, SensorCodec
+from hil.core.protocol import ArmCodec, ArmMapping, ProtocolError, SensorCodec, load_dbc
 from hil.core.timing import max_frame_bits
 from master.control import ControlLaw, Gains
 from master.estimator import FrameEstimator, IdealEstimator
@@ -115,7 +116,7 @@ def arm_codec(s: Scenario) -> ArmCodec:
     joints.max_velocity (a command the firmware accepts must be encodable)."""
     base = s.path.parent if s.path else None
     try:
-        codec = ArmCodec(s.joints.node_ids, ArmMapping.from_dict(s.protocol), base=base)
+        codec = _shared_codec(tuple(s.joints.node_ids), ArmMapping.from_dict(s.protocol), base)
     except ProtocolError as exc:
         raise ScenarioError(f"{s.path}: protocol: {exc}") from exc
     lo, hi = codec.command_velocity_range()
@@ -124,6 +125,24 @@ def arm_codec(s: Scenario) -> ArmCodec:
         raise ScenarioError(f"{s.path}: joints.max_velocity: {v:g} is more than the DBC's command signal "
                             f"({codec.mapping.command_message}.{codec.mapping.command_velocity}) carries "
                             f"([{lo:g}, {hi:g}]); lower it, or widen the signal in the DBC")
+    return codec
+
+
+_CODECS: dict[tuple, ArmCodec] = {}
+
+
+def _shared_codec(node_ids: tuple[int, ...], mapping: ArmMapping, base: Path | None) -> ArmCodec:
+    """One ArmCodec per message set and process while its DBC file stays the same (load_dbc's cache
+    gives the same database then): a codec is not changed after it is made, and the joints' object
+    dictionaries, built once per codec (firmware_emu.joint), are shared through it across a sweep's runs."""
+    db = load_dbc(mapping.dbc, base)
+    key = (node_ids, mapping, id(db))
+    codec = _CODECS.get(key)
+    if codec is None or codec.db is not db:
+        codec = ArmCodec(node_ids, mapping, base=base, db=db)
+        if len(_CODECS) >= 16:
+            _CODECS.clear()
+        _CODECS[key] = codec
     return codec
 
 

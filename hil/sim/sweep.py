@@ -68,6 +68,10 @@ def _scenario(spec: RunSpec) -> scenarios.Scenario:
     except OSError:
         return apply_overrides(scenarios.load(spec.scenario), spec.overrides)  # (load names the error)
     key = (str(file.resolve()), text, spec.overrides)
+    try:
+        hash(key)
+    except TypeError:  # an override's value is a list (fault rules): loaded for the run
+        return apply_overrides(scenarios.load(spec.scenario), spec.overrides)
     s = _LOADED.get(key)
     if s is None:
         s = apply_overrides(scenarios.load(spec.scenario), spec.overrides)
