@@ -1,14 +1,27 @@
-"""The paper's figures, as PNG, from sweep results (matplotlib, no display needed)."""
+"""The paper's figures, as PNG, from sweep results (matplotlib, no display needed).
+
+matplotlib is imported on first use (a third of a second): `hil paper` has it imported while its
+runs go (`preload`), not before them."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def preload() -> None:
+    """Import matplotlib now (from a thread while the runs go: nothing forks meanwhile)."""
+    _pyplot()
 
 COLORS = {"A": "tab:blue", "B": "tab:orange", "C": "tab:green", "D": "tab:red", "E": "black"}
 TITLES = {"line": "Straight line", "osc": "Straight line with oscillating gamma",
@@ -19,14 +32,14 @@ def save(fig, path: Path, dpi: int = 120) -> None:
     """Lay out, write the PNG and free the figure."""
     fig.tight_layout()
     fig.savefig(path, dpi=dpi)
-    plt.close(fig)
+    _pyplot().close(fig)
 
 
 def rmsd_vs_rate(rows: list[dict], task: str, path: Path, threshold: float | None = None,
                  points: list[dict] | None = None) -> None:
     """RMSD against rate per scheme; with `points` (hil.sim.seeds.point_summary) the seeds' mean with its
     95% confidence interval as error bars."""
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = _pyplot().subplots(figsize=(6, 4))
     unit = "N" if task == "force" else "m"
     for scheme in sorted({r["scheme"] for r in rows if r["task"] == task}):
         if points is None:
@@ -52,7 +65,7 @@ def rmsd_vs_rate(rows: list[dict], task: str, path: Path, threshold: float | Non
 
 def force_vs_time(series: dict[str, tuple[np.ndarray, np.ndarray]], target: float, rate: float, path: Path,
                   window=(2.5, 4.0), steps=()) -> None:
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = _pyplot().subplots(figsize=(6, 4))
     for scheme, (t, force) in sorted(series.items()):
         mask = (t >= window[0]) & (t <= window[1])
         ax.plot(t[mask], force[mask], label=scheme, color=COLORS.get(scheme), lw=1.2 if scheme == "E" else 0.9)
@@ -86,7 +99,7 @@ def relative_rates(choices, n: int, t_grid: np.ndarray, window: float) -> np.nda
 
 
 def joint_rates(t_grid: np.ndarray, shares: np.ndarray, rate: float, path: Path, steps=(), title=None) -> None:
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = _pyplot().subplots(figsize=(6, 4))
     for j in range(shares.shape[1]):
         ax.plot(t_grid, shares[:, j], label=f"joint {j + 1}", lw=1.5 if j in (1, 3) else 1.0)
     for t_step in steps:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import threading
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -41,7 +42,18 @@ def reproduce(scenario_name: str, out: Path, rates=None, duration: float | None 
              for task in TASKS for scheme in schemes for rate in rates for k, seed in enumerate(seed_list)]
     extra = [RunSpec(scenario_name, "force", scheme, rate, duration, keep_series=True, seed=seed_list[0])
              for rate in FIG_RATES if rate not in rates for scheme in schemes]
-    rows = run_grid(specs + extra, jobs=jobs, progress=progress, cluster=cluster)
+    # matplotlib imported beside the runs, from a thread started once the run pool has forked its workers
+    loader = threading.Thread(target=figures.preload, daemon=True)
+
+    def progressing(done: int, total: int) -> None:
+        if loader.ident is None:
+            loader.start()
+        if progress:
+            progress(done, total)
+
+    rows = run_grid(specs + extra, jobs=jobs, progress=progressing, cluster=cluster)
+    if loader.ident is not None:
+        loader.join()
     grid_rows, fig_rows = rows[:len(specs)], [r for r in rows if "_series_t" in r]
     out.mkdir(parents=True, exist_ok=True)
     public = [_public(r) for r in grid_rows]
