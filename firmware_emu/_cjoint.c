@@ -41,7 +41,7 @@ static PyObject *s_sync_mode, *s_accel_up, *s_accel_down, *s_segment, *s_lower, 
 static PyObject *s_responses, *s_stats, *s_rx, *s_tx, *s_now, *s_target, *s_warning, *s_clamped, *s_pending;
 static PyObject *s_commands_applied, *s_acyclic_due, *s_next_heartbeat, *s_stop_deadline, *s_event_deadline;
 static PyObject *s_t0, *s_q0, *s_v0, *s_accel, *s_decode, *s_encode, *s_set, *s_publish, *s_append, *s_popleft;
-static PyObject *s_sync_id, *s_rpdos, *s_message_kwnames, *empty_tuple;
+static PyObject *s_sync_id, *s_rpdos, *s_config, *s_codec, *s_plant, *s_message_kwnames, *empty_tuple;
 
 typedef struct {
     PyObject_HEAD
@@ -55,6 +55,7 @@ typedef struct {
     int respond, reject, answers, sync_answers, plant_kind; /* plant_kind 0: none, 1: a PlantState (inlined), 2: publish() */
     double turnaround;
     PyObject *plant, *segments, *terms, *compiled_terms, *history;
+    PyObject *config, *codec; /* what it was made for: the node's own while it is the same */
 } Fast;
 
 static int Fast_traverse(Fast *self, visitproc visit, void *arg)
@@ -69,6 +70,8 @@ static int Fast_traverse(Fast *self, visitproc visit, void *arg)
     Py_VISIT(self->terms);
     Py_VISIT(self->compiled_terms);
     Py_VISIT(self->history);
+    Py_VISIT(self->config);
+    Py_VISIT(self->codec);
     return 0;
 }
 
@@ -91,6 +94,8 @@ static int Fast_clear(Fast *self)
     Py_CLEAR(self->terms);
     Py_CLEAR(self->compiled_terms);
     Py_CLEAR(self->history);
+    Py_CLEAR(self->config);
+    Py_CLEAR(self->codec);
     return 0;
 }
 
@@ -107,16 +112,17 @@ static int Fast_init(Fast *self, PyObject *args, PyObject *kwds)
                              "status_name", "pos_name", "pos_lo", "pos_hi", "vel_name", "vel_lo", "vel_hi", "enabled",
                              "segment_type", "message_type", "channel", "index", "operational", "respond", "reject",
                              "answers", "sync_answers", "turnaround", "plant_kind", "plant", "segments", "terms", "compiled_terms",
-                             "history", NULL};
+                             "history", "config", "codec", NULL};
     PyObject *rpdo_layout, *cw_name, *tv_name, *tpdo_layout, *status_name, *pos_name, *vel_name, *enabled;
     PyObject *segment_type, *message_type, *channel, *index, *plant, *segments, *terms, *compiled_terms, *history;
-    if (!PyArg_ParseTupleAndKeywords(args, kwds, "lnOOOlOOOddOddOOOOOlppppdiOOOOO", kwlist, &self->rpdo_id,
+    PyObject *config, *codec;
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "lnOOOlOOOddOddOOOOOlppppdiOOOOOOO", kwlist, &self->rpdo_id,
                                      &self->rpdo_len, &rpdo_layout, &cw_name, &tv_name, &self->tpdo_id, &tpdo_layout,
                                      &status_name, &pos_name, &self->pos_lo, &self->pos_hi, &vel_name, &self->vel_lo,
                                      &self->vel_hi, &enabled, &segment_type, &message_type, &channel, &index,
                                      &self->operational, &self->respond, &self->reject, &self->answers,
                                      &self->sync_answers, &self->turnaround, &self->plant_kind, &plant, &segments, &terms, &compiled_terms,
-                                     &history))
+                                     &history, &config, &codec))
         return -1;
     if (self->plant_kind < 0 || self->plant_kind > 2) {
         PyErr_SetString(PyExc_ValueError, "plant_kind: 0, 1 or 2");
@@ -134,9 +140,10 @@ static int Fast_init(Fast *self, PyObject *args, PyObject *kwds)
     PyObject **slots[] = {&self->rpdo_layout, &self->cw_name, &self->tv_name, &self->tpdo_layout, &self->status_name,
                           &self->pos_name, &self->vel_name, &self->enabled, &self->segment_type, &self->message_type,
                           &self->channel, &self->index, &self->plant, &self->segments, &self->terms,
-                          &self->compiled_terms, &self->history};
+                          &self->compiled_terms, &self->history, &self->config, &self->codec};
     PyObject *given[] = {rpdo_layout, cw_name, tv_name, tpdo_layout, status_name, pos_name, vel_name, enabled,
-                         segment_type, message_type, channel, index, plant, segments, terms, compiled_terms, history};
+                         segment_type, message_type, channel, index, plant, segments, terms, compiled_terms, history,
+                         config, codec};
     for (size_t k = 0; k < sizeof(given) / sizeof(given[0]); k++) {
         Py_INCREF(given[k]);
         *slots[k] = given[k];
@@ -234,28 +241,24 @@ static int set_float(PyObject *d, PyObject *key, double value)
 }
 
 /* a Segment(t0, q0, v0, target, accel) of the node's segment class, as its dataclass __init__ makes it */
-static PyObject *new_segment(Fast *self, PyObject *t0, double q0, double v0, PyObject *target, PyObject *accel)
+static PyObject *new_segment(Fast *self, PyObject *t0, PyObject *q0, PyObject *v0, PyObject *target, PyObject *accel)
 {
     PyTypeObject *type = (PyTypeObject *)self->segment_type;
     PyObject *seg = type->tp_new(type, empty_tuple, NULL);
     if (seg == NULL)
         return NULL;
-    PyObject *q = PyFloat_FromDouble(q0), *v = PyFloat_FromDouble(v0);
-    if (q == NULL || v == NULL || PyObject_GenericSetAttr(seg, s_t0, t0) < 0 || PyObject_GenericSetAttr(seg, s_q0, q) < 0
-        || PyObject_GenericSetAttr(seg, s_v0, v) < 0 || PyObject_GenericSetAttr(seg, s_target, target) < 0
+    if (PyObject_GenericSetAttr(seg, s_t0, t0) < 0 || PyObject_GenericSetAttr(seg, s_q0, q0) < 0
+        || PyObject_GenericSetAttr(seg, s_v0, v0) < 0 || PyObject_GenericSetAttr(seg, s_target, target) < 0
         || PyObject_GenericSetAttr(seg, s_accel, accel) < 0) {
-        Py_XDECREF(q);
-        Py_XDECREF(v);
         Py_DECREF(seg);
         return NULL;
     }
-    Py_DECREF(q);
-    Py_DECREF(v);
     return seg;
 }
 
-/* PlantState.publish(index, seg) of the segment (t0, q0, v0, target, accel) */
-static int publish(Fast *self, PyObject *seg, double t0, double q0, double v0, double target, double accel)
+/* PlantState.publish(index, seg) of the segment (t0, q0, v0, target, accel): its terms hold the
+ * segment's own objects, as the Python tuple does, and new floats for what it computes */
+static int publish(Fast *self, PyObject *seg, PyObject *const fields[5])
 {
     if (self->plant_kind == 2) {
         PyObject *args[] = {self->plant, self->index, seg};
@@ -272,19 +275,27 @@ static int publish(Fast *self, PyObject *seg, double t0, double q0, double v0, d
     }
     Py_INCREF(seg);
     PyList_SetItem(self->segments, i, seg);
+    double q0 = PyFloat_AS_DOUBLE(fields[1]), v0 = PyFloat_AS_DOUBLE(fields[2]);
+    double target = PyFloat_AS_DOUBLE(fields[3]), accel = PyFloat_AS_DOUBLE(fields[4]);
     double dv = target - v0;
     double ramp = fabs(dv) / accel;
-    double x[7] = {t0, q0, v0, target, ramp, q0 + 0.5 * (v0 + target) * ramp, dv > 0 ? accel : -accel};
     PyObject *terms = PyTuple_New(7);
     if (terms == NULL)
         return -1;
-    for (int k = 0; k < 7; k++) {
-        PyObject *o = PyFloat_FromDouble(x[k]);
-        if (o == NULL) {
+    for (int k = 0; k < 4; k++) {
+        Py_INCREF(fields[k]);
+        PyTuple_SET_ITEM(terms, k, fields[k]);
+    }
+    PyObject *computed[3] = {PyFloat_FromDouble(ramp), PyFloat_FromDouble(q0 + 0.5 * (v0 + target) * ramp),
+                             dv > 0 ? Py_NewRef(fields[4]) : PyFloat_FromDouble(-accel)};
+    for (int k = 0; k < 3; k++) {
+        if (computed[k] == NULL) {
+            for (int m = k + 1; m < 3; m++)
+                Py_XDECREF(computed[m]);
             Py_DECREF(terms);
             return -1;
         }
-        PyTuple_SET_ITEM(terms, k, o);
+        PyTuple_SET_ITEM(terms, 4 + k, computed[k]);
     }
     PyList_SetItem(self->terms, i, terms); /* steals */
     if (self->compiled_terms != Py_None) {
@@ -322,6 +333,20 @@ static PyObject *dict_of(PyObject *node)
     return d;
 }
 
+/* 1 while the node's config, codec and plant are those this was made for (0: the Python path), -1 */
+static int made_for(Fast *self, PyObject *d)
+{
+    PyObject *keys[3] = {s_config, s_codec, s_plant}, *objs[3] = {self->config, self->codec, self->plant};
+    for (int k = 0; k < 3; k++) {
+        PyObject *o = PyDict_GetItemWithError(d, keys[k]);
+        if (o == NULL)
+            return PyErr_Occurred() ? -1 : 0;
+        if (o != objs[k])
+            return 0;
+    }
+    return 1;
+}
+
 static int is_true(PyObject *d, PyObject *key)
 {
     PyObject *o = PyDict_GetItemWithError(d, key);
@@ -343,7 +368,8 @@ static int is_true(PyObject *d, PyObject *key)
 
 /* what _set_target needs of the node, read and checked before anything is changed */
 typedef struct {
-    PyObject *seg_accel; /* the segment's accel object (borrowed: the node holds the segment) */
+    PyObject *seg_accel;       /* the segment's accel object (borrowed: the node holds the segment) */
+    PyObject *up_obj, *down_obj; /* the node's accel_up and accel_down objects (borrowed, the node's) */
     double t0, q0, v0, target, accel, up, down, lower, upper, limit_deadline;
 } Retarget;
 
@@ -367,6 +393,8 @@ static int retarget_prepare(Fast *self, PyObject *d, Retarget *r)
         if (g[k] <= 0)
             return g[k];
     int ga = exact_float(d, s_accel_up, &r->up), gd = exact_float(d, s_accel_down, &r->down);
+    r->up_obj = PyDict_GetItemWithError(d, s_accel_up);
+    r->down_obj = PyDict_GetItemWithError(d, s_accel_down);
     int gl = number(d, s_lower, &r->lower), gu = number(d, s_upper, &r->upper);
     int gdl = number(d, s_limit_deadline, &r->limit_deadline);
     if (ga < 0 || gd < 0 || gl < 0 || gu < 0 || gdl < 0)
@@ -381,20 +409,28 @@ static int retarget_prepare(Fast *self, PyObject *d, Retarget *r)
 static int retarget_apply(Fast *self, PyObject *node, PyObject *d, const Retarget *r, PyObject *now_obj, double now,
                           PyObject *velocity_obj, double velocity)
 {
-    double q, v, chosen = r->up;
+    double q, v;
     motion_at(r->t0, r->q0, r->v0, r->target, r->accel, now, &q, &v);
+    PyObject *accel_obj = r->up_obj; /* self.accel_up, or accel_down when slowing down (they differ) */
     if (r->up != r->down)
-        chosen = fabs(velocity) > fabs(v) && velocity * v >= 0 ? r->up : r->down;
-    PyObject *accel_obj = chosen == r->accel ? (Py_INCREF(r->seg_accel), r->seg_accel) : PyFloat_FromDouble(chosen);
-    PyObject *new_seg = accel_obj == NULL ? NULL : new_segment(self, now_obj, q, v, velocity_obj, accel_obj);
-    Py_XDECREF(accel_obj);
-    if (new_seg == NULL)
-        return -1;
-    double new_accel = chosen == r->accel ? r->accel : chosen;
-    int rc = PyDict_SetItem(d, s_segment, new_seg); /* the old segment, and r->seg_accel, may go now */
-    if (rc == 0 && self->plant_kind)
-        rc = publish(self, new_seg, now, q, v, velocity, new_accel);
-    Py_DECREF(new_seg);
+        accel_obj = fabs(velocity) > fabs(v) && velocity * v >= 0 ? r->up_obj : r->down_obj;
+    double chosen = PyFloat_AS_DOUBLE(accel_obj);
+    if (chosen == r->accel) /* Segment.retarget: the segment's own accel */
+        accel_obj = r->seg_accel;
+    Py_INCREF(accel_obj);
+    PyObject *q_obj = PyFloat_FromDouble(q), *v_obj = PyFloat_FromDouble(v);
+    PyObject *new_seg = q_obj == NULL || v_obj == NULL ? NULL
+                                                       : new_segment(self, now_obj, q_obj, v_obj, velocity_obj, accel_obj);
+    int rc = new_seg == NULL ? -1 : PyDict_SetItem(d, s_segment, new_seg); /* the old segment may go now */
+    if (rc == 0 && self->plant_kind) {
+        PyObject *fields[5] = {now_obj, q_obj, v_obj, velocity_obj, accel_obj};
+        rc = publish(self, new_seg, fields);
+    }
+    double new_accel = PyFloat_AS_DOUBLE(accel_obj);
+    Py_XDECREF(new_seg);
+    Py_XDECREF(q_obj);
+    Py_XDECREF(v_obj);
+    Py_DECREF(accel_obj);
     if (rc == 0 && (r->limit_deadline != INFINITY || r->upper < INFINITY || r->lower > -INFINITY)) {
         /* _update_limit_deadline(now), in operation enabled */
         double deadline = (r->upper < INFINITY || r->lower > -INFINITY)
@@ -416,6 +452,11 @@ static PyObject *sync_frame(Fast *self, PyObject *node, PyObject *now_obj, PyObj
     PyObject *d = dict_of(node);
     if (d == NULL)
         return NULL;
+    int mine = made_for(self, d);
+    if (mine < 0)
+        FAIL(d);
+    if (!mine)
+        FALLBACK(d);
     PyObject *sync_id = PyDict_GetItemWithError(d, s_sync_id), *rpdos = PyDict_GetItemWithError(d, s_rpdos);
     if (sync_id == NULL || rpdos == NULL || !PyLong_CheckExact(sync_id) || !PyDict_CheckExact(rpdos)) {
         if (PyErr_Occurred())
@@ -519,6 +560,11 @@ static PyObject *Fast_command(Fast *self, PyObject *const *args, Py_ssize_t narg
     PyObject *d = dict_of(node);
     if (d == NULL)
         return NULL;
+    int mine = made_for(self, d);
+    if (mine < 0)
+        FAIL(d);
+    if (!mine)
+        FALLBACK(d);
     /* the node's state: NMT operational, operation enabled */
     PyObject *nmt = PyDict_GetItemWithError(d, s_nmt_state);
     if (nmt == NULL || !PyLong_CheckExact(nmt)) {
@@ -706,6 +752,11 @@ static PyObject *Fast_answer(Fast *self, PyObject *const *args, Py_ssize_t nargs
     PyObject *d = dict_of(node);
     if (d == NULL)
         return NULL;
+    int mine = made_for(self, d);
+    if (mine < 0)
+        FAIL(d);
+    if (!mine)
+        FALLBACK(d);
     PyObject *responses = PyDict_GetItemWithError(d, s_responses);
     if (responses == NULL) {
         if (PyErr_Occurred())
@@ -888,6 +939,7 @@ PyMODINIT_FUNC PyInit__cjoint(void)
         {&s_event_deadline, "event_deadline"}, {&s_t0, "t0"}, {&s_q0, "q0"}, {&s_v0, "v0"}, {&s_accel, "accel"},
         {&s_decode, "decode"}, {&s_encode, "encode"}, {&s_set, "set"}, {&s_publish, "publish"},
         {&s_append, "append"}, {&s_popleft, "popleft"}, {&s_sync_id, "sync_id"}, {&s_rpdos, "rpdos"},
+        {&s_config, "config"}, {&s_codec, "codec"}, {&s_plant, "plant"},
     };
     for (size_t k = 0; k < sizeof(names) / sizeof(names[0]); k++)
         if ((*names[k].slot = PyUnicode_InternFromString(names[k].name)) == NULL)

@@ -299,7 +299,8 @@ class JointNode(Node):
         command part where an RPDO maps the controlword and the target velocity alone, the answer part
         where the event-driven TPDOs are one that maps the statusword, position and velocity alone, each
         with a compiled layout; a SYNC where no TPDO is SYNC-cyclic. Everything else, and every state off
-        the steady path, stays in Python."""
+        the steady path, stays in Python; so does everything once the node's config, codec or plant is
+        not the one this was made for."""
         if _cjoint is None or not self.compiled:
             return None
         rpdo = next((p for p in self.rpdos.values() if p.valid and p.controlword is not None and p.target is not None
@@ -326,7 +327,7 @@ class JointNode(Node):
             turnaround=c.turnaround,
             plant_kind=kind, plant=plant, segments=plant.segments if kind == 1 else None,
             terms=plant._terms if kind == 1 else None, compiled_terms=plant._compiled if kind == 1 else None,
-            history=plant.history if kind == 1 else None)
+            history=plant.history if kind == 1 else None, config=c, codec=self.codec)
 
     def _pdo_message(self, comm: int, cob_id: int, entries: tuple[int, ...], rx: bool):
         """The cantools message of a PDO with these mapping entries and its fields (signal name,

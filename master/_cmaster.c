@@ -45,6 +45,7 @@ typedef struct {
     PyObject *commands, *cw_name, *tv_name, *controlword, *choice_type, *message_type, *arm_channel;
     double answer_timeout;
     int synchronized;
+    PyObject *made_for; /* ((attribute name, object), ...): the node's own while they are the same */
 } Fast;
 
 static int Fast_traverse(Fast *self, visitproc visit, void *arg)
@@ -57,6 +58,7 @@ static int Fast_traverse(Fast *self, visitproc visit, void *arg)
     Py_VISIT(self->commands);
     Py_VISIT(self->choice_type);
     Py_VISIT(self->message_type);
+    Py_VISIT(self->made_for);
     return 0;
 }
 
@@ -79,6 +81,7 @@ static int Fast_clear(Fast *self)
     Py_CLEAR(self->choice_type);
     Py_CLEAR(self->message_type);
     Py_CLEAR(self->arm_channel);
+    Py_CLEAR(self->made_for);
     return 0;
 }
 
@@ -95,18 +98,33 @@ static int Fast_init(Fast *self, PyObject *args, PyObject *kwds)
                              "by_4f", "by_6f", "faults", "force_id", "force_len", "force_layout", "force_name",
                              "tell_estimator", "integrate", "integral_limit", "force_target", "commands", "cw_name",
                              "tv_name", "controlword", "choice_type", "message_type", "arm_channel",
-                             "answer_timeout", "synchronized", NULL};
+                             "answer_timeout", "synchronized", "made_for", NULL};
     PyObject *sensor_channel, *states, *status_name, *pos_name, *vel_name, *by_4f, *by_6f, *faults;
     PyObject *force_layout, *force_name, *commands, *cw_name, *tv_name, *controlword, *choice_type, *message_type;
-    PyObject *arm_channel;
-    if (!PyArg_ParseTupleAndKeywords(args, kwds, "OO!OOOO!O!O!lnOOppddO!OOOOOOdp", kwlist, &sensor_channel,
+    PyObject *arm_channel, *made_for;
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "OO!OOOO!O!O!lnOOppddO!OOOOOOdpO!", kwlist, &sensor_channel,
                                      &PyDict_Type, &states, &status_name, &pos_name, &vel_name, &PyDict_Type, &by_4f,
                                      &PyDict_Type, &by_6f, &PyTuple_Type, &faults, &self->force_id, &self->force_len,
                                      &force_layout, &force_name, &self->tell_estimator, &self->integrate,
                                      &self->integral_limit, &self->force_target, &PyList_Type, &commands, &cw_name,
                                      &tv_name, &controlword, &choice_type, &message_type, &arm_channel,
-                                     &self->answer_timeout, &self->synchronized))
+                                     &self->answer_timeout, &self->synchronized, &PyTuple_Type, &made_for))
         return -1;
+    for (Py_ssize_t k = 0; k < PyTuple_GET_SIZE(made_for); k++) {
+        PyObject *pair = PyTuple_GET_ITEM(made_for, k);
+        if (!PyTuple_Check(pair) || PyTuple_GET_SIZE(pair) != 2 || !PyUnicode_Check(PyTuple_GET_ITEM(pair, 0))) {
+            PyErr_SetString(PyExc_TypeError, "made_for: (attribute name, object) pairs");
+            return -1;
+        }
+    }
+    PyObject *key, *entry;
+    Py_ssize_t pos = 0;
+    while (PyDict_Next(states, &pos, &key, &entry))
+        if (!PyTuple_Check(entry) || PyTuple_GET_SIZE(entry) != 3 || !PyLong_Check(PyTuple_GET_ITEM(entry, 0))
+            || !PyLong_Check(PyTuple_GET_ITEM(entry, 2))) {
+            PyErr_SetString(PyExc_TypeError, "states: frame id -> (index, layout, length)");
+            return -1;
+        }
     for (Py_ssize_t k = 0; k < PyList_GET_SIZE(commands); k++) {
         PyObject *c = PyList_GET_ITEM(commands, k);
         if (!PyTuple_Check(c) || PyTuple_GET_SIZE(c) != 2) {
@@ -122,15 +140,30 @@ static int Fast_init(Fast *self, PyObject *args, PyObject *kwds)
     PyObject **slots[] = {&self->sensor_channel, &self->states, &self->status_name,
                           &self->pos_name, &self->vel_name, &self->by_4f, &self->by_6f, &self->faults,
                           &self->force_layout, &self->force_name, &self->commands, &self->cw_name, &self->tv_name,
-                          &self->controlword, &self->choice_type, &self->message_type, &self->arm_channel};
+                          &self->controlword, &self->choice_type, &self->message_type, &self->arm_channel,
+                          &self->made_for};
     PyObject *given[] = {sensor_channel, states, status_name, pos_name, vel_name, by_4f, by_6f, faults,
                          force_layout, force_name, commands, cw_name, tv_name, controlword, choice_type, message_type,
-                         arm_channel};
+                         arm_channel, made_for};
     for (size_t k = 0; k < sizeof(given) / sizeof(given[0]); k++) {
         Py_INCREF(given[k]);
         *slots[k] = given[k];
     }
     return 0;
+}
+
+/* 1 while every attribute in made_for is still the object this was made for (0: the Python path), -1 */
+static int mine(Fast *self, PyObject *d)
+{
+    for (Py_ssize_t k = 0; k < PyTuple_GET_SIZE(self->made_for); k++) {
+        PyObject *pair = PyTuple_GET_ITEM(self->made_for, k);
+        PyObject *o = PyDict_GetItemWithError(d, PyTuple_GET_ITEM(pair, 0));
+        if (o == NULL)
+            return PyErr_Occurred() ? -1 : 0;
+        if (o != PyTuple_GET_ITEM(pair, 1))
+            return 0;
+    }
+    return 1;
 }
 
 /* obj.name += 1 */
@@ -462,6 +495,12 @@ static PyObject *Fast_frame(Fast *self, PyObject *const *args, Py_ssize_t nargs)
         out = Py_NewRef(Py_None);
         goto end;
     }
+    int same = mine(self, d);
+    if (same <= 0) {
+        if (same == 0)
+            out = Py_NewRef(Py_None);
+        goto end;
+    }
     PyObject *channel = PyObject_GetAttr(frame, s_channel);
     if (channel == NULL)
         goto end;
@@ -521,6 +560,12 @@ static PyObject *Fast_slot(Fast *self, PyObject *const *args, Py_ssize_t nargs)
     PyObject *choices = NULL, *last_error = NULL, *pending = NULL;
     if (d == NULL)
         goto end;
+    int same = mine(self, d);
+    if (same <= 0) {
+        if (same == 0)
+            out = Py_NewRef(Py_None);
+        goto end;
+    }
     PyObject *log = PyDict_GetItemWithError(d, s_log), *force = PyDict_GetItemWithError(d, s_force);
     PyObject *law = PyDict_GetItemWithError(d, s_law), *u_sent = PyDict_GetItemWithError(d, s_u_sent);
     PyObject *unanswered = PyDict_GetItemWithError(d, s_unanswered);

@@ -160,7 +160,8 @@ class MasterNode(Node):
         """The compiled run-phase frames and slot bookkeeping (master/_cmaster.c), or None: the joints'
         state frames whose messages have a compiled layout, the force frame where the sensor codec
         decodes it by its compiled layout (and the force task's integral constants are floats), and
-        the command frames where every joint's has a compiled layout."""
+        the command frames where every joint's has a compiled layout. Everything goes to Python once
+        the node's config, codecs, scheduler, law or estimator is not the one this was made for."""
         if _cmaster is None:
             return None
         codec, sc, m = self.codec, self.sensor_codec, self.codec.mapping
@@ -185,7 +186,9 @@ class MasterNode(Node):
             integrate=integrate, integral_limit=float(limit), force_target=float(target), commands=commands,
             cw_name=m.command_control, tv_name=m.command_velocity, controlword=CW_ENABLE_OPERATION,
             choice_type=Choice, message_type=can.Message, arm_channel=codec.channel,
-            answer_timeout=float(self.config.answer_timeout), synchronized=self.scheduler.synchronized)
+            answer_timeout=float(self.config.answer_timeout), synchronized=self.scheduler.synchronized,
+            made_for=tuple((name, getattr(self, name)) for name in
+                           ("config", "codec", "sensor_codec", "scheduler", "law", "estimator")))
 
     # -- context for the schedulers ------------------------------------------------------------
     def control(self, t: float):

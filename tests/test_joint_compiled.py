@@ -5,6 +5,7 @@ too) must be the same, to the bit."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import struct
 from collections import deque
@@ -68,6 +69,11 @@ SKIP = {"_fast", "compiled", "sdo", "od", "layout", "codec", "plant", "config"}
 def _state(joint: JointNode) -> dict:
     plant = joint.plant
     own = {k: _plain(v) for k, v in vars(joint).items() if k not in SKIP}
+    seg, terms = joint.segment, plant._terms[INDEX]
+    own["shared objects"] = (seg.accel is joint.accel_up, seg.accel is joint.accel_down, seg.target is joint.target,
+                             terms is not None and plant.segments[INDEX] is seg
+                             and [terms[k] is getattr(seg, f) for k, f in enumerate(("t0", "q0", "v0", "target", "accel"))]
+                             + [terms[6] is seg.accel])
     own["plant"] = (_plain(plant.segments), _plain(plant._terms), _plain(plant.history),
                     [_plain(list(plant.positions(t))) for t in (0.0, 0.37, 2.5)] if all(plant._terms) else None)
     return own
@@ -236,3 +242,18 @@ def test_commands_off_the_steady_path_leave_everything_to_python():
     assert _state(joint) == before
     assert fast.command(joint, 0.0, frame) == []
     assert _state(joint) != before
+
+
+def test_a_node_given_another_plant_or_config_is_left_to_python():
+    joint = _pair(JointConfig(node_id=NID, index=INDEX, accel=10.0, max_velocity=2.0))[0]
+    joint.start(0.0)
+    joint.on_frame(0.0, CODEC.nmt(NMT_START, 0))
+    for cw in (CW_SHUTDOWN, CW_SWITCH_ON, CW_ENABLE_OPERATION):
+        joint.on_frame(0.0, CODEC.command(INDEX, cw, 0.0))
+    frame = _command(CW_ENABLE_OPERATION, 100)
+    assert joint._fast.command(joint, 0.0, frame) == []
+    plant, joint.plant = joint.plant, PlantState(7)
+    assert joint._fast.command(joint, 0.0, frame) is None and joint._fast.answer(joint, 1.0) is None
+    joint.plant = plant
+    joint.config = dataclasses.replace(joint.config, turnaround=0.01)
+    assert joint._fast.command(joint, 0.0, frame) is None

@@ -224,3 +224,15 @@ def test_a_command_slot_takes_the_compiled_path():
     assert compiled._fast.slot(compiled, 0.5, Action(-1, 0.0)) is None  # SYNC: Python's
     assert compiled._fast.slot(compiled, 0.5, Action(3, math.nan)) is None  # a non-finite command stops the arm
     assert compiled._fast.slot(compiled, 0.5, Action(3, 1e9)) is None  # beyond the signal: cantools' error
+
+
+def test_a_master_given_another_scheduler_or_estimator_is_left_to_python():
+    """(hil.sim.oracle swaps the scheduler after the master is made.)"""
+    nodes, (compiled, _) = _pair("force", "frames")
+    frame = nodes.codec.state(2, 0x0627, 0.1, 0.2)
+    assert compiled._fast.frame(compiled, 0.5, frame) == []
+    original, compiled.scheduler = compiled.scheduler, make_scheduler("C", 7)  # a synchronised one: commands are latched, not applied
+    assert compiled._fast.slot(compiled, 0.5, Action(3, 0.25)) is None
+    assert compiled._fast.frame(compiled, 0.5, frame) is None
+    compiled.scheduler, compiled.estimator = original, IdealEstimator(nodes.plant)
+    assert compiled._fast.frame(compiled, 0.5, frame) is None

@@ -114,8 +114,19 @@ def test_a_sweep_loads_its_scenario_once_and_again_when_the_file_changes(tmp_pat
     path.write_text(text)
     spec = RunSpec(str(path), "line", "E", 450.0)
     first = _scenario(spec)
-    assert _scenario(spec) is first and first.task.duration == 5.0
+    assert _scenario(spec) == first and _scenario(spec) is not first and first.task.duration == 5.0
     path.write_text(text.replace("duration = 5.0 ", "duration = 2.5 "))
     assert _scenario(spec).task.duration == 2.5
     over = RunSpec(str(path), "line", "E", 450.0, overrides=(("task", "duration", 1.0),))
     assert _scenario(over).task.duration == 1.0 and _scenario(spec).task.duration == 2.5
+
+
+def test_overrides_equal_in_value_but_not_in_type_are_not_taken_for_each_other():
+    from hil.config.scenario import ScenarioError
+    from hil.sim.sweep import RunSpec, _scenario
+
+    assert _scenario(RunSpec("paper-robot", "line", "E", 450.0, overrides=(("master", "kp", 1),))).master.kp == 1
+    with pytest.raises(ScenarioError, match="number"):
+        _scenario(RunSpec("paper-robot", "line", "E", 450.0, overrides=(("master", "kp", True),)))
+    negative = _scenario(RunSpec("paper-robot", "line", "E", 450.0, overrides=(("master", "kp", -0.0),)))
+    assert str(negative.master.kp) == "-0.0"

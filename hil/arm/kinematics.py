@@ -107,9 +107,10 @@ def _stack_merges_exactly() -> bool:
     if not _MERGES:
         rng = np.random.default_rng(20261215)
         ok = True
-        for count in (1, 3, 7, 64, 1000, 5001):
+        for count in (1, 3, 7, 64, 1000, 5001, 20011):
             stack = rng.normal(size=(count, 3, 3)) * rng.uniform(0.1, 10.0, size=(count, 1, 1))
-            for m in (rng.normal(size=(3, 3)), rng.normal(size=3), np.eye(3)):
+            matrix = rng.normal(size=(3, 3))
+            for m in (matrix, np.asfortranarray(matrix), rng.normal(size=3), np.eye(3)):  # (Pinocchio's: column order)
                 ok = ok and np.array_equal(stack @ m, _times_constant(stack, m))
             eye = np.broadcast_to(np.eye(3), (count, 3, 3))
             ok = ok and np.array_equal(eye @ m, _times_constant(eye, m))

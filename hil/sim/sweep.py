@@ -7,6 +7,7 @@ scenario's rule (`[stability]`, see hil/sim/run.py).
 
 from __future__ import annotations
 
+import copy
 import csv
 import dataclasses
 import os
@@ -67,18 +68,16 @@ def _scenario(spec: RunSpec) -> scenarios.Scenario:
         text = file.read_bytes()
     except OSError:
         return apply_overrides(scenarios.load(spec.scenario), spec.overrides)  # (load names the error)
-    key = (str(file.resolve()), text, spec.overrides)
-    try:
-        hash(key)
-    except TypeError:  # an override's value is a list (fault rules): loaded for the run
-        return apply_overrides(scenarios.load(spec.scenario), spec.overrides)
+    # each override by its value's type and repr: 1, 1.0 and True (or 0.0 and -0.0) are equal, not the same
+    key = (str(file.resolve()), text,
+           tuple((section, name, type(value).__name__, repr(value)) for section, name, value in spec.overrides))
     s = _LOADED.get(key)
     if s is None:
         s = apply_overrides(scenarios.load(spec.scenario), spec.overrides)
         if len(_LOADED) >= 16:
             _LOADED.clear()
         _LOADED[key] = s
-    return s
+    return copy.deepcopy(s)  # each run its own (a scenario's lists and dicts are not frozen): 0.07 ms
 
 
 def run_one(spec: RunSpec) -> dict:
