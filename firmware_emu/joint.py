@@ -33,11 +33,6 @@ from canopen.objectdictionary import ODVariable
 from canopen.objectdictionary import datatypes as dt
 
 from firmware_emu import _climit, cia402
-
-try:
-    from firmware_emu import _cjoint
-except ImportError:  # not built (a source tree without `pip install -e .`): the Python path alone
-    _cjoint = None  # type: ignore[assignment]
 from firmware_emu import od as odmod
 from firmware_emu.cia402 import DriveState
 from firmware_emu.sdo import (
@@ -70,6 +65,11 @@ from hil.core.protocol import (
     ArmCodec,
     FrameError,
 )
+
+try:
+    from firmware_emu import _cjoint
+except ImportError:  # not built (a source tree without `pip install -e .`): the Python path alone
+    _cjoint = None  # type: ignore[assignment]
 
 # EMCY error codes (CiA 301/402) and our reason codes (the DBC's value table)
 EMCY_NONE, EMCY_VELOCITY, EMCY_COMMUNICATION, EMCY_PROTOCOL = 0x0000, 0x8400, 0x8100, 0x8200
@@ -309,7 +309,6 @@ class JointNode(Node):
         if tpdo is not None and (tpdo.status is None or tpdo.position is None or tpdo.velocity is None or tpdo.others
                                  or getattr(tpdo.msg, "_compiled", None) is None):
             tpdo = None
-
         plant = self.plant
         kind = 0 if plant is None else 1 if type(plant) is PlantState else 2
         c = self.config
