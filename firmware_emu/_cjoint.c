@@ -33,6 +33,7 @@
 #include <Python.h>
 #include <math.h>
 
+#include "../hil/_cnode.h"
 #include "_climit.h"
 
 static PyObject *s_arbitration_id, *s_is_extended_id, *s_is_remote_frame, *s_dlc, *s_data, *s_channel;
@@ -151,38 +152,6 @@ static int Fast_init(Fast *self, PyObject *args, PyObject *kwds)
     return 0;
 }
 
-/* d[key] as a double into out: 1, or 0 where it is not a Python float (or missing), -1 on error */
-static int exact_float(PyObject *d, PyObject *key, double *out)
-{
-    PyObject *o = PyDict_GetItemWithError(d, key);
-    if (o == NULL)
-        return PyErr_Occurred() ? -1 : 0;
-    if (!PyFloat_CheckExact(o))
-        return 0;
-    *out = PyFloat_AS_DOUBLE(o);
-    return 1;
-}
-
-/* d[key] as a double (a float or an int, as Python's arithmetic takes it): 1, 0 (neither), -1 */
-static int number(PyObject *d, PyObject *key, double *out)
-{
-    PyObject *o = PyDict_GetItemWithError(d, key);
-    if (o == NULL)
-        return PyErr_Occurred() ? -1 : 0;
-    if (PyFloat_CheckExact(o)) {
-        *out = PyFloat_AS_DOUBLE(o);
-        return 1;
-    }
-    if (!PyLong_CheckExact(o))
-        return 0;
-    *out = PyLong_AsDouble(o);
-    if (*out == -1.0 && PyErr_Occurred()) {
-        PyErr_Clear();
-        return 0; /* too large for a double: Python's path */
-    }
-    return 1;
-}
-
 /* an int attribute of the frame; -1 with *ok = 0 where it is not an int */
 static long frame_long(PyObject *frame, PyObject *name, int *ok)
 {
@@ -199,34 +168,6 @@ static long frame_long(PyObject *frame, PyObject *name, int *ok)
         *ok = PyLong_Check(o) ? 1 : 0;
     Py_DECREF(o);
     return value;
-}
-
-/* the frame's flag; -1 on error */
-static int frame_flag(PyObject *frame, PyObject *name)
-{
-    PyObject *o = PyObject_GetAttr(frame, name);
-    if (o == NULL)
-        return -1;
-    int value = PyObject_IsTrue(o);
-    Py_DECREF(o);
-    return value;
-}
-
-/* obj.name += by (an int attribute) */
-static int add_to(PyObject *obj, PyObject *name, long by)
-{
-    PyObject *o = PyObject_GetAttr(obj, name);
-    if (o == NULL)
-        return -1;
-    PyObject *step = PyLong_FromLong(by);
-    PyObject *sum = step == NULL ? NULL : PyNumber_Add(o, step);
-    Py_DECREF(o);
-    Py_XDECREF(step);
-    if (sum == NULL)
-        return -1;
-    int rc = PyObject_SetAttr(obj, name, sum);
-    Py_DECREF(sum);
-    return rc;
 }
 
 /* d[key] = a new float; -1 on error */
@@ -385,18 +326,18 @@ static int retarget_prepare(Fast *self, PyObject *d, Retarget *r)
     PyObject *sd = dict_of(seg);
     if (sd == NULL)
         return -1;
-    int g[5] = {exact_float(sd, s_t0, &r->t0), exact_float(sd, s_q0, &r->q0), exact_float(sd, s_v0, &r->v0),
-                exact_float(sd, s_target, &r->target), exact_float(sd, s_accel, &r->accel)};
+    int g[5] = {dict_exact_float(sd, s_t0, &r->t0), dict_exact_float(sd, s_q0, &r->q0), dict_exact_float(sd, s_v0, &r->v0),
+                dict_exact_float(sd, s_target, &r->target), dict_exact_float(sd, s_accel, &r->accel)};
     r->seg_accel = PyDict_GetItemWithError(sd, s_accel);
     Py_DECREF(sd);
     for (int k = 0; k < 5; k++)
         if (g[k] <= 0)
             return g[k];
-    int ga = exact_float(d, s_accel_up, &r->up), gd = exact_float(d, s_accel_down, &r->down);
+    int ga = dict_exact_float(d, s_accel_up, &r->up), gd = dict_exact_float(d, s_accel_down, &r->down);
     r->up_obj = PyDict_GetItemWithError(d, s_accel_up);
     r->down_obj = PyDict_GetItemWithError(d, s_accel_down);
-    int gl = number(d, s_lower, &r->lower), gu = number(d, s_upper, &r->upper);
-    int gdl = number(d, s_limit_deadline, &r->limit_deadline);
+    int gl = dict_number(d, s_lower, &r->lower), gu = dict_number(d, s_upper, &r->upper);
+    int gdl = dict_number(d, s_limit_deadline, &r->limit_deadline);
     if (ga < 0 || gd < 0 || gl < 0 || gu < 0 || gdl < 0)
         return -1;
     if (!ga || !gd || !gl || !gu || !gdl || r->up == 0.0 || r->down == 0.0 || r->accel == 0.0)
@@ -439,7 +380,7 @@ static int retarget_apply(Fast *self, PyObject *node, PyObject *d, const Retarge
         rc = set_float(d, s_limit_deadline, deadline);
     }
     if (rc == 0)
-        rc = add_to(node, s_commands_applied, 1);
+        rc = attr_add(node, s_commands_applied, 1);
     return rc;
 }
 
@@ -473,7 +414,7 @@ static PyObject *sync_frame(Fast *self, PyObject *node, PyObject *now_obj, PyObj
     Py_XDECREF(key);
     if (is_rpdo < 0)
         FAIL(d);
-    int ok, ext = frame_flag(frame, s_is_extended_id), remote = frame_flag(frame, s_is_remote_frame);
+    int ok, ext = attr_flag(frame, s_is_extended_id), remote = attr_flag(frame, s_is_remote_frame);
     long dlc = frame_long(frame, s_dlc, &ok);
     if (ext < 0 || remote < 0 || ok < 0)
         FAIL(d);
@@ -490,7 +431,7 @@ static PyObject *sync_frame(Fast *self, PyObject *node, PyObject *now_obj, PyObj
     if (nmt_state == -1 && PyErr_Occurred())
         FAIL(d);
     double watchdog;
-    int got = number(d, s_watchdog_timeout, &watchdog);
+    int got = dict_number(d, s_watchdog_timeout, &watchdog);
     if (got < 0)
         FAIL(d);
     if (nmt_state != self->operational || !got)
@@ -513,7 +454,7 @@ static PyObject *sync_frame(Fast *self, PyObject *node, PyObject *now_obj, PyObj
             PyErr_SetString(PyExc_AttributeError, "stats");
         FAIL(d);
     }
-    if (add_to(stats, s_rx, 1) < 0 || (watchdog > 0 && set_float(d, s_watchdog_deadline,
+    if (attr_add(stats, s_rx, 1) < 0 || (watchdog > 0 && set_float(d, s_watchdog_deadline,
                                                                    PyFloat_AS_DOUBLE(now_obj) + watchdog) < 0))
         FAIL(d);
     if (pending != Py_None) {
@@ -547,7 +488,7 @@ static PyObject *Fast_command(Fast *self, PyObject *const *args, Py_ssize_t narg
         Py_RETURN_NONE;
     if (fid != self->rpdo_id)
         return sync_frame(self, node, now_obj, frame, fid);
-    int ext = frame_flag(frame, s_is_extended_id), remote = frame_flag(frame, s_is_remote_frame);
+    int ext = attr_flag(frame, s_is_extended_id), remote = attr_flag(frame, s_is_remote_frame);
     if (ext < 0 || remote < 0)
         return NULL;
     long dlc = frame_long(frame, s_dlc, &ok);
@@ -641,7 +582,7 @@ static PyObject *Fast_command(Fast *self, PyObject *const *args, Py_ssize_t narg
         FALLBACK(d);
     /* the velocity limit */
     double max_velocity;
-    int got = number(d, s_max_velocity, &max_velocity);
+    int got = dict_number(d, s_max_velocity, &max_velocity);
     if (got <= 0) {
         if (got < 0)
             FAIL(d);
@@ -656,7 +597,7 @@ static PyObject *Fast_command(Fast *self, PyObject *const *args, Py_ssize_t narg
     if (sync_mode < 0)
         FAIL(d);
     double watchdog;
-    got = number(d, s_watchdog_timeout, &watchdog);
+    got = dict_number(d, s_watchdog_timeout, &watchdog);
     if (got <= 0) {
         if (got < 0)
             FAIL(d);
@@ -680,7 +621,7 @@ static PyObject *Fast_command(Fast *self, PyObject *const *args, Py_ssize_t narg
             PyErr_SetString(PyExc_AttributeError, "stats");
         FAIL(d);
     }
-    if (add_to(stats, s_rx, 1) < 0 || PyDict_SetItem(d, s_now, now_obj) < 0)
+    if (attr_add(stats, s_rx, 1) < 0 || PyDict_SetItem(d, s_now, now_obj) < 0)
         FAIL(d);
     if (watchdog > 0 && set_float(d, s_watchdog_deadline, now + watchdog) < 0)
         FAIL(d);
@@ -733,7 +674,7 @@ static PyObject *Fast_command(Fast *self, PyObject *const *args, Py_ssize_t narg
 static int due(PyObject *d, PyObject *key, double now)
 {
     double value;
-    int got = number(d, key, &value);
+    int got = dict_number(d, key, &value);
     if (got <= 0)
         return got < 0 ? -1 : 2;
     return now >= value;
@@ -811,8 +752,8 @@ static PyObject *Fast_answer(Fast *self, PyObject *const *args, Py_ssize_t nargs
     if (sd == NULL)
         FAIL(d);
     double t0, q0, v0, target, accel;
-    int g[5] = {number(sd, s_t0, &t0), number(sd, s_q0, &q0), number(sd, s_v0, &v0), number(sd, s_target, &target),
-                number(sd, s_accel, &accel)};
+    int g[5] = {dict_number(sd, s_t0, &t0), dict_number(sd, s_q0, &q0), dict_number(sd, s_v0, &v0), dict_number(sd, s_target, &target),
+                dict_number(sd, s_accel, &accel)};
     Py_DECREF(sd);
     for (int k = 0; k < 5; k++)
         if (g[k] <= 0) {
@@ -886,7 +827,7 @@ static PyObject *Fast_answer(Fast *self, PyObject *const *args, Py_ssize_t nargs
         Py_DECREF(out);
         FAIL(d);
     }
-    if (add_to(stats, s_tx, (long)count) < 0) {
+    if (attr_add(stats, s_tx, (long)count) < 0) {
         Py_DECREF(out);
         FAIL(d);
     }
@@ -922,10 +863,7 @@ static struct PyModuleDef module = {
 
 PyMODINIT_FUNC PyInit__cjoint(void)
 {
-    struct {
-        PyObject **slot;
-        const char *name;
-    } names[] = {
+    static const Interned names[] = {
         {&s_arbitration_id, "arbitration_id"}, {&s_is_extended_id, "is_extended_id"},
         {&s_is_remote_frame, "is_remote_frame"}, {&s_dlc, "dlc"}, {&s_data, "data"}, {&s_channel, "channel"},
         {&s_nmt_state, "nmt_state"}, {&s_drive, "drive"}, {&s_last_cw, "_last_cw"},
@@ -941,9 +879,8 @@ PyMODINIT_FUNC PyInit__cjoint(void)
         {&s_append, "append"}, {&s_popleft, "popleft"}, {&s_sync_id, "sync_id"}, {&s_rpdos, "rpdos"},
         {&s_config, "config"}, {&s_codec, "codec"}, {&s_plant, "plant"},
     };
-    for (size_t k = 0; k < sizeof(names) / sizeof(names[0]); k++)
-        if ((*names[k].slot = PyUnicode_InternFromString(names[k].name)) == NULL)
-            return NULL;
+    if (intern_all(names, sizeof(names) / sizeof(names[0])) < 0)
+        return NULL;
     s_message_kwnames = Py_BuildValue("(ssss)", "arbitration_id", "data", "is_extended_id", "channel");
     empty_tuple = PyTuple_New(0);
     if (s_message_kwnames == NULL || empty_tuple == NULL || PyType_Ready(&FastType) < 0)

@@ -23,6 +23,8 @@
 #include <Python.h>
 #include <math.h>
 
+#include "../hil/_cnode.h"
+
 #define MAX_SIGNALS 64
 
 static PyObject *s_positions, *s_tool_position, *s_encode_values;
@@ -270,26 +272,6 @@ static PyObject *Sampler_bind(Sampler *self, PyObject *args)
     Py_RETURN_NONE;
 }
 
-/* d[key] as a double (a float or an int): 1, 0 (neither, or missing), -1 */
-static int number_of(PyObject *d, PyObject *key, double *out)
-{
-    PyObject *o = PyDict_GetItemWithError(d, key);
-    if (o == NULL)
-        return PyErr_Occurred() ? -1 : 0;
-    if (PyFloat_CheckExact(o)) {
-        *out = PyFloat_AS_DOUBLE(o);
-        return 1;
-    }
-    if (!PyLong_CheckExact(o))
-        return 0;
-    *out = PyLong_AsDouble(o);
-    if (*out == -1.0 && PyErr_Occurred()) {
-        PyErr_Clear();
-        return 0;
-    }
-    return 1;
-}
-
 /* SensorNode.on_timer when a sample is due and the heartbeat is not: the force frame, the counter
  * and the next sample time (t_first + counter / rate); None (nothing changed, nothing drawn) for
  * anything else, or where `sample` leaves the frame to Python */
@@ -306,8 +288,8 @@ static PyObject *Sampler_step(Sampler *self, PyObject *const *args, Py_ssize_t n
     if (d == NULL)
         return NULL;
     PyObject *out = NULL;
-    double next_sample, next_heartbeat;
-    int a = number_of(d, s_next_sample, &next_sample), b = number_of(d, s_next_heartbeat, &next_heartbeat);
+    double next_sample = 0.0, next_heartbeat = 0.0;
+    int a = dict_number(d, s_next_sample, &next_sample), b = dict_number(d, s_next_heartbeat, &next_heartbeat);
     PyObject *counter = PyDict_GetItemWithError(d, s_counter), *t_first = PyDict_GetItemWithError(d, s_t_first);
     PyObject *stats = PyDict_GetItemWithError(d, s_stats);
     if (a < 0 || b < 0 || PyErr_Occurred())
@@ -348,15 +330,10 @@ static PyObject *Sampler_step(Sampler *self, PyObject *const *args, Py_ssize_t n
     /* self.counter += 1; self.next_sample = self.t_first + self.counter / self.config.rate */
     PyObject *next = PyLong_FromLong(k + 1);
     PyObject *when = PyFloat_FromDouble(PyFloat_AS_DOUBLE(t_first) + (double)(k + 1) / self->rate);
-    PyObject *tx = PyObject_GetAttr(stats, s_tx), *one = PyLong_FromLong(1);
-    PyObject *sum = (tx == NULL || one == NULL) ? NULL : PyNumber_Add(tx, one);
-    int bad = next == NULL || when == NULL || sum == NULL || PyDict_SetItem(d, s_counter, next) < 0
-              || PyDict_SetItem(d, s_next_sample, when) < 0 || PyObject_SetAttr(stats, s_tx, sum) < 0;
+    int bad = next == NULL || when == NULL || PyDict_SetItem(d, s_counter, next) < 0
+              || PyDict_SetItem(d, s_next_sample, when) < 0 || attr_add(stats, s_tx, 1) < 0;
     Py_XDECREF(next);
     Py_XDECREF(when);
-    Py_XDECREF(tx);
-    Py_XDECREF(one);
-    Py_XDECREF(sum);
     if (bad)
         Py_CLEAR(out);
 end:

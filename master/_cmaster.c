@@ -29,6 +29,8 @@
 #include <Python.h>
 #include <math.h>
 
+#include "../hil/_cnode.h"
+
 static PyObject *s_arbitration_id, *s_is_extended_id, *s_is_remote_frame, *s_is_error_frame, *s_dlc, *s_data;
 static PyObject *s_channel, *s_phase, *s_run, *s_stats, *s_rx, *s_unanswered, *s_u_answered, *s_estimator;
 static PyObject *s_on_state, *s_drive, *s_decode, *s_force, *s_integral, *s_last_force_t, *s_log, *s_forces;
@@ -166,40 +168,12 @@ static int mine(Fast *self, PyObject *d)
     return 1;
 }
 
-/* obj.name += 1 */
-static int count(PyObject *obj, PyObject *name)
-{
-    PyObject *o = PyObject_GetAttr(obj, name);
-    if (o == NULL)
-        return -1;
-    PyObject *one = PyLong_FromLong(1);
-    PyObject *sum = one == NULL ? NULL : PyNumber_Add(o, one);
-    Py_DECREF(o);
-    Py_XDECREF(one);
-    if (sum == NULL)
-        return -1;
-    int rc = PyObject_SetAttr(obj, name, sum);
-    Py_DECREF(sum);
-    return rc;
-}
-
-/* the frame's flag; -1 on error */
-static int flag(PyObject *frame, PyObject *name)
-{
-    PyObject *o = PyObject_GetAttr(frame, name);
-    if (o == NULL)
-        return -1;
-    int value = PyObject_IsTrue(o);
-    Py_DECREF(o);
-    return value;
-}
-
 /* the decoded values (a dict, new reference) of a data frame of `length` bytes, standard identifier,
  * neither remote nor error; Py_None (new reference) where it is not one; NULL on error */
 static PyObject *values_of(PyObject *frame, PyObject *layout, Py_ssize_t length)
 {
-    int ext = flag(frame, s_is_extended_id), remote = flag(frame, s_is_remote_frame);
-    int error = flag(frame, s_is_error_frame);
+    int ext = attr_flag(frame, s_is_extended_id), remote = attr_flag(frame, s_is_remote_frame);
+    int error = attr_flag(frame, s_is_error_frame);
     if (ext < 0 || remote < 0 || error < 0)
         return NULL;
     if (ext || remote || error)
@@ -344,7 +318,7 @@ static PyObject *state_frame(Fast *self, PyObject *d, PyObject *now, PyObject *f
         FALLBACK();
     }
     /* on the path: the changes, in on_frame's order */
-    if (count(stats, s_rx) < 0) {
+    if (attr_add(stats, s_rx, 1) < 0) {
         Py_XDECREF(state);
         FAIL();
     }
@@ -445,7 +419,7 @@ static PyObject *force_frame(Fast *self, PyObject *d, PyObject *now_obj, PyObjec
     }
     /* on the path: the changes, in on_frame's order */
     PyObject *pair = PyTuple_Pack(2, now_obj, force);
-    int bad = pair == NULL || count(stats, s_rx) < 0 || PyDict_SetItem(d, s_force, force) < 0;
+    int bad = pair == NULL || attr_add(stats, s_rx, 1) < 0 || PyDict_SetItem(d, s_force, force) < 0;
     if (!bad && integrate) {
         PyObject *x = PyFloat_FromDouble(new_integral);
         bad = x == NULL || PyDict_SetItem(d, s_integral, x) < 0;
@@ -647,10 +621,7 @@ static struct PyModuleDef module = {
 
 PyMODINIT_FUNC PyInit__cmaster(void)
 {
-    struct {
-        PyObject **slot;
-        const char *name;
-    } names[] = {
+    static const Interned names[] = {
         {&s_arbitration_id, "arbitration_id"}, {&s_is_extended_id, "is_extended_id"},
         {&s_is_remote_frame, "is_remote_frame"}, {&s_is_error_frame, "is_error_frame"}, {&s_dlc, "dlc"},
         {&s_data, "data"}, {&s_channel, "channel"}, {&s_phase, "phase"}, {&s_run, "run"}, {&s_stats, "stats"},
@@ -660,9 +631,8 @@ PyMODINIT_FUNC PyInit__cmaster(void)
         {&s_choices, "choices"}, {&s_law, "law"}, {&s_last_error, "last_error"}, {&s_u_sent, "u_sent"},
         {&s_latched, "latched"}, {&s_on_applied, "on_applied"}, {&s_encode, "encode"},
     };
-    for (size_t k = 0; k < sizeof(names) / sizeof(names[0]); k++)
-        if ((*names[k].slot = PyUnicode_InternFromString(names[k].name)) == NULL)
-            return NULL;
+    if (intern_all(names, sizeof(names) / sizeof(names[0])) < 0)
+        return NULL;
     s_message_kwnames = Py_BuildValue("(ssss)", "arbitration_id", "data", "is_extended_id", "channel");
     if (s_message_kwnames == NULL || PyType_Ready(&FastType) < 0)
         return NULL;

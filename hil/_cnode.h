@@ -1,0 +1,84 @@
+/* What the nodes' compiled steady paths (firmware_emu/_cjoint.c, firmware_emu/_csensor.c,
+ * master/_cmaster.c) share: reading a node's numbers and flags, counting in its statistics, and
+ * the interned attribute names they look up. Included by each C source. */
+#ifndef HIL_CNODE_H
+#define HIL_CNODE_H
+
+#include <Python.h>
+
+/* d[key] as a double into out: 1, or 0 where it is not a Python float (or missing), -1 on error */
+static inline int dict_exact_float(PyObject *d, PyObject *key, double *out)
+{
+    PyObject *o = PyDict_GetItemWithError(d, key);
+    if (o == NULL)
+        return PyErr_Occurred() ? -1 : 0;
+    if (!PyFloat_CheckExact(o))
+        return 0;
+    *out = PyFloat_AS_DOUBLE(o);
+    return 1;
+}
+
+/* d[key] as a double (a float or an int, as Python's arithmetic takes it): 1, 0 (neither, missing,
+ * or an int too large for a double: Python's path), -1 on error */
+static inline int dict_number(PyObject *d, PyObject *key, double *out)
+{
+    PyObject *o = PyDict_GetItemWithError(d, key);
+    if (o == NULL)
+        return PyErr_Occurred() ? -1 : 0;
+    if (PyFloat_CheckExact(o)) {
+        *out = PyFloat_AS_DOUBLE(o);
+        return 1;
+    }
+    if (!PyLong_CheckExact(o))
+        return 0;
+    *out = PyLong_AsDouble(o);
+    if (*out == -1.0 && PyErr_Occurred()) {
+        PyErr_Clear();
+        return 0;
+    }
+    return 1;
+}
+
+/* the truth of obj.name (a frame's flag); -1 on error */
+static inline int attr_flag(PyObject *obj, PyObject *name)
+{
+    PyObject *o = PyObject_GetAttr(obj, name);
+    if (o == NULL)
+        return -1;
+    int value = PyObject_IsTrue(o);
+    Py_DECREF(o);
+    return value;
+}
+
+/* obj.name += by (an int attribute, a node's statistics); -1 on error */
+static inline int attr_add(PyObject *obj, PyObject *name, long by)
+{
+    PyObject *o = PyObject_GetAttr(obj, name);
+    if (o == NULL)
+        return -1;
+    PyObject *step = PyLong_FromLong(by);
+    PyObject *sum = step == NULL ? NULL : PyNumber_Add(o, step);
+    Py_DECREF(o);
+    Py_XDECREF(step);
+    if (sum == NULL)
+        return -1;
+    int rc = PyObject_SetAttr(obj, name, sum);
+    Py_DECREF(sum);
+    return rc;
+}
+
+/* a module's interned attribute names, made at import */
+typedef struct {
+    PyObject **slot;
+    const char *name;
+} Interned;
+
+static inline int intern_all(const Interned *names, size_t count)
+{
+    for (size_t k = 0; k < count; k++)
+        if ((*names[k].slot = PyUnicode_InternFromString(names[k].name)) == NULL)
+            return -1;
+    return 0;
+}
+
+#endif
