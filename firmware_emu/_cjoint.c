@@ -33,6 +33,7 @@
 #include <Python.h>
 #include <math.h>
 
+#include "../hil/_cmessage.h"
 #include "../hil/_cnode.h"
 #include "_climit.h"
 
@@ -42,7 +43,7 @@ static PyObject *s_sync_mode, *s_accel_up, *s_accel_down, *s_segment, *s_lower, 
 static PyObject *s_responses, *s_stats, *s_rx, *s_tx, *s_now, *s_target, *s_warning, *s_clamped, *s_pending;
 static PyObject *s_commands_applied, *s_acyclic_due, *s_next_heartbeat, *s_stop_deadline, *s_event_deadline;
 static PyObject *s_t0, *s_q0, *s_v0, *s_accel, *s_decode, *s_encode, *s_set, *s_publish, *s_append, *s_popleft;
-static PyObject *s_sync_id, *s_rpdos, *s_config, *s_codec, *s_plant, *s_message_kwnames, *empty_tuple;
+static PyObject *s_sync_id, *s_rpdos, *s_config, *s_codec, *s_plant, *empty_tuple;
 
 typedef struct {
     PyObject_HEAD
@@ -57,6 +58,7 @@ typedef struct {
     double turnaround;
     PyObject *plant, *segments, *terms, *compiled_terms, *history;
     PyObject *config, *codec; /* what it was made for: the node's own while it is the same */
+    MessageLayout message; /* how message_type's frames are made */
 } Fast;
 
 static int Fast_traverse(Fast *self, visitproc visit, void *arg)
@@ -149,7 +151,7 @@ static int Fast_init(Fast *self, PyObject *args, PyObject *kwds)
         Py_INCREF(given[k]);
         *slots[k] = given[k];
     }
-    return 0;
+    return message_layout(message_type, &self->message);
 }
 
 /* an int attribute of the frame; -1 with *ok = 0 where it is not an int */
@@ -807,8 +809,7 @@ static PyObject *Fast_answer(Fast *self, PyObject *const *args, Py_ssize_t nargs
     for (Py_ssize_t k = 0; k < count; k++) {
         PyObject *call2[] = {responses};
         PyObject *r = PyObject_VectorcallMethod(s_popleft, call2, 1 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
-        PyObject *margs[] = {fid, encoded, Py_False, self->channel};
-        PyObject *frame = r == NULL ? NULL : PyObject_Vectorcall(self->message_type, margs, 0, s_message_kwnames);
+        PyObject *frame = r == NULL ? NULL : new_message(&self->message, self->message_type, fid, encoded, Py_False, self->channel);
         Py_XDECREF(r);
         if (frame == NULL) {
             Py_DECREF(out);
@@ -881,9 +882,8 @@ PyMODINIT_FUNC PyInit__cjoint(void)
     };
     if (intern_all(names, sizeof(names) / sizeof(names[0])) < 0)
         return NULL;
-    s_message_kwnames = Py_BuildValue("(ssss)", "arbitration_id", "data", "is_extended_id", "channel");
     empty_tuple = PyTuple_New(0);
-    if (s_message_kwnames == NULL || empty_tuple == NULL || PyType_Ready(&FastType) < 0)
+    if (empty_tuple == NULL || PyType_Ready(&FastType) < 0)
         return NULL;
     PyObject *m = PyModule_Create(&module);
     if (m == NULL)

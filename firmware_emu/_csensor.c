@@ -23,12 +23,13 @@
 #include <Python.h>
 #include <math.h>
 
+#include "../hil/_cmessage.h"
 #include "../hil/_cnode.h"
 
 #define MAX_SIGNALS 64
 
 static PyObject *s_positions, *s_tool_position, *s_encode_values;
-static PyObject *s_next_sample, *s_next_heartbeat, *s_counter, *s_t_first, *s_stats, *s_tx, *s_message_kwnames;
+static PyObject *s_next_sample, *s_next_heartbeat, *s_counter, *s_t_first, *s_stats, *s_tx;
 
 typedef struct {
     PyObject_HEAD
@@ -38,6 +39,7 @@ typedef struct {
     double height, step, omega, stiffness, bump_start, bump_end, noise;
     int profile, count, counter_slot, slots[3];
     double lo[3], hi[3];
+    MessageLayout message; /* how message_type's frames are made */
 } Sampler;
 
 static int Sampler_traverse(Sampler *self, visitproc visit, void *arg)
@@ -269,6 +271,8 @@ static PyObject *Sampler_bind(Sampler *self, PyObject *args)
     Py_XSETREF(self->channel, channel);
     Py_XSETREF(self->message_type, message_type);
     self->rate = rate;
+    if (message_layout(message_type, &self->message) < 0)
+        return NULL;
     Py_RETURN_NONE;
 }
 
@@ -316,8 +320,7 @@ static PyObject *Sampler_step(Sampler *self, PyObject *const *args, Py_ssize_t n
         out = data;
         goto end;
     }
-    PyObject *margs[] = {self->frame_id, data, Py_False, self->channel};
-    PyObject *frame = PyObject_Vectorcall(self->message_type, margs, 0, s_message_kwnames);
+    PyObject *frame = new_message(&self->message, self->message_type, self->frame_id, data, Py_False, self->channel);
     Py_DECREF(data);
     if (frame == NULL)
         goto end;
@@ -378,8 +381,7 @@ PyMODINIT_FUNC PyInit__csensor(void)
         || (s_counter = PyUnicode_InternFromString("counter")) == NULL
         || (s_t_first = PyUnicode_InternFromString("t_first")) == NULL
         || (s_stats = PyUnicode_InternFromString("stats")) == NULL
-        || (s_tx = PyUnicode_InternFromString("tx")) == NULL
-        || (s_message_kwnames = Py_BuildValue("(ssss)", "arbitration_id", "data", "is_extended_id", "channel")) == NULL)
+        || (s_tx = PyUnicode_InternFromString("tx")) == NULL)
         return NULL;
     if (PyType_Ready(&SamplerType) < 0)
         return NULL;

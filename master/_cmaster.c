@@ -29,6 +29,7 @@
 #include <Python.h>
 #include <math.h>
 
+#include "../hil/_cmessage.h"
 #include "../hil/_cnode.h"
 
 static PyObject *s_arbitration_id, *s_is_extended_id, *s_is_remote_frame, *s_is_error_frame, *s_dlc, *s_data;
@@ -48,6 +49,7 @@ typedef struct {
     double answer_timeout;
     int synchronized;
     PyObject *made_for; /* ((attribute name, object), ...): the node's own while they are the same */
+    MessageLayout message; /* how message_type's frames are made */
 } Fast;
 
 static int Fast_traverse(Fast *self, visitproc visit, void *arg)
@@ -151,7 +153,7 @@ static int Fast_init(Fast *self, PyObject *args, PyObject *kwds)
         Py_INCREF(given[k]);
         *slots[k] = given[k];
     }
-    return 0;
+    return message_layout(message_type, &self->message);
 }
 
 /* 1 while every attribute in made_for is still the object this was made for (0: the Python path), -1 */
@@ -489,7 +491,7 @@ end:
 }
 
 
-static PyObject *s_choices, *s_law, *s_last_error, *s_u_sent, *s_latched, *s_on_applied, *s_encode, *s_message_kwnames;
+static PyObject *s_choices, *s_law, *s_last_error, *s_u_sent, *s_latched, *s_on_applied, *s_encode;
 
 /* MasterNode._run_slot after the scheduler's choice, for a command (not SYNC) with a finite value
  * that the command's layout encodes: the choice logged, the command kept as sent and unanswered,
@@ -580,8 +582,8 @@ static PyObject *Fast_slot(Fast *self, PyObject *const *args, Py_ssize_t nargs)
             goto end;
         Py_DECREF(r);
     }
-    PyObject *margs[] = {PyTuple_GET_ITEM(command, 0), data, Py_False, self->arm_channel};
-    out = PyObject_Vectorcall(self->message_type, margs, 0, s_message_kwnames);
+    out = new_message(&self->message, self->message_type, PyTuple_GET_ITEM(command, 0), data, Py_False,
+                      self->arm_channel);
 end:
     Py_XDECREF(d);
     Py_XDECREF(data);
@@ -614,9 +616,29 @@ static PyTypeObject FastType = {
     .tp_methods = Fast_methods,
 };
 
+/* new_message(type, arbitration_id, data, is_extended_id, channel): a frame as the compiled paths make
+ * it (hil/_cmessage.h), for the test that compares it with the constructor's */
+static PyObject *module_new_message(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "new_message(type, arbitration_id, data, is_extended_id, channel)");
+        return NULL;
+    }
+    MessageLayout layout;
+    if (message_layout(args[0], &layout) < 0)
+        return NULL;
+    return new_message(&layout, args[0], args[1], args[2], args[3], args[4]);
+}
+
+static PyMethodDef module_methods[] = {
+    {"new_message", (PyCFunction)(void (*)(void))module_new_message, METH_FASTCALL,
+     "new_message(type, arbitration_id, data, is_extended_id, channel) -> a frame as the compiled paths make it"},
+    {NULL, NULL, 0, NULL},
+};
+
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT, "master._cmaster", "The master's run-phase frames, compiled.", -1,
-    NULL, NULL, NULL, NULL, NULL,
+    module_methods, NULL, NULL, NULL, NULL,
 };
 
 PyMODINIT_FUNC PyInit__cmaster(void)
@@ -633,8 +655,7 @@ PyMODINIT_FUNC PyInit__cmaster(void)
     };
     if (intern_all(names, sizeof(names) / sizeof(names[0])) < 0)
         return NULL;
-    s_message_kwnames = Py_BuildValue("(ssss)", "arbitration_id", "data", "is_extended_id", "channel");
-    if (s_message_kwnames == NULL || PyType_Ready(&FastType) < 0)
+    if (PyType_Ready(&FastType) < 0)
         return NULL;
     PyObject *m = PyModule_Create(&module);
     if (m == NULL)
