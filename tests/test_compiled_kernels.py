@@ -2,7 +2,7 @@
 (hil/arm/_cchain.c against Pinocchio) and the control law (master/_claw.c against numpy and eigenpy).
 
 Where the reference hands a small product to numpy, numpy's BLAS rounds it; on this project's
-machines (numpy's OpenBLAS on AVX-512) it rounds as fused multiply-adds, and there the compiled
+machines (numpy's OpenBLAS on Intel's AVX-512) it rounds as fused multiply-adds, and there the compiled
 path must agree to the bit (that is what keeps `hil paper`'s files unchanged). On a machine whose
 BLAS rounds otherwise the tests ask for 1e-12 instead, and say so."""
 
@@ -31,7 +31,10 @@ def _blas_fuses() -> bool:
     rng = np.random.default_rng(7)
     a, b = rng.normal(size=(3, 3)), rng.normal(size=(3, 7))
     fused = [[_fma(a[i, 2], b[2, j], _fma(a[i, 1], b[1, j], a[i, 0] * b[0, j])) for j in range(7)] for i in range(3)]
-    return np.array_equal(a @ b, np.array(fused))
+    # and a vector times a matrix (the elbow row's products), which OpenBLAS computes with other kernels
+    # (on AMD EPYC's it rounds otherwise while the matrix product fuses)
+    vector = [np.array_equal(a[i] @ b, np.array(fused[i])) for i in range(3)]
+    return np.array_equal(a @ b, np.array(fused)) and all(vector)
 
 
 BITWISE = _blas_fuses()
