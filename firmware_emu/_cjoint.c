@@ -836,7 +836,54 @@ static PyObject *Fast_answer(Fast *self, PyObject *const *args, Py_ssize_t nargs
     return out;
 }
 
+/* wakeup(node) -> JointNode.next_wakeup(): the first answer's time, the heartbeat, watchdog, limit,
+ * stop and event deadlines, the earliest; None where one is not a number (the Python method's) */
+static PyObject *Fast_wakeup(Fast *self, PyObject *node)
+{
+    (void)self;
+    PyObject *d = PyObject_GenericGetDict(node, NULL);
+    if (d == NULL)
+        return NULL;
+    PyObject *out = NULL;
+    PyObject *responses = PyDict_GetItemWithError(d, s_responses);
+    if (responses == NULL && PyErr_Occurred())
+        goto end;
+    Py_ssize_t n = responses == NULL ? -1 : PyObject_Size(responses);
+    double first = INFINITY;
+    if (n < 0) { /* missing, or not a sequence: the Python method says */
+        PyErr_Clear();
+        out = Py_NewRef(Py_None);
+        goto end;
+    }
+    if (n > 0) {
+        PyObject *head = PySequence_GetItem(responses, 0);
+        if (head == NULL)
+            goto end;
+        int ok = PyFloat_CheckExact(head) || PyLong_CheckExact(head);
+        first = ok ? PyFloat_AsDouble(head) : 0.0;
+        Py_DECREF(head);
+        if (!ok || (first == -1.0 && PyErr_Occurred())) {
+            PyErr_Clear();
+            out = Py_NewRef(Py_None);
+            goto end;
+        }
+    }
+    PyObject *keys[] = {s_next_heartbeat, s_watchdog_deadline, s_limit_deadline, s_stop_deadline, s_event_deadline};
+    out = dict_min(d, keys, 5, &first);
+    if (out == NULL && !PyErr_Occurred())
+        out = Py_NewRef(Py_None);
+end:
+    Py_DECREF(d);
+    return out;
+}
+
 static PyMethodDef Fast_methods[] = {
+    {"frame", (PyCFunction)(void (*)(void))Fast_command, METH_FASTCALL,
+     "frame(node, now, frame): `command`, by the name a runtime calls (hil.core.node.Node.steady)"},
+    {"timer", (PyCFunction)(void (*)(void))Fast_answer, METH_FASTCALL,
+     "timer(node, now): `answer`, by the name a runtime calls (hil.core.node.Node.steady)"},
+    {"wakeup", (PyCFunction)Fast_wakeup, METH_O,
+     "wakeup(node) -> node.next_wakeup(), or None where the Python method must answer"},
     {"command", (PyCFunction)(void (*)(void))Fast_command, METH_FASTCALL,
      "command(node, now, frame) -> the frames on_frame sends for a steady command, or None (nothing changed)"},
     {"answer", (PyCFunction)(void (*)(void))Fast_answer, METH_FASTCALL,

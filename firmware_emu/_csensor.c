@@ -344,7 +344,36 @@ end:
     return out;
 }
 
+/* wakeup(node) -> SensorNode.next_wakeup(): min(next_sample, next_heartbeat), or None where one is
+ * not a number */
+static PyObject *Sampler_wakeup(Sampler *self, PyObject *node)
+{
+    (void)self;
+    PyObject *d = PyObject_GenericGetDict(node, NULL);
+    if (d == NULL)
+        return NULL;
+    PyObject *keys[] = {s_next_sample, s_next_heartbeat};
+    PyObject *out = dict_min(d, keys, 2, NULL);
+    if (out == NULL && !PyErr_Occurred())
+        out = Py_NewRef(Py_None);
+    Py_DECREF(d);
+    return out;
+}
+
+/* frame(node, now, frame): None (on_frame counts it) */
+static PyObject *Sampler_frame(Sampler *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    (void)args;
+    (void)nargs;
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef Sampler_methods[] = {
+    {"timer", (PyCFunction)(void (*)(void))Sampler_step, METH_FASTCALL,
+     "timer(node, now): `step`, by the name a runtime calls (hil.core.node.Node.steady)"},
+    {"wakeup", (PyCFunction)Sampler_wakeup, METH_O, "wakeup(node) -> node.next_wakeup(), or None"},
+    {"frame", (PyCFunction)(void (*)(void))Sampler_frame, METH_FASTCALL, "frame(node, now, frame) -> None"},
     {"sample", (PyCFunction)(void (*)(void))Sampler_sample, METH_FASTCALL,
      "sample(t, counter) -> the force frame's data, or None for the Python path"},
     {"force", (PyCFunction)Sampler_force, METH_O, "force(t) -> the measured force (N), or None (as sample)"},

@@ -50,7 +50,7 @@ from firmware_emu.sdo import (
     SdoAbort,
     SdoServer,
 )
-from hil.core.node import Node
+from hil.core.node import Node, own_methods
 from hil.core.plant import PlantState, Segment
 from hil.core.protocol import (
     HB_BOOTUP,
@@ -293,6 +293,7 @@ class JointNode(Node):
         self.event_deadline = (self._now + self.event_period if self.event_period and self.nmt_state == HB_OPERATIONAL
                                else math.inf)
         self._fast = self._compiled_fast()
+        self.steady = self._fast if own_methods(self, JointNode) else None
 
     def _compiled_fast(self):
         """The compiled steady path for this PDO configuration (firmware_emu/_cjoint.c), or None: the

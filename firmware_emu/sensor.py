@@ -18,7 +18,7 @@ import numpy as np
 
 from firmware_emu.world import Surface
 from hil.arm.kinematics import ArmModel
-from hil.core.node import Node
+from hil.core.node import Node, own_methods
 from hil.core.plant import PlantState
 from hil.core.protocol import HB_OPERATIONAL, SensorCodec
 
@@ -58,6 +58,7 @@ class SensorNode(Node):
         self._sampler = self._compiled_sampler()
         if self._sampler is not None:  # its step makes on_timer's frame when only a sample is due
             self._sampler.bind(codec._force.frame_id, codec.channel, can.Message, float(config.rate))
+        self.steady = self._sampler if own_methods(self, SensorNode) else None
 
     def _compiled_sampler(self):
         """The compiled sample where its parts are compiled (the plant's terms, the arm's chain, the

@@ -67,6 +67,23 @@ static inline int attr_add(PyObject *obj, PyObject *name, long by)
     return rc;
 }
 
+/* min(*first, d[keys[0]], d[keys[1]], ...) (without *first where it is NULL) as Python's min() takes
+ * it over numbers (the first unless a later one is smaller, NaN included), as a new float: NULL with
+ * no exception where one is not a number (the node's Python method answers then), NULL with one on
+ * error */
+static inline PyObject *dict_min(PyObject *d, PyObject *const *keys, int count, const double *first)
+{
+    double m = first != NULL ? *first : 0.0, v;
+    for (int k = 0; k < count; k++) {
+        int ok = dict_number(d, keys[k], &v);
+        if (ok <= 0)
+            return NULL;
+        if ((k == 0 && first == NULL) || v < m)
+            m = v;
+    }
+    return PyFloat_FromDouble(m);
+}
+
 /* a module's interned attribute names, made at import */
 typedef struct {
     PyObject **slot;

@@ -33,6 +33,7 @@
 #include "../hil/_cnode.h"
 
 static PyObject *s_arbitration_id, *s_is_extended_id, *s_is_remote_frame, *s_is_error_frame, *s_dlc, *s_data;
+static PyObject *s_next_hb, *s_next_queued, *s_next_slot, *s_hb_first, *s_enable_deadline;
 static PyObject *s_channel, *s_phase, *s_run, *s_stats, *s_rx, *s_unanswered, *s_u_answered, *s_estimator;
 static PyObject *s_on_state, *s_drive, *s_decode, *s_force, *s_integral, *s_last_force_t, *s_log, *s_forces;
 
@@ -595,7 +596,41 @@ end:
     return out;
 }
 
+/* wakeup(node) -> MasterNode.next_wakeup() in the run phase (the heartbeat, queue, slot, heartbeat
+ * deadline and enable deadline, the earliest); None in any other phase or where one is not a number
+ * (the Python method's) */
+static PyObject *Fast_wakeup(Fast *self, PyObject *node)
+{
+    (void)self;
+    PyObject *d = PyObject_GenericGetDict(node, NULL);
+    if (d == NULL)
+        return NULL;
+    PyObject *out = NULL;
+    PyObject *phase = PyDict_GetItemWithError(d, s_phase);
+    int run = phase != NULL && PyUnicode_CheckExact(phase) ? PyUnicode_Compare(phase, s_run) : 1;
+    if (!PyErr_Occurred()) {
+        PyObject *keys[] = {s_next_hb, s_next_queued, s_next_slot, s_hb_first, s_enable_deadline};
+        out = run == 0 ? dict_min(d, keys, 5, NULL) : NULL; /* (and min(..., inf): the retry, not in "run") */
+        if (out == NULL && !PyErr_Occurred())
+            out = Py_NewRef(Py_None);
+    }
+    Py_DECREF(d);
+    return out;
+}
+
+/* timer(node, now): None (the slot's Python, which calls `slot`) */
+static PyObject *Fast_timer(Fast *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    (void)args;
+    (void)nargs;
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef Fast_methods[] = {
+    {"wakeup", (PyCFunction)Fast_wakeup, METH_O,
+     "wakeup(node) -> node.next_wakeup() in the run phase, or None where the Python method must answer"},
+    {"timer", (PyCFunction)(void (*)(void))Fast_timer, METH_FASTCALL, "timer(node, now) -> None: on_timer answers"},
     {"frame", (PyCFunction)(void (*)(void))Fast_frame, METH_FASTCALL,
      "frame(node, now, frame) -> the frames on_frame sends for a run-phase state or force frame, or None"},
     {"slot", (PyCFunction)(void (*)(void))Fast_slot, METH_FASTCALL,
@@ -651,7 +686,9 @@ PyMODINIT_FUNC PyInit__cmaster(void)
         {&s_on_state, "on_state"}, {&s_drive, "drive"}, {&s_decode, "decode"}, {&s_force, "force"},
         {&s_integral, "integral"}, {&s_last_force_t, "_last_force_t"}, {&s_log, "log"}, {&s_forces, "forces"},
         {&s_choices, "choices"}, {&s_law, "law"}, {&s_last_error, "last_error"}, {&s_u_sent, "u_sent"},
-        {&s_latched, "latched"}, {&s_on_applied, "on_applied"}, {&s_encode, "encode"},
+        {&s_latched, "latched"}, {&s_on_applied, "on_applied"}, {&s_encode, "encode"}, {&s_next_hb, "_next_hb"},
+        {&s_next_queued, "_next_queued"}, {&s_next_slot, "_next_slot"}, {&s_hb_first, "_hb_first"},
+        {&s_enable_deadline, "_enable_deadline"},
     };
     if (intern_all(names, sizeof(names) / sizeof(names[0])) < 0)
         return NULL;

@@ -33,7 +33,7 @@ import numpy as np
 
 from firmware_emu import cia402
 from firmware_emu.cia402 import DriveState, state_of
-from hil.core.node import Node
+from hil.core.node import Node, own_methods
 from hil.core.protocol import (
     CW_ENABLE_OPERATION,
     CW_FAULT_RESET,
@@ -155,6 +155,7 @@ class MasterNode(Node):
         self.skipped_slots = 0
         self.t0 = 0.0  # node time of the task's start (its first slot)
         self._fast = self._compiled_frames() if compiled else None
+        self.steady = self._fast if own_methods(self, MasterNode) else None
 
     def _compiled_frames(self):
         """The compiled run-phase frames and slot bookkeeping (master/_cmaster.c), or None: the joints'

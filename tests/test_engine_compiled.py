@@ -14,7 +14,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import hil.sim.engine as engine
+from firmware_emu.sensor import SensorNode
 from hil.config import scenario
+from hil.config.assemble import build_nodes
 from hil.core.medium import Medium
 from hil.core.node import Node
 from hil.sim.engine import Simulation
@@ -194,3 +196,16 @@ def test_a_callback_that_changes_the_lists_of_a_running_simulation(change):
         assert compiled[0] == reference[0]
     else:
         assert compiled == reference
+
+
+
+def test_a_node_that_overrides_a_method_has_no_steady_state():
+    """The compiled loop calls a node's steady state instead of its methods: a subclass that overrides
+    one of them is called through its methods."""
+    class Louder(SensorNode):
+        def on_timer(self, now):
+            return super().on_timer(now)
+
+    plain = build_nodes(scenario.load("paper-sim"), "force", "E", 450.0, 0.05).sensor
+    louder = Louder(plain.config, plain.codec, plain.arm, plain.plant, plain.surface)
+    assert plain.steady is not None and louder.steady is None

@@ -63,7 +63,7 @@ def _plain(value):
     return value
 
 
-SKIP = {"_fast", "compiled", "sdo", "od", "layout", "codec", "plant", "config"}
+SKIP = {"_fast", "steady", "compiled", "sdo", "od", "layout", "codec", "plant", "config"}
 
 
 def _state(joint: JointNode) -> dict:
@@ -191,6 +191,8 @@ def _run(config: JointConfig, steps, hits: dict) -> None:
             if kind == "wake":
                 due = compiled.next_wakeup()
                 assert repr(due) == repr(reference.next_wakeup())
+                steady = compiled.steady.wakeup(compiled) if compiled.steady is not None else None
+                assert steady is None or repr(steady) == repr(float(due))  # what a runtime reads instead
                 if not math.isfinite(due):
                     continue
                 now = max(now, due)
@@ -257,3 +259,23 @@ def test_a_node_given_another_plant_or_config_is_left_to_python():
     joint.plant = plant
     joint.config = dataclasses.replace(joint.config, turnaround=0.01)
     assert joint._fast.command(joint, 0.0, frame) is None
+
+
+@pytest.mark.parametrize("earliest", ["responses", "next_heartbeat", "watchdog_deadline", "limit_deadline",
+                                      "stop_deadline", "event_deadline"])
+def test_the_compiled_wakeup_is_next_wakeup(earliest):
+    """steady.wakeup (what the compiled loop reads) against next_wakeup, each deadline the earliest in turn."""
+    joint, _ = _pair(JointConfig(node_id=INDEX + 1, index=INDEX, accel=0.5, max_velocity=0.3))
+    names = ("next_heartbeat", "watchdog_deadline", "limit_deadline", "stop_deadline", "event_deadline")
+    for k, name in enumerate(names):
+        setattr(joint, name, 0.5 + 0.1 * k)
+    joint.responses.clear()
+    joint.responses.append(0.45 if earliest != "responses" else 0.25)
+    if earliest != "responses":
+        setattr(joint, earliest, 0.25)
+    assert joint.steady.wakeup(joint) == joint.next_wakeup() == 0.25
+    joint.responses.clear()
+    assert joint.steady.wakeup(joint) == joint.next_wakeup()
+    if earliest != "responses":
+        setattr(joint, earliest, None)
+        assert joint.steady.wakeup(joint) is None

@@ -48,7 +48,7 @@ def _plain(value):
     return value
 
 
-SKIP = {"_fast", "codec", "sensor_codec", "scheduler", "law", "config"}
+SKIP = {"_fast", "steady", "codec", "sensor_codec", "scheduler", "law", "config"}
 
 
 def _state(master: MasterNode) -> dict:
@@ -152,6 +152,9 @@ def _run(task: str, estimator: str, steps) -> dict:
         out_r = reference.on_frame(now, frame)
         assert [_key(f) for f in out_c] == [_key(f) for f in out_r]
         assert _state(compiled) == _state(reference)
+        wake = compiled.steady.wakeup(compiled)  # what a runtime reads instead of next_wakeup()
+        assert (wake is None) == (compiled.phase != "run")
+        assert wake is None or repr(wake) == repr(float(reference.next_wakeup()))
     return hits
 
 
@@ -236,3 +239,20 @@ def test_a_master_given_another_scheduler_or_estimator_is_left_to_python():
     assert compiled._fast.frame(compiled, 0.5, frame) is None
     compiled.scheduler, compiled.estimator = original, IdealEstimator(nodes.plant)
     assert compiled._fast.frame(compiled, 0.5, frame) is None
+
+
+@pytest.mark.parametrize("earliest", ["_next_hb", "_next_queued", "_next_slot", "_hb_first", "_enable_deadline"])
+def test_the_compiled_wakeup_is_next_wakeup(earliest):
+    """steady.wakeup (what the compiled loop reads) against next_wakeup, each deadline the earliest in
+    turn; in any other phase than the run phase it leaves the answer to Python."""
+    _, (compiled, _) = _pair("force", "ideal")
+    for k, name in enumerate(("_next_hb", "_next_queued", "_next_slot", "_hb_first", "_enable_deadline")):
+        setattr(compiled, name, 0.5 + 0.1 * k)
+    setattr(compiled, earliest, 0.25)
+    assert compiled.steady.wakeup(compiled) == compiled.next_wakeup() == 0.25
+    setattr(compiled, earliest, 3)  # an int, as Python's min() takes it
+    assert compiled.steady.wakeup(compiled) == float(compiled.next_wakeup())
+    setattr(compiled, earliest, None)
+    assert compiled.steady.wakeup(compiled) is None
+    compiled.phase = "bringup"
+    assert compiled.steady.wakeup(compiled) is None

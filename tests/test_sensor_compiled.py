@@ -135,6 +135,7 @@ def test_the_compiled_step_is_on_timers_python(noise, rate, heartbeat, steps):
         assert [(f.arbitration_id, bytes(f.data), f.channel, f.is_extended_id) for f in out_c] == \
                [(f.arbitration_id, bytes(f.data), f.channel, f.is_extended_id) for f in out_r]
         assert state(compiled) == state(reference)
+        assert repr(compiled.steady.wakeup(compiled)) == repr(float(reference.next_wakeup()))
 
 
 def test_a_due_sample_takes_the_compiled_step():

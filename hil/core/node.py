@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import can
 
@@ -28,11 +29,24 @@ class NodeStats:
             self.errors.append(str(error))
 
 
+def own_methods(node: Node, cls: type) -> bool:
+    """Whether `node`'s on_frame, on_timer and next_wakeup are `cls`'s own: only then may its steady
+    state stand for them (a subclass that overrides one is called through its methods)."""
+    kind = type(node)
+    return all(getattr(kind, name) is getattr(cls, name) for name in ("on_frame", "on_timer", "next_wakeup"))
+
+
 class Node:
     """Base class: override `start`, `on_frame`, `on_timer`, `next_wakeup`."""
 
     name: str = "node"
     channels: tuple[str, ...] = ()
+    # The node's compiled steady state, or None: an object whose `frame(node, now, frame)`,
+    # `timer(node, now)` and `wakeup(node)` return what `on_frame`, `on_timer` and `next_wakeup`
+    # would, or None (having changed nothing) where the node's method must answer. A runtime may
+    # call them first, without the Python method in between; the node's methods call them too.
+    # Read it afresh at each call: a node may replace it (a joint's new PDO mapping).
+    steady: Any = None
 
     def __init__(self) -> None:
         self.stats = NodeStats()

@@ -1,6 +1,9 @@
 /* The simulator's event loop (hil.sim.engine.Simulation.run), compiled: the same steps in the same
- * order as the Python loop it is beside (Simulation._run_reference), with the nodes, the media and the
- * acceptance filters still Python objects called through their methods. What goes is the interpreter's
+ * order as the Python loop it is beside (Simulation._loop_reference), with the nodes, the media and the
+ * acceptance filters still Python objects called through their methods. A node's steady state
+ * (node.steady, hil.core.node.Node) is called first: its frame, timer and wakeup stand for on_frame,
+ * on_timer and next_wakeup wherever they answer, without the node's Python method in between (the
+ * Python loop calls the methods, which call it themselves). What goes is the interpreter's
  * cost of the loop itself: at every event, the earliest of the media's frame ends and the nodes'
  * wake-ups, the delivery of a finished frame to each subscriber its filters pass, the due timers and
  * the hand-over of the frames the nodes send to their media. About a fifth of a run's time was that.
@@ -19,6 +22,7 @@
 #include <Python.h>
 #include <math.h>
 
+static PyObject *s_steady, *s_frame, *s_timer, *s_wakeup;
 static PyObject *s_on_frame, *s_on_timer, *s_next_wakeup, *s_next_event, *s_finish, *s_try_start, *s_submit,
     *s_channel, *s_channels, *s_now, *s_media, *s_refilter, *s_exact, *s_passes, *s_is_extended_id,
     *s_arbitration_id, *s_idle, *s_queued, *s_events;
@@ -64,6 +68,60 @@ static int as_double(PyObject *result, double *out)
         return -1;
     *out = v;
     return 0;
+}
+
+/* node.steady, None for a node without one; NULL on error */
+static PyObject *steady_of(PyObject *node)
+{
+    PyObject *steady = PyObject_GetAttr(node, s_steady);
+    if (steady == NULL && PyErr_ExceptionMatches(PyExc_AttributeError)) {
+        PyErr_Clear();
+        steady = Py_NewRef(Py_None);
+    }
+    return steady;
+}
+
+/* node.steady's `frame` (args: now, frame) or `timer` (now), then the node's own method where that
+ * answers None (node.steady: hil.core.node.Node); a new reference, NULL on error */
+static PyObject *handle(PyObject *node, PyObject *steady_name, PyObject *method, PyObject *const *args,
+                        Py_ssize_t nargs)
+{
+    PyObject *steady = steady_of(node);
+    if (steady == NULL)
+        return NULL;
+    if (steady != Py_None) {
+        PyObject *full[4] = {steady, node, args[0], nargs == 2 ? args[1] : NULL};
+        PyObject *out = PyObject_VectorcallMethod(steady_name, full, (size_t)(nargs + 2) | PY_VECTORCALL_ARGUMENTS_OFFSET,
+                                                  NULL);
+        Py_DECREF(steady);
+        if (out != Py_None)
+            return out; /* the frames, or NULL on error */
+        Py_DECREF(out);
+    } else {
+        Py_DECREF(steady);
+    }
+    return PyObject_Vectorcall(method, args, (size_t)nargs, NULL);
+}
+
+/* node.next_wakeup() into *out, from node.steady's `wakeup` where it answers */
+static int wakeup(PyObject *node, PyObject *method, double *out)
+{
+    PyObject *steady = steady_of(node);
+    if (steady == NULL)
+        return -1;
+    if (steady != Py_None) {
+        PyObject *args[2] = {steady, node};
+        PyObject *w = PyObject_VectorcallMethod(s_wakeup, args, 2 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+        Py_DECREF(steady);
+        if (w == NULL)
+            return -1;
+        if (w != Py_None)
+            return as_double(w, out);
+        Py_DECREF(w);
+    } else {
+        Py_DECREF(steady);
+    }
+    return as_double(PyObject_CallNoArgs(method), out);
 }
 
 /* min as Python's min() takes it over floats: the first unless a later one is smaller */
@@ -198,9 +256,9 @@ static int deliver(Loop *L, PyObject *sim, PyObject *media_by_name, PyObject *ro
         Py_DECREF(accept);
         if (ok > 0) {
             PyObject *args[2] = {tobj, frame};
-            rc = hand_over(media_by_name, node, PyObject_Vectorcall(L->on_frame[i], args, 2, NULL), tobj);
+            rc = hand_over(media_by_name, node, handle(node, s_frame, L->on_frame[i], args, 2), tobj);
             if (rc == 0)
-                rc = as_double(PyObject_CallNoArgs(L->next_wakeup[i]), &L->wake[i]);
+                rc = wakeup(node, L->next_wakeup[i], &L->wake[i]);
             *changed = 1;
             if (rc == 0 && L->filtered[i]) { /* its filters may have changed: sim._refilter(i) */
                 PyObject *index = PyLong_FromSsize_t(i);
@@ -373,9 +431,9 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
                 if (L.wake[i] <= t) {
                     PyObject *node = PyList_GET_ITEM(nodes, i);
                     Py_INCREF(node);
-                    rc = hand_over(media_by_name, node, PyObject_CallOneArg(L.on_timer[i], tobj), tobj);
+                    rc = hand_over(media_by_name, node, handle(node, s_timer, L.on_timer[i], &tobj, 1), tobj);
                     if (rc == 0)
-                        rc = as_double(PyObject_CallNoArgs(L.next_wakeup[i]), &L.wake[i]);
+                        rc = wakeup(node, L.next_wakeup[i], &L.wake[i]);
                     Py_DECREF(node);
                 }
             }
@@ -412,6 +470,7 @@ static struct PyModuleDef module_def = {PyModuleDef_HEAD_INIT, "_cengine", NULL,
 PyMODINIT_FUNC PyInit__cengine(void)
 {
     struct { PyObject **slot; const char *name; } names[] = {
+        {&s_steady, "steady"}, {&s_frame, "frame"}, {&s_timer, "timer"}, {&s_wakeup, "wakeup"},
         {&s_on_frame, "on_frame"}, {&s_on_timer, "on_timer"}, {&s_next_wakeup, "next_wakeup"},
         {&s_next_event, "next_event"}, {&s_finish, "finish"}, {&s_try_start, "try_start"}, {&s_submit, "submit"},
         {&s_channel, "channel"}, {&s_channels, "channels"}, {&s_now, "now"}, {&s_media, "media"},
