@@ -16,6 +16,7 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include "../hil/_cargs.h"
+#include "../hil/_ccapi.h"
 #include <math.h>
 #include <string.h>
 
@@ -222,32 +223,11 @@ static PyObject *claw_solve(PyObject *module, PyObject *args)
     Py_RETURN_NONE;
 }
 
-static PyObject *Law_command(Law *self, PyObject *args)
+/* Law.command's arithmetic: u (n) from p and J at t; 0 with |p_d - p| in *last_error, or -1 */
+static int command_into(const Law *self, double t, const double *p, const double *J, double force, double integral,
+                        double *u, double *last_error_out)
 {
-    double t, force, integral;
-    PyObject *po, *jo, *uo;
-    if (!PyArg_ParseTuple(args, "dOOddO", &t, &po, &jo, &force, &integral, &uo))
-        return NULL;
     int n = self->n;
-    if (n == 0) {
-        PyErr_SetString(PyExc_RuntimeError, "Law is not initialised");
-        return NULL;
-    }
-    Py_buffer pb, jb, ub;
-    if (get_buffer(po, &pb, n, 0, "p") < 0)
-        return NULL;
-    if (get_buffer(jo, &jb, (Py_ssize_t)n * n, 0, "J") < 0) {
-        PyBuffer_Release(&pb);
-        return NULL;
-    }
-    if (get_buffer(uo, &ub, n, 1, "u") < 0) {
-        PyBuffer_Release(&pb);
-        PyBuffer_Release(&jb);
-        return NULL;
-    }
-    const double *p = pb.buf, *J = jb.buf;
-    double *u = ub.buf;
-
     /* master.tasks.Task.reference(t) */
     double pd[MAX_N], dpd[MAX_N];
     memcpy(pd, self->start, sizeof(double) * n);
@@ -293,11 +273,8 @@ static PyObject *Law_command(Law *self, PyObject *args)
     int nan = 0;
     for (int k = 0; k < n; k++) {
         if (self->max_velocity[k] == 0.0) { /* the reference's abs(u) / 0.0 */
-            PyBuffer_Release(&pb);
-            PyBuffer_Release(&jb);
-            PyBuffer_Release(&ub);
             PyErr_SetString(PyExc_ZeroDivisionError, "float division by zero");
-            return NULL;
+            return -1;
         }
         double v = fabs(x[k]) / self->max_velocity[k];
         if (v != v)
@@ -309,10 +286,40 @@ static PyObject *Law_command(Law *self, PyObject *args)
         for (int k = 0; k < n; k++)
             x[k] = x[k] / ratio;
     memcpy(u, x, sizeof(double) * n);
+    *last_error_out = last_error;
+    return 0;
+}
+
+static PyObject *Law_command(Law *self, PyObject *args)
+{
+    double t, force, integral;
+    PyObject *po, *jo, *uo;
+    if (!PyArg_ParseTuple(args, "dOOddO", &t, &po, &jo, &force, &integral, &uo))
+        return NULL;
+    int n = self->n;
+    if (n == 0) {
+        PyErr_SetString(PyExc_RuntimeError, "Law is not initialised");
+        return NULL;
+    }
+    Py_buffer pb, jb, ub;
+    if (get_buffer(po, &pb, n, 0, "p") < 0)
+        return NULL;
+    if (get_buffer(jo, &jb, (Py_ssize_t)n * n, 0, "J") < 0) {
+        PyBuffer_Release(&pb);
+        return NULL;
+    }
+    if (get_buffer(uo, &ub, n, 1, "u") < 0) {
+        PyBuffer_Release(&pb);
+        PyBuffer_Release(&jb);
+        return NULL;
+    }
+    const double *p = pb.buf, *J = jb.buf;
+    double last_error;
+    int rc = command_into(self, t, p, J, force, integral, ub.buf, &last_error);
     PyBuffer_Release(&pb);
     PyBuffer_Release(&jb);
     PyBuffer_Release(&ub);
-    return PyFloat_FromDouble(last_error);
+    return rc < 0 ? NULL : PyFloat_FromDouble(last_error);
 }
 
 static PyMethodDef Law_methods[] = {
@@ -332,6 +339,31 @@ static PyTypeObject LawType = {
     .tp_init = (initproc)Law_init,
     .tp_methods = Law_methods,
 };
+
+/* scheme E's joint (see claw_choose) */
+static Py_ssize_t choose_joint(Py_ssize_t n, Py_ssize_t m, const double *u, const double *J, const double *uold,
+                               const double *w)
+{
+    Py_ssize_t best = 0;
+    double top = 0.0;
+    for (Py_ssize_t k = 0; k < n; k++) {
+        double sum = 0.0;
+        for (Py_ssize_t i = 0; i < m; i++) {
+            double x = w ? w[i] * J[i * n + k] : J[i * n + k];
+            sum += x * x;
+        }
+        double score = fabs(u[k] - uold[k]) * sqrt(sum);
+        if (score != score) {  /* numpy's argmax stops at the first NaN */
+            best = k;
+            break;
+        }
+        if (k == 0 || score > top) {
+            top = score;
+            best = k;
+        }
+    }
+    return best;
+}
 
 /* argmax_k |u_k - u_old_k| sqrt(sum_i (w_i J_ik)^2): scheme E's choice (master.schedulers,
  * OptimizedOrdering.scores then numpy's argmax: the column sums in row order as numpy's einsum
@@ -371,31 +403,22 @@ static PyObject *claw_choose(PyObject *module, PyObject *args)
         PyBuffer_Release(&ob);
         return NULL;
     }
-    const double *u = ub.buf, *J = jb.buf, *uold = ob.buf, *w = weighted ? wb.buf : NULL;
-    Py_ssize_t best = 0;
-    double top = 0.0;
-    for (Py_ssize_t k = 0; k < n; k++) {
-        double sum = 0.0;
-        for (Py_ssize_t i = 0; i < m; i++) {
-            double x = w ? w[i] * J[i * n + k] : J[i * n + k];
-            sum += x * x;
-        }
-        double score = fabs(u[k] - uold[k]) * sqrt(sum);
-        if (score != score) {  /* numpy's argmax stops at the first NaN */
-            best = k;
-            break;
-        }
-        if (k == 0 || score > top) {
-            top = score;
-            best = k;
-        }
-    }
+    Py_ssize_t best = choose_joint(n, m, ub.buf, jb.buf, ob.buf, weighted ? wb.buf : NULL);
     PyBuffer_Release(&ub);
     PyBuffer_Release(&jb);
     PyBuffer_Release(&ob);
     if (weighted)
         PyBuffer_Release(&wb);
     return PyLong_FromSsize_t(best);
+}
+
+/* the C API (hil/_ccapi.h) */
+static int capi_size(PyObject *o) { return ((Law *)o)->n; }
+
+static int capi_command(PyObject *o, double t, const double *p, const double *jac, double force, double integral,
+                        double *u, double *last_error)
+{
+    return command_into((const Law *)o, t, p, jac, force, integral, u, last_error);
 }
 
 static PyMethodDef module_methods[] = {
@@ -419,7 +442,8 @@ PyMODINIT_FUNC PyInit__claw(void)
     PyObject *mod = PyModule_Create(&module);
     if (mod == NULL)
         return NULL;
-    if (PyModule_AddObjectRef(mod, "Law", (PyObject *)&LawType) < 0) {
+    static LawCAPI api = {&LawType, capi_size, capi_command, choose_joint};
+    if (PyModule_AddObjectRef(mod, "Law", (PyObject *)&LawType) < 0 || hil_capi_export(mod, HIL_LAW_CAPI, &api) < 0) {
         Py_DECREF(mod);
         return NULL;
     }

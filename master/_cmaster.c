@@ -28,9 +28,15 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+#include <string.h>
 
+#include "../hil/_ccapi.h"
 #include "../hil/_cmessage.h"
 #include "../hil/_cnode.h"
+
+static PlantCAPI *plant_api;
+static ChainCAPI *chain_api;
+static LawCAPI *law_api;
 
 static PyObject *s_arbitration_id, *s_is_extended_id, *s_is_remote_frame, *s_is_error_frame, *s_dlc, *s_data;
 static PyObject *s_next_hb, *s_next_queued, *s_next_slot, *s_hb_first, *s_enable_deadline;
@@ -51,6 +57,12 @@ typedef struct {
     int synchronized;
     PyObject *made_for; /* ((attribute name, object), ...): the node's own while they are the same */
     MessageLayout message; /* how message_type's frames are made */
+    /* timer: the scheduler's slot (see Fast_timer); scheme 0 where there is none */
+    int scheme, n, force_task;
+    double duration, max_catch_up, stiffness;
+    PyObject *claw, *chain, *terms; /* the law's, arm's and plant's compiled parts (terms: Py_None to ask the estimator) */
+    PyObject *parts; /* ((object, attribute name, the object it was made for), ...) */
+    PyObject *empty; /* numpy.empty: scheme A's kept command */
 } Fast;
 
 static int Fast_traverse(Fast *self, visitproc visit, void *arg)
@@ -64,6 +76,11 @@ static int Fast_traverse(Fast *self, visitproc visit, void *arg)
     Py_VISIT(self->choice_type);
     Py_VISIT(self->message_type);
     Py_VISIT(self->made_for);
+    Py_VISIT(self->claw);
+    Py_VISIT(self->chain);
+    Py_VISIT(self->terms);
+    Py_VISIT(self->parts);
+    Py_VISIT(self->empty);
     return 0;
 }
 
@@ -87,6 +104,12 @@ static int Fast_clear(Fast *self)
     Py_CLEAR(self->message_type);
     Py_CLEAR(self->arm_channel);
     Py_CLEAR(self->made_for);
+    Py_CLEAR(self->claw);
+    Py_CLEAR(self->chain);
+    Py_CLEAR(self->terms);
+    Py_CLEAR(self->parts);
+    Py_CLEAR(self->empty);
+    self->scheme = 0;
     return 0;
 }
 
@@ -103,18 +126,54 @@ static int Fast_init(Fast *self, PyObject *args, PyObject *kwds)
                              "by_4f", "by_6f", "faults", "force_id", "force_len", "force_layout", "force_name",
                              "tell_estimator", "integrate", "integral_limit", "force_target", "commands", "cw_name",
                              "tv_name", "controlword", "choice_type", "message_type", "arm_channel",
-                             "answer_timeout", "synchronized", "made_for", NULL};
+                             "answer_timeout", "synchronized", "made_for", "slot", NULL};
     PyObject *sensor_channel, *states, *status_name, *pos_name, *vel_name, *by_4f, *by_6f, *faults;
     PyObject *force_layout, *force_name, *commands, *cw_name, *tv_name, *controlword, *choice_type, *message_type;
-    PyObject *arm_channel, *made_for;
-    if (!PyArg_ParseTupleAndKeywords(args, kwds, "OO!OOOO!O!O!lnOOppddO!OOOOOOdpO!", kwlist, &sensor_channel,
+    PyObject *arm_channel, *made_for, *slot = Py_None;
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "OO!OOOO!O!O!lnOOppddO!OOOOOOdpO!|O", kwlist, &sensor_channel,
                                      &PyDict_Type, &states, &status_name, &pos_name, &vel_name, &PyDict_Type, &by_4f,
                                      &PyDict_Type, &by_6f, &PyTuple_Type, &faults, &self->force_id, &self->force_len,
                                      &force_layout, &force_name, &self->tell_estimator, &self->integrate,
                                      &self->integral_limit, &self->force_target, &PyList_Type, &commands, &cw_name,
                                      &tv_name, &controlword, &choice_type, &message_type, &arm_channel,
-                                     &self->answer_timeout, &self->synchronized, &PyTuple_Type, &made_for))
+                                     &self->answer_timeout, &self->synchronized, &PyTuple_Type, &made_for, &slot))
         return -1;
+    int scheme = 0, n = 0, force_task = 0;
+    double duration = 0.0, max_catch_up = 0.0, stiffness = 0.0;
+    PyObject *claw = NULL, *chain = NULL, *terms = NULL, *parts = NULL, *empty = NULL;
+    if (slot != Py_None) {
+        const char *name;
+        if (!PyArg_ParseTuple(slot, "sOOOO!Odddp;slot: (scheme, Law, Chain, Terms or None, parts, numpy.empty, "
+                              "duration, max_catch_up, stiffness_model, force task)", &name, &claw,
+                              &chain, &terms, &PyTuple_Type, &parts, &empty, &duration, &max_catch_up, &stiffness,
+                              &force_task))
+            return -1;
+        if (strlen(name) != 1 || name[0] < 'A' || name[0] > 'E') {
+            PyErr_SetString(PyExc_ValueError, "slot: scheme A to E");
+            return -1;
+        }
+        scheme = name[0];
+        if (!PyObject_TypeCheck(claw, law_api->law_type) || !PyObject_TypeCheck(chain, chain_api->chain_type)
+            || (terms != Py_None && !PyObject_TypeCheck(terms, plant_api->terms_type))) {
+            PyErr_SetString(PyExc_TypeError, "slot: a compiled Law, Chain and Terms (or None)");
+            return -1;
+        }
+        int cn, cm;
+        chain_api->size(chain, &cn, &cm);
+        n = law_api->size(claw);
+        if (n < 1 || cn != n || cm != n || (terms != Py_None && plant_api->count(terms) != n)
+            || n != PyList_GET_SIZE(commands)) {
+            PyErr_SetString(PyExc_ValueError, "slot: the law, the chain, the plant and the commands for one n x n arm");
+            return -1;
+        }
+        for (Py_ssize_t k = 0; k < PyTuple_GET_SIZE(parts); k++) {
+            PyObject *part = PyTuple_GET_ITEM(parts, k);
+            if (!PyTuple_Check(part) || PyTuple_GET_SIZE(part) != 3 || !PyUnicode_Check(PyTuple_GET_ITEM(part, 1))) {
+                PyErr_SetString(PyExc_TypeError, "slot: parts: (object, attribute name, object) triples");
+                return -1;
+            }
+        }
+    }
     for (Py_ssize_t k = 0; k < PyTuple_GET_SIZE(made_for); k++) {
         PyObject *pair = PyTuple_GET_ITEM(made_for, k);
         if (!PyTuple_Check(pair) || PyTuple_GET_SIZE(pair) != 2 || !PyUnicode_Check(PyTuple_GET_ITEM(pair, 0))) {
@@ -153,6 +212,19 @@ static int Fast_init(Fast *self, PyObject *args, PyObject *kwds)
     for (size_t k = 0; k < sizeof(given) / sizeof(given[0]); k++) {
         Py_INCREF(given[k]);
         *slots[k] = given[k];
+    }
+    if (scheme) {
+        self->claw = Py_NewRef(claw);
+        self->chain = Py_NewRef(chain);
+        self->terms = Py_NewRef(terms);
+        self->parts = Py_NewRef(parts);
+        self->empty = Py_NewRef(empty);
+        self->n = n;
+        self->duration = duration;
+        self->max_catch_up = max_catch_up;
+        self->stiffness = stiffness;
+        self->force_task = force_task;
+        self->scheme = scheme;
     }
     return message_layout(message_type, &self->message);
 }
@@ -494,6 +566,95 @@ end:
 
 static PyObject *s_choices, *s_law, *s_last_error, *s_u_sent, *s_latched, *s_on_applied, *s_encode;
 
+/* the command frame's data for joint k's command `value` (bytes, new reference), Py_None (new
+ * reference) where the layout leaves it to cantools, NULL on error */
+static PyObject *command_data(Fast *self, Py_ssize_t k, PyObject *value)
+{
+    PyObject *command = PyList_GET_ITEM(self->commands, k);
+    PyObject *values = PyDict_New();
+    if (values == NULL || PyDict_SetItem(values, self->cw_name, self->controlword) < 0
+        || PyDict_SetItem(values, self->tv_name, value) < 0) {
+        Py_XDECREF(values);
+        return NULL;
+    }
+    PyObject *call[] = {PyTuple_GET_ITEM(command, 1), values, Py_True};
+    PyObject *data = PyObject_VectorcallMethod(s_encode, call, 3 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+    Py_DECREF(values);
+    if (data != NULL && !PyBytes_Check(data)) {
+        Py_DECREF(data);
+        Py_RETURN_NONE;
+    }
+    return data;
+}
+
+/* what a command slot changes in the node (borrowed from its dict, but `choices`: a new reference) */
+typedef struct {
+    PyObject *log, *force, *law, *u_sent, *unanswered, *latched, *estimator, *choices;
+} SlotParts;
+
+/* the node's parts a command slot for joint k changes: 1, 0 where one is missing or not as the
+ * path needs it (Python's), -1 on error; on 1, parts->choices is a new reference */
+static int slot_parts(PyObject *d, Py_ssize_t k, SlotParts *sp)
+{
+    sp->choices = NULL;
+    sp->log = PyDict_GetItemWithError(d, s_log);
+    sp->force = PyDict_GetItemWithError(d, s_force);
+    sp->law = PyDict_GetItemWithError(d, s_law);
+    sp->u_sent = PyDict_GetItemWithError(d, s_u_sent);
+    sp->unanswered = PyDict_GetItemWithError(d, s_unanswered);
+    sp->latched = PyDict_GetItemWithError(d, s_latched);
+    sp->estimator = PyDict_GetItemWithError(d, s_estimator);
+    if (sp->log == NULL || sp->force == NULL || sp->law == NULL || sp->u_sent == NULL || sp->unanswered == NULL
+        || sp->latched == NULL || sp->estimator == NULL || !PyList_Check(sp->unanswered)
+        || k >= PyList_GET_SIZE(sp->unanswered))
+        return PyErr_Occurred() ? -1 : 0;
+    sp->choices = PyObject_GetAttr(sp->log, s_choices);
+    if (sp->choices == NULL)
+        return -1;
+    if (!PyList_Check(sp->choices)) {
+        Py_CLEAR(sp->choices);
+        return 0;
+    }
+    return 1;
+}
+
+/* the slot's changes, in _run_slot's order: the choice logged (Choice(t, joint, value, force,
+ * last_error)), the command kept as sent and unanswered, latched or told to the estimator; the
+ * frame (new reference), NULL on error */
+static PyObject *slot_commit(Fast *self, SlotParts *sp, PyObject *t, PyObject *joint, Py_ssize_t k, PyObject *value,
+                             PyObject *last_error, PyObject *data)
+{
+    PyObject *out = NULL, *choice = NULL, *pending = NULL;
+    PyObject *fields = PyTuple_Pack(5, t, joint, value, sp->force, last_error);
+    PyObject *pack = fields == NULL ? NULL : PyTuple_Pack(1, fields);
+    choice = pack == NULL ? NULL : PyTuple_Type.tp_new((PyTypeObject *)self->choice_type, pack, NULL);
+    Py_XDECREF(pack);
+    Py_XDECREF(fields);
+    if (choice == NULL)
+        goto end;
+    pending = Py_BuildValue("(Od)", value, PyFloat_AS_DOUBLE(t) + self->answer_timeout);
+    if (pending == NULL || PyList_Append(sp->choices, choice) < 0 || PyObject_SetItem(sp->u_sent, joint, value) < 0)
+        goto end;
+    PyList_SetItem(sp->unanswered, k, pending); /* steals */
+    pending = NULL;
+    if (self->synchronized) {
+        if (PyObject_SetItem(sp->latched, joint, value) < 0)
+            goto end;
+    } else if (self->tell_estimator) {
+        PyObject *ecall[] = {sp->estimator, t, joint, value};
+        PyObject *r = PyObject_VectorcallMethod(s_on_applied, ecall, 4 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+        if (r == NULL)
+            goto end;
+        Py_DECREF(r);
+    }
+    out = new_message(&self->message, self->message_type, PyTuple_GET_ITEM(PyList_GET_ITEM(self->commands, k), 0),
+                      data, Py_False, self->arm_channel);
+end:
+    Py_XDECREF(choice);
+    Py_XDECREF(pending);
+    return out;
+}
+
 /* MasterNode._run_slot after the scheduler's choice, for a command (not SYNC) with a finite value
  * that the command's layout encodes: the choice logged, the command kept as sent and unanswered,
  * latched or told to the estimator, the frame; None (nothing changed) for anything else */
@@ -516,25 +677,12 @@ static PyObject *Fast_slot(Fast *self, PyObject *const *args, Py_ssize_t nargs)
     }
     if (k < 0 || k >= PyList_GET_SIZE(self->commands))
         Py_RETURN_NONE;
-    PyObject *command = PyList_GET_ITEM(self->commands, k);
     /* the frame's data first: where the layout leaves it to cantools, the Python path */
-    PyObject *values = PyDict_New();
-    if (values == NULL || PyDict_SetItem(values, self->cw_name, self->controlword) < 0
-        || PyDict_SetItem(values, self->tv_name, value) < 0) {
-        Py_XDECREF(values);
-        return NULL;
-    }
-    PyObject *call[] = {PyTuple_GET_ITEM(command, 1), values, Py_True};
-    PyObject *data = PyObject_VectorcallMethod(s_encode, call, 3 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
-    Py_DECREF(values);
-    if (data == NULL)
-        return NULL;
-    if (!PyBytes_Check(data)) {
-        Py_DECREF(data);
-        Py_RETURN_NONE;
-    }
-    PyObject *d = PyObject_GenericGetDict(node, NULL), *out = NULL, *choice = NULL, *fields = NULL;
-    PyObject *choices = NULL, *last_error = NULL, *pending = NULL;
+    PyObject *data = command_data(self, k, value);
+    if (data == NULL || data == Py_None)
+        return data;
+    PyObject *d = PyObject_GenericGetDict(node, NULL), *out = NULL, *last_error = NULL;
+    SlotParts sp = {0};
     if (d == NULL)
         goto end;
     int same = mine(self, d);
@@ -543,56 +691,20 @@ static PyObject *Fast_slot(Fast *self, PyObject *const *args, Py_ssize_t nargs)
             out = Py_NewRef(Py_None);
         goto end;
     }
-    PyObject *log = PyDict_GetItemWithError(d, s_log), *force = PyDict_GetItemWithError(d, s_force);
-    PyObject *law = PyDict_GetItemWithError(d, s_law), *u_sent = PyDict_GetItemWithError(d, s_u_sent);
-    PyObject *unanswered = PyDict_GetItemWithError(d, s_unanswered);
-    PyObject *latched = PyDict_GetItemWithError(d, s_latched), *estimator = PyDict_GetItemWithError(d, s_estimator);
-    if (log == NULL || force == NULL || law == NULL || u_sent == NULL || unanswered == NULL || latched == NULL
-        || estimator == NULL || !PyList_Check(unanswered) || k >= PyList_GET_SIZE(unanswered)) {
-        if (!PyErr_Occurred())
+    int ok = slot_parts(d, k, &sp);
+    if (ok <= 0) {
+        if (ok == 0)
             out = Py_NewRef(Py_None);
         goto end;
     }
-    choices = PyObject_GetAttr(log, s_choices);
-    last_error = choices == NULL ? NULL : PyObject_GetAttr(law, s_last_error);
-    if (last_error == NULL)
-        goto end;
-    if (!PyList_Check(choices)) {
-        out = Py_NewRef(Py_None);
-        goto end;
-    }
-    /* Choice(t, joint, value, force, task_error), as its NamedTuple __new__ makes it */
-    fields = PyTuple_Pack(5, t, joint, value, force, last_error);
-    PyObject *pack = fields == NULL ? NULL : PyTuple_Pack(1, fields);
-    choice = pack == NULL ? NULL : PyTuple_Type.tp_new((PyTypeObject *)self->choice_type, pack, NULL);
-    Py_XDECREF(pack);
-    if (choice == NULL)
-        goto end;
-    pending = Py_BuildValue("(Od)", value, PyFloat_AS_DOUBLE(t) + self->answer_timeout);
-    if (pending == NULL || PyList_Append(choices, choice) < 0 || PyObject_SetItem(u_sent, joint, value) < 0)
-        goto end;
-    PyList_SetItem(unanswered, k, pending); /* steals */
-    pending = NULL;
-    if (self->synchronized) {
-        if (PyObject_SetItem(latched, joint, value) < 0)
-            goto end;
-    } else if (self->tell_estimator) {
-        PyObject *ecall[] = {estimator, t, joint, value};
-        PyObject *r = PyObject_VectorcallMethod(s_on_applied, ecall, 4 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
-        if (r == NULL)
-            goto end;
-        Py_DECREF(r);
-    }
-    out = new_message(&self->message, self->message_type, PyTuple_GET_ITEM(command, 0), data, Py_False,
-                      self->arm_channel);
+    last_error = PyObject_GetAttr(sp.law, s_last_error);
+    if (last_error != NULL)
+        out = slot_commit(self, &sp, t, joint, k, value, last_error, data);
 end:
     Py_XDECREF(d);
     Py_XDECREF(data);
-    Py_XDECREF(choices);
+    Py_XDECREF(sp.choices);
     Py_XDECREF(last_error);
-    Py_XDECREF(fields);
-    Py_XDECREF(choice);
-    Py_XDECREF(pending);
     return out;
 }
 
@@ -618,19 +730,316 @@ static PyObject *Fast_wakeup(Fast *self, PyObject *node)
     return out;
 }
 
-/* timer(node, now): None (the slot's Python, which calls `slot`) */
+static PyObject *s_queue, *s_slot_index, *s_t0, *s_slot_period, *s_scheduler, *s_slot, *s_u, *s_weights, *s_positions,
+    *s_tx;
+
+/* a Python number as a double: 1, 0 where it is neither a float nor an int that a double holds */
+static int number(PyObject *o, double *out)
+{
+    if (PyFloat_Check(o)) {
+        *out = PyFloat_AS_DOUBLE(o);
+        return 1;
+    }
+    if (!PyLong_CheckExact(o))
+        return 0;
+    *out = PyLong_AsDouble(o);
+    if (*out == -1.0 && PyErr_Occurred()) {
+        PyErr_Clear();
+        return 0;
+    }
+    return 1;
+}
+
+/* n float64 numbers from a buffer into out: 1, 0 where it is not such a buffer */
+static int read_buffer(PyObject *o, int n, double *out)
+{
+    Py_buffer b;
+    if (PyObject_GetBuffer(o, &b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
+        PyErr_Clear();
+        return 0;
+    }
+    int ok = b.format != NULL && strcmp(b.format, "d") == 0 && b.len == (Py_ssize_t)sizeof(double) * n;
+    if (ok)
+        memcpy(out, b.buf, sizeof(double) * n);
+    PyBuffer_Release(&b);
+    return ok;
+}
+
+/* what the slot reads of the node, and works out */
+typedef struct {
+    PyObject *estimator;
+    double t0, slot_period, force, integral;
+    long slot_index;
+    /* out */
+    double u[32], last_error;
+    int called_law;
+} SlotState;
+
+/* estimator.positions(t) into q: from the plant's terms where the ideal estimator reads them, else
+ * the estimator's method; 1, 0 (not float64 numbers: Python's), -1 on error */
+static int positions_at(Fast *self, SlotState *st, double t, double *q)
+{
+    if (self->terms != Py_None && plant_api->positions(self->terms, t, q))
+        return 1;
+    PyObject *tobj = PyFloat_FromDouble(t);
+    if (tobj == NULL)
+        return -1;
+    PyObject *call[] = {st->estimator, tobj};
+    PyObject *r = PyObject_VectorcallMethod(s_positions, call, 2 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+    Py_DECREF(tobj);
+    if (r == NULL)
+        return -1;
+    int ok = read_buffer(r, self->n, q);
+    Py_DECREF(r);
+    return ok;
+}
+
+/* law(tau, q, force, integral) into st->u, as ControlLaw.__call__ on its compiled path: 1, 0, -1 */
+static int law_at(Fast *self, SlotState *st, double tau, const double *q, double force, double integral, double *jac)
+{
+    double p[32];
+    if (chain_api->jacobian(self->chain, q, p, jac) < 0
+        || law_api->command(self->claw, tau, p, jac, force, integral, st->u, &st->last_error) < 0)
+        return -1;
+    st->called_law = 1;
+    return 1;
+}
+
+/* MasterNode.control(t) (schemes A, B, C, E) */
+static int control_at(Fast *self, SlotState *st, double t, double *jac)
+{
+    double q[32];
+    int ok = positions_at(self, st, t, q);
+    return ok <= 0 ? ok : law_at(self, st, t - st->t0, q, st->force, st->integral, jac);
+}
+
+/* MasterNode.predicted_control(t_apply) (scheme D) */
+static int predicted_at(Fast *self, SlotState *st, double t_apply, double *jac)
+{
+    double q_pred[32], q_now[32];
+    double t_now = (double)st->slot_index * st->slot_period;
+    int ok = positions_at(self, st, t_apply, q_pred);
+    if (ok <= 0)
+        return ok;
+    double force = st->force, integral = st->integral;
+    if (self->force_task) {
+        ok = positions_at(self, st, t_now, q_now);
+        if (ok <= 0)
+            return ok;
+        double z_now[3], z_pred[3];
+        chain_api->tool_position(self->chain, q_now, z_now);
+        chain_api->tool_position(self->chain, q_pred, z_pred);
+        double x = st->force + self->stiffness * (z_now[2] - z_pred[2]);
+        force = x > 0.0 ? x : 0.0; /* max(0.0, x) */
+        integral = st->integral + (self->force_target - st->force) * (t_apply - t_now);
+    }
+    return law_at(self, st, t_apply - st->t0, q_pred, force, integral, jac);
+}
+
+/* 1 while every (object, name, part) of self->parts has obj.name is part, 0 else, -1 on error */
+static int parts_same(Fast *self)
+{
+    for (Py_ssize_t k = 0; k < PyTuple_GET_SIZE(self->parts); k++) {
+        PyObject *part = PyTuple_GET_ITEM(self->parts, k);
+        PyObject *o = PyObject_GetAttr(PyTuple_GET_ITEM(part, 0), PyTuple_GET_ITEM(part, 1));
+        if (o == NULL)
+            return -1;
+        Py_DECREF(o);
+        if (o != PyTuple_GET_ITEM(part, 2))
+            return 0;
+    }
+    return 1;
+}
+
+/* timer(node, now) -> the frames on_timer sends for a run-phase command slot of schemes A-E, or
+ * None (nothing changed) for anything else: a heartbeat due, a heartbeat deadline passed, no slot
+ * due, a slot to skip or the run's end, queued frames, a SYNC slot, a non-finite command, a value
+ * the layout leaves to cantools, a node, scheduler, law, arm or plant not the one this was made
+ * for. The path: the scheduler's choice as its `next` computes it (the joints' positions, the task
+ * Jacobian, the compiled law, E's choice; A's command kept for its cycle; D's at the SYNC's time
+ * and state), its slot counter, the law's last error, the slot (see `slot`), the node's slot count
+ * and next slot time, and its sent frames counted. */
 static PyObject *Fast_timer(Fast *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    (void)self;
-    (void)args;
-    (void)nargs;
-    Py_RETURN_NONE;
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "timer(node, now)");
+        return NULL;
+    }
+    PyObject *node = args[0], *now_obj = args[1];
+    if (self->scheme == 0 || !PyFloat_CheckExact(now_obj))
+        Py_RETURN_NONE;
+    double now = PyFloat_AS_DOUBLE(now_obj);
+    PyObject *d = PyObject_GenericGetDict(node, NULL), *sd = NULL, *data = NULL, *value = NULL, *joint = NULL;
+    PyObject *out = NULL, *last_error = NULL, *frame = NULL;
+    SlotParts sp = {0};
+    SlotState st = {0};
+    if (d == NULL)
+        return NULL;
+#define PYTHONS()                                   \
+    do {                                            \
+        if (!PyErr_Occurred())                      \
+            out = Py_NewRef(Py_None);               \
+        goto end;                                   \
+    } while (0)
+    PyObject *phase = PyDict_GetItemWithError(d, s_phase);
+    if (phase == NULL || !PyUnicode_CheckExact(phase) || PyUnicode_Compare(phase, s_run) != 0)
+        PYTHONS();
+    int ok = mine(self, d);
+    if (ok <= 0)
+        PYTHONS();
+    if ((ok = parts_same(self)) <= 0)
+        PYTHONS();
+    double next_hb, hb_first, next_slot;
+    if (dict_exact_float(d, s_next_hb, &next_hb) <= 0 || dict_exact_float(d, s_hb_first, &hb_first) <= 0
+        || dict_exact_float(d, s_next_slot, &next_slot) <= 0 || dict_exact_float(d, s_t0, &st.t0) <= 0
+        || dict_exact_float(d, s_slot_period, &st.slot_period) <= 0)
+        PYTHONS();
+    if (now >= next_hb || hb_first <= now || !(now >= next_slot) || now - next_slot > self->max_catch_up
+        || next_slot >= st.t0 + self->duration)
+        PYTHONS(); /* a heartbeat, a heartbeat lost, no slot, a stall, the end: on_timer's own */
+    PyObject *queue = PyDict_GetItemWithError(d, s_queue), *slot_obj = PyDict_GetItemWithError(d, s_slot_index);
+    PyObject *force = PyDict_GetItemWithError(d, s_force), *integral = PyDict_GetItemWithError(d, s_integral);
+    PyObject *scheduler = PyDict_GetItemWithError(d, s_scheduler);
+    PyObject *t = PyDict_GetItemWithError(d, s_next_slot); /* the slot's time, the object _run_slot gets */
+    st.estimator = PyDict_GetItemWithError(d, s_estimator);
+    if (queue == NULL || !PyList_CheckExact(queue) || PyList_GET_SIZE(queue) != 0 || slot_obj == NULL
+        || !PyLong_CheckExact(slot_obj) || force == NULL || !number(force, &st.force) || integral == NULL
+        || !number(integral, &st.integral) || scheduler == NULL || t == NULL || st.estimator == NULL)
+        PYTHONS();
+    st.slot_index = PyLong_AsLong(slot_obj);
+    if (st.slot_index == -1 && PyErr_Occurred())
+        goto end;
+    sd = PyObject_GenericGetDict(scheduler, NULL);
+    if (sd == NULL)
+        goto end;
+    PyObject *kobj = PyDict_GetItemWithError(sd, s_slot);
+    if (kobj == NULL || !PyLong_CheckExact(kobj))
+        PYTHONS();
+    long kslot = PyLong_AsLong(kobj);
+    int n = self->n;
+    if ((kslot == -1 && PyErr_Occurred()) || kslot < 0 || kslot > n)
+        PYTHONS();
+    /* the scheduler's choice: joint k, command u[k] */
+    double tt = PyFloat_AS_DOUBLE(t), jac[32 * 32];
+    long k = kslot, next_kslot = kslot;
+    switch (self->scheme) {
+    case 'A':
+        if (kslot == n)
+            PYTHONS();
+        if (kslot == 0)
+            ok = control_at(self, &st, tt, jac);
+        else {
+            PyObject *kept = PyDict_GetItemWithError(sd, s_u);
+            ok = kept != NULL && read_buffer(kept, n, st.u);
+        }
+        next_kslot = (kslot + 1) % n;
+        break;
+    case 'B':
+        if (kslot == n)
+            PYTHONS();
+        ok = control_at(self, &st, tt, jac);
+        next_kslot = (kslot + 1) % n;
+        break;
+    case 'C':
+    case 'D':
+        if (kslot == n)
+            PYTHONS(); /* the SYNC slot */
+        ok = self->scheme == 'C' ? control_at(self, &st, tt, jac)
+                                 : predicted_at(self, &st, tt + (double)(n - kslot) * st.slot_period, jac);
+        next_kslot = (kslot + 1) % (n + 1);
+        break;
+    default: { /* E */
+        PyObject *weights = PyDict_GetItemWithError(sd, s_weights), *u_sent = PyDict_GetItemWithError(d, s_u_sent);
+        double w[32], u_old[32];
+        if (weights == NULL || u_sent == NULL || !read_buffer(u_sent, n, u_old)
+            || (weights != Py_None && !read_buffer(weights, n, w)))
+            PYTHONS();
+        ok = control_at(self, &st, tt, jac);
+        if (ok > 0)
+            k = (long)law_api->choose(n, n, st.u, jac, u_old, weights == Py_None ? NULL : w);
+    }
+    }
+    if (ok <= 0)
+        PYTHONS();
+    if (!isfinite(st.u[k]))
+        PYTHONS(); /* the arm is stopped: Python's */
+    value = PyFloat_FromDouble(st.u[k]);
+    joint = PyLong_FromLong(k);
+    if (value == NULL || joint == NULL)
+        goto end;
+    data = command_data(self, k, value);
+    if (data == NULL || data == Py_None)
+        PYTHONS();
+    if ((ok = slot_parts(d, k, &sp)) <= 0)
+        PYTHONS();
+    PyObject *stats = PyDict_GetItemWithError(d, s_stats);
+    if (stats == NULL)
+        PYTHONS();
+    /* on the path: the changes, in on_timer's order */
+    if (st.called_law) {
+        last_error = PyFloat_FromDouble(st.last_error);
+        if (last_error == NULL || PyObject_SetAttr(sp.law, s_last_error, last_error) < 0)
+            goto end;
+    } else if ((last_error = PyObject_GetAttr(sp.law, s_last_error)) == NULL) {
+        goto end;
+    }
+    if (self->scheme == 'A' && kslot == 0) {
+        PyObject *u = PyObject_CallFunction(self->empty, "i", n);
+        Py_buffer b;
+        if (u == NULL || PyObject_GetBuffer(u, &b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | PyBUF_WRITABLE) < 0) {
+            Py_XDECREF(u);
+            goto end;
+        }
+        memcpy(b.buf, st.u, sizeof(double) * n);
+        PyBuffer_Release(&b);
+        int bad = PyDict_SetItem(sd, s_u, u) < 0;
+        Py_DECREF(u);
+        if (bad)
+            goto end;
+    }
+    if (self->scheme != 'E') {
+        PyObject *next = PyLong_FromLong(next_kslot);
+        int bad = next == NULL || PyDict_SetItem(sd, s_slot, next) < 0;
+        Py_XDECREF(next);
+        if (bad)
+            goto end;
+    }
+    Py_INCREF(t);
+    frame = slot_commit(self, &sp, t, joint, k, value, last_error, data);
+    Py_DECREF(t);
+    if (frame == NULL)
+        goto end;
+    PyObject *index = PyLong_FromLong(st.slot_index + 1);
+    PyObject *next_time = PyFloat_FromDouble((double)(st.slot_index + 1) * st.slot_period);
+    int bad = index == NULL || next_time == NULL || PyDict_SetItem(d, s_slot_index, index) < 0
+              || PyDict_SetItem(d, s_next_slot, next_time) < 0 || attr_add(stats, s_tx, 1) < 0;
+    Py_XDECREF(index);
+    Py_XDECREF(next_time);
+    if (bad)
+        goto end;
+    out = PyList_New(1);
+    if (out != NULL) {
+        PyList_SET_ITEM(out, 0, frame);
+        frame = NULL;
+    }
+#undef PYTHONS
+end:
+    Py_DECREF(d);
+    Py_XDECREF(sd);
+    Py_XDECREF(data);
+    Py_XDECREF(value);
+    Py_XDECREF(joint);
+    Py_XDECREF(last_error);
+    Py_XDECREF(frame);
+    Py_XDECREF(sp.choices);
+    return out;
 }
 
 static PyMethodDef Fast_methods[] = {
     {"wakeup", (PyCFunction)Fast_wakeup, METH_O,
      "wakeup(node) -> node.next_wakeup() in the run phase, or None where the Python method must answer"},
-    {"timer", (PyCFunction)(void (*)(void))Fast_timer, METH_FASTCALL, "timer(node, now) -> None: on_timer answers"},
+    {"timer", (PyCFunction)(void (*)(void))Fast_timer, METH_FASTCALL,
+     "timer(node, now) -> the frames on_timer sends for a run-phase command slot of schemes A-E, or None"},
     {"frame", (PyCFunction)(void (*)(void))Fast_frame, METH_FASTCALL,
      "frame(node, now, frame) -> the frames on_frame sends for a run-phase state or force frame, or None"},
     {"slot", (PyCFunction)(void (*)(void))Fast_slot, METH_FASTCALL,
@@ -688,9 +1097,14 @@ PyMODINIT_FUNC PyInit__cmaster(void)
         {&s_choices, "choices"}, {&s_law, "law"}, {&s_last_error, "last_error"}, {&s_u_sent, "u_sent"},
         {&s_latched, "latched"}, {&s_on_applied, "on_applied"}, {&s_encode, "encode"}, {&s_next_hb, "_next_hb"},
         {&s_next_queued, "_next_queued"}, {&s_next_slot, "_next_slot"}, {&s_hb_first, "_hb_first"},
-        {&s_enable_deadline, "_enable_deadline"},
+        {&s_enable_deadline, "_enable_deadline"}, {&s_queue, "_queue"}, {&s_slot_index, "_slot"}, {&s_t0, "t0"},
+        {&s_slot_period, "slot_period"}, {&s_scheduler, "scheduler"}, {&s_slot, "slot"}, {&s_u, "u"},
+        {&s_weights, "_weights"}, {&s_positions, "positions"}, {&s_tx, "tx"},
     };
     if (intern_all(names, sizeof(names) / sizeof(names[0])) < 0)
+        return NULL;
+    if ((plant_api = hil_capi_import(HIL_PLANT_CAPI)) == NULL || (chain_api = hil_capi_import(HIL_CHAIN_CAPI)) == NULL
+        || (law_api = hil_capi_import(HIL_LAW_CAPI)) == NULL)
         return NULL;
     if (PyType_Ready(&FastType) < 0)
         return NULL;

@@ -33,7 +33,9 @@ import numpy as np
 
 from firmware_emu import cia402
 from firmware_emu.cia402 import DriveState, state_of
+from hil.arm.kinematics import ArmModel
 from hil.core.node import Node, own_methods
+from hil.core.plant import PlantState
 from hil.core.protocol import (
     CW_ENABLE_OPERATION,
     CW_FAULT_RESET,
@@ -45,6 +47,7 @@ from hil.core.protocol import (
     FrameError,
     SensorCodec,
 )
+from master import schedulers
 from master.control import ControlLaw
 from master.estimator import IdealEstimator
 from master.schedulers import Action, Scheduler
@@ -189,7 +192,38 @@ class MasterNode(Node):
             choice_type=Choice, message_type=can.Message, arm_channel=codec.channel,
             answer_timeout=float(self.config.answer_timeout), synchronized=self.scheduler.synchronized,
             made_for=tuple((name, getattr(self, name)) for name in
-                           ("config", "codec", "sensor_codec", "scheduler", "law", "estimator")))
+                           ("config", "codec", "sensor_codec", "scheduler", "law", "estimator")),
+            slot=self._compiled_slot(commands))
+
+    # the schedulers whose choice the compiled slot makes (their own classes, not subclasses)
+    _COMPILED_SCHEMES = {schedulers.SequentialSameControl: "A", schedulers.SequentialUpdatedControl: "B",
+                         schedulers.Synchronized: "C", schedulers.SynchronizedPredictive: "D",
+                         schedulers.OptimizedOrdering: "E"}
+
+    def _compiled_slot(self, commands) -> tuple | None:
+        """What the compiled slot (master/_cmaster.c, Fast.timer) needs, or None where it does not make
+        this master's choice: schemes A-E on the compiled law (J square), the compiled chain and every
+        command frame compiled, with every method the path stands for the one its class defines (no
+        subclass, no method replaced on a class or an object: `_slot_methods_own`). The joints'
+        positions are read from the plant's compiled terms where the estimator is the ideal one, else
+        asked of the estimator. `parts` are the objects the path uses in place of the Python calls; once
+        one is no longer there, the slot is Python's."""
+        scheme = self._COMPILED_SCHEMES.get(type(self.scheduler))
+        law = self.law
+        if scheme is None or not commands or type(law) is not ControlLaw or law._compiled is None:
+            return None
+        arm = law.arm
+        if type(arm) is not ArmModel or arm._compiled is None or arm.n != self.n or not _slot_methods_own(self):
+            return None
+        parts: tuple[tuple[object, str, object], ...] = (
+            (law, "_compiled", law._compiled), (law, "arm", arm), (law, "task", law.task), (arm, "_compiled", arm._compiled))
+        est, terms = self.estimator, None
+        if type(est) is IdealEstimator and type(est.plant) is PlantState and est.plant._compiled is not None:
+            terms = est.plant._compiled
+            parts += ((est, "plant", est.plant), (est.plant, "_compiled", terms))
+        config = self.config
+        return (scheme, law._compiled, arm._compiled, terms, parts, np.empty, float(config.duration),
+                float(config.max_catch_up), float(config.stiffness_model), law.task.is_force)
 
     # -- context for the schedulers ------------------------------------------------------------
     def control(self, t: float):
@@ -320,6 +354,10 @@ class MasterNode(Node):
         self.log.forces.append((now, self.force))
 
     def on_timer(self, now: float) -> list[can.Message]:
+        if self._fast is not None:
+            steady = self._fast.timer(self, now)  # a run-phase command slot, compiled
+            if steady is not None:
+                return steady
         out: list[can.Message] = []
         if now >= self._next_hb:
             out.append(self.codec.master_heartbeat(HB_OPERATIONAL))
@@ -439,3 +477,27 @@ class MasterNode(Node):
         if self.scheduler.synchronized:
             self._queue.append(self.codec.sync())
         self._next_queued = now
+
+
+def _methods(*where: tuple[type, str]) -> tuple[tuple[type, str, object], ...]:
+    return tuple((cls, name, getattr(cls, name)) for cls, name in where)
+
+
+# the methods the compiled slot stands for, as their modules define them (taken at import: a method
+# replaced later, on its class or on one object, leaves the slot to Python)
+_SLOT_METHODS = _methods(
+    (MasterNode, "control"), (MasterNode, "predicted_control"), (MasterNode, "_run_slot"), (ControlLaw, "__call__"),
+    (ArmModel, "jacobian"), (ArmModel, "tool_position"), (IdealEstimator, "positions"), (PlantState, "positions"),
+    *((cls, name) for cls in MasterNode._COMPILED_SCHEMES for name in ("next", "command", "choose", "scores")
+      if hasattr(cls, name)))
+
+
+def _slot_methods_own(master: MasterNode) -> bool:
+    """Whether every method the compiled slot stands for is its class's own, on the master's parts."""
+    if any(getattr(cls, name) is not method for cls, name, method in _SLOT_METHODS):
+        return False
+    law, est = master.law, master.estimator
+    instances = [(master, ("control", "predicted_control", "_run_slot")), (law.arm, ("jacobian", "tool_position")),
+                 (est, ("positions",)), (getattr(est, "plant", None), ("positions",)),
+                 (master.scheduler, ("next", "command", "choose", "scores"))]
+    return not any(name in getattr(obj, "__dict__", {}) for obj, names in instances for name in names)

@@ -13,13 +13,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from hil.arm.kinematics import ArmModel
 from hil.config import scenario
 from hil.config.assemble import build_nodes
-from hil.core.plant import Segment
+from hil.core.plant import PlantState, Segment
 from master import node as node_module
+from master.control import ControlLaw
 from master.estimator import FrameEstimator, IdealEstimator
 from master.node import MasterNode
-from master.schedulers import Action, make_scheduler
+from master.schedulers import Action, OptimizedOrdering, make_scheduler
 
 pytestmark = pytest.mark.skipif(node_module._cmaster is None, reason="the compiled master frames are not built")
 
@@ -256,3 +258,161 @@ def test_the_compiled_wakeup_is_next_wakeup(earliest):
     assert compiled.steady.wakeup(compiled) is None
     compiled.phase = "bringup"
     assert compiled.steady.wakeup(compiled) is None
+
+
+# -- the compiled slot: the scheduler's choice and the whole on_timer of a run-phase command slot ----------
+
+def _timer_pair(task: str, scheme: str, estimator: str, q0: np.ndarray, weights=None):
+    """A compiled and a Python master of `scheme`, each with its own law and scheduler, reading one plant
+    (the truth both ideal estimators read) whose joints have published a segment at q0."""
+    nodes = NODES[task]
+    template = nodes.master
+    plant = PlantState(7)
+    for i in range(7):
+        plant.publish(i, Segment(0.0, float(q0[i]), 0.0, 0.0, 20.0))
+    masters = []
+    for compiled in (True, False):
+        law = ControlLaw(template.law.arm, template.law.task, template.law.gains, template.law.max_velocity,
+                         q_rest=template.law.q_rest)
+        est = IdealEstimator(plant) if estimator == "ideal" else FrameEstimator(q0, SCENARIO.joints.acceleration)
+        scheduler = make_scheduler(scheme, 7) if weights is None else OptimizedOrdering(7, weights)
+        master = MasterNode(template.config, nodes.codec, scheduler, law, est, nodes.sensor_codec, compiled=compiled)
+        master.start(0.0)
+        master.phase = "run"
+        master._slot, master._next_slot, master.t0 = 0, 0.0, 0.0
+        masters.append(master)
+    return nodes, plant, masters
+
+
+def _whole(master: MasterNode) -> dict:
+    return {**_state(master), "scheduler": _plain(vars(master.scheduler)), "last_error": _plain(master.law.last_error)}
+
+
+timer_steps = st.one_of(
+    st.tuples(st.just("timer"), st.integers(0, 6), st.floats(0.0, 0.004)),  # advance, then on_timer
+    st.tuples(st.just("force"), st.integers(0, 6), st.floats(-5.0, 60.0) | st.sampled_from([math.nan, math.inf])),
+    st.tuples(st.just("integral"), st.integers(0, 6), st.floats(-50.0, 50.0)),
+    st.tuples(st.just("publish"), st.integers(0, 6), st.floats(-1.0, 1.0)),  # a joint's new segment (the truth)
+    st.tuples(st.just("state"), st.integers(0, 6), st.floats(-0.2, 0.2)),  # a state frame (the frame estimator)
+    st.tuples(st.just("u_sent"), st.integers(0, 6), st.floats(-2.0, 2.0)),
+    st.tuples(st.just("late"), st.integers(0, 6), st.floats(0.004, 0.02)),  # a stall: slots skipped (Python's)
+    st.tuples(st.just("queue"), st.integers(0, 6), st.just(0.0)),  # a frame queued: Python's
+    st.tuples(st.just("stop"), st.integers(0, 6), st.just(0.0)),
+    st.tuples(st.just("end"), st.integers(0, 6), st.just(0.0)),  # the task's end at the next slot
+)
+
+
+def _timer_run(task: str, scheme: str, estimator: str, steps, weights=None) -> int:
+    q0 = _Q0[task]
+    nodes, plant, (compiled, reference) = _timer_pair(task, scheme, estimator, q0, weights)
+    hits, now = 0, 0.0
+    for kind, index, x in steps:
+        if kind in ("timer", "late"):
+            now += x
+            steady = compiled.steady.timer(compiled, now)
+            hits += steady is not None
+            out_c = steady if steady is not None else compiled.on_timer(now)
+            out_r = reference.on_timer(now)
+            assert [_key(f) for f in out_c] == [_key(f) for f in out_r]
+        elif kind == "force":
+            for m in (compiled, reference):
+                m.force = x
+        elif kind == "integral":
+            for m in (compiled, reference):
+                m.integral = x
+        elif kind == "publish":
+            q, v = plant.segments[index].at(now)
+            plant.publish(index, Segment(now, q, v, x, 20.0))
+        elif kind == "state":
+            frame = nodes.codec.state(index, 0x0627, float(q0[index]) + x, x)
+            for m in (compiled, reference):
+                m.on_frame(now, frame)
+        elif kind == "u_sent":
+            for m in (compiled, reference):
+                m.u_sent[index] = x
+        elif kind == "queue":
+            for m in (compiled, reference):
+                m._queue.append(nodes.codec.command(index, 0x0F, 0.0))
+                m._next_queued = now
+        elif kind == "end":
+            for m in (compiled, reference):
+                m.t0 = m._next_slot - m.config.duration - 1e-6
+        else:
+            for m in (compiled, reference):
+                m.stop(now, None)
+        assert _whole(compiled) == _whole(reference)
+    return hits
+
+
+_Q0 = {task: np.array(NODES[task].master.law.q_rest) for task in ("force", "line")}
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.sampled_from(["force", "line"]), st.sampled_from(["A", "B", "C", "D", "E"]), st.sampled_from(["ideal", "frames"]),
+       st.lists(timer_steps, max_size=50))
+def test_the_compiled_slot_makes_the_python_schedulers_choice(task, scheme, estimator, steps):
+    """Fast.timer against on_timer in Python: the same frames and the whole state after every step
+    (scheduler, law and log included), over random slot times, forces, integrals, joint motions, state
+    frames, commands sent, stalls, queued frames and stops."""
+    _timer_run(task, scheme, estimator, steps)
+
+
+@pytest.mark.parametrize("scheme", ["A", "B", "C", "D", "E"])
+def test_command_slots_take_the_compiled_path(scheme):
+    """16 slots 1/450 s apart: each a command (C and D: every eighth a SYNC, Python's) compiled, except
+    the first, where the heartbeat is due."""
+    steps = [("timer", 0, 0.0)] + [("timer", 0, 1 / 450)] * 15
+    hits = _timer_run("force", scheme, "ideal", steps)
+    syncs = 2 if scheme in "CD" else 0
+    assert hits == 15 - syncs
+
+
+@pytest.mark.parametrize("force", [-30.0, 0.5, 25.0])
+def test_the_predictive_scheme_s_force_is_predicted_as_in_python(force):
+    """Scheme D in the force task: the contact force at the SYNC's time from the tool's predicted
+    motion (clamped at 0 from below) and the force integral carried to it, with the joints moving."""
+    steps = [("timer", 0, 0.0), ("force", 0, force), ("integral", 0, 3.0)]
+    steps += [("publish", i, 0.3 * (-1) ** i) for i in range(7)]
+    steps += [("timer", 0, 1 / 450)] * 20
+    assert _timer_run("force", "D", "ideal", steps) > 0
+
+
+def test_scheme_e_with_weights_chooses_as_in_python():
+    """E's weighted scores (W = diag(weights)), weights that change the choice."""
+    steps = [("timer", 0, 0.0)] + [("publish", i, 0.2 * i - 0.5) for i in range(7)] + [("timer", 0, 1 / 450)] * 30
+    weights = [1.0, 0.1, 10.0, 1.0, 0.01, 3.0, 1.0]
+    assert _timer_run("line", "E", "ideal", steps, weights) == 30
+
+
+def test_a_slot_with_a_part_swapped_is_pythons():
+    _, _, (compiled, _) = _timer_pair("force", "E", "ideal", _Q0["force"])
+    compiled._next_hb = math.inf
+    assert compiled.steady.timer(compiled, 0.0) is not None
+    compiled.law.task = compiled.law.task  # the same object: still compiled
+    assert compiled.steady.timer(compiled, 1 / 450) is not None
+    for obj, name in ((compiled.law, "arm"), (compiled.law.arm, "_compiled"), (compiled.estimator, "plant"),
+                      (compiled.estimator.plant, "_compiled")):
+        original = getattr(obj, name)
+        setattr(obj, name, None)  # (not the object the path was made for)
+        assert compiled.steady.timer(compiled, compiled._next_slot) is None, name
+        setattr(obj, name, original)
+    assert compiled.steady.timer(compiled, compiled._next_slot) is not None
+
+
+@pytest.mark.parametrize("where", ["ArmModel.jacobian", "ControlLaw.__call__", "PlantState.positions",
+                                   "OptimizedOrdering.choose", "MasterNode.control", "an arm's jacobian"])
+def test_a_master_whose_slot_methods_are_replaced_keeps_its_python_slot(where, monkeypatch):
+    """A method the compiled slot stands for, replaced (a test's monkeypatch, a user's instrumentation):
+    the slot is Python's, so the replacement is called."""
+    classes = {"ArmModel": ArmModel, "ControlLaw": ControlLaw, "PlantState": PlantState,
+               "OptimizedOrdering": OptimizedOrdering, "MasterNode": MasterNode}
+    if where == "an arm's jacobian":
+        arm = NODES["force"].master.law.arm
+        monkeypatch.setattr(arm, "jacobian", arm.jacobian, raising=False)
+    else:
+        cls, name = where.split(".")
+        original = getattr(classes[cls], name)
+        monkeypatch.setattr(classes[cls], name, lambda *args, **kw: original(*args, **kw))  # what it did, wrapped
+    _, _, (compiled, _) = _timer_pair("force", "E", "ideal", _Q0["force"])
+    compiled._next_hb = math.inf
+    assert compiled.steady.timer(compiled, 0.0) is None

@@ -23,6 +23,7 @@
 #define _GNU_SOURCE
 #include <Python.h>
 #include "../_cargs.h"
+#include "../_ccapi.h"
 #include <math.h>
 #include <string.h>
 
@@ -271,6 +272,90 @@ static void forward(const Chain *self, const double *q, SE3 *o, SE3 *of, double 
     }
 }
 
+/* p(q) and J(q) into p (m) and J (m x n): 0, or -1 with an exception (a singular elbow geometry) */
+static int jacobian_into(const Chain *self, const double *q, double *p, double *J)
+{
+    int n = self->n, m = self->m;
+    SE3 o[MAX_JOINTS + 1], of[MAX_FRAMES];
+    double jv[3 * MAX_JOINTS], jw[3 * MAX_JOINTS];
+    forward(self, q, o, of, jv, jw);
+    double tool_w[3 * MAX_JOINTS];
+    frame_jacobian(self, jv, jw, &of[0], self->fparent[0], J, m > 3 ? tool_w : NULL); /* rows 0-2 of J */
+    p[0] = of[0].p[0]; p[1] = of[0].p[1]; p[2] = of[0].p[2];
+    if (m == 3)
+        return 0;
+
+    /* ZYX Euler angles of R_ref^T R */
+    const double *rt = self->rref_t, *rt_tool = of[0].r;
+    double r[9];
+    for (int i = 0; i < 3; i++)
+        for (int k = 0; k < 3; k++)
+            r[3 * i + k] = MM3(rt[3 * i], rt_tool[k], rt[3 * i + 1], rt_tool[3 + k], rt[3 * i + 2], rt_tool[6 + k]);
+    double alpha = atan2(r[7], r[8]);
+    double h = py_hypot(r[7], r[8]);
+    if (h == -1.0 && PyErr_Occurred())
+        return -1;
+    double beta = atan2(-r[6], h);
+    double gamma = atan2(r[3], r[0]);
+    p[3] = alpha; p[4] = beta; p[5] = gamma;
+    /* rows 3-5: (E^-1 R_ref^T) omega */
+    double cb = cos(beta), sb = sin(beta), cg = cos(gamma), sg = sin(gamma);
+    double e[9] = {cg / cb, sg / cb, 0.0, -sg, cg, 0.0, cg * sb / cb, sg * sb / cb, 1.0}, a[9];
+    for (int i = 0; i < 3; i++)
+        for (int k = 0; k < 3; k++)
+            a[3 * i + k] = MM3(e[3 * i], rt[k], e[3 * i + 1], rt[3 + k], e[3 * i + 2], rt[6 + k]);
+    for (int i = 0; i < 3; i++)
+        for (int c = 0; c < n; c++)
+            J[(3 + i) * n + c] = MM3(a[3 * i], tool_w[c], a[3 * i + 1], tool_w[n + c], a[3 * i + 2], tool_w[2 * n + c]);
+    if (m == 6)
+        return 0;
+
+    /* the elbow angle phi and its gradient: hil.arm.kinematics.ArmModel._elbow_terms/_elbow_jacobian */
+    const double *s = of[1].p, *el = of[2].p, *wr = of[3].p;
+    double dx = wr[0] - s[0], dy = wr[1] - s[1], dz = wr[2] - s[2];
+    double nd = sqrt(dx * dx + dy * dy + dz * dz);
+    if (nd == 0.0) { /* shoulder and wrist at one point: the reference divides by zero too */
+        PyErr_SetString(PyExc_ZeroDivisionError, "float division by zero");
+        return -1;
+    }
+    double n0 = dx / nd, n1 = dy / nd, n2 = dz / nd;
+    double ev[3] = {el[0] - s[0], el[1] - s[1], el[2] - s[2]};
+    double rx = self->eref[0], ry = self->eref[1], rz = self->eref[2];
+    double cc[3] = {ry * ev[2] - rz * ev[1], rz * ev[0] - rx * ev[2], rx * ev[1] - ry * ev[0]};
+    double rn = rx * n0 + ry * n1 + rz * n2;
+    double en = ev[0] * n0 + ev[1] * n1 + ev[2] * n2;
+    double x = rx * ev[0] + ry * ev[1] + rz * ev[2] - rn * en;
+    double y = n0 * cc[0] + n1 * cc[1] + n2 * cc[2];
+    p[6] = atan2(y, x);
+    if (x * x + y * y == 0.0) { /* the elbow on the shoulder-wrist axis: no angle, as in the reference */
+        PyErr_SetString(PyExc_ZeroDivisionError, "float division by zero");
+        return -1;
+    }
+    double k = 1.0 / (x * x + y * y);
+    double ge[3] = {(x * (n1 * rz - n2 * ry) - y * (rx - rn * n0)) * k,
+                    (x * (n2 * rx - n0 * rz) - y * (ry - rn * n1)) * k,
+                    (x * (n0 * ry - n1 * rx) - y * (rz - rn * n2)) * k};
+    double rr[3] = {rx, ry, rz}, nn[3] = {n0, n1, n2}, gn[3], gd[3], gs[3];
+    for (int i = 0; i < 3; i++)
+        gn[i] = (x * cc[i] + y * (en * rr[i] + rn * ev[i])) * k;
+    double gnn = gn[0] * n0 + gn[1] * n1 + gn[2] * n2;
+    for (int i = 0; i < 3; i++) {
+        gd[i] = (gn[i] - gnn * nn[i]) / nd;
+        gs[i] = -ge[i] - gd[i];
+    }
+    double js[3 * MAX_JOINTS], je[3 * MAX_JOINTS], jwr[3 * MAX_JOINTS];
+    frame_jacobian(self, jv, jw, &of[1], self->fparent[1], js, NULL);
+    frame_jacobian(self, jv, jw, &of[2], self->fparent[2], je, NULL);
+    frame_jacobian(self, jv, jw, &of[3], self->fparent[3], jwr, NULL);
+    for (int c = 0; c < n; c++) {
+        double de = VM3(ge[0], je[c], ge[1], je[n + c], ge[2], je[2 * n + c]);
+        double dw = VM3(gd[0], jwr[c], gd[1], jwr[n + c], gd[2], jwr[2 * n + c]);
+        double ds = VM3(gs[0], js[c], gs[1], js[n + c], gs[2], js[2 * n + c]);
+        J[6 * n + c] = de + dw + ds;
+    }
+    return 0;
+}
+
 static PyObject *Chain_jacobian(Chain *self, PyObject *args)
 {
     PyObject *qo, *po, *jo;
@@ -302,85 +387,8 @@ static PyObject *Chain_jacobian(Chain *self, PyObject *args)
     }
     const double *q = qb.buf;
     double *p = pb.buf, *J = jb.buf;
-
-    SE3 o[MAX_JOINTS + 1], of[MAX_FRAMES];
-    double jv[3 * MAX_JOINTS], jw[3 * MAX_JOINTS];
-    forward(self, q, o, of, jv, jw);
-    double tool_w[3 * MAX_JOINTS];
-    frame_jacobian(self, jv, jw, &of[0], self->fparent[0], J, m > 3 ? tool_w : NULL); /* rows 0-2 of J */
-    p[0] = of[0].p[0]; p[1] = of[0].p[1]; p[2] = of[0].p[2];
-    if (m == 3)
-        goto ok;
-
-    /* ZYX Euler angles of R_ref^T R */
-    const double *rt = self->rref_t, *rt_tool = of[0].r;
-    double r[9];
-    for (int i = 0; i < 3; i++)
-        for (int k = 0; k < 3; k++)
-            r[3 * i + k] = MM3(rt[3 * i], rt_tool[k], rt[3 * i + 1], rt_tool[3 + k], rt[3 * i + 2], rt_tool[6 + k]);
-    double alpha = atan2(r[7], r[8]);
-    double h = py_hypot(r[7], r[8]);
-    if (h == -1.0 && PyErr_Occurred())
+    if (jacobian_into(self, q, p, J) < 0)
         goto done;
-    double beta = atan2(-r[6], h);
-    double gamma = atan2(r[3], r[0]);
-    p[3] = alpha; p[4] = beta; p[5] = gamma;
-    /* rows 3-5: (E^-1 R_ref^T) omega */
-    double cb = cos(beta), sb = sin(beta), cg = cos(gamma), sg = sin(gamma);
-    double e[9] = {cg / cb, sg / cb, 0.0, -sg, cg, 0.0, cg * sb / cb, sg * sb / cb, 1.0}, a[9];
-    for (int i = 0; i < 3; i++)
-        for (int k = 0; k < 3; k++)
-            a[3 * i + k] = MM3(e[3 * i], rt[k], e[3 * i + 1], rt[3 + k], e[3 * i + 2], rt[6 + k]);
-    for (int i = 0; i < 3; i++)
-        for (int c = 0; c < n; c++)
-            J[(3 + i) * n + c] = MM3(a[3 * i], tool_w[c], a[3 * i + 1], tool_w[n + c], a[3 * i + 2], tool_w[2 * n + c]);
-    if (m == 6)
-        goto ok;
-
-    /* the elbow angle phi and its gradient: hil.arm.kinematics.ArmModel._elbow_terms/_elbow_jacobian */
-    const double *s = of[1].p, *el = of[2].p, *wr = of[3].p;
-    double dx = wr[0] - s[0], dy = wr[1] - s[1], dz = wr[2] - s[2];
-    double nd = sqrt(dx * dx + dy * dy + dz * dz);
-    if (nd == 0.0) { /* shoulder and wrist at one point: the reference divides by zero too */
-        PyErr_SetString(PyExc_ZeroDivisionError, "float division by zero");
-        goto done;
-    }
-    double n0 = dx / nd, n1 = dy / nd, n2 = dz / nd;
-    double ev[3] = {el[0] - s[0], el[1] - s[1], el[2] - s[2]};
-    double rx = self->eref[0], ry = self->eref[1], rz = self->eref[2];
-    double cc[3] = {ry * ev[2] - rz * ev[1], rz * ev[0] - rx * ev[2], rx * ev[1] - ry * ev[0]};
-    double rn = rx * n0 + ry * n1 + rz * n2;
-    double en = ev[0] * n0 + ev[1] * n1 + ev[2] * n2;
-    double x = rx * ev[0] + ry * ev[1] + rz * ev[2] - rn * en;
-    double y = n0 * cc[0] + n1 * cc[1] + n2 * cc[2];
-    p[6] = atan2(y, x);
-    if (x * x + y * y == 0.0) { /* the elbow on the shoulder-wrist axis: no angle, as in the reference */
-        PyErr_SetString(PyExc_ZeroDivisionError, "float division by zero");
-        goto done;
-    }
-    double k = 1.0 / (x * x + y * y);
-    double ge[3] = {(x * (n1 * rz - n2 * ry) - y * (rx - rn * n0)) * k,
-                    (x * (n2 * rx - n0 * rz) - y * (ry - rn * n1)) * k,
-                    (x * (n0 * ry - n1 * rx) - y * (rz - rn * n2)) * k};
-    double rr[3] = {rx, ry, rz}, nn[3] = {n0, n1, n2}, gn[3], gd[3], gs[3];
-    for (int i = 0; i < 3; i++)
-        gn[i] = (x * cc[i] + y * (en * rr[i] + rn * ev[i])) * k;
-    double gnn = gn[0] * n0 + gn[1] * n1 + gn[2] * n2;
-    for (int i = 0; i < 3; i++) {
-        gd[i] = (gn[i] - gnn * nn[i]) / nd;
-        gs[i] = -ge[i] - gd[i];
-    }
-    double js[3 * MAX_JOINTS], je[3 * MAX_JOINTS], jwr[3 * MAX_JOINTS];
-    frame_jacobian(self, jv, jw, &of[1], self->fparent[1], js, NULL);
-    frame_jacobian(self, jv, jw, &of[2], self->fparent[2], je, NULL);
-    frame_jacobian(self, jv, jw, &of[3], self->fparent[3], jwr, NULL);
-    for (int c = 0; c < n; c++) {
-        double de = VM3(ge[0], je[c], ge[1], je[n + c], ge[2], je[2 * n + c]);
-        double dw = VM3(gd[0], jwr[c], gd[1], jwr[n + c], gd[2], jwr[2 * n + c]);
-        double ds = VM3(gs[0], js[c], gs[1], js[n + c], gs[2], js[2 * n + c]);
-        J[6 * n + c] = de + dw + ds;
-    }
-ok:
     result = Py_NewRef(Py_None);
 done:
     PyBuffer_Release(&qb);
@@ -450,6 +458,28 @@ static PyObject *Chain_frames(Chain *self, PyObject *arg)
     return out;
 }
 
+/* the C API (hil/_ccapi.h) */
+static void capi_size(PyObject *o, int *n, int *m)
+{
+    const Chain *self = (const Chain *)o;
+    *n = self->n;
+    *m = self->n ? self->m : 0;
+}
+
+static int capi_jacobian(PyObject *o, const double *q, double *p, double *jac)
+{
+    return jacobian_into((const Chain *)o, q, p, jac);
+}
+
+static void capi_tool_position(PyObject *o, const double *q, double *out)
+{
+    const Chain *self = (const Chain *)o;
+    SE3 x[MAX_JOINTS + 1], of[MAX_FRAMES];
+    double jv[3 * MAX_JOINTS], jw[3 * MAX_JOINTS];
+    forward(self, q, x, of, jv, jw);
+    memcpy(out, of[0].p, sizeof(double) * 3);
+}
+
 static PyMethodDef Chain_methods[] = {
     {"tool_position", (PyCFunction)Chain_tool_position, METH_O,
      "tool_position(q) -> (x, y, z): the tool frame's origin at q, as Pinocchio's forward kinematics gives it."},
@@ -506,7 +536,8 @@ PyMODINIT_FUNC PyInit__cchain(void)
     PyObject *mod = PyModule_Create(&module);
     if (mod == NULL)
         return NULL;
-    if (PyModule_AddObjectRef(mod, "Chain", (PyObject *)&ChainType) < 0) {
+    static ChainCAPI api = {&ChainType, capi_size, capi_jacobian, capi_tool_position};
+    if (PyModule_AddObjectRef(mod, "Chain", (PyObject *)&ChainType) < 0 || hil_capi_export(mod, HIL_CHAIN_CAPI, &api) < 0) {
         Py_DECREF(mod);
         return NULL;
     }

@@ -9,6 +9,7 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include "../_cargs.h"
+#include "../_ccapi.h"
 #include <string.h>
 
 #define MAX_JOINTS 32
@@ -60,6 +61,16 @@ static PyObject *Terms_set(Terms *self, PyObject *const *args, Py_ssize_t nargs)
     Py_RETURN_NONE;
 }
 
+/* every joint's position at t into out (each joint known) */
+static void evaluate(const Terms *self, double t, double *out)
+{
+    for (int i = 0; i < self->n; i++) {
+        const double *x = self->terms[i]; /* t0, q0, v0, target, ramp, q_ramp, a */
+        double dt = t - x[0];
+        out[i] = dt < x[4] ? x[1] + x[2] * dt + 0.5 * x[6] * dt * dt : x[5] + x[3] * (dt - x[4]);
+    }
+}
+
 /* positions(t, out) -> True, or False (nothing written) while a joint has published nothing */
 static PyObject *Terms_positions(Terms *self, PyObject *const *args, Py_ssize_t nargs)
 {
@@ -81,15 +92,25 @@ static PyObject *Terms_positions(Terms *self, PyObject *const *args, Py_ssize_t 
     Py_buffer b;
     if (get_buffer(args[1], &b, n, 1, "positions: out") < 0)
         return NULL;
-    double *out = b.buf;
-    for (int i = 0; i < n; i++) {
-        const double *x = self->terms[i]; /* t0, q0, v0, target, ramp, q_ramp, a */
-        double dt = t - x[0];
-        out[i] = dt < x[4] ? x[1] + x[2] * dt + 0.5 * x[6] * dt * dt : x[5] + x[3] * (dt - x[4]);
-    }
+    evaluate(self, t, b.buf);
     PyBuffer_Release(&b);
     Py_RETURN_TRUE;
 }
+
+/* the C API (hil/_ccapi.h): positions into out, 1, or 0 while a joint has published nothing */
+static int capi_positions(PyObject *o, double t, double *out)
+{
+    Terms *self = (Terms *)o;
+    for (int i = 0; i < self->n; i++)
+        if (!self->known[i])
+            return 0;
+    if (self->n == 0)
+        return 0;
+    evaluate(self, t, out);
+    return 1;
+}
+
+static int capi_count(PyObject *o) { return ((Terms *)o)->n; }
 
 static PyMethodDef Terms_methods[] = {
     {"set", (PyCFunction)(void (*)(void))Terms_set, METH_FASTCALL,
@@ -122,7 +143,9 @@ PyMODINIT_FUNC PyInit__cplant(void)
     PyObject *mod = PyModule_Create(&module);
     if (mod == NULL)
         return NULL;
-    if (PyModule_AddObjectRef(mod, "Terms", (PyObject *)&TermsType) < 0) {
+    static PlantCAPI api = {&TermsType, capi_positions, capi_count};
+    if (PyModule_AddObjectRef(mod, "Terms", (PyObject *)&TermsType) < 0
+        || hil_capi_export(mod, HIL_PLANT_CAPI, &api) < 0) {
         Py_DECREF(mod);
         return NULL;
     }

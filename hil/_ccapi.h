@@ -1,0 +1,61 @@
+/* The C functions that one compiled module offers another, each behind a capsule (the CPython way:
+ * PyCapsule_Import at the user's module init). The master's compiled slot (master/_cmaster.c) calls
+ * the joints' positions (hil/core/_cplant.c), the task Jacobian and the tool position
+ * (hil/arm/_cchain.c) and the control law and scheme E's choice (master/_claw.c) through them, on
+ * C arrays, without a Python call or a numpy array in between. Each function is the one the
+ * module's Python method runs, so both give the same numbers. */
+#ifndef HIL_CCAPI_H
+#define HIL_CCAPI_H
+
+#include <Python.h>
+
+/* hil.core._cplant.CAPI */
+typedef struct {
+    PyTypeObject *terms_type;
+    /* the n joints' positions at t into out: 1, 0 (a joint has published nothing: nothing written) */
+    int (*positions)(PyObject *terms, double t, double *out);
+    int (*count)(PyObject *terms); /* n, 0 if not initialised */
+} PlantCAPI;
+#define HIL_PLANT_CAPI "hil.core._cplant.CAPI"
+
+/* hil.arm._cchain.CAPI */
+typedef struct {
+    PyTypeObject *chain_type;
+    void (*size)(PyObject *chain, int *n, int *m); /* 0, 0 if not initialised */
+    /* p(q) (m) and J(q) (m x n, row-major) from q (n): 0, or -1 with an exception */
+    int (*jacobian)(PyObject *chain, const double *q, double *p, double *jac);
+    void (*tool_position)(PyObject *chain, const double *q, double *out); /* the tool's origin (3) */
+} ChainCAPI;
+#define HIL_CHAIN_CAPI "hil.arm._cchain.CAPI"
+
+/* master._claw.CAPI */
+typedef struct {
+    PyTypeObject *law_type;
+    int (*size)(PyObject *law); /* n, 0 if not initialised */
+    /* the command u (n) from p and J (n x n) at t: 0 with |p_d - p| in *last_error, or -1 with an exception */
+    int (*command)(PyObject *law, double t, const double *p, const double *jac, double force, double integral,
+                   double *u, double *last_error);
+    /* scheme E's joint: argmax_k |u_k - u_old_k| |column k of W J| (w NULL: W = I) */
+    Py_ssize_t (*choose)(Py_ssize_t n, Py_ssize_t m, const double *u, const double *jac, const double *u_old,
+                         const double *w);
+} LawCAPI;
+#define HIL_LAW_CAPI "master._claw.CAPI"
+
+/* the capsule's API, or NULL with an exception */
+static inline void *hil_capi_import(const char *name)
+{
+    return PyCapsule_Import(name, 0);
+}
+
+/* mod.CAPI = a capsule of api; 0, or -1 with an exception */
+static inline int hil_capi_export(PyObject *mod, const char *name, void *api)
+{
+    PyObject *capsule = PyCapsule_New(api, name, NULL);
+    if (capsule == NULL)
+        return -1;
+    int rc = PyModule_AddObjectRef(mod, "CAPI", capsule);
+    Py_DECREF(capsule);
+    return rc;
+}
+
+#endif
