@@ -97,13 +97,33 @@ def test_the_batched_truth_is_the_same_with_the_constant_products_merged(urdf, t
     assert kinematics._stack_merges_exactly()
     arm = ArmModel(urdf, tool_frame=tool, space="pose")
     qs = np.random.default_rng(4).uniform(-2.5, 2.5, (3000, arm.n))
-    merged = arm.task_many(qs)
+    merged = arm.task_many_reference(qs)
     kinematics._MERGES[0] = False
     try:
-        stacked = arm.task_many(qs)
+        stacked = arm.task_many_reference(qs)
     finally:
         kinematics._MERGES[0] = True
     assert np.array_equal(merged, stacked)
+
+
+@pytest.mark.parametrize("urdf, tool, space", [(PANDA, "panda_hand_tcp", "pose"), (UR5, "tool0", "pose"),
+                                               (KINOVA, "j2s6s200_end_effector", "position"), (None, "tool", "pose")])
+def test_the_compiled_truth_is_the_numpy_truth_and_pinocchios(urdf, tool, space, tmp_path):
+    """task_many compiled (hil/arm/_cchain.c, what the truth samples use) against the numpy batch
+    (task_many_reference) and against Pinocchio per configuration: to 1e-12 (the placements are
+    rounded by different operations: Pinocchio's joint transforms, numpy's Rodrigues and BLAS)."""
+    if urdf is None:
+        urdf = tmp_path / "mixed.urdf"
+        urdf.write_text(chain_urdf(["revolute", "prismatic", "continuous", "revolute", "prismatic", "revolute"]))
+    arm = ArmModel(urdf, tool_frame=tool, space=space)
+    assert arm._compiled is not None
+    qs = np.random.default_rng(5).uniform(-2.5, 2.5, (2000, arm.n))
+    compiled = arm.task_many(qs[:, ::-1][:, ::-1])  # (a view that is not C-contiguous)
+    for other in (arm.task_many_reference(qs), np.array([arm.task(q) for q in qs[:300]])):
+        diff = compiled[:len(other)] - other
+        diff[:, 3:] = wrap_angle(diff[:, 3:])
+        assert np.max(np.abs(diff)) <= 1e-12
+    assert arm.task_many(np.empty((0, arm.n))).shape == (0, arm.m)
 
 
 def test_panda_fingers_are_left_out_and_limits_come_from_the_urdf():

@@ -458,6 +458,77 @@ static PyObject *Chain_frames(Chain *self, PyObject *arg)
     return out;
 }
 
+/* p(q) into p (m), for the truth after a run: the placements as `jacobian` computes them, then
+ * ArmModel.task_many's arithmetic on them (C's hypot, which is numpy's; the elbow angle as
+ * _elbow_terms computes it; a degenerate elbow geometry gives NaN or an infinity, as numpy does) */
+static void task_at(const Chain *self, const double *q, double *p)
+{
+    SE3 o[MAX_JOINTS + 1], of[MAX_FRAMES];
+    double jv[3 * MAX_JOINTS], jw[3 * MAX_JOINTS];
+    forward(self, q, o, of, jv, jw);
+    p[0] = of[0].p[0]; p[1] = of[0].p[1]; p[2] = of[0].p[2];
+    if (self->m == 3)
+        return;
+    const double *rt = self->rref_t, *rt_tool = of[0].r;
+    double r[9];
+    for (int i = 0; i < 3; i++)
+        for (int k = 0; k < 3; k++)
+            r[3 * i + k] = MM3(rt[3 * i], rt_tool[k], rt[3 * i + 1], rt_tool[3 + k], rt[3 * i + 2], rt_tool[6 + k]);
+    p[3] = atan2(r[7], r[8]);
+    p[4] = atan2(-r[6], hypot(r[7], r[8]));
+    p[5] = atan2(r[3], r[0]);
+    if (self->m == 6)
+        return;
+    const double *sh = of[1].p, *el = of[2].p, *wr = of[3].p;
+    double dx = wr[0] - sh[0], dy = wr[1] - sh[1], dz = wr[2] - sh[2];
+    double nd = sqrt(dx * dx + dy * dy + dz * dz);
+    double n0 = dx / nd, n1 = dy / nd, n2 = dz / nd;
+    double ev[3] = {el[0] - sh[0], el[1] - sh[1], el[2] - sh[2]};
+    double rx = self->eref[0], ry = self->eref[1], rz = self->eref[2];
+    double cc[3] = {ry * ev[2] - rz * ev[1], rz * ev[0] - rx * ev[2], rx * ev[1] - ry * ev[0]};
+    double rn = rx * n0 + ry * n1 + rz * n2;
+    double en = ev[0] * n0 + ev[1] * n1 + ev[2] * n2;
+    double x = rx * ev[0] + ry * ev[1] + rz * ev[2] - rn * en;
+    double y = n0 * cc[0] + n1 * cc[1] + n2 * cc[2];
+    p[6] = atan2(y, x);
+}
+
+/* task_many(qs, out): p(q) of every row of qs (N x n) into out (N x m), float64 C-contiguous */
+static PyObject *Chain_task_many(Chain *self, PyObject *args)
+{
+    PyObject *qo, *po;
+    if (!PyArg_ParseTuple(args, "OO", &qo, &po) || check_ready(self) < 0)
+        return NULL;
+    Py_buffer qb, pb;
+    if (PyObject_GetBuffer(qo, &qb, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
+        return NULL;
+    if (PyObject_GetBuffer(po, &pb, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | PyBUF_WRITABLE) < 0) {
+        PyBuffer_Release(&qb);
+        return NULL;
+    }
+    int n = self->n, m = self->m;
+    Py_ssize_t rows = qb.len / (Py_ssize_t)(sizeof(double) * n);
+    const char *fq = qb.format ? qb.format : "B", *fp = pb.format ? pb.format : "B";
+    PyObject *result = NULL;
+    if (strcmp(fq, "d") || strcmp(fp, "d") || qb.len != rows * (Py_ssize_t)(sizeof(double) * n)
+        || pb.len != rows * (Py_ssize_t)(sizeof(double) * m)) {
+        PyErr_Format(PyExc_ValueError, "task_many(qs, out): float64 arrays of N x %d and N x %d", n, m);
+    } else if ((char *)pb.buf < (char *)qb.buf + qb.len && (char *)qb.buf < (char *)pb.buf + pb.len) {
+        PyErr_SetString(PyExc_ValueError, "task_many(qs, out): qs and out overlap");
+    } else {
+        const double *q = qb.buf;
+        double *p = pb.buf;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t k = 0; k < rows; k++)
+            task_at(self, q + k * n, p + k * m);
+        Py_END_ALLOW_THREADS
+        result = Py_NewRef(Py_None);
+    }
+    PyBuffer_Release(&qb);
+    PyBuffer_Release(&pb);
+    return result;
+}
+
 /* the C API (hil/_ccapi.h) */
 static void capi_size(PyObject *o, int *n, int *m)
 {
@@ -485,6 +556,8 @@ static PyMethodDef Chain_methods[] = {
      "tool_position(q) -> (x, y, z): the tool frame's origin at q, as Pinocchio's forward kinematics gives it."},
     {"frames", (PyCFunction)Chain_frames, METH_O,
      "frames(q): the task frames' world placements [(rotation row by row, translation), ...] at q."},
+    {"task_many", (PyCFunction)Chain_task_many, METH_VARARGS,
+     "task_many(qs, out): write p(q) of every row of qs (N x n) into out (N x m), float64 arrays."},
     {"jacobian", (PyCFunction)Chain_jacobian, METH_VARARGS,
      "jacobian(q, p, J): write p(q) (m) and J(q) (m x n) into the float64 arrays p and J."},
     {NULL, NULL, 0, NULL},

@@ -391,8 +391,23 @@ class ArmModel:
         return out
 
     def task_many(self, qs: np.ndarray) -> np.ndarray:
-        """p(q) for N configurations, (N, n) to (N, m): the same map as `task`, vectorised (the
-        simulator's truth samples are computed this way after the run)."""
+        """p(q) for N configurations, (N, n) to (N, m): the same map as `task` (the simulator's truth
+        samples are computed this way after the run). Compiled where the chain is (hil/arm/_cchain.c:
+        each row's placements as Pinocchio computes them, to the bit on this project's machines, then
+        the coordinates as `task_many_reference` computes them from its own placements); the two agree
+        to a few ulp, as their placements' roundings do."""
+        qs = np.ascontiguousarray(qs, dtype=float).reshape(-1, self.n)
+        if self.space == "joint":
+            return qs.copy()
+        if self._compiled is not None:
+            out = np.empty((len(qs), self.m))
+            self._compiled.task_many(qs, out)
+            return out
+        return self.task_many_reference(qs)
+
+    def task_many_reference(self, qs: np.ndarray) -> np.ndarray:
+        """`task_many` with numpy: the task frames' placements for all N at once (`_placements_many`),
+        then the coordinates."""
         qs = np.asarray(qs, dtype=float).reshape(-1, self.n)
         if self.space == "joint":
             return qs.copy()
