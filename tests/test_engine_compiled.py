@@ -5,6 +5,7 @@ steps, on random traffic with random acceptance filters and on whole runs with b
 from __future__ import annotations
 
 import dataclasses
+import gc
 import math
 
 import can
@@ -123,6 +124,47 @@ def test_a_node_that_raises_stops_the_loop_with_its_error(compiled):
     with pytest.raises(RuntimeError, match="node failed at 0.25"):
         sim.run()
     assert sim.now == 0.25 and sim.events == 1
+
+
+class Watching(Node):
+    """Records the garbage collector's thresholds at each wake-up; raises at `fail_at`."""
+
+    name, channels = "watching", ("a",)
+
+    def __init__(self, fail_at=math.inf):
+        super().__init__()
+        self.fail_at, self.seen, self.next = fail_at, [], 0.0
+
+    def on_timer(self, now):
+        self.seen.append(gc.get_threshold())
+        if now >= self.fail_at:
+            raise RuntimeError("failed")
+        self.next = now + 0.1
+        return []
+
+    def next_wakeup(self):
+        return self.next
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_the_loop_collects_garbage_rarely_and_gives_the_thresholds_back(compiled):
+    """(engine.rare_collections: the loop's garbage is freed by reference counting.) The thresholds
+    are the loop's while it runs and the process's own after it, also after an error and a nested run."""
+    before = gc.get_threshold()
+    node = Watching()
+    sim = Simulation([node], [Medium("a", 1e6)], t_end=0.35)
+    sim.compiled = compiled
+    sim.run()
+    assert node.seen == [engine.LOOP_GC_THRESHOLDS] * 4 and gc.get_threshold() == before
+    failing = Simulation([Watching(fail_at=0.2)], [Medium("a", 1e6)])
+    failing.compiled = compiled
+    with pytest.raises(RuntimeError, match="failed"):
+        failing.run()
+    assert gc.get_threshold() == before
+    with engine.rare_collections():  # a loop inside another (a node that simulates)
+        Simulation([Watching()], [Medium("a", 1e6)], t_end=0.1).run()
+        assert gc.get_threshold() == engine.LOOP_GC_THRESHOLDS
+    assert gc.get_threshold() == before
 
 
 @pytest.mark.parametrize("task, scheme, rate, faults", [

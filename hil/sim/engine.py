@@ -13,8 +13,11 @@ remaps a PDO, or an NMT reset, changes them; a timer does not).
 
 from __future__ import annotations
 
+import gc
 import math
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 import can
 
@@ -114,13 +117,14 @@ class Simulation:
         wake = [node.next_wakeup() for node in nodes]  # a node's wake-up changes only when it handles something
         filtered = [any(entry[2] is not None for route in routes for entry in route if entry[0] == i)
                     for i in range(len(nodes))]
-        if _cengine is not None and self.compiled and type(self)._submit is Simulation._submit:
-            # copies: a callback may change self.nodes or a route while the loop runs (as the Python
-            # loop's snapshot and iterators allow); the entries themselves stay shared (_refilter)
-            _cengine.loop(self, media, [list(route) for route in routes], list(nodes), wake, filtered, t_stop,
-                          self.done, self.frame_hook)
-        else:
-            self._loop_reference(media, routes, wake, filtered, t_stop)
+        with rare_collections():
+            if _cengine is not None and self.compiled and type(self)._submit is Simulation._submit:
+                # copies: a callback may change self.nodes or a route while the loop runs (as the Python
+                # loop's snapshot and iterators allow); the entries themselves stay shared (_refilter)
+                _cengine.loop(self, media, [list(route) for route in routes], list(nodes), wake, filtered, t_stop,
+                              self.done, self.frame_hook)
+            else:
+                self._loop_reference(media, routes, wake, filtered, t_stop)
 
     def _loop_reference(self, media: list[Medium], routes: list[list[list]], wake: list[float],
                         filtered: list[bool], t_stop: float) -> None:
@@ -187,3 +191,36 @@ class Simulation:
                 t_node = min(wake)
             for medium in media:
                 medium.try_start(t)
+
+
+# the garbage collector's thresholds while a simulation loop runs (Python's: 700, 10, 10)
+LOOP_GC_THRESHOLDS = (100_000, 50, 1000)
+
+
+class _Loops:
+    lock = threading.Lock()
+    running = 0  # loops running in this process
+    saved: tuple[int, ...] = (700, 10, 10)  # the thresholds before the first
+
+
+@contextmanager
+def rare_collections() -> Iterator[None]:
+    """Collect garbage about 140 times less often while a loop runs. The loop's garbage (frames,
+    tuples, floats) has no cycles: reference counting frees it. What the run keeps (the log's
+    choices, the plant's segments), and what earlier runs' results kept in the process, were being
+    traversed again at every collection of the older generations: with a sweep's results alive, a
+    third to a half of a run's time (docs/simulation.md). Collections still happen (cycles a node
+    makes are still freed), and the thresholds come back when the last loop in the process ends."""
+    with _Loops.lock:
+        if _Loops.running == 0:
+            _Loops.saved = gc.get_threshold()
+            gc.set_threshold(*LOOP_GC_THRESHOLDS)
+        _Loops.running += 1
+    try:
+        yield
+    finally:
+        with _Loops.lock:
+            _Loops.running -= 1
+            if _Loops.running == 0:
+                gc.set_threshold(*_Loops.saved)
+
