@@ -12,6 +12,8 @@ from fractions import Fraction
 import eigenpy
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hil.arm.kinematics import ArmModel
 from hil.config import scenario
@@ -310,3 +312,38 @@ def test_the_compiled_plant_positions_are_the_reference_s():
         if all(s is not None for s in plant.segments):
             t = rng.uniform(0, 3)
             assert np.array_equal(plant.positions(t), plant.positions_reference(t))
+
+
+speeds = st.floats(-2.0, 2.0) | st.sampled_from([0.0, 1.0, -1.0])  # (equal ones: a segment that does not ramp)
+segment = st.tuples(st.floats(-1.0, 2.0) | st.sampled_from([0.0, 0.5]), st.floats(-3.0, 3.0),
+                    speeds | st.integers(-2, 2), speeds, st.floats(0.05, 30.0) | st.just(20))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.lists(segment, min_size=1, max_size=40), min_size=1, max_size=8),
+       st.lists(st.floats(-1.5, 3.0) | st.sampled_from([0.0, 0.5]), max_size=60), st.booleans())
+def test_the_compiled_history_positions_are_numpy_s(history, times, in_order):
+    """PlantState.positions_many (the truth's joint positions, hil/core/_cplant.c) against numpy's
+    positions_from_history, to the bit: segments published out of order (a live joint's), times before
+    the first segment, between and at a start, in order (the sample grid) or not, integer fields."""
+    from hil.core.plant import PlantState, Segment
+
+    plant = PlantState(len(history), history=True)
+    for i, segments in enumerate(history):
+        for t0, q0, v0, target, accel in segments:
+            plant.history[i].append(Segment(t0, q0, v0, target, accel))
+    t = np.array(sorted(times) if in_order else times, dtype=float)
+    assert np.array_equal(plant.positions_many(t), plant.positions_many_reference(t))
+
+
+def test_the_history_positions_leave_nan_to_numpy():
+    from hil.core._cplant import history_positions
+    from hil.core.plant import Segment
+
+    out = np.zeros((2, 1))
+    assert not history_positions([[Segment(0.0, 1.0, 0.0, 1.0, 2.0)]], np.array([0.5, math.nan]), out)
+    assert not history_positions([[Segment(math.nan, 1.0, 0.0, 1.0, 2.0)]], np.array([0.5, 1.0]), out)
+    assert not history_positions([[]], np.array([0.5, 1.0]), out)
+    assert np.array_equal(out, np.zeros((2, 1)))  # nothing written
+    with pytest.raises(ValueError, match="float64 times"):
+        history_positions([[Segment(0.0, 1.0, 0.0, 1.0, 2.0)]], np.array([0.5, 1.0]), np.zeros((3, 1)))

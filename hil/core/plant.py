@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.core._cplant import Terms
+from hil.core._cplant import Terms, history_positions
 
 
 @dataclass(frozen=True)
@@ -115,6 +115,15 @@ class PlantState:
         for i, segments in enumerate(self.history):
             if not segments:
                 raise RuntimeError(f"joint {i + 1} has published no state")
+        times = np.ascontiguousarray(times, dtype=float)
+        out = np.empty((len(times), len(self.history)))
+        if history_positions(self.history, times, out):  # compiled, the same operations (hil/core/_cplant.c)
+            return out
+        return self.positions_many_reference(times)
+
+    def positions_many_reference(self, times: np.ndarray) -> np.ndarray:
+        """`positions_many` with numpy (positions_from_history)."""
+        assert self.history is not None
         return positions_from_history([np.array([(s.t0, s.q0, s.v0, s.target, s.accel) for s in segments])
                                        for segments in self.history], times)
 
