@@ -47,6 +47,8 @@ typedef struct {
     PyObject_HEAD
     PyObject *sensor_channel, *states, *status_name, *pos_name, *vel_name, *by_4f, *by_6f, *faults;
     PyObject *force_layout, *force_name;
+    PyObject *heartbeats; /* frame id -> (joint index, layout, length) of the joints' heartbeats */
+    double heartbeat_timeout;
     long force_id;
     Py_ssize_t force_len;
     int tell_estimator, integrate;
@@ -76,6 +78,7 @@ static int Fast_traverse(Fast *self, visitproc visit, void *arg)
     Py_VISIT(self->choice_type);
     Py_VISIT(self->message_type);
     Py_VISIT(self->made_for);
+    Py_VISIT(self->heartbeats);
     Py_VISIT(self->claw);
     Py_VISIT(self->chain);
     Py_VISIT(self->terms);
@@ -104,6 +107,7 @@ static int Fast_clear(Fast *self)
     Py_CLEAR(self->message_type);
     Py_CLEAR(self->arm_channel);
     Py_CLEAR(self->made_for);
+    Py_CLEAR(self->heartbeats);
     Py_CLEAR(self->claw);
     Py_CLEAR(self->chain);
     Py_CLEAR(self->terms);
@@ -126,18 +130,31 @@ static int Fast_init(Fast *self, PyObject *args, PyObject *kwds)
                              "by_4f", "by_6f", "faults", "force_id", "force_len", "force_layout", "force_name",
                              "tell_estimator", "integrate", "integral_limit", "force_target", "commands", "cw_name",
                              "tv_name", "controlword", "choice_type", "message_type", "arm_channel",
-                             "answer_timeout", "synchronized", "made_for", "slot", NULL};
+                             "answer_timeout", "synchronized", "made_for", "slot", "heartbeats",
+                             "heartbeat_timeout", NULL};
     PyObject *sensor_channel, *states, *status_name, *pos_name, *vel_name, *by_4f, *by_6f, *faults;
     PyObject *force_layout, *force_name, *commands, *cw_name, *tv_name, *controlword, *choice_type, *message_type;
-    PyObject *arm_channel, *made_for, *slot = Py_None;
-    if (!PyArg_ParseTupleAndKeywords(args, kwds, "OO!OOOO!O!O!lnOOppddO!OOOOOOdpO!|O", kwlist, &sensor_channel,
+    PyObject *arm_channel, *made_for, *slot = Py_None, *heartbeats = NULL;
+    double heartbeat_timeout = 0.0;
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "OO!OOOO!O!O!lnOOppddO!OOOOOOdpO!|OO!d", kwlist, &sensor_channel,
                                      &PyDict_Type, &states, &status_name, &pos_name, &vel_name, &PyDict_Type, &by_4f,
                                      &PyDict_Type, &by_6f, &PyTuple_Type, &faults, &self->force_id, &self->force_len,
                                      &force_layout, &force_name, &self->tell_estimator, &self->integrate,
                                      &self->integral_limit, &self->force_target, &PyList_Type, &commands, &cw_name,
                                      &tv_name, &controlword, &choice_type, &message_type, &arm_channel,
-                                     &self->answer_timeout, &self->synchronized, &PyTuple_Type, &made_for, &slot))
+                                     &self->answer_timeout, &self->synchronized, &PyTuple_Type, &made_for, &slot,
+                                     &PyDict_Type, &heartbeats, &heartbeat_timeout))
         return -1;
+    if (heartbeats != NULL) {
+        PyObject *hk, *he;
+        Py_ssize_t hp = 0;
+        while (PyDict_Next(heartbeats, &hp, &hk, &he))
+            if (!PyTuple_Check(he) || PyTuple_GET_SIZE(he) != 3 || !PyLong_Check(PyTuple_GET_ITEM(he, 0))
+                || !PyLong_Check(PyTuple_GET_ITEM(he, 2))) {
+                PyErr_SetString(PyExc_TypeError, "heartbeats: frame id -> (index, layout, length)");
+                return -1;
+            }
+    }
     int scheme = 0, n = 0, force_task = 0;
     double duration = 0.0, max_catch_up = 0.0, stiffness = 0.0;
     PyObject *claw = NULL, *chain = NULL, *terms = NULL, *parts = NULL, *empty = NULL;
@@ -213,6 +230,10 @@ static int Fast_init(Fast *self, PyObject *args, PyObject *kwds)
         Py_INCREF(given[k]);
         *slots[k] = given[k];
     }
+    self->heartbeats = heartbeats != NULL ? Py_NewRef(heartbeats) : PyDict_New();
+    self->heartbeat_timeout = heartbeat_timeout;
+    if (self->heartbeats == NULL)
+        return -1;
     if (scheme) {
         self->claw = Py_NewRef(claw);
         self->chain = Py_NewRef(chain);
@@ -314,6 +335,47 @@ static PyObject *as_float(PyObject *values, PyObject *name)
         goto done;          \
     } while (0)
 
+static PyObject *s_hb_deadline;
+
+/* a joint's heartbeat in the run phase (on_frame's "heartbeat"): its deadline now + heartbeat_timeout,
+ * the earliest deadline as min() takes it (the element itself); None (nothing changed) for a frame the
+ * layout does not decode as one or deadlines that are not a list of floats */
+static PyObject *heartbeat_frame(Fast *self, PyObject *d, PyObject *now, PyObject *frame, PyObject *entry)
+{
+    Py_ssize_t i = PyLong_AsSsize_t(PyTuple_GET_ITEM(entry, 0));
+    Py_ssize_t length = PyLong_AsSsize_t(PyTuple_GET_ITEM(entry, 2));
+    if ((i == -1 || length == -1) && PyErr_Occurred())
+        return NULL;
+    PyObject *values = values_of(frame, PyTuple_GET_ITEM(entry, 1), length);
+    if (values == NULL || values == Py_None)
+        return values;
+    Py_DECREF(values);
+    PyObject *deadlines = PyDict_GetItemWithError(d, s_hb_deadline), *stats = PyDict_GetItemWithError(d, s_stats);
+    if (deadlines == NULL || stats == NULL || !PyList_CheckExact(deadlines) || i < 0
+        || i >= PyList_GET_SIZE(deadlines)) {
+        if (PyErr_Occurred())
+            return NULL;
+        Py_RETURN_NONE;
+    }
+    Py_ssize_t n = PyList_GET_SIZE(deadlines);
+    for (Py_ssize_t k = 0; k < n; k++)
+        if (k != i && !PyFloat_CheckExact(PyList_GET_ITEM(deadlines, k)))
+            Py_RETURN_NONE;
+    PyObject *deadline = PyFloat_FromDouble(PyFloat_AS_DOUBLE(now) + self->heartbeat_timeout);
+    if (deadline == NULL || attr_add(stats, s_rx, 1) < 0) {
+        Py_XDECREF(deadline);
+        return NULL;
+    }
+    PyList_SetItem(deadlines, i, deadline); /* steals */
+    PyObject *first = PyList_GET_ITEM(deadlines, 0);
+    for (Py_ssize_t k = 1; k < n; k++) /* min(): the first unless a later one is smaller */
+        if (PyFloat_AS_DOUBLE(PyList_GET_ITEM(deadlines, k)) < PyFloat_AS_DOUBLE(first))
+            first = PyList_GET_ITEM(deadlines, k);
+    if (PyDict_SetItem(d, s_hb_first, first) < 0)
+        return NULL;
+    return PyList_New(0);
+}
+
 static PyObject *state_frame(Fast *self, PyObject *d, PyObject *now, PyObject *frame)
 {
     int rc = 1;
@@ -325,7 +387,14 @@ static PyObject *state_frame(Fast *self, PyObject *d, PyObject *now, PyObject *f
     if (entry == NULL) {
         if (PyErr_Occurred())
             FAIL();
-        FALLBACK();
+        PyObject *heartbeat = PyDict_GetItemWithError(self->heartbeats, fid);
+        if (heartbeat == NULL) {
+            if (PyErr_Occurred())
+                FAIL();
+            FALLBACK();
+        }
+        Py_DECREF(fid);
+        return heartbeat_frame(self, d, now, frame, heartbeat);
     }
     Py_INCREF(entry);
     PyObject *index = PyTuple_GET_ITEM(entry, 0), *layout = PyTuple_GET_ITEM(entry, 1);
@@ -1099,7 +1168,7 @@ PyMODINIT_FUNC PyInit__cmaster(void)
         {&s_next_queued, "_next_queued"}, {&s_next_slot, "_next_slot"}, {&s_hb_first, "_hb_first"},
         {&s_enable_deadline, "_enable_deadline"}, {&s_queue, "_queue"}, {&s_slot_index, "_slot"}, {&s_t0, "t0"},
         {&s_slot_period, "slot_period"}, {&s_scheduler, "scheduler"}, {&s_slot, "slot"}, {&s_u, "u"},
-        {&s_weights, "_weights"}, {&s_positions, "positions"}, {&s_tx, "tx"},
+        {&s_weights, "_weights"}, {&s_positions, "positions"}, {&s_tx, "tx"}, {&s_hb_deadline, "hb_deadline"},
     };
     if (intern_all(names, sizeof(names) / sizeof(names[0])) < 0)
         return NULL;

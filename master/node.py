@@ -162,7 +162,7 @@ class MasterNode(Node):
 
     def _compiled_frames(self):
         """The compiled run-phase frames and slot bookkeeping (master/_cmaster.c), or None: the joints'
-        state frames whose messages have a compiled layout, the force frame where the sensor codec
+        state frames and heartbeats whose messages have a compiled layout, the force frame where the sensor codec
         decodes it by its compiled layout (and the force task's integral constants are floats), and
         the command frames where every joint's has a compiled layout. Everything goes to Python once
         the node's config, codecs, scheduler, law or estimator is not the one this was made for."""
@@ -193,7 +193,10 @@ class MasterNode(Node):
             answer_timeout=float(self.config.answer_timeout), synchronized=self.scheduler.synchronized,
             made_for=tuple((name, getattr(self, name)) for name in
                            ("config", "codec", "sensor_codec", "scheduler", "law", "estimator")),
-            slot=self._compiled_slot(commands))
+            slot=self._compiled_slot(commands),
+            heartbeats={msg.frame_id: (i, msg._compiled, msg.length) for i, msg in enumerate(codec._heartbeat)
+                        if getattr(msg, "_compiled", None) is not None and not msg.is_extended_frame},
+            heartbeat_timeout=float(self.config.heartbeat_timeout))
 
     # the schedulers whose choice the compiled slot makes (their own classes, not subclasses)
     _COMPILED_SCHEMES = {schedulers.SequentialSameControl: "A", schedulers.SequentialUpdatedControl: "B",

@@ -107,6 +107,8 @@ actions = st.one_of(
                                                                                      "dlc"])),
     st.tuples(st.just("force"), st.just(0), st.integers(0, 255), st.floats(-100.0, 100.0),
               st.floats(-5.0, 60.0), st.sampled_from(["ok"] * 6 + ["short", "remote", "error", "extended", "dlc"])),
+    st.tuples(st.just("hb"), st.integers(0, 6), st.sampled_from([0x05, 0x7F, 0x04]), st.just(0.0), st.just(0.0),
+              st.sampled_from(["ok"] * 4 + ["short", "long", "remote", "error", "extended", "channel", "dlc"])),
     st.tuples(st.just("sent"), st.integers(0, 6), st.just(0), st.floats(-2.0, 2.0), st.just(0.0), st.just("")),
     st.tuples(st.just("other"), st.integers(0, 6), st.sampled_from(["heartbeat", "emcy", "unknown", "sensor_hb"]),
               st.just(0.0), st.just(0.0), st.just("")),
@@ -119,7 +121,7 @@ actions = st.one_of(
 def _run(task: str, estimator: str, steps) -> dict:
     nodes, (compiled, reference) = _pair(task, estimator)
     codec, sensor = nodes.codec, nodes.sensor_codec
-    hits = {"state": 0, "force": 0}
+    hits = {"state": 0, "force": 0, "other": 0, "hb": 0}
     now = 0.01
     for kind, index, a, x, y, how in steps:
         if kind == "advance":
@@ -137,6 +139,8 @@ def _run(task: str, estimator: str, steps) -> dict:
             frame = _reshape(codec.state(index, a, x, y), how)
         elif kind == "force":
             frame = _reshape(sensor.force(0.5, -0.25, x, a), how)
+        elif kind == "hb":
+            frame = _reshape(codec.heartbeat(index, a), how)
         elif a == "heartbeat":
             frame = codec.heartbeat(index, 0x05)
         elif a == "emcy":
@@ -169,10 +173,12 @@ def test_the_compiled_master_frames_are_the_python_masters(task, estimator, step
 def test_the_run_phase_frames_take_the_compiled_path():
     steps = [("sent", 2, 0, 0.3, 0.0, ""), ("state", 2, 0x0627, 0.1, 0.2, "ok"), ("advance", 0, 0, 0.001, 0.0, ""),
              ("force", 0, 1, 9.5, 0.0, "ok"), ("advance", 0, 0, 0.001, 0.0, ""), ("force", 0, 2, 10.5, 0.0, "ok"),
+             ("other", 5, "heartbeat", 0.0, 0.0, ""), ("advance", 0, 0, 0.001, 0.0, ""),
+             ("other", 2, "heartbeat", 0.0, 0.0, ""), ("other", 2, "emcy", 0.0, 0.0, ""),  # an EMCY: Python's
              ("state", 4, 0x0238, 0.1, 0.2, "ok"),  # a fault: Python's (the arm is stopped)
-             ("state", 3, 0x0627, 0.1, 0.2, "ok")]
+             ("state", 3, 0x0627, 0.1, 0.2, "ok"), ("other", 1, "heartbeat", 0.0, 0.0, "")]
     hits = _run("force", "frames", steps)
-    assert hits == {"state": 1, "force": 2}  # after the fault the master is stopping: Python's
+    assert hits == {"state": 1, "force": 2, "other": 2, "hb": 0}  # after the fault the master is stopping: Python's
 
 
 def test_the_force_integral_is_clamped_as_pythons_min_and_max():
