@@ -44,6 +44,7 @@ static PyObject *s_responses, *s_stats, *s_rx, *s_tx, *s_now, *s_target, *s_warn
 static PyObject *s_commands_applied, *s_acyclic_due, *s_next_heartbeat, *s_stop_deadline, *s_event_deadline;
 static PyObject *s_t0, *s_q0, *s_v0, *s_accel, *s_decode, *s_encode, *s_set, *s_publish, *s_append, *s_popleft;
 static PyObject *s_sync_id, *s_rpdos, *s_config, *s_codec, *s_plant, *empty_tuple;
+static PyObject *s_heartbeat_period, *s_is_error_frame;
 
 typedef struct {
     PyObject_HEAD
@@ -58,6 +59,10 @@ typedef struct {
     double turnaround;
     PyObject *plant, *segments, *terms, *compiled_terms, *history;
     PyObject *config, *codec; /* what it was made for: the node's own while it is the same */
+    PyObject *hb_id, *hb_layout, *hb_name; /* the heartbeat it sends (hb_layout None: Python's) */
+    long master_hb_id; /* the master's heartbeat it is fed by (-1: Python's) */
+    Py_ssize_t master_hb_len;
+    PyObject *master_hb_layout;
     MessageLayout message; /* how message_type's frames are made */
 } Fast;
 
@@ -75,6 +80,10 @@ static int Fast_traverse(Fast *self, visitproc visit, void *arg)
     Py_VISIT(self->history);
     Py_VISIT(self->config);
     Py_VISIT(self->codec);
+    Py_VISIT(self->hb_id);
+    Py_VISIT(self->hb_layout);
+    Py_VISIT(self->hb_name);
+    Py_VISIT(self->master_hb_layout);
     return 0;
 }
 
@@ -99,6 +108,11 @@ static int Fast_clear(Fast *self)
     Py_CLEAR(self->history);
     Py_CLEAR(self->config);
     Py_CLEAR(self->codec);
+    Py_CLEAR(self->hb_id);
+    Py_CLEAR(self->hb_layout);
+    Py_CLEAR(self->hb_name);
+    Py_CLEAR(self->master_hb_layout);
+    self->master_hb_id = -1;
     return 0;
 }
 
@@ -115,17 +129,26 @@ static int Fast_init(Fast *self, PyObject *args, PyObject *kwds)
                              "status_name", "pos_name", "pos_lo", "pos_hi", "vel_name", "vel_lo", "vel_hi", "enabled",
                              "segment_type", "message_type", "channel", "index", "operational", "respond", "reject",
                              "answers", "sync_answers", "turnaround", "plant_kind", "plant", "segments", "terms", "compiled_terms",
-                             "history", "config", "codec", NULL};
+                             "history", "config", "codec", "heartbeat", "master_heartbeat", NULL};
     PyObject *rpdo_layout, *cw_name, *tv_name, *tpdo_layout, *status_name, *pos_name, *vel_name, *enabled;
     PyObject *segment_type, *message_type, *channel, *index, *plant, *segments, *terms, *compiled_terms, *history;
-    PyObject *config, *codec;
-    if (!PyArg_ParseTupleAndKeywords(args, kwds, "lnOOOlOOOddOddOOOOOlppppdiOOOOOOO", kwlist, &self->rpdo_id,
+    PyObject *config, *codec, *heartbeat = Py_None, *master_heartbeat = Py_None;
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "lnOOOlOOOddOddOOOOOlppppdiOOOOOOO|OO", kwlist, &self->rpdo_id,
                                      &self->rpdo_len, &rpdo_layout, &cw_name, &tv_name, &self->tpdo_id, &tpdo_layout,
                                      &status_name, &pos_name, &self->pos_lo, &self->pos_hi, &vel_name, &self->vel_lo,
                                      &self->vel_hi, &enabled, &segment_type, &message_type, &channel, &index,
                                      &self->operational, &self->respond, &self->reject, &self->answers,
                                      &self->sync_answers, &self->turnaround, &self->plant_kind, &plant, &segments, &terms, &compiled_terms,
-                                     &history, &config, &codec))
+                                     &history, &config, &codec, &heartbeat, &master_heartbeat))
+        return -1;
+    PyObject *hb_id = Py_None, *hb_layout = Py_None, *hb_name = Py_None, *mhb_layout = Py_None;
+    long mhb_id = -1;
+    Py_ssize_t mhb_len = 0;
+    if (heartbeat != Py_None && !PyArg_ParseTuple(heartbeat, "O!OO;heartbeat: (frame id, layout, signal name)",
+                                                  &PyLong_Type, &hb_id, &hb_layout, &hb_name))
+        return -1;
+    if (master_heartbeat != Py_None && !PyArg_ParseTuple(master_heartbeat, "lOn;master_heartbeat: (frame id, layout, length)",
+                                                         &mhb_id, &mhb_layout, &mhb_len))
         return -1;
     if (self->plant_kind < 0 || self->plant_kind > 2) {
         PyErr_SetString(PyExc_ValueError, "plant_kind: 0, 1 or 2");
@@ -151,6 +174,12 @@ static int Fast_init(Fast *self, PyObject *args, PyObject *kwds)
         Py_INCREF(given[k]);
         *slots[k] = given[k];
     }
+    self->hb_id = Py_NewRef(hb_id);
+    self->hb_layout = Py_NewRef(hb_layout);
+    self->hb_name = Py_NewRef(hb_name);
+    self->master_hb_id = mhb_id;
+    self->master_hb_len = mhb_len;
+    self->master_hb_layout = Py_NewRef(mhb_layout);
     return message_layout(message_type, &self->message);
 }
 
@@ -473,6 +502,83 @@ static PyObject *sync_frame(Fast *self, PyObject *node, PyObject *now_obj, PyObj
     return PyList_New(0);
 }
 
+static PyObject *s_master_hb_id, *s_nmt_id;
+
+/* the master's heartbeat (on_frame: decoded, then _feed_watchdog): [], or None (nothing changed) where
+ * the identifier is also another role's, the frame is not a data frame of the layout's length, or
+ * the node's numbers are not as the path needs them */
+static PyObject *master_hb_frame(Fast *self, PyObject *node, PyObject *now_obj, PyObject *frame, long fid)
+{
+    PyObject *d = dict_of(node);
+    if (d == NULL)
+        return NULL;
+    int mine = made_for(self, d);
+    if (mine < 0)
+        FAIL(d);
+    if (!mine)
+        FALLBACK(d);
+    PyObject *own = PyDict_GetItemWithError(d, s_master_hb_id), *nmt_id = PyDict_GetItemWithError(d, s_nmt_id);
+    PyObject *sync_id = PyDict_GetItemWithError(d, s_sync_id), *rpdos = PyDict_GetItemWithError(d, s_rpdos);
+    if (own == NULL || nmt_id == NULL || sync_id == NULL || rpdos == NULL || !PyLong_CheckExact(own)
+        || !PyLong_CheckExact(nmt_id) || !PyLong_CheckExact(sync_id) || !PyDict_CheckExact(rpdos)) {
+        if (PyErr_Occurred())
+            FAIL(d);
+        FALLBACK(d);
+    }
+    long own_id = PyLong_AsLong(own), nmt = PyLong_AsLong(nmt_id), sync = PyLong_AsLong(sync_id);
+    if ((own_id == -1 || nmt == -1 || sync == -1) && PyErr_Occurred())
+        FAIL(d);
+    PyObject *key = PyLong_FromLong(fid);
+    int is_rpdo = key == NULL ? -1 : PyDict_Contains(rpdos, key);
+    Py_XDECREF(key);
+    if (is_rpdo < 0)
+        FAIL(d);
+    if (fid != own_id || fid == nmt || fid == sync || is_rpdo || (fid & ~0x7FL) == 0x600) /* (0x600: an SDO's) */
+        FALLBACK(d);
+    int ok, ext = attr_flag(frame, s_is_extended_id), remote = attr_flag(frame, s_is_remote_frame);
+    int error = attr_flag(frame, s_is_error_frame);
+    long dlc = frame_long(frame, s_dlc, &ok);
+    if (ext < 0 || remote < 0 || error < 0 || ok < 0)
+        FAIL(d);
+    if (ext || remote || error || !ok || dlc != self->master_hb_len)
+        FALLBACK(d);
+    PyObject *data = PyObject_GetAttr(frame, s_data);
+    PyObject *bytes = data == NULL ? NULL : PyBytes_FromObject(data);
+    Py_XDECREF(data);
+    if (bytes == NULL)
+        FAIL(d);
+    if (PyBytes_GET_SIZE(bytes) != self->master_hb_len) {
+        Py_DECREF(bytes);
+        FALLBACK(d);
+    }
+    PyObject *call[] = {self->master_hb_layout, bytes};
+    PyObject *values = PyObject_VectorcallMethod(s_decode, call, 2 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+    Py_DECREF(bytes);
+    if (values == NULL)
+        FAIL(d);
+    int decoded = PyDict_Check(values);
+    Py_DECREF(values);
+    if (!decoded)
+        FALLBACK(d);
+    PyObject *nmt_state = PyDict_GetItemWithError(d, s_nmt_state), *stats = PyDict_GetItemWithError(d, s_stats);
+    double watchdog;
+    int got = dict_number(d, s_watchdog_timeout, &watchdog);
+    if (got < 0 || (nmt_state == NULL && PyErr_Occurred()) || (stats == NULL && PyErr_Occurred()))
+        FAIL(d);
+    if (!got || nmt_state == NULL || stats == NULL || !PyLong_CheckExact(nmt_state))
+        FALLBACK(d);
+    long state = PyLong_AsLong(nmt_state);
+    if (state == -1 && PyErr_Occurred())
+        FAIL(d);
+    if (attr_add(stats, s_rx, 1) < 0)
+        FAIL(d);
+    if (watchdog > 0 && state == self->operational
+        && set_float(d, s_watchdog_deadline, PyFloat_AS_DOUBLE(now_obj) + watchdog) < 0)
+        FAIL(d);
+    Py_DECREF(d);
+    return PyList_New(0);
+}
+
 static PyObject *Fast_command(Fast *self, PyObject *const *args, Py_ssize_t nargs)
 {
     if (nargs != 3) {
@@ -488,6 +594,8 @@ static PyObject *Fast_command(Fast *self, PyObject *const *args, Py_ssize_t narg
         return NULL;
     if (!ok)
         Py_RETURN_NONE;
+    if (fid != self->rpdo_id && fid == self->master_hb_id && self->master_hb_layout != Py_None)
+        return master_hb_frame(self, node, now_obj, frame, fid);
     if (fid != self->rpdo_id)
         return sync_frame(self, node, now_obj, frame, fid);
     int ext = attr_flag(frame, s_is_extended_id), remote = attr_flag(frame, s_is_remote_frame);
@@ -682,77 +790,27 @@ static int due(PyObject *d, PyObject *key, double now)
     return now >= value;
 }
 
-static PyObject *Fast_answer(Fast *self, PyObject *const *args, Py_ssize_t nargs)
+/* the TPDO answer's data (bytes, new reference) for the node's state at now; Py_None (new reference)
+ * where it is off the steady path, NULL on error */
+static PyObject *answer_data(Fast *self, PyObject *d, double now)
 {
-    if (nargs != 2) {
-        PyErr_SetString(PyExc_TypeError, "answer(node, now)");
-        return NULL;
-    }
-    PyObject *node = args[0], *now_obj = args[1];
-    if (self->tpdo_id < 0 || !PyFloat_CheckExact(now_obj))
-        Py_RETURN_NONE;
-    double now = PyFloat_AS_DOUBLE(now_obj);
-    PyObject *d = dict_of(node);
-    if (d == NULL)
-        return NULL;
-    int mine = made_for(self, d);
-    if (mine < 0)
-        FAIL(d);
-    if (!mine)
-        FALLBACK(d);
-    PyObject *responses = PyDict_GetItemWithError(d, s_responses);
-    if (responses == NULL) {
-        if (PyErr_Occurred())
-            FAIL(d);
-        FALLBACK(d);
-    }
-    Py_ssize_t pending = PyObject_Length(responses);
-    if (pending < 0)
-        FAIL(d);
-    if (pending == 0)
-        FALLBACK(d);
-    /* the answers due, in order (the deque is in time order: answers are appended as commands come) */
-    Py_ssize_t count = 0;
-    for (; count < pending; count++) {
-        PyObject *t = PySequence_GetItem(responses, count);
-        if (t == NULL)
-            FAIL(d);
-        int is_float = PyFloat_CheckExact(t);
-        double when = is_float ? PyFloat_AS_DOUBLE(t) : 0.0;
-        Py_DECREF(t);
-        if (!is_float)
-            FALLBACK(d);
-        if (!(when <= now))
-            break;
-    }
-    if (count == 0)
-        FALLBACK(d);
-    /* nothing else due */
-    PyObject *keys[] = {s_next_heartbeat, s_watchdog_deadline, s_limit_deadline, s_stop_deadline, s_event_deadline};
-    for (int k = 0; k < 5; k++) {
-        int is_due = due(d, keys[k], now);
-        if (is_due < 0)
-            FAIL(d);
-        if (is_due)
-            FALLBACK(d);
-    }
     PyObject *drive = PyDict_GetItemWithError(d, s_drive);
     if (drive == NULL && PyErr_Occurred())
-        FAIL(d);
+        return NULL;
     if (drive != self->enabled)
-        FALLBACK(d);
+        Py_RETURN_NONE;
     int warning = is_true(d, s_warning), clamped = is_true(d, s_clamped);
     if (warning < 0 || clamped < 0)
-        FAIL(d);
+        return NULL;
     PyObject *seg = PyDict_GetItemWithError(d, s_segment);
     if (seg == NULL || Py_TYPE(seg) != (PyTypeObject *)self->segment_type) {
         if (PyErr_Occurred())
-            FAIL(d);
-        FALLBACK(d);
+            return NULL;
+        Py_RETURN_NONE;
     }
     PyObject *sd = dict_of(seg);
     if (sd == NULL)
-        FAIL(d);
+        return NULL;
     double t0, q0, v0, target, accel;
     int g[5] = {dict_number(sd, s_t0, &t0), dict_number(sd, s_q0, &q0), dict_number(sd, s_v0, &v0), dict_number(sd, s_target, &target),
                 dict_number(sd, s_accel, &accel)};
@@ -760,11 +818,11 @@ static PyObject *Fast_answer(Fast *self, PyObject *const *args, Py_ssize_t nargs
     for (int k = 0; k < 5; k++)
         if (g[k] <= 0) {
             if (g[k] < 0)
-                FAIL(d);
-            FALLBACK(d);
+                return NULL;
+            Py_RETURN_NONE;
         }
     if (accel == 0.0)
-        FALLBACK(d);
+        Py_RETURN_NONE;
     /* _tpdo: statusword, position and velocity clamped to what their signals carry, encoded */
     double q, v;
     motion_at(t0, q0, v0, target, accel, now, &q, &v);
@@ -786,54 +844,164 @@ static PyObject *Fast_answer(Fast *self, PyObject *const *args, Py_ssize_t nargs
     Py_XDECREF(vo);
     if (rc < 0) {
         Py_XDECREF(values);
-        FAIL(d);
+        return NULL;
     }
     PyObject *call[] = {self->tpdo_layout, values, Py_False};
     PyObject *encoded = PyObject_VectorcallMethod(s_encode, call, 3 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
     Py_DECREF(values);
-    if (encoded == NULL)
+    if (encoded != NULL && !PyBytes_Check(encoded)) { /* left to cantools: the Python path */
+        Py_DECREF(encoded);
+        Py_RETURN_NONE;
+    }
+    return encoded;
+}
+
+/* the heartbeat due at now: its data (bytes, new reference) and the next heartbeat time as on_timer
+ * advances it; Py_None (new reference) where it is off the steady path, NULL on error */
+static PyObject *heartbeat_data(Fast *self, PyObject *d, double now, double *next)
+{
+    double nh, period;
+    int g1 = dict_exact_float(d, s_next_heartbeat, &nh), g2 = dict_number(d, s_heartbeat_period, &period);
+    if (g1 < 0 || g2 < 0)
+        return NULL;
+    PyObject *nmt = PyDict_GetItemWithError(d, s_nmt_state);
+    if (nmt == NULL && PyErr_Occurred())
+        return NULL;
+    if (!g1 || !g2 || !isfinite(nh) || !(period > 0.0) || !isfinite(period) || nmt == NULL || !PyLong_CheckExact(nmt))
+        Py_RETURN_NONE;
+    /* next_heartbeat += period * max(1, floor((now - next_heartbeat) / period) + 1) */
+    double k = floor((now - nh) / period) + 1.0;
+    if (!(fabs(k) < 9007199254740992.0)) /* (Python's int: exact; a double only below 2^53) */
+        Py_RETURN_NONE;
+    *next = nh + period * (k > 1.0 ? k : 1.0);
+    PyObject *values = PyDict_New();
+    if (values == NULL || PyDict_SetItem(values, self->hb_name, nmt) < 0) {
+        Py_XDECREF(values);
+        return NULL;
+    }
+    PyObject *call[] = {self->hb_layout, values, Py_True};
+    PyObject *encoded = PyObject_VectorcallMethod(s_encode, call, 3 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+    Py_DECREF(values);
+    if (encoded != NULL && !PyBytes_Check(encoded)) {
+        Py_DECREF(encoded);
+        Py_RETURN_NONE;
+    }
+    return encoded;
+}
+
+/* answer(node, now) -> the frames on_timer sends where the answers due (the event-driven TPDO, one
+ * per answer) and the heartbeat, if due, are all that is due; None (nothing changed) otherwise */
+static PyObject *Fast_answer(Fast *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "answer(node, now)");
+        return NULL;
+    }
+    PyObject *node = args[0], *now_obj = args[1];
+    if ((self->tpdo_id < 0 && self->hb_layout == Py_None) || !PyFloat_CheckExact(now_obj))
+        Py_RETURN_NONE;
+    double now = PyFloat_AS_DOUBLE(now_obj);
+    PyObject *d = dict_of(node);
+    if (d == NULL)
+        return NULL;
+    int mine = made_for(self, d);
+    if (mine < 0)
         FAIL(d);
-    if (!PyBytes_Check(encoded)) { /* left to cantools: the Python path */
+    if (!mine)
+        FALLBACK(d);
+    PyObject *responses = PyDict_GetItemWithError(d, s_responses);
+    if (responses == NULL) {
+        if (PyErr_Occurred())
+            FAIL(d);
+        FALLBACK(d);
+    }
+    Py_ssize_t pending = PyObject_Length(responses);
+    if (pending < 0)
+        FAIL(d);
+    /* the answers due, in order (the deque is in time order: answers are appended as commands come) */
+    Py_ssize_t count = 0;
+    for (; count < pending; count++) {
+        PyObject *t = PySequence_GetItem(responses, count);
+        if (t == NULL)
+            FAIL(d);
+        int is_float = PyFloat_CheckExact(t);
+        double when = is_float ? PyFloat_AS_DOUBLE(t) : 0.0;
+        Py_DECREF(t);
+        if (!is_float)
+            FALLBACK(d);
+        if (!(when <= now))
+            break;
+    }
+    int heartbeat = due(d, s_next_heartbeat, now);
+    if (heartbeat < 0)
+        FAIL(d);
+    if ((count == 0 && heartbeat == 0) || (count > 0 && self->tpdo_id < 0) || (heartbeat && self->hb_layout == Py_None))
+        FALLBACK(d);
+    /* nothing else due */
+    PyObject *keys[] = {s_watchdog_deadline, s_limit_deadline, s_stop_deadline, s_event_deadline};
+    for (int k = 0; k < 4; k++) {
+        int is_due = due(d, keys[k], now);
+        if (is_due < 0)
+            FAIL(d);
+        if (is_due)
+            FALLBACK(d);
+    }
+    PyObject *encoded = NULL, *hb = NULL;
+    double next_hb = 0.0;
+    if (count > 0 && (encoded = answer_data(self, d, now)) == NULL)
+        FAIL(d);
+    if (encoded == Py_None) {
         Py_DECREF(encoded);
         FALLBACK(d);
     }
-    /* on the steady path: the answers popped, one frame each */
-    PyObject *out = PyList_New(count);
-    PyObject *fid = PyLong_FromLong(self->tpdo_id);
-    if (out == NULL || fid == NULL || PyDict_SetItem(d, s_now, now_obj) < 0) {
-        Py_XDECREF(out);
-        Py_XDECREF(fid);
-        Py_DECREF(encoded);
+    if (heartbeat && (hb = heartbeat_data(self, d, now, &next_hb)) == NULL) {
+        Py_XDECREF(encoded);
         FAIL(d);
     }
+    if (hb == Py_None) {
+        Py_DECREF(hb);
+        Py_XDECREF(encoded);
+        FALLBACK(d);
+    }
+    /* on the steady path: the answers popped, one frame each, then the heartbeat */
+    PyObject *out = PyList_New(count + (heartbeat ? 1 : 0));
+    PyObject *fid = PyLong_FromLong(self->tpdo_id);
+    PyObject *stats = PyDict_GetItemWithError(d, s_stats);
+    if (out == NULL || fid == NULL || stats == NULL || PyDict_SetItem(d, s_now, now_obj) < 0)
+        goto fail;
     for (Py_ssize_t k = 0; k < count; k++) {
         PyObject *call2[] = {responses};
         PyObject *r = PyObject_VectorcallMethod(s_popleft, call2, 1 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
         PyObject *frame = r == NULL ? NULL : new_message(&self->message, self->message_type, fid, encoded, Py_False, self->channel);
         Py_XDECREF(r);
-        if (frame == NULL) {
-            Py_DECREF(out);
-            Py_DECREF(fid);
-            Py_DECREF(encoded);
-            FAIL(d);
-        }
+        if (frame == NULL)
+            goto fail;
         PyList_SET_ITEM(out, k, frame);
     }
+    if (heartbeat) {
+        PyObject *frame = new_message(&self->message, self->message_type, self->hb_id, hb, Py_False, self->channel);
+        if (frame == NULL)
+            goto fail;
+        PyList_SET_ITEM(out, count, frame);
+        if (set_float(d, s_next_heartbeat, next_hb) < 0)
+            goto fail;
+    }
+    if (attr_add(stats, s_tx, (long)PyList_GET_SIZE(out)) < 0)
+        goto fail;
     Py_DECREF(fid);
-    Py_DECREF(encoded);
-    PyObject *stats = PyDict_GetItemWithError(d, s_stats);
-    if (stats == NULL) {
-        if (!PyErr_Occurred())
-            PyErr_SetString(PyExc_AttributeError, "stats");
-        Py_DECREF(out);
-        FAIL(d);
-    }
-    if (attr_add(stats, s_tx, (long)count) < 0) {
-        Py_DECREF(out);
-        FAIL(d);
-    }
+    Py_XDECREF(encoded);
+    Py_XDECREF(hb);
     Py_DECREF(d);
     return out;
+fail:
+    if (stats == NULL && !PyErr_Occurred())
+        PyErr_SetString(PyExc_AttributeError, "stats");
+    Py_XDECREF(out);
+    Py_XDECREF(fid);
+    Py_XDECREF(encoded);
+    Py_XDECREF(hb);
+    Py_DECREF(d);
+    return NULL;
 }
 
 /* wakeup(node) -> JointNode.next_wakeup(): the first answer's time, the heartbeat, watchdog, limit,
@@ -923,6 +1091,8 @@ PyMODINIT_FUNC PyInit__cjoint(void)
         {&s_pending, "pending"}, {&s_commands_applied, "commands_applied"}, {&s_acyclic_due, "_acyclic_due"},
         {&s_next_heartbeat, "next_heartbeat"}, {&s_stop_deadline, "stop_deadline"},
         {&s_event_deadline, "event_deadline"}, {&s_t0, "t0"}, {&s_q0, "q0"}, {&s_v0, "v0"}, {&s_accel, "accel"},
+        {&s_master_hb_id, "_master_hb_id"}, {&s_nmt_id, "_nmt_id"}, {&s_heartbeat_period, "heartbeat_period"},
+        {&s_is_error_frame, "is_error_frame"},
         {&s_decode, "decode"}, {&s_encode, "encode"}, {&s_set, "set"}, {&s_publish, "publish"},
         {&s_append, "append"}, {&s_popleft, "popleft"}, {&s_sync_id, "sync_id"}, {&s_rpdos, "rpdos"},
         {&s_config, "config"}, {&s_codec, "codec"}, {&s_plant, "plant"},

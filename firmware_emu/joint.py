@@ -299,7 +299,8 @@ class JointNode(Node):
         """The compiled steady path for this PDO configuration (firmware_emu/_cjoint.c), or None: the
         command part where an RPDO maps the controlword and the target velocity alone, the answer part
         where the event-driven TPDOs are one that maps the statusword, position and velocity alone, each
-        with a compiled layout; a SYNC where no TPDO is SYNC-cyclic. Everything else, and every state off
+        with a compiled layout; a SYNC where no TPDO is SYNC-cyclic; the heartbeat it sends and the
+        master's it is fed by, where their layouts are compiled. Everything else, and every state off
         the steady path, stays in Python; so does everything once the node's config, codec or plant is
         not the one this was made for."""
         if _cjoint is None or not self.compiled:
@@ -327,7 +328,23 @@ class JointNode(Node):
             turnaround=c.turnaround,
             plant_kind=kind, plant=plant, segments=plant.segments if kind == 1 else None,
             terms=plant._terms if kind == 1 else None, compiled_terms=plant._compiled if kind == 1 else None,
-            history=plant.history if kind == 1 else None, config=c, codec=self.codec)
+            history=plant.history if kind == 1 else None, config=c, codec=self.codec,
+            heartbeat=self._compiled_heartbeat(), master_heartbeat=self._compiled_master_heartbeat())
+
+    def _compiled_heartbeat(self) -> tuple | None:
+        """(frame id, layout, signal) of the heartbeat this joint sends, where its layout is compiled
+        and the state is its one signal (what codec.heartbeat encodes with it), else None."""
+        msg, name = self.codec._heartbeat[self.config.index], self.codec.mapping.heartbeat_state
+        if getattr(msg, "_compiled", None) is None or msg.is_extended_frame or set(msg.names) != {name}:
+            return None
+        return (msg.frame_id, msg._compiled, name)
+
+    def _compiled_master_heartbeat(self) -> tuple | None:
+        """(frame id, layout, length) of the master's heartbeat, where its layout is compiled, else None."""
+        msg = self.codec._master_hb
+        if getattr(msg, "_compiled", None) is None or msg.is_extended_frame:
+            return None
+        return (msg.frame_id, msg._compiled, msg.length)
 
     def _pdo_message(self, comm: int, cob_id: int, entries: tuple[int, ...], rx: bool):
         """The cantools message of a PDO with these mapping entries and its fields (signal name,

@@ -121,7 +121,8 @@ actions = st.one_of(
     st.tuples(st.just("advance"), st.floats(0.0, 0.05), st.just(0)),
     st.tuples(st.just("timer"), st.floats(0.0, 0.002), st.just(0)),
     st.tuples(st.just("sync"), st.sampled_from([0, 0, 0, 1, 2, 8, -1]), st.just(0)),  # data bytes; -1: remote
-    st.tuples(st.just("master_hb"), st.just(0), st.just(0)),
+    st.tuples(st.just("master_hb"), st.sampled_from(["ok", "ok", "ok", "short", "long", "remote", "extended", "error"]),
+              st.sampled_from([0x05, 0x7F, 0x04])),
     st.tuples(st.just("nmt"), st.sampled_from([NMT_START, NMT_STOP, NMT_PREOP, NMT_RESET_COMM, NMT_RESET_NODE]),
               st.just(0)),
     st.tuples(st.just("sdo"), st.sampled_from(SDO_WRITES), st.integers(-(1 << 31), (1 << 31) - 1)),
@@ -182,7 +183,12 @@ def _run(config: JointConfig, steps, hits: dict) -> None:
                 frame = can.Message(arbitration_id=frame.arbitration_id, data=bytes(max(a, 0)), is_remote_frame=a < 0,
                                     is_extended_id=False, channel=CODEC.channel)
         elif kind == "master_hb":
-            frame = CODEC.master_heartbeat(0x05)
+            frame = CODEC.master_heartbeat(b if b else 0x05)
+            data = bytes(frame.data)
+            if a != "ok":  # malformed: Python's (a bad frame counted, or an unknown one)
+                frame = can.Message(arbitration_id=frame.arbitration_id, is_extended_id=a == "extended",
+                                    data=data[:-1] if a == "short" else data + b"\0" if a == "long" else data,
+                                    is_remote_frame=a == "remote", is_error_frame=a == "error", channel=CODEC.channel)
         elif kind == "nmt":
             frame = CODEC.nmt(a, 0)
         elif kind == "sdo":
@@ -217,7 +223,7 @@ def test_the_steady_path_is_taken():
     for respond, sync_mode in ((True, False), (False, False), (True, True)):  # SYNC applies the latched target
         _run(JointConfig(node_id=NID, index=INDEX, accel=10.0, max_velocity=2.0, upper=0.5, lower=-0.5,
                          respond=respond, sync_mode=sync_mode, over_velocity="clamp"), steps, hits)
-    assert hits == {"command": 12, "answer": 8, "sync": 12}
+    assert hits == {"command": 12, "answer": 12, "sync": 12}  # (the joint that does not answer: its heartbeats)
 
 
 def test_commands_off_the_steady_path_leave_everything_to_python():
@@ -279,3 +285,26 @@ def test_the_compiled_wakeup_is_next_wakeup(earliest):
     if earliest != "responses":
         setattr(joint, earliest, None)
         assert joint.steady.wakeup(joint) is None
+
+
+@pytest.mark.parametrize("late", [0.0, 0.01, 0.05, 0.175, 1.0])
+@pytest.mark.parametrize("other_due", [None, "event_deadline", "watchdog_deadline"])
+def test_a_heartbeat_woken_late_or_with_other_work_due_is_pythons_frame(late, other_due):
+    """The heartbeat on the compiled path: the frame and the next heartbeat time as on_timer advances
+    it (periods skipped when woken late); with another deadline due too, Python's."""
+    config = JointConfig(node_id=NID, index=INDEX, accel=10.0, max_velocity=2.0, heartbeat_period=0.05)
+    joints = _pair(config)
+    for joint in joints:
+        joint.start(0.0)
+        joint.on_frame(0.0, CODEC.nmt(NMT_START, 0))
+    compiled, reference = joints
+    now = compiled.next_heartbeat + late
+    if other_due:
+        for joint in joints:
+            setattr(joint, other_due, now)
+    steady = compiled._fast.answer(compiled, now)
+    assert (steady is None) == (other_due is not None)
+    out_c = steady if steady is not None else compiled.on_timer(now)
+    out_r = reference.on_timer(now)
+    assert [_frame_key(f) for f in out_c] == [_frame_key(f) for f in out_r]
+    assert _state(compiled) == _state(reference)
