@@ -40,7 +40,7 @@ class Chatter(Node):
         self.replies: list[tuple] = []
 
     def acceptance_filters(self, channel):
-        return self.filters
+        return self.filters[channel] if isinstance(self.filters, dict) else self.filters
 
     def next_wakeup(self):
         due = [f[0] for f in self.frames[:1]] + [r[0] for r in self.replies[:1]]
@@ -70,7 +70,8 @@ frame = st.tuples(st.floats(0.0, 0.02), st.sampled_from(["a", "b"]), st.integers
                   st.integers(0, 8))
 a_filter = st.fixed_dictionaries({"can_id": st.integers(0, 0x7FF), "can_mask": st.sampled_from([0x7FF, 0x700, 0])},
                                  optional={"extended": st.booleans()})
-filters = st.one_of(st.none(), st.lists(a_filter, min_size=1, max_size=3))
+one_bus = st.one_of(st.none(), st.lists(a_filter, min_size=1, max_size=3))
+filters = st.one_of(one_bus, st.fixed_dictionaries({"a": one_bus, "b": one_bus}))  # the same on both buses, or each its own
 node = st.tuples(st.lists(frame, max_size=12), filters, filters, st.lists(st.integers(0, 0x7FF), max_size=3))
 
 

@@ -22,7 +22,7 @@
 #include <Python.h>
 #include <math.h>
 
-static PyObject *s_steady, *s_frame, *s_timer, *s_wakeup;
+static PyObject *s_steady, *s_frame, *s_timer, *s_wakeup, *s_entries, *s_acceptance_filters, *s_given;
 static PyObject *s_on_frame, *s_on_timer, *s_next_wakeup, *s_next_event, *s_finish, *s_try_start, *s_submit,
     *s_channel, *s_channels, *s_now, *s_media, *s_refilter, *s_exact, *s_passes, *s_is_extended_id,
     *s_arbitration_id, *s_idle, *s_queued, *s_events;
@@ -204,6 +204,36 @@ static int passes(PyObject *accept, PyObject *frame, PyObject *fid)
     return ok;
 }
 
+/* _refilter's first question, asked here: whether node i gives, on each of its buses, the very list
+ * its filter there was made from (then _refilter changes nothing); 1, 0 (ask _refilter), -1 */
+static int same_filters(PyObject *sim, PyObject *node, Py_ssize_t i)
+{
+    PyObject *all = PyObject_GetAttr(sim, s_entries);
+    if (all == NULL)
+        return -1;
+    int same = PyList_Check(all) && i < PyList_GET_SIZE(all) && PyList_Check(PyList_GET_ITEM(all, i));
+    PyObject *entries = same ? Py_NewRef(PyList_GET_ITEM(all, i)) : NULL;
+    Py_DECREF(all);
+    for (Py_ssize_t k = 0; same == 1 && k < PyList_GET_SIZE(entries); k++) {
+        PyObject *entry = PyList_GET_ITEM(entries, k);
+        if (!PyList_Check(entry) || PyList_GET_SIZE(entry) < 4 || PyList_GET_ITEM(entry, 2) == Py_None) {
+            same = 0;
+            break;
+        }
+        PyObject *accept = Py_NewRef(PyList_GET_ITEM(entry, 2)), *bus = Py_NewRef(PyList_GET_ITEM(entry, 3));
+        PyObject *args[2] = {node, bus};
+        PyObject *filters = PyObject_VectorcallMethod(s_acceptance_filters, args, 2 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+        PyObject *given = filters == NULL ? NULL : PyObject_GetAttr(accept, s_given);
+        Py_DECREF(accept);
+        Py_DECREF(bus);
+        same = given == NULL ? -1 : filters == given;
+        Py_XDECREF(filters);
+        Py_XDECREF(given);
+    }
+    Py_XDECREF(entries);
+    return same;
+}
+
 /* the medium's finished frame (if any) to every subscriber but its sender that its filters pass */
 static int deliver(Loop *L, PyObject *sim, PyObject *media_by_name, PyObject *route, PyObject *delivered,
                    PyObject *hook, PyObject *tobj, int *changed)
@@ -261,12 +291,13 @@ static int deliver(Loop *L, PyObject *sim, PyObject *media_by_name, PyObject *ro
                 rc = wakeup(node, L->next_wakeup[i], &L->wake[i]);
             *changed = 1;
             if (rc == 0 && L->filtered[i]) { /* its filters may have changed: sim._refilter(i) */
-                PyObject *index = PyLong_FromSsize_t(i);
+                int same = same_filters(sim, node, i);
+                PyObject *index = same ? NULL : PyLong_FromSsize_t(i);
                 PyObject *args2[2] = {sim, index};
-                PyObject *r = index == NULL ? NULL
+                PyObject *r = same ? NULL : index == NULL ? NULL
                     : PyObject_VectorcallMethod(s_refilter, args2, 2 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
                 Py_XDECREF(index);
-                if (r == NULL)
+                if (same < 0 || (!same && r == NULL))
                     rc = -1;
                 Py_XDECREF(r);
             }
@@ -471,6 +502,7 @@ PyMODINIT_FUNC PyInit__cengine(void)
 {
     struct { PyObject **slot; const char *name; } names[] = {
         {&s_steady, "steady"}, {&s_frame, "frame"}, {&s_timer, "timer"}, {&s_wakeup, "wakeup"},
+        {&s_entries, "_entries"}, {&s_acceptance_filters, "acceptance_filters"}, {&s_given, "given"},
         {&s_on_frame, "on_frame"}, {&s_on_timer, "on_timer"}, {&s_next_wakeup, "next_wakeup"},
         {&s_next_event, "next_event"}, {&s_finish, "finish"}, {&s_try_start, "try_start"}, {&s_submit, "submit"},
         {&s_channel, "channel"}, {&s_channels, "channels"}, {&s_now, "now"}, {&s_media, "media"},
