@@ -203,3 +203,19 @@ def test_fuzz_valid_logs_with_odd_content(tmp_path_factory):
                 assert all(0 <= m.dlc <= 8 for m in can.LogReader(str(path)))
 
     run()
+
+
+def test_a_log_whose_values_no_plot_can_span_is_reported_with_a_warning(tmp_path):
+    """(found by the fuzz test above: master states of 1e298 and -1.8e308 made matplotlib's ticker
+    raise.) The report's numbers are written; the figure it cannot draw is named in a warning."""
+    from hil.logs.mcaplog import McapLog
+
+    path = tmp_path / "odd.mcap"
+    log = McapLog(path, {})
+    for t, joint, value in ((0.0, 0, 1.280382452494416e298), (0.0, 0, -1.7976931347342776e308)):
+        log.master_state(10**9, t, joint, value, value, value)
+    log.close()
+    result = CliRunner().invoke(main, ["report", str(path), "--out", str(tmp_path / "rep")])
+    a_result_or_one_error_line(result)
+    assert result.exit_code == 0 and "task.png not drawn" in result.output
+    assert (tmp_path / "rep" / "report.json").exists()

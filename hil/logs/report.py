@@ -87,8 +87,15 @@ def report(log: Path, out: Path) -> tuple[dict, LogContents]:
     metrics = json_safe(metrics)
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.json").write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n")
-    _plot_signal(contents, t_force, force, target, meta, out / "task.png")
-    _plot_joint_rates(in_task, joint_ids, zero or t_first, out / "joint_rates.png")
+    plots = ((_plot_signal, (contents, t_force, force, target, meta, out / "task.png")),
+             (_plot_joint_rates, (in_task, joint_ids, zero or t_first, out / "joint_rates.png")))
+    for plot, args in plots:
+        try:
+            plot(*args)
+        except (ValueError, OverflowError) as exc:  # matplotlib's, on values no axis can span (a damaged log)
+            plt.close("all")
+            contents.warnings.append(f"{args[-1].name} not drawn: the log's values are beyond what a plot can "
+                                     f"show ({exc})")
     return metrics, contents
 
 
