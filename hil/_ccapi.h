@@ -8,6 +8,7 @@
 #define HIL_CCAPI_H
 
 #include <Python.h>
+#include <string.h>
 
 /* hil.core._cplant.CAPI */
 typedef struct {
@@ -41,10 +42,24 @@ typedef struct {
 } LawCAPI;
 #define HIL_LAW_CAPI "master._claw.CAPI"
 
-/* the capsule's API, or NULL with an exception */
+/* the capsule's API (name: "package.module.CAPI"), or NULL with an exception. The module is
+ * imported by its dotted name: PyCapsule_Import imports only the first component and looks the rest
+ * up as attributes, which fails for a submodule not imported yet (CPython gh-76595). */
 static inline void *hil_capi_import(const char *name)
 {
-    return PyCapsule_Import(name, 0);
+    const char *dot = strrchr(name, '.');
+    if (dot == NULL) {
+        PyErr_Format(PyExc_ImportError, "%s: not a module's capsule", name);
+        return NULL;
+    }
+    PyObject *module_name = PyUnicode_FromStringAndSize(name, dot - name);
+    PyObject *module = module_name == NULL ? NULL : PyImport_Import(module_name);
+    Py_XDECREF(module_name);
+    PyObject *capsule = module == NULL ? NULL : PyObject_GetAttrString(module, dot + 1);
+    Py_XDECREF(module);
+    void *api = capsule == NULL ? NULL : PyCapsule_GetPointer(capsule, name);
+    Py_XDECREF(capsule);
+    return api;
 }
 
 /* mod.CAPI = a capsule of api; 0, or -1 with an exception */

@@ -905,9 +905,15 @@ static int predicted_at(Fast *self, SlotState *st, double t_apply, double *jac)
     return law_at(self, st, t_apply - st->t0, q_pred, force, integral, jac);
 }
 
-/* 1 while every (object, name, part) of self->parts has obj.name is part, 0 else, -1 on error */
+/* 1 while every (object, name, part) of self->parts has obj.name is part and the compiled parts are
+ * still of the arm's size (an object re-initialised in place), 0 else, -1 on error */
 static int parts_same(Fast *self)
 {
+    int cn, cm;
+    chain_api->size(self->chain, &cn, &cm);
+    if (law_api->size(self->claw) != self->n || cn != self->n || cm != self->n
+        || (self->terms != Py_None && plant_api->count(self->terms) != self->n))
+        return 0;
     for (Py_ssize_t k = 0; k < PyTuple_GET_SIZE(self->parts); k++) {
         PyObject *part = PyTuple_GET_ITEM(self->parts, k);
         PyObject *o = PyObject_GetAttr(PyTuple_GET_ITEM(part, 0), PyTuple_GET_ITEM(part, 1));
@@ -939,7 +945,7 @@ static PyObject *Fast_timer(Fast *self, PyObject *const *args, Py_ssize_t nargs)
         Py_RETURN_NONE;
     double now = PyFloat_AS_DOUBLE(now_obj);
     PyObject *d = PyObject_GenericGetDict(node, NULL), *sd = NULL, *data = NULL, *value = NULL, *joint = NULL;
-    PyObject *out = NULL, *last_error = NULL, *frame = NULL;
+    PyObject *out = NULL, *last_error = NULL, *frame = NULL, *t = NULL, *stats = NULL;
     SlotParts sp = {0};
     SlotState st = {0};
     if (d == NULL)
@@ -969,15 +975,23 @@ static PyObject *Fast_timer(Fast *self, PyObject *const *args, Py_ssize_t nargs)
     PyObject *queue = PyDict_GetItemWithError(d, s_queue), *slot_obj = PyDict_GetItemWithError(d, s_slot_index);
     PyObject *force = PyDict_GetItemWithError(d, s_force), *integral = PyDict_GetItemWithError(d, s_integral);
     PyObject *scheduler = PyDict_GetItemWithError(d, s_scheduler);
-    PyObject *t = PyDict_GetItemWithError(d, s_next_slot); /* the slot's time, the object _run_slot gets */
+    t = PyDict_GetItemWithError(d, s_next_slot); /* the slot's time, the object _run_slot gets */
     st.estimator = PyDict_GetItemWithError(d, s_estimator);
     if (queue == NULL || !PyList_CheckExact(queue) || PyList_GET_SIZE(queue) != 0 || slot_obj == NULL
         || !PyLong_CheckExact(slot_obj) || force == NULL || !number(force, &st.force) || integral == NULL
-        || !number(integral, &st.integral) || scheduler == NULL || t == NULL || st.estimator == NULL)
+        || !number(integral, &st.integral) || scheduler == NULL || t == NULL || st.estimator == NULL) {
+        t = NULL;
+        st.estimator = NULL;
         PYTHONS();
+    }
+    /* held: the calls below run Python code (the estimator, the encoding), which may rebind them */
+    Py_INCREF(t);
+    Py_INCREF(st.estimator);
     st.slot_index = PyLong_AsLong(slot_obj);
-    if (st.slot_index == -1 && PyErr_Occurred())
-        goto end;
+    if (st.slot_index == -1 && PyErr_Occurred()) {
+        PyErr_Clear(); /* an int beyond a long: Python's */
+        PYTHONS();
+    }
     sd = PyObject_GenericGetDict(scheduler, NULL);
     if (sd == NULL)
         goto end;
@@ -986,7 +1000,9 @@ static PyObject *Fast_timer(Fast *self, PyObject *const *args, Py_ssize_t nargs)
         PYTHONS();
     long kslot = PyLong_AsLong(kobj);
     int n = self->n;
-    if ((kslot == -1 && PyErr_Occurred()) || kslot < 0 || kslot > n)
+    if (kslot == -1 && PyErr_Occurred())
+        PyErr_Clear(); /* an int beyond a long: Python's */
+    if (kslot < 0 || kslot > n)
         PYTHONS();
     /* the scheduler's choice: joint k, command u[k] */
     double tt = PyFloat_AS_DOUBLE(t), jac[32 * 32];
@@ -1041,7 +1057,7 @@ static PyObject *Fast_timer(Fast *self, PyObject *const *args, Py_ssize_t nargs)
         PYTHONS();
     if ((ok = slot_parts(d, k, &sp)) <= 0)
         PYTHONS();
-    PyObject *stats = PyDict_GetItemWithError(d, s_stats);
+    stats = Py_XNewRef(PyDict_GetItemWithError(d, s_stats));
     if (stats == NULL)
         PYTHONS();
     /* on the path: the changes, in on_timer's order */
@@ -1073,9 +1089,7 @@ static PyObject *Fast_timer(Fast *self, PyObject *const *args, Py_ssize_t nargs)
         if (bad)
             goto end;
     }
-    Py_INCREF(t);
     frame = slot_commit(self, &sp, t, joint, k, value, last_error, data);
-    Py_DECREF(t);
     if (frame == NULL)
         goto end;
     PyObject *index = PyLong_FromLong(st.slot_index + 1);
@@ -1101,6 +1115,9 @@ end:
     Py_XDECREF(last_error);
     Py_XDECREF(frame);
     Py_XDECREF(sp.choices);
+    Py_XDECREF(t);
+    Py_XDECREF(st.estimator);
+    Py_XDECREF(stats);
     return out;
 }
 

@@ -344,6 +344,6 @@ def test_the_history_positions_leave_nan_to_numpy():
     assert not history_positions([[Segment(0.0, 1.0, 0.0, 1.0, 2.0)]], np.array([0.5, math.nan]), out)
     assert not history_positions([[Segment(math.nan, 1.0, 0.0, 1.0, 2.0)]], np.array([0.5, 1.0]), out)
     assert not history_positions([[]], np.array([0.5, 1.0]), out)
-    assert np.array_equal(out, np.zeros((2, 1)))  # nothing written
+    assert np.array_equal(out, np.zeros((2, 1)))  # (the one joint: nothing written)
     with pytest.raises(ValueError, match="float64 times"):
         history_positions([[Segment(0.0, 1.0, 0.0, 1.0, 2.0)]], np.array([0.5, 1.0]), np.zeros((3, 1)))

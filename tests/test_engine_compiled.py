@@ -252,3 +252,33 @@ def test_a_node_that_overrides_a_method_has_no_steady_state():
     plain = build_nodes(scenario.load("paper-sim"), "force", "E", 450.0, 0.05).sensor
     louder = Louder(plain.config, plain.codec, plain.arm, plain.plant, plain.surface)
     assert plain.steady is not None and louder.steady is None
+
+
+def test_a_method_replaced_on_a_node_object_is_called_by_either_loop():
+    """A node whose on_timer is replaced on the object (a user's instrumentation) has it called, not its
+    steady state, which stands for the class's methods: the same calls from both loops."""
+    calls = {}
+    for compiled in (True, False):
+        nodes = build_nodes(scenario.load("paper-sim"), "force", "E", 450, duration=0.1)
+        master, seen = nodes.master, []
+
+        def counting(now, master=master, seen=seen):
+            seen.append(now)
+            return type(master).on_timer(master, now)
+
+        master.on_timer = counting
+        sim = Simulation(nodes.all, [Medium("arm", 1e6), Medium("sensor", 1e6)], t_start=-1.0, t_end=0.1)
+        sim.compiled = compiled
+        sim.run()
+        calls[compiled] = seen
+    assert calls[True] == calls[False] and len(calls[True]) > 40
+
+
+def test_the_compiled_modules_import_on_their_own():
+    """Each compiled module that calls another's C functions (hil/_ccapi.h) imports it itself."""
+    import subprocess
+    import sys
+
+    for module in ("master._cmaster", "firmware_emu._cjoint", "firmware_emu._csensor", "hil.sim._cengine"):
+        done = subprocess.run([sys.executable, "-c", f"import {module}"], capture_output=True, text=True)
+        assert done.returncode == 0, (module, done.stderr)

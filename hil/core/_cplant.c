@@ -135,7 +135,8 @@ static PyTypeObject TermsType = {
 
 static PyObject *s_t0, *s_q0, *s_v0, *s_target, *s_accel;
 
-/* history_positions(history, times, out) -> True, or False (nothing written): PlantState.positions_many
+/* history_positions(history, times, out) -> True, or False (out then holds nothing to use; it may be
+ * partly written): PlantState.positions_many
  * from every joint's published segments (history: a list per joint of objects with t0, q0, v0, target
  * and accel), at each time the last segment started by then (on the running maximum of t0, the first
  * segment before it), evaluated as hil.core.plant.segment_positions does, elementwise, in its order
@@ -244,7 +245,7 @@ done:
 static PyMethodDef module_methods[] = {
     {"history_positions", (PyCFunction)(void (*)(void))plant_history_positions, METH_FASTCALL,
      "history_positions(history, times, out) -> bool: every joint's position at each time from its published "
-     "segments into out (False where numpy must: a joint with none, a NaN time or start)."},
+     "segments into out (False where numpy must: a joint with none, a NaN time or start; out is then not to be used)."},
     {NULL, NULL, 0, NULL},
 };
 

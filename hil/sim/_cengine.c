@@ -33,6 +33,7 @@ typedef struct {
     PyObject **next_event, **finish, **try_start;    /* bound methods, per medium */
     double *wake;
     char *filtered; /* per node: has acceptance filters */
+    char *own;      /* per node: its three methods bound from its class (none replaced on the object) */
 } Loop;
 
 static void loop_free(Loop *L)
@@ -55,6 +56,7 @@ static void loop_free(Loop *L)
     PyMem_Free(L->try_start);
     PyMem_Free(L->wake);
     PyMem_Free(L->filtered);
+    PyMem_Free(L->own);
 }
 
 /* a float from a call's result (the result released); -1 with an exception */
@@ -83,10 +85,10 @@ static PyObject *steady_of(PyObject *node)
 
 /* node.steady's `frame` (args: now, frame) or `timer` (now), then the node's own method where that
  * answers None (node.steady: hil.core.node.Node); a new reference, NULL on error */
-static PyObject *handle(PyObject *node, PyObject *steady_name, PyObject *method, PyObject *const *args,
+static PyObject *handle(PyObject *node, int own, PyObject *steady_name, PyObject *method, PyObject *const *args,
                         Py_ssize_t nargs)
 {
-    PyObject *steady = steady_of(node);
+    PyObject *steady = own ? steady_of(node) : Py_NewRef(Py_None);
     if (steady == NULL)
         return NULL;
     if (steady != Py_None) {
@@ -104,9 +106,9 @@ static PyObject *handle(PyObject *node, PyObject *steady_name, PyObject *method,
 }
 
 /* node.next_wakeup() into *out, from node.steady's `wakeup` where it answers */
-static int wakeup(PyObject *node, PyObject *method, double *out)
+static int wakeup(PyObject *node, int own, PyObject *method, double *out)
 {
-    PyObject *steady = steady_of(node);
+    PyObject *steady = own ? steady_of(node) : Py_NewRef(Py_None);
     if (steady == NULL)
         return -1;
     if (steady != Py_None) {
@@ -286,9 +288,9 @@ static int deliver(Loop *L, PyObject *sim, PyObject *media_by_name, PyObject *ro
         Py_DECREF(accept);
         if (ok > 0) {
             PyObject *args[2] = {tobj, frame};
-            rc = hand_over(media_by_name, node, handle(node, s_frame, L->on_frame[i], args, 2), tobj);
+            rc = hand_over(media_by_name, node, handle(node, L->own[i], s_frame, L->on_frame[i], args, 2), tobj);
             if (rc == 0)
-                rc = wakeup(node, L->next_wakeup[i], &L->wake[i]);
+                rc = wakeup(node, L->own[i], L->next_wakeup[i], &L->wake[i]);
             *changed = 1;
             if (rc == 0 && L->filtered[i]) { /* its filters may have changed: sim._refilter(i) */
                 int same = same_filters(sim, node, i);
@@ -378,6 +380,7 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
     L.try_start = PyMem_Calloc(nm, sizeof(PyObject *));
     L.wake = PyMem_Calloc(nn, sizeof(double));
     L.filtered = PyMem_Calloc(nn, 1);
+    L.own = PyMem_Calloc(nn, 1);
     double *t_media = PyMem_Calloc(nm, sizeof(double));
     long long events = 0, events0 = 0;
     int rc = 0;
@@ -388,7 +391,7 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
         rc = -1;
     PyObject *tobj = NULL;
     if (rc == 0 && (!L.on_frame || !L.on_timer || !L.next_wakeup || !L.next_event || !L.finish || !L.try_start
-                    || !L.wake || !L.filtered || !t_media)) {
+                    || !L.wake || !L.filtered || !L.own || !t_media)) {
         PyErr_NoMemory();
         rc = -1;
     }
@@ -402,6 +405,12 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
         if (f < 0)
             rc = -1;
         L.filtered[i] = (char)(f > 0);
+        /* a method replaced on the object is called, not the steady state (which stands for the class's) */
+        PyObject *bound[3] = {L.on_frame[i], L.on_timer[i], L.next_wakeup[i]};
+        L.own[i] = 1;
+        for (int b = 0; rc == 0 && b < 3; b++)
+            if (!PyMethod_Check(bound[b]) || PyMethod_GET_SELF(bound[b]) != node)
+                L.own[i] = 0;
     }
     for (Py_ssize_t k = 0; rc == 0 && k < L.n_media; k++) {
         PyObject *m = PyList_GET_ITEM(media, k);
@@ -462,9 +471,9 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
                 if (L.wake[i] <= t) {
                     PyObject *node = PyList_GET_ITEM(nodes, i);
                     Py_INCREF(node);
-                    rc = hand_over(media_by_name, node, handle(node, s_timer, L.on_timer[i], &tobj, 1), tobj);
+                    rc = hand_over(media_by_name, node, handle(node, L.own[i], s_timer, L.on_timer[i], &tobj, 1), tobj);
                     if (rc == 0)
-                        rc = wakeup(node, L.next_wakeup[i], &L.wake[i]);
+                        rc = wakeup(node, L.own[i], L.next_wakeup[i], &L.wake[i]);
                     Py_DECREF(node);
                 }
             }
