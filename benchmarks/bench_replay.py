@@ -1,7 +1,7 @@
 """`hil replay` of a simulated force log onto emulated buses: how close to the log's timing it puts the frames.
 
     .venv/bin/python benchmarks/bench_replay.py                      # this tree, 3 runs (~1 min)
-    .venv/bin/python benchmarks/bench_replay.py --trees base=/work/wt/base-584ad70,now=. --repeat 3
+    .venv/bin/python benchmarks/bench_replay.py --trees base=../base-584ad70,now=. --repeat 3
 
 The log: `hil sim --task force --scheme E --rate 450` of the paper-sim scenario (both buses, arm and
 sensor, at 1 Mbit/s; 5 s, about 10 000 frames), made once by this tree and replayed by every

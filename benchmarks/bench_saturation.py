@@ -24,7 +24,7 @@ Side by side with other trees (each with its own .venv from its ./setup-venv.sh)
 with each in turn, three times:
 
     .venv/bin/python benchmarks/bench_saturation.py --bitrates 1000000 --loads 0.96,1.05 --clients 8 \\
-        --trees base=/work/wt/base-584ad70,before=/work/wt/ccore-premain,compiled=. --repeat 3
+        --trees base=../base-584ad70,before=../ccore-premain,compiled=. --repeat 3
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 --other, a second tree side by side (interleaved, under the same load), with the ratio.
 
     .venv/bin/python benchmarks/bench_sim.py                                  # single runs, this tree
-    .venv/bin/python benchmarks/bench_sim.py --other /work/wt/base-584ad70    # and another tree
+    .venv/bin/python benchmarks/bench_sim.py --other ../base-584ad70         # and another tree
     .venv/bin/python benchmarks/bench_sim.py --other ../base --paper 3        # also `hil paper`, 3 times each
 
 A tree is a checkout of canarm-hil; it runs with its own .venv/bin/python if it has one, else with
