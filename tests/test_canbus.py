@@ -14,7 +14,7 @@ import pytest
 
 from hil.live.busserver import BusServer
 from hil.live.wire import socket_path
-from hil.logs.mcaplog import McapCanWriter, read_log
+from hil.logs.mcaplog import LogError, McapCanWriter, read_log
 
 
 def frame(ident=0x123, data=b"\x01\x02"):
@@ -181,11 +181,17 @@ def test_can_logger_rotates_mcap_files(bus_dir, tmp_path):
         bus.communicate(timeout=30)
     assert "Traceback" not in err, err
     # python-can renames the full file, then opens the next: stopped (Ctrl-C) in between, there is
-    # no next, or an empty one (it was stopped before the writer had started it)
+    # no next, or an empty one (it was stopped before the writer had started it), or one whose first
+    # records were being written when the KeyboardInterrupt came (it holds no frame: the reader says
+    # so in one LogError, and no frame sent is missing from the files before it)
     files = sorted(tmp_path.glob("x_*.mcap")) + ([base] if base.exists() and base.stat().st_size else [])
     total = []
     for path in files:
-        contents = read_log(path)
+        try:
+            contents = read_log(path)
+        except LogError as exc:
+            assert path == base and "no readable messages" in str(exc) and path.stat().st_size < 4096, exc
+            continue
         assert contents.complete and contents.warning is None, path
         got = [int.from_bytes(m.data, "little") for m in can.LogReader(str(path))]
         assert got or path == base, f"{path} is empty"
