@@ -802,7 +802,9 @@ static PyObject *Fast_wakeup(Fast *self, PyObject *node)
 static PyObject *s_queue, *s_slot_index, *s_t0, *s_slot_period, *s_scheduler, *s_slot, *s_u, *s_weights, *s_positions,
     *s_tx;
 
-/* a Python number as a double: 1, 0 where it is neither a float nor an int that a double holds */
+/* a Python number as a double: 1, 0 where it is neither a float nor an int that a double holds. Unlike
+ * _cnode.h's dict_number it takes float subclasses (numpy's float64) too: the force and integral it
+ * reads go into the law as doubles, as ControlLaw.__call__'s float() makes them */
 static int number(PyObject *o, double *out)
 {
     if (PyFloat_Check(o)) {

@@ -272,6 +272,31 @@ static void forward(const Chain *self, const double *q, SE3 *o, SE3 *of, double 
     }
 }
 
+/* what the elbow angle phi = atan2(y, x) and its gradient need, from the shoulder, elbow and wrist
+ * placements of[1..3] (ArmModel._elbow_terms: n = d / |d|, d = w - s, ev = e - s, c = r x ev; a
+ * shoulder on the wrist gives nd 0 and the divisions' infinities or NaN, for the caller to judge) */
+typedef struct { double nd, n[3], ev[3], cc[3], rn, en, x, y; } Elbow;
+
+static void elbow_terms(const Chain *self, const SE3 *of, Elbow *e)
+{
+    const double *sh = of[1].p, *el = of[2].p, *wr = of[3].p;
+    double dx = wr[0] - sh[0], dy = wr[1] - sh[1], dz = wr[2] - sh[2];
+    e->nd = sqrt(dx * dx + dy * dy + dz * dz);
+    double n0 = e->n[0] = dx / e->nd, n1 = e->n[1] = dy / e->nd, n2 = e->n[2] = dz / e->nd;
+    double *ev = e->ev, *cc = e->cc;
+    ev[0] = el[0] - sh[0];
+    ev[1] = el[1] - sh[1];
+    ev[2] = el[2] - sh[2];
+    double rx = self->eref[0], ry = self->eref[1], rz = self->eref[2];
+    cc[0] = ry * ev[2] - rz * ev[1];
+    cc[1] = rz * ev[0] - rx * ev[2];
+    cc[2] = rx * ev[1] - ry * ev[0];
+    e->rn = rx * n0 + ry * n1 + rz * n2;
+    e->en = ev[0] * n0 + ev[1] * n1 + ev[2] * n2;
+    e->x = rx * ev[0] + ry * ev[1] + rz * ev[2] - e->rn * e->en;
+    e->y = n0 * cc[0] + n1 * cc[1] + n2 * cc[2];
+}
+
 /* p(q) and J(q) into p (m) and J (m x n): 0, or -1 with an exception (a singular elbow geometry) */
 static int jacobian_into(const Chain *self, const double *q, double *p, double *J)
 {
@@ -311,21 +336,15 @@ static int jacobian_into(const Chain *self, const double *q, double *p, double *
         return 0;
 
     /* the elbow angle phi and its gradient: hil.arm.kinematics.ArmModel._elbow_terms/_elbow_jacobian */
-    const double *s = of[1].p, *el = of[2].p, *wr = of[3].p;
-    double dx = wr[0] - s[0], dy = wr[1] - s[1], dz = wr[2] - s[2];
-    double nd = sqrt(dx * dx + dy * dy + dz * dz);
-    if (nd == 0.0) { /* shoulder and wrist at one point: the reference divides by zero too */
+    Elbow eb;
+    elbow_terms(self, of, &eb);
+    if (eb.nd == 0.0) { /* shoulder and wrist at one point: the reference divides by zero too */
         PyErr_SetString(PyExc_ZeroDivisionError, "float division by zero");
         return -1;
     }
-    double n0 = dx / nd, n1 = dy / nd, n2 = dz / nd;
-    double ev[3] = {el[0] - s[0], el[1] - s[1], el[2] - s[2]};
+    double nd = eb.nd, n0 = eb.n[0], n1 = eb.n[1], n2 = eb.n[2], rn = eb.rn, en = eb.en, x = eb.x, y = eb.y;
+    const double *ev = eb.ev, *cc = eb.cc;
     double rx = self->eref[0], ry = self->eref[1], rz = self->eref[2];
-    double cc[3] = {ry * ev[2] - rz * ev[1], rz * ev[0] - rx * ev[2], rx * ev[1] - ry * ev[0]};
-    double rn = rx * n0 + ry * n1 + rz * n2;
-    double en = ev[0] * n0 + ev[1] * n1 + ev[2] * n2;
-    double x = rx * ev[0] + ry * ev[1] + rz * ev[2] - rn * en;
-    double y = n0 * cc[0] + n1 * cc[1] + n2 * cc[2];
     p[6] = atan2(y, x);
     if (x * x + y * y == 0.0) { /* the elbow on the shoulder-wrist axis: no angle, as in the reference */
         PyErr_SetString(PyExc_ZeroDivisionError, "float division by zero");
@@ -479,18 +498,9 @@ static void task_at(const Chain *self, const double *q, double *p)
     p[5] = atan2(r[3], r[0]);
     if (self->m == 6)
         return;
-    const double *sh = of[1].p, *el = of[2].p, *wr = of[3].p;
-    double dx = wr[0] - sh[0], dy = wr[1] - sh[1], dz = wr[2] - sh[2];
-    double nd = sqrt(dx * dx + dy * dy + dz * dz);
-    double n0 = dx / nd, n1 = dy / nd, n2 = dz / nd;
-    double ev[3] = {el[0] - sh[0], el[1] - sh[1], el[2] - sh[2]};
-    double rx = self->eref[0], ry = self->eref[1], rz = self->eref[2];
-    double cc[3] = {ry * ev[2] - rz * ev[1], rz * ev[0] - rx * ev[2], rx * ev[1] - ry * ev[0]};
-    double rn = rx * n0 + ry * n1 + rz * n2;
-    double en = ev[0] * n0 + ev[1] * n1 + ev[2] * n2;
-    double x = rx * ev[0] + ry * ev[1] + rz * ev[2] - rn * en;
-    double y = n0 * cc[0] + n1 * cc[1] + n2 * cc[2];
-    p[6] = atan2(y, x);
+    Elbow eb;
+    elbow_terms(self, of, &eb);
+    p[6] = atan2(eb.y, eb.x);
 }
 
 /* task_many(qs, out): p(q) of every row of qs (N x n) into out (N x m), float64 C-contiguous */
