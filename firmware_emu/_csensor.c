@@ -23,10 +23,15 @@
 #include <Python.h>
 #include <math.h>
 
+#include "../hil/_ccapi.h"
 #include "../hil/_cmessage.h"
 #include "../hil/_cnode.h"
 
+static PlantCAPI *plant_api; /* the positions and the tool position called in C (hil/_ccapi.h) */
+static ChainCAPI *chain_api;
+
 #define MAX_SIGNALS 64
+#define MAX_JOINTS 32 /* hil/arm/_cchain.c's */
 
 static PyObject *s_positions, *s_tool_position, *s_encode_values;
 static PyObject *s_next_sample, *s_next_heartbeat, *s_counter, *s_t_first, *s_stats, *s_tx;
@@ -147,26 +152,40 @@ static int measure(Sampler *self, PyObject *t_obj, double t, double *force)
 {
     if (self->step != 0.0 && self->profile == 0 && !isfinite(self->omega * t))
         return 0; /* math.sin refuses it (ValueError): the Python path raises that, nothing drawn */
-    PyObject *pargs[3] = {self->terms, t_obj, self->q};
-    PyObject *known = PyObject_VectorcallMethod(s_positions, pargs, 3 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
-    if (known == NULL)
-        return -1;
-    int ok = PyObject_IsTrue(known);
-    Py_DECREF(known);
-    if (ok <= 0)
-        return ok;
-    PyObject *cargs[2] = {self->chain, self->q};
-    PyObject *p = PyObject_VectorcallMethod(s_tool_position, cargs, 2 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
-    if (p == NULL)
-        return -1;
-    PyObject *z_obj = PySequence_GetItem(p, 2);
-    Py_DECREF(p);
-    if (z_obj == NULL)
-        return -1;
-    double tool_z = PyFloat_AsDouble(z_obj);
-    Py_DECREF(z_obj);
-    if (tool_z == -1.0 && PyErr_Occurred())
-        return -1;
+    double tool_z;
+    int n = 0, nc = 0, m = 0;
+    if (Py_IS_TYPE(self->terms, plant_api->terms_type) && Py_IS_TYPE(self->chain, chain_api->chain_type)) {
+        n = plant_api->count(self->terms);
+        chain_api->size(self->chain, &nc, &m);
+    }
+    if (n > 0 && n == nc && n <= MAX_JOINTS) { /* the compiled plant and chain, called in C */
+        double q[MAX_JOINTS], p[3];
+        if (!plant_api->positions(self->terms, t, q))
+            return 0;
+        chain_api->tool_position(self->chain, q, p);
+        tool_z = p[2];
+    } else { /* through their Python methods (which raise where these do not fit) */
+        PyObject *pargs[3] = {self->terms, t_obj, self->q};
+        PyObject *known = PyObject_VectorcallMethod(s_positions, pargs, 3 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+        if (known == NULL)
+            return -1;
+        int ok = PyObject_IsTrue(known);
+        Py_DECREF(known);
+        if (ok <= 0)
+            return ok;
+        PyObject *cargs[2] = {self->chain, self->q};
+        PyObject *p = PyObject_VectorcallMethod(s_tool_position, cargs, 2 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+        if (p == NULL)
+            return -1;
+        PyObject *z_obj = PySequence_GetItem(p, 2);
+        Py_DECREF(p);
+        if (z_obj == NULL)
+            return -1;
+        tool_z = PyFloat_AsDouble(z_obj);
+        Py_DECREF(z_obj);
+        if (tool_z == -1.0 && PyErr_Occurred())
+            return -1;
+    }
     double penetration = surface_z(self, t) - tool_z;
     double f = penetration > 0 ? self->stiffness * penetration : 0.0;
     if (self->noise > 0) {
@@ -413,6 +432,8 @@ PyMODINIT_FUNC PyInit__csensor(void)
         || (s_tx = PyUnicode_InternFromString("tx")) == NULL)
         return NULL;
     if (PyType_Ready(&SamplerType) < 0)
+        return NULL;
+    if ((plant_api = hil_capi_import(HIL_PLANT_CAPI)) == NULL || (chain_api = hil_capi_import(HIL_CHAIN_CAPI)) == NULL)
         return NULL;
     PyObject *m = PyModule_Create(&module_def);
     if (m == NULL)

@@ -1,5 +1,6 @@
 /* The C functions that one compiled module offers another, each behind a capsule (the CPython way:
- * PyCapsule_Import at the user's module init). The master's compiled slot (master/_cmaster.c) calls
+ * PyCapsule_Import at the user's module init). The simulator's loop calls the medium's steps
+ * (hil/core/_cmedium.c) through one; the master's compiled slot (master/_cmaster.c) calls
  * the joints' positions (hil/core/_cplant.c), the task Jacobian and the tool position
  * (hil/arm/_cchain.c) and the control law and scheme E's choice (master/_claw.c) through them, on
  * C arrays, without a Python call or a numpy array in between. Each function is the one the
@@ -9,6 +10,20 @@
 
 #include <Python.h>
 #include <string.h>
+
+/* hil.core._cmedium.CAPI: the medium's steps as the simulator's loop (hil/sim/_cengine.c) takes
+ * them, for a medium whose methods neither its class nor the object replaces (`plain`) */
+typedef struct {
+    PyTypeObject *medium_type;
+    int (*plain)(PyObject *medium); /* 1, 0 (call its Python methods), -1 with an exception */
+    double (*next_event)(PyObject *medium); /* next_event() */
+    int (*drained)(PyObject *medium);       /* idle and queued == 0 */
+    /* finish(now): 1 with the frame and its sender (new references), 0 (none), -1 with an exception */
+    int (*finish)(PyObject *medium, double now, PyObject **frame, PyObject **sender);
+    int (*try_start)(PyObject *medium, double now); /* try_start(now): 1 started, 0, -1 */
+    int (*submit)(PyObject *medium, double now, PyObject *frame, PyObject *sender); /* 0, -1 */
+} MediumCAPI;
+#define HIL_MEDIUM_CAPI "hil.core._cmedium.CAPI"
 
 /* hil.core._cplant.CAPI */
 typedef struct {

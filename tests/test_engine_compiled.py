@@ -274,6 +274,64 @@ def test_a_method_replaced_on_a_node_object_is_called_by_either_loop():
     assert calls[True] == calls[False] and len(calls[True]) > 40
 
 
+class Counted(Medium):
+    """A medium whose steps a subclass replaces (a user's instrumentation): the compiled loop calls
+    them through Python, not the medium's C functions (hil/_ccapi.h)."""
+
+    calls: dict = {}
+
+    def _count(self, name):
+        Counted.calls[name] = Counted.calls.get(name, 0) + 1
+
+    def next_event(self):
+        self._count("next_event")
+        return super().next_event()
+
+    def finish(self, now):
+        self._count("finish")
+        return super().finish(now)
+
+    def try_start(self, now):
+        self._count("try_start")
+        return super().try_start(now)
+
+    def submit(self, now, frame, sender=None):
+        self._count("submit")
+        return super().submit(now, frame, sender)
+
+
+@pytest.mark.parametrize("how", ["class", "object"])
+def test_a_medium_whose_steps_are_replaced_is_called_through_them(how):
+    specs = [([(0.001 * k, "a", 0x100 + k, False, 8) for k in range(6)] + [(0.0035, "b", 0x50, False, 2)], None, None,
+              [0x102]),
+             ([(0.002, "a", 0x20, False, 1), (0.0021, "b", 0x21, True, 3)], None, None, [0x50, 0x101])]
+    logs = {}
+    for variant in ("plain", how):
+        log, seen = [], {}
+        nodes = [Chatter(f"n{i}", ["a", "b"], frames, flt, then, answers)
+                 for i, (frames, flt, then, answers) in enumerate(specs)]
+        media = [Medium("a", 500_000), Counted("b", 1_000_000) if variant == "class" else Medium("b", 1_000_000)]
+        if variant == "object":  # replaced on the object: the bound attribute is no longer the C method
+            def finish(now, real=media[1].finish, seen=seen):
+                seen["finish"] = seen.get("finish", 0) + 1
+                return real(now)
+
+            media[1].finish = finish
+        Counted.calls = {}
+
+        def hook(f, sender, log=log):
+            log.append((f.timestamp, f.channel, f.arbitration_id, sender.name))
+
+        sim = Simulation(nodes, media, frame_hook=hook)
+        sim.run()
+        logs[variant] = (log, [n.seen for n in nodes], sim.events)
+        if variant == "class":
+            assert set(Counted.calls) == {"next_event", "finish", "try_start", "submit"}
+        if variant == "object":
+            assert seen["finish"] >= 3
+    assert logs["plain"] == logs[how] and len(logs["plain"][0]) == 11
+
+
 def test_the_compiled_modules_import_on_their_own():
     """Each compiled module that calls another's C functions (hil/_ccapi.h) imports it itself."""
     import subprocess

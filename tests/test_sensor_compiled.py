@@ -95,6 +95,38 @@ def test_a_sensor_on_another_plant_store_samples_in_python():
     assert node._sampler is None and len(_frame(node, 0.1)) == NODES.sensor_codec.force_length()
 
 
+def test_terms_and_a_chain_of_other_types_are_called_through_their_methods():
+    """The sample calls the compiled plant and chain in C (hil/_ccapi.h); anything else that has their
+    methods (here the same Terms behind a Python wrapper) is called through them, with the same
+    result."""
+    plant = PlantState(7)
+    for i in range(7):
+        plant.publish(i, Segment(0.0, 0.2 * i - 0.5, 0.1, 0.3, 2.0))
+    compiled, reference = _pair(Surface(height=0.9, step=0.01, omega=3.0), 0.0, plant)
+    terms, chain = plant._compiled, NODES.arm._compiled
+
+    class Wrapped:  # a stand-in of another type
+        def __init__(self, inner):
+            self.inner = inner
+
+        def positions(self, t, out):
+            return self.inner.positions(t, out)
+
+        def tool_position(self, q):
+            return self.inner.tool_position(q)
+
+    sampler = compiled._sampler
+    args = [Wrapped(terms), chain, Wrapped(chain)]
+    for t in (0.05, 0.5, 1.7):
+        expected = reference.measure(t)
+        assert sampler.force(t) == expected
+        for other_terms, other_chain in ((args[0], chain), (terms, args[2])):
+            wrapped = sensor_module._csensor.Sampler(
+                other_terms, other_chain, np.empty(7), (0.9, 0.01, 3.0, Surface().stiffness, 0, 0.0, 0.0), 0.0,
+                compiled.rng.standard_normal, *NODES.sensor_codec.force_encoding())
+            assert wrapped.force(t) == expected
+
+
 def test_a_surface_sine_of_a_non_finite_angle_raises_as_the_reference_does():
     plant = PlantState(7)
     for i in range(7):

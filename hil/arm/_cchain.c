@@ -552,13 +552,27 @@ static int capi_jacobian(PyObject *o, const double *q, double *p, double *jac)
     return jacobian_into((const Chain *)o, q, p, jac);
 }
 
+/* the tool frame's origin as forward() places it, without the Jacobian columns and the other task
+ * frames (the same products, so the same numbers: the sensor's sample at every millisecond) */
 static void capi_tool_position(PyObject *o, const double *q, double *out)
 {
     const Chain *self = (const Chain *)o;
-    SE3 x[MAX_JOINTS + 1], of[MAX_FRAMES];
-    double jv[3 * MAX_JOINTS], jw[3 * MAX_JOINTS];
-    forward(self, q, x, of, jv, jw);
-    memcpy(out, of[0].p, sizeof(double) * 3);
+    SE3 x[MAX_JOINTS + 1];
+    for (int j = 1; j <= self->n; j++) {
+        SE3 li;
+        joint_transform(self->kind[j], q[self->iq[j]], &self->place[j], &li);
+        if (self->parent[j] > 0)
+            se3_mul(&x[self->parent[j]], &li, &x[j]);
+        else
+            x[j] = li;
+    }
+    if (self->fparent[0] > 0) {
+        SE3 tool;
+        se3_mul(&x[self->fparent[0]], &self->fplace[0], &tool);
+        memcpy(out, tool.p, sizeof(double) * 3);
+    } else {
+        memcpy(out, self->fplace[0].p, sizeof(double) * 3);
+    }
 }
 
 static PyMethodDef Chain_methods[] = {

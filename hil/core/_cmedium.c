@@ -23,6 +23,8 @@
 #include <string.h>
 #include <sys/socket.h>
 
+#include "../_ccapi.h"
+
 #define CRC15_POLY 0x4599
 #define TAIL_BITS 13 /* CRC delimiter, ACK slot, ACK delimiter, EOF (7), interframe space (3) */
 #define RECORD_SIZE 24
@@ -148,7 +150,7 @@ typedef struct {
     int has_current;
     Entry cur;
     double cur_start, cur_end;
-    PyObject *current; /* (start, end, frame, sender) or None */
+    PyObject *current; /* (start, end, frame, sender) of the frame on the wire, made when first asked; or NULL */
     int failing;
     int in_callback; /* inside a fault injector's, error counters' or make_frame's call: no re-entry */
     int has_retry;
@@ -227,10 +229,10 @@ static int
 Medium_traverse(MediumObject *self, visitproc visit, void *arg)
 {
     Py_VISIT(self->name);
+    Py_VISIT(self->current);
     Py_VISIT(self->faults);
     Py_VISIT(self->counters);
     Py_VISIT(self->make_frame);
-    Py_VISIT(self->current);
     for (Py_ssize_t i = 0; i < self->npending; i++) {
         Py_VISIT(self->pending[i].frame);
         Py_VISIT(self->pending[i].sender);
@@ -254,10 +256,10 @@ static int
 Medium_clear(MediumObject *self)
 {
     Py_CLEAR(self->name);
+    Py_CLEAR(self->current);
     Py_CLEAR(self->faults);
     Py_CLEAR(self->counters);
     Py_CLEAR(self->make_frame);
-    Py_CLEAR(self->current);
     for (Py_ssize_t i = 0; i < self->npending; i++) entry_clear(&self->pending[i]);
     self->npending = 0;
     if (self->has_current) entry_clear(&self->cur);
@@ -312,8 +314,6 @@ Medium_init(MediumObject *self, PyObject *args, PyObject *kwds)
     self->counters = counters;
     Py_INCREF(make_frame);
     self->make_frame = make_frame;
-    Py_INCREF(Py_None);
-    self->current = Py_None;
     self->seq = 0;
     self->failing = 0;
     self->last_end = -INFINITY;
@@ -568,7 +568,7 @@ earliest_ready(MediumObject *self)
  *
  * Exceptions (docs/compiled-core.md, "Review findings"): every call that can fail or that runs Python
  * (the frame made for a record, the fault injector's error_bits, the error counters' failed or
- * succeeded, the tuple of `current`) comes before the medium changes. If one raises, the exception
+ * succeeded) comes before the medium changes. If one raises, the exception
  * propagates and the medium is as it was: the frame still waits in the queue with its arrival and
  * order, nothing is counted, the bus is idle, and a later try_start arbitrates again (calling the
  * injector again: what its own draws and the counters' state are is up to them). Once the winner
@@ -604,7 +604,6 @@ start_next(MediumObject *self, double now, int back_to_back)
                             win->len);
     int failing = 0, off = 0;
     double end = now + (double)bits / self->bitrate;
-    PyObject *tuple = NULL;
     if (self->faults != Py_None) {
         PyObject *frame = entry_frame(self, win); /* (kept in the entry, which stays queued if we fail) */
         if (frame == NULL) return -1;
@@ -628,16 +627,14 @@ start_next(MediumObject *self, double now, int back_to_back)
             Py_DECREF(failed);
         }
     }
-    tuple = Py_BuildValue("(ddOO)", now, end, win->frame != NULL ? win->frame : Py_None, win->sender);
-    if (tuple == NULL) return -1;
     if (failing) {
         off = call_bool(self, self->counters, "failed", win->sender, end);
-        if (off < 0) goto fail;
+        if (off < 0) return -1;
     } else if (self->counters != Py_None) {
         self->in_callback++;
         PyObject *r = PyObject_CallMethod(self->counters, "succeeded", "O", win->sender);
         self->in_callback--;
-        if (r == NULL) goto fail;
+        if (r == NULL) return -1;
         Py_DECREF(r);
     }
     /* the medium changes from here: nothing below leaves a frame in two places or in none */
@@ -645,7 +642,7 @@ start_next(MediumObject *self, double now, int back_to_back)
     self->pending[best] = self->pending[--self->npending];
     self->cur = entry; /* the references move to the frame on the wire */
     self->has_current = 1;
-    Py_SETREF(self->current, tuple);
+    Py_CLEAR(self->current);
     self->cur_start = now;
     self->cur_end = end;
     int rc = 1;
@@ -690,9 +687,6 @@ start_next(MediumObject *self, double now, int back_to_back)
         self->per_std[entry.ident]++;
     }
     return rc;
-fail:
-    Py_DECREF(tuple);
-    return -1;
 }
 
 static PyObject *
@@ -730,7 +724,7 @@ end_current(MediumObject *self, double now, Entry *out)
     if (self->failing && self->has_retry && reserve(self) < 0) return -1;
     self->has_current = 0;
     self->last_end = self->cur_end;
-    Py_SETREF(self->current, Py_NewRef(Py_None));
+    Py_CLEAR(self->current);
     if (self->failing) {
         self->failing = 0;
         entry_clear(&self->cur);
@@ -744,40 +738,57 @@ end_current(MediumObject *self, double now, Entry *out)
     return 1;
 }
 
-/* finish(now): what can fail (the frame made for a record, its timestamp, the result) is done
- * before the frame leaves the wire, so an exception leaves it there for a later call. */
-static PyObject *
-Medium_finish(MediumObject *self, PyObject *arg)
+/* The frame on the wire if it has ended by `now`: 1 with *frame and *sender (new references; the
+ * frame's timestamp set to its end), 0 if none ended or the attempt failed, -1 with an exception.
+ * What can fail (the frame made for a record, its timestamp) is done before the frame leaves the
+ * wire, so an exception leaves it there for a later call. */
+static int
+finish_into(MediumObject *self, double now, PyObject **frame_out, PyObject **sender_out)
 {
-    double now = PyFloat_AsDouble(arg);
-    if (now == -1.0 && PyErr_Occurred()) return NULL;
-    if (check_usable(self) < 0 || check_time("finish", "now", now) < 0) return NULL;
+    if (check_usable(self) < 0 || check_time("finish", "now", now) < 0) return -1;
     Entry e;
     double end = self->cur_end;
-    PyObject *result = NULL;
+    PyObject *frame = NULL;
     if (self->has_current && !(self->cur_end > now) && !self->failing) {
-        PyObject *frame = entry_frame(self, &self->cur);
-        if (frame == NULL) return NULL;
+        frame = entry_frame(self, &self->cur);
+        if (frame == NULL) return -1;
         if (frame != Py_None) {
             PyObject *stamp = PyFloat_FromDouble(end);
             int rc = stamp == NULL ? -1 : PyObject_SetAttr(frame, attr_timestamp, stamp);
             Py_XDECREF(stamp);
             if (rc < 0) {
                 Py_DECREF(frame);
-                return NULL;
+                return -1;
             }
         }
-        result = PyTuple_Pack(2, frame, self->cur.sender);
-        Py_DECREF(frame);
-        if (result == NULL) return NULL;
     }
     int r = end_current(self, now, &e);
     if (r <= 0) {
-        Py_XDECREF(result); /* (r < 0: a failed attempt, so no result was made) */
+        Py_XDECREF(frame); /* (r < 0: a failed attempt, so no frame was made) */
+        return r;
+    }
+    *frame_out = frame;
+    *sender_out = Py_NewRef(e.sender);
+    entry_clear(&e);
+    return 1;
+}
+
+/* finish(now) -> (frame, sender) or None */
+static PyObject *
+Medium_finish(MediumObject *self, PyObject *arg)
+{
+    double now = PyFloat_AsDouble(arg);
+    if (now == -1.0 && PyErr_Occurred()) return NULL;
+    PyObject *frame, *sender, *result = PyTuple_New(2); /* (made first: nothing fails once the frame has left) */
+    if (result == NULL) return NULL;
+    int r = finish_into(self, now, &frame, &sender);
+    if (r <= 0) {
+        Py_DECREF(result);
         if (r < 0) return NULL;
         Py_RETURN_NONE;
     }
-    entry_clear(&e);
+    PyTuple_SET_ITEM(result, 0, frame);
+    PyTuple_SET_ITEM(result, 1, sender);
     return result;
 }
 
@@ -1588,7 +1599,11 @@ Medium_pending(MediumObject *self, PyObject *Py_UNUSED(ignored))
 static PyObject *
 Medium_get_current(MediumObject *self, void *Py_UNUSED(closure))
 {
-    return Py_NewRef(self->current != NULL ? self->current : Py_None); /* (NULL before __init__) */
+    if (!self->has_current) Py_RETURN_NONE;
+    if (self->current == NULL) /* made when first asked (the simulator never asks), then the same tuple */
+        self->current = Py_BuildValue("(ddOO)", self->cur_start, self->cur_end,
+                                      self->cur.frame != NULL ? self->cur.frame : Py_None, self->cur.sender);
+    return Py_XNewRef(self->current);
 }
 
 static PyObject *
@@ -1667,6 +1682,90 @@ static PyTypeObject MediumType = {
     .tp_getset = Medium_getset,
 };
 
+/* ---- the medium's steps for the simulator's compiled loop (hil/_ccapi.h) --------------------- */
+
+static PyObject *str_next_event, *str_finish, *str_try_start, *str_submit, *str_idle, *str_queued;
+
+/* whether `name` on the object is the compiled method `fn` bound to it */
+static int
+is_own_method(PyObject *m, PyObject *name, PyCFunction fn)
+{
+    PyObject *bound = PyObject_GetAttr(m, name);
+    if (bound == NULL) return -1;
+    int own = PyCFunction_Check(bound) && PyCFunction_GET_SELF(bound) == m && PyCFunction_GET_FUNCTION(bound) == fn;
+    Py_DECREF(bound);
+    return own;
+}
+
+/* whether the class's `name` is the compiled type's own descriptor */
+static int
+is_own_descriptor(PyObject *m, PyObject *name)
+{
+    PyObject *mine = PyDict_GetItemWithError(MediumType.tp_dict, name);
+    if (mine == NULL) return PyErr_Occurred() ? -1 : 0;
+    PyObject *theirs = PyObject_GetAttr((PyObject *)Py_TYPE(m), name);
+    if (theirs == NULL) return -1;
+    int own = theirs == mine;
+    Py_DECREF(theirs);
+    return own;
+}
+
+static int
+capi_plain(PyObject *m)
+{
+    if (!PyObject_TypeCheck(m, &MediumType) || check_init((MediumObject *)m) < 0) {
+        PyErr_Clear();
+        return 0;
+    }
+    int ok = is_own_method(m, str_next_event, (PyCFunction)Medium_next_event);
+    if (ok == 1) ok = is_own_method(m, str_finish, (PyCFunction)Medium_finish);
+    if (ok == 1) ok = is_own_method(m, str_try_start, (PyCFunction)(void (*)(void))Medium_try_start);
+    if (ok == 1) ok = is_own_method(m, str_submit, (PyCFunction)(void (*)(void))Medium_submit);
+    if (ok == 1) ok = is_own_descriptor(m, str_idle);
+    if (ok == 1) ok = is_own_descriptor(m, str_queued);
+    return ok;
+}
+
+static double
+capi_next_event(PyObject *m)
+{
+    MediumObject *self = (MediumObject *)m;
+    return self->has_current ? self->cur_end : INFINITY;
+}
+
+static int
+capi_drained(PyObject *m)
+{
+    MediumObject *self = (MediumObject *)m;
+    return !self->has_current && self->npending == 0;
+}
+
+static int
+capi_finish(PyObject *m, double now, PyObject **frame, PyObject **sender)
+{
+    return finish_into((MediumObject *)m, now, frame, sender);
+}
+
+static int
+capi_try_start(PyObject *m, double now)
+{
+    MediumObject *self = (MediumObject *)m;
+    if (check_usable(self) < 0 || check_time("try_start", "now", now) < 0) return -1;
+    return start_next(self, now, 0);
+}
+
+static int
+capi_submit(PyObject *m, double now, PyObject *frame, PyObject *sender)
+{
+    PyObject *r = submit_frame((MediumObject *)m, now, frame, sender);
+    if (r == NULL) return -1;
+    Py_DECREF(r);
+    return 0;
+}
+
+static MediumCAPI medium_api = {&MediumType, capi_plain, capi_next_event, capi_drained, capi_finish, capi_try_start,
+                                capi_submit};
+
 static PyMethodDef module_methods[] = {
     {"frame_bits", py_frame_bits, METH_VARARGS,
      "frame_bits(ident, extended, remote, dlc, data) -> exact bit times of a classical CAN frame."},
@@ -1693,7 +1792,12 @@ PyInit__cmedium(void)
         !(attr_is_extended_id = PyUnicode_InternFromString("is_extended_id")) ||
         !(attr_arbitration_id = PyUnicode_InternFromString("arbitration_id")) ||
         !(attr_is_remote_frame = PyUnicode_InternFromString("is_remote_frame")) ||
-        !(attr_data = PyUnicode_InternFromString("data")) || !(attr_timestamp = PyUnicode_InternFromString("timestamp")))
+        !(attr_data = PyUnicode_InternFromString("data")) || !(attr_timestamp = PyUnicode_InternFromString("timestamp")) ||
+        !(str_next_event = PyUnicode_InternFromString("next_event")) ||
+        !(str_finish = PyUnicode_InternFromString("finish")) ||
+        !(str_try_start = PyUnicode_InternFromString("try_start")) ||
+        !(str_submit = PyUnicode_InternFromString("submit")) || !(str_idle = PyUnicode_InternFromString("idle")) ||
+        !(str_queued = PyUnicode_InternFromString("queued")))
         return NULL;
     PyObject *m = PyModule_Create(&cmedium_module);
     if (m == NULL) return NULL;
@@ -1703,7 +1807,7 @@ PyInit__cmedium(void)
         Py_DECREF(m);
         return NULL;
     }
-    if (PyModule_AddIntConstant(m, "RECORD_SIZE", RECORD_SIZE) < 0) {
+    if (PyModule_AddIntConstant(m, "RECORD_SIZE", RECORD_SIZE) < 0 || hil_capi_export(m, HIL_MEDIUM_CAPI, &medium_api) < 0) {
         Py_DECREF(m);
         return NULL;
     }

@@ -22,6 +22,10 @@
 #include <Python.h>
 #include <math.h>
 
+#include "../_ccapi.h"
+
+static MediumCAPI *medium_api; /* a plain medium's steps called in C (hil/core/_cmedium.c) */
+
 static PyObject *s_steady, *s_frame, *s_timer, *s_wakeup, *s_entries, *s_acceptance_filters, *s_given;
 static PyObject *s_on_frame, *s_on_timer, *s_next_wakeup, *s_next_event, *s_finish, *s_try_start, *s_submit,
     *s_channel, *s_channels, *s_now, *s_media, *s_refilter, *s_exact, *s_passes, *s_is_extended_id,
@@ -31,6 +35,8 @@ typedef struct {
     Py_ssize_t n_nodes, n_media;
     PyObject **on_frame, **on_timer, **next_wakeup; /* bound methods, per node */
     PyObject **next_event, **finish, **try_start;    /* bound methods, per medium */
+    PyObject **medium;                               /* per medium (borrowed from the caller's list) */
+    char *plain;                                     /* per medium: its steps called in C (medium_api) */
     double *wake;
     char *filtered; /* per node: has acceptance filters */
     char *own;      /* per node: its three methods bound from its class (none replaced on the object) */
@@ -54,6 +60,8 @@ static void loop_free(Loop *L)
     PyMem_Free(L->next_event);
     PyMem_Free(L->finish);
     PyMem_Free(L->try_start);
+    PyMem_Free(L->medium);
+    PyMem_Free(L->plain);
     PyMem_Free(L->wake);
     PyMem_Free(L->filtered);
     PyMem_Free(L->own);
@@ -138,7 +146,7 @@ static double min_of(const double *v, Py_ssize_t n)
 
 /* Simulation._submit: each frame to the medium of its channel (the sender's first bus if it names
  * none), stamped with that channel */
-static int submit(PyObject *media_by_name, PyObject *node, PyObject *frames, PyObject *now)
+static int submit(Loop *L, PyObject *media_by_name, PyObject *node, PyObject *frames, PyObject *now)
 {
     PyObject *it = PyObject_GetIter(frames);
     if (it == NULL)
@@ -156,7 +164,14 @@ static int submit(PyObject *media_by_name, PyObject *node, PyObject *frames, PyO
         PyObject *result = NULL;
         if (named >= 0 && channel != NULL && PyObject_SetAttr(frame, s_channel, channel) == 0) {
             PyObject *medium = PyObject_GetItem(media_by_name, channel);
-            if (medium != NULL) {
+            int plain = 0;
+            for (Py_ssize_t k = 0; medium != NULL && k < L->n_media; k++)
+                if (L->medium[k] == medium)
+                    plain = L->plain[k];
+            if (plain) {
+                result = medium_api->submit(medium, PyFloat_AS_DOUBLE(now), frame, node) < 0 ? NULL : Py_NewRef(Py_None);
+                Py_DECREF(medium);
+            } else if (medium != NULL) {
                 PyObject *args[4] = {medium, now, frame, node};
                 result = PyObject_VectorcallMethod(s_submit, args, 4 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
                 Py_DECREF(medium);
@@ -175,12 +190,12 @@ static int submit(PyObject *media_by_name, PyObject *node, PyObject *frames, PyO
 }
 
 /* `out` of a node's handler: submitted if it holds anything; -1 with an exception */
-static int hand_over(PyObject *media_by_name, PyObject *node, PyObject *out, PyObject *now)
+static int hand_over(Loop *L, PyObject *media_by_name, PyObject *node, PyObject *out, PyObject *now)
 {
     if (out == NULL)
         return -1;
     int any = PyObject_IsTrue(out);
-    int rc = any < 0 ? -1 : (any ? submit(media_by_name, node, out, now) : 0);
+    int rc = any < 0 ? -1 : (any ? submit(L, media_by_name, node, out, now) : 0);
     Py_DECREF(out);
     return rc;
 }
@@ -237,14 +252,9 @@ static int same_filters(PyObject *sim, PyObject *node, Py_ssize_t i)
 }
 
 /* the medium's finished frame (if any) to every subscriber but its sender that its filters pass */
-static int deliver(Loop *L, PyObject *sim, PyObject *media_by_name, PyObject *route, PyObject *delivered,
+static int deliver(Loop *L, PyObject *sim, PyObject *media_by_name, PyObject *route, PyObject *frame, PyObject *sender,
                    PyObject *hook, PyObject *tobj, int *changed)
 {
-    if (!PyTuple_Check(delivered) || PyTuple_GET_SIZE(delivered) != 2) {
-        PyErr_SetString(PyExc_TypeError, "Medium.finish: expected (frame, sender) or None");
-        return -1;
-    }
-    PyObject *frame = PyTuple_GET_ITEM(delivered, 0), *sender = PyTuple_GET_ITEM(delivered, 1);
     if (hook != Py_None) {
         PyObject *args[2] = {frame, sender};
         PyObject *r = PyObject_Vectorcall(hook, args, 2, NULL);
@@ -288,7 +298,7 @@ static int deliver(Loop *L, PyObject *sim, PyObject *media_by_name, PyObject *ro
         Py_DECREF(accept);
         if (ok > 0) {
             PyObject *args[2] = {tobj, frame};
-            rc = hand_over(media_by_name, node, handle(node, L->own[i], s_frame, L->on_frame[i], args, 2), tobj);
+            rc = hand_over(L, media_by_name, node, handle(node, L->own[i], s_frame, L->on_frame[i], args, 2), tobj);
             if (rc == 0)
                 rc = wakeup(node, L->own[i], L->next_wakeup[i], &L->wake[i]);
             *changed = 1;
@@ -320,6 +330,11 @@ static int finished(Loop *L, PyObject *done, PyObject *media)
         return 0;
     for (Py_ssize_t k = 0; k < L->n_media; k++) {
         PyObject *m = PyList_GET_ITEM(media, k);
+        if (L->plain[k]) {
+            if (!medium_api->drained(m))
+                return 0;
+            continue;
+        }
         PyObject *idle = PyObject_GetAttr(m, s_idle);
         int ok = idle == NULL ? -1 : PyObject_IsTrue(idle);
         Py_XDECREF(idle);
@@ -378,6 +393,8 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
     L.next_event = PyMem_Calloc(nm, sizeof(PyObject *));
     L.finish = PyMem_Calloc(nm, sizeof(PyObject *));
     L.try_start = PyMem_Calloc(nm, sizeof(PyObject *));
+    L.medium = PyMem_Calloc(nm, sizeof(PyObject *));
+    L.plain = PyMem_Calloc(nm, 1);
     L.wake = PyMem_Calloc(nn, sizeof(double));
     L.filtered = PyMem_Calloc(nn, 1);
     L.own = PyMem_Calloc(nn, 1);
@@ -391,7 +408,7 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
         rc = -1;
     PyObject *tobj = NULL;
     if (rc == 0 && (!L.on_frame || !L.on_timer || !L.next_wakeup || !L.next_event || !L.finish || !L.try_start
-                    || !L.wake || !L.filtered || !L.own || !t_media)) {
+                    || !L.medium || !L.plain || !L.wake || !L.filtered || !L.own || !t_media)) {
         PyErr_NoMemory();
         rc = -1;
     }
@@ -414,14 +431,23 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
     }
     for (Py_ssize_t k = 0; rc == 0 && k < L.n_media; k++) {
         PyObject *m = PyList_GET_ITEM(media, k);
+        L.medium[k] = m;
         if (!(L.next_event[k] = PyObject_GetAttr(m, s_next_event)) || !(L.finish[k] = PyObject_GetAttr(m, s_finish))
             || !(L.try_start[k] = PyObject_GetAttr(m, s_try_start)))
             rc = -1;
+        int plain = rc ? 0 : medium_api->plain(m);
+        if (plain < 0)
+            rc = -1;
+        L.plain[k] = (char)(plain > 0);
     }
     double t_node = L.n_nodes ? min_of(L.wake, L.n_nodes) : INFINITY;
     while (rc == 0) {
-        for (Py_ssize_t k = 0; k < L.n_media && rc == 0; k++)
-            rc = as_double(PyObject_CallNoArgs(L.next_event[k]), &t_media[k]);
+        for (Py_ssize_t k = 0; k < L.n_media && rc == 0; k++) {
+            if (L.plain[k])
+                t_media[k] = medium_api->next_event(L.medium[k]);
+            else
+                rc = as_double(PyObject_CallNoArgs(L.next_event[k]), &t_media[k]);
+        }
         if (rc)
             break;
         double t_bus = L.n_media ? min_of(t_media, L.n_media) : INFINITY;
@@ -456,14 +482,30 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
         int changed = 0;
         if (t_bus <= t) {
             for (Py_ssize_t k = 0; k < L.n_media && rc == 0; k++) {
-                PyObject *delivered = PyObject_CallOneArg(L.finish[k], tobj);
-                if (delivered == NULL) {
-                    rc = -1;
+                PyObject *frame = NULL, *sender = NULL;
+                if (L.plain[k]) {
+                    int got = medium_api->finish(L.medium[k], t, &frame, &sender);
+                    if (got < 0)
+                        rc = -1;
                 } else {
-                    if (delivered != Py_None)
-                        rc = deliver(&L, sim, media_by_name, PyList_GET_ITEM(routes, k), delivered, hook, tobj, &changed);
-                    Py_DECREF(delivered);
+                    PyObject *delivered = PyObject_CallOneArg(L.finish[k], tobj);
+                    if (delivered == NULL) {
+                        rc = -1;
+                    } else if (delivered != Py_None) {
+                        if (!PyTuple_Check(delivered) || PyTuple_GET_SIZE(delivered) != 2) {
+                            PyErr_SetString(PyExc_TypeError, "Medium.finish: expected (frame, sender) or None");
+                            rc = -1;
+                        } else {
+                            frame = Py_NewRef(PyTuple_GET_ITEM(delivered, 0));
+                            sender = Py_NewRef(PyTuple_GET_ITEM(delivered, 1));
+                        }
+                    }
+                    Py_XDECREF(delivered);
                 }
+                if (frame != NULL)
+                    rc = deliver(&L, sim, media_by_name, PyList_GET_ITEM(routes, k), frame, sender, hook, tobj, &changed);
+                Py_XDECREF(frame);
+                Py_XDECREF(sender);
             }
         }
         if (rc == 0 && t_node <= t) {
@@ -471,7 +513,7 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
                 if (L.wake[i] <= t) {
                     PyObject *node = PyList_GET_ITEM(nodes, i);
                     Py_INCREF(node);
-                    rc = hand_over(media_by_name, node, handle(node, L.own[i], s_timer, L.on_timer[i], &tobj, 1), tobj);
+                    rc = hand_over(&L, media_by_name, node, handle(node, L.own[i], s_timer, L.on_timer[i], &tobj, 1), tobj);
                     if (rc == 0)
                         rc = wakeup(node, L.own[i], L.next_wakeup[i], &L.wake[i]);
                     Py_DECREF(node);
@@ -484,6 +526,10 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
         if (changed)
             t_node = min_of(L.wake, L.n_nodes);
         for (Py_ssize_t k = 0; k < L.n_media && rc == 0; k++) {
+            if (L.plain[k]) {
+                rc = medium_api->try_start(L.medium[k], t) < 0 ? -1 : 0;
+                continue;
+            }
             PyObject *r = PyObject_CallOneArg(L.try_start[k], tobj);
             if (r == NULL)
                 rc = -1;
@@ -522,5 +568,7 @@ PyMODINIT_FUNC PyInit__cengine(void)
     for (size_t k = 0; k < sizeof(names) / sizeof(names[0]); k++)
         if ((*names[k].slot = PyUnicode_InternFromString(names[k].name)) == NULL)
             return NULL;
+    if ((medium_api = hil_capi_import(HIL_MEDIUM_CAPI)) == NULL)
+        return NULL;
     return PyModule_Create(&module_def);
 }
