@@ -45,7 +45,9 @@ class Node:
     # `timer(node, now)` and `wakeup(node)` return what `on_frame`, `on_timer` and `next_wakeup`
     # would, or None (having changed nothing) where the node's method must answer. A runtime may
     # call them first, without the Python method in between; the node's methods call them too.
-    # Read it afresh at each call: a node may replace it (a joint's new PDO mapping).
+    # A frame the steady state answers leaves the node's acceptance filters as they were (a runtime
+    # need not ask for them again). Read it afresh at each call: a node may replace it (a joint's
+    # new PDO mapping).
     steady: Any = None
 
     def __init__(self) -> None:

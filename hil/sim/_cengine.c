@@ -8,11 +8,15 @@
  * wake-ups, the delivery of a finished frame to each subscriber its filters pass, the due timers and
  * the hand-over of the frames the nodes send to their media. About a fifth of a run's time was that.
  *
- * loop(sim, media, routes, nodes, wake, filtered, t_stop, done, hook): sim.events counts the steps
+ * loop(sim, media, routes, nodes, wake, filtered, t_stop, done, hook, done_by): sim.events counts the steps
  *   media: the Medium objects, in order; routes: per medium, its subscribers' entries
  *   [node index, node, filter or None, bus name] (read afresh at every frame: sim._refilter replaces
  *   a filter); wake: the nodes' next_wakeup() values; filtered: per node, whether it has filters
- *   (sim._refilter(i) is called after each frame handed to it). sim.now and sim.events are set at
+ *   (sim._refilter(i) is called after each frame handed to it, unless the node's steady state
+ *   answered it); done_by: the index of the node whose handling alone changes what done() answers
+ *   (done is asked again only after that node handled something), or -1 (asked whenever the media
+ *   are drained). A medium of hil.core._cmedium whose steps are its own has them called in C
+ *   (hil/_ccapi.h). sim.now and sim.events are set at
  *   every event, as the Python loop sets them; sim.media maps a frame's channel to its medium. The
  *   caller hands copies of its node and route lists (a callback may change the originals); the
  *   nodes' and media's methods are looked up once a call. Times are floats (a node's int wake-up
@@ -40,6 +44,8 @@ typedef struct {
     double *wake;
     char *filtered; /* per node: has acceptance filters */
     char *own;      /* per node: its three methods bound from its class (none replaced on the object) */
+    Py_ssize_t done_by; /* the node whose handling alone changes done() (-1: any), and whether it has */
+    int done_stale, done_value; /* handled something since done() last answered done_value */
 } Loop;
 
 static void loop_free(Loop *L)
@@ -94,8 +100,9 @@ static PyObject *steady_of(PyObject *node)
 /* node.steady's `frame` (args: now, frame) or `timer` (now), then the node's own method where that
  * answers None (node.steady: hil.core.node.Node); a new reference, NULL on error */
 static PyObject *handle(PyObject *node, int own, PyObject *steady_name, PyObject *method, PyObject *const *args,
-                        Py_ssize_t nargs)
+                        Py_ssize_t nargs, int *by_steady)
 {
+    *by_steady = 0;
     PyObject *steady = own ? steady_of(node) : Py_NewRef(Py_None);
     if (steady == NULL)
         return NULL;
@@ -104,8 +111,10 @@ static PyObject *handle(PyObject *node, int own, PyObject *steady_name, PyObject
         PyObject *out = PyObject_VectorcallMethod(steady_name, full, (size_t)(nargs + 2) | PY_VECTORCALL_ARGUMENTS_OFFSET,
                                                   NULL);
         Py_DECREF(steady);
-        if (out != Py_None)
+        if (out != Py_None) {
+            *by_steady = out != NULL;
             return out; /* the frames, or NULL on error */
+        }
         Py_DECREF(out);
     } else {
         Py_DECREF(steady);
@@ -298,11 +307,17 @@ static int deliver(Loop *L, PyObject *sim, PyObject *media_by_name, PyObject *ro
         Py_DECREF(accept);
         if (ok > 0) {
             PyObject *args[2] = {tobj, frame};
-            rc = hand_over(L, media_by_name, node, handle(node, L->own[i], s_frame, L->on_frame[i], args, 2), tobj);
+            int by_steady;
+            rc = hand_over(L, media_by_name, node, handle(node, L->own[i], s_frame, L->on_frame[i], args, 2, &by_steady),
+                           tobj);
             if (rc == 0)
                 rc = wakeup(node, L->own[i], L->next_wakeup[i], &L->wake[i]);
             *changed = 1;
-            if (rc == 0 && L->filtered[i]) { /* its filters may have changed: sim._refilter(i) */
+            if (i == L->done_by)
+                L->done_stale = 1;
+            /* its filters may have changed: sim._refilter(i) (not after its steady state's frame, which
+             * leaves them: hil.core.node.Node.steady) */
+            if (rc == 0 && L->filtered[i] && !by_steady) {
                 int same = same_filters(sim, node, i);
                 PyObject *index = same ? NULL : PyLong_FromSsize_t(i);
                 PyObject *args2[2] = {sim, index};
@@ -350,23 +365,30 @@ static int finished(Loop *L, PyObject *done, PyObject *media)
         if (ok <= 0)
             return ok;
     }
+    if (L->done_by >= 0 && !L->done_stale)
+        return L->done_value;
     PyObject *r = PyObject_CallNoArgs(done);
     int d = r == NULL ? -1 : PyObject_IsTrue(r);
     Py_XDECREF(r);
+    L->done_value = d;
+    L->done_stale = d < 0;
     return d;
 }
 
 static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
 {
     (void)module;
-    if (nargs != 9) {
-        PyErr_SetString(PyExc_TypeError, "loop(sim, media, routes, nodes, wake, filtered, t_stop, done, hook)");
+    if (nargs != 10) {
+        PyErr_SetString(PyExc_TypeError, "loop(sim, media, routes, nodes, wake, filtered, t_stop, done, hook, done_by)");
         return NULL;
     }
     PyObject *sim = args[0], *media = args[1], *routes = args[2], *nodes = args[3], *wake_in = args[4];
     PyObject *filtered = args[5], *done = args[7], *hook = args[8];
     double t_stop = PyFloat_AsDouble(args[6]);
     if (t_stop == -1.0 && PyErr_Occurred())
+        return NULL;
+    Py_ssize_t done_by = PyLong_AsSsize_t(args[9]);
+    if (done_by == -1 && PyErr_Occurred())
         return NULL;
     if (!PyList_Check(media) || !PyList_Check(routes) || !PyList_Check(nodes) || !PyList_Check(wake_in)
         || !PyList_Check(filtered) || PyList_GET_SIZE(routes) != PyList_GET_SIZE(media)
@@ -385,6 +407,8 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
         return NULL;
     Loop L = {0};
     L.n_nodes = PyList_GET_SIZE(nodes);
+    L.done_by = done_by >= 0 && done_by < L.n_nodes ? done_by : -1;
+    L.done_stale = 1;
     L.n_media = PyList_GET_SIZE(media);
     size_t nn = (size_t)(L.n_nodes ? L.n_nodes : 1), nm = (size_t)(L.n_media ? L.n_media : 1);
     L.on_frame = PyMem_Calloc(nn, sizeof(PyObject *));
@@ -513,7 +537,11 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
                 if (L.wake[i] <= t) {
                     PyObject *node = PyList_GET_ITEM(nodes, i);
                     Py_INCREF(node);
-                    rc = hand_over(&L, media_by_name, node, handle(node, L.own[i], s_timer, L.on_timer[i], &tobj, 1), tobj);
+                    int by_steady;
+                    rc = hand_over(&L, media_by_name, node,
+                                   handle(node, L.own[i], s_timer, L.on_timer[i], &tobj, 1, &by_steady), tobj);
+                    if (i == L.done_by)
+                        L.done_stale = 1;
                     if (rc == 0)
                         rc = wakeup(node, L.own[i], L.next_wakeup[i], &L.wake[i]);
                     Py_DECREF(node);
@@ -547,7 +575,7 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
 
 static PyMethodDef methods[] = {
     {"loop", (PyCFunction)(void (*)(void))engine_loop, METH_FASTCALL,
-     "loop(sim, media, routes, nodes, wake, filtered, t_stop, done, hook): Simulation.run's loop"},
+     "loop(sim, media, routes, nodes, wake, filtered, t_stop, done, hook, done_by): Simulation.run's loop"},
     {NULL, NULL, 0, NULL},
 };
 

@@ -60,13 +60,14 @@ def _filter_of(node: Node, channel: str) -> _Filter | None:
 class Simulation:
     def __init__(self, nodes: list[Node], media: list[Medium], t_start: float = 0.0,
                  t_end: float = math.inf, frame_hook: Callable[[can.Message, object], None] | None = None,
-                 done: Callable[[], bool] | None = None):
+                 done: Callable[[], bool] | None = None, done_by: Node | None = None):
         self.nodes = list(nodes)
         self.media = {m.name: m for m in media}
         self.now = t_start
         self.t_end = t_end
         self.frame_hook = frame_hook
         self.done = done
+        self.done_by = done_by  # the node whose handling alone changes what done() answers (None: any)
         self.compiled = True  # the compiled event loop where it is built; False: the Python one (its reference)
         self.subscribers: dict[str, list[Node]] = {name: [] for name in self.media}
         for node in self.nodes:
@@ -100,7 +101,9 @@ class Simulation:
 
     def run(self, until: float | None = None) -> None:
         """Run until `done()` holds and the buses are drained, or until `until` / t_end (`done`, a predicate
-        without side effects, is asked only when the buses are drained)."""
+        without side effects, is asked only when the buses are drained; with `done_by`, the compiled
+        loop asks it again only after that node has handled something, so `done` must depend on that
+        node's state alone)."""
         t_stop = self.t_end if until is None else min(until, self.t_end)
         media = list(self.media.values())
         nodes = self.nodes
@@ -121,8 +124,9 @@ class Simulation:
             if _cengine is not None and self.compiled and type(self)._submit is Simulation._submit:
                 # copies: a callback may change self.nodes or a route while the loop runs (as the Python
                 # loop's snapshot and iterators allow); the entries themselves stay shared (_refilter)
+                done_by = next((i for i, node in enumerate(nodes) if node is self.done_by), -1)
                 _cengine.loop(self, media, [list(route) for route in routes], list(nodes), wake, filtered, t_stop,
-                              self.done, self.frame_hook)
+                              self.done, self.frame_hook, done_by)
             else:
                 self._loop_reference(media, routes, wake, filtered, t_stop)
 

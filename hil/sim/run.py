@@ -73,7 +73,7 @@ def simulate(scenario: Scenario, task: str, scheme: str, rate: float, duration: 
             log.frame(frame, frame.channel, to_ns(frame.timestamp))
 
     sim = Simulation(nodes.all, [arm_bus, sensor_bus], t_start=-startup, t_end=duration + DRAIN,
-                     done=lambda: nodes.master.finished, frame_hook=hook)
+                     done=lambda: nodes.master.finished, done_by=nodes.master, frame_hook=hook)
 
     def snapshot():
         return arm_bus.stats.busy_time, arm_bus.stats.frames, sensor_bus.stats.frames
