@@ -332,6 +332,48 @@ def test_a_medium_whose_steps_are_replaced_is_called_through_them(how):
     assert logs["plain"] == logs[how] and len(logs["plain"][0]) == 11
 
 
+class Finishing(Node):
+    """Sends a frame every millisecond and finishes (`over`) at its fifth timer, or at the fifth
+    frame it is handed; meanwhile another node keeps its own timers going."""
+
+    def __init__(self, name, on_frame_finish):
+        super().__init__()
+        self.name, self.channels = name, ("a",)
+        self.timers = self.frames = 0
+        self.on_frame_finish = on_frame_finish
+        self.over = False
+
+    def next_wakeup(self):
+        return math.inf if self.over else 0.001 * (self.timers + 1)
+
+    def on_timer(self, now):
+        self.timers += 1
+        self.over = self.over or (not self.on_frame_finish and self.timers >= 5)
+        return [can.Message(arbitration_id=0x100 + self.timers, data=b"\x01", channel="a")]
+
+    def on_frame(self, now, frame):
+        self.frames += 1
+        self.over = self.over or (self.on_frame_finish and self.frames >= 5)
+        return []
+
+
+@pytest.mark.parametrize("on_frame", [False, True])
+def test_done_by_stops_the_compiled_loop_at_the_reference_step(on_frame):
+    """With done_by, the compiled loop asks done() only after that node handled something: it stops
+    at the same step and time as the reference loop, which asks at every drained step."""
+    ends = {}
+    for compiled in (True, False):
+        other = Finishing("other", False)
+        other.next_wakeup = lambda other=other: 0.0007 * (other.timers + 1)  # keeps going: never done
+        node = Finishing("node", on_frame)
+        sim = Simulation([node, other], [Medium("a", 1e6)], t_end=1.0, done=lambda node=node: node.over,
+                         done_by=node)
+        sim.compiled = compiled
+        sim.run()
+        ends[compiled] = (sim.now, sim.events, node.timers, node.frames, other.timers)
+    assert ends[True] == ends[False] and ends[True][0] < 0.02
+
+
 def test_the_compiled_modules_import_on_their_own():
     """Each compiled module that calls another's C functions (hil/_ccapi.h) imports it itself."""
     import subprocess
