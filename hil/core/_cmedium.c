@@ -38,14 +38,66 @@
 
 /* ---- exact frame length --------------------------------------------------------------------- */
 
+/* Bit stuffing as a state machine: the state is the current run's bit and length (1-4: a run of 5
+ * ends in a stuff bit, which starts a new run of the complement). stuff_table[state][byte] holds the
+ * stuff bits that the byte's 8 bits (most significant first) add and the state after them; CRC-15
+ * over a whole byte is crc_table's. Both are filled at module init from the bit-by-bit definitions
+ * below (stuff_bit, crc_bit), so the frame's length is theirs to the bit. */
+#define STUFF_STATE(bit, len) ((bit) * 4 + (len) - 1)
+static uint8_t stuff_count[8][256], stuff_next[8][256];
+static uint16_t crc_table[256];
+
+static inline int
+stuff_bit(int *run_bit, int *run_len, int bit)
+{
+    if (bit == *run_bit) {
+        (*run_len)++;
+    } else {
+        *run_bit = bit;
+        *run_len = 1;
+    }
+    if (*run_len == 5) {
+        *run_bit = 1 - bit;
+        *run_len = 1;
+        return 1;
+    }
+    return 0;
+}
+
+static inline uint32_t
+crc_bit(uint32_t crc, int bit)
+{
+    uint32_t nxt = (uint32_t)bit ^ ((crc >> 14) & 1);
+    crc = (crc << 1) & 0x7FFF;
+    return nxt ? crc ^ CRC15_POLY : crc;
+}
+
+static void
+fill_tables(void)
+{
+    for (int byte = 0; byte < 256; byte++) {
+        uint32_t c = 0; /* the byte's bits into a register of zero (crc_table's use: frame_length) */
+        for (int i = 7; i >= 0; i--) c = crc_bit(c, (byte >> i) & 1);
+        crc_table[byte] = (uint16_t)c;
+        for (int bit = 0; bit < 2; bit++)
+            for (int len = 1; len <= 4; len++) {
+                int run_bit = bit, run_len = len, count = 0;
+                for (int i = 7; i >= 0; i--) count += stuff_bit(&run_bit, &run_len, (byte >> i) & 1);
+                stuff_count[STUFF_STATE(bit, len)][byte] = (uint8_t)count;
+                stuff_next[STUFF_STATE(bit, len)][byte] = (uint8_t)STUFF_STATE(run_bit, run_len);
+            }
+    }
+}
+
 /* Bit times of a classical CAN frame, SOF to the end of the interframe space: the bits of the
  * stuffed region (SOF .. CRC sequence, the CRC-15 computed over them), one stuff bit after every
  * run of 5 equal bits (the stuff bit, the run's complement, starts the next run), then the tail.
- * `len` data bytes are sent (0 for a remote frame); the caller checked the identifier and dlc. */
+ * `len` data bytes are sent (0 for a remote frame); the caller checked the identifier and dlc.
+ * The header's bits go one by one, the data bytes through the tables, the CRC bit by bit. */
 static int
 frame_length(uint32_t ident, int extended, int remote, int dlc, const uint8_t *data, int len)
 {
-    uint8_t bits[1 + 11 + 2 + 18 + 3 + 4 + 64 + 15];
+    uint8_t bits[1 + 11 + 2 + 18 + 3 + 4];
     int n = 0, i, k;
 #define PUT(value, width) \
     for (i = (width) - 1; i >= 0; i--) bits[n++] = (uint8_t)(((value) >> i) & 1)
@@ -65,31 +117,29 @@ frame_length(uint32_t ident, int extended, int remote, int dlc, const uint8_t *d
         bits[n++] = 0; /* r0 */
     }
     PUT((uint32_t)dlc, 4);
-    if (!remote)
-        for (k = 0; k < len; k++) PUT((uint32_t)data[k], 8);
-    uint32_t crc = 0;
-    for (k = 0; k < n; k++) {
-        uint32_t nxt = bits[k] ^ ((crc >> 14) & 1);
-        crc = (crc << 1) & 0x7FFF;
-        if (nxt) crc ^= CRC15_POLY;
-    }
-    PUT(crc, 15);
 #undef PUT
+    uint32_t crc = 0;
     int stuffed = 0, run_bit = bits[0], run_len = 1;
+    crc = crc_bit(crc, bits[0]);
     for (k = 1; k < n; k++) {
-        if (bits[k] == run_bit) {
-            run_len++;
-        } else {
-            run_bit = bits[k];
-            run_len = 1;
-        }
-        if (run_len == 5) {
-            stuffed++;
-            run_bit = 1 - bits[k];
-            run_len = 1;
-        }
+        crc = crc_bit(crc, bits[k]);
+        stuffed += stuff_bit(&run_bit, &run_len, bits[k]);
     }
-    return n + stuffed + TAIL_BITS;
+    int nbits = n;
+    if (!remote) {
+        int state = STUFF_STATE(run_bit, run_len);
+        for (k = 0; k < len; k++) {
+            uint8_t byte = data[k];
+            crc = ((crc << 8) & 0x7FFF) ^ crc_table[((crc >> 7) ^ byte) & 0xFF];
+            stuffed += stuff_count[state][byte];
+            state = stuff_next[state][byte];
+        }
+        run_bit = state / 4;
+        run_len = state % 4 + 1;
+        nbits += 8 * len;
+    }
+    for (i = 14; i >= 0; i--) stuffed += stuff_bit(&run_bit, &run_len, (int)((crc >> i) & 1));
+    return nbits + 15 + stuffed + TAIL_BITS;
 }
 
 static PyObject *
@@ -1780,6 +1830,7 @@ static struct PyModuleDef cmedium_module = {
 PyMODINIT_FUNC
 PyInit__cmedium(void)
 {
+    fill_tables();
     if (PyType_Ready(&MediumType) < 0) return NULL;
     if (!(str_outbox = PyUnicode_InternFromString("outbox")) || !(str_fd = PyUnicode_InternFromString("fd")) ||
         !(str_dropped = PyUnicode_InternFromString("dropped")) ||
