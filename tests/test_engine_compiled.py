@@ -168,6 +168,36 @@ def test_the_loop_collects_garbage_rarely_and_gives_the_thresholds_back(compiled
     assert gc.get_threshold() == before
 
 
+def test_a_sweep_worker_keeps_the_loop_thresholds_between_runs():
+    """engine.collect_rarely (a sweep's worker processes start with it): the loop's thresholds stay
+    after each run, also when called inside a loop; a sweep's workers have them."""
+    import subprocess
+    import sys
+
+    code = """
+import gc
+import hil.sim.engine as engine
+from hil.core.medium import Medium
+from hil.sim.engine import Simulation
+engine.collect_rarely()
+Simulation([], [Medium("a", 1e6)], t_end=0.1).run()
+print(gc.get_threshold() == engine.LOOP_GC_THRESHOLDS)
+gc.set_threshold(700, 10, 10)
+with engine.rare_collections():
+    engine.collect_rarely()
+print(gc.get_threshold() == engine.LOOP_GC_THRESHOLDS)
+from hil.sim import sweep
+gc.set_threshold(700, 10, 10)
+def thresholds(spec):
+    return gc.get_threshold()
+sweep.run_one = thresholds  # (the forked workers have it too)
+spec = sweep.RunSpec("paper-sim", "line", "A", 100.0, 0.1)
+print(sweep.run_grid([spec, spec], jobs=2) == [engine.LOOP_GC_THRESHOLDS] * 2 and gc.get_threshold() == (700, 10, 10))
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.stdout.split() == ["True"] * 3, done.stderr
+
+
 @pytest.mark.parametrize("task, scheme, rate, faults", [
     ("force", "E", 450.0, ["error:*:0.02", "drop:0x181-0x187:0.1"]),
     ("line", "B", 300.0, ["drop:0x201-0x207:0.05"]),

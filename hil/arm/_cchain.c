@@ -235,18 +235,38 @@ static void frame_jacobian(const Chain *self, const double *jv, const double *jw
     }
 }
 
-/* forward kinematics: joint placements o[1..n], the task frames' of[], and the joint Jacobian
- * columns (world frame, at the joints: linear jv, angular jw, 3 x n each) */
-static void forward(const Chain *self, const double *q, SE3 *o, SE3 *of, double *jv, double *jw)
+/* the joint placements o[1..n] at q */
+static void joint_placements(const Chain *self, const double *q, SE3 *o)
 {
-    int n = self->n;
-    for (int j = 1; j <= n; j++) {
+    for (int j = 1; j <= self->n; j++) {
         SE3 li;
         joint_transform(self->kind[j], q[self->iq[j]], &self->place[j], &li);
         if (self->parent[j] > 0)
             se3_mul(&o[self->parent[j]], &li, &o[j]);
         else
             o[j] = li;
+    }
+}
+
+/* the joint placements o[1..n] and the task frames' of[] at q */
+static void placements(const Chain *self, const double *q, SE3 *o, SE3 *of)
+{
+    joint_placements(self, q, o);
+    for (int f = 0; f < self->nframes; f++) {
+        if (self->fparent[f] > 0)
+            se3_mul(&o[self->fparent[f]], &self->fplace[f], &of[f]);
+        else
+            of[f] = self->fplace[f];
+    }
+}
+
+/* forward kinematics: joint placements o[1..n], the task frames' of[], and the joint Jacobian
+ * columns (world frame, at the joints: linear jv, angular jw, 3 x n each) */
+static void forward(const Chain *self, const double *q, SE3 *o, SE3 *of, double *jv, double *jw)
+{
+    int n = self->n;
+    placements(self, q, o, of);
+    for (int j = 1; j <= n; j++) {
         int c = j - 1;
         if (self->kind[j] >= PX) {
             int axis = self->kind[j] - PX;
@@ -263,12 +283,6 @@ static void forward(const Chain *self, const double *q, SE3 *o, SE3 *of, double 
                 jw[i * n + c] = w[i];
             }
         }
-    }
-    for (int f = 0; f < self->nframes; f++) {
-        if (self->fparent[f] > 0)
-            se3_mul(&o[self->fparent[f]], &self->fplace[f], &of[f]);
-        else
-            of[f] = self->fplace[f];
     }
 }
 
@@ -448,8 +462,7 @@ static int frames_at(Chain *self, PyObject *arg, SE3 *of)
     if (check_ready(self) < 0 || read_q(self, arg, q) < 0)
         return -1;
     SE3 o[MAX_JOINTS + 1];
-    double jv[3 * MAX_JOINTS], jw[3 * MAX_JOINTS];
-    forward(self, q, o, of, jv, jw);
+    placements(self, q, o, of);
     return 0;
 }
 
@@ -483,8 +496,7 @@ static PyObject *Chain_frames(Chain *self, PyObject *arg)
 static void task_at(const Chain *self, const double *q, double *p)
 {
     SE3 o[MAX_JOINTS + 1], of[MAX_FRAMES];
-    double jv[3 * MAX_JOINTS], jw[3 * MAX_JOINTS];
-    forward(self, q, o, of, jv, jw);
+    placements(self, q, o, of);
     p[0] = of[0].p[0]; p[1] = of[0].p[1]; p[2] = of[0].p[2];
     if (self->m == 3)
         return;
@@ -558,14 +570,7 @@ static void capi_tool_position(PyObject *o, const double *q, double *out)
 {
     const Chain *self = (const Chain *)o;
     SE3 x[MAX_JOINTS + 1];
-    for (int j = 1; j <= self->n; j++) {
-        SE3 li;
-        joint_transform(self->kind[j], q[self->iq[j]], &self->place[j], &li);
-        if (self->parent[j] > 0)
-            se3_mul(&x[self->parent[j]], &li, &x[j]);
-        else
-            x[j] = li;
-    }
+    joint_placements(self, q, x);
     if (self->fparent[0] > 0) {
         SE3 tool;
         se3_mul(&x[self->fparent[0]], &self->fplace[0], &tool);

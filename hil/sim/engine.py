@@ -228,3 +228,15 @@ def rare_collections() -> Iterator[None]:
             if _Loops.running == 0:
                 gc.set_threshold(*_Loops.saved)
 
+
+def collect_rarely() -> None:
+    """The loop's thresholds for the rest of this process: for a process that only runs simulations
+    (a sweep's worker). Each run's loops leave them as they are, so no run ends with a collection
+    of the young objects it left (at Python's threshold, the first allocation after a loop collected
+    them: 4% of `hil paper`'s runs)."""
+    with _Loops.lock:
+        if _Loops.running == 0:
+            gc.set_threshold(*LOOP_GC_THRESHOLDS)
+        else:  # inside a loop: the thresholds it restores
+            _Loops.saved = LOOP_GC_THRESHOLDS
+

@@ -26,6 +26,7 @@ import numpy as np
 
 from hil.config import scenario as scenarios
 from hil.config.assemble import ArmNodes
+from hil.sim.engine import collect_rarely
 from hil.sim.run import SimResult, simulate
 from hil.sim.sweep import min_stable_rate
 from master.lookahead import Model
@@ -96,6 +97,6 @@ def oracle_grid(scenario: str, task: str, rates: list[float], duration: float | 
     if jobs == 1:
         rows = [_run(a) for a in args]
     else:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
+        with ProcessPoolExecutor(max_workers=jobs, initializer=collect_rarely) as pool:
             rows = list(pool.map(_run, args))
     return rows, min_stable_rate(rows)

@@ -20,7 +20,7 @@ from hil.logs.recording import MasterStateWriter, run_metadata
 from hil.results.files import g9, write_choices, write_metrics
 from hil.results.metrics import is_stable, rmsd, sample_times, truth_series
 from hil.results.timebase import task_time_to_ns
-from hil.sim.engine import Simulation
+from hil.sim.engine import Simulation, rare_collections
 
 STARTUP = 0.05  # s of virtual time before t = 0 for boot-up and the CiA 402 enable sequence
 # with injected faults, time for the master to send lost bring-up steps again (master.bringup_retry)
@@ -78,11 +78,12 @@ def simulate(scenario: Scenario, task: str, scheme: str, rate: float, duration: 
     def snapshot():
         return arm_bus.stats.busy_time, arm_bus.stats.frames, sensor_bus.stats.frames
 
-    sim.run(until=0.0)
-    b0, f0, s0 = snapshot()
-    sim.run(until=duration - 1e-12)  # the task window [0, duration)
-    b1, f1, s1 = snapshot()
-    sim.run()
+    with rare_collections():  # once for the three calls (each would end with a collection)
+        sim.run(until=0.0)
+        b0, f0, s0 = snapshot()
+        sim.run(until=duration - 1e-12)  # the task window [0, duration)
+        b1, f1, s1 = snapshot()
+        sim.run()
     if log is not None:
         state_writer.update()
         log.close()

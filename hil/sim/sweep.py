@@ -19,6 +19,7 @@ from pathlib import Path
 
 from hil.config import scenario as scenarios
 from hil.config.assemble import arm_codec, check_rate
+from hil.sim.engine import collect_rarely, rare_collections
 
 RESULT_HEADER = ["task", "scheme", "rate", "rmsd", "unit", "stable", "bus_load"]
 THRESHOLD_HEADER = ["task", "scheme", "min_stable_rate"]
@@ -109,14 +110,15 @@ def run_grid(specs: list[RunSpec], jobs: int | None = None,
     jobs = jobs or default_jobs()
     results: list[dict | None] = [None] * len(specs)
     if jobs == 1:
-        for i, spec in enumerate(specs):
-            results[i] = run_one(spec)
-            if progress:
-                progress(i + 1, len(specs))
+        with rare_collections():  # (the runs' garbage is not collected after each)
+            for i, spec in enumerate(specs):
+                results[i] = run_one(spec)
+                if progress:
+                    progress(i + 1, len(specs))
         return results  # type: ignore[return-value]
     # longest runs first keeps both cores busy to the end
     order = sorted(range(len(specs)), key=lambda i: -specs[i].rate)
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
+    with ProcessPoolExecutor(max_workers=jobs, initializer=collect_rarely) as pool:
         futures = {pool.submit(run_one, specs[i]): i for i in order}
         done = 0
         for future in as_completed(futures):
