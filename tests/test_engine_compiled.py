@@ -389,18 +389,25 @@ class Finishing(Node):
 
 @pytest.mark.parametrize("on_frame", [False, True])
 def test_done_by_stops_the_compiled_loop_at_the_reference_step(on_frame):
-    """With done_by, the compiled loop asks done() only after that node handled something: it stops
-    at the same step and time as the reference loop, which asks at every drained step."""
+    """With done_by (a node whose next wake-up is inf once done() holds), the compiled loop asks
+    done() only while that node's wake-up is inf: it stops at the same step and time as the reference
+    loop, which asks at every drained step."""
     ends = {}
     for compiled in (True, False):
         other = Finishing("other", False)
         other.next_wakeup = lambda other=other: 0.0007 * (other.timers + 1)  # keeps going: never done
-        node = Finishing("node", on_frame)
-        sim = Simulation([node, other], [Medium("a", 1e6)], t_end=1.0, done=lambda node=node: node.over,
-                         done_by=node)
+        node, asked = Finishing("node", on_frame), []
+
+        def done(node=node, asked=asked):
+            asked.append(node.next_wakeup())
+            return node.over
+
+        sim = Simulation([node, other], [Medium("a", 1e6)], t_end=1.0, done=done, done_by=node)
         sim.compiled = compiled
         sim.run()
         ends[compiled] = (sim.now, sim.events, node.timers, node.frames, other.timers)
+        if compiled:  # asked only once the node's wake-up is inf: at the end
+            assert asked == [math.inf]
     assert ends[True] == ends[False] and ends[True][0] < 0.02
 
 

@@ -13,9 +13,8 @@
  *   [node index, node, filter or None, bus name] (read afresh at every frame: sim._refilter replaces
  *   a filter); wake: the nodes' next_wakeup() values; filtered: per node, whether it has filters
  *   (sim._refilter(i) is called after each frame handed to it, unless the node's steady state
- *   answered it); done_by: the index of the node whose handling alone changes what done() answers
- *   (done is asked again only after that node handled something), or -1 (asked whenever the media
- *   are drained). A medium of hil.core._cmedium whose steps are its own has them called in C
+ *   answered it); done_by: the index of a node whose next wake-up is inf whenever done() holds
+ *   (done is asked only then, and the media drained), or -1 (asked whenever the media are drained). A medium of hil.core._cmedium whose steps are its own has them called in C
  *   (hil/_ccapi.h). sim.now and sim.events are set at
  *   every event, as the Python loop sets them; sim.media maps a frame's channel to its medium. The
  *   caller hands copies of its node and route lists (a callback may change the originals); the
@@ -44,8 +43,7 @@ typedef struct {
     double *wake;
     char *filtered; /* per node: has acceptance filters */
     char *own;      /* per node: its three methods bound from its class (none replaced on the object) */
-    Py_ssize_t done_by; /* the node whose handling alone changes done() (-1: any), and whether it has */
-    int done_stale, done_value; /* handled something since done() last answered done_value */
+    Py_ssize_t done_by; /* a node whose next wake-up is inf whenever done() holds, or -1 */
 } Loop;
 
 static void loop_free(Loop *L)
@@ -313,8 +311,6 @@ static int deliver(Loop *L, PyObject *sim, PyObject *media_by_name, PyObject *ro
             if (rc == 0)
                 rc = wakeup(node, L->own[i], L->next_wakeup[i], &L->wake[i]);
             *changed = 1;
-            if (i == L->done_by)
-                L->done_stale = 1;
             /* its filters may have changed: sim._refilter(i) (not after its steady state's frame, which
              * leaves them: hil.core.node.Node.steady) */
             if (rc == 0 && L->filtered[i] && !by_steady) {
@@ -365,13 +361,11 @@ static int finished(Loop *L, PyObject *done, PyObject *media)
         if (ok <= 0)
             return ok;
     }
-    if (L->done_by >= 0 && !L->done_stale)
-        return L->done_value;
+    if (L->done_by >= 0 && L->wake[L->done_by] != INFINITY)
+        return 0; /* (done_by's contract: done() holds only while its next wake-up is inf) */
     PyObject *r = PyObject_CallNoArgs(done);
     int d = r == NULL ? -1 : PyObject_IsTrue(r);
     Py_XDECREF(r);
-    L->done_value = d;
-    L->done_stale = d < 0;
     return d;
 }
 
@@ -408,7 +402,6 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
     Loop L = {0};
     L.n_nodes = PyList_GET_SIZE(nodes);
     L.done_by = done_by >= 0 && done_by < L.n_nodes ? done_by : -1;
-    L.done_stale = 1;
     L.n_media = PyList_GET_SIZE(media);
     size_t nn = (size_t)(L.n_nodes ? L.n_nodes : 1), nm = (size_t)(L.n_media ? L.n_media : 1);
     L.on_frame = PyMem_Calloc(nn, sizeof(PyObject *));
@@ -540,8 +533,6 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
                     int by_steady;
                     rc = hand_over(&L, media_by_name, node,
                                    handle(node, L.own[i], s_timer, L.on_timer[i], &tobj, 1, &by_steady), tobj);
-                    if (i == L.done_by)
-                        L.done_stale = 1;
                     if (rc == 0)
                         rc = wakeup(node, L.own[i], L.next_wakeup[i], &L.wake[i]);
                     Py_DECREF(node);

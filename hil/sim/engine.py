@@ -67,7 +67,7 @@ class Simulation:
         self.t_end = t_end
         self.frame_hook = frame_hook
         self.done = done
-        self.done_by = done_by  # the node whose handling alone changes what done() answers (None: any)
+        self.done_by = done_by  # a node whose next_wakeup() is inf whenever done() holds (None: none)
         self.compiled = True  # the compiled event loop where it is built; False: the Python one (its reference)
         self.subscribers: dict[str, list[Node]] = {name: [] for name in self.media}
         for node in self.nodes:
@@ -101,9 +101,9 @@ class Simulation:
 
     def run(self, until: float | None = None) -> None:
         """Run until `done()` holds and the buses are drained, or until `until` / t_end (`done`, a predicate
-        without side effects, is asked only when the buses are drained; with `done_by`, the compiled
-        loop asks it again only after that node has handled something, so `done` must depend on that
-        node's state alone)."""
+        without side effects, is asked only when the buses are drained; with `done_by`, a node whose
+        next_wakeup() is inf whenever done() holds, the compiled loop asks it only when that node's
+        next wake-up is inf too)."""
         t_stop = self.t_end if until is None else min(until, self.t_end)
         media = list(self.media.values())
         nodes = self.nodes
