@@ -14,15 +14,17 @@
  *   a filter); wake: the nodes' next_wakeup() values; filtered: per node, whether it has filters
  *   (sim._refilter(i) is called after each frame handed to it, unless the node's steady state
  *   answered it); done_by: the index of a node whose next wake-up is inf whenever done() holds
- *   (done is asked only then, and the media drained), or -1 (asked whenever the media are drained). A medium of hil.core._cmedium whose steps are its own has them called in C
- *   (hil/_ccapi.h). sim.now and sim.events are set at
- *   every event, as the Python loop sets them; sim.media maps a frame's channel to its medium. The
+ *   (done is asked only then, and the media drained), or -1 (asked whenever the media are drained).
+ *   A medium of hil.core._cmedium whose steps are its own has them called in C (hil/_ccapi.h).
+ *   sim.now and sim.events are set at every event, as the Python loop sets them (in sim._clock,
+ *   a Clock, where it is one); sim.media maps a frame's channel to its medium. The
  *   caller hands copies of its node and route lists (a callback may change the originals); the
  *   nodes' and media's methods are looked up once a call. Times are floats (a node's int wake-up
  *   time is handed back as a float).
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include <structmember.h>
 #include <math.h>
 
 #include "../_ccapi.h"
@@ -32,7 +34,30 @@ static MediumCAPI *medium_api; /* a plain medium's steps called in C (hil/core/_
 static PyObject *s_steady, *s_frame, *s_timer, *s_wakeup, *s_entries, *s_acceptance_filters, *s_given;
 static PyObject *s_on_frame, *s_on_timer, *s_next_wakeup, *s_next_event, *s_finish, *s_try_start, *s_submit,
     *s_channel, *s_channels, *s_now, *s_media, *s_refilter, *s_exact, *s_passes, *s_is_extended_id,
-    *s_arbitration_id, *s_idle, *s_queued, *s_events;
+    *s_arbitration_id, *s_idle, *s_queued, *s_events, *s_clock;
+
+/* Clock: a simulation's now and events (Simulation.now and .events read and write it), which the
+ * loop sets at every step without an attribute store on the Simulation */
+typedef struct {
+    PyObject_HEAD
+    double now;
+    long long events;
+} Clock;
+
+static PyMemberDef Clock_members[] = {
+    {"now", T_DOUBLE, offsetof(Clock, now), 0, "the simulation's time"},
+    {"events", T_LONGLONG, offsetof(Clock, events), 0, "the steps taken"},
+    {NULL, 0, 0, 0, NULL},
+};
+
+static PyTypeObject ClockType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "hil.sim._cengine.Clock",
+    .tp_basicsize = sizeof(Clock),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "Clock(): a simulation's now and events, as the compiled loop keeps them.",
+    .tp_new = PyType_GenericNew,
+    .tp_members = Clock_members,
+};
 
 typedef struct {
     Py_ssize_t n_nodes, n_media;
@@ -418,9 +443,18 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
     double *t_media = PyMem_Calloc(nm, sizeof(double));
     long long events = 0, events0 = 0;
     int rc = 0;
-    PyObject *before = PyObject_GetAttr(sim, s_events); /* the steps counted by earlier calls */
-    events0 = before == NULL ? -1 : PyLong_AsLongLong(before);
-    Py_XDECREF(before);
+    /* sim._clock, where now and events are kept (else they are set as sim's attributes) */
+    PyObject *clock_obj = PyObject_GetAttr(sim, s_clock);
+    if (clock_obj == NULL && PyErr_ExceptionMatches(PyExc_AttributeError))
+        PyErr_Clear();
+    Clock *clock = clock_obj != NULL && Py_IS_TYPE(clock_obj, &ClockType) ? (Clock *)clock_obj : NULL;
+    if (clock != NULL) {
+        events0 = clock->events;
+    } else {
+        PyObject *before = PyObject_GetAttr(sim, s_events); /* the steps counted by earlier calls */
+        events0 = before == NULL ? -1 : PyLong_AsLongLong(before);
+        Py_XDECREF(before);
+    }
     if (events0 == -1 && PyErr_Occurred())
         rc = -1;
     PyObject *tobj = NULL;
@@ -470,7 +504,9 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
         double t_bus = L.n_media ? min_of(t_media, L.n_media) : INFINITY;
         double t = t_bus < t_node ? t_bus : t_node;
         if (t == INFINITY || t > t_stop) {
-            if (t_stop != INFINITY) {
+            if (t_stop != INFINITY && clock != NULL) {
+                clock->now = t_stop;
+            } else if (t_stop != INFINITY) {
                 PyObject *stop = PyFloat_FromDouble(t_stop);
                 rc = stop == NULL ? -1 : PyObject_SetAttr(sim, s_now, stop);
                 Py_XDECREF(stop);
@@ -484,18 +520,27 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
         }
         Py_XDECREF(tobj);
         tobj = PyFloat_FromDouble(t);
-        if (tobj == NULL || PyObject_SetAttr(sim, s_now, tobj) < 0) {
-            rc = -1;
-            break;
-        }
         events++;
-        PyObject *count = PyLong_FromLongLong(events0 + events);
-        if (count == NULL || PyObject_SetAttr(sim, s_events, count) < 0) {
-            Py_XDECREF(count);
+        if (clock != NULL && tobj != NULL) {
+            clock->now = t;
+            clock->events = events0 + events;
+        } else {
+            if (tobj == NULL || PyObject_SetAttr(sim, s_now, tobj) < 0) {
+                rc = -1;
+                break;
+            }
+            PyObject *count = PyLong_FromLongLong(events0 + events);
+            if (count == NULL || PyObject_SetAttr(sim, s_events, count) < 0) {
+                Py_XDECREF(count);
+                rc = -1;
+                break;
+            }
+            Py_DECREF(count);
+        }
+        if (tobj == NULL) {
             rc = -1;
             break;
         }
-        Py_DECREF(count);
         int changed = 0;
         if (t_bus <= t) {
             for (Py_ssize_t k = 0; k < L.n_media && rc == 0; k++) {
@@ -556,6 +601,7 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
         }
     }
     Py_XDECREF(tobj);
+    Py_XDECREF(clock_obj);
     PyMem_Free(t_media);
     loop_free(&L);
     Py_DECREF(media_by_name);
@@ -582,12 +628,15 @@ PyMODINIT_FUNC PyInit__cengine(void)
         {&s_channel, "channel"}, {&s_channels, "channels"}, {&s_now, "now"}, {&s_media, "media"},
         {&s_refilter, "_refilter"}, {&s_exact, "exact"}, {&s_passes, "passes"},
         {&s_is_extended_id, "is_extended_id"}, {&s_arbitration_id, "arbitration_id"}, {&s_idle, "idle"},
-        {&s_queued, "queued"}, {&s_events, "events"},
+        {&s_queued, "queued"}, {&s_events, "events"}, {&s_clock, "_clock"},
     };
     for (size_t k = 0; k < sizeof(names) / sizeof(names[0]); k++)
         if ((*names[k].slot = PyUnicode_InternFromString(names[k].name)) == NULL)
             return NULL;
-    if ((medium_api = hil_capi_import(HIL_MEDIUM_CAPI)) == NULL)
+    if ((medium_api = hil_capi_import(HIL_MEDIUM_CAPI)) == NULL || PyType_Ready(&ClockType) < 0)
         return NULL;
-    return PyModule_Create(&module_def);
+    PyObject *m = PyModule_Create(&module_def);
+    if (m != NULL && PyModule_AddObjectRef(m, "Clock", (PyObject *)&ClockType) < 0)
+        Py_CLEAR(m);
+    return m;
 }

@@ -52,6 +52,12 @@ class _Filter:
         return any((cid ^ fid) & mask == 0 and (want is _ANY or want == ext) for cid, mask, want in self.filters)
 
 
+class _Clock:
+    """A simulation's now and events (the compiled loop's Clock where it is built)."""
+
+    __slots__ = ("now", "events")
+
+
 def _filter_of(node: Node, channel: str) -> _Filter | None:
     filters = node.acceptance_filters(channel)
     return None if filters is None else _Filter(filters)
@@ -63,6 +69,8 @@ class Simulation:
                  done: Callable[[], bool] | None = None, done_by: Node | None = None):
         self.nodes = list(nodes)
         self.media = {m.name: m for m in media}
+        # now and events are kept in a clock that the compiled loop sets without an attribute store
+        self._clock = _cengine.Clock() if _cengine is not None else _Clock()
         self.now = t_start
         self.t_end = t_end
         self.frame_hook = frame_hook
@@ -79,6 +87,24 @@ class Simulation:
         # per medium: [node index, node, its filter there, bus name] of each subscriber
         self._routes: list[list[list]] = []
         self._entries: list[list[list]] = []  # per node index: its entries in _routes
+
+    @property
+    def now(self) -> float:
+        """The simulation's time: the step's while the loop runs."""
+        return self._clock.now
+
+    @now.setter
+    def now(self, value: float) -> None:
+        self._clock.now = value
+
+    @property
+    def events(self) -> int:
+        """The steps taken so far."""
+        return self._clock.events
+
+    @events.setter
+    def events(self, value: int) -> None:
+        self._clock.events = value
 
     def _submit(self, node: Node, frames: list[can.Message]) -> None:
         for frame in frames:
