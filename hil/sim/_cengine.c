@@ -194,7 +194,8 @@ static int submit(Loop *L, PyObject *media_by_name, PyObject *node, PyObject *fr
             Py_XDECREF(channels);
         }
         PyObject *result = NULL;
-        if (named >= 0 && channel != NULL && PyObject_SetAttr(frame, s_channel, channel) == 0) {
+        /* (a frame that names its channel keeps it: the Python loop's store of the same object) */
+        if (named >= 0 && channel != NULL && (named == 1 || PyObject_SetAttr(frame, s_channel, channel) == 0)) {
             PyObject *medium = PyObject_GetItem(media_by_name, channel);
             int plain = 0;
             for (Py_ssize_t k = 0; medium != NULL && k < L->n_media; k++)
