@@ -208,11 +208,13 @@ class ArmNodes:
         return [self.master, *self.joints] + ([self.sensor] if self.sensor is not None else [])
 
 
-def make_joint(s: Scenario, index: int, codec: ArmCodec, plant, sync_mode: bool, q0: np.ndarray) -> JointNode:
+def make_joint(s: Scenario, index: int, codec: ArmCodec, plant, sync_mode: bool, q0: np.ndarray,
+               arm: ArmModel | None = None) -> JointNode:
     """The emulated drive of joint `index`, with its position limits (joints.position_limits, else
-    the URDF's) and velocity limit: the drive enforces them (firmware_emu/joint.py)."""
+    the URDF's) and velocity limit: the drive enforces them (firmware_emu/joint.py). `arm`: the
+    scenario's arm where the caller has it (else it is looked up)."""
     j = s.joints
-    lower, upper = position_limits(s, arm_model(s))
+    lower, upper = position_limits(s, arm or arm_model(s))
     return JointNode(JointConfig(node_id=j.node_ids[index], index=index, accel=j.acceleration,
                                  max_velocity=j.max_velocity, turnaround=j.turnaround,
                                  heartbeat_period=j.heartbeat_period, watchdog_timeout=j.watchdog_timeout,
@@ -259,7 +261,7 @@ def build_nodes(s: Scenario, task_name: str, scheme: str, rate: float, duration:
         check_sensor_rate(s, scodec)
     q0 = start_configuration(s, arm)
     plant = PlantState(len(q0), history=history)
-    joints = [make_joint(s, i, codec, plant, sync_mode, q0) for i in range(len(q0))]
+    joints = [make_joint(s, i, codec, plant, sync_mode, q0, arm) for i in range(len(q0))]
     sensor = make_sensor(s, scodec, arm, plant, seed) if with_sensor else None
     master = make_master(s, task, scheme, rate, duration, codec, scodec, arm, q0, plant)
     return ArmNodes(joints, sensor, master, plant, arm, task, surface(s), codec, scodec)
