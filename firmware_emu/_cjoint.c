@@ -33,9 +33,12 @@
 #include <Python.h>
 #include <math.h>
 
+#include "../hil/_ccapi.h"
 #include "../hil/_cmessage.h"
 #include "../hil/_cnode.h"
 #include "_climit.h"
+
+static CodecCAPI *codec_api; /* a command decoded into C arrays (hil/core/_ccodec.c) */
 
 static PyObject *s_arbitration_id, *s_is_extended_id, *s_is_remote_frame, *s_dlc, *s_data, *s_channel;
 static PyObject *s_nmt_state, *s_drive, *s_last_cw, *s_watchdog_timeout, *s_watchdog_deadline, *s_max_velocity;
@@ -645,34 +648,54 @@ static PyObject *Fast_command(Fast *self, PyObject *const *args, Py_ssize_t narg
         Py_DECREF(data);
         FALLBACK(d);
     }
-    PyObject *bytes = PyBytes_FromObject(data);
-    Py_DECREF(data);
-    if (bytes == NULL)
-        FAIL(d);
-    PyObject *call[] = {self->rpdo_layout, bytes};
-    PyObject *values = PyObject_VectorcallMethod(s_decode, call, 2 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
-    Py_DECREF(bytes);
-    if (values == NULL)
-        FAIL(d);
-    if (!PyDict_Check(values)) {
-        Py_DECREF(values);
-        FALLBACK(d);
-    }
-    PyObject *cw_obj = PyDict_GetItemWithError(values, self->cw_name);
-    PyObject *tv_obj = PyDict_GetItemWithError(values, self->tv_name);
-    if (cw_obj == NULL || tv_obj == NULL || !PyLong_CheckExact(cw_obj)
-        || !(PyFloat_CheckExact(tv_obj) || PyLong_CheckExact(tv_obj))) {
-        Py_DECREF(values);
-        if (PyErr_Occurred())
+    long cw;
+    double velocity;
+    if (Py_IS_TYPE(self->rpdo_layout, codec_api->layout_type) && codec_api->length(self->rpdo_layout) == length
+        && (PyByteArray_CheckExact(data) || PyBytes_CheckExact(data))) {
+        /* decoded into C arrays (hil/_ccapi.h): the values the dict below would hold */
+        long long raw[64];
+        double value[64];
+        int is_int[64];
+        codec_api->decode(self->rpdo_layout,
+                          (const unsigned char *)(PyBytes_Check(data) ? PyBytes_AS_STRING(data) : PyByteArray_AS_STRING(data)),
+                          raw, value, is_int);
+        Py_DECREF(data);
+        int kc = codec_api->index_of(self->rpdo_layout, self->cw_name);
+        int kt = codec_api->index_of(self->rpdo_layout, self->tv_name);
+        if (kc < 0 || kt < 0 || !is_int[kc])
+            FALLBACK(d);
+        cw = (long)raw[kc];
+        velocity = value[kt]; /* float(values[target]) */
+    } else {
+        PyObject *bytes = PyBytes_FromObject(data);
+        Py_DECREF(data);
+        if (bytes == NULL)
             FAIL(d);
-        FALLBACK(d);
-    }
-    long cw = PyLong_AsLong(cw_obj);
-    double velocity = PyFloat_AsDouble(tv_obj); /* float(values[target]) */
-    Py_DECREF(values);
-    if ((cw == -1 || velocity == -1.0) && PyErr_Occurred()) {
-        PyErr_Clear();
-        FALLBACK(d);
+        PyObject *call[] = {self->rpdo_layout, bytes};
+        PyObject *values = PyObject_VectorcallMethod(s_decode, call, 2 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+        Py_DECREF(bytes);
+        if (values == NULL)
+            FAIL(d);
+        if (!PyDict_Check(values)) {
+            Py_DECREF(values);
+            FALLBACK(d);
+        }
+        PyObject *cw_obj = PyDict_GetItemWithError(values, self->cw_name);
+        PyObject *tv_obj = PyDict_GetItemWithError(values, self->tv_name);
+        if (cw_obj == NULL || tv_obj == NULL || !PyLong_CheckExact(cw_obj)
+            || !(PyFloat_CheckExact(tv_obj) || PyLong_CheckExact(tv_obj))) {
+            Py_DECREF(values);
+            if (PyErr_Occurred())
+                FAIL(d);
+            FALLBACK(d);
+        }
+        cw = PyLong_AsLong(cw_obj);
+        velocity = PyFloat_AsDouble(tv_obj); /* float(values[target]) */
+        Py_DECREF(values);
+        if ((cw == -1 || velocity == -1.0) && PyErr_Occurred()) {
+            PyErr_Clear();
+            FALLBACK(d);
+        }
     }
     /* the controlword: the last one, and one that keeps operation enabled (cia402.next_state) */
     PyObject *last = PyDict_GetItemWithError(d, s_last_cw);
@@ -1100,7 +1123,7 @@ PyMODINIT_FUNC PyInit__cjoint(void)
     if (intern_all(names, sizeof(names) / sizeof(names[0])) < 0)
         return NULL;
     empty_tuple = PyTuple_New(0);
-    if (empty_tuple == NULL || PyType_Ready(&FastType) < 0)
+    if (empty_tuple == NULL || PyType_Ready(&FastType) < 0 || (codec_api = hil_capi_import(HIL_CODEC_CAPI)) == NULL)
         return NULL;
     PyObject *m = PyModule_Create(&module);
     if (m == NULL)

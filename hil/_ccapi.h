@@ -25,6 +25,18 @@ typedef struct {
 } MediumCAPI;
 #define HIL_MEDIUM_CAPI "hil.core._cmedium.CAPI"
 
+/* hil.core._ccodec.CAPI: a Layout's decode into C arrays, the values Layout.decode puts in its dict */
+typedef struct {
+    PyTypeObject *layout_type;
+    int (*length)(PyObject *layout); /* data bytes */
+    /* the index of the signal `name` whose value decode's dict holds (the last of that name), or -1 */
+    int (*index_of)(PyObject *layout, PyObject *name);
+    /* each signal k of data (length bytes): is_int[k] 1 with raw[k] (decode's int), or 0 with
+     * value[k] (its float); value[k] is also the int as a double (PyLong_AsDouble's rounding) */
+    void (*decode)(PyObject *layout, const unsigned char *data, long long *raw, double *value, int *is_int);
+} CodecCAPI;
+#define HIL_CODEC_CAPI "hil.core._ccodec.CAPI"
+
 /* hil.core._cplant.CAPI */
 typedef struct {
     PyTypeObject *terms_type;

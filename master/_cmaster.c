@@ -37,6 +37,7 @@
 static PlantCAPI *plant_api;
 static ChainCAPI *chain_api;
 static LawCAPI *law_api;
+static CodecCAPI *codec_api;
 
 static PyObject *s_arbitration_id, *s_is_extended_id, *s_is_remote_frame, *s_is_error_frame, *s_dlc, *s_data;
 static PyObject *s_next_hb, *s_next_queued, *s_next_slot, *s_hb_first, *s_enable_deadline;
@@ -304,6 +305,60 @@ static PyObject *values_of(PyObject *frame, PyObject *layout, Py_ssize_t length)
     return values;
 }
 
+/* A data frame of `length` bytes (standard identifier, neither remote nor error) decoded by a
+ * compiled Layout into C arrays (hil/_ccapi.h), without the dict values_of makes: 1 with *out
+ * filled, 0 where values_of answers None, 2 where values_of must answer (another layout type, data
+ * that is neither bytes nor a bytearray), -1 on error. The values are the dict's: for a signal name,
+ * codec_api->index_of gives the one the dict holds. */
+#define MAX_DECODED 64
+typedef struct {
+    long long raw[MAX_DECODED];
+    double value[MAX_DECODED];
+    int is_int[MAX_DECODED];
+} Decoded;
+
+static int decode_frame(PyObject *frame, PyObject *layout, Py_ssize_t length, Decoded *out)
+{
+    if (!Py_IS_TYPE(layout, codec_api->layout_type) || codec_api->length(layout) != length)
+        return 2;
+    int ext = attr_flag(frame, s_is_extended_id), remote = attr_flag(frame, s_is_remote_frame);
+    int error = attr_flag(frame, s_is_error_frame);
+    if (ext < 0 || remote < 0 || error < 0)
+        return -1;
+    if (ext || remote || error)
+        return 0;
+    PyObject *dlc = PyObject_GetAttr(frame, s_dlc);
+    if (dlc == NULL)
+        return -1;
+    Py_ssize_t n = PyLong_Check(dlc) ? PyLong_AsSsize_t(dlc) : -1;
+    Py_DECREF(dlc);
+    if (n == -1 && PyErr_Occurred())
+        PyErr_Clear();
+    if (n != length)
+        return 0;
+    PyObject *data = PyObject_GetAttr(frame, s_data);
+    if (data == NULL)
+        return -1;
+    int rc = 2;
+    const unsigned char *bytes = NULL;
+    Py_ssize_t size = 0;
+    if (PyByteArray_CheckExact(data)) {
+        bytes = (const unsigned char *)PyByteArray_AS_STRING(data);
+        size = PyByteArray_GET_SIZE(data);
+    } else if (PyBytes_CheckExact(data)) {
+        bytes = (const unsigned char *)PyBytes_AS_STRING(data);
+        size = PyBytes_GET_SIZE(data);
+    }
+    if (bytes != NULL && size != length) {
+        rc = 0;
+    } else if (bytes != NULL) {
+        codec_api->decode(layout, bytes, out->raw, out->value, out->is_int);
+        rc = 1;
+    }
+    Py_DECREF(data);
+    return rc;
+}
+
 /* float(values[name]) of an int or a float (new reference); NULL with no error where it is neither */
 static PyObject *as_float(PyObject *values, PyObject *name)
 {
@@ -346,10 +401,18 @@ static PyObject *heartbeat_frame(Fast *self, PyObject *d, PyObject *now, PyObjec
     Py_ssize_t length = PyLong_AsSsize_t(PyTuple_GET_ITEM(entry, 2));
     if ((i == -1 || length == -1) && PyErr_Occurred())
         return NULL;
-    PyObject *values = values_of(frame, PyTuple_GET_ITEM(entry, 1), length);
-    if (values == NULL || values == Py_None)
-        return values;
-    Py_DECREF(values);
+    Decoded dec;
+    int got = decode_frame(frame, PyTuple_GET_ITEM(entry, 1), length, &dec);
+    if (got < 0)
+        return NULL;
+    if (got == 0)
+        Py_RETURN_NONE;
+    if (got == 2) {
+        PyObject *values = values_of(frame, PyTuple_GET_ITEM(entry, 1), length);
+        if (values == NULL || values == Py_None)
+            return values;
+        Py_DECREF(values);
+    }
     PyObject *deadlines = PyDict_GetItemWithError(d, s_hb_deadline), *stats = PyDict_GetItemWithError(d, s_stats);
     if (deadlines == NULL || stats == NULL || !PyList_CheckExact(deadlines) || i < 0
         || i >= PyList_GET_SIZE(deadlines)) {
@@ -401,28 +464,47 @@ static PyObject *state_frame(Fast *self, PyObject *d, PyObject *now, PyObject *f
     Py_ssize_t length = PyLong_AsSsize_t(PyTuple_GET_ITEM(entry, 2));
     if (length == -1 && PyErr_Occurred())
         FAIL();
-    values = values_of(frame, layout, length);
-    if (values == NULL)
+    Decoded dec;
+    long status;
+    int got = decode_frame(frame, layout, length, &dec);
+    if (got < 0)
         FAIL();
-    if (values == Py_None)
+    if (got == 0)
         FALLBACK();
-    PyObject *status_obj = PyDict_GetItemWithError(values, self->status_name);
-    if (status_obj == NULL || !PyLong_CheckExact(status_obj)) {
-        if (PyErr_Occurred())
+    if (got == 1) { /* the values as the dict below would hold them */
+        int ks = codec_api->index_of(layout, self->status_name), kp = codec_api->index_of(layout, self->pos_name);
+        int kv = codec_api->index_of(layout, self->vel_name);
+        if (ks < 0 || !dec.is_int[ks] || kp < 0 || kv < 0)
+            FALLBACK();
+        status = (long)dec.raw[ks];
+        pos = PyFloat_FromDouble(dec.value[kp]);
+        vel = pos == NULL ? NULL : PyFloat_FromDouble(dec.value[kv]);
+        if (vel == NULL)
             FAIL();
-        FALLBACK();
-    }
-    long status = PyLong_AsLong(status_obj);
-    if (status == -1 && PyErr_Occurred()) {
-        PyErr_Clear();
-        FALLBACK();
-    }
-    pos = as_float(values, self->pos_name);
-    vel = pos == NULL ? NULL : as_float(values, self->vel_name);
-    if (vel == NULL) {
-        if (PyErr_Occurred())
+    } else {
+        values = values_of(frame, layout, length);
+        if (values == NULL)
             FAIL();
-        FALLBACK();
+        if (values == Py_None)
+            FALLBACK();
+        PyObject *status_obj = PyDict_GetItemWithError(values, self->status_name);
+        if (status_obj == NULL || !PyLong_CheckExact(status_obj)) {
+            if (PyErr_Occurred())
+                FAIL();
+            FALLBACK();
+        }
+        status = PyLong_AsLong(status_obj);
+        if (status == -1 && PyErr_Occurred()) {
+            PyErr_Clear();
+            FALLBACK();
+        }
+        pos = as_float(values, self->pos_name);
+        vel = pos == NULL ? NULL : as_float(values, self->vel_name);
+        if (vel == NULL) {
+            if (PyErr_Occurred())
+                FAIL();
+            FALLBACK();
+        }
     }
     /* cia402.state_of: the 0x4F mask's states, else the 0x6F mask's */
     PyObject *key = PyLong_FromLong(status & 0x4F);
@@ -524,16 +606,30 @@ static PyObject *force_frame(Fast *self, PyObject *d, PyObject *now_obj, PyObjec
         PyErr_Clear();
     if (id != self->force_id)
         FALLBACK();
-    values = values_of(frame, self->force_layout, self->force_len);
-    if (values == NULL)
+    Decoded dec;
+    int got = decode_frame(frame, self->force_layout, self->force_len, &dec);
+    if (got < 0)
         FAIL();
-    if (values == Py_None)
+    if (got == 0)
         FALLBACK();
-    force = as_float(values, self->force_name);
-    if (force == NULL) {
-        if (PyErr_Occurred())
+    if (got == 1) { /* the value as the dict below would hold it */
+        int kf = codec_api->index_of(self->force_layout, self->force_name);
+        if (kf < 0)
+            FALLBACK();
+        if ((force = PyFloat_FromDouble(dec.value[kf])) == NULL)
             FAIL();
-        FALLBACK();
+    } else {
+        values = values_of(frame, self->force_layout, self->force_len);
+        if (values == NULL)
+            FAIL();
+        if (values == Py_None)
+            FALLBACK();
+        force = as_float(values, self->force_name);
+        if (force == NULL) {
+            if (PyErr_Occurred())
+                FAIL();
+            FALLBACK();
+        }
     }
     PyObject *stats = PyDict_GetItemWithError(d, s_stats), *log = PyDict_GetItemWithError(d, s_log);
     PyObject *last = PyDict_GetItemWithError(d, s_last_force_t), *integral = PyDict_GetItemWithError(d, s_integral);
@@ -1192,7 +1288,7 @@ PyMODINIT_FUNC PyInit__cmaster(void)
     if (intern_all(names, sizeof(names) / sizeof(names[0])) < 0)
         return NULL;
     if ((plant_api = hil_capi_import(HIL_PLANT_CAPI)) == NULL || (chain_api = hil_capi_import(HIL_CHAIN_CAPI)) == NULL
-        || (law_api = hil_capi_import(HIL_LAW_CAPI)) == NULL)
+        || (law_api = hil_capi_import(HIL_LAW_CAPI)) == NULL || (codec_api = hil_capi_import(HIL_CODEC_CAPI)) == NULL)
         return NULL;
     if (PyType_Ready(&FastType) < 0)
         return NULL;

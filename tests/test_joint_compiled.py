@@ -116,7 +116,8 @@ SDO_WRITES = [(0x6083, 0), (0x6084, 0), (0x6085, 0), (0x607F, 0), (0x607D, 1), (
 actions = st.one_of(
     st.tuples(st.just("command"), st.sampled_from(STEADY_CWS + OTHER_CWS), st.integers(-RAW_LIMIT, RAW_LIMIT)),
     st.tuples(st.just("command"), st.just(CW_ENABLE_OPERATION), st.integers(-300, 300)),
-    st.tuples(st.just("bad"), st.sampled_from(["short", "long", "remote", "extended"]), st.integers(-100, 100)),
+    st.tuples(st.just("bad"), st.sampled_from(["short", "long", "remote", "extended", "thin", "bytes"]),
+              st.integers(-100, 100)),
     st.tuples(st.just("wake"), st.just(0), st.just(0)),
     st.tuples(st.just("advance"), st.floats(0.0, 0.05), st.just(0)),
     st.tuples(st.just("timer"), st.floats(0.0, 0.002), st.just(0)),
@@ -156,6 +157,14 @@ class _Counting:
         return out
 
 
+def _outcome(call, joint):
+    """What a call on the joint sends, or the exception it raises."""
+    try:
+        return call(joint)
+    except Exception as exc:  # noqa: BLE001 - compared between the two joints
+        return exc
+
+
 def _run(config: JointConfig, steps, hits: dict) -> None:
     compiled, reference = _pair(config)
     now = 0.0
@@ -163,8 +172,11 @@ def _run(config: JointConfig, steps, hits: dict) -> None:
     def both(call):
         if type(compiled._fast) is joint_module._cjoint.Fast:
             compiled._fast = _Counting(compiled._fast, hits)
-        out_c, out_r = call(compiled), call(reference)
-        assert [_frame_key(f) for f in out_c] == [_frame_key(f) for f in out_r]
+        out_c, out_r = _outcome(call, compiled), _outcome(call, reference)
+        if isinstance(out_r, Exception):  # (a hand-made frame shorter than its dlc: cantools refuses it)
+            assert repr(out_c) == repr(out_r)
+        else:
+            assert [_frame_key(f) for f in out_c] == [_frame_key(f) for f in out_r]
         assert _state(compiled) == _state(reference)
 
     both(lambda j: j.start(now))
@@ -174,6 +186,9 @@ def _run(config: JointConfig, steps, hits: dict) -> None:
     for kind, a, b in steps:
         if kind == "command":
             frame = _command(a, b)
+        elif kind == "bad" and a in ("thin", "bytes"):  # frames made by hand: a short data with the dlc, or bytes
+            frame = _command(CW_ENABLE_OPERATION, b)
+            frame.data = bytearray(frame.data[:-2]) if a == "thin" else bytes(frame.data)
         elif kind == "bad":
             frame = _command(CW_ENABLE_OPERATION, b, **{"short": {"dlc_change": -1}, "long": {"dlc_change": 1},
                                                         "remote": {"remote": True}, "extended": {"extended": True}}[a])

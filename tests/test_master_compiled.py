@@ -97,18 +97,25 @@ def _reshape(frame: can.Message, how: str) -> can.Message:
         kw["dlc"] = len(data) - 1
     elif how == "channel":
         kw["channel"] = "elsewhere"
-    return can.Message(**kw)
+    out = can.Message(**kw)
+    if how == "thin":  # the dlc the message's, the data two bytes short (a frame made by hand)
+        out.data = bytearray(data[:-2])
+    elif how == "bytes":  # data as bytes, not the bytearray can.Message makes
+        out.data = data
+    return out
 
 
 actions = st.one_of(
     st.tuples(st.just("state"), st.integers(0, 6), st.sampled_from(STATUSWORDS) | st.integers(0, 0xFFFF),
               st.floats(-4.0, 4.0), st.floats(-3.0, 3.0), st.sampled_from(["ok"] * 6 + ["short", "long", "remote",
                                                                                      "error", "extended", "channel",
-                                                                                     "dlc"])),
+                                                                                     "dlc", "thin", "bytes"])),
     st.tuples(st.just("force"), st.just(0), st.integers(0, 255), st.floats(-100.0, 100.0),
-              st.floats(-5.0, 60.0), st.sampled_from(["ok"] * 6 + ["short", "remote", "error", "extended", "dlc"])),
+              st.floats(-5.0, 60.0), st.sampled_from(["ok"] * 6 + ["short", "remote", "error", "extended", "dlc",
+                                                                   "thin", "bytes"])),
     st.tuples(st.just("hb"), st.integers(0, 6), st.sampled_from([0x05, 0x7F, 0x04]), st.just(0.0), st.just(0.0),
-              st.sampled_from(["ok"] * 4 + ["short", "long", "remote", "error", "extended", "channel", "dlc"])),
+              st.sampled_from(["ok"] * 4 + ["short", "long", "remote", "error", "extended", "channel", "dlc", "thin",
+                                            "bytes"])),
     st.tuples(st.just("sent"), st.integers(0, 6), st.just(0), st.floats(-2.0, 2.0), st.just(0.0), st.just("")),
     st.tuples(st.just("other"), st.integers(0, 6), st.sampled_from(["heartbeat", "emcy", "unknown", "sensor_hb"]),
               st.just(0.0), st.just(0.0), st.just("")),
@@ -116,6 +123,14 @@ actions = st.one_of(
               st.just(0.0), st.just("")),
     st.tuples(st.just("advance"), st.just(0), st.just(0), st.floats(0.0, 0.01), st.just(0.0), st.just("")),
 )
+
+
+def _outcome(handler, now, frame):
+    """The frames a handler sends, or the exception it raises."""
+    try:
+        return handler(now, frame)
+    except Exception as exc:  # noqa: BLE001 - compared between the two masters
+        return exc
 
 
 def _run(task: str, estimator: str, steps) -> dict:
@@ -154,9 +169,12 @@ def _run(task: str, estimator: str, steps) -> dict:
             hits[kind] += 1
             out_c = steady
         else:
-            out_c = compiled.on_frame(now, frame)
-        out_r = reference.on_frame(now, frame)
-        assert [_key(f) for f in out_c] == [_key(f) for f in out_r]
+            out_c = _outcome(compiled.on_frame, now, frame)
+        out_r = _outcome(reference.on_frame, now, frame)
+        if isinstance(out_r, Exception):  # (a hand-made frame shorter than its dlc: cantools refuses it)
+            assert repr(out_c) == repr(out_r)
+        else:
+            assert [_key(f) for f in out_c] == [_key(f) for f in out_r]
         assert _state(compiled) == _state(reference)
         wake = compiled.steady.wakeup(compiled)  # what a runtime reads instead of next_wakeup()
         assert (wake is None) == (compiled.phase != "run")

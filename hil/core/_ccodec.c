@@ -16,6 +16,8 @@
 #include <math.h>
 #include <stdint.h>
 
+#include "../_ccapi.h"
+
 #define MAX_SIGNALS 64
 #define EXACT_INT (9007199254740992.0) /* 2^53: every int below converts to a double exactly */
 
@@ -187,6 +189,26 @@ static PyObject *Layout_encode_values(Layout *self, PyObject *values)
     return to_bytes(acc, self->length);
 }
 
+/* signal k's decoded value: an int (raw, kind 0) or a float */
+static inline void decode_signal(const Signal *s, uint64_t bits, long long *raw_out, double *value, int *is_int)
+{
+    uint64_t u = (bits >> s->start) & s->mask;
+    long long raw = (long long)u;
+    if (s->is_signed && (u >> (s->length - 1)) & 1)
+        raw = -(long long)(s->mask - u) - 1; /* u - 2^length, without overflowing */
+    *raw_out = raw;
+    *is_int = s->kind == 0;
+    *value = s->kind == 0 ? (double)raw : (double)raw * s->scale + s->offset;
+}
+
+static uint64_t bits_of(const Layout *self, const unsigned char *data)
+{
+    uint64_t bits = 0;
+    for (int k = 0; k < self->length; k++)
+        bits |= (uint64_t)data[k] << (8 * k);
+    return bits;
+}
+
 static PyObject *Layout_decode(Layout *self, PyObject *arg)
 {
     Py_buffer b;
@@ -197,20 +219,18 @@ static PyObject *Layout_decode(Layout *self, PyObject *arg)
         PyErr_Format(PyExc_ValueError, "decode: %d data bytes, not %zd", self->length, b.len);
         return NULL;
     }
-    uint64_t bits = 0;
-    for (int k = 0; k < self->length; k++)
-        bits |= (uint64_t)((const unsigned char *)b.buf)[k] << (8 * k);
+    uint64_t bits = bits_of(self, (const unsigned char *)b.buf);
     PyBuffer_Release(&b);
     PyObject *out = PyDict_New();
     if (out == NULL)
         return NULL;
     for (int k = 0; k < self->count; k++) {
         const Signal *s = &self->sig[k];
-        uint64_t u = (bits >> s->start) & s->mask;
-        long long raw = (long long)u;
-        if (s->is_signed && (u >> (s->length - 1)) & 1)
-            raw = -(long long)(s->mask - u) - 1; /* u - 2^length, without overflowing */
-        PyObject *value = s->kind == 0 ? PyLong_FromLongLong(raw) : PyFloat_FromDouble((double)raw * s->scale + s->offset);
+        long long raw;
+        double x;
+        int is_int;
+        decode_signal(s, bits, &raw, &x, &is_int);
+        PyObject *value = is_int ? PyLong_FromLongLong(raw) : PyFloat_FromDouble(x);
         if (value == NULL || PyDict_SetItem(out, s->name, value) < 0) {
             Py_XDECREF(value);
             Py_DECREF(out);
@@ -242,6 +262,34 @@ static PyTypeObject LayoutType = {
     .tp_methods = Layout_methods,
 };
 
+/* the C API (hil/_ccapi.h) */
+static int capi_length(PyObject *o) { return ((Layout *)o)->length; }
+
+static int capi_index_of(PyObject *o, PyObject *name)
+{
+    const Layout *self = (const Layout *)o;
+    for (int k = self->count - 1; k >= 0; k--) { /* the dict keeps the last value of a name */
+        if (self->sig[k].name == name)
+            return k;
+        int eq = PyUnicode_Check(name) ? PyUnicode_Compare(self->sig[k].name, name) : -1;
+        if (eq == -1 && PyErr_Occurred())
+            PyErr_Clear();
+        if (eq == 0)
+            return k;
+    }
+    return -1;
+}
+
+static void capi_decode(PyObject *o, const unsigned char *data, long long *raw, double *value, int *is_int)
+{
+    const Layout *self = (const Layout *)o;
+    uint64_t bits = bits_of(self, data);
+    for (int k = 0; k < self->count; k++)
+        decode_signal(&self->sig[k], bits, &raw[k], &value[k], &is_int[k]);
+}
+
+static CodecCAPI codec_api = {&LayoutType, capi_length, capi_index_of, capi_decode};
+
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT, "hil.core._ccodec", "FastMessage's encode and decode, compiled (see hil.core.protocol).",
     -1, NULL, NULL, NULL, NULL, NULL,
@@ -254,7 +302,7 @@ PyMODINIT_FUNC PyInit__ccodec(void)
     PyObject *mod = PyModule_Create(&module);
     if (mod == NULL)
         return NULL;
-    if (PyModule_AddObjectRef(mod, "Layout", (PyObject *)&LayoutType) < 0) {
+    if (PyModule_AddObjectRef(mod, "Layout", (PyObject *)&LayoutType) < 0 || hil_capi_export(mod, HIL_CODEC_CAPI, &codec_api) < 0) {
         Py_DECREF(mod);
         return NULL;
     }
