@@ -364,8 +364,8 @@ def test_a_simulated_joint_driven_into_its_limit_stops_the_run_with_a_named_faul
 
     original = assemble.make_joint
 
-    def with_limit(s, index, codec, plant, sync_mode, q0):
-        joint = original(s, index, codec, plant, sync_mode, q0)
+    def with_limit(s, index, codec, plant, sync_mode, q0, arm=None):
+        joint = original(s, index, codec, plant, sync_mode, q0, arm)
         if index == 6:
             q = float(q0[index])
             joint = JointNode(dataclasses.replace(joint.config, lower=q - 0.002, upper=q + 0.002), codec, plant)
