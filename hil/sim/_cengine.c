@@ -1,6 +1,7 @@
 /* The simulator's event loop (hil.sim.engine.Simulation.run), compiled: the same steps in the same
- * order as the Python loop it is beside (Simulation._loop_reference), with the nodes, the media and the
- * acceptance filters still Python objects called through their methods. A node's steady state
+ * order as the Python loop it is beside (Simulation._loop_reference), with the nodes and the
+ * acceptance filters still Python objects called through their methods, and the media too unless
+ * they are plain compiled ones (their steps then called in C, hil/_ccapi.h). A node's steady state
  * (node.steady, hil.core.node.Node) is called first: its frame, timer and wakeup stand for on_frame,
  * on_timer and next_wakeup wherever they answer, without the node's Python method in between (the
  * Python loop calls the methods, which call it themselves). What goes is the interpreter's
