@@ -265,25 +265,33 @@ static int mine(Fast *self, PyObject *d)
     return 1;
 }
 
-/* the decoded values (a dict, new reference) of a data frame of `length` bytes, standard identifier,
- * neither remote nor error; Py_None (new reference) where it is not one; NULL on error */
-static PyObject *values_of(PyObject *frame, PyObject *layout, Py_ssize_t length)
+/* whether the frame is a data frame with a dlc of `length`, standard identifier, neither remote
+ * nor error: 1, 0, or -1 on error */
+static int data_frame_of(PyObject *frame, Py_ssize_t length)
 {
     int ext = attr_flag(frame, s_is_extended_id), remote = attr_flag(frame, s_is_remote_frame);
     int error = attr_flag(frame, s_is_error_frame);
     if (ext < 0 || remote < 0 || error < 0)
-        return NULL;
+        return -1;
     if (ext || remote || error)
-        Py_RETURN_NONE;
+        return 0;
     PyObject *dlc = PyObject_GetAttr(frame, s_dlc);
     if (dlc == NULL)
-        return NULL;
+        return -1;
     Py_ssize_t n = PyLong_Check(dlc) ? PyLong_AsSsize_t(dlc) : -1;
     Py_DECREF(dlc);
     if (n == -1 && PyErr_Occurred())
         PyErr_Clear();
-    if (n != length)
-        Py_RETURN_NONE;
+    return n == length;
+}
+
+/* the decoded values (a dict, new reference) of a data frame of `length` bytes (data_frame_of);
+ * Py_None (new reference) where it is not one; NULL on error */
+static PyObject *values_of(PyObject *frame, PyObject *layout, Py_ssize_t length)
+{
+    int is = data_frame_of(frame, length);
+    if (is <= 0)
+        return is < 0 ? NULL : Py_NewRef(Py_None);
     PyObject *data = PyObject_GetAttr(frame, s_data);
     if (data == NULL)
         return NULL;
@@ -321,21 +329,9 @@ static int decode_frame(PyObject *frame, PyObject *layout, Py_ssize_t length, De
 {
     if (!Py_IS_TYPE(layout, codec_api->layout_type) || codec_api->length(layout) != length)
         return 2;
-    int ext = attr_flag(frame, s_is_extended_id), remote = attr_flag(frame, s_is_remote_frame);
-    int error = attr_flag(frame, s_is_error_frame);
-    if (ext < 0 || remote < 0 || error < 0)
-        return -1;
-    if (ext || remote || error)
-        return 0;
-    PyObject *dlc = PyObject_GetAttr(frame, s_dlc);
-    if (dlc == NULL)
-        return -1;
-    Py_ssize_t n = PyLong_Check(dlc) ? PyLong_AsSsize_t(dlc) : -1;
-    Py_DECREF(dlc);
-    if (n == -1 && PyErr_Occurred())
-        PyErr_Clear();
-    if (n != length)
-        return 0;
+    int is = data_frame_of(frame, length);
+    if (is <= 0)
+        return is;
     PyObject *data = PyObject_GetAttr(frame, s_data);
     if (data == NULL)
         return -1;
@@ -1248,6 +1244,7 @@ static PyTypeObject FastType = {
  * it (hil/_cmessage.h), for the test that compares it with the constructor's */
 static PyObject *module_new_message(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
 {
+    (void)module;
     if (nargs != 5) {
         PyErr_SetString(PyExc_TypeError, "new_message(type, arbitration_id, data, is_extended_id, channel)");
         return NULL;
