@@ -322,6 +322,19 @@ static int made_for(Fast *self, PyObject *d)
     return 1;
 }
 
+/* the node's __dict__ (a new reference in *d) where this path was made for the node's parts: 1; 0
+ * where it was not (the node's Python method answers; nothing held); -1 on error */
+static int node_dict(Fast *self, PyObject *node, PyObject **d)
+{
+    *d = dict_of(node);
+    if (*d == NULL)
+        return -1;
+    int mine = made_for(self, *d);
+    if (mine <= 0)
+        Py_CLEAR(*d);
+    return mine;
+}
+
 static int is_true(PyObject *d, PyObject *key)
 {
     PyObject *o = PyDict_GetItemWithError(d, key);
@@ -424,14 +437,10 @@ static PyObject *sync_frame(Fast *self, PyObject *node, PyObject *now_obj, PyObj
 {
     if (self->sync_answers)
         Py_RETURN_NONE;
-    PyObject *d = dict_of(node);
-    if (d == NULL)
-        return NULL;
-    int mine = made_for(self, d);
-    if (mine < 0)
-        FAIL(d);
-    if (!mine)
-        FALLBACK(d);
+    PyObject *d;
+    int mine = node_dict(self, node, &d);
+    if (mine <= 0)
+        return mine < 0 ? NULL : Py_NewRef(Py_None);
     PyObject *sync_id = PyDict_GetItemWithError(d, s_sync_id), *rpdos = PyDict_GetItemWithError(d, s_rpdos);
     if (sync_id == NULL || rpdos == NULL || !PyLong_CheckExact(sync_id) || !PyDict_CheckExact(rpdos)) {
         if (PyErr_Occurred())
@@ -512,14 +521,10 @@ static PyObject *s_master_hb_id, *s_nmt_id;
  * the node's numbers are not as the path needs them */
 static PyObject *master_hb_frame(Fast *self, PyObject *node, PyObject *now_obj, PyObject *frame, long fid)
 {
-    PyObject *d = dict_of(node);
-    if (d == NULL)
-        return NULL;
-    int mine = made_for(self, d);
-    if (mine < 0)
-        FAIL(d);
-    if (!mine)
-        FALLBACK(d);
+    PyObject *d;
+    int mine = node_dict(self, node, &d);
+    if (mine <= 0)
+        return mine < 0 ? NULL : Py_NewRef(Py_None);
     PyObject *own = PyDict_GetItemWithError(d, s_master_hb_id), *nmt_id = PyDict_GetItemWithError(d, s_nmt_id);
     PyObject *sync_id = PyDict_GetItemWithError(d, s_sync_id), *rpdos = PyDict_GetItemWithError(d, s_rpdos);
     if (own == NULL || nmt_id == NULL || sync_id == NULL || rpdos == NULL || !PyLong_CheckExact(own)
@@ -611,14 +616,10 @@ static PyObject *Fast_command(Fast *self, PyObject *const *args, Py_ssize_t narg
         Py_RETURN_NONE;
     double now = PyFloat_AS_DOUBLE(now_obj);
 
-    PyObject *d = dict_of(node);
-    if (d == NULL)
-        return NULL;
-    int mine = made_for(self, d);
-    if (mine < 0)
-        FAIL(d);
-    if (!mine)
-        FALLBACK(d);
+    PyObject *d;
+    int mine = node_dict(self, node, &d);
+    if (mine <= 0)
+        return mine < 0 ? NULL : Py_NewRef(Py_None);
     /* the node's state: NMT operational, operation enabled */
     PyObject *nmt = PyDict_GetItemWithError(d, s_nmt_state);
     if (nmt == NULL || !PyLong_CheckExact(nmt)) {
@@ -924,14 +925,10 @@ static PyObject *Fast_answer(Fast *self, PyObject *const *args, Py_ssize_t nargs
     if ((self->tpdo_id < 0 && self->hb_layout == Py_None) || !PyFloat_CheckExact(now_obj))
         Py_RETURN_NONE;
     double now = PyFloat_AS_DOUBLE(now_obj);
-    PyObject *d = dict_of(node);
-    if (d == NULL)
-        return NULL;
-    int mine = made_for(self, d);
-    if (mine < 0)
-        FAIL(d);
-    if (!mine)
-        FALLBACK(d);
+    PyObject *d;
+    int mine = node_dict(self, node, &d);
+    if (mine <= 0)
+        return mine < 0 ? NULL : Py_NewRef(Py_None);
     PyObject *responses = PyDict_GetItemWithError(d, s_responses);
     if (responses == NULL) {
         if (PyErr_Occurred())
