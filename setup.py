@@ -17,7 +17,8 @@ FLAGS = ["-O2", "-std=gnu11", "-ffp-contract=off", "-fno-fast-math", "-Wall", "-
          "-Wno-missing-field-initializers", "-Wno-cast-function-type"]
 
 setup(ext_modules=[
-    Extension("hil.core._cmedium", ["hil/core/_cmedium.c"], depends=["hil/_ccapi.h"], extra_compile_args=FLAGS),
+    Extension("hil.core._cmedium", ["hil/core/_cmedium.c", "hil/core/_cring_writer.c"],
+              depends=["hil/_ccapi.h", "hil/_cring.h", "hil/core/_cring_writer.h"], extra_compile_args=FLAGS),
     Extension("hil.core._ccodec", ["hil/core/_ccodec.c"], depends=["hil/_ccapi.h"], extra_compile_args=FLAGS),
     Extension("hil.core._cplant", ["hil/core/_cplant.c"], depends=["hil/_cargs.h", "hil/_ccapi.h"], extra_compile_args=FLAGS),
     Extension("hil.arm._cchain", ["hil/arm/_cchain.c"], depends=["hil/_cargs.h", "hil/_ccapi.h"], extra_compile_args=FLAGS),
@@ -27,5 +28,7 @@ setup(ext_modules=[
     Extension("firmware_emu._climit", ["firmware_emu/_climit.c"], depends=["firmware_emu/_climit.h"], extra_compile_args=FLAGS),
     Extension("firmware_emu._cjoint", ["firmware_emu/_cjoint.c"], depends=["firmware_emu/_climit.h", "hil/_cnode.h", "hil/_cmessage.h", "hil/_ccapi.h"], extra_compile_args=FLAGS),
     Extension("firmware_emu._csensor", ["firmware_emu/_csensor.c"], depends=["hil/_cnode.h", "hil/_cmessage.h", "hil/_ccapi.h"], extra_compile_args=FLAGS),
+    Extension("hil.results._chist", ["hil/results/_chist.c"], depends=["hil/_ccapi.h"], extra_compile_args=FLAGS),
+    Extension("hil.live._cring", ["hil/live/_cring.c"], depends=["hil/_cring.h"], extra_compile_args=FLAGS),
     Extension("hil.sim._cengine", ["hil/sim/_cengine.c"], depends=["hil/_ccapi.h"], extra_compile_args=FLAGS),
 ])

@@ -3,7 +3,8 @@
  * (hil/core/_cmedium.c) through one; the master's compiled slot (master/_cmaster.c) calls
  * the joints' positions (hil/core/_cplant.c), the task Jacobian and the tool position
  * (hil/arm/_cchain.c) and the control law and scheme E's choice (master/_claw.c) through them, on
- * C arrays, without a Python call or a numpy array in between. Each function is the one the
+ * C arrays, without a Python call or a numpy array in between; the bus process's loop adds its
+ * timing errors to the compiled histogram (hil/results/_chist.c). Each function is the one the
  * module's Python method runs, so both give the same numbers. */
 #ifndef HIL_CCAPI_H
 #define HIL_CCAPI_H
@@ -68,6 +69,14 @@ typedef struct {
                          const double *w);
 } LawCAPI;
 #define HIL_LAW_CAPI "master._claw.CAPI"
+
+/* hil.results._chist.CAPI: the histogram of durations (hil.results.percentiles.Histogram) */
+typedef struct {
+    PyTypeObject *histogram_type;
+    int (*plain)(PyObject *histogram); /* 1: its add is the compiled one; 0 (call add), -1 with an exception */
+    void (*add)(PyObject *histogram, double seconds);
+} HistogramCAPI;
+#define HIL_HISTOGRAM_CAPI "hil.results._chist.CAPI"
 
 /* the capsule's API (name: "package.module.CAPI"), or NULL with an exception. The module is
  * imported by its dotted name: PyCapsule_Import imports only the first component and looks the rest

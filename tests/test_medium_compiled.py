@@ -182,6 +182,7 @@ class FakeClient:
     def __init__(self, sock, filters=(), echo=False):
         self.sock, self.fd = sock, sock.fileno()
         self.filters, self.echo, self.outbox, self.dropped = list(filters), echo, bytearray(), 0
+        self.ring = None  # (delivered to its socket)
 
 
 filters = st.lists(st.tuples(st.integers(0, 0x7FF), st.sampled_from([0x7FF, 0x700, 0x0F0, 0]), st.booleans(),

@@ -403,7 +403,7 @@ def test_a_record_that_fails_in_the_serve_loop_stays_unread_with_the_rest():
     try:
         client = type("Client", (), {})()
         client.fd, client.buffer, client.outbox, client.dropped = a.fileno(), b"", bytearray(), 0
-        client.filters, client.echo, client.last_arrival, client.held = [], False, -math.inf, False
+        client.filters, client.echo, client.last_arrival, client.held, client.ring = [], False, -math.inf, False, None
         control = RECORD.pack(0.0, 0, 16, 0, bytes(8))
         records = [RECORD.pack(0.0, 0x111, 0, 1, bytes(8)), control, RECORD.pack(0.0, 0x222, 0, 1, bytes(8)),
                    RECORD.pack(0.0, 0x333, 0, 1, bytes(8))]
@@ -546,7 +546,7 @@ def test_frame_bits_refuses_an_identifier_beyond_its_format_not_wrapped(ident):
 def fake_client(sock, **attrs):
     client = type("Client", (), {})()
     client.fd, client.buffer, client.outbox, client.dropped = sock.fileno(), b"", bytearray(), 0
-    client.filters, client.echo, client.last_arrival, client.held = [], False, -math.inf, False
+    client.filters, client.echo, client.last_arrival, client.held, client.ring = [], False, -math.inf, False, None
     client.__dict__.update(attrs)
     return client
 

@@ -7,8 +7,8 @@
  * (tests/test_medium_compiled.py). Every time is computed with the same double-precision operations
  * in the same order as the reference (built with -ffp-contract=off: no fused multiply-add).
  *
- * Sans-IO except `deliver`, which writes records to the clients' non-blocking sockets for the bus
- * process (hil.live.busserver); the simulator never calls it.
+ * Sans-IO except `deliver`, which writes records to the clients' delivery rings (hil/_cring.h) or
+ * their non-blocking sockets for the bus process (hil.live.busserver); the simulator never calls it.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -24,6 +24,7 @@
 #include <sys/socket.h>
 
 #include "../_ccapi.h"
+#include "_cring_writer.h"
 
 #define CRC15_POLY 0x4599
 #define TAIL_BITS 13 /* CRC delimiter, ACK slot, ACK delimiter, EOF (7), interframe space (3) */
@@ -969,15 +970,39 @@ passes(PyObject *filters, uint32_t ident, int extended)
     return 0;
 }
 
-static PyObject *str_outbox, *str_fd, *str_dropped, *str_filters, *str_echo, *str_held, *str_buffer,
+static PyObject *str_record_many, *str_ring, *str_outbox, *str_fd, *str_dropped, *str_filters, *str_echo, *str_held, *str_buffer,
     *str_last_arrival, *str_value, *str_record, *str_add, *str_window;
 
 /* Send one record to a client, or queue it behind what its socket could not take yet (up to
  * `limit` bytes, then it is dropped and counted): 0, 1 if it now has a backlog, -1 if its socket
  * failed (the caller drops it), -2 on a Python error. */
 static int
+count_dropped(PyObject *client)
+{
+    PyObject *d = PyObject_GetAttr(client, str_dropped);
+    long n = d == NULL ? -1 : PyLong_AsLong(d);
+    PyObject *d1 = n < 0 && PyErr_Occurred() ? NULL : PyLong_FromLong(n + 1);
+    int rc = d1 == NULL || PyObject_SetAttr(client, str_dropped, d1) < 0 ? -2 : 0;
+    Py_XDECREF(d);
+    Py_XDECREF(d1);
+    return rc;
+}
+
+static int
 send_record(PyObject *client, const char *record, Py_ssize_t limit)
 {
+    PyObject *ring = PyObject_GetAttr(client, str_ring);
+    if (ring == NULL) return -2;
+    if (ring != Py_None) { /* its delivery ring: full, the record is dropped and counted */
+        if (!Py_IS_TYPE(ring, &RingType) || ((RingObject *)ring)->h == NULL) {
+            Py_DECREF(ring);
+            PyErr_SetString(PyExc_TypeError, "client.ring must be None or a hil.core._cmedium.Ring");
+            return -2;
+        }
+        int full = ring_put(((RingObject *)ring)->h, ((RingObject *)ring)->eventfd, record);
+        Py_DECREF(ring);
+        return full ? count_dropped(client) : 0;
+    }
     PyObject *outbox = PyObject_GetAttr(client, str_outbox);
     if (outbox == NULL) return -2;
     if (!PyByteArray_Check(outbox)) {
@@ -989,12 +1014,7 @@ send_record(PyObject *client, const char *record, Py_ssize_t limit)
     int rc = 0;
     if (queued) {
         if (queued >= limit) {
-            PyObject *d = PyObject_GetAttr(client, str_dropped);
-            long n = d == NULL ? -1 : PyLong_AsLong(d);
-            PyObject *d1 = n < 0 && PyErr_Occurred() ? NULL : PyLong_FromLong(n + 1);
-            rc = d1 == NULL || PyObject_SetAttr(client, str_dropped, d1) < 0 ? -2 : 0;
-            Py_XDECREF(d);
-            Py_XDECREF(d1);
+            rc = count_dropped(client);
         } else {
             rc = PyByteArray_Resize(outbox, queued + RECORD_SIZE) < 0 ? -2 : 1;
             if (rc == 1) memcpy(PyByteArray_AS_STRING(outbox) + queued, record, RECORD_SIZE);
@@ -1227,6 +1247,8 @@ event(PyObject *events, const char *kind, PyObject *client, PyObject *data)
     return rc;
 }
 
+#define LATE_BATCH 256 /* wake-ups' lateness handed to wake_advance at a time */
+
 typedef struct {
     PyObject *server, *clients, *readers, *cache, *events, *advance, *errors;
     double wall_offset, arrival_window;
@@ -1234,6 +1256,13 @@ typedef struct {
     double window_busy, end_wait;
     long window_frames;
     int backlog;
+    /* read once a slice: the server's statistics window, the wake advance (again after each batch) */
+    int has_window;
+    double w0, w1, advance_value;
+    HistogramCAPI *hist; /* errors' add in C where it is the compiled histogram's, else NULL */
+    double late[LATE_BATCH]; /* wake-ups' lateness not yet handed to wake_advance */
+    int nlate;
+    int readers_dirty; /* a reader's transmit queue filled or got room: the poll set is built again */
 } Loop;
 
 /* A client's buffered and readable records into the queue, as far as its transmit queue has room
@@ -1313,6 +1342,7 @@ take(MediumObject *self, Loop *L, PyObject *client, double now, int read)
     if (set_double_attr(client, str_last_arrival, last_arrival) < 0) goto out;
     if (controls != NULL && event(L->events, "control", client, controls) < 0) goto out;
     if (PyObject_SetAttr(client, str_held, taken >= room ? Py_True : Py_False) < 0) goto out;
+    if (taken >= room) L->readers_dirty = 1; /* (not polled while held) */
     rc = 0;
 out:
     Py_XDECREF(controls);
@@ -1331,12 +1361,16 @@ loop_deliver(MediumObject *self, Loop *L, double now)
                         &drops);
     if (r <= 0) return r;
     int rc = -1;
-    PyObject *x = PyFloat_FromDouble(now - end);
-    if (x == NULL) goto out;
-    PyObject *err = PyObject_CallMethodOneArg(L->errors, str_add, x);
-    Py_DECREF(x);
-    if (err == NULL) goto out;
-    Py_DECREF(err);
+    if (L->hist != NULL) {
+        L->hist->add(L->errors, now - end);
+    } else {
+        PyObject *x = PyFloat_FromDouble(now - end);
+        if (x == NULL) goto out;
+        PyObject *err = PyObject_CallMethodOneArg(L->errors, str_add, x);
+        Py_DECREF(x);
+        if (err == NULL) goto out;
+        Py_DECREF(err);
+    }
     if (drops != NULL) {
         for (Py_ssize_t i = 0; i < PyList_GET_SIZE(drops); i++)
             if (event(L->events, "deaf", PyList_GET_ITEM(drops, i), NULL) < 0) goto out;
@@ -1345,6 +1379,7 @@ loop_deliver(MediumObject *self, Loop *L, double now)
         int held = get_bool_attr(sender, str_held);
         if (held < 0) goto out;
         if (held) { /* its queue had room from the frame's end */
+            L->readers_dirty = 1;
             double last;
             if (get_double_attr(sender, str_last_arrival, &last) < 0) goto out;
             if (end > last && set_double_attr(sender, str_last_arrival, end) < 0) goto out;
@@ -1366,20 +1401,10 @@ loop_advance(MediumObject *self, Loop *L, double now)
         if (loop_deliver(self, L, now) < 0) return -1;
         int r = start_next(self, now, 1);
         if (r <= 0) return r;
-        PyObject *window = PyObject_GetAttr(L->server, str_window);
-        if (window == NULL) return -1;
-        if (window != Py_None) {
-            double w0, w1;
-            if (!PyArg_ParseTuple(window, "dd", &w0, &w1)) {
-                Py_DECREF(window);
-                return -1;
-            }
-            if (w0 <= self->cur_start && self->cur_start < w1) {
-                L->window_busy += self->cur_end - self->cur_start;
-                L->window_frames += !self->failing; /* frames carried, not failed attempts */
-            }
+        if (L->has_window && L->w0 <= self->cur_start && self->cur_start < L->w1) {
+            L->window_busy += self->cur_end - self->cur_start;
+            L->window_frames += !self->failing; /* frames carried, not failed attempts */
         }
-        Py_DECREF(window);
         if (self->cur_end > now) return 0;
     }
 }
@@ -1463,6 +1488,98 @@ out:
     return rc;
 }
 
+static HistogramCAPI *histogram_api; /* hil.results._chist's, imported at the first serve */
+
+/* wake_advance.value, checked: 0, or -1 with ValueError */
+static int
+read_advance(Loop *L)
+{
+    double advance;
+    if (get_double_attr(L->advance, str_value, &advance) < 0) return -1;
+    if (!isfinite(advance)) { /* (NaN: never woken for a frame's end; inf: a spin to it) */
+        PyObject *v = PyFloat_FromDouble(advance);
+        if (v != NULL) {
+            PyErr_Format(PyExc_ValueError, "serve: wake_advance.value must be finite, got %R", v);
+            Py_DECREF(v);
+        }
+        return -1;
+    }
+    L->advance_value = advance;
+    return 0;
+}
+
+/* The wake-ups' lateness kept so far to wake_advance: record_many(list) where it has it, else
+ * record() each, in order; then its value again. 0, or -1 on error. */
+static int
+flush_late(Loop *L)
+{
+    if (!L->nlate) return 0;
+    PyObject *late = PyList_New(L->nlate);
+    if (late == NULL) return -1;
+    for (int i = 0; i < L->nlate; i++) {
+        PyObject *x = PyFloat_FromDouble(L->late[i]);
+        if (x == NULL) {
+            Py_DECREF(late);
+            return -1;
+        }
+        PyList_SET_ITEM(late, i, x);
+    }
+    L->nlate = 0;
+    PyObject *many = PyObject_GetAttr(L->advance, str_record_many);
+    int rc = 0;
+    if (many != NULL) {
+        PyObject *r = PyObject_CallOneArg(many, late);
+        rc = r == NULL ? -1 : 0;
+        Py_XDECREF(r);
+        Py_DECREF(many);
+    } else if (PyErr_ExceptionMatches(PyExc_AttributeError)) {
+        PyErr_Clear();
+        for (Py_ssize_t i = 0; rc == 0 && i < PyList_GET_SIZE(late); i++) {
+            PyObject *r = PyObject_CallMethodOneArg(L->advance, str_record, PyList_GET_ITEM(late, i));
+            rc = r == NULL ? -1 : 0;
+            Py_XDECREF(r);
+        }
+    } else {
+        rc = -1;
+    }
+    Py_DECREF(late);
+    return rc < 0 ? -1 : read_advance(L);
+}
+
+/* The poll set's readers (fds[0..], see add_readers) kept between the loop's rounds, with strong
+ * references to their clients; built again when `readers` changes length or a reader's transmit
+ * queue filled or got room (Loop.readers_dirty). */
+typedef struct {
+    struct pollfd fds[130];
+    PyObject *owners[130];
+    int n; /* -1: to build */
+    Py_ssize_t listed;
+} Readers;
+
+static void
+readers_clear(Readers *R)
+{
+    for (int i = 0; i < R->n; i++) Py_XDECREF(R->owners[i]);
+    R->n = -1;
+}
+
+static int
+readers_get(Loop *L, Readers *R, long listener, struct pollfd *fds, PyObject **owners)
+{
+    if (R->n < 0 || L->readers_dirty || R->listed != PyList_GET_SIZE(L->readers)) {
+        readers_clear(R);
+        int n = add_readers(L, listener, R->fds, R->owners);
+        if (n < 0) return -1;
+        for (int i = 0; i < n; i++) Py_XINCREF(R->owners[i]);
+        R->n = n;
+        R->listed = PyList_GET_SIZE(L->readers);
+        L->readers_dirty = 0;
+    }
+    memcpy(fds, R->fds, (size_t)R->n * sizeof *fds);
+    memcpy(owners, R->owners, (size_t)R->n * sizeof *owners);
+    return R->n;
+}
+
 static PyObject *
 Medium_serve(MediumObject *self, PyObject *args)
 {
@@ -1491,34 +1608,41 @@ Medium_serve(MediumObject *self, PyObject *args)
     if (L.limit < 0) return PyErr_Format(PyExc_ValueError, "serve: limit must be >= 0, got %zd", L.limit);
     if (listener < 0 || listener > INT_MAX)
         return PyErr_Format(PyExc_ValueError, "serve: listener must be a file descriptor, got %ld", listener);
+    if (histogram_api == NULL && (histogram_api = hil_capi_import(HIL_HISTOGRAM_CAPI)) == NULL) return NULL;
+    int plain = histogram_api->plain(L.errors);
+    if (plain < 0) return NULL;
+    L.hist = plain ? histogram_api : NULL; /* else errors.add(x), a Python call a frame */
+    PyObject *window = PyObject_GetAttr(L.server, str_window); /* (the server's: not changed while it serves) */
+    if (window == NULL) return NULL;
+    L.has_window = window != Py_None;
+    int parsed = !L.has_window || PyArg_ParseTuple(window, "dd", &L.w0, &L.w1);
+    Py_DECREF(window);
+    if (!parsed || read_advance(&L) < 0) return NULL;
     if ((L.events = PyList_New(0)) == NULL) return NULL;
     enum { MAXFDS = 2 * 130 };
     struct pollfd fds[MAXFDS];
     PyObject *owners[MAXFDS];
+    Readers R;
+    R.n = -1;
+    int writers = 1; /* look for clients with an outbox: in the first round, then while there are any */
     double until = monotonic() + slice;
     if (until < deadline) deadline = until;
     for (;;) {
         double now = monotonic();
         if (now >= deadline || PyList_GET_SIZE(L.events)) break;
-        double end = self->has_current ? self->cur_end : INFINITY, advance;
-        if (get_double_attr(L.advance, str_value, &advance) < 0) goto fail;
-        if (!isfinite(advance)) { /* (NaN: never woken for a frame's end; inf: a spin to it) */
-            PyObject *v = PyFloat_FromDouble(advance);
-            if (v != NULL) {
-                PyErr_Format(PyExc_ValueError, "serve: wake_advance.value must be finite, got %R", v);
-                Py_DECREF(v);
-            }
-            goto fail;
-        }
-        double wake_at = end - advance;
+        double end = self->has_current ? self->cur_end : INFINITY;
+        double wake_at = end - L.advance_value;
         if (!self->has_current && self->npending) wake_at = earliest_ready(self); /* a frame's start time */
         double timeout = (wake_at < deadline ? wake_at : deadline) - now;
         int on_wire = self->has_current, n = 0, n_read = 0, ready = 0;
         /* idle: the listener and every client whose transmit queue has room; always: the clients
          * with records waiting in their outbox, for room in their socket */
-        if (!on_wire && (n = add_readers(&L, listener, fds, owners)) < 0) goto fail;
+        if (!on_wire && (n = readers_get(&L, &R, listener, fds, owners)) < 0) goto fail;
         n_read = n;
-        if ((n = add_writers(&L, fds, owners, n)) < 0) goto fail;
+        if (writers || L.backlog) {
+            if ((n = add_writers(&L, fds, owners, n)) < 0) goto fail;
+            writers = n > n_read;
+        }
         double wait = timeout < 0 ? 0 : (timeout > 0.2 ? 0.2 : timeout);
         struct timespec ts = {(time_t)wait, (long)((wait - (double)(time_t)wait) * 1e9)};
         Py_BEGIN_ALLOW_THREADS /* (hil up's start signal comes in a thread) */
@@ -1537,11 +1661,8 @@ Medium_serve(MediumObject *self, PyObject *args)
             /* the wake-up for the frame's end (set wake_advance before it): if early, wait for it */
             double woke = now;
             if (timeout > 0) {
-                PyObject *late = PyFloat_FromDouble(woke - wake_at);
-                PyObject *r = late == NULL ? NULL : PyObject_CallMethodOneArg(L.advance, str_record, late);
-                Py_XDECREF(late);
-                if (r == NULL) goto fail;
-                Py_DECREF(r);
+                L.late[L.nlate++] = woke - wake_at;
+                if (L.nlate == LATE_BATCH && flush_late(&L) < 0) goto fail;
             }
             while (now < end) now = monotonic();
             L.end_wait += now - woke;
@@ -1550,7 +1671,7 @@ Medium_serve(MediumObject *self, PyObject *args)
         for (int i = n_read; ready > 0 && i < n; i++) /* room in a backlogged client's socket */
             if (fds[i].revents && flush(&L, owners[i]) < 0) goto fail;
         if (on_wire && !self->has_current) { /* it has ended: what came meanwhile */
-            if ((n = add_readers(&L, listener, fds, owners)) < 0) goto fail;
+            if ((n = readers_get(&L, &R, listener, fds, owners)) < 0) goto fail;
             n_read = n;
             ready = poll(fds, (nfds_t)n, 0);
         } else if (on_wire) {
@@ -1566,9 +1687,21 @@ Medium_serve(MediumObject *self, PyObject *args)
         }
         if (loop_advance(self, &L, monotonic()) < 0) goto fail;
     }
+    readers_clear(&R);
+    if (flush_late(&L) < 0) {
+        Py_DECREF(L.events);
+        return NULL;
+    }
     return Py_BuildValue("(NdldO)", L.events, L.window_busy, L.window_frames, L.end_wait,
                          L.backlog ? Py_True : Py_False);
 fail:
+    readers_clear(&R);
+    if (L.nlate) { /* the lateness measured is still recorded; the first exception is the one raised */
+        PyObject *type, *value, *tb;
+        PyErr_Fetch(&type, &value, &tb);
+        if (flush_late(&L) < 0) PyErr_Clear();
+        PyErr_Restore(type, value, tb);
+    }
     Py_DECREF(L.events);
     return NULL;
 }
@@ -1831,8 +1964,9 @@ PyMODINIT_FUNC
 PyInit__cmedium(void)
 {
     fill_tables();
-    if (PyType_Ready(&MediumType) < 0) return NULL;
-    if (!(str_outbox = PyUnicode_InternFromString("outbox")) || !(str_fd = PyUnicode_InternFromString("fd")) ||
+    if (PyType_Ready(&MediumType) < 0 || PyType_Ready(&RingType) < 0) return NULL;
+    if (!(str_ring = PyUnicode_InternFromString("ring")) ||
+        !(str_record_many = PyUnicode_InternFromString("record_many")) || !(str_outbox = PyUnicode_InternFromString("outbox")) || !(str_fd = PyUnicode_InternFromString("fd")) ||
         !(str_dropped = PyUnicode_InternFromString("dropped")) ||
         !(str_filters = PyUnicode_InternFromString("filters")) || !(str_echo = PyUnicode_InternFromString("echo")) ||
         !(str_held = PyUnicode_InternFromString("held")) || !(str_buffer = PyUnicode_InternFromString("buffer")) ||
@@ -1858,7 +1992,8 @@ PyInit__cmedium(void)
         Py_DECREF(m);
         return NULL;
     }
-    if (PyModule_AddIntConstant(m, "RECORD_SIZE", RECORD_SIZE) < 0 || hil_capi_export(m, HIL_MEDIUM_CAPI, &medium_api) < 0) {
+    if (PyModule_AddObjectRef(m, "Ring", (PyObject *)&RingType) < 0 ||
+        PyModule_AddIntConstant(m, "RECORD_SIZE", RECORD_SIZE) < 0 || hil_capi_export(m, HIL_MEDIUM_CAPI, &medium_api) < 0) {
         Py_DECREF(m);
         return NULL;
     }

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import can
 
+from hil.core._cmedium import Ring
 from hil.core.faults import FaultInjector, bus_faults
 from hil.core.medium import Medium, hex_counts
 from hil.core.timing import max_frame_bits
@@ -43,9 +44,12 @@ from hil.live.wire import (
     OP_ADD_FILTER,
     OP_CLEAR_FILTERS,
     OP_ECHO,
+    OP_RING,
     RECORD,
+    RING,
     bus_info,
     bus_running,
+    control,
     socket_path,
     unpack,
     unpack_control,
@@ -82,6 +86,9 @@ OUTBOX_LIMIT = 24 * 200_000  # bytes: ~1 minute of a busy bus per client
 # that enters the queue then arrives when the room came (the end of the client's frame that made it).
 TX_QUEUE = 64
 RECORD_SIZE = RECORD.size
+# A client's delivery ring (hil.live.wire, OP_RING): its records in shared memory, as many as an
+# outbox holds (a power of two); 6 MB of memory a client, used as far as the ring has gone round.
+RING_RECORDS = 1 << 18
 COMPILED_SLICE = 0.05  # s: the compiled loop returns this often (hil bus --report, stop, the deadline)
 # A client's frame arrives on the medium when the client sent it (its record's timestamp), not when
 # this process got round to reading it: a bus process that wakes late then shows that lateness as
@@ -95,6 +102,7 @@ class Client:
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
         self.fd = sock.fileno()  # the compiled medium's delivery writes to it (Medium.deliver)
+        self.ring: Ring | None = None  # ... or to its delivery ring, once it has one (OP_RING)
         self.buffer = b""
         self.outbox = bytearray()  # records the socket could not take yet, in order
         self.dropped = 0
@@ -313,6 +321,7 @@ class BusServer:
 
     def _drop(self, client: Client) -> None:
         self.dropped_by_gone_clients += client.dropped
+        client.ring = None  # (its memory and eventfd go)
         self.medium.forget(client)  # its error counter, once its last frame is carried
         self._by_sock.pop(client.sock, None)
         client.sock.close()
@@ -410,6 +419,38 @@ class BusServer:
             client.filters.append((can_id, mask, bool(ident & 1), bool(flags & FLAG_EXTENDED)))
         elif op == OP_ECHO:
             client.echo = bool(data[0])
+        elif op == OP_RING:
+            self._give_ring(client)
+
+    def _give_ring(self, client: Client) -> None:
+        """Deliver to `client` through a ring from now on (hil.live.wire, OP_RING): its answer, with
+        the ring's memfd and eventfd, goes on the socket behind every record sent there before. With
+        records in its outbox, a socket that takes nothing now, or no memory for a ring, it stays on
+        its socket (answer: capacity 0, queued behind them)."""
+        if client.ring is not None:
+            return
+        if not client.outbox:
+            try:
+                memfd, ring = _new_ring()
+            except OSError:
+                memfd, ring = -1, None
+            if ring is not None:
+                answer = control(OP_RING, RING.pack(ring.capacity))
+                try:
+                    sent = socket.send_fds(client.sock, [answer], [memfd, ring.eventfd], socket.MSG_DONTWAIT)
+                except (BlockingIOError, InterruptedError):
+                    sent = 0
+                except OSError:  # gone: its socket's end is read next
+                    return
+                finally:
+                    os.close(memfd)  # (the ring keeps its mapping; the client has its own descriptors)
+                if sent:
+                    client.ring = ring
+                    if sent < len(answer):  # the rest of the answer goes first, the records to the ring
+                        client.outbox += answer[sent:]
+                        self._backlogged = True
+                    return
+        self._send(client, control(OP_RING, RING.pack(0)))
 
     def _send(self, client: Client, record: bytes) -> None:
         """Send a record, or queue it behind those the client's socket could not take yet.
@@ -462,6 +503,21 @@ class BusServer:
                 **({"window_s": self.window[1] - self.window[0], "window_frames": self.window_frames,
                     "window_bus_load": self.window_busy / (self.window[1] - self.window[0])} if self.window else {}),
                 "timing_error_us": self.errors.summary_us()}
+
+
+def _new_ring() -> tuple[int, Ring]:
+    """A delivery ring of RING_RECORDS records and its memfd (the caller closes it once sent)."""
+    memfd = os.memfd_create("canarm-hil-ring", os.MFD_CLOEXEC)
+    try:
+        efd = os.eventfd(0, os.EFD_CLOEXEC | os.EFD_NONBLOCK)
+        try:
+            return memfd, Ring(memfd, efd, RING_RECORDS)
+        except BaseException:
+            os.close(efd)
+            raise
+    except BaseException:
+        os.close(memfd)
+        raise
 
 
 def run_bus(channel: str, bitrate: float, duration: float | None = None, stats_path: Path | None = None,

@@ -26,18 +26,23 @@ As python-can's interfaces do:
 
 from __future__ import annotations
 
+import os
 import select
 import socket
 import time
 
 import can
 
+from hil.live._cring import Reader
 from hil.live.wire import (
     BUS_INFO,
+    FEATURE_RING,
     FEATURE_TIMED,
     OP_BUS_INFO,
     OP_ECHO,
+    OP_RING,
     RECORD,
+    RING,
     bus_running,
     control,
     filter_records,
@@ -69,6 +74,13 @@ class EmulatedBus(can.BusABC):
                 f"`hil bus --channel {channel}` or `hil up`") from exc
         self._buffer = b""
         self._pos = 0  # start of the first record in _buffer not yet returned
+        # the bus's records come through a delivery ring once it has answered OP_RING (hil.live.wire);
+        # fileno() is then an epoll descriptor over the ring's eventfd and the socket (its end)
+        self._ring: Reader | None = None
+        self._ring_answer: bool | None = None  # None: not asked; False: asked, no answer yet
+        self._ring_fds: list[int] = []
+        self._poller: select.epoll | None = None
+        self._ring_features = False  # the bus's greeting says it delivers through rings
         self._unsent = b""  # the rest of a record a send that timed out had begun
         self._own = receive_own_messages
         self.bus_bitrate: int | None = None  # as the bus said when we connected
@@ -77,7 +89,9 @@ class EmulatedBus(can.BusABC):
         self._channel = channel
         try:
             self._greeted(None if bitrate is None else int(bitrate))
+            self._take_ring()
         except BaseException:
+            self._close_ring()
             self._sock.close()
             raise
         super().__init__(channel=channel, **kwargs)
@@ -95,10 +109,7 @@ class EmulatedBus(can.BusABC):
                 raise can.CanInitializationError(
                     f"emulated bus {self._channel!r} ({self._path}) did not answer in {GREETING_TIMEOUT:g} s "
                     f"(stopped or stalled?)")
-            try:
-                self._read(self._sock.recv(65536))
-            except can.CanOperationError as exc:
-                raise can.CanInitializationError(str(exc)) from None
+            self._read_greeting()
         record = self._buffer[self._pos:self._pos + RECORD.size]
         if is_control(record):  # the greeting; a bus without one (none here) is not checked
             self._pos += RECORD.size
@@ -109,11 +120,82 @@ class EmulatedBus(can.BusABC):
                 f"(a controller at the wrong bitrate sees only errors); open it with bitrate={self.bus_bitrate} "
                 f"or none")
 
+    def _read_greeting(self) -> None:
+        """One read of the socket while the bus has not answered OP_RING: the answer's descriptors
+        come with its bytes."""
+        try:
+            chunk, fds, _, _ = socket.recv_fds(self._sock, 65536, 2, socket.MSG_CMSG_CLOEXEC)
+        except OSError as exc:
+            raise can.CanInitializationError(f"emulated bus {self._channel!r}: {exc}") from None
+        self._ring_fds += fds
+        try:
+            self._read(chunk)
+        except can.CanOperationError as exc:
+            raise can.CanInitializationError(str(exc)) from None
+
+    def _take_ring(self) -> None:
+        """Ask for a ring where the bus's greeting offers rings (OP_RING) and wait for the answer:
+        with a ring, the records come from there from now on; the frames that came on the socket
+        before the answer are kept, in order, ahead of them."""
+        if not self._ring_features:
+            return  # (an older bus: no rings, nothing to ask)
+        self._sock.sendall(control(OP_RING))
+        self._ring_answer = False
+        deadline = time.monotonic() + GREETING_TIMEOUT
+        while not self._ring_answer:
+            self._scan_for_ring_answer()
+            if self._ring_answer:
+                break
+            remaining = deadline - time.monotonic()
+            if remaining <= 0 or not select.select([self._sock], [], [], remaining)[0]:
+                raise can.CanInitializationError(
+                    f"emulated bus {self._channel!r} ({self._path}) did not answer in {GREETING_TIMEOUT:g} s "
+                    f"(stopped or stalled?)")
+            self._read_greeting()
+
+    def _scan_for_ring_answer(self) -> None:
+        size = RECORD.size
+        for start in range(self._pos, len(self._buffer) - size + 1, size):
+            record = self._buffer[start:start + size]
+            if is_control(record) and unpack_control(record)[0] == OP_RING:
+                self._control(record)
+                return
+
+    def _close_ring(self) -> None:
+        for fd in self._ring_fds:
+            os.close(fd)
+        self._ring_fds = []
+        if self._ring is not None:
+            self._ring.close()
+            self._ring = None
+        if self._poller is not None:
+            self._poller.close()
+            self._poller = None
+
     def _control(self, record: bytes) -> None:
         op, _, _, data = unpack_control(record)
         if op == OP_BUS_INFO:
             self.bus_bitrate = BUS_INFO.unpack_from(data)[0]
             self.timed_sends = bool(data[BUS_INFO.size] & FEATURE_TIMED)
+            self._ring_features = bool(data[BUS_INFO.size] & FEATURE_RING)
+        elif op == OP_RING and self._ring_answer is False:
+            self._ring_answer = True
+            capacity = RING.unpack_from(data)[0]
+            fds, self._ring_fds = self._ring_fds, []
+            if capacity and len(fds) == 2:
+                try:
+                    self._ring = Reader(fds[0], fds[1])
+                except (OSError, ValueError) as exc:
+                    os.close(fds[1])
+                    raise can.CanInitializationError(f"emulated bus {self._channel!r}: {exc}") from None
+                finally:
+                    os.close(fds[0])  # (the ring stays mapped)
+                self._poller = select.epoll()
+                self._poller.register(self._ring.eventfd, select.EPOLLIN)
+                self._poller.register(self._sock.fileno(), select.EPOLLIN | select.EPOLLRDHUP)
+            else:
+                for fd in fds:
+                    os.close(fd)
 
     def _apply_filters(self, filters) -> None:
         """Acceptance filters run in the bus process, like a CAN controller's hardware filters."""
@@ -122,7 +204,9 @@ class EmulatedBus(can.BusABC):
             self._sock.sendall(filter_records(filters))
 
     def fileno(self) -> int:
-        return self._sock.fileno()
+        """Readable when frames have come (or the bus has gone): with a ring, an epoll descriptor
+        over its eventfd and the socket."""
+        return self._sock.fileno() if self._poller is None else self._poller.fileno()
 
     def pending(self) -> bool:
         """Whole records already read from the socket and not yet returned by recv()."""
@@ -196,7 +280,18 @@ class EmulatedBus(can.BusABC):
         self._pos = 0
 
     def _read_nowait(self) -> bool:
-        """One non-blocking read of the socket into the buffer; False if nothing had arrived."""
+        """One non-blocking read of the ring (or the socket) into the buffer; False if nothing had
+        arrived."""
+        if self._ring is not None:
+            try:
+                chunk = self._ring.take()
+            except ValueError as exc:
+                raise can.CanOperationError(f"emulated bus {self._channel!r}: {exc}") from exc
+            if chunk:
+                self._buffer = self._buffer[self._pos:] + chunk
+                self._pos = 0
+                return True
+            # nothing in the ring: the socket says whether the bus has gone (it sends nothing more there)
         try:
             self._read(self._sock.recv(65536, socket.MSG_DONTWAIT))
             return True
@@ -232,16 +327,16 @@ class EmulatedBus(can.BusABC):
                 continue
             remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
             try:
-                readable, _, _ = select.select([self._sock], [], [], remaining)
-                if not readable:
-                    return None, False
-                chunk = self._sock.recv(65536)
-            except (OSError, ValueError) as exc:  # reset by the bus process, or socket closed
+                readable, _, _ = select.select([self.fileno()], [], [], remaining)
+            except (OSError, ValueError) as exc:  # socket closed
                 raise can.CanOperationError(f"emulated bus {self._channel!r}: {exc}") from exc
-            self._read(chunk)
+            if not readable:
+                return None, False
+            self._read_nowait()  # (a wake-up for records read already reads nothing: wait again)
 
     def shutdown(self) -> None:
         super().shutdown()
+        self._close_ring()
         self._sock.close()
 
     @staticmethod

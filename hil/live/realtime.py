@@ -67,6 +67,11 @@ class WakeAdvance:
             self.value = min(self.limit, max(0.0, self._late[int(self.quantile * len(self._late))]))
             self._late.clear()
 
+    def record_many(self, lateness) -> None:
+        """`record` each, in order (the bus's compiled loop hands them over in batches)."""
+        for late in lateness:
+            self.record(late)
+
     def wait_out(self, woke: float, timer: float, slept: bool, deadline: float, clock) -> float:
         """After a sleep whose timer was set at `timer` (`value` before `deadline`) ended at `woke`:
         record how late it came if it slept, and wait on the CPU until `deadline` (on `clock`).

@@ -17,11 +17,22 @@ frame, in both directions, is one 24-byte record:
 Control records (flag 16) configure the client's connection: dlc is the operation, 1 clear the
 acceptance filters, 2 add a filter (data = can_id, can_mask as two little-endian uint32; flag 1:
 extended frames only, arbitration id bit 0 set: the extended flag must match), 3 echo own frames
-(data[0] = 0 or 1). With no filter a client receives every frame, as python-can does.
+(data[0] = 0 or 1), 5 deliver through a ring (below). With no filter a client receives every frame,
+as python-can does.
 
 The bus greets every client with one control record before any frame: operation 4 (bus info),
 data = its bitrate as a little-endian uint32, so that a client opened at another bitrate can be
-refused (hil.live.canbus), then a byte of features: bit 0, the bus takes timed frames.
+refused (hil.live.canbus), then a byte of features: bit 0, the bus takes timed frames; bit 1, it
+delivers through rings.
+
+A delivery ring (hil/_cring.h) carries the bus's records to one client in shared memory instead of
+its socket: the bus writes each record once into it and wakes the client through an eventfd only
+where the client waits, instead of a socket write per record (most of a busy bus's CPU). A client
+whose greeting offers rings asks with operation 5; the bus answers on the socket with operation 5 too: data = the ring's
+capacity in records (little-endian uint32) with the ring's memfd and eventfd attached
+(SCM_RIGHTS), after which every record for that client goes to the ring, none to the socket; or
+capacity 0 and nothing attached, and the socket carries on. A full ring takes no record: it is
+dropped and counted for that client, as by a full receive FIFO.
 
 A timed frame (flag 32, `EmulatedBus.send_at`; what `hil replay` sends) is handed to the bus ahead
 of its time: its timestamp is when it is to start on the wire (CLOCK_MONOTONIC). The bus enters it
@@ -41,10 +52,12 @@ import can
 
 RECORD = struct.Struct("<dIBB8s2x")
 FLAG_EXTENDED, FLAG_REMOTE, FLAG_ERROR, FLAG_OWN, FLAG_CONTROL, FLAG_AT = 1, 2, 4, 8, 16, 32
-OP_CLEAR_FILTERS, OP_ADD_FILTER, OP_ECHO, OP_BUS_INFO = 1, 2, 3, 4
+OP_CLEAR_FILTERS, OP_ADD_FILTER, OP_ECHO, OP_BUS_INFO, OP_RING = 1, 2, 3, 4, 5
 FILTER = struct.Struct("<II")
 BUS_INFO = struct.Struct("<I")
 FEATURE_TIMED = 1  # bus info's features byte (data[4]): the bus takes timed frames (FLAG_AT)
+FEATURE_RING = 2  # ... and delivers through rings (OP_RING)
+RING = struct.Struct("<I")  # an OP_RING answer's data: the ring's capacity in records (0: none)
 
 
 def control(op: int, data: bytes = b"", flags: int = 0, ident: int = 0) -> bytes:
@@ -53,7 +66,7 @@ def control(op: int, data: bytes = b"", flags: int = 0, ident: int = 0) -> bytes
 
 def bus_info(bitrate: float) -> bytes:
     """The greeting a bus sends each client: its bitrate and features."""
-    return control(OP_BUS_INFO, BUS_INFO.pack(int(round(bitrate))) + bytes((FEATURE_TIMED,)))
+    return control(OP_BUS_INFO, BUS_INFO.pack(int(round(bitrate))) + bytes((FEATURE_TIMED | FEATURE_RING,)))
 
 
 def filter_records(filters) -> bytes:

@@ -16,45 +16,23 @@ import math
 
 import numpy as np
 
-LINEAR_US = 1000  # 1 us bins below this
-STEP = 1.01  # then each bin 1 % wider than the last
+from hil.results import _chist
+
+LINEAR_US = _chist.LINEAR_US  # 1 us bins below this (1000)
+STEP = _chist.STEP  # then each bin 1 % wider than the last (1.01)
 _LOG_STEP = math.log(STEP)
-TOP_US = 1e9  # 1000 s: everything above goes in the last bin
+TOP_US = _chist.TOP_US  # 1000 s: everything above goes in the last bin
 _BINS = LINEAR_US + int(math.log(TOP_US / LINEAR_US) / _LOG_STEP) + 2
 
 
-class Histogram:
-    """Durations in seconds (negative ones are counted in the first bin; `min` keeps their value)."""
+class Histogram(_chist.Histogram):
+    """Durations in seconds (negative ones are counted in the first bin; `min` keeps their value).
 
-    __slots__ = ("counts", "n", "total", "min", "max")
+    `add` (also `append`, where a list of samples was), `counts`, `n`, `total`, `min`, `max` and
+    `len()` are the compiled base's (hil/results/_chist.c): the bus process's compiled loop adds a
+    sample per frame without a Python call; the bins are `bin_of`'s."""
 
-    def __init__(self) -> None:
-        self.counts = [0] * _BINS
-        self.n = 0
-        self.total = 0.0
-        self.min = math.inf
-        self.max = -math.inf
-
-    def add(self, seconds: float) -> None:
-        us = seconds * 1e6
-        if us < LINEAR_US:
-            index = int(us) if us > 0.0 else 0
-        elif us < TOP_US:
-            index = LINEAR_US + int(math.log(us / LINEAR_US) / _LOG_STEP)
-        else:
-            index = _BINS - 1
-        self.counts[index] += 1
-        self.n += 1
-        self.total += seconds
-        if seconds < self.min:
-            self.min = seconds
-        if seconds > self.max:
-            self.max = seconds
-
-    append = add  # (where a list of samples was)
-
-    def __len__(self) -> int:
-        return self.n
+    __slots__ = ()
 
     def percentile_us(self, q: float) -> float:
         """The `q` th percentile (0-100) in us: the middle of its bin, within [min, max]."""
@@ -78,6 +56,16 @@ class Histogram:
         if not self.n:
             return {"p50": 0.0, "p99": 0.0, "max": 0.0}
         return {"p50": self.percentile_us(50), "p99": self.percentile_us(99), "max": self.max * 1e6}
+
+
+def bin_of(seconds: float) -> int:
+    """The bin a sample goes in, as defined here (the compiled histogram's, tests/test_percentiles.py)."""
+    us = seconds * 1e6
+    if us < LINEAR_US:
+        return int(us) if us > 0.0 else 0
+    if us < TOP_US:
+        return LINEAR_US + int(math.log(us / LINEAR_US) / _LOG_STEP)
+    return _BINS - 1
 
 
 def percentiles_us(values_s: list[float]) -> dict[str, float | None]:

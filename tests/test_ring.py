@@ -1,0 +1,252 @@
+"""The bus's delivery rings (hil/_cring.h): the records a bus process delivers to a client, in
+shared memory, with an eventfd that wakes the client only where it waits.
+
+Unit level: the two ends in one process and across a fork (a lost wake-up would hang the reader
+until its timeout). Wire level: a client that asks for a ring gets the frames sent before its
+answer on the socket and the rest in the ring; one that does not ask stays on its socket; a full
+ring drops and counts. User level: python-can's `Bus(interface="hil")` on a live `hil bus`.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import socket
+import struct
+import subprocess
+import sys
+import time
+
+import can
+import pytest
+from hil.live._cring import Reader
+
+from hil.core._cmedium import Ring
+from hil.live import busserver
+from hil.live.busserver import BusServer
+from hil.live.wire import FLAG_OWN, OP_BUS_INFO, OP_RING, RECORD, RING, control, pack, unpack_control
+
+
+def record(n: int) -> bytes:
+    return RECORD.pack(float(n), 0x100 + n % 0x100, 0, 8, struct.pack("<Q", n))
+
+
+def pair(capacity: int):
+    """A ring's two ends, each with its own descriptors, as the bus and a client have them."""
+    memfd = os.memfd_create("test-ring", os.MFD_CLOEXEC)
+    efd = os.eventfd(0, os.EFD_CLOEXEC | os.EFD_NONBLOCK)
+    ring = Ring(memfd, efd, capacity)
+    reader = Reader(memfd, os.dup(efd))
+    os.close(memfd)
+    return ring, reader
+
+
+def readable(fd: int) -> bool:
+    return bool(select.select([fd], [], [], 0)[0])
+
+
+def test_records_come_out_in_order_across_the_end_of_the_ring():
+    ring, reader = pair(8)
+    sent = 0
+    got = []
+    for batch in (3, 8, 5, 7, 1, 8):
+        for _ in range(batch):
+            assert ring.put(record(sent))
+            sent += 1
+        data = reader.take()
+        got += [data[i:i + RECORD.size] for i in range(0, len(data), RECORD.size)]
+    assert got == [record(n) for n in range(sent)] and ring.queued == 0
+
+
+def test_a_full_ring_takes_nothing_and_overwrites_nothing():
+    ring, reader = pair(4)
+    assert [ring.put(record(n)) for n in range(6)] == [True] * 4 + [False] * 2
+    assert ring.queued == 4
+    assert reader.take() == b"".join(record(n) for n in range(4))
+    assert ring.put(record(9)) and reader.take() == record(9)
+
+
+def test_the_reader_is_woken_once_for_what_comes_before_it_reads():
+    """Armed from the start: the first record writes the eventfd, the next ones do not (the reader
+    has not read yet); take() reads them all, clears the eventfd and waits again."""
+    ring, reader = pair(16)
+    assert not readable(reader.eventfd) and reader.take() == b""
+    ring.put(record(0))
+    assert readable(reader.eventfd)
+    ring.put(record(1))
+    ring.put(record(2))
+    assert os.eventfd_read(ring.eventfd) == 1  # (one wake-up for the three; read from the bus's end)
+    os.eventfd_write(ring.eventfd, 1)  # (put back, as the bus left it)
+    assert len(reader.take()) == 3 * RECORD.size
+    assert not readable(reader.eventfd)
+    ring.put(record(3))
+    assert readable(reader.eventfd) and reader.take() == record(3) and not readable(reader.eventfd)
+
+
+def test_records_written_from_another_process_all_arrive_and_no_wake_up_is_lost():
+    """The producer in a forked child writes as fast as it can (full ring: it retries); the reader
+    waits on the eventfd only (a wake-up lost between its last look and its sleep would stall it
+    until the 10 s timeout: the test fails instead of hanging)."""
+    count = 200_000
+    ring, reader = pair(1024)
+    pid = os.fork()
+    if pid == 0:  # the producer
+        try:
+            n = 0
+            while n < count:
+                if ring.put(record(n)):
+                    n += 1
+            os._exit(0)
+        except BaseException:
+            os._exit(1)
+    got = 0
+    try:
+        while got < count:
+            data = reader.take()
+            for i in range(0, len(data), RECORD.size):
+                assert struct.unpack_from("<Q", data, i + 14)[0] == got
+                got += 1
+            if not data:
+                assert select.select([reader.eventfd], [], [], 10.0)[0], f"no wake-up after {got} records"
+    finally:
+        _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 0 and got == count
+
+
+def test_a_reader_refuses_what_is_not_a_ring_of_this_version():
+    memfd = os.memfd_create("not-a-ring")
+    os.ftruncate(memfd, 4096)
+    with pytest.raises(ValueError, match="not a ring of this version"):
+        Reader(memfd, os.eventfd(0))
+    os.ftruncate(memfd, 16)
+    with pytest.raises(ValueError, match="smaller than its header"):
+        Reader(memfd, os.eventfd(0))
+    os.close(memfd)
+
+
+@pytest.mark.parametrize("capacity", [0, 3, 1 << 25])
+def test_a_ring_wants_a_power_of_two(capacity):
+    memfd = os.memfd_create("ring")
+    with pytest.raises(ValueError, match="power of two"):
+        Ring(memfd, os.eventfd(0), capacity)
+    os.close(memfd)
+
+
+# -- the wire ---------------------------------------------------------------------------------------
+
+@pytest.fixture
+def server(tmp_path):
+    srv = BusServer("ringtest", 1e6, path=tmp_path / "ringtest.sock")
+    srv.open()
+    yield srv
+    srv.close()
+
+
+def serve_until(srv: BusServer, done, timeout: float = 5.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not done():
+        assert time.monotonic() < deadline, "the bus did not get there"
+        srv.serve(duration=0.005)
+
+
+def read_socket(sock: socket.socket) -> tuple[list[bytes], list[int]]:
+    data, fds, _, _ = socket.recv_fds(sock, 65536, 2)
+    return [data[i:i + RECORD.size] for i in range(0, len(data), RECORD.size)], fds
+
+
+def test_a_client_gets_the_frames_before_its_answer_on_the_socket_and_the_rest_in_its_ring(server):
+    raw = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    raw.connect(str(server.path))
+    serve_until(server, lambda: server.clients)
+    raw.sendall(pack(can.Message(arbitration_id=0x101, data=b"a"), time.monotonic()))
+    serve_until(server, lambda: server.medium.stats.frames == 1 and server.medium.current is None)
+    raw.sendall(control(OP_RING))
+    client = server.clients[0]
+    serve_until(server, lambda: client.ring is not None)
+    raw.sendall(pack(can.Message(arbitration_id=0x102, data=b"b"), time.monotonic()))
+    serve_until(server, lambda: server.medium.stats.frames == 2 and server.medium.current is None)
+    records, fds = read_socket(raw)
+    ops = [unpack_control(r)[0] if r[12] & 16 else RECORD.unpack(r)[1] for r in records]
+    assert ops == [OP_BUS_INFO, 0x101, OP_RING] and len(fds) == 2  # the greeting, the echo, the answer
+    assert RING.unpack_from(unpack_control(records[2])[3])[0] == busserver.RING_RECORDS
+    reader = Reader(*fds)
+    os.close(fds[0])
+    taken = reader.take()
+    assert len(taken) == RECORD.size and RECORD.unpack(taken)[1] == 0x102 and taken[12] & FLAG_OWN
+    raw.setblocking(False)
+    with pytest.raises(BlockingIOError):  # nothing more on the socket
+        raw.recv(1)
+    reader.close()
+    raw.close()
+
+
+def test_a_client_that_asks_for_no_ring_stays_on_its_socket(server):
+    raw = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    raw.connect(str(server.path))
+    serve_until(server, lambda: server.clients)
+    raw.sendall(pack(can.Message(arbitration_id=0x103, data=b"c"), time.monotonic()))
+    serve_until(server, lambda: server.medium.stats.frames == 1 and server.medium.current is None)
+    records, fds = read_socket(raw)
+    assert [RECORD.unpack(r)[1] for r in records[1:]] == [0x103] and fds == [] and server.clients[0].ring is None
+    raw.close()
+
+
+def test_a_client_with_an_outbox_is_answered_no_ring_behind_it(server):
+    raw = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    raw.connect(str(server.path))
+    serve_until(server, lambda: server.clients)
+    client = server.clients[0]
+    client.outbox += record(7)  # (as if its socket had been full)
+    server._control(client, control(OP_RING))
+    assert client.ring is None and len(client.outbox) == 2 * RECORD.size
+    assert RING.unpack_from(unpack_control(bytes(client.outbox[RECORD.size:]))[3])[0] == 0
+    raw.close()
+
+
+def test_a_full_ring_drops_and_counts_what_it_cannot_take(server, monkeypatch):
+    monkeypatch.setattr(busserver, "RING_RECORDS", 4)
+    raw = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    raw.connect(str(server.path))
+    raw.sendall(control(OP_RING))
+    serve_until(server, lambda: server.clients and server.clients[0].ring is not None)
+    for n in range(6):
+        raw.sendall(pack(can.Message(arbitration_id=0x110 + n, data=b"x"), time.monotonic()))
+    serve_until(server, lambda: server.medium.stats.frames == 6 and server.medium.current is None)
+    assert server.stats()["dropped_deliveries"] == 2
+    _, fds = read_socket(raw)
+    reader = Reader(*fds)
+    os.close(fds[0])
+    taken = reader.take()
+    assert [RECORD.unpack_from(taken, i)[1] for i in range(0, len(taken), RECORD.size)] == [0x110, 0x111, 0x112, 0x113]
+    reader.close()
+    raw.close()
+
+
+# -- the user's view --------------------------------------------------------------------------------
+
+def test_python_can_clients_of_a_live_bus_read_through_rings_and_learn_when_it_is_gone(bus_dir):
+    bus = subprocess.Popen([sys.executable, "-m", "hil.cli", "bus", "--channel", "ringlive"],
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while not (bus_dir / "ringlive.sock").exists():
+            assert bus.poll() is None and time.monotonic() < deadline
+            time.sleep(0.02)
+        with can.Bus(interface="hil", channel="ringlive") as rx, can.Bus(interface="hil", channel="ringlive") as tx:
+            assert rx._ring is not None and tx._ring is not None and rx.fileno() != rx._sock.fileno()
+            for n in range(50):
+                tx.send(can.Message(arbitration_id=0x200 + n, data=bytes([n])))
+            got = []
+            while len(got) < 50:
+                assert select.select([rx], [], [], 10.0)[0], f"{len(got)} frames came"
+                got += [m.arbitration_id for m in rx.recv_ready()]
+            assert got == [0x200 + n for n in range(50)] and rx.recv(0) is None
+            bus.kill()
+            bus.wait()
+            assert select.select([rx], [], [], 10.0)[0]  # (its end of the socket)
+            with pytest.raises(can.CanOperationError, match="closed"):
+                rx.recv(1.0)
+    finally:
+        if bus.poll() is None:
+            bus.kill()
+        bus.wait()
