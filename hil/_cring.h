@@ -18,6 +18,10 @@
  * A full ring (the client `capacity` records behind) takes no more: the bus counts the record dropped
  * for that client, as a CAN controller's full receive FIFO does. Records are RING_RECORD bytes, the
  * wire's records (hil/live/wire.py).
+ *
+ * Neither end trusts what the other can write: each keeps the capacity and its own index in its
+ * process, and the memfd is sealed against shrinking and growing (a peer's ftruncate would
+ * otherwise kill the other with SIGBUS).
  */
 #ifndef HIL_CRING_H
 #define HIL_CRING_H
@@ -56,14 +60,18 @@ ring_records(RingHeader *h)
     return (char *)h + RING_HEADER;
 }
 
-/* The producer: 0 if the record is in the ring, 1 if the ring is full (nothing written). */
+/* The producer: 0 if the record is in the ring, 1 if the ring is full (nothing written). `capacity`
+ * and `*write` are the producer's own copies, never read back from the shared header (the
+ * consumer could have changed it): a consumer's read index that makes no sense makes the ring look
+ * full, and nothing is written outside it. */
 static inline int
-ring_put(RingHeader *h, int eventfd, const char *record)
+ring_put(RingHeader *h, uint32_t capacity, uint64_t *write_, int eventfd, const char *record)
 {
-    uint64_t w = h->write; /* (only the producer writes it) */
+    uint64_t w = *write_;
     uint64_t r = __atomic_load_n(&h->read, __ATOMIC_ACQUIRE);
-    if (w - r >= h->capacity) return 1;
-    memcpy(ring_records(h) + (size_t)(w & (h->capacity - 1)) * RING_RECORD, record, RING_RECORD);
+    if (w - r >= capacity) return 1;
+    memcpy(ring_records(h) + (size_t)(w & (capacity - 1)) * RING_RECORD, record, RING_RECORD);
+    *write_ = w + 1;
     __atomic_store_n(&h->write, w + 1, __ATOMIC_RELEASE);
     __atomic_thread_fence(__ATOMIC_SEQ_CST);
     if (__atomic_load_n(&h->armed, __ATOMIC_RELAXED) && __atomic_exchange_n(&h->armed, 0, __ATOMIC_ACQ_REL)) {
@@ -76,16 +84,17 @@ ring_put(RingHeader *h, int eventfd, const char *record)
     return 0;
 }
 
-/* The consumer: the records from h->read to `w`, copied to out (room for capacity records); the
- * number copied. */
+/* The consumer: the records from *read_ to `w` (w - *read_ <= capacity, the caller checked) copied
+ * to out; the number copied. `capacity` and `*read_` are the consumer's own copies. */
 static inline uint64_t
-ring_copy(RingHeader *h, uint64_t w, char *out)
+ring_copy(RingHeader *h, uint32_t capacity, uint64_t *read_, uint64_t w, char *out)
 {
-    uint64_t r = h->read, n = w - r, mask = h->capacity - 1;
-    uint64_t first = h->capacity - (r & mask); /* records before the ring wraps */
+    uint64_t r = *read_, n = w - r, mask = capacity - 1;
+    uint64_t first = capacity - (r & mask); /* records before the ring wraps */
     if (first > n) first = n;
     memcpy(out, ring_records(h) + (size_t)(r & mask) * RING_RECORD, (size_t)first * RING_RECORD);
     if (n > first) memcpy(out + first * RING_RECORD, ring_records(h), (size_t)(n - first) * RING_RECORD);
+    *read_ = w;
     __atomic_store_n(&h->read, w, __ATOMIC_RELEASE);
     return n;
 }

@@ -109,7 +109,7 @@ class Poisoning(Advance):
 def serve_one_frame_end(advance, slice=0.05):
     """serve while a frame is on the wire for the next 2-3 ms (20 kbit/s): the loop sleeps to its
     end (one wake-up measured)."""
-    listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    listener, peer = socket.socketpair()  # (never readable: no client to accept)
     medium = Medium("arm", 20e3)
     medium.submit(0.0, can.Message(arbitration_id=0x100, data=b"x"), "other")
     medium.try_start(time.monotonic())
@@ -118,6 +118,7 @@ def serve_one_frame_end(advance, slice=0.05):
                             Histogram(), 0.0, slice)
     finally:
         listener.close()
+        peer.close()
 
 
 @pytest.mark.parametrize("kind", [Advance, Recording])
@@ -132,3 +133,25 @@ def test_the_wake_advance_is_read_again_after_it_was_handed_lateness():
     with pytest.raises(ValueError, match="wake_advance.value must be finite, got nan"):
         serve_one_frame_end(advance)
     assert len(advance.late) == 1
+
+
+def test_with_events_to_hand_back_the_wake_advance_s_error_comes_last_among_them(tmp_path):
+    """A client waiting to be accepted (an event) and a wake advance that refuses what it was handed:
+    serve returns the event and then the error, so that nothing taken from the clients is lost."""
+    path = tmp_path / "l.sock"
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    listener.bind(str(path))
+    listener.listen()
+    peer = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    peer.connect(str(path))
+    medium = Medium("arm", 20e3)
+    medium.submit(0.0, can.Message(arbitration_id=0x100, data=b"x"), "other")
+    medium.try_start(time.monotonic())
+    try:
+        events, *_ = medium.serve(Server(), math.inf, listener.fileno(), [], [], {}, 1 << 16, 64, 1e-3,
+                                  Poisoning(), Histogram(), 0.0, 0.05)
+    finally:
+        peer.close()
+        listener.close()
+    assert [kind for kind, _, _ in events] == ["accept", "error"]
+    assert isinstance(events[-1][2], ValueError) and "must be finite" in str(events[-1][2])

@@ -9,22 +9,25 @@ ring drops and counts. User level: python-can's `Bus(interface="hil")` on a live
 
 from __future__ import annotations
 
+import fcntl
+import mmap
 import os
 import select
 import socket
 import struct
 import subprocess
 import sys
+import threading
 import time
 
 import can
 import pytest
-from hil.live._cring import Reader
 
 from hil.core._cmedium import Ring
 from hil.live import busserver
+from hil.live._cring import Reader
 from hil.live.busserver import BusServer
-from hil.live.wire import FLAG_OWN, OP_BUS_INFO, OP_RING, RECORD, RING, control, pack, unpack_control
+from hil.live.wire import FLAG_OWN, OP_BUS_INFO, OP_RING, RECORD, RING, bus_info, control, pack, unpack_control
 
 
 def record(n: int) -> bytes:
@@ -33,7 +36,7 @@ def record(n: int) -> bytes:
 
 def pair(capacity: int):
     """A ring's two ends, each with its own descriptors, as the bus and a client have them."""
-    memfd = os.memfd_create("test-ring", os.MFD_CLOEXEC)
+    memfd = os.memfd_create("test-ring", os.MFD_CLOEXEC | os.MFD_ALLOW_SEALING)
     efd = os.eventfd(0, os.EFD_CLOEXEC | os.EFD_NONBLOCK)
     ring = Ring(memfd, efd, capacity)
     reader = Reader(memfd, os.dup(efd))
@@ -83,6 +86,20 @@ def test_the_reader_is_woken_once_for_what_comes_before_it_reads():
     assert readable(reader.eventfd) and reader.take() == record(3) and not readable(reader.eventfd)
 
 
+def test_a_wake_up_that_lands_after_the_reader_armed_again_leaves_no_readable_descriptor():
+    """The bus disarms, the reader takes the record and arms again, then the bus's eventfd write
+    lands: the next take (finding nothing) clears it, or a select on it would never sleep."""
+    ring, reader = pair(16)
+    ring.put(record(0))
+    os.eventfd_read(ring.eventfd)  # the bus's write, held back
+    assert reader.take() == record(0)
+    os.eventfd_write(ring.eventfd, 1)  # ... lands now
+    assert readable(reader.eventfd)
+    assert reader.take() == b"" and not readable(reader.eventfd)
+    ring.put(record(1))
+    assert readable(reader.eventfd) and reader.take() == record(1)
+
+
 def test_records_written_from_another_process_all_arrive_and_no_wake_up_is_lost():
     """The producer in a forked child writes as fast as it can (full ring: it retries); the reader
     waits on the eventfd only (a wake-up lost between its last look and its sleep would stall it
@@ -113,15 +130,49 @@ def test_records_written_from_another_process_all_arrive_and_no_wake_up_is_lost(
     assert os.waitstatus_to_exitcode(status) == 0 and got == count
 
 
-def test_a_reader_refuses_what_is_not_a_ring_of_this_version():
-    memfd = os.memfd_create("not-a-ring")
-    os.ftruncate(memfd, 4096)
-    with pytest.raises(ValueError, match="not a ring of this version"):
-        Reader(memfd, os.eventfd(0))
-    os.ftruncate(memfd, 16)
-    with pytest.raises(ValueError, match="smaller than its header"):
-        Reader(memfd, os.eventfd(0))
+def test_a_reader_refuses_what_is_not_a_sealed_ring_of_this_version():
+    unsealed = os.memfd_create("unsealed")
+    os.ftruncate(unsealed, 4096)
+    with pytest.raises(ValueError, match="not sealed against shrinking"):
+        Reader(unsealed, os.eventfd(0))
+    os.close(unsealed)
+    for size, message in ((4096, "not a ring of this version"), (16, "smaller than its header")):
+        memfd = os.memfd_create("not-a-ring", os.MFD_ALLOW_SEALING)
+        os.ftruncate(memfd, size)
+        fcntl.fcntl(memfd, fcntl.F_ADD_SEALS, fcntl.F_SEAL_SHRINK | fcntl.F_SEAL_GROW)
+        with pytest.raises(ValueError, match=message):
+            Reader(memfd, os.eventfd(0))
+        os.close(memfd)
+
+
+def test_the_bus_s_memfd_cannot_be_shrunk_or_grown_by_its_client():
+    memfd = os.memfd_create("ring", os.MFD_ALLOW_SEALING)
+    Ring(memfd, os.eventfd(0), 4)
+    for size in (0, 1 << 20):
+        with pytest.raises(PermissionError):
+            os.ftruncate(memfd, size)
     os.close(memfd)
+
+
+def test_neither_end_writes_or_reads_outside_the_ring_whatever_the_other_writes_in_its_header():
+    """The header is shared: a client that spoils the capacity or its read index makes the bus see
+    a full ring, a bus that spoils its write index makes the client refuse the ring; neither
+    writes or reads outside it (each keeps its own capacity and index)."""
+    memfd = os.memfd_create("ring", os.MFD_ALLOW_SEALING)
+    ring = Ring(memfd, os.eventfd(0, os.EFD_NONBLOCK), 4)
+    reader = Reader(memfd, os.dup(ring.eventfd))
+    header = mmap.mmap(memfd, 256)
+    os.close(memfd)
+    struct.pack_into("<I", header, 8, 1 << 30)  # capacity
+    assert [ring.put(record(n)) for n in range(5)] == [True] * 4 + [False]
+    assert reader.take() == b"".join(record(n) for n in range(4))  # (its own capacity, 4)
+    struct.pack_into("<Q", header, 128, 10**9)  # the client's read index, ahead of the bus's write
+    assert not ring.put(record(9))  # (seen as full)
+    struct.pack_into("<Q", header, 128, 4)
+    struct.pack_into("<Q", header, 64, 10**6)  # the bus's write index
+    with pytest.raises(ValueError, match="more records than it holds"):
+        reader.take()
+    header.close()
 
 
 @pytest.mark.parametrize("capacity", [0, 3, 1 << 25])
@@ -250,3 +301,72 @@ def test_python_can_clients_of_a_live_bus_read_through_rings_and_learn_when_it_i
         if bus.poll() is None:
             bus.kill()
         bus.wait()
+
+
+class FirstTakeEmpty:
+    """A ring whose first take finds nothing (as when the bus puts its last records between the
+    client's look at the ring and its look at the socket)."""
+
+    def __init__(self, reader):
+        self.reader, self.first = reader, True
+        self.eventfd = reader.eventfd
+
+    def take(self):
+        if self.first:
+            self.first = False
+            return b""
+        return self.reader.take()
+
+    def close(self):
+        self.reader.close()
+
+
+def test_the_records_a_bus_put_in_the_ring_before_it_went_are_read_before_its_end(tmp_path):
+    srv = BusServer("last", 1e6, path=tmp_path / "last.sock")
+    srv.open()
+    thread = threading.Thread(target=srv.serve, daemon=True)
+    thread.start()
+    try:
+        rx = can.Bus(interface="hil", channel=str(srv.path))
+        tx = can.Bus(interface="hil", channel=str(srv.path))
+        for n in range(3):
+            tx.send(can.Message(arbitration_id=0x300 + n, data=b"z"))
+        deadline = time.monotonic() + 10
+        while srv.medium.stats.frames < 3 or srv.medium.current is not None:
+            assert time.monotonic() < deadline
+            time.sleep(0.001)
+    finally:
+        srv.stop()
+        thread.join(timeout=10)
+        srv.close()
+    rx._ring = FirstTakeEmpty(rx._ring)
+    got = [rx.recv(1.0).arbitration_id for _ in range(3)]
+    assert got == [0x300, 0x301, 0x302]
+    with pytest.raises(can.CanOperationError, match="closed"):
+        rx.recv(1.0)
+    rx.shutdown()
+    tx.shutdown()
+
+
+def test_a_ring_answer_without_its_descriptors_is_refused_at_once(tmp_path):
+    """A bus that says it delivers to a ring but whose descriptors did not arrive (refused, or the
+    client out of them) would leave the client deaf: can.Bus fails, naming why."""
+    path = tmp_path / "fake.sock"
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    listener.bind(str(path))
+    listener.listen()
+
+    def fake_bus():
+        conn, _ = listener.accept()
+        conn.sendall(bus_info(1e6))
+        conn.recv(RECORD.size)  # its OP_RING
+        conn.sendall(control(OP_RING, RING.pack(1024)))  # ... answered without the memfd and eventfd
+        conn.recv(1)  # (until the client closes)
+        conn.close()
+
+    thread = threading.Thread(target=fake_bus, daemon=True)
+    thread.start()
+    with pytest.raises(can.CanInitializationError, match="came without its descriptors"):
+        can.Bus(interface="hil", channel=str(path))
+    thread.join(timeout=10)
+    listener.close()

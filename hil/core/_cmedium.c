@@ -999,7 +999,8 @@ send_record(PyObject *client, const char *record, Py_ssize_t limit)
             PyErr_SetString(PyExc_TypeError, "client.ring must be None or a hil.core._cmedium.Ring");
             return -2;
         }
-        int full = ring_put(((RingObject *)ring)->h, ((RingObject *)ring)->eventfd, record);
+        RingObject *r = (RingObject *)ring;
+        int full = ring_put(r->h, r->capacity, &r->write, r->eventfd, record);
         Py_DECREF(ring);
         return full ? count_dropped(client) : 0;
     }
@@ -1415,7 +1416,9 @@ loop_advance(MediumObject *self, Loop *L, double now)
  * returns to the caller when something needs it (a client to accept or drop, control records, a
  * backlog), at `deadline`, after `slice` s, or on a signal. events: [(kind, client, data)] with kind
  * "accept" (client None), "gone" (its socket ended), "deaf" (its socket failed for writing: deliver
- * nothing more to it, but read it until it ends) or "control" (data: the records). Frames go to
+ * nothing more to it, but read it until it ends), "control" (data: the records) or, last, "error"
+ * (data: the exception that handing the wake-ups' lateness to wake_advance raised, to be raised
+ * once the others are handled). Frames go to
  * `clients`; `readers` (the clients and the deaf ones) are read. */
 /* The listener and every reader whose transmit queue has room, from fds[0]: how many, or -1. */
 static int
@@ -1689,8 +1692,25 @@ Medium_serve(MediumObject *self, PyObject *args)
     }
     readers_clear(&R);
     if (flush_late(&L) < 0) {
-        Py_DECREF(L.events);
-        return NULL;
+        /* with events to hand back (control records already taken from the clients' buffers among
+         * them), the exception goes last among them, for the caller to raise once it has acted on
+         * the rest; with none, it is raised now */
+        if (!PyList_GET_SIZE(L.events)) {
+            Py_DECREF(L.events);
+            return NULL;
+        }
+        PyObject *type, *value, *tb;
+        PyErr_Fetch(&type, &value, &tb);
+        PyErr_NormalizeException(&type, &value, &tb);
+        if (tb != NULL) PyException_SetTraceback(value, tb);
+        int rc = event(L.events, "error", Py_None, value);
+        Py_XDECREF(type);
+        Py_XDECREF(value);
+        Py_XDECREF(tb);
+        if (rc < 0) {
+            Py_DECREF(L.events);
+            return NULL;
+        }
     }
     return Py_BuildValue("(NdldO)", L.events, L.window_busy, L.window_frames, L.end_wait,
                          L.backlog ? Py_True : Py_False);

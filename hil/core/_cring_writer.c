@@ -1,7 +1,8 @@
 /* The bus's end of a client's delivery ring (hil/_cring.h): hil.core._cmedium.Ring.
  *
- *   Ring(memfd, eventfd, capacity)  sizes the memfd for `capacity` records (a power of two), maps it
- *                                   and writes the ring's header; the eventfd is the ring's from then
+ *   Ring(memfd, eventfd, capacity)  sizes the memfd for `capacity` records (a power of two), maps it,
+ *                                   writes the ring's header and seals the memfd's size (it must be
+ *                                   made with MFD_ALLOW_SEALING); the eventfd is the ring's from then
  *                                   on (closed with it); the memfd may be closed once it is handed on
  *   put(record) -> bool             the record written (False: the ring is full); what deliver does
  *   capacity, eventfd, queued       records it holds, the descriptor it wakes, records not yet read
@@ -9,6 +10,7 @@
 #define PY_SSIZE_T_CLEAN
 #include "_cring_writer.h"
 
+#include <fcntl.h>
 #include <sys/mman.h>
 
 static PyObject *
@@ -37,7 +39,7 @@ Ring_init(RingObject *self, PyObject *args, PyObject *kwds)
         return -1;
     }
     size_t size = ring_bytes((uint32_t)capacity);
-    if (ftruncate(memfd, (off_t)size) < 0) {
+    if (ftruncate(memfd, (off_t)size) < 0 || fcntl(memfd, F_ADD_SEALS, F_SEAL_SHRINK | F_SEAL_GROW | F_SEAL_SEAL) < 0) {
         PyErr_SetFromErrno(PyExc_OSError);
         return -1;
     }
@@ -56,6 +58,8 @@ Ring_init(RingObject *self, PyObject *args, PyObject *kwds)
     self->h = h;
     self->size = size;
     self->eventfd = efd;
+    self->capacity = (uint32_t)capacity;
+    self->write = 0;
     return 0;
 }
 
@@ -78,14 +82,14 @@ Ring_put(RingObject *self, PyObject *arg)
         PyErr_Format(PyExc_ValueError, "Ring.put: a record is %u bytes", RING_RECORD);
         return NULL;
     }
-    return PyBool_FromLong(ring_put(self->h, self->eventfd, PyBytes_AS_STRING(arg)) == 0);
+    return PyBool_FromLong(ring_put(self->h, self->capacity, &self->write, self->eventfd, PyBytes_AS_STRING(arg)) == 0);
 }
 
 static PyObject *
 Ring_get_capacity(RingObject *self, void *closure)
 {
     (void)closure;
-    return PyLong_FromUnsignedLong(self->h == NULL ? 0 : self->h->capacity);
+    return PyLong_FromUnsignedLong(self->h == NULL ? 0 : self->capacity);
 }
 
 static PyObject *
@@ -100,7 +104,7 @@ Ring_get_queued(RingObject *self, void *closure)
 {
     (void)closure;
     if (self->h == NULL) return PyLong_FromLong(0);
-    return PyLong_FromUnsignedLongLong(self->h->write - __atomic_load_n(&self->h->read, __ATOMIC_ACQUIRE));
+    return PyLong_FromUnsignedLongLong(self->write - __atomic_load_n(&self->h->read, __ATOMIC_ACQUIRE));
 }
 
 static PyMethodDef Ring_methods[] = {

@@ -12,6 +12,8 @@ typedef struct {
     RingHeader *h;
     size_t size;
     int eventfd;
+    uint32_t capacity; /* (own copies: the shared header is the client's to spoil) */
+    uint64_t write;
 } RingObject;
 
 extern PyTypeObject RingType;

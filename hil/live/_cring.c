@@ -10,6 +10,7 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 
+#include <fcntl.h>
 #include <sys/mman.h>
 #include <sys/stat.h>
 
@@ -20,6 +21,8 @@ typedef struct {
     RingHeader *h;
     size_t size;
     int eventfd;
+    uint32_t capacity; /* (own copies: the shared header is the bus's to spoil) */
+    uint64_t read;
 } ReaderObject;
 
 static int
@@ -33,8 +36,13 @@ Reader_init(ReaderObject *self, PyObject *args, PyObject *kwds)
         return -1;
     }
     struct stat st;
-    if (fstat(memfd, &st) < 0) {
+    int seals = fcntl(memfd, F_GET_SEALS), flags = fcntl(efd, F_GETFL);
+    if (fstat(memfd, &st) < 0 || flags < 0 || fcntl(efd, F_SETFL, flags | O_NONBLOCK) < 0) {
         PyErr_SetFromErrno(PyExc_OSError);
+        return -1;
+    }
+    if (seals < 0 || !(seals & F_SEAL_SHRINK)) { /* (a ring that can shrink under us would be SIGBUS) */
+        PyErr_SetString(PyExc_ValueError, "delivery ring: its memfd is not sealed against shrinking");
         return -1;
     }
     if ((size_t)st.st_size < RING_HEADER) {
@@ -58,6 +66,8 @@ Reader_init(ReaderObject *self, PyObject *args, PyObject *kwds)
     self->h = h;
     self->size = (size_t)st.st_size;
     self->eventfd = efd;
+    self->capacity = cap;
+    self->read = __atomic_load_n(&h->read, __ATOMIC_ACQUIRE);
     return 0;
 }
 
@@ -99,8 +109,8 @@ Reader_take(ReaderObject *self, PyObject *Py_UNUSED(ignored))
     size_t used = 0, room = 0;
     for (;;) {
         uint64_t w = __atomic_load_n(&h->write, __ATOMIC_ACQUIRE);
-        uint64_t n = w - h->read;
-        if (n > h->capacity) {
+        uint64_t n = w - self->read;
+        if (n > self->capacity) {
             PyMem_Free(buf);
             PyErr_SetString(PyExc_ValueError, "delivery ring: more records than it holds (corrupt)");
             return NULL;
@@ -116,9 +126,13 @@ Reader_take(ReaderObject *self, PyObject *Py_UNUSED(ignored))
                 }
                 buf = grown;
             }
-            used += (size_t)ring_copy(h, w, buf + used) * RING_RECORD;
+            used += (size_t)ring_copy(h, self->capacity, &self->read, w, buf + used) * RING_RECORD;
         }
-        if (__atomic_load_n(&h->armed, __ATOMIC_ACQUIRE) == 0) { /* woken (or never waited): wait again */
+        /* woken (or never waited): wait again. Also when nothing came: a wake-up whose eventfd
+         * write landed after the last take had armed again would leave the descriptor readable
+         * with nothing to read (a caller's select would spin); any record it was for is seen by
+         * the look after arming */
+        if (used == 0 || __atomic_load_n(&h->armed, __ATOMIC_ACQUIRE) == 0) {
             uint64_t count;
             ssize_t got;
             do {
@@ -126,7 +140,7 @@ Reader_take(ReaderObject *self, PyObject *Py_UNUSED(ignored))
             } while (got < 0 && errno == EINTR);
             __atomic_store_n(&h->armed, 1, __ATOMIC_SEQ_CST);
             __atomic_thread_fence(__ATOMIC_SEQ_CST);
-            if (__atomic_load_n(&h->write, __ATOMIC_ACQUIRE) != h->read) continue; /* came meanwhile */
+            if (__atomic_load_n(&h->write, __ATOMIC_ACQUIRE) != self->read) continue; /* came meanwhile */
         }
         break;
     }

@@ -246,8 +246,11 @@ class BusServer:
         self.window_busy += busy
         self.window_frames += frames
         self.end_wait += end_wait
+        error = None
         for kind, client, data in events:
-            if kind == "accept":
+            if kind == "error":  # (last: raised once the rest is handled)
+                error = data
+            elif kind == "accept":
                 self._accept()
             elif self._by_sock.get(client.sock) is not client:
                 continue  # dropped already
@@ -260,6 +263,8 @@ class BusServer:
                     self._control(client, record)
         self._watch()  # (the compiled loop holds and releases clients' transmit queues)
         self._backlogged = backlog or any(c.outbox for c in self.clients)
+        if error is not None:
+            raise error
 
     def _advance(self, now: float) -> None:
         """Deliver what has ended by `now` and start the next arbitration winners (back to back)."""
@@ -507,7 +512,7 @@ class BusServer:
 
 def _new_ring() -> tuple[int, Ring]:
     """A delivery ring of RING_RECORDS records and its memfd (the caller closes it once sent)."""
-    memfd = os.memfd_create("canarm-hil-ring", os.MFD_CLOEXEC)
+    memfd = os.memfd_create("canarm-hil-ring", os.MFD_CLOEXEC | os.MFD_ALLOW_SEALING)  # (Ring seals its size)
     try:
         efd = os.eventfd(0, os.EFD_CLOEXEC | os.EFD_NONBLOCK)
         try:

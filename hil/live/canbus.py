@@ -185,17 +185,26 @@ class EmulatedBus(can.BusABC):
             if capacity and len(fds) == 2:
                 try:
                     self._ring = Reader(fds[0], fds[1])
-                except (OSError, ValueError) as exc:
+                except BaseException as exc:
                     os.close(fds[1])
-                    raise can.CanInitializationError(f"emulated bus {self._channel!r}: {exc}") from None
+                    if isinstance(exc, (OSError, ValueError)):
+                        raise can.CanInitializationError(f"emulated bus {self._channel!r}: {exc}") from None
+                    raise
                 finally:
                     os.close(fds[0])  # (the ring stays mapped)
-                self._poller = select.epoll()
-                self._poller.register(self._ring.eventfd, select.EPOLLIN)
-                self._poller.register(self._sock.fileno(), select.EPOLLIN | select.EPOLLRDHUP)
+                try:
+                    self._poller = select.epoll()
+                    self._poller.register(self._ring.eventfd, select.EPOLLIN)
+                    self._poller.register(self._sock.fileno(), select.EPOLLIN | select.EPOLLRDHUP)
+                except OSError as exc:
+                    raise can.CanInitializationError(f"emulated bus {self._channel!r}: {exc}") from None
             else:
                 for fd in fds:
                     os.close(fd)
+                if capacity:  # the bus delivers to a ring this end never got (descriptors refused?)
+                    raise can.CanInitializationError(
+                        f"emulated bus {self._channel!r}: its delivery ring came without its descriptors "
+                        f"({len(fds)} of 2; out of file descriptors?)")
 
     def _apply_filters(self, filters) -> None:
         """Acceptance filters run in the bus process, like a CAN controller's hardware filters."""
@@ -293,7 +302,10 @@ class EmulatedBus(can.BusABC):
                 return True
             # nothing in the ring: the socket says whether the bus has gone (it sends nothing more there)
         try:
-            self._read(self._sock.recv(65536, socket.MSG_DONTWAIT))
+            chunk = self._sock.recv(65536, socket.MSG_DONTWAIT)
+            if not chunk and self._ring is not None and (last := self._ring.take()):
+                chunk = last  # the bus's last records, put in the ring just before it went: read first
+            self._read(chunk)
             return True
         except BlockingIOError:
             return False

@@ -6,7 +6,7 @@
  * everything above (and NaN) in the last; negative durations in the first. The index is computed with
  * the operations Python's int(math.log(us / LINEAR_US) / math.log(STEP)) does (libm's log, a
  * truncation), so a sample lands in the same bin as the Python definition puts it
- * (tests/test_percentiles.py compares them). */
+ * (tests/test_histogram_compiled.py compares them). */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <structmember.h>
@@ -64,6 +64,17 @@ Histogram_new(PyTypeObject *type, PyObject *args, PyObject *kwds)
     self->min = INFINITY;
     self->max = -INFINITY;
     return (PyObject *)self;
+}
+
+static int
+Histogram_init(PyObject *self, PyObject *args, PyObject *kwds)
+{
+    (void)self;
+    if (PyTuple_GET_SIZE(args) || (kwds != NULL && PyDict_GET_SIZE(kwds))) {
+        PyErr_SetString(PyExc_TypeError, "Histogram() takes no arguments");
+        return -1;
+    }
+    return 0;
 }
 
 static void
@@ -142,6 +153,7 @@ static PyTypeObject HistogramType = {
     .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_BASETYPE,
     .tp_doc = "Durations in seconds, binned (see hil.results.percentiles.Histogram)",
     .tp_new = Histogram_new,
+    .tp_init = Histogram_init,
     .tp_dealloc = (destructor)Histogram_dealloc,
     .tp_methods = Histogram_methods,
     .tp_getset = Histogram_getset,

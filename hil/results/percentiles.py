@@ -59,7 +59,7 @@ class Histogram(_chist.Histogram):
 
 
 def bin_of(seconds: float) -> int:
-    """The bin a sample goes in, as defined here (the compiled histogram's, tests/test_percentiles.py)."""
+    """The bin a sample goes in, as defined here (the compiled histogram's: tests/test_histogram_compiled.py)."""
     us = seconds * 1e6
     if us < LINEAR_US:
         return int(us) if us > 0.0 else 0
