@@ -200,22 +200,33 @@ def serve_until(srv: BusServer, done, timeout: float = 5.0) -> None:
         srv.serve(duration=0.005)
 
 
+def raw_client(srv: BusServer) -> socket.socket:
+    """A client speaking the wire by hand, taken in by the bus."""
+    raw = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    raw.connect(str(srv.path))
+    serve_until(srv, lambda: srv.clients)
+    return raw
+
+
+def send_and_carry(srv: BusServer, raw: socket.socket, ident: int) -> None:
+    """A frame from `raw`, carried to its end."""
+    frames = srv.medium.stats.frames + 1
+    raw.sendall(pack(can.Message(arbitration_id=ident, data=b"a"), time.monotonic()))
+    serve_until(srv, lambda: srv.medium.stats.frames == frames and srv.medium.current is None)
+
+
 def read_socket(sock: socket.socket) -> tuple[list[bytes], list[int]]:
     data, fds, _, _ = socket.recv_fds(sock, 65536, 2)
     return [data[i:i + RECORD.size] for i in range(0, len(data), RECORD.size)], fds
 
 
 def test_a_client_gets_the_frames_before_its_answer_on_the_socket_and_the_rest_in_its_ring(server):
-    raw = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    raw.connect(str(server.path))
-    serve_until(server, lambda: server.clients)
-    raw.sendall(pack(can.Message(arbitration_id=0x101, data=b"a"), time.monotonic()))
-    serve_until(server, lambda: server.medium.stats.frames == 1 and server.medium.current is None)
+    raw = raw_client(server)
+    send_and_carry(server, raw, 0x101)
     raw.sendall(control(OP_RING))
     client = server.clients[0]
     serve_until(server, lambda: client.ring is not None)
-    raw.sendall(pack(can.Message(arbitration_id=0x102, data=b"b"), time.monotonic()))
-    serve_until(server, lambda: server.medium.stats.frames == 2 and server.medium.current is None)
+    send_and_carry(server, raw, 0x102)
     records, fds = read_socket(raw)
     ops = [unpack_control(r)[0] if r[12] & 16 else RECORD.unpack(r)[1] for r in records]
     assert ops == [OP_BUS_INFO, 0x101, OP_RING] and len(fds) == 2  # the greeting, the echo, the answer
@@ -232,20 +243,15 @@ def test_a_client_gets_the_frames_before_its_answer_on_the_socket_and_the_rest_i
 
 
 def test_a_client_that_asks_for_no_ring_stays_on_its_socket(server):
-    raw = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    raw.connect(str(server.path))
-    serve_until(server, lambda: server.clients)
-    raw.sendall(pack(can.Message(arbitration_id=0x103, data=b"c"), time.monotonic()))
-    serve_until(server, lambda: server.medium.stats.frames == 1 and server.medium.current is None)
+    raw = raw_client(server)
+    send_and_carry(server, raw, 0x103)
     records, fds = read_socket(raw)
     assert [RECORD.unpack(r)[1] for r in records[1:]] == [0x103] and fds == [] and server.clients[0].ring is None
     raw.close()
 
 
 def test_a_client_with_an_outbox_is_answered_no_ring_behind_it(server):
-    raw = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    raw.connect(str(server.path))
-    serve_until(server, lambda: server.clients)
+    raw = raw_client(server)
     client = server.clients[0]
     client.outbox += record(7)  # (as if its socket had been full)
     server._control(client, control(OP_RING))
