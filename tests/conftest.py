@@ -7,6 +7,7 @@ Markers (registered in pyproject.toml), applied here so that no test file has to
 """
 
 import fnmatch
+import socket
 from pathlib import Path
 
 import pytest
@@ -32,6 +33,21 @@ SLOW = (
     "test_own_arm.py::test_small_arms_get_a_smaller_task_space",
     "test_scenario_input.py::test_fuzz_any_value_of_any_key_is_an_error_or_a_run",
 )
+
+
+@pytest.fixture
+def listener(tmp_path):
+    """A listening Unix socket with a connection waiting to be accepted (the bus loop's serve would
+    return at once with an "accept" event)."""
+    path = tmp_path / "l.sock"
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    srv.bind(str(path))
+    srv.listen()
+    peer = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    peer.connect(str(path))
+    yield srv
+    peer.close()
+    srv.close()
 
 
 @pytest.fixture

@@ -135,23 +135,13 @@ def test_the_wake_advance_is_read_again_after_it_was_handed_lateness():
     assert len(advance.late) == 1
 
 
-def test_with_events_to_hand_back_the_wake_advance_s_error_comes_last_among_them(tmp_path):
+def test_with_events_to_hand_back_the_wake_advance_s_error_comes_last_among_them(listener):
     """A client waiting to be accepted (an event) and a wake advance that refuses what it was handed:
     serve returns the event and then the error, so that nothing taken from the clients is lost."""
-    path = tmp_path / "l.sock"
-    listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    listener.bind(str(path))
-    listener.listen()
-    peer = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    peer.connect(str(path))
     medium = Medium("arm", 20e3)
     medium.submit(0.0, can.Message(arbitration_id=0x100, data=b"x"), "other")
     medium.try_start(time.monotonic())
-    try:
-        events, *_ = medium.serve(Server(), math.inf, listener.fileno(), [], [], {}, 1 << 16, 64, 1e-3,
-                                  Poisoning(), Histogram(), 0.0, 0.05)
-    finally:
-        peer.close()
-        listener.close()
+    events, *_ = medium.serve(Server(), math.inf, listener.fileno(), [], [], {}, 1 << 16, 64, 1e-3,
+                              Poisoning(), Histogram(), 0.0, 0.05)
     assert [kind for kind, _, _ in events] == ["accept", "error"]
     assert isinstance(events[-1][2], ValueError) and "must be finite" in str(events[-1][2])

@@ -331,20 +331,6 @@ class Server:
     window = None
 
 
-@pytest.fixture
-def listener(tmp_path):
-    """A listening socket with a connection waiting to be accepted (serve would return at once)."""
-    path = tmp_path / "l.sock"
-    srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    srv.bind(str(path))
-    srv.listen()
-    peer = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    peer.connect(str(path))
-    yield srv
-    peer.close()
-    srv.close()
-
-
 def serve(medium, listener, deadline=math.inf, slice=0.05, tx_queue=64, clients=(), limit=1 << 16):
     return medium.serve(Server(), deadline, listener.fileno(), list(clients), list(clients), {}, limit, tx_queue,
                         1e-3, Advance(), Errors(), 0.0, slice)
