@@ -28,6 +28,7 @@ except ImportError:  # not built: the Python sample
     _csensor = None  # type: ignore[assignment]
 
 _PROFILES = {"steps": 0, "bump": 1}
+_NMT_ONLY = [{"can_id": 0x000, "can_mask": 0x7FF, "extended": False}]
 
 
 @dataclass(frozen=True)
@@ -93,7 +94,7 @@ class SensorNode(Node):
         return min(self.next_sample, self.next_heartbeat)
 
     def acceptance_filters(self, channel: str) -> list[dict] | None:
-        return [{"can_id": 0x000, "can_mask": 0x7FF, "extended": False}]  # NMT only: it needs no input
+        return _NMT_ONLY  # it needs no input (the same list each time: a runtime compares it)
 
     def on_frame(self, now: float, frame: can.Message) -> list[can.Message]:
         self.stats.rx += 1

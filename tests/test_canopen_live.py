@@ -151,6 +151,19 @@ def test_sdo_nmt_heartbeat_and_a_sync_cyclic_tpdo(arm):
     _ = node.sdo[0x1017].raw  # a round trip: any TPDO of the last SYNC has arrived by now
     time.sleep(0.1)
     assert len(frames) <= count + 1  # no SYNC, no TPDO
+    # RPDO2 (controlword, mode) given a COB-ID of its own and enabled: the joint hears it there
+    node.nmt.state = "PRE-OPERATIONAL"
+    node.rpdo.read()
+    rpdo = node.rpdo[2]
+    rpdo.cob_id = 0x400 + NID
+    rpdo.enabled = True
+    rpdo.save()
+    node.nmt.state = "OPERATIONAL"
+    assert node.sdo[0x6041].raw & 0x4F == 0x40  # switch on disabled
+    rpdo[0x6040].raw = 0x06  # shutdown: to ready to switch on
+    rpdo[0x6060].raw = 3
+    rpdo.transmit()
+    wait_until(lambda: node.sdo[0x6041].raw & 0x6F == 0x21, what="ready to switch on, by the remapped RPDO")
 
 
 def test_base_node_402_enables_a_joint_and_moves_it_into_its_limit(arm):

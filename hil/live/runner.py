@@ -146,8 +146,9 @@ class NodeRunner:
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._wall_offset = wall_clock_offset()  # frame timestamps are on the wall clock
         self._fds = {}
+        self._filters: dict[str, list[dict] | None] = {}  # the node's lists as last programmed into each bus
         for channel, bus in buses.items():
-            filters = node.acceptance_filters(channel)
+            filters = self._filters[channel] = node.acceptance_filters(channel)
             if filters is not None:
                 bus.set_filters(filters)
             try:
@@ -239,10 +240,26 @@ class NodeRunner:
             return  # the echo of our own frame: logged, not an input
         self.stats.received += 1
         self._send(self.node.on_frame(self.frame_time(msg, self.now()), msg))
+        self._refilter()
         if self.after_step is not None and not self._batching:
             self.after_step()
         if clock is not None:
             self.stats.frame_cpu.append(clock() - cpu)
+
+    def _refilter(self) -> None:
+        """Program the node's acceptance filters again where a frame changed them (a joint's RPDO
+        given a new COB-ID by SDO, a reset of communication): the node keeps the same list object
+        while they stay, so this is one comparison per bus."""
+        for channel, given in self._filters.items():
+            filters = self.node.acceptance_filters(channel)
+            if filters is given:
+                continue
+            self._filters[channel] = filters
+            if filters != given and channel not in self.lost:
+                try:
+                    self.buses[channel].set_filters(filters)
+                except (can.CanError, OSError) as exc:
+                    self._lose(channel, exc)
 
     def _lose(self, channel: str, exc: BaseException) -> None:
         """The bus of `channel` is gone: name the fault, tell the node's owner (or stop)."""
