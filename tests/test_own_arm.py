@@ -298,17 +298,18 @@ def test_shipped_dbc_is_what_the_generator_makes():
     assert (Path(__file__).parents[1] / "dbc" / "arm.dbc").read_text() == arm_dbc()
 
 
-def test_up_runs_a_six_joint_arm_with_six_joint_processes(own_arms, tmp_path, bus_dir):
+@pytest.mark.parametrize("name, n", [("panda", 7), ("ur5", 6)])
+def test_up_runs_an_own_arm_with_one_process_per_joint(own_arms, tmp_path, bus_dir, name, n):
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "hil.cli", "up", "--scenario", str(own_arms / "ur5.toml"),
+    proc = subprocess.run([sys.executable, "-m", "hil.cli", "up", "--scenario", str(own_arms / f"{name}.toml"),
                            "--task", "line", "--scheme", "E", "--rate", "500", "--duration", "5", "--out", str(out),
                            "--priority", "none", "--startup", "3"],
                           capture_output=True, text=True, timeout=240, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     assert proc.returncode == 0, proc.stdout + proc.stderr
     logs = sorted(p.name for p in (out / "logs").glob("joint*.log"))
-    assert logs == [f"joint{i}.log" for i in range(1, 7)]
+    assert logs == [f"joint{i}.log" for i in range(1, n + 1)]
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["fault"] is None and len(metrics["commands_per_joint"]) == 6
+    assert metrics["fault"] is None and len(metrics["commands_per_joint"]) == n
     assert all(c > 0 for c in metrics["commands_per_joint"])
 
 
