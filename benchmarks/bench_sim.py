@@ -1,9 +1,10 @@
 """Simulation speed: single runs (median of several) and `hil paper`, for this tree and, with
---other, a second tree side by side (interleaved, under the same load), with the ratio.
+--other, other trees side by side (interleaved, under the same load), with the ratio.
 
     .venv/bin/python benchmarks/bench_sim.py                                  # single runs, this tree
     .venv/bin/python benchmarks/bench_sim.py --other ../base-584ad70         # and another tree
     .venv/bin/python benchmarks/bench_sim.py --other ../base --paper 3        # also `hil paper`, 3 times each
+    .venv/bin/python benchmarks/bench_sim.py --other ../a --other ../b --rounds 0 --paper 5   # hil paper only
 
 A tree is a checkout of canarm-hil; it runs with its own .venv/bin/python if it has one, else with
 this interpreter and PYTHONPATH set to it. Each single-run figure is the median over --repeat runs
@@ -89,9 +90,10 @@ def paper_run(tree: Path, jobs: int | None) -> tuple[float, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--other", type=Path, help="a second tree to time side by side (e.g. the issue's start)")
+    parser.add_argument("--other", type=Path, action="append", default=[],
+                        help="another tree to time side by side (e.g. the issue's start; repeatable)")
     parser.add_argument("--repeat", type=int, default=5, help="single runs per case, tree and round")
-    parser.add_argument("--rounds", type=int, default=2, help="alternating rounds of single runs")
+    parser.add_argument("--rounds", type=int, default=2, help="alternating rounds of single runs (0: none)")
     parser.add_argument("--duration", type=float, default=5.0, help="s of task time per single run")
     parser.add_argument("--paper", type=int, default=0, metavar="N", help="also time `hil paper` N times per tree")
     parser.add_argument("--jobs", type=int, default=None, help="--jobs for hil paper (default: its own)")
@@ -101,7 +103,8 @@ def main() -> None:
     cases = ([(c.split(":")[0], c.split(":")[1].upper(), float(c.split(":")[2])) for c in args.case]
              if args.case else CASES)
     here = Path(__file__).resolve().parents[1]
-    trees = {"this": here} | ({"other": args.other.resolve()} if args.other else {})
+    trees = {"this": here} | {tree.resolve().name: tree.resolve() for tree in args.other}
+    others = [name for name in trees if name != "this"]
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
           f"load average {os.getloadavg()[0]:.1f} at start")
     for name, tree in trees.items():
@@ -115,18 +118,16 @@ def main() -> None:
                 walls[name].setdefault(case, []).extend(r["walls"])
                 cpus[name].setdefault(case, []).extend(r["cpus"])
                 slots[case] = r["slots"]
-    head = f"{'single run (' + format(args.duration, 'g') + ' s)':24s} {'this s':>8s} {'slots/s':>8s}"
-    print(head + (f" {'other s':>8s} {'ratio':>6s} {'CPU s: this':>11s} {'other':>7s} {'ratio':>6s}"
-                  if args.other else f" {'CPU s':>7s}"))
-    for case in walls["this"]:
-        this, this_cpu = statistics.median(walls["this"][case]), statistics.median(cpus["this"][case])
-        line = f"{case:24s} {this:8.3f} {slots[case] / this:8.0f}"
-        if args.other:
-            other, other_cpu = statistics.median(walls["other"][case]), statistics.median(cpus["other"][case])
-            line += f" {other:8.3f} {other / this:6.1f} {this_cpu:11.3f} {other_cpu:7.3f} {other_cpu / this_cpu:6.1f}"
-        else:
-            line += f" {this_cpu:7.3f}"
-        print(line)
+    if args.rounds:
+        head = f"{'single run (' + format(args.duration, 'g') + ' s)':24s} {'this s':>8s} {'slots/s':>8s} {'CPU s':>7s}"
+        print(head + "".join(f" | {name[:14]:>14s} s {'ratio':>6s} {'CPU s':>7s} {'ratio':>6s}" for name in others))
+        for case in walls["this"]:
+            this, this_cpu = statistics.median(walls["this"][case]), statistics.median(cpus["this"][case])
+            line = f"{case:24s} {this:8.3f} {slots[case] / this:8.0f} {this_cpu:7.3f}"
+            for name in others:
+                other, other_cpu = statistics.median(walls[name][case]), statistics.median(cpus[name][case])
+                line += f" | {other:16.3f} {other / this:6.1f} {other_cpu:7.3f} {other_cpu / this_cpu:6.1f}"
+            print(line)
     if args.paper:
         paper: dict = {name: [] for name in trees}
         paper_cpu: dict = {name: [] for name in trees}
@@ -138,10 +139,10 @@ def main() -> None:
                 paper_cpu[name].append(cpu)
         this, this_cpu = statistics.median(paper["this"]), statistics.median(paper_cpu["this"])
         line = f"hil paper (180 runs of 5 s, figures): this {this:.1f} s wall, {this_cpu:.1f} s CPU"
-        if args.other:
-            other, other_cpu = statistics.median(paper["other"]), statistics.median(paper_cpu["other"])
-            line += (f"; other {other:.1f} s wall, {other_cpu:.1f} s CPU; ratio {other / this:.1f} wall, "
-                     f"{other_cpu / this_cpu:.1f} CPU")
+        for name in others:
+            other, other_cpu = statistics.median(paper[name]), statistics.median(paper_cpu[name])
+            line += (f"; {name} {other:.1f} s wall, {other_cpu:.1f} s CPU, ratio {other / this:.2f} wall, "
+                     f"{other_cpu / this_cpu:.2f} CPU")
         print(line + f" (medians of {args.paper}; walls: {json.dumps({k: [round(x, 1) for x in v] for k, v in paper.items()})})")
     print(f"load average {os.getloadavg()[0]:.1f} at the end")
 

@@ -130,3 +130,67 @@ def test_overrides_equal_in_value_but_not_in_type_are_not_taken_for_each_other()
         _scenario(RunSpec("paper-robot", "line", "E", 450.0, overrides=(("master", "kp", True),)))
     negative = _scenario(RunSpec("paper-robot", "line", "E", 450.0, overrides=(("master", "kp", -0.0),)))
     assert str(negative.master.kp) == "-0.0"
+
+
+def test_the_early_drawer_draws_in_order_hands_back_what_it_did_not_begin_and_raises_what_failed():
+    import threading
+    import time
+
+    from hil.results.drawing import EarlyDrawer
+
+    drawn, begun, release = [], threading.Event(), threading.Event()
+
+    def slow(name):
+        begun.set()
+        release.wait(10)
+        drawn.append(name)
+
+    drawer = EarlyDrawer()
+    drawer.start()
+    drawer.put((drawn.append, ("first",), {}))
+    drawer.put((slow, ("second",), {}))
+    assert begun.wait(10)  # the second is being drawn: the third waits behind it
+    drawer.put((drawn.append, ("third",), {}))
+    drawer.put((drawn.append, ("fourth",), {}))
+    done = {}
+    finisher = threading.Thread(target=lambda: done.setdefault("left", drawer.finish()))
+    finisher.start()  # finish lets the second end and begins nothing more
+    for _ in range(10_000):
+        if drawer._finishing:
+            break
+        time.sleep(0.001)
+    release.set()
+    finisher.join(10)
+    left = done["left"]
+    assert drawn == ["first", "second"] and [p[1] for p in left] == [("third",), ("fourth",)]
+
+    never = EarlyDrawer()  # never started (no run came in): everything is left
+    never.put((drawn.append, ("x",), {}))
+    assert [p[1] for p in never.finish()] == [("x",)]
+
+    tried = threading.Event()
+
+    def broken():
+        tried.set()
+        raise ValueError("no such axis")
+
+    failing = EarlyDrawer()
+    failing.start()
+    failing.put((broken, (), {}))
+    assert tried.wait(10)
+    with pytest.raises(ValueError, match="no such axis"):
+        failing.finish()
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_run_grid_reports_each_row_as_it_comes_and_starts_the_runs_in_the_order_given(jobs):
+    from hil.sim.sweep import RunSpec, run_grid
+
+    specs = [RunSpec("paper-sim", task, "E", rate, 0.2) for task in ("line", "force") for rate in (100.0, 400.0)]
+    seen = {}
+    rows = run_grid(specs, jobs=jobs, on_result=lambda i, row: seen.setdefault(i, row),
+                    order=lambda spec: (spec.task != "force", spec.rate))
+    assert sorted(seen) == [0, 1, 2, 3] and all(seen[i] is rows[i] for i in seen)
+    assert [(r["task"], r["rate"]) for r in rows] == [(s.task, s.rate) for s in specs]
+    if jobs == 1:  # one after the other: the order given (force first, lowest rate first)
+        assert list(seen) == [2, 3, 0, 1]

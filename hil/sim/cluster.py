@@ -34,8 +34,10 @@ def describe(client) -> str:
     return f"Dask cluster {client.scheduler.address}: {workers} worker(s); dashboard {client.dashboard_link}"
 
 
-def run_on_cluster(specs: list, client, progress: Callable[[int, int], None] | None = None) -> list[dict]:
-    """Run every spec on the cluster of `client` (see `connect`); results in the order of `specs`."""
+def run_on_cluster(specs: list, client, progress: Callable[[int, int], None] | None = None,
+                   on_result: Callable[[int, dict], None] | None = None) -> list[dict]:
+    """Run every spec on the cluster of `client` (see `connect`); results in the order of `specs`;
+    `on_result(i, row)` as each comes in."""
     from distributed import as_completed
 
     from hil.sim.sweep import run_one
@@ -50,6 +52,8 @@ def run_on_cluster(specs: list, client, progress: Callable[[int, int], None] | N
             results[index[future.key]] = future.result()
         except Exception as exc:  # a run that raised, or whose workers kept dying
             raise ClusterError(f"run {specs[index[future.key]]} failed on the cluster: {exc!r}") from exc
+        if on_result:
+            on_result(index[future.key], results[index[future.key]])
         if progress:
             progress(done, len(specs))
     return results  # type: ignore[return-value]

@@ -255,6 +255,16 @@ def rare_collections() -> Iterator[None]:
                 gc.set_threshold(*_Loops.saved)
 
 
+def collect_leftovers() -> None:
+    """Collect the youngest generation now, before a run builds its nodes: what the last run left
+    in reference cycles (its nodes, media and engine refer to one another) is freed while little
+    else is young. Left to the loop's threshold, it piled up over a few runs and was freed by a
+    collection in the middle of one, which had to traverse every young object that run still held:
+    180 runs one after the other took 5% more CPU (median of 10 paired runs, docs/simulation.md) and
+    143 MiB at their peak instead of 114."""
+    gc.collect(0)
+
+
 def collect_rarely() -> None:
     """The loop's thresholds for the rest of this process: for a process that only runs simulations
     (a sweep's worker). Each run's loops leave them as they are, so no run ends with a collection

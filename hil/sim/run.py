@@ -20,7 +20,7 @@ from hil.logs.recording import MasterStateWriter, run_metadata
 from hil.results.files import g9, write_choices, write_metrics
 from hil.results.metrics import is_stable, rmsd, sample_times, truth_series
 from hil.results.timebase import task_time_to_ns
-from hil.sim.engine import Simulation, rare_collections
+from hil.sim.engine import Simulation, collect_leftovers, rare_collections
 
 STARTUP = 0.05  # s of virtual time before t = 0 for boot-up and the CiA 402 enable sequence
 # with injected faults, time for the master to send lost bring-up steps again (master.bringup_retry)
@@ -49,6 +49,7 @@ def simulate(scenario: Scenario, task: str, scheme: str, rate: float, duration: 
     with the nodes before the run starts."""
     if with_sensor is None:
         with_sensor = task == "force" or log_path is not None
+    collect_leftovers()
     nodes = build_nodes(scenario, task, scheme, rate, duration, seed, with_sensor=with_sensor, history=True)
     if configure is not None:  # e.g. hil.sim.oracle, which gives the master a scheduler that sees the plant
         configure(nodes)

@@ -100,32 +100,39 @@ def default_jobs() -> int:
 
 
 def run_grid(specs: list[RunSpec], jobs: int | None = None,
-             progress: Callable[[int, int], None] | None = None, cluster=None) -> list[dict]:
+             progress: Callable[[int, int], None] | None = None, cluster=None,
+             on_result: Callable[[int, dict], None] | None = None,
+             order: Callable[[RunSpec], typing.Any] | None = None) -> list[dict]:
     """Run every spec, on this machine's cores or on a Dask cluster (`cluster`: a client of
-    hil.sim.cluster.connect); results come back in the order of `specs` whatever the finishing order."""
+    hil.sim.cluster.connect); results come back in the order of `specs` whatever the finishing order.
+    `on_result(i, row)` is called (in this thread) as each run's row comes in, before `progress`;
+    `order`, a sort key of the specs, is the order they are started in (default: highest rate first,
+    which keeps the cores busy to the end)."""
     if cluster is not None:
         from hil.sim.cluster import run_on_cluster
 
-        return run_on_cluster(specs, cluster, progress)
+        return run_on_cluster(specs, cluster, progress, on_result)
     jobs = jobs or default_jobs()
     results: list[dict | None] = [None] * len(specs)
+    key = order or (lambda spec: -spec.rate)
+    started = sorted(range(len(specs)), key=lambda i: key(specs[i])) if order or jobs > 1 else range(len(specs))
+
+    def arrived(done: int, i: int, row: dict) -> None:
+        results[i] = row
+        if on_result:
+            on_result(i, row)
+        if progress:
+            progress(done, len(specs))
+
     if jobs == 1:
         with rare_collections():  # (the runs' garbage is not collected after each)
-            for i, spec in enumerate(specs):
-                results[i] = run_one(spec)
-                if progress:
-                    progress(i + 1, len(specs))
+            for done, i in enumerate(started, start=1):
+                arrived(done, i, run_one(specs[i]))
         return results  # type: ignore[return-value]
-    # longest runs first keeps both cores busy to the end
-    order = sorted(range(len(specs)), key=lambda i: -specs[i].rate)
     with ProcessPoolExecutor(max_workers=jobs, initializer=collect_rarely) as pool:
-        futures = {pool.submit(run_one, specs[i]): i for i in order}
-        done = 0
-        for future in as_completed(futures):
-            results[futures[future]] = future.result()
-            done += 1
-            if progress:
-                progress(done, len(specs))
+        futures = {pool.submit(run_one, specs[i]): i for i in started}
+        for done, future in enumerate(as_completed(futures), start=1):
+            arrived(done, futures[future], future.result())
     return results  # type: ignore[return-value]
 
 
