@@ -20,7 +20,7 @@ setup(ext_modules=[
     Extension("hil.core._cmedium", ["hil/core/_cmedium.c", "hil/core/_cring_writer.c"],
               depends=["hil/_ccapi.h", "hil/_cring.h", "hil/core/_cring_writer.h"], extra_compile_args=FLAGS),
     Extension("hil.core._ccodec", ["hil/core/_ccodec.c"], depends=["hil/_ccapi.h"], extra_compile_args=FLAGS),
-    Extension("hil.core._cplant", ["hil/core/_cplant.c"], depends=["hil/_cargs.h", "hil/_ccapi.h"], extra_compile_args=FLAGS),
+    Extension("hil.core._cplant", ["hil/core/_cplant.c"], depends=["hil/_cargs.h", "hil/_ccapi.h", "hil/_cnode.h"], extra_compile_args=FLAGS),
     Extension("hil.arm._cchain", ["hil/arm/_cchain.c"], depends=["hil/_cargs.h", "hil/_ccapi.h"], extra_compile_args=FLAGS),
     Extension("master._claw", ["master/_claw.c"], depends=["hil/_cargs.h", "hil/_ccapi.h"], extra_compile_args=FLAGS),
     Extension("master._clookahead", ["master/_clookahead.c"], depends=["hil/_cargs.h"], extra_compile_args=FLAGS),

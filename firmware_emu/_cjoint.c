@@ -67,6 +67,8 @@ typedef struct {
     Py_ssize_t master_hb_len;
     PyObject *master_hb_layout;
     MessageLayout message; /* how message_type's frames are made */
+    int seg_slots; /* 1: segment_type keeps t0, q0, v0, target, accel in slots at seg_offset (else Python's path) */
+    Py_ssize_t seg_offset[5];
 } Fast;
 
 static int Fast_traverse(Fast *self, visitproc visit, void *arg)
@@ -183,6 +185,10 @@ static int Fast_init(Fast *self, PyObject *args, PyObject *kwds)
     self->master_hb_id = mhb_id;
     self->master_hb_len = mhb_len;
     self->master_hb_layout = Py_NewRef(mhb_layout);
+    PyObject *const seg_names[5] = {s_t0, s_q0, s_v0, s_target, s_accel};
+    self->seg_slots = slot_offsets((PyTypeObject *)segment_type, seg_names, 5, self->seg_offset);
+    if (self->seg_slots < 0)
+        return -1;
     return message_layout(message_type, &self->message);
 }
 
@@ -222,6 +228,12 @@ static PyObject *new_segment(Fast *self, PyObject *t0, PyObject *q0, PyObject *v
     PyObject *seg = type->tp_new(type, empty_tuple, NULL);
     if (seg == NULL)
         return NULL;
+    if (self->seg_slots) { /* its slots, as the dataclass's __init__ fills them */
+        PyObject *values[5] = {t0, q0, v0, target, accel};
+        for (int k = 0; k < 5; k++)
+            Py_XSETREF(*(PyObject **)((char *)seg + self->seg_offset[k]), Py_NewRef(values[k]));
+        return seg;
+    }
     if (PyObject_GenericSetAttr(seg, s_t0, t0) < 0 || PyObject_GenericSetAttr(seg, s_q0, q0) < 0
         || PyObject_GenericSetAttr(seg, s_v0, v0) < 0 || PyObject_GenericSetAttr(seg, s_target, target) < 0
         || PyObject_GenericSetAttr(seg, s_accel, accel) < 0) {
@@ -368,18 +380,14 @@ static int retarget_prepare(Fast *self, PyObject *d, Retarget *r)
     PyObject *seg = PyDict_GetItemWithError(d, s_segment);
     if (seg == NULL)
         return PyErr_Occurred() ? -1 : 0;
-    if (Py_TYPE(seg) != (PyTypeObject *)self->segment_type)
+    if (Py_TYPE(seg) != (PyTypeObject *)self->segment_type || !self->seg_slots)
         return 0;
-    PyObject *sd = dict_of(seg);
-    if (sd == NULL)
-        return -1;
-    int g[5] = {dict_exact_float(sd, s_t0, &r->t0), dict_exact_float(sd, s_q0, &r->q0), dict_exact_float(sd, s_v0, &r->v0),
-                dict_exact_float(sd, s_target, &r->target), dict_exact_float(sd, s_accel, &r->accel)};
-    r->seg_accel = PyDict_GetItemWithError(sd, s_accel);
-    Py_DECREF(sd);
-    for (int k = 0; k < 5; k++)
-        if (g[k] <= 0)
-            return g[k];
+    const Py_ssize_t *at = self->seg_offset;
+    r->seg_accel = slot_of(seg, at[4]);
+    if (!exact_float(slot_of(seg, at[0]), &r->t0) || !exact_float(slot_of(seg, at[1]), &r->q0)
+        || !exact_float(slot_of(seg, at[2]), &r->v0) || !exact_float(slot_of(seg, at[3]), &r->target)
+        || !exact_float(r->seg_accel, &r->accel))
+        return 0;
     int ga = dict_exact_float(d, s_accel_up, &r->up), gd = dict_exact_float(d, s_accel_down, &r->down);
     r->up_obj = PyDict_GetItemWithError(d, s_accel_up);
     r->down_obj = PyDict_GetItemWithError(d, s_accel_down);
@@ -827,24 +835,17 @@ static PyObject *answer_data(Fast *self, PyObject *d, double now)
     if (warning < 0 || clamped < 0)
         return NULL;
     PyObject *seg = PyDict_GetItemWithError(d, s_segment);
-    if (seg == NULL || Py_TYPE(seg) != (PyTypeObject *)self->segment_type) {
+    if (seg == NULL || Py_TYPE(seg) != (PyTypeObject *)self->segment_type || !self->seg_slots) {
         if (PyErr_Occurred())
             return NULL;
         Py_RETURN_NONE;
     }
-    PyObject *sd = dict_of(seg);
-    if (sd == NULL)
-        return NULL;
+    const Py_ssize_t *at = self->seg_offset;
     double t0, q0, v0, target, accel;
-    int g[5] = {dict_number(sd, s_t0, &t0), dict_number(sd, s_q0, &q0), dict_number(sd, s_v0, &v0), dict_number(sd, s_target, &target),
-                dict_number(sd, s_accel, &accel)};
-    Py_DECREF(sd);
-    for (int k = 0; k < 5; k++)
-        if (g[k] <= 0) {
-            if (g[k] < 0)
-                return NULL;
-            Py_RETURN_NONE;
-        }
+    if (!exact_number(slot_of(seg, at[0]), &t0) || !exact_number(slot_of(seg, at[1]), &q0)
+        || !exact_number(slot_of(seg, at[2]), &v0) || !exact_number(slot_of(seg, at[3]), &target)
+        || !exact_number(slot_of(seg, at[4]), &accel))
+        Py_RETURN_NONE;
     if (accel == 0.0)
         Py_RETURN_NONE;
     /* _tpdo: statusword, position and velocity clamped to what their signals carry, encoded */

@@ -5,26 +5,23 @@
 #define HIL_CNODE_H
 
 #include <Python.h>
+#include <structmember.h>
 
-/* d[key] as a double into out: 1, or 0 where it is not a Python float (or missing), -1 on error */
-static inline int dict_exact_float(PyObject *d, PyObject *key, double *out)
+/* o (borrowed, NULL: missing) as a double into out: 1, or 0 where it is not a Python float */
+static inline int exact_float(PyObject *o, double *out)
 {
-    PyObject *o = PyDict_GetItemWithError(d, key);
-    if (o == NULL)
-        return PyErr_Occurred() ? -1 : 0;
-    if (!PyFloat_CheckExact(o))
+    if (o == NULL || !PyFloat_CheckExact(o))
         return 0;
     *out = PyFloat_AS_DOUBLE(o);
     return 1;
 }
 
-/* d[key] as a double (a float or an int, as Python's arithmetic takes it): 1, 0 (neither, missing,
- * or an int too large for a double: Python's path), -1 on error */
-static inline int dict_number(PyObject *d, PyObject *key, double *out)
+/* o (borrowed, NULL: missing) as a double (a float or an int, as Python's arithmetic takes it): 1,
+ * 0 (neither, missing, or an int too large for a double: Python's path) */
+static inline int exact_number(PyObject *o, double *out)
 {
-    PyObject *o = PyDict_GetItemWithError(d, key);
     if (o == NULL)
-        return PyErr_Occurred() ? -1 : 0;
+        return 0;
     if (PyFloat_CheckExact(o)) {
         *out = PyFloat_AS_DOUBLE(o);
         return 1;
@@ -37,6 +34,54 @@ static inline int dict_number(PyObject *d, PyObject *key, double *out)
         return 0;
     }
     return 1;
+}
+
+/* d[key] as a double into out: 1, or 0 where it is not a Python float (or missing), -1 on error */
+static inline int dict_exact_float(PyObject *d, PyObject *key, double *out)
+{
+    PyObject *o = PyDict_GetItemWithError(d, key);
+    if (o == NULL)
+        return PyErr_Occurred() ? -1 : 0;
+    return exact_float(o, out);
+}
+
+/* d[key] as a double (a float or an int, as Python's arithmetic takes it): 1, 0 (neither, missing,
+ * or an int too large for a double: Python's path), -1 on error */
+static inline int dict_number(PyObject *d, PyObject *key, double *out)
+{
+    PyObject *o = PyDict_GetItemWithError(d, key);
+    if (o == NULL)
+        return PyErr_Occurred() ? -1 : 0;
+    return exact_number(o, out);
+}
+
+/* Where `type`'s objects keep their __slots__ members `names` (a dataclass with slots=True, such as
+ * hil.core.plant.Segment): 1 with offsets filled, 0 where one of them is not a plain writable
+ * object slot of the class (then this is not to be used), -1 on error. Read with slot_of. */
+static inline int slot_offsets(PyTypeObject *type, PyObject *const *names, int count, Py_ssize_t *offsets)
+{
+    for (int k = 0; k < count; k++) {
+        PyObject *descr = PyObject_GetAttr((PyObject *)type, names[k]);
+        if (descr == NULL) {
+            if (!PyErr_ExceptionMatches(PyExc_AttributeError))
+                return -1;
+            PyErr_Clear();
+            return 0;
+        }
+        int plain = Py_IS_TYPE(descr, &PyMemberDescr_Type) && ((PyMemberDescrObject *)descr)->d_common.d_type == type;
+        PyMemberDef *member = plain ? ((PyMemberDescrObject *)descr)->d_member : NULL;
+        Py_DECREF(descr);
+        if (member == NULL || member->type != T_OBJECT_EX || (member->flags & READONLY))
+            return 0;
+        offsets[k] = member->offset;
+    }
+    return 1;
+}
+
+/* the member of obj (an object of the type the offset was found for) at offset: borrowed, NULL where unset */
+static inline PyObject *slot_of(PyObject *obj, Py_ssize_t offset)
+{
+    return *(PyObject **)((char *)obj + offset);
 }
 
 /* the truth of obj.name (a frame's flag); -1 on error */

@@ -50,7 +50,8 @@ def _plain(value):
     if isinstance(value, float):
         return ("float", repr(value))
     if isinstance(value, Segment):
-        return ("Segment", type(value), tuple(_plain(v) for v in vars(value).values()), list(vars(value)))
+        held = [name for name in Segment.__slots__ if hasattr(value, name)]  # every slot filled, in order
+        return ("Segment", type(value), tuple(_plain(getattr(value, name)) for name in held), held)
     if isinstance(value, joint_module._Pdo):
         return ("Pdo", value.cob_id, value.valid, value.trans, value.event, value.count, value.controlword,
                 value.target, value.status, _plain(value.position), _plain(value.velocity), value.others)

@@ -40,7 +40,7 @@ def _plain(value):
         return ("array", value.dtype.str, value.shape, [_plain(float(x)) if value.dtype.kind == "f" else x
                                                       for x in value.ravel().tolist()])
     if isinstance(value, Segment):
-        return ("Segment", [_plain(v) for v in vars(value).values()])
+        return ("Segment", [_plain(getattr(value, name)) for name in Segment.__slots__ if hasattr(value, name)])
     if isinstance(value, (list, tuple)):
         return (type(value).__name__, [_plain(v) for v in value])
     if isinstance(value, dict):

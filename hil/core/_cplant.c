@@ -10,6 +10,7 @@
 #include <Python.h>
 #include "../_cargs.h"
 #include "../_ccapi.h"
+#include "../_cnode.h"
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
@@ -170,6 +171,9 @@ static PyObject *plant_history_positions(PyObject *module, PyObject *const *args
     const double *times = tb.buf;
     double *out = ob.buf;
     int sorted = 1; /* times in order (the sample grid): each search goes on from the last */
+    PyTypeObject *seen = NULL; /* the last segment's type; slotted: 1 where its slots' offsets are in offsets */
+    int slotted = 0;
+    Py_ssize_t offsets[5];
     for (Py_ssize_t j = 0; j < count; j++) {
         if (isnan(times[j]))
             goto python;
@@ -190,8 +194,16 @@ static PyObject *plant_history_positions(PyObject *module, PyObject *const *args
         PyObject *names[5] = {s_t0, s_q0, s_v0, s_target, s_accel};
         for (Py_ssize_t k = 0; k < m; k++) {
             PyObject *seg = PyList_GET_ITEM(segments, k);
+            if (Py_TYPE(seg) != seen) { /* the members' places in this type's objects, where it has slots */
+                seen = Py_TYPE(seg);
+                slotted = slot_offsets(seen, names, 5, offsets);
+                if (slotted < 0)
+                    goto done;
+            }
             for (int f = 0; f < 5; f++) {
-                PyObject *o = PyObject_GetAttr(seg, names[f]);
+                PyObject *o = slotted ? Py_XNewRef(slot_of(seg, offsets[f])) : NULL;
+                if (o == NULL) /* no slots, or unset (its AttributeError) */
+                    o = PyObject_GetAttr(seg, names[f]);
                 double v = o == NULL ? -1.0 : PyFloat_AsDouble(o);
                 Py_XDECREF(o);
                 if (v == -1.0 && PyErr_Occurred())

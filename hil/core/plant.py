@@ -18,7 +18,7 @@ import numpy as np
 from hil.core._cplant import Terms, history_positions
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)  # (slots: the compiled joint and plant read and fill them in place)
 class Segment:
     t0: float
     q0: float
