@@ -103,7 +103,10 @@ def main() -> None:
     cases = ([(c.split(":")[0], c.split(":")[1].upper(), float(c.split(":")[2])) for c in args.case]
              if args.case else CASES)
     here = Path(__file__).resolve().parents[1]
-    trees = {"this": here} | {tree.resolve().name: tree.resolve() for tree in args.other}
+    trees = {"this": here}
+    for tree in args.other:  # each by its folder's name (made unique)
+        name = tree.resolve().name
+        trees[name if name not in trees else f"{name}-{len(trees)}"] = tree.resolve()
     others = [name for name in trees if name != "this"]
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
           f"load average {os.getloadavg()[0]:.1f} at start")

@@ -186,8 +186,11 @@ static int Fast_init(Fast *self, PyObject *args, PyObject *kwds)
     self->master_hb_len = mhb_len;
     self->master_hb_layout = Py_NewRef(mhb_layout);
     PyObject *const seg_names[5] = {s_t0, s_q0, s_v0, s_target, s_accel};
-    self->seg_slots = slot_offsets((PyTypeObject *)segment_type, seg_names, 5, self->seg_offset);
-    if (self->seg_slots < 0)
+    /* (made as object() makes its objects: the slots are the class's own, at the offsets found) */
+    int slotted = ((PyTypeObject *)segment_type)->tp_new == PyBaseObject_Type.tp_new
+                      ? slot_offsets((PyTypeObject *)segment_type, seg_names, 5, self->seg_offset) : 0;
+    self->seg_slots = slotted > 0;
+    if (slotted < 0)
         return -1;
     return message_layout(message_type, &self->message);
 }

@@ -178,8 +178,71 @@ def test_the_early_drawer_draws_in_order_hands_back_what_it_did_not_begin_and_ra
     failing.start()
     failing.put((broken, (), {}))
     assert tried.wait(10)
-    with pytest.raises(ValueError, match="no such axis"):
-        failing.finish()
+    failing.put((drawn.append, ("after",), {}))
+    assert [p[1] for p in failing.finish()] == [("after",)]  # nothing more drawn after a failure
+    assert isinstance(failing.error, ValueError) and "after" not in drawn
+
+
+class _DrawsAll:
+    """EarlyDrawer variants for hil.sim.paper: one that draws every figure given to it before it
+    finishes, one that never starts (every figure then drawn by draw_all, one after the other)."""
+
+    @staticmethod
+    def patched(monkeypatch, mode):
+        from hil.results import drawing
+        from hil.sim import paper
+
+        class Drawer(drawing.EarlyDrawer):
+            made: list = []
+
+            def __init__(self):
+                super().__init__()
+                self.made.append(self)
+
+            def start(self):
+                if mode == "thread":
+                    super().start()
+
+            def finish(self):
+                if mode == "thread" and self.started:
+                    self._queue.put(None)  # (it ends at this one, having drawn what came before)
+                    self._thread.join()
+                return super().finish()
+
+        monkeypatch.setattr(paper, "EarlyDrawer", Drawer)
+        return Drawer
+
+
+def test_paper_figures_drawn_by_the_thread_are_those_drawn_one_after_the_other(tmp_path, monkeypatch):
+    from hil.sim.paper import reproduce
+
+    drawers = {}
+    for mode in ("thread", "serial"):
+        drawer = _DrawsAll.patched(monkeypatch, mode)
+        reproduce("paper-sim", tmp_path / mode, rates=[130, 450], duration=0.3, jobs=1, schemes=["D", "E"])
+        (drawers[mode],) = drawer.made
+    assert drawers["thread"].drawn == 6 and drawers["serial"].drawn == 0
+    names = sorted(p.name for p in (tmp_path / "serial").iterdir())
+    assert len([n for n in names if n.endswith(".png")]) == 6
+    for name in names:
+        assert (tmp_path / "thread" / name).read_bytes() == (tmp_path / "serial" / name).read_bytes(), name
+
+
+def test_a_figure_that_fails_in_the_thread_leaves_every_number_written_and_is_raised(tmp_path, monkeypatch):
+    from hil.results import figures
+    from hil.sim.paper import reproduce
+
+    _DrawsAll.patched(monkeypatch, "thread")
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("cannot draw the force")
+
+    monkeypatch.setattr(figures, "force_vs_time", broken)
+    with pytest.raises(RuntimeError, match="cannot draw the force"):
+        reproduce("paper-sim", tmp_path, rates=[130, 450], duration=0.3, jobs=1, schemes=["E"])
+    for name in ("results.csv", "thresholds.csv", "summary.json", "fig5_force_130.csv", "fig7_joint_rates.csv",
+                 "fig2_line.png", "fig3_osc.png", "fig4_force.png", "fig7_joint_rates.png"):
+        assert (tmp_path / name).stat().st_size > 0, name
 
 
 @pytest.mark.parametrize("jobs", [1, 2])

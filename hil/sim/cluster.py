@@ -35,17 +35,19 @@ def describe(client) -> str:
 
 
 def run_on_cluster(specs: list, client, progress: Callable[[int, int], None] | None = None,
-                   on_result: Callable[[int, dict], None] | None = None) -> list[dict]:
+                   on_result: Callable[[int, dict], None] | None = None,
+                   order: list[int] | None = None) -> list[dict]:
     """Run every spec on the cluster of `client` (see `connect`); results in the order of `specs`;
-    `on_result(i, row)` as each comes in."""
+    `on_result(i, row)` as each comes in; `order`: the indices of `specs` in the order to submit them."""
     from distributed import as_completed
 
     from hil.sim.sweep import run_one
 
-    futures = [client.submit(run_one, spec, pure=False,
-                             key=f"hil-run-{i}-{spec.task}-{spec.scheme}-{spec.rate}-{spec.seed}")
-               for i, spec in enumerate(specs)]
-    index = {f.key: i for i, f in enumerate(futures)}
+    submitted = list(order) if order is not None else list(range(len(specs)))
+    futures = [client.submit(run_one, specs[i], pure=False,
+                             key=f"hil-run-{i}-{specs[i].task}-{specs[i].scheme}-{specs[i].rate}-{specs[i].seed}")
+               for i in submitted]
+    index = {f.key: i for i, f in zip(submitted, futures)}
     results: list[dict | None] = [None] * len(specs)
     for done, future in enumerate(as_completed(futures), start=1):
         try:

@@ -62,7 +62,8 @@ def reproduce(scenario_name: str, out: Path, rates=None, duration: float | None 
 
     try:
         rows = run_grid(everything, jobs=jobs, progress=progress, cluster=cluster, on_result=on_result,
-                        order=lambda spec: (RUN_ORDER.index(spec.task), -spec.rate))
+                        order=lambda spec: (RUN_ORDER.index(spec.task) if spec.task in RUN_ORDER else len(RUN_ORDER),
+                                            -spec.rate))
     finally:
         left = drawer.finish()
     grid_rows, fig_rows = rows[:len(specs)], [r for r in rows if "_series_t" in r]
@@ -83,11 +84,16 @@ def reproduce(scenario_name: str, out: Path, rates=None, duration: float | None 
         _write_columns(out / "fig7_joint_rates.csv", "t", t_grid, {f"joint{j + 1}": shares[:, j] for j in range(n)})
         fig7 = _fig7_summary(t_grid, shares, steps)
 
-    # what the thread had not begun, on forked drawers (not beside a Dask client's threads: a fork
-    # of a threaded process can hang)
-    draw_all(left + [make(arrived) for _, make in pending], 1 if cluster is not None else jobs or default_jobs())
     summary = _summary(public if points is None else [{**p, "rmsd": p["rmsd_mean"]} for p in points], limits, s, fig7)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
+    # what the thread had not begun, on forked drawers (not beside a Dask client's threads: a fork
+    # of a threaded process can hang); a figure the thread failed to draw is raised once every
+    # number is written and the other figures are drawn
+    try:
+        draw_all(left + [make(arrived) for _, make in pending], 1 if cluster is not None else jobs or default_jobs())
+    finally:
+        if drawer.error is not None:
+            raise drawer.error
     return summary
 
 

@@ -106,16 +106,17 @@ def run_grid(specs: list[RunSpec], jobs: int | None = None,
     """Run every spec, on this machine's cores or on a Dask cluster (`cluster`: a client of
     hil.sim.cluster.connect); results come back in the order of `specs` whatever the finishing order.
     `on_result(i, row)` is called (in this thread) as each run's row comes in, before `progress`;
-    `order`, a sort key of the specs, is the order they are started in (default: highest rate first,
-    which keeps the cores busy to the end)."""
+    `order`, a sort key of the specs, is the order they are started in (default: on several cores
+    or a cluster, highest rate first, which keeps them busy to the end; on one, the order of `specs`)."""
+    jobs = jobs or default_jobs()
+    key = order or (lambda spec: -spec.rate)
+    parallel = cluster is not None or jobs > 1
+    started = sorted(range(len(specs)), key=lambda i: key(specs[i])) if order or parallel else list(range(len(specs)))
     if cluster is not None:
         from hil.sim.cluster import run_on_cluster
 
-        return run_on_cluster(specs, cluster, progress, on_result)
-    jobs = jobs or default_jobs()
+        return run_on_cluster(specs, cluster, progress, on_result, started)
     results: list[dict | None] = [None] * len(specs)
-    key = order or (lambda spec: -spec.rate)
-    started = sorted(range(len(specs)), key=lambda i: key(specs[i])) if order or jobs > 1 else range(len(specs))
 
     def arrived(done: int, i: int, row: dict) -> None:
         results[i] = row
