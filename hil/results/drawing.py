@@ -86,7 +86,7 @@ def draw_all(plots: list[Plot], jobs: int) -> None:
     else:
         with ProcessPoolExecutor(max_workers=min(jobs, len(plots))) as pool:
             for future in [pool.submit(draw, *args, **kwargs) for draw, args, kwargs in plots]:
-                if (exc := future.exception()) is not None:
-                    errors.append(exc)
+                if (failure := future.exception()) is not None:
+                    errors.append(failure)
     if errors:
         raise errors[0]
