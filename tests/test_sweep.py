@@ -257,3 +257,22 @@ def test_run_grid_reports_each_row_as_it_comes_and_starts_the_runs_in_the_order_
     assert [(r["task"], r["rate"]) for r in rows] == [(s.task, s.rate) for s in specs]
     if jobs == 1:  # one after the other: the order given (force first, lowest rate first)
         assert list(seen) == [2, 3, 0, 1]
+
+
+def _touch(path):
+    path.write_text("drawn")
+
+
+def _cannot(path):
+    raise OSError(f"cannot write {path.name}")
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_draw_all_draws_every_plot_and_then_raises_the_first_failure(tmp_path, jobs):
+    from hil.results.drawing import draw_all
+
+    paths = [tmp_path / f"fig{k}.png" for k in range(4)]
+    plots = [(_touch, (paths[0],), {}), (_cannot, (paths[1],), {}), (_cannot, (paths[2],), {}), (_touch, (paths[3],), {})]
+    with pytest.raises(OSError, match="cannot write fig1.png"):
+        draw_all(plots, jobs)
+    assert paths[0].exists() and paths[3].exists()
