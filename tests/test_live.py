@@ -557,8 +557,9 @@ def test_hil_up_with_a_bridge_that_cannot_be_opened_is_a_clear_error(bus_dir, tm
     result = subprocess.run([sys.executable, "-m", "hil.cli", "up", "--duration", "1", "--bridge", "nosuchcan:x",
                              "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=60)
     assert result.returncode == 2, result.stdout + result.stderr
-    assert ("the bus processes did not start: bus-arm exited with code 2: hil: error: cannot open the bridge bus "
+    assert ("the bus processes did not start: bus-arm exited with code 2: cannot open the bridge bus "
             "nosuchcan:x") in result.stderr
+    assert result.stderr.count("hil: error:") == 1  # the bus's own line quoted without its prefix
     assert "bus-sensor" not in result.stderr  # it was running: not a cause
     assert not socket_path("arm").exists() and not socket_path("sensor").exists()  # nothing left running
 

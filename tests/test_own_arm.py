@@ -26,6 +26,7 @@ ROBOTS = Path(distribution("example-robot-data").locate_file("cmeel.prefix/share
 PANDA = ROBOTS / "panda_description/urdf/panda.urdf"
 UR5 = ROBOTS / "ur_description/urdf/ur5_robot.urdf"
 KINOVA = ROBOTS / "kinova_description/robots/kinova.urdf"  # continuous joints
+PENDULUM = ROBOTS / "double_pendulum_description/urdf/double_pendulum.urdf"  # joint limits lower = upper = 0
 STABLE_RATE = 500  # msg/s: B and E are stable on every task of both arms from here (docs/own-arm.md)
 
 
@@ -238,6 +239,7 @@ def test_init_refuses_bad_input_with_one_line(tmp_path, own_arms):
         (["--urdf", str(PANDA), "--out", str(tmp_path / "x.toml"), "--lock", "panda_joint1"], "JOINT=VALUE"),
         (["--urdf", str(PANDA), "--out", str(tmp_path / "x.toml"), "--tool", "nosuch"], "no frame named 'nosuch'"),
         (["--urdf", str(PANDA), "--out", str(tmp_path / "x.toml"), "--lock", "panda_joint4=1"], "outside the joint"),
+        (["--urdf", str(PENDULUM), "--out", str(tmp_path / "x.toml")], f"{PENDULUM}: a joint's range is too small"),
     ]
     for args, text in cases:
         result = runner.invoke(main, ["init", *args])

@@ -178,7 +178,11 @@ def test_the_command_line_gives_click_usage_errors_as_one_line_too():
 
     for args, text in ((["sim", "--rate", "abc"], "Invalid value for '--rate'"),
                        (["sim", "--no-such-option"], "No such option '--no-such-option'"),
-                       (["init", "--urdf", "/nonexistent.urdf", "--out", "x.toml"], "no file /nonexistent.urdf")):
+                       (["init", "--urdf", "/nonexistent.urdf", "--out", "x.toml"], "no file /nonexistent.urdf"),
+                       (["sim", "--rate", "-5"], "--rate: a rate must be > 0 msg/s, got -5"),
+                       (["sweep", "--rates", "-5,100", "--out", "x"], "--rates: a rate must be > 0 msg/s, got -5"),
+                       (["sweep", "--rates", "abc", "--out", "x"], "Invalid value for --rates: not a comma-separated"),
+                       (["sweep", "--schemes", "", "--rates", "100", "--out", "x"], "Invalid value for --schemes: empty list")):
         done = subprocess.run([sys.executable, "-m", "hil.cli", *args], capture_output=True, text=True, timeout=60)
         assert done.returncode == 2, done.stderr
         assert done.stderr.startswith("hil: error: ") and text in done.stderr and done.stderr.count("\n") == 1, \

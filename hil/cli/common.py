@@ -133,11 +133,13 @@ def with_arm_faults(scenario, faults):
     return dataclasses.replace(scenario, arm_bus=arm_bus)
 
 
-def parse_list(value: str, kind=str) -> list:
+def parse_list(value: str, kind=str, option: str | None = None) -> list:
+    """A comma-separated option's values; a bad one is click's usage error naming `option`."""
     try:
         items = [kind(x.strip()) for x in value.split(",") if x.strip()]
     except ValueError:
-        raise click.BadParameter(f"not a comma-separated list of {kind.__name__}: {value!r}") from None
+        raise click.BadParameter(f"not a comma-separated list of {kind.__name__}: {value!r}",
+                                 param_hint=option) from None
     if not items:
-        raise click.BadParameter("empty list")
+        raise click.BadParameter("empty list", param_hint=option)
     return items

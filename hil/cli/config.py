@@ -84,7 +84,7 @@ def init_cmd(urdf, out, tool, locks, joints, space, bitrate, force) -> None:
     check_file(out, inputs=[urdf])
     check_file(out.with_suffix(".dbc"), inputs=[urdf])
     try:
-        scaffold = init(urdf, out, tool, locks, bitrate, space, tuple(parse_list(joints)) if joints else (), force)
+        scaffold = init(urdf, out, tool, locks, bitrate, space, tuple(parse_list(joints, option="--joints")) if joints else (), force)
     except InitError as exc:
         click.echo(f"hil: error: {exc}", err=True)
         sys.exit(BAD_INPUT)

@@ -125,11 +125,11 @@ def sweep(scenario_name, task, schemes, rates, duration, jobs, seeds, cluster, o
     """Run every (scheme, rate) pair; write results.csv and thresholds.csv."""
     from hil.sim.sweep import check_grid, run_grid, sweep_specs
 
-    scheme_list = [x.upper() for x in parse_list(schemes)]
+    scheme_list = [x.upper() for x in parse_list(schemes, option="--schemes")]
     for x in scheme_list:
         if x not in SCHEMES:
             raise click.BadParameter(f"unknown scheme {x!r}", param_hint="--schemes")
-    rate_list = parse_list(rates, float)
+    rate_list = parse_list(rates, float, "--rates")
     overrides = parse_overrides(overrides)
     if faults:  # the runs load the scenario themselves: the rules go to them as an override
         arm_faults = with_arm_faults(load_scenario(scenario_name, overrides), faults).arm_bus.faults
@@ -155,7 +155,7 @@ def sweep(scenario_name, task, schemes, rates, duration, jobs, seeds, cluster, o
         rate = row["min_stable_rate"]
         spread = (f" (seeds: {row['min_stable_rate_low']:g}-{row['min_stable_rate_high']:g}, "
                   f"{row['never_stable_seeds']} never)" if seeds and row["min_stable_rate_low"] is not None else "")
-        click.echo(f"{task} {row['scheme']}: stable from {f'{rate:g} msg/scenario' if rate else 'never (in this grid)'}"
+        click.echo(f"{task} {row['scheme']}: stable from {f'{rate:g} msg/s' if rate else 'never (in this grid)'}"
                    + spread)
     click.echo(f"{len(rows)} runs in {time.perf_counter() - t0:.1f} s; wrote {', '.join(map(str, written))}")
 
@@ -177,7 +177,7 @@ def paper(scenario_name, rates, duration, jobs, cluster, seeds, out) -> None:
     from hil.sim.paper import PAPER_RATES, reproduce
     from hil.sim.sweep import check_grid
 
-    rate_list = parse_list(rates, float) if rates else PAPER_RATES
+    rate_list = parse_list(rates, float, "--rates") if rates else PAPER_RATES
     scenario = load_scenario(scenario_name)
     check_grid(scenario_name, rate_list)
     check_dir(out, inputs=[scenario.path])

@@ -34,7 +34,7 @@ def replay(log, interface, channel, buses, ids, speed, loop) -> None:
     """Put a log's frames back on a bus with their original timing."""
     from hil.live.replay import replay as run_replay
 
-    stats = run_replay(log, interface, channel, parse_list(buses) if buses else None, parse_ids(ids), speed, loop,
+    stats = run_replay(log, interface, channel, parse_list(buses, option="--bus") if buses else None, parse_ids(ids), speed, loop,
                        echo=lambda metrics: click.echo(metrics, err=True))
     late = stats["send_lateness_us"]
     line = (f"replayed {stats['frames']} frames of {', '.join(stats['buses'])} at x{speed:g}; send lateness "
@@ -95,7 +95,7 @@ def log_export(log, fmt, out, buses) -> None:
 
     writer_name, suffix = EXPORT_FORMATS[fmt]
     out = check_file(out or log.with_suffix(suffix), inputs=[log])
-    wanted = set(parse_list(buses)) if buses else None
+    wanted = set(parse_list(buses, option="--bus")) if buses else None
     stream = LogStream(log)
     # written to a file of its own beside --out, which becomes --out only once complete: a failed
     # export leaves no half file, and never touches a file --out already names

@@ -181,9 +181,11 @@ def check_scenario(s: Scenario) -> None:
     start_configuration(s, arm)
 
 
-def check_rate(s: Scenario, codec: ArmCodec, rate: float) -> None:
+def check_rate(s: Scenario, codec: ArmCodec, rate: float, option: str = "--rate") -> None:
+    """Refuse a rate that is not positive or that the arm bus cannot carry (`option`: the argument
+    that gave it, named in the error)."""
     if not rate > 0:
-        raise RateError(f"rate must be > 0 msg/s, got {rate}")
+        raise RateError(f"{option}: a rate must be > 0 msg/s, got {rate:g}")
     capacity = bus_capacity(s, codec)
     if rate > capacity:
         answers = " + answer + turnaround" if s.joints.respond else ""

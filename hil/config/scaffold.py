@@ -304,7 +304,10 @@ def init(urdf: Path, out: Path, tool: str | None = None, locked: dict | None = N
     except KinematicsError as exc:
         raise InitError(str(exc) if str(urdf) in str(exc) else f"{urdf}: {exc}") from exc
     line_length = SIM_DEFAULTS["joint_line_length"] if space == "joint" else SIM_DEFAULTS["line_length"]
-    pose = find_start_pose(arm, line_length)
+    try:
+        pose = find_start_pose(arm, line_length)
+    except InitError as exc:  # (about the arm in that file)
+        raise InitError(f"{urdf}: {exc}") from exc
     if space in ("pose", "pose+elbow"):
         arm, rpy = _with_reference(arm_args, pose.q)
         pose.reference_rpy = rpy

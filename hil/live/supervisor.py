@@ -45,6 +45,11 @@ from master.schedulers import make_scheduler
 HIL = [sys.executable, "-m", "hil.cli"]
 
 
+def unprefixed(line: str) -> str:
+    """A child's error line as quoted in this process's own (which has the `hil: error:` prefix once)."""
+    return line[len("hil: error:"):].lstrip() if line.startswith("hil: error:") else line
+
+
 @dataclass
 class Child:
     name: str
@@ -75,9 +80,9 @@ class Child:
                 name = signal.Signals(-code).name
             except ValueError:
                 name = f"signal {-code}"
-            said = f": {last}" if last.startswith("hil: error:") or "Error" in last else ""
+            said = f": {unprefixed(last)}" if last.startswith("hil: error:") or "Error" in last else ""
             return f"{self.name} exited with code {code} (killed by {name}){said}"
-        return f"{self.name} exited with code {code}: {last or 'no output'}"
+        return f"{self.name} exited with code {code}: {unprefixed(last) or 'no output'}"
 
     def fault(self) -> str:
         """This child's death as a run's fault: a bus process's names its bus ("bus arm lost: ...")."""
@@ -782,7 +787,7 @@ def _run_devices(scenario: Scenario, scenario_arg: str, duration: float | None, 
             if not opened:
                 user_error = any(bus.returncode == 2 for bus in failed)
                 return ArmRunResult(2 if user_error else 1, message="the bus processes did not start: " + "; ".join(
-                    f"{bus.name}: {bus.last_error() or 'no output'}" for bus in (failed or buses)))
+                    f"{bus.name}: {unprefixed(bus.last_error()) or 'no output'}" for bus in (failed or buses)))
             nodes = spawn_devices(supervisor, scenario, plant_name, scenario_args(scenario_arg, overrides), hardware,
                                   False, logdir, gate)
             not_ready = wait_all_ready(gate, ready_timeout, watch.keep_going)

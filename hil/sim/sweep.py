@@ -142,7 +142,7 @@ def check_grid(scenario_name: str, rates: Iterable[float], overrides=()) -> None
     s = apply_overrides(scenarios.load(scenario_name), overrides)
     codec = arm_codec(s)
     for rate in rates:
-        check_rate(s, codec, rate)
+        check_rate(s, codec, rate, "--rates")
 
 
 def min_stable_rate(rows: list[dict]) -> float | None:
