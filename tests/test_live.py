@@ -541,6 +541,10 @@ def test_ctrl_c_stops_everything_commands_zero_and_closes_the_log(bus_dir, tmp_p
     assert last == {i: 0.0 for i in range(7)}  # the last command to every joint is zero velocity
     assert any("interrupted" in text for _, text in log.events)
     assert not socket_path("arm").exists()
+    master = json.loads((out / "master.json").read_text())  # the rate over the task time it ran, not the 20 s asked
+    assert 1.0 <= master["task_time_s"] < 20.0
+    assert master["achieved_rate"] == pytest.approx(master["scheduled"] / master["task_time_s"])
+    assert master["achieved_rate"] > 100, master
 
 
 @pytest.mark.parametrize("with_log", [False, True])

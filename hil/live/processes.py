@@ -255,8 +255,9 @@ def _report_master(master, runner: NodeRunner, stream: MasterStream, log: Proces
         print(f"master: fault: {master.fault}", file=sys.stderr, flush=True)
     else:
         run = stream.summary()
-        print(f"master: done: {run.scheduled} slots in {master.config.duration:g} s of task time "
-              f"({run.scheduled / master.config.duration:.1f} msg/s), {runner.stats.deadline_misses} late, "
+        ran = task_time_run(master, runner, stream)
+        print(f"master: done: {run.scheduled} slots in {ran:g} s of task time "
+              f"({run.scheduled / ran if ran > 0 else 0.0:.1f} msg/s), {runner.stats.deadline_misses} late, "
               f"{master.skipped_slots} skipped",
               flush=True)
     if log is not None and log.error:
@@ -265,13 +266,22 @@ def _report_master(master, runner: NodeRunner, stream: MasterStream, log: Proces
     return 0 if master.fault is None else 1
 
 
+def task_time_run(master, runner: NodeRunner, stream: MasterStream) -> float:
+    """The task time the run lasted: its duration, or less where it was stopped (Ctrl-C, a fault)
+    before the end; 0 if no slot came."""
+    if stream.first_slot is None:
+        return 0.0
+    return max(0.0, min(master.config.duration, runner.now() - master.t0))
+
+
 def write_master_outputs(master, runner: NodeRunner, stream: MasterStream, out: Path, wall: float) -> None:
     """master.json (choices.csv and forces.csv were written as the run went, by `stream`)."""
     out.mkdir(parents=True, exist_ok=True)
-    duration = master.config.duration
     run = stream.summary()
+    ran = task_time_run(master, runner, stream)
     report = {"fault": master.fault, "events": stream.events(), "event_count": stream.events_total,
-              "scheduled": run.scheduled, "achieved_rate": run.scheduled / duration,
+              "scheduled": run.scheduled, "achieved_rate": run.scheduled / ran if ran > 0 else 0.0,
+              "task_time_s": ran,
               "commands_per_joint": run.commands_per_joint, "sync_frames": run.sync_frames,
               "first_slot": stream.first_slot,
               "task_start": master.t0 if stream.first_slot is not None else None,
