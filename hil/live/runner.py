@@ -239,8 +239,9 @@ class NodeRunner:
             self._echoed_on[channel] += 1
             return  # the echo of our own frame: logged, not an input
         self.stats.received += 1
-        self._send(self.node.on_frame(self.frame_time(msg, self.now()), msg))
-        self._refilter()
+        out = self.node.on_frame(self.frame_time(msg, self.now()), msg)
+        self._refilter()  # (before its answers go: a master may send to a new COB-ID once it has the reply)
+        self._send(out)
         if self.after_step is not None and not self._batching:
             self.after_step()
         if clock is not None:
