@@ -242,6 +242,26 @@ def test_master_less_arm_ends_after_its_duration_and_nobody_faults(bus_dir, tmp_
     carried = json.loads((tmp_path / "run" / "bus-arm.json").read_text())["per_id"]  # frames per identifier
     assert not [ident for ident in carried if 0x081 <= int(ident, 16) <= 0x0FF], carried  # no EMCY (0x80 + id)
     assert all(carried.get(f"0x{0x700 + nid:03x}", 0) >= 1 for nid in range(1, 8)), carried  # heartbeats
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert metrics["master"] is None and metrics["fault"] is None and metrics["frames"]["arm"] >= 7
+    assert {f"joint{nid}" for nid in range(1, 8)} | {"bus-arm", "sensor"} <= set(metrics["cpu_percent_lifetime"])
+
+
+def test_a_master_less_arm_whose_joint_is_killed_names_it_in_its_metrics(bus_dir, tmp_path):
+    import json
+    import re
+
+    arm = Arm(tmp_path / "run")
+    try:
+        arm.wait_for("is up with no master")
+        pid = int(re.search(r"started joint3 \(pid (\d+)\)", "".join(arm.output)).group(1))
+        os.kill(pid, signal.SIGKILL)
+        assert arm.proc.wait(timeout=60) == 1, "".join(arm.output)
+    finally:
+        arm.stop()
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert metrics["fault"].startswith("joint3 exited with code -9") and metrics["fault_process"] == "joint3"
+    assert "Traceback" not in "".join(arm.output)
 
 
 def test_the_projects_master_stops_the_arm_when_a_joint_reaches_its_limit(bus_dir, tmp_path):

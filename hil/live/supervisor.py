@@ -808,6 +808,30 @@ def _run_devices(scenario: Scenario, scenario_arg: str, duration: float | None, 
         supervisor.stop([child for child in supervisor.children if child.returncode is None], timeout=2.0)
         plant.close()
         gate.close()
-    if watch.failure is not None:
-        return ArmRunResult(1, message=watch.failure.exit_message())
+    fault = watch.failure.exit_message() if watch.failure is not None else None
+    write_metrics(out / "metrics.json", _devices_metrics(scenario, out, supervisor, fault,
+                                                         watch.failure.name if watch.failure else None),
+                  nan_as_null=True)
+    if fault is not None:
+        return ArmRunResult(1, message=fault)
     return ArmRunResult(0, message="")
+
+
+def _devices_metrics(scenario: Scenario, out: Path, supervisor: Supervisor, fault: str | None,
+                     fault_process: str | None) -> dict:
+    """metrics.json of a run with no master: what the buses carried and each process's CPU; `fault`
+    names the process that ended the run (None: it ran to its end or was stopped)."""
+    def load(name):
+        path = out / name
+        return json.loads(path.read_text()) if path.exists() else {}
+
+    arm_bus, sensor_bus = load("bus-arm.json"), load("bus-sensor.json")
+    return {"scenario": scenario.name, "runtime": "live", "master": None, "fault": fault,
+            "fault_process": fault_process,
+            "wall_s": round(max((c.wall_s for c in supervisor.children), default=0.0), 3),
+            "frames": {"arm": arm_bus.get("frames"), "sensor": sensor_bus.get("frames")},
+            "timing_error_us": arm_bus.get("timing_error_us"),
+            "sensor_timing_error_us": sensor_bus.get("timing_error_us"),
+            "cpu_percent_lifetime": {**{c.name: round(100 * c.cpu_s / c.wall_s, 1) if c.wall_s else None
+                                        for c in supervisor.children},
+                                     "supervisor": _own_cpu_percent(supervisor)}}
