@@ -675,16 +675,23 @@ def _task_cpu_percent(marks) -> dict[str, float | None] | None:
             for name, start in cpu0.items()}
 
 
+def _report(out: Path, name: str) -> dict:
+    """A process's JSON report in `out` (master.json, bus-arm.json, ...); {} where it wrote none."""
+    path = out / name
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def _lifetime_cpu_percent(supervisor: Supervisor) -> dict[str, float | None]:
+    """CPU per process, % of one core, over each one's whole life (this process as "supervisor")."""
+    return {**{c.name: round(100 * c.cpu_s / c.wall_s, 1) if c.wall_s else None for c in supervisor.children},
+            "supervisor": _own_cpu_percent(supervisor)}
+
+
 def _metrics(scenario: Scenario, task: str, scheme: str, rate: float, duration: float, out: Path, truth: dict,
              samples: int, supervisor: Supervisor, cpu_marks=()) -> dict:
     """`truth`: the RMSDs (hil.results.metrics.rmsd's, or TruthAccumulator's) over `samples` sample times."""
-    def load(name):
-        path = out / name
-        return json.loads(path.read_text()) if path.exists() else {}
-
-    master, arm_bus, sensor_bus = load("master.json"), load("bus-arm.json"), load("bus-sensor.json")
-    lifetime = {**{c.name: round(100 * c.cpu_s / c.wall_s, 1) if c.wall_s else None for c in supervisor.children},
-                "supervisor": _own_cpu_percent(supervisor)}
+    master, arm_bus, sensor_bus = _report(out, "master.json"), _report(out, "bus-arm.json"), _report(out, "bus-sensor.json")
+    lifetime = _lifetime_cpu_percent(supervisor)
     metrics = {"task": task, "scheme": scheme.upper(), "rate": rate, "duration": duration, "scenario": scenario.name,
                "runtime": "live", **truth}
     threshold = getattr(scenario.stability, task)
@@ -821,17 +828,11 @@ def _devices_metrics(scenario: Scenario, out: Path, supervisor: Supervisor, faul
                      fault_process: str | None) -> dict:
     """metrics.json of a run with no master: what the buses carried and each process's CPU; `fault`
     names the process that ended the run (None: it ran to its end or was stopped)."""
-    def load(name):
-        path = out / name
-        return json.loads(path.read_text()) if path.exists() else {}
-
-    arm_bus, sensor_bus = load("bus-arm.json"), load("bus-sensor.json")
+    arm_bus, sensor_bus = _report(out, "bus-arm.json"), _report(out, "bus-sensor.json")
     return {"scenario": scenario.name, "runtime": "live", "master": None, "fault": fault,
             "fault_process": fault_process,
             "wall_s": round(max((c.wall_s for c in supervisor.children), default=0.0), 3),
             "frames": {"arm": arm_bus.get("frames"), "sensor": sensor_bus.get("frames")},
             "timing_error_us": arm_bus.get("timing_error_us"),
             "sensor_timing_error_us": sensor_bus.get("timing_error_us"),
-            "cpu_percent_lifetime": {**{c.name: round(100 * c.cpu_s / c.wall_s, 1) if c.wall_s else None
-                                        for c in supervisor.children},
-                                     "supervisor": _own_cpu_percent(supervisor)}}
+            "cpu_percent_lifetime": _lifetime_cpu_percent(supervisor)}
