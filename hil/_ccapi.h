@@ -78,6 +78,37 @@ typedef struct {
 } HistogramCAPI;
 #define HIL_HISTOGRAM_CAPI "hil.results._chist.CAPI"
 
+/* A steady state's frame path on a frame's fields (a record of the emulated bus, hil.live.wire)
+ * instead of a can.Message: what a runtime that reads records calls (hil/live/_cintake.c), without
+ * making a message per frame. A steady state's type offers it as its `_record_capi` attribute, a
+ * capsule named HIL_STEADY_RECORD_CAPI; `frame` answers as steady.frame(node, now, message) would
+ * for the message the fields make with `channel` (a list of the frames to send, or Py_None having
+ * changed nothing: the runtime hands the node the message), NULL with an exception. */
+typedef struct {
+    unsigned long ident;
+    int extended, remote, error;
+    int dlc; /* 0..8, data's first dlc bytes */
+    const unsigned char *data;
+} RecordFrame;
+
+typedef struct {
+    PyObject *(*frame)(PyObject *steady, PyObject *node, PyObject *now, PyObject *channel, const RecordFrame *record);
+} SteadyRecordCAPI;
+#define HIL_STEADY_RECORD_CAPI "hil.steady_record"
+
+/* type._record_capi = a capsule of api (at the module's init, after PyType_Ready); 0, or -1 */
+static inline int steady_record_capi_attach(PyTypeObject *type, SteadyRecordCAPI *api)
+{
+    PyObject *capsule = PyCapsule_New(api, HIL_STEADY_RECORD_CAPI, NULL);
+    if (capsule == NULL)
+        return -1;
+    int rc = PyDict_SetItemString(type->tp_dict, "_record_capi", capsule);
+    Py_DECREF(capsule);
+    if (rc == 0)
+        PyType_Modified(type);
+    return rc;
+}
+
 /* the capsule's API (name: "package.module.CAPI"), or NULL with an exception. The module is
  * imported by its dotted name: PyCapsule_Import imports only the first component and looks the rest
  * up as attributes, which fails for a submodule not imported yet (CPython gh-76595). */

@@ -44,6 +44,8 @@ static PyObject *s_next_hb, *s_next_queued, *s_next_slot, *s_hb_first, *s_enable
 static PyObject *s_channel, *s_phase, *s_run, *s_stats, *s_rx, *s_unanswered, *s_u_answered, *s_estimator;
 static PyObject *s_on_state, *s_drive, *s_decode, *s_force, *s_integral, *s_last_force_t, *s_log, *s_forces;
 
+static PyTypeObject FastType;
+
 typedef struct {
     PyObject_HEAD
     PyObject *sensor_channel, *states, *status_name, *pos_name, *vel_name, *by_4f, *by_6f, *faults;
@@ -325,6 +327,33 @@ typedef struct {
     int is_int[MAX_DECODED];
 } Decoded;
 
+/* A frame as the paths below read it: the can.Message, or (frame NULL) a standard data frame's
+ * fields from a record (SteadyRecordCAPI, hil/_ccapi.h), where nothing but a compiled layout decodes */
+typedef struct {
+    PyObject *frame;
+    const RecordFrame *record;
+} View;
+
+static int decode_frame(PyObject *frame, PyObject *layout, Py_ssize_t length, Decoded *out);
+
+/* decode_frame of either kind: for a record, 0 (Python's path) where decode_frame would say 2 */
+static int decode_view(const View *v, PyObject *layout, Py_ssize_t length, Decoded *out)
+{
+    if (v->frame != NULL)
+        return decode_frame(v->frame, layout, length, out);
+    if (!Py_IS_TYPE(layout, codec_api->layout_type) || codec_api->length(layout) != length
+        || v->record->dlc != length)
+        return 0;
+    codec_api->decode(layout, v->record->data, out->raw, out->value, out->is_int);
+    return 1;
+}
+
+/* the frame's identifier (a new reference), NULL on error */
+static PyObject *view_id(const View *v)
+{
+    return v->frame != NULL ? PyObject_GetAttr(v->frame, s_arbitration_id) : PyLong_FromUnsignedLong(v->record->ident);
+}
+
 static int decode_frame(PyObject *frame, PyObject *layout, Py_ssize_t length, Decoded *out)
 {
     if (!Py_IS_TYPE(layout, codec_api->layout_type) || codec_api->length(layout) != length)
@@ -391,20 +420,20 @@ static PyObject *s_hb_deadline;
 /* a joint's heartbeat in the run phase (on_frame's "heartbeat"): its deadline now + heartbeat_timeout,
  * the earliest deadline as min() takes it (the element itself); None (nothing changed) for a frame the
  * layout does not decode as one or deadlines that are not a list of floats */
-static PyObject *heartbeat_frame(Fast *self, PyObject *d, PyObject *now, PyObject *frame, PyObject *entry)
+static PyObject *heartbeat_frame(Fast *self, PyObject *d, PyObject *now, const View *v, PyObject *entry)
 {
     Py_ssize_t i = PyLong_AsSsize_t(PyTuple_GET_ITEM(entry, 0));
     Py_ssize_t length = PyLong_AsSsize_t(PyTuple_GET_ITEM(entry, 2));
     if ((i == -1 || length == -1) && PyErr_Occurred())
         return NULL;
     Decoded dec;
-    int got = decode_frame(frame, PyTuple_GET_ITEM(entry, 1), length, &dec);
+    int got = decode_view(v, PyTuple_GET_ITEM(entry, 1), length, &dec);
     if (got < 0)
         return NULL;
     if (got == 0)
         Py_RETURN_NONE;
     if (got == 2) {
-        PyObject *values = values_of(frame, PyTuple_GET_ITEM(entry, 1), length);
+        PyObject *values = values_of(v->frame, PyTuple_GET_ITEM(entry, 1), length); /* (a can.Message's) */
         if (values == NULL || values == Py_None)
             return values;
         Py_DECREF(values);
@@ -435,11 +464,11 @@ static PyObject *heartbeat_frame(Fast *self, PyObject *d, PyObject *now, PyObjec
     return PyList_New(0);
 }
 
-static PyObject *state_frame(Fast *self, PyObject *d, PyObject *now, PyObject *frame)
+static PyObject *state_frame(Fast *self, PyObject *d, PyObject *now, const View *v)
 {
     int rc = 1;
     PyObject *values = NULL, *pos = NULL, *vel = NULL, *entry = NULL, *fid = NULL;
-    fid = PyObject_GetAttr(frame, s_arbitration_id);
+    fid = view_id(v);
     if (fid == NULL)
         FAIL();
     entry = PyDict_GetItemWithError(self->states, fid); /* (index, layout, length) */
@@ -453,7 +482,7 @@ static PyObject *state_frame(Fast *self, PyObject *d, PyObject *now, PyObject *f
             FALLBACK();
         }
         Py_DECREF(fid);
-        return heartbeat_frame(self, d, now, frame, heartbeat);
+        return heartbeat_frame(self, d, now, v, heartbeat);
     }
     Py_INCREF(entry);
     PyObject *index = PyTuple_GET_ITEM(entry, 0), *layout = PyTuple_GET_ITEM(entry, 1);
@@ -462,7 +491,7 @@ static PyObject *state_frame(Fast *self, PyObject *d, PyObject *now, PyObject *f
         FAIL();
     Decoded dec;
     long status;
-    int got = decode_frame(frame, layout, length, &dec);
+    int got = decode_view(v, layout, length, &dec);
     if (got < 0)
         FAIL();
     if (got == 0)
@@ -478,7 +507,7 @@ static PyObject *state_frame(Fast *self, PyObject *d, PyObject *now, PyObject *f
         if (vel == NULL)
             FAIL();
     } else {
-        values = values_of(frame, layout, length);
+        values = values_of(v->frame, layout, length); /* (a can.Message's: a record's got is 0 or 1) */
         if (values == NULL)
             FAIL();
         if (values == Py_None)
@@ -587,13 +616,13 @@ done:
     return PyList_New(0);
 }
 
-static PyObject *force_frame(Fast *self, PyObject *d, PyObject *now_obj, PyObject *frame)
+static PyObject *force_frame(Fast *self, PyObject *d, PyObject *now_obj, const View *v)
 {
     int rc = 1;
     PyObject *values = NULL, *force = NULL;
     if (self->force_id < 0)
         FALLBACK();
-    PyObject *fid = PyObject_GetAttr(frame, s_arbitration_id);
+    PyObject *fid = view_id(v);
     if (fid == NULL)
         FAIL();
     long id = PyLong_Check(fid) ? PyLong_AsLong(fid) : -1;
@@ -603,7 +632,7 @@ static PyObject *force_frame(Fast *self, PyObject *d, PyObject *now_obj, PyObjec
     if (id != self->force_id)
         FALLBACK();
     Decoded dec;
-    int got = decode_frame(frame, self->force_layout, self->force_len, &dec);
+    int got = decode_view(v, self->force_layout, self->force_len, &dec);
     if (got < 0)
         FAIL();
     if (got == 0)
@@ -615,7 +644,7 @@ static PyObject *force_frame(Fast *self, PyObject *d, PyObject *now_obj, PyObjec
         if ((force = PyFloat_FromDouble(dec.value[kf])) == NULL)
             FAIL();
     } else {
-        values = values_of(frame, self->force_layout, self->force_len);
+        values = values_of(v->frame, self->force_layout, self->force_len);
         if (values == NULL)
             FAIL();
         if (values == Py_None)
@@ -679,13 +708,9 @@ done:
     return PyList_New(0);
 }
 
-static PyObject *Fast_frame(Fast *self, PyObject *const *args, Py_ssize_t nargs)
+/* frame() on a view of the frame, its channel (borrowed) given */
+static PyObject *frame_view(Fast *self, PyObject *node, PyObject *now, PyObject *channel, const View *v)
 {
-    if (nargs != 3) {
-        PyErr_SetString(PyExc_TypeError, "frame(node, now, frame)");
-        return NULL;
-    }
-    PyObject *node = args[0], *now = args[1], *frame = args[2];
     if (!PyFloat_CheckExact(now))
         Py_RETURN_NONE;
     PyObject *d = PyObject_GenericGetDict(node, NULL);
@@ -711,19 +736,48 @@ static PyObject *Fast_frame(Fast *self, PyObject *const *args, Py_ssize_t nargs)
             out = Py_NewRef(Py_None);
         goto end;
     }
-    PyObject *channel = PyObject_GetAttr(frame, s_channel);
-    if (channel == NULL)
-        goto end;
     int sensor = self->sensor_channel == Py_None ? 0 : PyObject_RichCompareBool(channel, self->sensor_channel, Py_EQ);
-    Py_DECREF(channel);
     if (sensor < 0)
         goto end;
-    out = sensor ? force_frame(self, d, now, frame) : state_frame(self, d, now, frame);
+    out = sensor ? force_frame(self, d, now, v) : state_frame(self, d, now, v);
 end:
     Py_DECREF(d);
     return out;
 }
 
+static PyObject *Fast_frame(Fast *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "frame(node, now, frame)");
+        return NULL;
+    }
+    PyObject *frame = args[2];
+    if (!PyFloat_CheckExact(args[1]))
+        Py_RETURN_NONE;
+    PyObject *channel = PyObject_GetAttr(frame, s_channel);
+    if (channel == NULL)
+        return NULL;
+    View v = {frame, NULL};
+    PyObject *out = frame_view(self, args[0], args[1], channel, &v);
+    Py_DECREF(channel);
+    return out;
+}
+
+/* SteadyRecordCAPI.frame (hil/_ccapi.h): frame() on a record's fields */
+static PyObject *record_frame(PyObject *steady, PyObject *node, PyObject *now, PyObject *channel,
+                              const RecordFrame *record)
+{
+    if (!Py_IS_TYPE(steady, &FastType)) {
+        PyErr_SetString(PyExc_TypeError, "record_frame: not a master._cmaster.Fast");
+        return NULL;
+    }
+    if (record->extended || record->remote || record->error)
+        Py_RETURN_NONE; /* (on_frame's data_frame_of: not on the path) */
+    View v = {NULL, record};
+    return frame_view((Fast *)steady, node, now, channel, &v);
+}
+
+static SteadyRecordCAPI record_capi = {record_frame};
 
 static PyObject *s_choices, *s_law, *s_last_error, *s_u_sent, *s_latched, *s_on_applied, *s_encode;
 
@@ -1288,6 +1342,8 @@ PyMODINIT_FUNC PyInit__cmaster(void)
         || (law_api = hil_capi_import(HIL_LAW_CAPI)) == NULL || (codec_api = hil_capi_import(HIL_CODEC_CAPI)) == NULL)
         return NULL;
     if (PyType_Ready(&FastType) < 0)
+        return NULL;
+    if (steady_record_capi_attach(&FastType, &record_capi) < 0)
         return NULL;
     PyObject *m = PyModule_Create(&module);
     if (m == NULL)

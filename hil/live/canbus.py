@@ -38,6 +38,7 @@ from hil.live.wire import (
     BUS_INFO,
     FEATURE_RING,
     FEATURE_TIMED,
+    FLAG_CONTROL,
     OP_BUS_INFO,
     OP_ECHO,
     OP_RING,
@@ -54,6 +55,7 @@ from hil.live.wire import (
 )
 from hil.logs.rotation import allow_mcap_rotation
 
+_NOT_CONTROL = bytes(flags for flags in range(256) if not flags & FLAG_CONTROL)  # (bytes.translate's deletions)
 GREETING_TIMEOUT = 5.0  # s to wait for a bus to take a new client in and say its bitrate
 
 allow_mcap_rotation()  # python -m can.logger -i hil -s N -f x.mcap (hil.logs.rotation)
@@ -326,6 +328,33 @@ class EmulatedBus(can.BusABC):
                 return ready
             if filtered or self._matches_filters(msg):
                 ready.append(msg)
+
+    def ready_records(self) -> bytes | None:
+        """Every whole record that has arrived (hil.live.wire), without waiting and without making a
+        message: for a reader that takes records itself (hil.live.runner's batches, through
+        hil.live._cintake). They are the frames recv_ready() would return, the echoes of the
+        client's own frames marked FLAG_OWN; `message_of` makes one a message. None where the
+        records would not be those frames (a bus opened without its echoes, or with filters, which
+        python-can applies to the echoes too; a control record among them): recv_ready() then
+        reads them."""
+        if not self._own or self._filters:
+            return None
+        while self._read_nowait() and len(self._buffer) - self._pos >= 65536:
+            pass  # a full read: more may be waiting
+        size = RECORD.size
+        end = self._pos + (len(self._buffer) - self._pos) // size * size
+        if self._buffer[self._pos + 12:end:size].translate(None, _NOT_CONTROL):
+            return None  # (the flags of a control record)
+        records = self._buffer[self._pos:end]
+        self._pos = end
+        return records
+
+    def message_of(self, records: bytes, pos: int) -> tuple[can.Message, int]:
+        """The frame recv() returns for the record at `pos` of `ready_records`'s, and the next's offset."""
+        end = pos + RECORD.size
+        msg, own = unpack(records[pos:end], self._channel)
+        msg.is_rx = not own
+        return msg, end
 
     def _recv_internal(self, timeout: float | None):
         deadline = None if timeout is None else time.monotonic() + timeout

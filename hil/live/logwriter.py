@@ -38,6 +38,7 @@ from hil.live.wire import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, RECORD, pack
 _CHANNEL = struct.Struct("<BH")
 _STATE = struct.Struct("<qdiddd")
 _EVENT = struct.Struct("<qdH")
+FRAME_BYTES = 2 + RECORD.size  # a frame on the pipe: b"F", the channel index, the record
 PIPE_BYTES = 1 << 20  # Linux's default pipe-max-size: about 7 s of a busy master's records
 PROCESS_NAME = "mcap-log"  # the child's name in ps and in `hil up`'s CPU figures ("master-mcap-log")
 
@@ -87,13 +88,28 @@ class ProcessLog:
 
     # -- the McapLog interface ----------------------------------------------------------------
     def frame(self, msg: can.Message, bus: str) -> None:
+        self._buffer += self.frame_record(msg, bus)
+        self.frames += 1
+
+    # -- for a writer of records (hil.live.runner's batches) --------------------------------------
+    def prefix(self, bus: str) -> bytes:
+        """What goes before a frame's record (hil.live.wire.pack's) on the pipe for a frame on `bus`
+        (the bus is named on the pipe first if it is new here)."""
         index = self._channels.get(bus)
         if index is None:
             index = self._channels[bus] = len(self._channels)
             name = bus.encode()
             self._buffer += b"C" + _CHANNEL.pack(index, len(name)) + name
-        self._buffer += b"F" + bytes((index,)) + pack(msg)
-        self.frames += 1
+        return b"F" + bytes((index,))
+
+    def frame_record(self, msg: can.Message, bus: str) -> bytes:
+        """What `frame` adds for the message: `prefix` and its record."""
+        return self.prefix(bus) + pack(msg)
+
+    def records(self, data: bytes) -> None:
+        """Frames, each as `prefix` and its record: what `frame` would add for their messages."""
+        self._buffer += data
+        self.frames += len(data) // FRAME_BYTES
 
     def master_state(self, ns: int, task_time: float, joint: int, command: float, force: float,
                      task_error: float) -> None:
@@ -204,7 +220,7 @@ class _RecordReader:
     def feed(self, chunk: bytes) -> None:
         data = self.pending + chunk if self.pending else chunk
         pos, end = 0, len(data)
-        frame_size = 2 + RECORD.size
+        frame_size = FRAME_BYTES
         record, frame = RECORD.unpack_from, self.log.frame_fields
         while pos < end:
             tag = data[pos]

@@ -228,6 +228,7 @@ def _run_master_node(master, buses: dict[str, can.BusABC], logged_when_sent: set
                         on_interrupt=lambda now: master.stop(now, "interrupted"),
                         on_bus_lost=lambda now, channel, fault: master.stop(now, fault),
                         frame_log=(lambda channel, msg: log.frame(msg, channel)) if log else None,
+                        record_log=log,
                         log_when_sent=logged_when_sent, after_step=after_step, batch_lead=FRAME_BATCH_LEAD,
                         wake_advance=WakeAdvance())
     runner.install_signal_handlers()

@@ -12,7 +12,9 @@ While the node says `batch_frames` (the master in its run phase), a runner given
 not wake for each frame: it sleeps until a lead before the node's next timer, hands the node every
 frame that has arrived, waits out the rest of the lead on the CPU, hands it the few that came
 meanwhile and fires the timer; the frames are logged after the timer's frames are sent. One wake-up
-per timer instead of one per frame and timer. The lead is what handing over the batch took (the
+per timer instead of one per frame and timer. On the emulated bus, with a log that takes records
+(`record_log`), a batch's frames go to the node's compiled steady state as the bus's records,
+without a message per frame, and to the log as records (hil/live/_cintake.c). The lead is what handing over the batch took (the
 upper decile of the last BATCH_WINDOW batches, `batch_lead_tracker`) plus BATCH_MARGIN, at most `batch_lead`
 (also the lead until the first window is full): long enough that the timer fires on time, short
 enough that little is spent waiting. Figures: docs/benchmarks.md.
@@ -35,6 +37,7 @@ from dataclasses import dataclass, field
 import can
 
 from hil.core.node import Node
+from hil.live._cintake import intake
 from hil.live.busopen import ECHO_WINDOW, LOOPBACK_WINDOW, Loopbacks, marks_own_frames
 from hil.live.realtime import WakeAdvance, freeze_heap
 from hil.results.percentiles import Histogram
@@ -93,7 +96,7 @@ class NodeRunner:
                  deadline_tolerance: float = 0.001, on_interrupt=None, frame_log=None, after_step=None,
                  batch_lead: float | None = None, wake_advance: WakeAdvance | None = None,
                  log_when_sent: set[str] | frozenset = frozenset(), on_bus_lost=None,
-                 measure_cpu: bool = True) -> None:
+                 measure_cpu: bool = True, record_log=None) -> None:
         """`frame_log(channel, frame)` sees every frame received, including the echoes of the node's
         own frames (buses opened with receive_own_messages), which are not given to the node. On the
         channels in `log_when_sent` (interfaces that do not echo) it sees the node's frames as they
@@ -114,7 +117,13 @@ class NodeRunner:
         `on_bus_lost(now, channel, fault)` (the master stops the arm and finishes); without one it
         stops running. It never raises for a lost bus. `measure_cpu=False` leaves the CPU figures
         of `stats` (timer_cpu, frame_cpu) empty: two system calls fewer per wake-up for a node
-        whose figures nobody reads (the emulated devices)."""
+        whose figures nobody reads (the emulated devices).
+        `record_log` (hil.live.logwriter.ProcessLog, whose `frame` `frame_log` calls): while
+        batching, the frames go to it as records (`prefix`, `records`), and a bus that hands over
+        records (hil.live.canbus.EmulatedBus.ready_records) has them taken by the node's compiled
+        steady state without a message per frame (hil.live._cintake), where the node's steady state
+        has a record path (hil/_ccapi.h); the rest as before. Without it the batches go through
+        `frame_log` and messages."""
         self.node = node
         self.frame_log = frame_log
         self.after_step = after_step
@@ -130,6 +139,9 @@ class NodeRunner:
         self._echoes = {channel: Loopbacks(ECHO_WINDOW) for channel, bus in buses.items()
                         if channel not in self.log_when_sent and not marks_own_frames(bus)}
         self._unlogged: list[tuple[str, can.Message]] = []  # frames whose logging waits for the timer
+        self.record_log = record_log if frame_log is not None else None
+        self._unlogged_records = bytearray()  # ... as records, with a record_log
+        self._prefixes: dict[str, bytes] = {}  # channel -> record_log.prefix(channel)
         self._batching = False
         self._handling = batch_lead_tracker(batch_lead) if batch_lead is not None else None
         self._batch_woke: float | None = None  # when the lead's sleep ended, until the batch is handed over
@@ -156,6 +168,10 @@ class NodeRunner:
             except (AttributeError, NotImplementedError, OSError):
                 fd = -1
             self._fds[channel] = fd
+        # the buses whose batches the node's steady state may take as records (hil.live._cintake)
+        self._record_buses = {channel for channel, bus in buses.items()
+                              if hasattr(bus, "ready_records") and marks_own_frames(bus)
+                              and channel not in self.log_when_sent and (frame_log is None or self.record_log is not None)}
 
     def missing_echoes(self) -> dict[str, tuple[int, int]]:
         """(sent, echoed) of every channel awaiting echoes where fewer came back than were sent: on
@@ -213,7 +229,7 @@ class NodeRunner:
         frame.is_rx = False
         frame.channel = channel
         if self._batching:
-            self._unlogged.append((channel, frame))
+            self._log_later(channel, frame)
         else:
             self.frame_log(channel, frame)
 
@@ -232,7 +248,7 @@ class NodeRunner:
         cpu = clock() if clock is not None else 0.0
         if self.frame_log is not None:
             if self._batching:
-                self._unlogged.append((channel, msg))
+                self._log_later(channel, msg)
             else:
                 self.frame_log(channel, msg)
         if own:
@@ -280,10 +296,26 @@ class NodeRunner:
         except can.CanError as exc:
             self._lose(channel, exc)
 
+    def _log_later(self, channel: str, msg: can.Message) -> None:
+        """Log the frame with the batch, after the timer (as a record, with a record_log)."""
+        if self.record_log is not None:
+            self._unlogged_records += self.record_log.frame_record(msg, channel)
+        else:
+            self._unlogged.append((channel, msg))
+
+    def _prefix(self, channel: str) -> bytes:
+        prefix = self._prefixes.get(channel)
+        if prefix is None:
+            prefix = self._prefixes[channel] = self.record_log.prefix(channel)
+        return prefix
+
     def _log_unlogged(self) -> None:
         for channel, msg in self._unlogged:
             self.frame_log(channel, msg)
         self._unlogged.clear()
+        if self._unlogged_records:
+            self.record_log.records(bytes(self._unlogged_records))
+            self._unlogged_records.clear()
 
     def _sleep_to(self, wake: float, now: float, timeout: float, fds: list) -> set:
         """Sleep until the node's timer at `wake` (node time; at most `timeout` s from `now`) or until
@@ -301,13 +333,41 @@ class NodeRunner:
 
     def _read_ready(self, channel: str, bus: can.BusABC) -> None:
         """Hand the node every frame that has arrived on `bus`, in one read where the interface
-        can (the emulated bus's `recv_ready`)."""
+        can (the emulated bus's `recv_ready`; while batching, its records where it can, `_take_records`)."""
+        if self._batching and channel in self._record_buses:
+            records = bus.ready_records()
+            if records is not None:
+                self._take_records(channel, bus, records)
+                return
         recv_ready = getattr(bus, "recv_ready", None)
         if recv_ready is not None:
             for msg in recv_ready():
                 self._deliver(channel, msg)
         else:
             while (msg := bus.recv(0)) is not None:
+                self._deliver(channel, msg)
+
+    def _take_records(self, channel: str, bus, records: bytes) -> None:
+        """A batch's records: the frames the node's steady state takes as records (hil.live._cintake,
+        logged as records with the echoes), the others handed over as messages (`_deliver`). The CPU
+        of the records taken is shared among their frames in `stats.frame_cpu`."""
+        log = self._unlogged_records if self.record_log is not None else None
+        prefix = self._prefix(channel) if log is not None else b""
+        clock, end, pos = self._cpu, len(records), 0
+        while pos < end:
+            cpu = clock() if clock is not None else 0.0
+            pos, taken, echoes, answer = intake(records, pos, self.node, channel, self.now(), self.epoch,
+                                                self._wall_offset, log, prefix)
+            if clock is not None and taken:
+                share = (clock() - cpu) / taken
+                for _ in range(taken):
+                    self.stats.frame_cpu.append(share)
+            self.stats.received += taken
+            self._echoed_on[channel] += echoes
+            if answer is not None:
+                self._send(answer)
+            elif pos < end:  # a frame its steady state does not take, as a message
+                msg, pos = bus.message_of(records, pos)
                 self._deliver(channel, msg)
 
     def _reader(self, channel: str, bus: can.BusABC) -> None:
@@ -438,7 +498,7 @@ class NodeRunner:
         clock = self._cpu
         cpu = clock() if clock is not None else 0.0
         self._send(self.node.on_timer(now))
-        if self._unlogged:
+        if self._unlogged or self._unlogged_records:
             self._log_unlogged()
         if self.after_step is not None:
             self.after_step()
