@@ -206,9 +206,13 @@ def test_the_batch_lead_becomes_what_handing_over_the_batch_takes(monkeypatch):
 @pytest.mark.parametrize("batch", [False, True])
 def test_a_runner_told_not_to_measure_cpu_reads_no_cpu_clock_and_runs_the_same(monkeypatch, batch):
     """The emulated devices' runners (measure_cpu=False) read no CPU clock; the node sees what it
-    sees with the figures kept, and the timers' lateness is still counted."""
+    sees with the figures kept, and the timers' lateness is still counted. A runner that measures
+    reads the clock around one handling in CPU_SAMPLED of each kind (the 20 timers' first, 9th and
+    17th; one frame in 8 of the 60)."""
+    assert runner_module.CPU_SAMPLED == 8
     measured, clock, logged, _ = run(monkeypatch, batch, LEAD)
-    assert clock.cpu_reads >= 2 * 80 and measured.stats_of_run.frame_cpu.n == 60
+    stats = measured.stats_of_run
+    assert (stats.timer_cpu.n, stats.frame_cpu.n, clock.cpu_reads) == (3, 8, 2 * (3 + 8))
     plain, clock, plain_logged, _ = run(monkeypatch, batch, LEAD, measure_cpu=False)
     assert getattr(clock, "cpu_reads", 0) == 0
     assert plain.stats_of_run.frame_cpu.n == plain.stats_of_run.timer_cpu.n == 0

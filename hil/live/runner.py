@@ -80,6 +80,11 @@ def _connection_lost(exc: BaseException) -> bool:
     return isinstance(exc.__cause__ or exc.__context__, ConnectionError)
 
 
+# One handling (a timer, a frame, a batch of records) in CPU_SAMPLED has its CPU measured for
+# `stats`: the thread's CPU clock is a system call (1.5 us on a virtual machine, two per handling,
+# about 1% of a core for a master at 1200 slots/s), and a sample of the handlings gives the same
+# percentiles.
+CPU_SAMPLED = 8
 BATCH_MARGIN = 20e-6  # s added to the batch's handling time in the lead (hil.live.runner's doc)
 BATCH_WINDOW = 64  # batches over which the lead's handling time is taken
 
@@ -117,7 +122,8 @@ class NodeRunner:
         `on_bus_lost(now, channel, fault)` (the master stops the arm and finishes); without one it
         stops running. It never raises for a lost bus. `measure_cpu=False` leaves the CPU figures
         of `stats` (timer_cpu, frame_cpu) empty: two system calls fewer per wake-up for a node
-        whose figures nobody reads (the emulated devices).
+        whose figures nobody reads (the emulated devices); with it, one handling in CPU_SAMPLED is
+        measured.
         `record_log` (hil.live.logwriter.ProcessLog, whose `frame` `frame_log` calls): while
         batching, the frames go to it as records (`prefix`, `records`), and a bus that hands over
         records (hil.live.canbus.EmulatedBus.ready_records) has them taken by the node's compiled
@@ -152,6 +158,7 @@ class NodeRunner:
         self.error: Exception | None = None
         self.on_bus_lost = on_bus_lost
         self._cpu = time.thread_time if measure_cpu else None
+        self._cpu_turns: dict[str, int] = {}  # per channel and for the timer: handlings since the last measured
         self.lost: dict[str, str] = {}  # channel -> why its bus was lost
         self.fault: str | None = None  # the first bus lost, as a named fault
         self._stop = threading.Event()
@@ -244,7 +251,7 @@ class NodeRunner:
             own = not msg.is_rx  # the emulated bus marks the echoes of a client's own frames
         msg.is_rx = not own
         msg.channel = channel
-        clock = self._cpu if not own else None  # (an echo's handling is not timed: one system call less)
+        clock = self._cpu_clock(channel) if not own else None  # (an echo's handling is not timed)
         cpu = clock() if clock is not None else 0.0
         if self.frame_log is not None:
             if self._batching:
@@ -262,6 +269,15 @@ class NodeRunner:
             self.after_step()
         if clock is not None:
             self.stats.frame_cpu.append(clock() - cpu)
+
+    def _cpu_clock(self, kind: str):
+        """The CPU clock if this handling (of the timer, "", or on a channel) is one of those
+        measured (one in CPU_SAMPLED of each kind, the first included), else None."""
+        if self._cpu is None:
+            return None
+        turn = self._cpu_turns.get(kind, 0)
+        self._cpu_turns[kind] = turn + 1 if turn + 1 < CPU_SAMPLED else 0
+        return self._cpu if turn == 0 else None
 
     def _refilter(self) -> None:
         """Program the node's acceptance filters again where a frame changed them (a joint's RPDO
@@ -353,8 +369,9 @@ class NodeRunner:
         of the records taken is shared among their frames in `stats.frame_cpu`."""
         log = self._unlogged_records if self.record_log is not None else None
         prefix = self._prefix(channel) if log is not None else b""
-        clock, end, pos = self._cpu, len(records), 0
+        end, pos = len(records), 0
         while pos < end:
+            clock = self._cpu_clock(channel)
             cpu = clock() if clock is not None else 0.0
             pos, taken, echoes, answer = intake(records, pos, self.node, channel, self.now(), self.epoch,
                                                 self._wall_offset, log, prefix)
@@ -495,7 +512,7 @@ class NodeRunner:
         meanwhile, and count the wake-up's lateness and CPU."""
         self._record_lateness(now - wake)
         self._batch_woke = None  # (a lead's sleep that ended after the timer: its batch is not timed)
-        clock = self._cpu
+        clock = self._cpu_clock("")
         cpu = clock() if clock is not None else 0.0
         self._send(self.node.on_timer(now))
         if self._unlogged or self._unlogged_records:
