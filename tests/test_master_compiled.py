@@ -45,7 +45,10 @@ def _plain(value):
         return (type(value).__name__, [_plain(v) for v in value])
     if isinstance(value, dict):
         return ("dict", [(_plain(k), _plain(v)) for k, v in value.items()])
-    if hasattr(value, "__dataclass_fields__") or isinstance(value, (FrameEstimator,)):
+    if isinstance(value, FrameEstimator):  # (its joints' segments, kept compiled)
+        return ("FrameEstimator", _plain({"accel": value.accel, "segments": value.segments,
+                                          "reported": value.reported}))
+    if hasattr(value, "__dataclass_fields__"):
         return (type(value).__name__, _plain(vars(value)))
     return value
 
@@ -56,7 +59,7 @@ SKIP = {"_fast", "steady", "codec", "sensor_codec", "scheduler", "law", "config"
 def _state(master: MasterNode) -> dict:
     out = {k: _plain(v) for k, v in vars(master).items() if k not in SKIP and k != "estimator"}
     est = master.estimator
-    out["estimator"] = _plain(vars(est)) if isinstance(est, FrameEstimator) else type(est).__name__
+    out["estimator"] = _plain(est) if isinstance(est, FrameEstimator) else type(est).__name__
     return out
 
 

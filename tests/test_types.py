@@ -12,4 +12,4 @@ def test_the_core_type_checks():
     result = subprocess.run([sys.executable, "-m", "mypy", "--no-incremental"], capture_output=True, text=True,
                             timeout=300, cwd=ROOT)
     assert result.returncode == 0, result.stdout + result.stderr
-    assert "Success: no issues found in 50 source files" in result.stdout
+    assert "Success: no issues found in 51 source files" in result.stdout
