@@ -31,6 +31,7 @@ setup(ext_modules=[
     Extension("firmware_emu._csensor", ["firmware_emu/_csensor.c"], depends=["hil/_cnode.h", "hil/_cmessage.h", "hil/_ccapi.h"], extra_compile_args=FLAGS),
     Extension("hil.results._chist", ["hil/results/_chist.c"], depends=["hil/_ccapi.h"], extra_compile_args=FLAGS),
     Extension("hil.live._cring", ["hil/live/_cring.c"], depends=["hil/_cring.h"], extra_compile_args=FLAGS),
+    Extension("hil.live._clogwriter", ["hil/live/_clogwriter.c"], depends=["hil/_ccapi.h"], extra_compile_args=FLAGS),
     Extension("hil.live._cintake", ["hil/live/_cintake.c"], depends=["hil/_ccapi.h"], extra_compile_args=FLAGS),
     Extension("hil.sim._cengine", ["hil/sim/_cengine.c"], depends=["hil/_ccapi.h"], extra_compile_args=FLAGS),
 ])

@@ -139,3 +139,68 @@ def test_a_writer_that_dies_is_reported_and_the_master_runs_on(tmp_path):
     feed(log, frames(50))  # writes into a pipe nobody reads fail with EPIPE: noted, not raised
     log.close()
     assert log.error is not None and ("stopped" in log.error or "exited with code -9" in log.error)
+
+
+def _pipe(rng: random.Random, count: int) -> bytes:
+    """The pipe's records of `count` frames on two buses (the arm's with its DBC), every kind the wire
+    has: known and unknown identifiers, short and long data, dlc beyond 8, remote, error and extended
+    frames, with state and event records and a third bus named midway."""
+    from hil.live.logwriter import _CHANNEL, _EVENT, _STATE
+    from hil.live.wire import RECORD
+
+    out = bytearray()
+    for index, name in ((0, "arm"), (1, "sensor")):
+        out += b"C" + _CHANNEL.pack(index, len(name)) + name.encode()
+    known = [m for m in frames(40)]
+    t = 1000.0
+    for k in range(count):
+        t += rng.choice([1e-4, 2.5e-4, 1e-3, 0.0])
+        if k == count // 2:
+            out += b"C" + _CHANNEL.pack(2, 5) + b"extra"
+        msg = rng.choice(known)
+        ident, data, dlc, flags = msg.arbitration_id, bytes(msg.data), msg.dlc, 0
+        roll = rng.random()
+        if roll < 0.1:
+            ident = rng.randrange(0x800)
+        elif roll < 0.15:
+            dlc = rng.randrange(0, 16)
+        elif roll < 0.2:
+            flags = rng.choice([1, 2, 4, 3])
+        elif roll < 0.25:
+            data = bytes(rng.randrange(256) for _ in range(8))
+        bus = rng.choice([0, 0, 0, 1] + ([2] if k > count // 2 else []))
+        out += b"F" + bytes((bus,)) + RECORD.pack(t, ident, flags, dlc, data.ljust(8, b"\0")[:8])
+        if rng.random() < 0.05:
+            out += b"S" + _STATE.pack(int(t * 1e9), t - 1000, k % 7, 0.1, 2.0, 0.003)
+        if rng.random() < 0.01:
+            text = f"event {k}".encode()
+            out += b"E" + _EVENT.pack(int(t * 1e9), t - 1000, len(text)) + text
+    return bytes(out)
+
+
+@pytest.mark.parametrize("chunk_size", [256 * 1024, 600, 97])
+def test_the_compiled_frames_make_the_same_file_as_python(tmp_path, chunk_size):
+    """The pipe's records through the compiled encoder (hil/live/_clogwriter.c) and through Python
+    alone give the same MCAP file, byte for byte: chunks (small ones: a chunk that fills between a
+    frame and its decoded signals), message indexes, statistics, summary."""
+    rng = random.Random(chunk_size)
+    data = _pipe(rng, 3000)
+    paths = []
+    for compiled in (True, False):
+        path = tmp_path / f"{compiled}.mcap"
+        log = McapLog(path, META, {"arm": CODEC.db}, flush_interval=1e9, chunk_size=chunk_size)
+        reader = _RecordReader(log, compiled=compiled)
+        assert (reader.encoder is not None) == compiled
+        pos = 0
+        while pos < len(data):  # in reads of any size, as the pipe hands them over
+            step = rng.randint(1, 5000)
+            reader.feed(data[pos:pos + step])
+            pos += step
+        assert reader.pending == b""
+        log.close()
+        paths.append(path)
+        if compiled:
+            assert log.frames == 3000
+    assert paths[0].read_bytes() == paths[1].read_bytes()
+    got = read_log(paths[0])
+    assert got.complete and len(got.frames) == 3000

@@ -33,6 +33,11 @@ from pathlib import Path
 
 import can
 
+try:
+    from hil.live._clogwriter import FrameEncoder
+except ImportError:  # not built: Python's
+    FrameEncoder = None  # type: ignore[assignment,misc]
+
 from hil.live.wire import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, RECORD, pack
 
 _CHANNEL = struct.Struct("<BH")
@@ -210,27 +215,42 @@ def _open_fds() -> list[int]:
 
 
 class _RecordReader:
-    """Parses the pipe's records (possibly split across reads) into the McapLog."""
+    """Parses the pipe's records (possibly split across reads) into the McapLog. Runs of frame
+    records go to the compiled encoder (hil/live/_clogwriter.c) where the log takes its messages
+    (`compiled`); a frame it does not know yet is logged by Python, which tells it the frame's bus
+    and decoding for the next ones."""
 
-    def __init__(self, log) -> None:
+    def __init__(self, log, compiled: bool = True) -> None:
         self.log = log
         self.channels: dict[int, str] = {}
         self.pending = b""
+        fast = getattr(log, "_fast", None) is not None  # (the log takes messages into its chunks itself)
+        self.encoder = FrameEncoder() if compiled and FrameEncoder is not None and fast else None
+        self._told: set[int] = set()  # the buses told to the encoder
 
     def feed(self, chunk: bytes) -> None:
         data = self.pending + chunk if self.pending else chunk
         pos, end = 0, len(data)
         frame_size = FRAME_BYTES
         record, frame = RECORD.unpack_from, self.log.frame_fields
+        encoder = self.encoder
         while pos < end:
             tag = data[pos]
             if tag == 0x46:  # F
+                if encoder is not None:
+                    pos = self.log.add_encoded(encoder.feed, data, pos, end)
+                    if pos >= end or data[pos] != 0x46:
+                        continue
                 if end - pos < frame_size:
                     break
                 # the fields of the wire record (hil.live.wire.unpack's frame, without a can.Message)
                 timestamp, ident, flags, dlc, payload = record(data, pos + 2)
-                frame(timestamp, self.channels[data[pos + 1]], ident, bool(flags & FLAG_EXTENDED),
-                      bool(flags & FLAG_REMOTE), bool(flags & FLAG_ERROR), dlc, payload)
+                index = data[pos + 1]
+                bus, extended = self.channels[index], bool(flags & FLAG_EXTENDED)
+                remote, error = bool(flags & FLAG_REMOTE), bool(flags & FLAG_ERROR)
+                frame(timestamp, bus, ident, extended, remote, error, dlc, payload)
+                if encoder is not None:
+                    self._tell(encoder, index, bus, ident, extended, remote or error)
                 pos += frame_size
             elif tag == 0x53:  # S
                 if end - pos < 1 + _STATE.size:
@@ -258,3 +278,13 @@ class _RecordReader:
             else:
                 raise ValueError(f"MCAP log pipe: unknown record tag {tag!r} at byte {pos}")
         self.pending = data[pos:]
+
+    def _tell(self, encoder, index: int, bus: str, ident: int, extended: bool, undecoded: bool) -> None:
+        """What the log has learnt from a frame it logged, for the encoder's next ones."""
+        if index not in self._told:
+            encoder.bus(index, *self.log.bus_channel(bus))
+            self._told.add(index)
+        if not undecoded:
+            decoding = self.log.compiled_decoding(bus, ident, extended)
+            if decoding is not False:
+                encoder.decoded(index, ident, extended, decoding)

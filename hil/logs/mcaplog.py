@@ -46,7 +46,7 @@ from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 from mcap_ros2.decoder import DecoderFactory
 
-from hil.core.protocol import fast_message
+from hil.core.protocol import FastMessage, fast_message
 from hil.logs.rotation import allow_mcap_rotation
 
 FRAME_TYPE = "can_msgs/msg/Frame"
@@ -289,12 +289,61 @@ class McapLog:
         self._frame(int(round(timestamp * 1e9)), bus, ident, remote, extended, error, dlc,
                     b"" if remote else data[:dlc])
 
-    def _frame(self, ns: int, bus: str, ident: int, remote: bool, extended: bool, error: bool, dlc: int,
-               data: bytes) -> None:
+    def bus_channel(self, bus: str) -> tuple[int, bytes]:
+        """The MCAP channel of `bus`'s frames (registered if new) and their CDR header.frame_id."""
         channel = self._bus_channels.get(bus)
         if channel is None:
             channel = (self._channel(f"/can/{bus}", self._frame_schema), _cdr_string_at(bus, 8))
             self._bus_channels[bus] = channel
+        return channel
+
+    def compiled_decoding(self, bus: str, ident: int, extended: bool):
+        """How a frame logged already is decoded, for a compiled encoder of frames
+        (hil/live/_clogwriter.c): None (no decoded channel), (channel id, the compiled Layout, the
+        schema's signal names, the DBC length), or False where it is decoded otherwise (cantools
+        itself) or not yet known."""
+        entry = self._decoded.get((bus, ident, extended), False)
+        if entry is None or entry is False:
+            return entry
+        dbc_msg, names, channel, _ = entry
+        layout = getattr(dbc_msg, "_compiled", None) if type(dbc_msg) is FastMessage else None
+        return False if layout is None else (channel, layout, tuple(names), dbc_msg.length)
+
+    def add_encoded(self, feed, data: bytes, pos: int, end: int) -> int:
+        """Frames a compiled encoder makes into messages (hil/live/_clogwriter.c's feed): each batch
+        written into the chunk with its statistics as `_add` keeps them, the chunk finished where a
+        message took it past its size, as `_add` finishes it. Where the encoder stopped (a record
+        it leaves to Python); nothing is done where the log has no fast path (`_fast`)."""
+        if self._fast is None:
+            return pos
+        stats, builder, chunk_size, finish = self._fast
+        half = 0
+        while True:
+            buffer = builder.record_writer._buffer  # (a new one after every chunk)
+            pos, half, payload, frames, count, start, end_time, counts, full = feed(
+                data, pos, end, half, buffer.tell(), chunk_size, builder.message_indices, MessageIndex)
+            if count:
+                if stats.message_count == 0 or start < stats.message_start_time:
+                    stats.message_start_time = start
+                if end_time > stats.message_end_time:
+                    stats.message_end_time = end_time
+                for channel, n in counts.items():
+                    stats.channel_message_counts[channel] += n
+                stats.message_count += count
+                if builder.num_messages == 0 or start < builder.message_start_time:
+                    builder.message_start_time = start
+                if end_time > builder.message_end_time:
+                    builder.message_end_time = end_time
+                builder.num_messages += count
+                buffer.write(payload)
+            self.frames += frames
+            if not full:
+                return pos
+            finish()
+
+    def _frame(self, ns: int, bus: str, ident: int, remote: bool, extended: bool, error: bool, dlc: int,
+               data: bytes) -> None:
+        channel = self.bus_channel(bus)
         self._add(channel[0], ns, cdr_frame(ns, channel[1], ident, remote, extended, error, dlc,
                                             data.ljust(8, b"\0")[:8]))
         self.frames += 1
