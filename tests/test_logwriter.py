@@ -170,7 +170,7 @@ def _pipe(rng: random.Random, count: int) -> bytes:
             data = bytes(rng.randrange(256) for _ in range(8))
         bus = rng.choice([0, 0, 0, 1] + ([2] if k > count // 2 else []))
         out += b"F" + bytes((bus,)) + RECORD.pack(t, ident, flags, dlc, data.ljust(8, b"\0")[:8])
-        if rng.random() < 0.05:
+        if rng.random() < 0.3:
             out += b"S" + _STATE.pack(int(t * 1e9), t - 1000, k % 7, 0.1, 2.0, 0.003)
         if rng.random() < 0.01:
             text = f"event {k}".encode()

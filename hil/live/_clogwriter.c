@@ -12,9 +12,12 @@
  *     None (nothing), or (channel_id, layout, names, length): a compiled Layout (hil/_ccapi.h), the
  *     schema's fields' signal names (a name the layout's values lack: NaN), the DBC length. A frame
  *     whose decoding is not so (another decoder) is not told: the encoder leaves it to Python.
+ *   state(channel_id): the master's state records (b"S") go to /master/state on that channel, as
+ *     McapLog.master_state writes them.
  * feed(data, pos, end, half, base, chunk_size, indices, index_type) ->
  *     (pos, half, payload, frames, messages, start, end_time, counts, full)
- *   From pos, each whole b"F" record of a told bus (and, unless remote or error, a told decoding):
+ *   From pos, each whole b"S" record once told, and each whole b"F" record of a told bus (and,
+ *   unless remote or error, a told decoding):
  *   its messages appended to `payload` as McapLog._add writes them, each entered in the chunk's
  *   message indices (`indices`: channel id -> index_type(channel_id=..., records=[]), made where
  *   missing) at offset base + its offset in payload. Stops at anything else (pos at it: Python's path),
@@ -39,6 +42,7 @@
 #define FLAG_ERROR 4
 #define MAX_BUSES 256
 #define MAX_SIGNALS 64
+#define STATE_BYTES 45 /* b"S", int64 ns, float64 task time, int32 joint, float64 command, force, task error */
 #define MESSAGE_HEAD 31 /* opcode, length, channel, sequence, log time, publish time */
 
 static CodecCAPI *codec_api;
@@ -49,6 +53,7 @@ typedef struct {
     long channel[MAX_BUSES];    /* -1: not told */
     PyObject *frame_id[MAX_BUSES]; /* bytes */
     PyObject *decoded;          /* (index, ident, extended) -> entry or None */
+    long state_channel;         /* /master/state's channel id, -1: not told */
 } FrameEncoder;
 
 static int FrameEncoder_init(FrameEncoder *self, PyObject *args, PyObject *kwds)
@@ -60,6 +65,7 @@ static int FrameEncoder_init(FrameEncoder *self, PyObject *args, PyObject *kwds)
         Py_CLEAR(self->frame_id[k]);
     }
     Py_XSETREF(self->decoded, PyDict_New());
+    self->state_channel = -1;
     return self->decoded == NULL ? -1 : 0;
 }
 
@@ -100,6 +106,19 @@ static PyObject *FrameEncoder_bus(FrameEncoder *self, PyObject *args)
     self->channel[index] = channel;
     Py_INCREF(frame_id);
     Py_XSETREF(self->frame_id[index], frame_id);
+    Py_RETURN_NONE;
+}
+
+static PyObject *FrameEncoder_state(FrameEncoder *self, PyObject *channel)
+{
+    long id = PyLong_AsLong(channel);
+    if (id == -1 && PyErr_Occurred())
+        return NULL;
+    if (id < 0 || id > 0xFFFF) {
+        PyErr_SetString(PyExc_ValueError, "state(channel_id): out of range");
+        return NULL;
+    }
+    self->state_channel = id;
     Py_RETURN_NONE;
 }
 
@@ -293,7 +312,34 @@ static PyObject *FrameEncoder_feed(FrameEncoder *self, PyObject *const *args, Py
         return NULL;
     long frames = 0;
     int full = 0;
-    while (!full && pos + FRAME_BYTES <= end && buf[pos] == 'F') {
+    while (!full && pos < end) {
+        if (buf[pos] == 'S') { /* the master's state: McapLog.master_state */
+            if (self->state_channel < 0 || pos + STATE_BYTES > end)
+                break;
+            const unsigned char *rec = buf + pos + 1;
+            long long ns;
+            int32_t joint;
+            memcpy(&ns, rec, 8);
+            memcpy(&joint, rec + 16, 4);
+            unsigned char time[8];
+            if (ns < 0 || cdr_time(time, ns) < 0)
+                break; /* (Python's path raises) */
+            unsigned char *p = message(&out, &bk, self->state_channel, ns, 4 + 48);
+            if (p == NULL)
+                goto fail;
+            memcpy(p, CDR_LE, 4);
+            memcpy(p + 4, time, 8);
+            memcpy(p + 12, rec + 8, 8);  /* task time */
+            memcpy(p + 20, &joint, 4);
+            memset(p + 24, 0, 4);
+            memcpy(p + 28, rec + 20, 24); /* command, force, task error */
+            pos += STATE_BYTES;
+            if (bk.base + out.len > chunk_size)
+                full = 1;
+            continue;
+        }
+        if (buf[pos] != 'F' || pos + FRAME_BYTES > end)
+            break;
         int bus = buf[pos + 1];
         const unsigned char *rec = buf + pos + 2;
         if (self->channel[bus] < 0)
@@ -394,6 +440,7 @@ fail:
 static PyMethodDef FrameEncoder_methods[] = {
     {"bus", (PyCFunction)FrameEncoder_bus, METH_VARARGS, "bus(index, channel_id, frame_id_part)"},
     {"decoded", (PyCFunction)FrameEncoder_decoded, METH_VARARGS, "decoded(index, ident, extended, entry)"},
+    {"state", (PyCFunction)FrameEncoder_state, METH_O, "state(channel_id): /master/state's records go there"},
     {"feed", (PyCFunction)(void (*)(void))FrameEncoder_feed, METH_FASTCALL,
      "feed(data, pos, end, half, base, chunk_size, indices, index_type) -> "
      "(pos, half, payload, frames, messages, start, end_time, counts, full)"},

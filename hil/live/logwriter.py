@@ -227,6 +227,8 @@ class _RecordReader:
         fast = getattr(log, "_fast", None) is not None  # (the log takes messages into its chunks itself)
         self.encoder = FrameEncoder() if compiled and FrameEncoder is not None and fast else None
         self._told: set[int] = set()  # the buses told to the encoder
+        if self.encoder is not None:
+            self.encoder.state(log.state_channel)
 
     def feed(self, chunk: bytes) -> None:
         data = self.pending + chunk if self.pending else chunk
@@ -234,13 +236,13 @@ class _RecordReader:
         frame_size = FRAME_BYTES
         record, frame = RECORD.unpack_from, self.log.frame_fields
         encoder = self.encoder
+        taken_to = -1  # where the encoder last stopped: the record there is Python's
         while pos < end:
             tag = data[pos]
+            if encoder is not None and (tag == 0x46 or tag == 0x53) and not taken_to == pos:
+                taken_to = pos = self.log.add_encoded(encoder.feed, data, pos, end)  # (F and S records)
+                continue
             if tag == 0x46:  # F
-                if encoder is not None:
-                    pos = self.log.add_encoded(encoder.feed, data, pos, end)
-                    if pos >= end or data[pos] != 0x46:
-                        continue
                 if end - pos < frame_size:
                     break
                 # the fields of the wire record (hil.live.wire.unpack's frame, without a can.Message)

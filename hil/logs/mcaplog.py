@@ -385,6 +385,11 @@ class McapLog:
                                         *(float(values.get(n, math.nan)) for n in names))
         self._add(channel, ns, payload)
 
+    @property
+    def state_channel(self) -> int:
+        """The MCAP channel id of /master/state."""
+        return self._state_channel
+
     def master_state(self, ns: int, task_time: float, joint: int, command: float, force: float,
                      task_error: float) -> None:
         payload = _CDR_LE + _STATE.pack(ns // 1_000_000_000, ns % 1_000_000_000, task_time, joint, command, force,
