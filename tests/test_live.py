@@ -210,6 +210,51 @@ def test_recv_ready_gives_what_recv_gives(server):
     assert sorted(_filtered_traffic(lambda bus: bus.recv_ready())) == expected
 
 
+def test_ready_records_are_what_recv_ready_gives_and_end_with_the_bus(bus_dir):
+    """The batching runner's records (EmulatedBus.ready_records): the frames recv_ready gives, the
+    echoes marked, in order; none (recv_ready's turn) for a bus with filters; and the bus's end
+    seen through the socket (read at most every SOCKET_EVERY s) once its ring is empty."""
+    from hil.live import canbus
+    from hil.live.busserver import BusServer
+
+    srv = BusServer("t", 1_000_000)
+    srv.open()
+    thread = threading.Thread(target=srv.serve, daemon=True)
+    thread.start()
+    try:
+        with can.Bus(interface="hil", channel="t", receive_own_messages=True) as a, \
+                can.Bus(interface="hil", channel="t", receive_own_messages=True) as b, \
+                can.Bus(interface="hil", channel="t", receive_own_messages=True,
+                        can_filters=[{"can_id": 0x300, "can_mask": 0x700}]) as filtered:
+            assert a._ring is not None  # (the path under test: the bus delivers through rings)
+            for k in range(20):
+                (a if k % 3 else b).send(frame(0x300 + k, bytes([k])))
+            assert len(recv_all(b, 20)) == 20  # everything delivered
+            got, records = [], b""
+            while len(records) < 20 * 24:
+                chunk = a.ready_records()
+                records += chunk
+            pos = 0
+            while pos < len(records):
+                msg, pos = a.message_of(records, pos)
+                got.append((msg.arbitration_id, bytes(msg.data), msg.is_rx))
+            assert got == [(0x300 + k, bytes([k]), k % 3 == 0) for k in range(20)]  # a's own: not is_rx
+            assert a.ready_records() == b""
+            assert filtered.ready_records() is None and len(filtered.recv_ready()) == 20
+            srv.stop()
+            thread.join(2)
+            srv.close()
+            deadline = time.monotonic() + 5
+            with pytest.raises(can.CanOperationError, match="closed"):
+                while time.monotonic() < deadline:
+                    a.ready_records()
+                    time.sleep(canbus.SOCKET_EVERY / 4)
+    finally:
+        srv.stop()
+        thread.join(2)
+        srv.close()
+
+
 def test_recv_ready_reads_until_the_socket_is_empty(server):
     """More records than one 64 KiB read holds: recv_ready reads on until the socket has no more,
     and keeps a partial record for the next call."""

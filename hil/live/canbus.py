@@ -56,6 +56,9 @@ from hil.live.wire import (
 from hil.logs.rotation import allow_mcap_rotation
 
 _NOT_CONTROL = bytes(flags for flags in range(256) if not flags & FLAG_CONTROL)  # (bytes.translate's deletions)
+# ready_records reads the socket beside a ring at most this often when the ring is empty: a lost
+# bus is seen that much later at most (a batching master reads its buses twice a slot)
+SOCKET_EVERY = 0.001
 GREETING_TIMEOUT = 5.0  # s to wait for a bus to take a new client in and say its bitrate
 
 allow_mcap_rotation()  # python -m can.logger -i hil -s N -f x.mcap (hil.logs.rotation)
@@ -84,6 +87,7 @@ class EmulatedBus(can.BusABC):
         self._poller: select.epoll | None = None
         self._ring_features = False  # the bus's greeting says it delivers through rings
         self._unsent = b""  # the rest of a record a send that timed out had begun
+        self._socket_read = 0.0  # when ready_records last read the socket (SOCKET_EVERY)
         self._own = receive_own_messages
         self.bus_bitrate: int | None = None  # as the bus said when we connected
         self.timed_sends = False  # the bus takes frames to start at a given time (send_at)
@@ -290,9 +294,10 @@ class EmulatedBus(can.BusABC):
         self._buffer = self._buffer[self._pos:] + chunk
         self._pos = 0
 
-    def _read_nowait(self) -> bool:
+    def _read_nowait(self, socket_every: float = 0.0) -> bool:
         """One non-blocking read of the ring (or the socket) into the buffer; False if nothing had
-        arrived."""
+        arrived. With a ring, the socket carries nothing but its end (the bus gone): where the ring
+        is empty it is read at most every `socket_every` s (a system call and an exception each)."""
         if self._ring is not None:
             try:
                 chunk = self._ring.take()
@@ -303,6 +308,11 @@ class EmulatedBus(can.BusABC):
                 self._pos = 0
                 return True
             # nothing in the ring: the socket says whether the bus has gone (it sends nothing more there)
+            if socket_every:
+                now = time.monotonic()
+                if now < self._socket_read + socket_every:
+                    return False
+                self._socket_read = now
         try:
             chunk = self._sock.recv(65536, socket.MSG_DONTWAIT)
             if not chunk and self._ring is not None and (last := self._ring.take()):
@@ -333,16 +343,33 @@ class EmulatedBus(can.BusABC):
         """Every whole record that has arrived (hil.live.wire), without waiting and without making a
         message: for a reader that takes records itself (hil.live.runner's batches, through
         hil.live._cintake). They are the frames recv_ready() would return, the echoes of the
-        client's own frames marked FLAG_OWN; `message_of` makes one a message. None where the
+        client's own frames marked FLAG_OWN; `message_of` makes one a message. Beside a ring the
+        socket, where only the bus's end comes, is read at most every SOCKET_EVERY s. None where the
         records would not be those frames (a bus opened without its echoes, or with filters, which
         python-can applies to the echoes too; a control record among them): recv_ready() then
         reads them."""
         if not self._own or self._filters:
             return None
-        while self._read_nowait() and len(self._buffer) - self._pos >= 65536:
+        ring = self._ring
+        if ring is not None and self._pos == len(self._buffer):  # nothing buffered: the ring's records as they are
+            try:
+                records = ring.take()
+            except ValueError:
+                records = None  # (the path below says why)
+            if records == b"":
+                if not self._read_nowait(SOCKET_EVERY):  # (the socket, where the bus's end comes)
+                    return records
+            elif records is not None:
+                if len(records) < 65536 and not records[12::RECORD.size].translate(None, _NOT_CONTROL):
+                    return records
+                self._buffer, self._pos = records, 0
+        while self._read_nowait(SOCKET_EVERY) and len(self._buffer) - self._pos >= 65536:
             pass  # a full read: more may be waiting
         size = RECORD.size
         end = self._pos + (len(self._buffer) - self._pos) // size * size
+        while self._pos < end and is_control(record := self._buffer[self._pos:self._pos + size]):
+            self._pos += size  # (the answers to the client's requests when it connected)
+            self._control(record)
         if self._buffer[self._pos + 12:end:size].translate(None, _NOT_CONTROL):
             return None  # (the flags of a control record)
         records = self._buffer[self._pos:end]
