@@ -230,7 +230,19 @@ class EmulatedBus(can.BusABC):
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Hand the frame to the bus process; wait at most `timeout` s (None: as long as it takes) for
         room in its socket, then raise CanOperationError."""
-        self._send_record(pack(msg, time.monotonic()), timeout)  # stamped: the bus times the frame from now
+        record = pack(msg, time.monotonic())  # stamped: the bus times the frame from now
+        if not self._unsent:  # the usual case, one system call (the rest of _send_record's loop where it is full)
+            try:
+                sent = self._sock.send(record, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                sent = 0
+            except OSError as exc:
+                raise can.CanOperationError(f"emulated bus {self._channel!r}: {exc}") from exc
+            if sent == len(record):
+                return
+            self._send_record(record, timeout, sent)
+            return
+        self._send_record(record, timeout)
 
     def send_at(self, msg: can.Message, start: float, timeout: float | None = None) -> None:
         """Hand the frame to the bus ahead of its time, to start on the wire at `start`
@@ -241,12 +253,13 @@ class EmulatedBus(can.BusABC):
             raise can.CanOperationError(f"emulated bus {self._channel!r} takes no timed frames (an older bus process)")
         self._send_record(pack(msg, start, at=True), timeout)
 
-    def _send_record(self, record: bytes, timeout: float | None) -> None:
+    def _send_record(self, record: bytes, timeout: float | None, sent: int = 0) -> None:
+        """Send the rest of an earlier record that a send began, then `record` (of which `sent`
+        bytes are sent already, where no earlier one is left)."""
         deadline = None if timeout is None else time.monotonic() + timeout
         earlier = len(self._unsent)
         data = self._unsent + record
         self._unsent = b""
-        sent = 0
         while sent < len(data):
             try:
                 sent += self._sock.send(data[sent:] if sent else data, socket.MSG_DONTWAIT)

@@ -262,8 +262,12 @@ class NodeRunner:
             self._echoed_on[channel] += 1
             return  # the echo of our own frame: logged, not an input
         self.stats.received += 1
-        out = self.node.on_frame(self.frame_time(msg, self.now()), msg)
-        self._refilter()  # (before its answers go: a master may send to a new COB-ID once it has the reply)
+        node, now = self.node, self.frame_time(msg, self.now())
+        steady = node.steady  # (its frame stands for on_frame where it answers, the filters left as they were)
+        out = steady.frame(node, now, msg) if steady is not None else None
+        if out is None:
+            out = node.on_frame(now, msg)
+            self._refilter()  # (before its answers go: a master may send to a new COB-ID once it has the reply)
         self._send(out)
         if self.after_step is not None and not self._batching:
             self.after_step()
@@ -349,12 +353,7 @@ class NodeRunner:
 
     def _read_ready(self, channel: str, bus: can.BusABC) -> None:
         """Hand the node every frame that has arrived on `bus`, in one read where the interface
-        can (the emulated bus's `recv_ready`; while batching, its records where it can, `_take_records`)."""
-        if self._batching and channel in self._record_buses:
-            records = bus.ready_records()
-            if records is not None:
-                self._take_records(channel, bus, records)
-                return
+        can (the emulated bus's `recv_ready`)."""
         recv_ready = getattr(bus, "recv_ready", None)
         if recv_ready is not None:
             for msg in recv_ready():
@@ -474,7 +473,10 @@ class NodeRunner:
                     break
                 self._forget_lost()
                 continue
-            wake = node.next_wakeup()
+            steady = node.steady
+            wake = steady.wakeup(node) if steady is not None else None
+            if wake is None:
+                wake = node.next_wakeup()
             now = self.now()
             if now >= wake:
                 self._wake_node(now, wake)
@@ -483,10 +485,22 @@ class NodeRunner:
 
     def _read_frames(self, ready) -> None:
         """Hand the node the frames on the readable buses (`ready` fds, and those an interface has
-        already buffered), then those the reader threads have queued."""
+        already buffered), then those the reader threads have queued. While batching, a bus that
+        hands over records has its batch taken as records (`_take_records`)."""
         buffered = self._buffered
+        records_from = self._record_buses if self._batching else ()
         for channel, bus, fd in self._selectable:
             if fd in ready or (bus in buffered and bus.pending()):
+                if channel in records_from:
+                    try:
+                        records = bus.ready_records()
+                        if records:
+                            self._take_records(channel, bus, records)
+                        if records is not None:
+                            continue
+                    except can.CanError as exc:
+                        self._lose(channel, exc)
+                        continue
                 self._read_or_lose(channel, bus)
         while not self._queue.empty():
             self._dispatch_queued(*self._queue.get_nowait())
@@ -514,7 +528,10 @@ class NodeRunner:
         self._batch_woke = None  # (a lead's sleep that ended after the timer: its batch is not timed)
         clock = self._cpu_clock("")
         cpu = clock() if clock is not None else 0.0
-        self._send(self.node.on_timer(now))
+        node = self.node
+        steady = node.steady  # (its timer stands for on_timer where it answers: hil.core.node.Node)
+        out = steady.timer(node, now) if steady is not None else None
+        self._send(out if out is not None else node.on_timer(now))
         if self._unlogged or self._unlogged_records:
             self._log_unlogged()
         if self.after_step is not None:
