@@ -76,12 +76,18 @@ class FrameSegments:
         self._segments = [Segment(0.0, q, 0.0, 0.0, a) for q, a in zip(q0, accel)]
         self.reported = [False] * self.n
 
+    def _check(self, index: int) -> None:
+        if not 0 <= index < self.n:  # (as the compiled one: no index from the end)
+            raise IndexError("joint index out of range")
+
     def on_state(self, t: float, index: int, position: float, velocity: float) -> None:
+        self._check(index)
         seg = self._segments[index]
         self._segments[index] = Segment(t, position, velocity, seg.target, seg.accel)
         self.reported[index] = True
 
     def on_applied(self, t: float, index: int, target: float) -> None:
+        self._check(index)
         seg = self._segments[index]
         self._segments[index] = seg.retarget(max(t, seg.t0), target)
 
@@ -89,5 +95,6 @@ class FrameSegments:
         out[:] = [seg.at(max(t, seg.t0))[0] for seg in self._segments]
 
     def segment(self, index: int) -> tuple[float, float, float, float, float]:
+        self._check(index)
         seg = self._segments[index]
         return seg.t0, seg.q0, seg.v0, seg.target, seg.accel

@@ -252,3 +252,44 @@ def test_a_batching_master_on_the_emulated_bus_takes_its_frames_as_records_and_l
                                    for k in range(0, len(batch), 26))]
     assert len(batches_with_a_state) == 5  # one each: logged at the timer after it came, not at the end
     assert list(master.estimator.reported) == [True] * 5 + [False] * 2
+
+
+def test_a_batch_with_frames_the_steady_state_does_not_take_keeps_the_bus_order():
+    """The runner's batch (NodeRunner._read_frames while batching) of a state frame, an echo, a frame
+    the master's steady state leaves to Python, and another state frame: the first and last taken as
+    records, the third handed over as its message, every one in the log in the bus's order."""
+    from hil.live.canbus import EmulatedBus
+    from hil.live.runner import NodeRunner
+
+    nodes, (master, _) = _pair("force", "frames")
+    codec = nodes.codec
+    unknown = can.Message(arbitration_id=0x6F0, data=b"\1\2", is_extended_id=False, channel=codec.channel)
+    batch = [_record(codec.state(1, 0x0627, 0.1, 0.0), 0.01), _record(codec.master_heartbeat(0x05), 0.01, own=True),
+             _record(unknown, 0.011), _record(codec.state(2, 0x0627, 0.2, 0.0), 0.012)]
+
+    class Bus(EmulatedBus):  # the records path of the emulated bus, without a bus process
+        def __init__(self):
+            self._channel, self._batches = codec.channel, [b"".join(batch)]
+
+        def fileno(self):
+            return 99
+
+        def ready_records(self):
+            return self._batches.pop(0) if self._batches else b""
+
+        def set_filters(self, filters=None):
+            pass
+
+    log = RecordLog()
+    epoch = time.monotonic() - 0.02  # (the frames' times lie in the last second)
+    runner = NodeRunner(master, {codec.channel: Bus()}, epoch, frame_log=lambda ch, m: log.frame(m, ch),
+                        record_log=log, batch_lead=150e-6)
+    runner._start_readers()
+    runner._batching = True
+    rx, unknown_before = master.stats.rx, master.stats.unknown
+    runner._read_frames({99})
+    runner._log_unlogged()
+    assert master.stats.unknown == unknown_before + 1 and master.stats.rx == rx + 3  # (on_frame counts the unknown)
+    assert runner.stats.received == 3 and runner._echoed_on[codec.channel] == 1
+    assert log.batches == [b"".join(PREFIX + pack(_message(record, codec.channel)) for record in batch)]
+    assert list(master.estimator.reported) == [False, True, True] + [False] * 4

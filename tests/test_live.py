@@ -280,6 +280,39 @@ def test_recv_ready_reads_until_the_socket_is_empty(server):
             rx._sock = real
 
 
+def test_a_bus_gone_behind_a_full_read_gives_its_records_first(server, monkeypatch):
+    """The bus's end right after a full read: the records read before it are returned (recv_ready
+    and ready_records alike), and the end is raised at the next read."""
+    from hil.live import canbus
+    from hil.live.wire import pack
+
+    monkeypatch.setattr(canbus, "SOCKET_EVERY", 0.0)  # (ready_records: the socket read at every call)
+
+    records = b"".join(pack(frame(0x300, k.to_bytes(2, "little")), 1.0) for k in range(3000))
+
+    class Socket:  # a full read, then the bus's end
+        def __init__(self):
+            self.chunks = [records, b""]
+
+        def recv(self, size, flags=0):
+            if not self.chunks:
+                raise BlockingIOError
+            return self.chunks.pop(0)
+
+    for read in ("recv_ready", "ready_records"):
+        with can.Bus(interface="hil", channel="t", receive_own_messages=True) as rx:
+            rx.ready_records()  # (the connection's answers)
+            real, rx._sock = rx._sock, Socket()
+            try:
+                got = getattr(rx, read)()
+                count = len(got) if read == "recv_ready" else len(got) // 24
+                assert count == 3000
+                with pytest.raises(can.CanOperationError, match="closed"):
+                    getattr(rx, read)()
+            finally:
+                rx._sock = real
+
+
 def test_recipients_follow_filter_changes_and_new_clients(server):
     """The bus caches who receives each identifier; a filter change or a new client must show at once."""
     with can.Bus(interface="hil", channel="t") as tx, \

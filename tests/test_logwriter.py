@@ -191,6 +191,20 @@ def test_the_compiled_frames_make_the_same_file_as_python(tmp_path, chunk_size):
         log = McapLog(path, META, {"arm": CODEC.db}, flush_interval=1e9, chunk_size=chunk_size)
         reader = _RecordReader(log, compiled=compiled)
         assert (reader.encoder is not None) == compiled
+        by_c = {"frames": 0, "halves": 0}
+        if compiled:
+            class Counted:  # the encoder, its frames and chunk splits counted
+                def __init__(self, encoder, counts):
+                    self.bus, self.decoded, self.state, self._feed = encoder.bus, encoder.decoded, encoder.state, encoder.feed
+                    self.counts = counts
+
+                def feed(self, *args):
+                    out = self._feed(*args)
+                    self.counts["frames"] += out[3]
+                    self.counts["halves"] += out[1]
+                    return out
+
+            reader.encoder = Counted(reader.encoder, by_c)
         pos = 0
         while pos < len(data):  # in reads of any size, as the pipe hands them over
             step = rng.randint(1, 5000)
@@ -201,6 +215,8 @@ def test_the_compiled_frames_make_the_same_file_as_python(tmp_path, chunk_size):
         paths.append(path)
         if compiled:
             assert log.frames == 3000
+            assert by_c["frames"] > 1500  # (the rest: the first of each identifier, unknown ones, the third bus's first)
+            assert by_c["halves"] > 0 or chunk_size > 1000  # chunks that fill between a frame and its signals
     assert paths[0].read_bytes() == paths[1].read_bytes()
     got = read_log(paths[0])
     assert got.complete and len(got.frames) == 3000

@@ -44,8 +44,10 @@ static int steady_api(PyObject *node, PyObject **steady, SteadyRecordCAPI **api)
         return 0;
     PyObject *capsule = PyObject_GetAttr((PyObject *)Py_TYPE(*steady), s_record_capi);
     if (capsule == NULL) {
-        if (!PyErr_ExceptionMatches(PyExc_AttributeError))
+        if (!PyErr_ExceptionMatches(PyExc_AttributeError)) {
+            Py_CLEAR(*steady);
             return -1;
+        }
         PyErr_Clear();
         return 0;
     }
@@ -62,7 +64,12 @@ static void log_record(const unsigned char *in, unsigned char *out)
 {
     int dlc = in[13] < 8 ? in[13] : 8;
     int kept = in[12] & FLAG_REMOTE ? 0 : dlc;
-    memcpy(out, in, 12);
+    double stamp;
+    memcpy(&stamp, in, 8);
+    if (stamp == 0.0)
+        stamp = 0.0; /* (pack's `timestamp or 0.0`: -0.0 written as 0.0) */
+    memcpy(out, &stamp, 8);
+    memcpy(out + 8, in + 8, 4);
     out[12] = in[12] & (FLAG_EXTENDED | FLAG_REMOTE | FLAG_ERROR);
     out[13] = (unsigned char)dlc;
     memset(out + 14, 0, RECORD_SIZE - 14);
@@ -93,8 +100,16 @@ static PyObject *intake(PyObject *module, PyObject *const *args, Py_ssize_t narg
         return NULL;
     }
     Py_ssize_t pos = PyLong_AsSsize_t(args[1]);
-    double now = PyFloat_AsDouble(args[4]), epoch = PyFloat_AsDouble(args[5]), wall_offset = PyFloat_AsDouble(args[6]);
-    if (PyErr_Occurred())
+    if (pos == -1 && PyErr_Occurred())
+        return NULL;
+    double now = PyFloat_AsDouble(args[4]);
+    if (now == -1.0 && PyErr_Occurred())
+        return NULL;
+    double epoch = PyFloat_AsDouble(args[5]);
+    if (epoch == -1.0 && PyErr_Occurred())
+        return NULL;
+    double wall_offset = PyFloat_AsDouble(args[6]);
+    if (wall_offset == -1.0 && PyErr_Occurred())
         return NULL;
     if (log != Py_None && (!PyByteArray_CheckExact(log) || !PyBytes_CheckExact(prefix))) {
         PyErr_SetString(PyExc_TypeError, "intake: log must be a bytearray (or None) and prefix bytes");

@@ -92,8 +92,19 @@ static void FrameEncoder_dealloc(FrameEncoder *self)
     Py_TYPE(self)->tp_free((PyObject *)self);
 }
 
+/* a FrameEncoder made without __init__ (its table not set up): -1 with an exception */
+static int ready(FrameEncoder *self)
+{
+    if (self->decoded != NULL)
+        return 0;
+    PyErr_SetString(PyExc_RuntimeError, "FrameEncoder not initialised");
+    return -1;
+}
+
 static PyObject *FrameEncoder_bus(FrameEncoder *self, PyObject *args)
 {
+    if (ready(self) < 0)
+        return NULL;
     int index;
     long channel;
     PyObject *frame_id;
@@ -127,7 +138,7 @@ static PyObject *FrameEncoder_decoded(FrameEncoder *self, PyObject *args)
     int index, extended;
     unsigned long ident;
     PyObject *given, *entry = NULL;
-    if (!PyArg_ParseTuple(args, "ikpO", &index, &ident, &extended, &given))
+    if (ready(self) < 0 || !PyArg_ParseTuple(args, "ikpO", &index, &ident, &extended, &given))
         return NULL;
     if (given == Py_None) {
         entry = Py_NewRef(Py_None);
@@ -135,7 +146,11 @@ static PyObject *FrameEncoder_decoded(FrameEncoder *self, PyObject *args)
         long channel;
         PyObject *layout, *names;
         Py_ssize_t length;
-        if (!PyTuple_Check(given) || !PyArg_ParseTuple(given, "lOO!n", &channel, &layout, &PyTuple_Type, &names, &length))
+        if (!PyTuple_Check(given)) {
+            PyErr_SetString(PyExc_TypeError, "decoded: entry None or a tuple (channel_id, layout, names, length)");
+            return NULL;
+        }
+        if (!PyArg_ParseTuple(given, "lOO!n", &channel, &layout, &PyTuple_Type, &names, &length))
             return NULL;
         if (!Py_IS_TYPE(layout, codec_api->layout_type) || codec_api->length(layout) != length
             || PyTuple_GET_SIZE(names) > MAX_SIGNALS || channel < 0 || channel > 0xFFFF) {
@@ -294,6 +309,8 @@ static PyObject *FrameEncoder_feed(FrameEncoder *self, PyObject *const *args, Py
         return NULL;
     }
     PyObject *data = args[0];
+    if (ready(self) < 0)
+        return NULL;
     if (!PyBytes_Check(data) || !PyDict_Check(args[6])) {
         PyErr_SetString(PyExc_TypeError, "feed: data bytes, indices a dict");
         return NULL;

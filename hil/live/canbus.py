@@ -88,6 +88,7 @@ class EmulatedBus(can.BusABC):
         self._ring_features = False  # the bus's greeting says it delivers through rings
         self._unsent = b""  # the rest of a record a send that timed out had begun
         self._socket_read = 0.0  # when ready_records last read the socket (SOCKET_EVERY)
+        self._gone: can.CanOperationError | None = None  # the bus's end, raised once the records before it are read
         self._own = receive_own_messages
         self.bus_bitrate: int | None = None  # as the bus said when we connected
         self.timed_sends = False  # the bus takes frames to start at a given time (send_at)
@@ -342,8 +343,7 @@ class EmulatedBus(can.BusABC):
         included, from one read of the socket instead of a recv(0) per frame and one more that finds
         nothing (the hot path of hil.live.runner). recv(0) also returns None at the first echo of
         the client's own frame that its software filter drops, with more frames behind it."""
-        while self._read_nowait() and len(self._buffer) - self._pos >= 65536:
-            pass  # a full read: more may be waiting
+        self._read_all()
         ready = []
         while True:
             msg, filtered = self._next_buffered()
@@ -351,6 +351,21 @@ class EmulatedBus(can.BusABC):
                 return ready
             if filtered or self._matches_filters(msg):
                 ready.append(msg)
+
+    def _read_all(self, socket_every: float = 0.0) -> None:
+        """Read until a read is not full (more may be waiting after a full one). Where the bus has
+        gone with records still unread, they come first: its end is raised at the next read."""
+        if self._gone is not None:
+            if len(self._buffer) - self._pos >= RECORD.size:
+                return
+            raise self._gone
+        try:
+            while self._read_nowait(socket_every) and len(self._buffer) - self._pos >= 65536:
+                pass
+        except can.CanOperationError as exc:
+            if len(self._buffer) - self._pos < RECORD.size:
+                raise
+            self._gone = exc
 
     def ready_records(self) -> bytes | None:
         """Every whole record that has arrived (hil.live.wire), without waiting and without making a
@@ -364,7 +379,7 @@ class EmulatedBus(can.BusABC):
         if not self._own or self._filters:
             return None
         ring = self._ring
-        if ring is not None and self._pos == len(self._buffer):  # nothing buffered: the ring's records as they are
+        if ring is not None and self._pos == len(self._buffer) and self._gone is None:  # the ring's records as they are
             try:
                 records = ring.take()
             except ValueError:
@@ -376,8 +391,7 @@ class EmulatedBus(can.BusABC):
                 if len(records) < 65536 and not records[12::RECORD.size].translate(None, _NOT_CONTROL):
                     return records
                 self._buffer, self._pos = records, 0
-        while self._read_nowait(SOCKET_EVERY) and len(self._buffer) - self._pos >= 65536:
-            pass  # a full read: more may be waiting
+        self._read_all(SOCKET_EVERY)
         size = RECORD.size
         end = self._pos + (len(self._buffer) - self._pos) // size * size
         while self._pos < end and is_control(record := self._buffer[self._pos:self._pos + size]):

@@ -37,7 +37,11 @@ from dataclasses import dataclass, field
 import can
 
 from hil.core.node import Node
-from hil.live._cintake import intake
+
+try:
+    from hil.live._cintake import intake
+except ImportError:  # not built: every batch as messages
+    intake = None  # type: ignore[assignment]
 from hil.live.busopen import ECHO_WINDOW, LOOPBACK_WINDOW, Loopbacks, marks_own_frames
 from hil.live.realtime import WakeAdvance, freeze_heap
 from hil.results.percentiles import Histogram
@@ -48,6 +52,7 @@ from hil.results.timebase import wall_clock_offset
 class RunnerStats:
     # fixed-size histograms (hil.results.percentiles), not lists: a run of any length takes the same memory
     lateness: Histogram = field(default_factory=Histogram)  # s, timer wake-ups after their deadline
+    # (one handling in CPU_SAMPLED of each kind measured: the percentiles and max are the sample's)
     timer_cpu: Histogram = field(default_factory=Histogram)  # s of CPU per timer wake-up handled
     frame_cpu: Histogram = field(default_factory=Histogram)  # s of CPU per frame received (and logged, unless batched)
     deadline_misses: int = 0
@@ -177,7 +182,7 @@ class NodeRunner:
             self._fds[channel] = fd
         # the buses whose batches the node's steady state may take as records (hil.live._cintake)
         self._record_buses = {channel for channel, bus in buses.items()
-                              if hasattr(bus, "ready_records") and marks_own_frames(bus)
+                              if intake is not None and hasattr(bus, "ready_records") and marks_own_frames(bus)
                               and channel not in self.log_when_sent and (frame_log is None or self.record_log is not None)}
 
     def missing_echoes(self) -> dict[str, tuple[int, int]]:
@@ -374,10 +379,13 @@ class NodeRunner:
             cpu = clock() if clock is not None else 0.0
             pos, taken, echoes, answer = intake(records, pos, self.node, channel, self.now(), self.epoch,
                                                 self._wall_offset, log, prefix)
-            if clock is not None and taken:
-                share = (clock() - cpu) / taken
-                for _ in range(taken):
-                    self.stats.frame_cpu.append(share)
+            if clock is not None:
+                if taken:
+                    share = (clock() - cpu) / taken
+                    for _ in range(taken):
+                        self.stats.frame_cpu.append(share)
+                else:  # (nothing taken, nothing to measure: the next read is measured)
+                    self._cpu_turns[channel] = 0
             self.stats.received += taken
             self._echoed_on[channel] += echoes
             if answer is not None:

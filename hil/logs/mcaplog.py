@@ -302,6 +302,8 @@ class McapLog:
         (hil/live/_clogwriter.c): None (no decoded channel), (channel id, the compiled Layout, the
         schema's signal names, the DBC length), or False where it is decoded otherwise (cantools
         itself) or not yet known."""
+        if bus not in self._databases:
+            return None  # (no DBC: raw frames only)
         entry = self._decoded.get((bus, ident, extended), False)
         if entry is None or entry is False:
             return entry
