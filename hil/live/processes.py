@@ -7,7 +7,6 @@ emulated joint standing in for a missing one on a real bus.
 
 from __future__ import annotations
 
-import csv
 import json
 import sys
 import time
@@ -45,6 +44,9 @@ from master.node import RunSummary
 # lead adapts to what handing over a batch takes), and again at the slot, waking once per slot
 # instead of for each frame (hil.live.runner; what it saves: docs/benchmarks.md).
 FRAME_BATCH_LEAD = 150e-6
+# The master's decisions go to the log, choices.csv and forces.csv at most this often (and at the
+# end): a few slots' worth at a time, within the log writer's own batching (50 ms).
+STREAM_EVERY = 0.005
 
 
 class LiveError(RuntimeError):
@@ -219,7 +221,13 @@ def _run_master_node(master, buses: dict[str, can.BusABC], logged_when_sent: set
     """Run the master until it finishes or is stopped (SIGINT/SIGTERM, a bus lost), its decisions
     streamed out after every step; then the buses are shut down and the log closed. The runner and
     the run's wall-clock seconds."""
-    def after_step() -> None:
+    next_update = [0.0]
+
+    def after_step() -> None:  # (at most every STREAM_EVERY s: the decisions wait that long in memory)
+        now = time.monotonic()
+        if now < next_update[0]:
+            return
+        next_update[0] = now + STREAM_EVERY
         stream.update()
         if log is not None:
             log.maybe_flush()
@@ -315,13 +323,11 @@ class MasterStream:
         self.first_slot: float | None = None
         self._forces_file = None
         self._choices_csv: ChoicesCsv | None = None
-        self._forces_csv = None
         if out is not None:
             out.mkdir(parents=True, exist_ok=True)
             self._choices_csv = ChoicesCsv(out / "choices.csv")
             self._forces_file = open(out / "forces.csv", "w", newline="")
-            self._forces_csv = csv.writer(self._forces_file, lineterminator="\n")
-            self._forces_csv.writerow(["t", "force"])
+            self._forces_file.write("t,force\n")
 
     def update(self) -> None:
         master = self.master
@@ -329,11 +335,11 @@ class MasterStream:
         if choices:
             start, end = master.t0, master.t0 + master.config.duration  # fixed before the first choice
             log, to_ns, rows = self.log, self.to_ns, self._choices_csv
+            if rows is not None:
+                rows.add_many(choices)
             for c in choices:
                 if log is not None:
                     log.master_state(to_ns(c.t), c.t, c.joint + 1, c.value, c.force, c.task_error)
-                if rows is not None:
-                    rows.add(c)
                 if self.first_slot is None and c.t >= 0.0:
                     self.first_slot = c.t
                 if start <= c.t < end:
@@ -345,8 +351,8 @@ class MasterStream:
             choices.clear()
         forces = master.log.forces
         if forces:
-            if self._forces_csv is not None:
-                self._forces_csv.writerows([f"{t:.9g}", f"{force:.6g}"] for t, force in forces)
+            if self._forces_file is not None:  # (the rows csv.writer makes of these numbers)
+                self._forces_file.write("".join(f"{t:.9g},{force:.6g}\n" for t, force in forces))
             forces.clear()
         events = master.log.events
         if events:
@@ -377,4 +383,4 @@ class MasterStream:
         if self._forces_file is not None:
             self._forces_file.close()
         self._forces_file = None
-        self._choices_csv = self._forces_csv = None
+        self._choices_csv = None

@@ -65,6 +65,11 @@ class ChoicesCsv:
     def add(self, choice: Choice) -> None:
         self._rows.writerow(choice_row(choice))
 
+    def add_many(self, choices: Iterable[Choice]) -> None:
+        """`add` each, in one write: the rows csv.writer makes of `choice_row`'s fields (numbers,
+        which it never quotes)."""
+        self._file.write("".join(f"{c.t:.9g},{c.joint + 1},{c.value:.9g}\n" for c in choices))
+
     def close(self) -> None:
         self._file.close()
 
