@@ -12,12 +12,12 @@ While the node says `batch_frames` (the master in its run phase), a runner given
 not wake for each frame: it sleeps until a lead before the node's next timer, hands the node every
 frame that has arrived, waits out the rest of the lead on the CPU, hands it the few that came
 meanwhile and fires the timer; the frames are logged after the timer's frames are sent. One wake-up
-per timer instead of one per frame and timer. On the emulated bus, with a log that takes records
-(`record_log`), a batch's frames go to the node's compiled steady state as the bus's records,
-without a message per frame, and to the log as records (hil/live/_cintake.c). The lead is what handing over the batch took (the
+per timer instead of one per frame and timer. The lead is what handing over the batch took (the
 upper decile of the last BATCH_WINDOW batches, `batch_lead_tracker`) plus BATCH_MARGIN, at most `batch_lead`
 (also the lead until the first window is full): long enough that the timer fires on time, short
-enough that little is spent waiting. Figures: docs/benchmarks.md.
+enough that little is spent waiting. Figures: docs/benchmarks.md. On the emulated bus, with a log
+that takes records (`record_log`), a batch's frames go to the node's compiled steady state as the
+bus's records, without a message per frame, and to the log as records (hil/live/_cintake.c).
 
 With a `wake_advance` (hil.live.realtime.WakeAdvance; every live node has one) the sleep to a timer
 ends that much early and the rest is waited out on the CPU, so that the timer fires on time rather
