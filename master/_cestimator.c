@@ -7,7 +7,8 @@
  * FrameState(q0, accel): n = len(q0) <= MAX_JOINTS joints at rest at q0 at t0 = 0, target 0.
  *   on_state(t, i, position, velocity): segment i = (t, position, velocity, its target, accel[i]).
  *   on_applied(t, i, target): segment i retargeted at max(t, t0) (Segment.retarget).
- *   positions(t, out): out[i] = segment i at max(t, t0) (Segment.at's position), out a float64 buffer.
+ *   positions(t, out): out[i] = segment i at max(t, t0) (Segment.at's position), out a float64 buffer;
+ *   velocities(t, out): the same, Segment.at's velocity.
  *   segment(i) -> (t0, q0, v0, target, accel); reported -> list of bools.
  * Every number is computed with Segment.at's operations in its order (hil.core.plant.motion_at), so
  * the results are Python's to the bit (tests/test_estimator.py compares them on random sequences).
@@ -87,6 +88,15 @@ static void c_positions(PyObject *state, double t, double *out)
     for (int i = 0; i < s->n; i++) {
         double v;
         motion(s, i, later(t, s->t0[i]), &out[i], &v);
+    }
+}
+
+static void c_velocities(PyObject *state, double t, double *out)
+{
+    FrameState *s = (FrameState *)state;
+    for (int i = 0; i < s->n; i++) {
+        double q;
+        motion(s, i, later(t, s->t0[i]), &q, &out[i]);
     }
 }
 
@@ -175,10 +185,11 @@ static PyObject *FrameState_on_applied(FrameState *self, PyObject *const *args, 
     Py_RETURN_NONE;
 }
 
-static PyObject *FrameState_positions(FrameState *self, PyObject *const *args, Py_ssize_t nargs)
+static PyObject *into(FrameState *self, PyObject *const *args, Py_ssize_t nargs,
+                      void (*fill)(PyObject *, double, double *))
 {
     if (nargs != 2) {
-        PyErr_SetString(PyExc_TypeError, "positions(t, out)");
+        PyErr_SetString(PyExc_TypeError, "positions(t, out) / velocities(t, out)");
         return NULL;
     }
     double t = PyFloat_AsDouble(args[0]);
@@ -189,13 +200,23 @@ static PyObject *FrameState_positions(FrameState *self, PyObject *const *args, P
         return NULL;
     int ok = view.format != NULL && strcmp(view.format, "d") == 0 && view.len == (Py_ssize_t)(self->n * sizeof(double));
     if (ok)
-        c_positions((PyObject *)self, t, (double *)view.buf);
+        fill((PyObject *)self, t, (double *)view.buf);
     PyBuffer_Release(&view);
     if (!ok) {
-        PyErr_SetString(PyExc_ValueError, "positions: out must be n contiguous float64");
+        PyErr_SetString(PyExc_ValueError, "positions / velocities: out must be n contiguous float64");
         return NULL;
     }
     Py_RETURN_NONE;
+}
+
+static PyObject *FrameState_positions(FrameState *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    return into(self, args, nargs, c_positions);
+}
+
+static PyObject *FrameState_velocities(FrameState *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    return into(self, args, nargs, c_velocities);
 }
 
 static PyObject *FrameState_segment(FrameState *self, PyObject *index)
@@ -232,6 +253,8 @@ static PyMethodDef FrameState_methods[] = {
      "on_applied(t, index, target): the joint's segment retargeted at max(t, t0)"},
     {"positions", (PyCFunction)(void (*)(void))FrameState_positions, METH_FASTCALL,
      "positions(t, out): each joint's position at max(t, t0) into out (n float64)"},
+    {"velocities", (PyCFunction)(void (*)(void))FrameState_velocities, METH_FASTCALL,
+     "velocities(t, out): each joint's velocity at max(t, t0) into out (n float64)"},
     {"segment", (PyCFunction)FrameState_segment, METH_O, "segment(i) -> (t0, q0, v0, target, accel)"},
     {NULL, NULL, 0, NULL},
 };

@@ -67,6 +67,12 @@ class FrameEstimator:
         self._state.positions(t, out)
         return out
 
+    def velocities(self, t: float) -> np.ndarray:
+        """Each joint's velocity at t (at its segment's start where t is before it)."""
+        out = np.empty(self._state.n)
+        self._state.velocities(t, out)
+        return out
+
 
 class FrameSegments:
     """FrameState (master/_cestimator.c) in Python: each joint's Segment."""
@@ -93,6 +99,9 @@ class FrameSegments:
 
     def positions(self, t: float, out: np.ndarray) -> None:
         out[:] = [seg.at(max(t, seg.t0))[0] for seg in self._segments]
+
+    def velocities(self, t: float, out: np.ndarray) -> None:
+        out[:] = [seg.at(max(t, seg.t0))[1] for seg in self._segments]
 
     def segment(self, index: int) -> tuple[float, float, float, float, float]:
         self._check(index)

@@ -323,9 +323,11 @@ class LookaheadHold(Lookahead):
 def joint_motion(estimator, t: float) -> tuple[np.ndarray, np.ndarray]:
     """(velocities, accelerations) of the joints as the master's estimator has them: the plant's
     segments for the ideal estimator, the frame estimator's own model otherwise."""
-    segments = estimator.plant.segments if hasattr(estimator, "plant") else estimator.segments
-    velocity = np.array([seg.at(max(t, seg.t0))[1] for seg in segments])
-    return velocity, np.array([seg.accel for seg in segments])
+    if hasattr(estimator, "plant"):
+        segments = estimator.plant.segments
+        velocity = np.array([seg.at(max(t, seg.t0))[1] for seg in segments])
+        return velocity, np.array([seg.accel for seg in segments])
+    return estimator.velocities(t), np.array(estimator.accel, dtype=float)
 
 
 SCHEMES = {"A": SequentialSameControl, "B": SequentialUpdatedControl, "C": Synchronized,

@@ -40,10 +40,11 @@ def test_the_compiled_segments_are_the_python_segments(q0, accel, actions):
             elif kind == "applied":
                 state.on_applied(t, i, a)
         if kind == "positions":
-            got, want = np.empty(N), np.empty(N)
-            compiled.positions(t, got)
-            reference.positions(t, want)
-            assert _bits(got) == _bits(want)
+            for query in ("positions", "velocities"):
+                got, want = np.empty(N), np.empty(N)
+                getattr(compiled, query)(t, got)
+                getattr(reference, query)(t, want)
+                assert _bits(got) == _bits(want)
         assert [_bits(compiled.segment(k)) for k in range(N)] == [_bits(reference.segment(k)) for k in range(N)]
         assert compiled.reported == reference.reported
 
