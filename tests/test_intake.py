@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from hil.live._cintake import intake, log_record
 from hil.live.wire import FLAG_CONTROL, FLAG_OWN, RECORD, control, pack, unpack
-from tests.test_master_compiled import _key, _outcome, _pair, _reshape, _state, actions
+from tests.test_master_compiled import _key, _outcome, _pair, _state, actions, step_frame
 
 EPOCH, WALL = 1000.0, 1.7e9  # the node's epoch on CLOCK_MONOTONIC, the wall clock's offset from it
 PREFIX = b"F\x00"
@@ -40,8 +40,7 @@ def _frame_time(record: bytes, now: float) -> float:
 
 
 def _steps_to_frames(nodes, steps):
-    """The frames of the property test's actions (hil tests/test_master_compiled.py), with their times."""
-    codec, sensor = nodes.codec, nodes.sensor_codec
+    """The frames of the property test's actions (tests/test_master_compiled.py), with their times."""
     now = 0.01
     for kind, index, a, x, y, how in steps:
         if kind == "advance":
@@ -50,21 +49,7 @@ def _steps_to_frames(nodes, steps):
         if kind in ("sent", "phase"):
             yield kind, index, a, x, now
             continue
-        if kind == "state":
-            frame = _reshape(codec.state(index, a, x, y), how)
-        elif kind == "force":
-            frame = _reshape(sensor.force(0.5, -0.25, x, a), how)
-        elif kind == "hb":
-            frame = _reshape(codec.heartbeat(index, a), how)
-        elif a == "heartbeat":
-            frame = codec.heartbeat(index, 0x05)
-        elif a == "emcy":
-            frame = codec.emcy(index, 0x8400, 1, 3.0)
-        elif a == "sensor_hb":
-            frame = sensor.heartbeat(0x05)
-        else:
-            frame = can.Message(arbitration_id=0x6F0, data=b"\1\2", is_extended_id=False, channel=codec.channel)
-        yield "frame", frame, how, index % 3 == 0, now
+        yield "frame", step_frame(nodes, kind, index, a, x, y, how), how, index % 3 == 0, now
 
 
 def _run(task: str, estimator: str, steps, late: float) -> dict:

@@ -136,9 +136,26 @@ def _outcome(handler, now, frame):
         return exc
 
 
+def step_frame(nodes, kind: str, index: int, a, x: float, y: float, how: str) -> can.Message:
+    """The frame of one of `actions`' frame steps ("state", "force", "hb", "other")."""
+    codec, sensor = nodes.codec, nodes.sensor_codec
+    if kind == "state":
+        return _reshape(codec.state(index, a, x, y), how)
+    if kind == "force":
+        return _reshape(sensor.force(0.5, -0.25, x, a), how)
+    if kind == "hb":
+        return _reshape(codec.heartbeat(index, a), how)
+    if a == "heartbeat":
+        return codec.heartbeat(index, 0x05)
+    if a == "emcy":
+        return codec.emcy(index, 0x8400, 1, 3.0)
+    if a == "sensor_hb":
+        return sensor.heartbeat(0x05)
+    return can.Message(arbitration_id=0x6F0, data=b"\1\2", is_extended_id=False, channel=codec.channel)
+
+
 def _run(task: str, estimator: str, steps) -> dict:
     nodes, (compiled, reference) = _pair(task, estimator)
-    codec, sensor = nodes.codec, nodes.sensor_codec
     hits = {"state": 0, "force": 0, "other": 0, "hb": 0}
     now = 0.01
     for kind, index, a, x, y, how in steps:
@@ -153,20 +170,7 @@ def _run(task: str, estimator: str, steps) -> dict:
             for m in (compiled, reference):
                 m.phase = a
             continue
-        if kind == "state":
-            frame = _reshape(codec.state(index, a, x, y), how)
-        elif kind == "force":
-            frame = _reshape(sensor.force(0.5, -0.25, x, a), how)
-        elif kind == "hb":
-            frame = _reshape(codec.heartbeat(index, a), how)
-        elif a == "heartbeat":
-            frame = codec.heartbeat(index, 0x05)
-        elif a == "emcy":
-            frame = codec.emcy(index, 0x8400, 1, 3.0)
-        elif a == "sensor_hb":
-            frame = sensor.heartbeat(0x05)
-        else:
-            frame = can.Message(arbitration_id=0x6F0, data=b"\1\2", is_extended_id=False, channel=codec.channel)
+        frame = step_frame(nodes, kind, index, a, x, y, how)
         steady = compiled._fast.frame(compiled, now, frame)
         if steady is not None:
             hits[kind] += 1
