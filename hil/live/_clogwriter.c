@@ -58,8 +58,12 @@ typedef struct {
 
 static int FrameEncoder_init(FrameEncoder *self, PyObject *args, PyObject *kwds)
 {
-    if (!PyArg_ParseTuple(args, "") || (kwds != NULL && PyDict_GET_SIZE(kwds)))
+    if (!PyArg_ParseTuple(args, ""))
         return -1;
+    if (kwds != NULL && PyDict_GET_SIZE(kwds)) {
+        PyErr_SetString(PyExc_TypeError, "FrameEncoder() takes no arguments");
+        return -1;
+    }
     for (int k = 0; k < MAX_BUSES; k++) {
         self->channel[k] = -1;
         Py_CLEAR(self->frame_id[k]);
