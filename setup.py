@@ -24,7 +24,7 @@ setup(ext_modules=[
     Extension("hil.arm._cchain", ["hil/arm/_cchain.c"], depends=["hil/_cargs.h", "hil/_ccapi.h"], extra_compile_args=FLAGS),
     Extension("master._claw", ["master/_claw.c"], depends=["hil/_cargs.h", "hil/_ccapi.h"], extra_compile_args=FLAGS),
     Extension("master._clookahead", ["master/_clookahead.c"], depends=["hil/_cargs.h"], extra_compile_args=FLAGS),
-    Extension("master._cestimator", ["master/_cestimator.c"], extra_compile_args=FLAGS),
+    Extension("master._cestimator", ["master/_cestimator.c"], depends=["hil/_cargs.h"], extra_compile_args=FLAGS),
     Extension("master._cmaster", ["master/_cmaster.c"], depends=["hil/_cnode.h", "hil/_cmessage.h", "hil/_ccapi.h"], extra_compile_args=FLAGS),
     Extension("firmware_emu._climit", ["firmware_emu/_climit.c"], depends=["firmware_emu/_climit.h"], extra_compile_args=FLAGS),
     Extension("firmware_emu._cjoint", ["firmware_emu/_cjoint.c"], depends=["firmware_emu/_climit.h", "hil/_cnode.h", "hil/_cmessage.h", "hil/_ccapi.h"], extra_compile_args=FLAGS),

@@ -17,7 +17,7 @@
 #include <Python.h>
 #include <math.h>
 
-#include <string.h>
+#include "../hil/_cargs.h"
 
 #define MAX_JOINTS 32
 
@@ -100,26 +100,17 @@ static void c_velocities(PyObject *state, double t, double *out)
     }
 }
 
-static int read_doubles(PyObject *seq, double *out, const char *what)
+/* the numbers of `seq` (1 to MAX_JOINTS of them) into out: their count, or -1 with an exception */
+static int joint_numbers(PyObject *seq, double *out, const char *what)
 {
-    PyObject *fast = PySequence_Fast(seq, what);
-    if (fast == NULL)
+    Py_ssize_t n = PySequence_Size(seq);
+    if (n < 0)
         return -1;
-    Py_ssize_t n = PySequence_Fast_GET_SIZE(fast);
     if (n < 1 || n > MAX_JOINTS) {
-        Py_DECREF(fast);
         PyErr_Format(PyExc_ValueError, "%s: 1 to %d joints", what, MAX_JOINTS);
         return -1;
     }
-    for (Py_ssize_t k = 0; k < n; k++) {
-        out[k] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(fast, k));
-        if (out[k] == -1.0 && PyErr_Occurred()) {
-            Py_DECREF(fast);
-            return -1;
-        }
-    }
-    Py_DECREF(fast);
-    return (int)n;
+    return read_doubles(seq, out, n, what) < 0 ? -1 : (int)n;
 }
 
 static int FrameState_init(FrameState *self, PyObject *args, PyObject *kwds)
@@ -128,10 +119,10 @@ static int FrameState_init(FrameState *self, PyObject *args, PyObject *kwds)
     PyObject *q0, *accel;
     if (!PyArg_ParseTupleAndKeywords(args, kwds, "OO", kwlist, &q0, &accel))
         return -1;
-    int n = read_doubles(q0, self->q0, "q0");
+    int n = joint_numbers(q0, self->q0, "q0");
     if (n < 0)
         return -1;
-    if (read_doubles(accel, self->accel, "accel") != n) {
+    if (joint_numbers(accel, self->accel, "accel") != n) {
         if (!PyErr_Occurred())
             PyErr_SetString(PyExc_ValueError, "accel: one per joint");
         return -1;
@@ -196,16 +187,10 @@ static PyObject *into(FrameState *self, PyObject *const *args, Py_ssize_t nargs,
     if (t == -1.0 && PyErr_Occurred())
         return NULL;
     Py_buffer view;
-    if (PyObject_GetBuffer(args[1], &view, PyBUF_WRITABLE | PyBUF_FORMAT | PyBUF_C_CONTIGUOUS) < 0)
+    if (get_buffer(args[1], &view, self->n, 1, "positions / velocities: out") < 0)
         return NULL;
-    int ok = view.format != NULL && strcmp(view.format, "d") == 0 && view.len == (Py_ssize_t)(self->n * sizeof(double));
-    if (ok)
-        fill((PyObject *)self, t, (double *)view.buf);
+    fill((PyObject *)self, t, (double *)view.buf);
     PyBuffer_Release(&view);
-    if (!ok) {
-        PyErr_SetString(PyExc_ValueError, "positions / velocities: out must be n contiguous float64");
-        return NULL;
-    }
     Py_RETURN_NONE;
 }
 

@@ -102,15 +102,11 @@ static PyObject *intake(PyObject *module, PyObject *const *args, Py_ssize_t narg
     Py_ssize_t pos = PyLong_AsSsize_t(args[1]);
     if (pos == -1 && PyErr_Occurred())
         return NULL;
-    double now = PyFloat_AsDouble(args[4]);
-    if (now == -1.0 && PyErr_Occurred())
-        return NULL;
-    double epoch = PyFloat_AsDouble(args[5]);
-    if (epoch == -1.0 && PyErr_Occurred())
-        return NULL;
-    double wall_offset = PyFloat_AsDouble(args[6]);
-    if (wall_offset == -1.0 && PyErr_Occurred())
-        return NULL;
+    double times[3]; /* now, epoch, wall_offset */
+    for (int k = 0; k < 3; k++)
+        if ((times[k] = PyFloat_AsDouble(args[4 + k])) == -1.0 && PyErr_Occurred())
+            return NULL;
+    double now = times[0], epoch = times[1], wall_offset = times[2];
     if (log != Py_None && (!PyByteArray_CheckExact(log) || !PyBytes_CheckExact(prefix))) {
         PyErr_SetString(PyExc_TypeError, "intake: log must be a bytearray (or None) and prefix bytes");
         return NULL;

@@ -239,7 +239,7 @@ class _RecordReader:
         taken_to = -1  # where the encoder last stopped: the record there is Python's
         while pos < end:
             tag = data[pos]
-            if encoder is not None and (tag == 0x46 or tag == 0x53) and not taken_to == pos:
+            if encoder is not None and (tag == 0x46 or tag == 0x53) and taken_to != pos:
                 taken_to = pos = self.log.add_encoded(encoder.feed, data, pos, end)  # (F and S records)
                 continue
             if tag == 0x46:  # F
