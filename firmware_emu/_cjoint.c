@@ -1126,6 +1126,11 @@ PyMODINIT_FUNC PyInit__cjoint(void)
     empty_tuple = PyTuple_New(0);
     if (empty_tuple == NULL || PyType_Ready(&FastType) < 0 || (codec_api = hil_capi_import(HIL_CODEC_CAPI)) == NULL)
         return NULL;
+    static SteadyCAPI steady_capi = {
+        NULL, (PyObject * (*)(PyObject *, PyObject *const *, Py_ssize_t)) Fast_command,
+        (PyObject * (*)(PyObject *, PyObject *const *, Py_ssize_t)) Fast_answer, (PyObject * (*)(PyObject *, PyObject *)) Fast_wakeup};
+    if (steady_capi_attach(&FastType, &steady_capi) < 0)
+        return NULL;
     PyObject *m = PyModule_Create(&module);
     if (m == NULL)
         return NULL;

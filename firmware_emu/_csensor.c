@@ -431,7 +431,10 @@ PyMODINIT_FUNC PyInit__csensor(void)
         || (s_stats = PyUnicode_InternFromString("stats")) == NULL
         || (s_tx = PyUnicode_InternFromString("tx")) == NULL)
         return NULL;
-    if (PyType_Ready(&SamplerType) < 0)
+    static SteadyCAPI steady_capi = {
+        NULL, (PyObject * (*)(PyObject *, PyObject *const *, Py_ssize_t)) Sampler_frame,
+        (PyObject * (*)(PyObject *, PyObject *const *, Py_ssize_t)) Sampler_step, (PyObject * (*)(PyObject *, PyObject *)) Sampler_wakeup};
+    if (PyType_Ready(&SamplerType) < 0 || steady_capi_attach(&SamplerType, &steady_capi) < 0)
         return NULL;
     if ((plant_api = hil_capi_import(HIL_PLANT_CAPI)) == NULL || (chain_api = hil_capi_import(HIL_CHAIN_CAPI)) == NULL)
         return NULL;

@@ -96,17 +96,44 @@ typedef struct {
 } SteadyRecordCAPI;
 #define HIL_STEADY_RECORD_CAPI "hil.steady_record"
 
-/* type._record_capi = a capsule of api (at the module's init, after PyType_Ready); 0, or -1 */
-static inline int steady_record_capi_attach(PyTypeObject *type, SteadyRecordCAPI *api)
+/* A steady state's three calls (hil.core.node.Node.steady) as C functions: what the simulator's loop
+ * (hil/sim/_cengine.c) calls instead of looking `frame`, `timer` and `wakeup` up by name on the object
+ * at every event. A steady state's type offers it as its `_steady_capi` attribute, a capsule named
+ * HIL_STEADY_CAPI, for objects of exactly `type` (the steady types are not subclassable, and their
+ * objects have no attributes of their own: the methods cannot be replaced). Each function is the
+ * type's method itself (METH_FASTCALL and METH_O), so both calls give the same answer. */
+typedef struct {
+    PyTypeObject *type;
+    PyObject *(*frame)(PyObject *steady, PyObject *const *args, Py_ssize_t nargs); /* (node, now, frame) */
+    PyObject *(*timer)(PyObject *steady, PyObject *const *args, Py_ssize_t nargs); /* (node, now) */
+    PyObject *(*wakeup)(PyObject *steady, PyObject *node);                          /* a float, or None */
+} SteadyCAPI;
+#define HIL_STEADY_CAPI "hil.steady"
+
+/* type.<attribute> = a capsule of api named `name` (at the module's init, after PyType_Ready); 0, or -1 */
+static inline int hil_type_capi_attach(PyTypeObject *type, const char *attribute, const char *name, void *api)
 {
-    PyObject *capsule = PyCapsule_New(api, HIL_STEADY_RECORD_CAPI, NULL);
+    PyObject *capsule = PyCapsule_New(api, name, NULL);
     if (capsule == NULL)
         return -1;
-    int rc = PyDict_SetItemString(type->tp_dict, "_record_capi", capsule);
+    int rc = PyDict_SetItemString(type->tp_dict, attribute, capsule);
     Py_DECREF(capsule);
     if (rc == 0)
         PyType_Modified(type);
     return rc;
+}
+
+/* type._record_capi = a capsule of api (at the module's init, after PyType_Ready); 0, or -1 */
+static inline int steady_record_capi_attach(PyTypeObject *type, SteadyRecordCAPI *api)
+{
+    return hil_type_capi_attach(type, "_record_capi", HIL_STEADY_RECORD_CAPI, api);
+}
+
+/* type._steady_capi = a capsule of api (api->type: type); 0, or -1 */
+static inline int steady_capi_attach(PyTypeObject *type, SteadyCAPI *api)
+{
+    api->type = type;
+    return hil_type_capi_attach(type, "_steady_capi", HIL_STEADY_CAPI, api);
 }
 
 /* the capsule's API (name: "package.module.CAPI"), or NULL with an exception. The module is

@@ -1343,7 +1343,10 @@ PyMODINIT_FUNC PyInit__cmaster(void)
         return NULL;
     if (PyType_Ready(&FastType) < 0)
         return NULL;
-    if (steady_record_capi_attach(&FastType, &record_capi) < 0)
+    static SteadyCAPI steady_capi = {
+        NULL, (PyObject * (*)(PyObject *, PyObject *const *, Py_ssize_t)) Fast_frame,
+        (PyObject * (*)(PyObject *, PyObject *const *, Py_ssize_t)) Fast_timer, (PyObject * (*)(PyObject *, PyObject *)) Fast_wakeup};
+    if (steady_record_capi_attach(&FastType, &record_capi) < 0 || steady_capi_attach(&FastType, &steady_capi) < 0)
         return NULL;
     PyObject *m = PyModule_Create(&module);
     if (m == NULL)

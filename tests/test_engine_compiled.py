@@ -419,3 +419,81 @@ def test_the_compiled_modules_import_on_their_own():
     for module in ("master._cmaster", "firmware_emu._cjoint", "firmware_emu._csensor", "hil.sim._cengine"):
         done = subprocess.run([sys.executable, "-c", f"import {module}"], capture_output=True, text=True)
         assert done.returncode == 0, (module, done.stderr)
+
+
+
+class PySteady:
+    """A steady state in Python (no `_steady_capi`): the compiled loop calls it by its method names.
+    It answers the timers of even milliseconds (and the wake-up), and leaves the rest and every frame
+    to the node, having changed nothing."""
+
+    def __init__(self):
+        self.calls = {"frame": 0, "timer": 0, "wakeup": 0}
+
+    def frame(self, node, now, frame):
+        self.calls["frame"] += 1
+        return None
+
+    def timer(self, node, now):
+        self.calls["timer"] += 1
+        if round(now * 1000) % 2:
+            return None
+        return node.tick(now)
+
+    def wakeup(self, node):
+        self.calls["wakeup"] += 1
+        return node.due
+
+
+class SteadyTicker(Node):
+    """Sends a frame every millisecond from 0 to 10 ms; its methods ask its steady state first, as the
+    project's nodes do."""
+
+    channels = ("a",)
+
+    def __init__(self, name, due):
+        super().__init__()
+        self.name, self.due, self.log = name, due, []
+        self.steady = PySteady()
+
+    def tick(self, now):
+        self.log.append(("timer", now))
+        self.due = now + 0.001 if now < 0.0095 else math.inf
+        return [can.Message(arbitration_id=0x300 + len(self.log) % 8, data=b"\x01", is_extended_id=False)]
+
+    def next_wakeup(self):
+        return self.steady.wakeup(self)
+
+    def on_timer(self, now):
+        return self.steady.timer(self, now) or self.tick(now)
+
+    def on_frame(self, now, frame):
+        self.steady.frame(self, now, frame)
+        self.log.append(("frame", now, frame.arbitration_id))
+        return []
+
+
+def test_a_steady_state_without_c_functions_is_called_by_its_method_names():
+    runs = {}
+    for compiled in (True, False):
+        ticker, listener = SteadyTicker("ticker", 0.0), SteadyTicker("listener", math.inf)
+        sim = Simulation([ticker, listener], [Medium("a", 1e6)], t_end=1.0)
+        sim.compiled = compiled
+        sim.run()
+        runs[compiled] = (ticker.log, listener.log, sim.events), ticker.steady.calls
+    assert runs[True][0] == runs[False][0] and len(runs[True][0][1]) == 11
+    # the compiled loop asked the steady states first, by name: the timers they left to the node were
+    # asked twice (by the loop, then by the node's method)
+    assert runs[True][1]["timer"] == runs[False][1]["timer"] + 5
+
+
+def test_the_steady_states_offer_their_c_functions_for_their_own_type():
+    """Each compiled steady state's type carries its C functions (hil/_ccapi.h's SteadyCAPI), which the
+    compiled loop calls instead of the methods (whole runs are the same as by the methods: above)."""
+    from firmware_emu import _cjoint, _csensor
+    from master import _cmaster
+
+    for kind in (_cmaster.Fast, _cjoint.Fast, _csensor.Sampler):
+        assert type(kind._steady_capi).__name__ == "PyCapsule" and '"hil.steady"' in repr(kind._steady_capi)
+        with pytest.raises(TypeError):
+            type("Sub", (kind,), {})  # not subclassable: no method can be replaced under the capsule

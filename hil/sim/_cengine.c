@@ -4,7 +4,10 @@
  * they are plain compiled ones (their steps then called in C, hil/_ccapi.h). A node's steady state
  * (node.steady, hil.core.node.Node) is called first: its frame, timer and wakeup stand for on_frame,
  * on_timer and next_wakeup wherever they answer, without the node's Python method in between (the
- * Python loop calls the methods, which call it themselves). What goes is the interpreter's
+ * Python loop calls the methods, which call it themselves), through the C functions its type offers
+ * (SteadyCAPI, hil/_ccapi.h) where it offers them, else by the methods' names. An exact acceptance
+ * filter (hil.sim.engine._Filter.exact) is read once into a bitmap of the 2048 standard identifiers
+ * and kept while the route entry holds that filter object. What goes is the interpreter's
  * cost of the loop itself: at every event, the earliest of the media's frame ends and the nodes'
  * wake-ups, the delivery of a finished frame to each subscriber its filters pass, the due timers and
  * the hand-over of the frames the nodes send to their media. About a fifth of a run's time was that.
@@ -32,7 +35,7 @@
 
 static MediumCAPI *medium_api; /* a plain medium's steps called in C (hil/core/_cmedium.c) */
 
-static PyObject *s_steady, *s_frame, *s_timer, *s_wakeup, *s_entries, *s_acceptance_filters, *s_given;
+static PyObject *s_steady, *s_steady_capi, *s_frame, *s_timer, *s_wakeup, *s_entries, *s_acceptance_filters, *s_given;
 static PyObject *s_on_frame, *s_on_timer, *s_next_wakeup, *s_next_event, *s_finish, *s_try_start, *s_submit,
     *s_channel, *s_channels, *s_now, *s_media, *s_refilter, *s_exact, *s_passes, *s_is_extended_id,
     *s_arbitration_id, *s_idle, *s_queued, *s_events, *s_clock;
@@ -60,8 +63,17 @@ static PyTypeObject ClockType = {
     .tp_members = Clock_members,
 };
 
+/* a route entry's filter as the loop last saw it: an exact filter's 11-bit identifiers as a bitmap */
+typedef struct {
+    PyObject *accept; /* the filter object (held: its address cannot be reused while cached), or NULL */
+    int exact;        /* 1: bits holds accept.exact; 0: ask the filter */
+    unsigned char bits[256];
+} FilterCache;
+
 typedef struct {
     Py_ssize_t n_nodes, n_media;
+    FilterCache **filters; /* per medium: per entry of its route */
+    Py_ssize_t *n_filters;
     PyObject **on_frame, **on_timer, **next_wakeup; /* bound methods, per node */
     PyObject **next_event, **finish, **try_start;    /* bound methods, per medium */
     PyObject **medium;                               /* per medium (borrowed from the caller's list) */
@@ -69,6 +81,8 @@ typedef struct {
     double *wake;
     char *filtered; /* per node: has acceptance filters */
     char *own;      /* per node: its three methods bound from its class (none replaced on the object) */
+    PyTypeObject **steady_type; /* per node: its steady state's type last seen (held), and that type's */
+    SteadyCAPI **steady_api;    /* C functions, or NULL (its methods called by name) */
     Py_ssize_t done_by; /* a node whose next wake-up is inf whenever done() holds, or -1 */
 } Loop;
 
@@ -78,8 +92,12 @@ static void loop_free(Loop *L)
         if (L->on_frame) Py_XDECREF(L->on_frame[i]);
         if (L->on_timer) Py_XDECREF(L->on_timer[i]);
         if (L->next_wakeup) Py_XDECREF(L->next_wakeup[i]);
+        if (L->steady_type) Py_XDECREF(L->steady_type[i]);
     }
     for (Py_ssize_t k = 0; k < L->n_media; k++) {
+        for (Py_ssize_t j = 0; L->filters && L->filters[k] && j < L->n_filters[k]; j++)
+            Py_XDECREF(L->filters[k][j].accept);
+        if (L->filters) PyMem_Free(L->filters[k]);
         if (L->next_event) Py_XDECREF(L->next_event[k]);
         if (L->finish) Py_XDECREF(L->finish[k]);
         if (L->try_start) Py_XDECREF(L->try_start[k]);
@@ -95,6 +113,10 @@ static void loop_free(Loop *L)
     PyMem_Free(L->wake);
     PyMem_Free(L->filtered);
     PyMem_Free(L->own);
+    PyMem_Free(L->filters);
+    PyMem_Free(L->n_filters);
+    PyMem_Free(L->steady_type);
+    PyMem_Free(L->steady_api);
 }
 
 /* a float from a call's result (the result released); -1 with an exception */
@@ -121,19 +143,54 @@ static PyObject *steady_of(PyObject *node)
     return steady;
 }
 
-/* node.steady's `frame` (args: now, frame) or `timer` (now), then the node's own method where that
+/* the steady state's C functions (its type's _steady_capi, hil/_ccapi.h), or NULL where it has none
+ * (then its methods are called by name); cached per node by the steady state's type (held: its
+ * address cannot be reused by another while it is cached). -1 with an exception, else 0. */
+static int steady_api_of(Loop *L, Py_ssize_t i, PyObject *steady, SteadyCAPI **api)
+{
+    PyTypeObject *type = Py_TYPE(steady);
+    if (L->steady_type[i] == type) {
+        *api = L->steady_api[i];
+        return 0;
+    }
+    *api = NULL;
+    PyObject *capsule = PyObject_GetAttr((PyObject *)type, s_steady_capi);
+    if (capsule == NULL) {
+        if (!PyErr_ExceptionMatches(PyExc_AttributeError))
+            return -1;
+        PyErr_Clear();
+    } else {
+        SteadyCAPI *found = PyCapsule_IsValid(capsule, HIL_STEADY_CAPI) ? PyCapsule_GetPointer(capsule, HIL_STEADY_CAPI)
+                                                                       : NULL;
+        Py_DECREF(capsule);
+        if (found != NULL && found->type == type)
+            *api = found;
+    }
+    Py_XSETREF(L->steady_type[i], (PyTypeObject *)Py_NewRef(type));
+    L->steady_api[i] = *api;
+    return 0;
+}
+
+/* node i's steady `frame` (args: now, frame) or `timer` (now), then the node's own method where that
  * answers None (node.steady: hil.core.node.Node); a new reference, NULL on error */
-static PyObject *handle(PyObject *node, int own, PyObject *steady_name, PyObject *method, PyObject *const *args,
+static PyObject *handle(Loop *L, Py_ssize_t i, PyObject *node, int timer, PyObject *method, PyObject *const *args,
                         Py_ssize_t nargs, int *by_steady)
 {
     *by_steady = 0;
-    PyObject *steady = own ? steady_of(node) : Py_NewRef(Py_None);
+    PyObject *steady = L->own[i] ? steady_of(node) : Py_NewRef(Py_None);
     if (steady == NULL)
         return NULL;
     if (steady != Py_None) {
-        PyObject *full[4] = {steady, node, args[0], nargs == 2 ? args[1] : NULL};
-        PyObject *out = PyObject_VectorcallMethod(steady_name, full, (size_t)(nargs + 2) | PY_VECTORCALL_ARGUMENTS_OFFSET,
-                                                  NULL);
+        SteadyCAPI *api;
+        PyObject *out = NULL;
+        if (steady_api_of(L, i, steady, &api) == 0) {
+            PyObject *full[4] = {steady, node, args[0], nargs == 2 ? args[1] : NULL};
+            if (api != NULL)
+                out = (timer ? api->timer : api->frame)(steady, full + 1, nargs + 1);
+            else
+                out = PyObject_VectorcallMethod(timer ? s_timer : s_frame, full,
+                                                (size_t)(nargs + 2) | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+        }
         Py_DECREF(steady);
         if (out != Py_None) {
             *by_steady = out != NULL;
@@ -146,15 +203,20 @@ static PyObject *handle(PyObject *node, int own, PyObject *steady_name, PyObject
     return PyObject_Vectorcall(method, args, (size_t)nargs, NULL);
 }
 
-/* node.next_wakeup() into *out, from node.steady's `wakeup` where it answers */
-static int wakeup(PyObject *node, int own, PyObject *method, double *out)
+/* node i's next_wakeup() into *out, from node.steady's `wakeup` where it answers */
+static int wakeup(Loop *L, Py_ssize_t i, PyObject *node, PyObject *method, double *out)
 {
-    PyObject *steady = own ? steady_of(node) : Py_NewRef(Py_None);
+    PyObject *steady = L->own[i] ? steady_of(node) : Py_NewRef(Py_None);
     if (steady == NULL)
         return -1;
     if (steady != Py_None) {
-        PyObject *args[2] = {steady, node};
-        PyObject *w = PyObject_VectorcallMethod(s_wakeup, args, 2 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+        SteadyCAPI *api;
+        PyObject *w = NULL;
+        if (steady_api_of(L, i, steady, &api) == 0) {
+            PyObject *args[2] = {steady, node};
+            w = api != NULL ? api->wakeup(steady, node)
+                            : PyObject_VectorcallMethod(s_wakeup, args, 2 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+        }
         Py_DECREF(steady);
         if (w == NULL)
             return -1;
@@ -255,6 +317,46 @@ static int passes(PyObject *accept, PyObject *frame, PyObject *fid)
     return ok;
 }
 
+/* passes(), with an exact filter's identifiers read once into a bitmap (the filter's `exact` is
+ * fixed when it is made: hil.sim.engine._Filter) */
+static int passes_cached(FilterCache *c, PyObject *accept, PyObject *frame, PyObject *fid, long id)
+{
+    if (accept == Py_None)
+        return 1;
+    if (c->accept != accept) {
+        Py_XSETREF(c->accept, Py_NewRef(accept));
+        c->exact = 0;
+        PyObject *exact = PyObject_GetAttr(accept, s_exact);
+        if (exact == NULL)
+            return -1;
+        if (PyFrozenSet_CheckExact(exact)) {
+            memset(c->bits, 0, sizeof c->bits);
+            int all = 1;
+            PyObject *it = PyObject_GetIter(exact), *key;
+            while (all && it != NULL && (key = PyIter_Next(it)) != NULL) {
+                long v = PyLong_CheckExact(key) ? PyLong_AsLong(key) : -1;
+                Py_DECREF(key);
+                if (v == -1 && PyErr_Occurred())
+                    PyErr_Clear();
+                if (v < 0 || v > 0x7FF)
+                    all = 0;
+                else
+                    c->bits[v >> 3] |= (unsigned char)(1u << (v & 7));
+            }
+            Py_XDECREF(it);
+            if (PyErr_Occurred()) {
+                Py_DECREF(exact);
+                return -1;
+            }
+            c->exact = all;
+        }
+        Py_DECREF(exact);
+    }
+    if (c->exact) /* (an extended frame's key is -1: in no exact filter) */
+        return id >= 0 && id <= 0x7FF && (c->bits[id >> 3] >> (id & 7)) & 1;
+    return passes(accept, frame, fid);
+}
+
 /* _refilter's first question, asked here: whether node i gives, on each of its buses, the very list
  * its filter there was made from (then _refilter changes nothing); 1, 0 (ask _refilter), -1 */
 static int same_filters(PyObject *sim, PyObject *node, Py_ssize_t i)
@@ -286,8 +388,8 @@ static int same_filters(PyObject *sim, PyObject *node, Py_ssize_t i)
 }
 
 /* the medium's finished frame (if any) to every subscriber but its sender that its filters pass */
-static int deliver(Loop *L, PyObject *sim, PyObject *media_by_name, PyObject *route, PyObject *frame, PyObject *sender,
-                   PyObject *hook, PyObject *tobj, int *changed)
+static int deliver(Loop *L, Py_ssize_t medium, PyObject *sim, PyObject *media_by_name, PyObject *route, PyObject *frame,
+                   PyObject *sender, PyObject *hook, PyObject *tobj, int *changed)
 {
     if (hook != Py_None) {
         PyObject *args[2] = {frame, sender};
@@ -304,6 +406,9 @@ static int deliver(Loop *L, PyObject *sim, PyObject *media_by_name, PyObject *ro
     PyObject *fid = is_ext ? PyLong_FromLong(-1) : PyObject_GetAttr(frame, s_arbitration_id);
     if (fid == NULL)
         return -1;
+    long id = PyLong_Check(fid) ? PyLong_AsLong(fid) : -1;
+    if (id == -1 && PyErr_Occurred())
+        PyErr_Clear(); /* (out of a long's range: in no exact filter) */
     int rc = 0;
     Py_ssize_t n = PyList_GET_SIZE(route);
     for (Py_ssize_t k = 0; k < n && rc == 0; k++) {
@@ -328,15 +433,15 @@ static int deliver(Loop *L, PyObject *sim, PyObject *media_by_name, PyObject *ro
             continue;
         Py_INCREF(node);
         PyObject *accept = Py_NewRef(PyList_GET_ITEM(entry, 2));
-        int ok = passes(accept, frame, fid);
+        int ok = k < L->n_filters[medium] ? passes_cached(&L->filters[medium][k], accept, frame, fid, id)
+                                           : passes(accept, frame, fid);
         Py_DECREF(accept);
         if (ok > 0) {
             PyObject *args[2] = {tobj, frame};
             int by_steady;
-            rc = hand_over(L, media_by_name, node, handle(node, L->own[i], s_frame, L->on_frame[i], args, 2, &by_steady),
-                           tobj);
+            rc = hand_over(L, media_by_name, node, handle(L, i, node, 0, L->on_frame[i], args, 2, &by_steady), tobj);
             if (rc == 0)
-                rc = wakeup(node, L->own[i], L->next_wakeup[i], &L->wake[i]);
+                rc = wakeup(L, i, node, L->next_wakeup[i], &L->wake[i]);
             *changed = 1;
             /* its filters may have changed: sim._refilter(i) (not after its steady state's frame, which
              * leaves them: hil.core.node.Node.steady) */
@@ -442,6 +547,15 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
     L.wake = PyMem_Calloc(nn, sizeof(double));
     L.filtered = PyMem_Calloc(nn, 1);
     L.own = PyMem_Calloc(nn, 1);
+    L.steady_type = PyMem_Calloc(nn, sizeof(PyTypeObject *));
+    L.steady_api = PyMem_Calloc(nn, sizeof(SteadyCAPI *));
+    L.filters = PyMem_Calloc(nm, sizeof(FilterCache *));
+    L.n_filters = PyMem_Calloc(nm, sizeof(Py_ssize_t));
+    for (Py_ssize_t k = 0; L.filters && L.n_filters && k < L.n_media; k++) {
+        Py_ssize_t n = PyList_GET_SIZE(PyList_GET_ITEM(routes, k));
+        if ((L.filters[k] = PyMem_Calloc((size_t)(n ? n : 1), sizeof(FilterCache))) != NULL)
+            L.n_filters[k] = n;
+    }
     double *t_media = PyMem_Calloc(nm, sizeof(double));
     long long events = 0, events0 = 0;
     int rc = 0;
@@ -461,7 +575,8 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
         rc = -1;
     PyObject *tobj = NULL;
     if (rc == 0 && (!L.on_frame || !L.on_timer || !L.next_wakeup || !L.next_event || !L.finish || !L.try_start
-                    || !L.medium || !L.plain || !L.wake || !L.filtered || !L.own || !t_media)) {
+                    || !L.medium || !L.plain || !L.wake || !L.filtered || !L.own || !L.steady_type || !L.steady_api
+                    || !L.filters || !L.n_filters || !t_media)) {
         PyErr_NoMemory();
         rc = -1;
     }
@@ -567,7 +682,8 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
                     Py_XDECREF(delivered);
                 }
                 if (frame != NULL)
-                    rc = deliver(&L, sim, media_by_name, PyList_GET_ITEM(routes, k), frame, sender, hook, tobj, &changed);
+                    rc = deliver(&L, k, sim, media_by_name, PyList_GET_ITEM(routes, k), frame, sender, hook, tobj,
+                                 &changed);
                 Py_XDECREF(frame);
                 Py_XDECREF(sender);
             }
@@ -578,10 +694,10 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
                     PyObject *node = PyList_GET_ITEM(nodes, i);
                     Py_INCREF(node);
                     int by_steady;
-                    rc = hand_over(&L, media_by_name, node,
-                                   handle(node, L.own[i], s_timer, L.on_timer[i], &tobj, 1, &by_steady), tobj);
+                    rc = hand_over(&L, media_by_name, node, handle(&L, i, node, 1, L.on_timer[i], &tobj, 1, &by_steady),
+                                   tobj);
                     if (rc == 0)
-                        rc = wakeup(node, L.own[i], L.next_wakeup[i], &L.wake[i]);
+                        rc = wakeup(&L, i, node, L.next_wakeup[i], &L.wake[i]);
                     Py_DECREF(node);
                 }
             }
@@ -623,7 +739,7 @@ static struct PyModuleDef module_def = {PyModuleDef_HEAD_INIT, "_cengine", NULL,
 PyMODINIT_FUNC PyInit__cengine(void)
 {
     struct { PyObject **slot; const char *name; } names[] = {
-        {&s_steady, "steady"}, {&s_frame, "frame"}, {&s_timer, "timer"}, {&s_wakeup, "wakeup"},
+        {&s_steady, "steady"}, {&s_steady_capi, "_steady_capi"}, {&s_frame, "frame"}, {&s_timer, "timer"}, {&s_wakeup, "wakeup"},
         {&s_entries, "_entries"}, {&s_acceptance_filters, "acceptance_filters"}, {&s_given, "given"},
         {&s_on_frame, "on_frame"}, {&s_on_timer, "on_timer"}, {&s_next_wakeup, "next_wakeup"},
         {&s_next_event, "next_event"}, {&s_finish, "finish"}, {&s_try_start, "try_start"}, {&s_submit, "submit"},
