@@ -858,8 +858,21 @@ static PyObject *answer_data(Fast *self, PyObject *d, double now)
     double pos = self->pos_lo > q ? self->pos_lo : q, vel = self->vel_lo > v ? self->vel_lo : v;
     pos = self->pos_hi < pos ? self->pos_hi : pos;
     vel = self->vel_hi < vel ? self->vel_hi : vel;
-    PyObject *values = PyDict_New();
     PyObject *sw = PyLong_FromLong(status), *po = PyFloat_FromDouble(pos), *vo = PyFloat_FromDouble(vel);
+    if (sw != NULL && po != NULL && vo != NULL && Py_IS_TYPE(self->tpdo_layout, codec_api->layout_type)) {
+        /* the compiled layout's encode, without the dict */
+        PyObject *names[] = {self->status_name, self->pos_name, self->vel_name}, *given[] = {sw, po, vo};
+        PyObject *encoded = codec_api->encode(self->tpdo_layout, names, given, 3, 0);
+        Py_DECREF(sw);
+        Py_DECREF(po);
+        Py_DECREF(vo);
+        if (encoded != NULL && !PyBytes_Check(encoded)) { /* left to cantools: the Python path */
+            Py_DECREF(encoded);
+            Py_RETURN_NONE;
+        }
+        return encoded;
+    }
+    PyObject *values = PyDict_New();
     int rc = (values == NULL || sw == NULL || po == NULL || vo == NULL) ? -1 : 0;
     if (rc == 0)
         rc = PyDict_SetItem(values, self->status_name, sw);
@@ -902,6 +915,14 @@ static PyObject *heartbeat_data(Fast *self, PyObject *d, double now, double *nex
     if (!(fabs(k) < 9007199254740992.0)) /* (Python's int: exact; a double only below 2^53) */
         Py_RETURN_NONE;
     *next = nh + period * (k > 1.0 ? k : 1.0);
+    if (Py_IS_TYPE(self->hb_layout, codec_api->layout_type)) { /* the compiled layout's encode, without the dict */
+        PyObject *encoded = codec_api->encode(self->hb_layout, &self->hb_name, &nmt, 1, 1);
+        if (encoded != NULL && !PyBytes_Check(encoded)) {
+            Py_DECREF(encoded);
+            Py_RETURN_NONE;
+        }
+        return encoded;
+    }
     PyObject *values = PyDict_New();
     if (values == NULL || PyDict_SetItem(values, self->hb_name, nmt) < 0) {
         Py_XDECREF(values);

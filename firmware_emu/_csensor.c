@@ -27,6 +27,7 @@
 #include "../hil/_cmessage.h"
 #include "../hil/_cnode.h"
 
+static CodecCAPI *codec_api; /* the compiled layout's encode (hil/_ccapi.h) */
 static PlantCAPI *plant_api; /* the positions and the tool position called in C (hil/_ccapi.h) */
 static ChainCAPI *chain_api;
 
@@ -267,7 +268,9 @@ static PyObject *Sampler_sample(Sampler *self, PyObject *const *args, Py_ssize_t
     }
     Py_SETREF(PyList_GET_ITEM(ordered, self->counter_slot), c);
     PyObject *eargs[2] = {self->layout, ordered};
-    PyObject *data = PyObject_VectorcallMethod(s_encode_values, eargs, 2 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+    PyObject *data = Py_IS_TYPE(self->layout, codec_api->layout_type) /* (the compiled layout's, without the call) */
+        ? codec_api->encode_values(self->layout, &PyList_GET_ITEM(ordered, 0), PyList_GET_SIZE(ordered))
+        : PyObject_VectorcallMethod(s_encode_values, eargs, 2 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
     if (data == Py_None) { /* a value the layout leaves to cantools */
         Py_DECREF(data);
         data = PyObject_CallOneArg(self->fallback, ordered);
@@ -436,7 +439,8 @@ PyMODINIT_FUNC PyInit__csensor(void)
         (PyObject * (*)(PyObject *, PyObject *const *, Py_ssize_t)) Sampler_step, (PyObject * (*)(PyObject *, PyObject *)) Sampler_wakeup};
     if (PyType_Ready(&SamplerType) < 0 || steady_capi_attach(&SamplerType, &steady_capi) < 0)
         return NULL;
-    if ((plant_api = hil_capi_import(HIL_PLANT_CAPI)) == NULL || (chain_api = hil_capi_import(HIL_CHAIN_CAPI)) == NULL)
+    if ((plant_api = hil_capi_import(HIL_PLANT_CAPI)) == NULL || (chain_api = hil_capi_import(HIL_CHAIN_CAPI)) == NULL
+        || (codec_api = hil_capi_import(HIL_CODEC_CAPI)) == NULL)
         return NULL;
     PyObject *m = PyModule_Create(&module_def);
     if (m == NULL)

@@ -35,6 +35,11 @@ typedef struct {
     /* each signal k of data (length bytes): is_int[k] 1 with raw[k] (decode's int), or 0 with
      * value[k] (its float); value[k] is also the int as a double (PyLong_AsDouble's rounding) */
     void (*decode)(PyObject *layout, const unsigned char *data, long long *raw, double *value, int *is_int);
+    /* Layout.encode({names[j]: values[j] for j < n}, strict) without the dict (of a name given twice,
+     * the last): the data (bytes), or Py_None where the layout leaves the values to cantools; NULL
+     * with an exception */
+    PyObject *(*encode)(PyObject *layout, PyObject *const *names, PyObject *const *values, int n, int strict);
+    PyObject *(*encode_values)(PyObject *layout, PyObject *const *values, Py_ssize_t n); /* encode_values(values[:n]) */
 } CodecCAPI;
 #define HIL_CODEC_CAPI "hil.core._ccodec.CAPI"
 

@@ -260,6 +260,9 @@ def test_a_command_slot_takes_the_compiled_path():
     assert compiled._fast.slot(compiled, 0.5, Action(-1, 0.0)) is None  # SYNC: Python's
     assert compiled._fast.slot(compiled, 0.5, Action(3, math.nan)) is None  # a non-finite command stops the arm
     assert compiled._fast.slot(compiled, 0.5, Action(3, 1e9)) is None  # beyond the signal: cantools' error
+    # beyond the DBC's range [-3.2, 3.2] but not the signal's bits: refused too (the encode is strict)
+    assert compiled._fast.slot(compiled, 0.5, Action(3, 3.3)) is None
+    assert compiled._fast.slot(compiled, 0.5, Action(3, -3.3)) is None
 
 
 def test_a_master_given_another_scheduler_or_estimator_is_left_to_python():

@@ -138,16 +138,29 @@ static PyObject *to_bytes(uint64_t acc, int length)
     return PyBytes_FromStringAndSize((const char *)out, length);
 }
 
-static PyObject *Layout_encode(Layout *self, PyObject *args)
+/* the value named `name` among names/values (the last of that name, as a dict of them holds it);
+ * NULL without an exception where there is none, NULL with one on error */
+static PyObject *named_value(PyObject *name, PyObject *const *names, PyObject *const *values, int n)
 {
-    PyObject *data;
-    int strict;
-    if (!PyArg_ParseTuple(args, "O!p", &PyDict_Type, &data, &strict))
-        return NULL;
+    for (int j = n - 1; j >= 0; j--) {
+        int same = names[j] == name ? 1 : PyObject_RichCompareBool(names[j], name, Py_EQ);
+        if (same < 0)
+            return NULL;
+        if (same)
+            return values[j];
+    }
+    return NULL;
+}
+
+/* Layout.encode on the values of `data` (a dict) or, where data is NULL, of names/values */
+static PyObject *encode_from(Layout *self, PyObject *data, PyObject *const *names, PyObject *const *values, int n,
+                             int strict)
+{
     uint64_t acc = 0;
     for (int k = 0; k < self->count; k++) {
         const Signal *s = &self->sig[k];
-        PyObject *value = PyDict_GetItemWithError(data, s->name); /* borrowed */
+        /* borrowed */
+        PyObject *value = data != NULL ? PyDict_GetItemWithError(data, s->name) : named_value(s->name, names, values, n);
         if (value == NULL) {
             if (PyErr_Occurred())
                 return NULL;
@@ -164,29 +177,43 @@ static PyObject *Layout_encode(Layout *self, PyObject *args)
     return to_bytes(acc, self->length);
 }
 
-static PyObject *Layout_encode_values(Layout *self, PyObject *values)
+static PyObject *Layout_encode(Layout *self, PyObject *args)
 {
-    PyObject *fast = PySequence_Fast(values, "encode_values: a sequence");
-    if (fast == NULL)
+    PyObject *data;
+    int strict;
+    if (!PyArg_ParseTuple(args, "O!p", &PyDict_Type, &data, &strict))
         return NULL;
-    Py_ssize_t n = PySequence_Fast_GET_SIZE(fast);
+    return encode_from(self, data, NULL, NULL, 0, strict);
+}
+
+/* Layout.encode_values on values[:n] */
+static PyObject *encode_values_of(Layout *self, PyObject *const *values, Py_ssize_t n)
+{
     if (n > self->count)
         n = self->count; /* as zip() */
     uint64_t acc = 0;
     for (Py_ssize_t k = 0; k < n; k++) {
         const Signal *s = &self->sig[k];
         long long raw;
-        int got = raw_of(s, PySequence_Fast_GET_ITEM(fast, k), 0, &raw);
+        int got = raw_of(s, values[k], 0, &raw);
         if (got <= 0) {
-            Py_DECREF(fast);
             if (got < 0)
                 return NULL;
             Py_RETURN_NONE;
         }
         acc |= ((uint64_t)raw & s->mask) << s->start;
     }
-    Py_DECREF(fast);
     return to_bytes(acc, self->length);
+}
+
+static PyObject *Layout_encode_values(Layout *self, PyObject *values)
+{
+    PyObject *fast = PySequence_Fast(values, "encode_values: a sequence");
+    if (fast == NULL)
+        return NULL;
+    PyObject *out = encode_values_of(self, PySequence_Fast_ITEMS(fast), PySequence_Fast_GET_SIZE(fast));
+    Py_DECREF(fast);
+    return out;
 }
 
 /* signal k's decoded value: an int (raw, kind 0) or a float */
@@ -288,7 +315,17 @@ static void capi_decode(PyObject *o, const unsigned char *data, long long *raw, 
         decode_signal(&self->sig[k], bits, &raw[k], &value[k], &is_int[k]);
 }
 
-static CodecCAPI codec_api = {&LayoutType, capi_length, capi_index_of, capi_decode};
+static PyObject *capi_encode(PyObject *o, PyObject *const *names, PyObject *const *values, int n, int strict)
+{
+    return encode_from((Layout *)o, NULL, names, values, n, strict);
+}
+
+static PyObject *capi_encode_values(PyObject *o, PyObject *const *values, Py_ssize_t n)
+{
+    return encode_values_of((Layout *)o, values, n);
+}
+
+static CodecCAPI codec_api = {&LayoutType, capi_length, capi_index_of, capi_decode, capi_encode, capi_encode_values};
 
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT, "hil.core._ccodec", "FastMessage's encode and decode, compiled (see hil.core.protocol).",
