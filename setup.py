@@ -18,7 +18,7 @@ FLAGS = ["-O2", "-std=gnu11", "-ffp-contract=off", "-fno-fast-math", "-Wall", "-
 
 setup(ext_modules=[
     Extension("hil.core._cmedium", ["hil/core/_cmedium.c", "hil/core/_cring_writer.c"],
-              depends=["hil/_ccapi.h", "hil/_cring.h", "hil/core/_cring_writer.h"], extra_compile_args=FLAGS),
+              depends=["hil/_ccapi.h", "hil/_cmessage.h", "hil/_cring.h", "hil/core/_cring_writer.h"], extra_compile_args=FLAGS),
     Extension("hil.core._ccodec", ["hil/core/_ccodec.c"], depends=["hil/_ccapi.h"], extra_compile_args=FLAGS),
     Extension("hil.core._cplant", ["hil/core/_cplant.c"], depends=["hil/_cargs.h", "hil/_ccapi.h", "hil/_cnode.h"], extra_compile_args=FLAGS),
     Extension("hil.arm._cchain", ["hil/arm/_cchain.c"], depends=["hil/_cargs.h", "hil/_ccapi.h"], extra_compile_args=FLAGS),
@@ -33,5 +33,5 @@ setup(ext_modules=[
     Extension("hil.live._cring", ["hil/live/_cring.c"], depends=["hil/_cring.h"], extra_compile_args=FLAGS),
     Extension("hil.live._clogwriter", ["hil/live/_clogwriter.c"], depends=["hil/_ccapi.h"], extra_compile_args=FLAGS),
     Extension("hil.live._cintake", ["hil/live/_cintake.c"], depends=["hil/_ccapi.h"], extra_compile_args=FLAGS),
-    Extension("hil.sim._cengine", ["hil/sim/_cengine.c"], depends=["hil/_ccapi.h"], extra_compile_args=FLAGS),
+    Extension("hil.sim._cengine", ["hil/sim/_cengine.c"], depends=["hil/_ccapi.h", "hil/_cmessage.h"], extra_compile_args=FLAGS),
 ])

@@ -24,7 +24,7 @@ static PyObject *message_zero_timestamp;
 
 /* Fill `layout` for `type`: the slots' offsets where `type` is can.message.Message with exactly
  * python-can 4's slots and its own __init__, else layout->type = NULL (the type is called). -1 on error. */
-static int message_layout(PyObject *type, MessageLayout *layout)
+static inline int message_layout(PyObject *type, MessageLayout *layout)
 {
     static const char *names[M_COUNT] = {
         "timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel", "is_fd",
@@ -76,9 +76,22 @@ static inline void message_set(PyObject *msg, Py_ssize_t offset, PyObject *value
     Py_XSETREF(*slot, Py_NewRef(value));
 }
 
+/* frame.<field> (`name`), a new reference: read from its slot where frame is exactly the layout's
+ * type (python-can's Message: generic attribute access, plain slots) and the slot is set, else by
+ * name (an AttributeError for an unset slot, as getattr gives it) */
+static inline PyObject *message_get(const MessageLayout *layout, PyObject *frame, int field, PyObject *name)
+{
+    if (layout->type != NULL && Py_IS_TYPE(frame, layout->type) && layout->type->tp_getattro == PyObject_GenericGetAttr) {
+        PyObject *v = *(PyObject **)((char *)frame + layout->offset[field]);
+        if (v != NULL)
+            return Py_NewRef(v);
+    }
+    return PyObject_GetAttr(frame, name);
+}
+
 /* `type(arbitration_id=id, data=data, is_extended_id=extended, channel=channel)`: data a bytes-like
  * object (kept if a bytearray, copied into one otherwise, as the constructor does) */
-static PyObject *new_message(const MessageLayout *layout, PyObject *type, PyObject *id, PyObject *data,
+static inline PyObject *new_message(const MessageLayout *layout, PyObject *type, PyObject *id, PyObject *data,
                              PyObject *extended, PyObject *channel)
 {
     static PyObject *kwnames;

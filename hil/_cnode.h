@@ -6,6 +6,7 @@
 
 #include <Python.h>
 #include <structmember.h>
+#include <limits.h>
 
 /* o (borrowed, NULL: missing) as a double into out: 1, or 0 where it is not a Python float */
 static inline int exact_float(PyObject *o, double *out)
@@ -95,9 +96,30 @@ static inline int attr_flag(PyObject *obj, PyObject *name)
     return value;
 }
 
-/* obj.name += by (an int attribute, a node's statistics); -1 on error */
+/* obj.name += by (an int attribute, a node's statistics); -1 on error. Where name is a plain
+ * __slots__ member of obj's class (hil.core.node.NodeStats) holding an int, and obj's attribute
+ * access is the generic one, the slot is read and written directly: what getattr and setattr do there. */
 static inline int attr_add(PyObject *obj, PyObject *name, long by)
 {
+    PyTypeObject *type = Py_TYPE(obj);
+    PyObject *descr = type->tp_getattro == PyObject_GenericGetAttr && type->tp_setattro == PyObject_GenericSetAttr
+                          ? _PyType_Lookup(type, name) /* borrowed (the type's attribute cache) */
+                          : NULL;
+    if (descr != NULL && Py_IS_TYPE(descr, &PyMemberDescr_Type)) {
+        PyMemberDef *member = ((PyMemberDescrObject *)descr)->d_member;
+        PyObject **slot = (PyObject **)((char *)obj + member->offset);
+        if (member->type == T_OBJECT_EX && !(member->flags & READONLY) && *slot != NULL && PyLong_CheckExact(*slot)) {
+            int overflow;
+            long v = PyLong_AsLongAndOverflow(*slot, &overflow);
+            if (!overflow && (by >= 0 ? v <= LONG_MAX - by : v >= LONG_MIN - by)) {
+                PyObject *sum = PyLong_FromLong(v + by);
+                if (sum == NULL)
+                    return -1;
+                Py_SETREF(*slot, sum);
+                return 0;
+            }
+        }
+    }
     PyObject *o = PyObject_GetAttr(obj, name);
     if (o == NULL)
         return -1;

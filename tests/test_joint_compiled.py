@@ -60,7 +60,7 @@ def _plain(value):
     if isinstance(value, dict):
         return ("dict", [(_plain(k), _plain(v)) for k, v in value.items()])
     if hasattr(value, "__dataclass_fields__") and not isinstance(value, JointConfig):
-        return (type(value).__name__, _plain(vars(value)))
+        return (type(value).__name__, _plain({f: getattr(value, f) for f in value.__dataclass_fields__}))
     return value
 
 

@@ -49,7 +49,7 @@ def _plain(value):
         return ("FrameEstimator", _plain({"accel": value.accel, "segments": value.segments,
                                           "reported": value.reported}))
     if hasattr(value, "__dataclass_fields__"):
-        return (type(value).__name__, _plain(vars(value)))
+        return (type(value).__name__, _plain({f: getattr(value, f) for f in value.__dataclass_fields__}))
     return value
 
 

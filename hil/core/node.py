@@ -15,7 +15,7 @@ from typing import Any
 import can
 
 
-@dataclass
+@dataclass(slots=True)  # (slots: the compiled steady paths count in them directly, hil/_cnode.h)
 class NodeStats:
     rx: int = 0
     tx: int = 0

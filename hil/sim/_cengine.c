@@ -32,8 +32,10 @@
 #include <math.h>
 
 #include "../_ccapi.h"
+#include "../_cmessage.h"
 
 static MediumCAPI *medium_api; /* a plain medium's steps called in C (hil/core/_cmedium.c) */
+static MessageLayout message_fields; /* python-can's Message, whose slots are read directly (hil/_cmessage.h) */
 
 static PyObject *s_steady, *s_steady_capi, *s_frame, *s_timer, *s_wakeup, *s_entries, *s_acceptance_filters, *s_given;
 static PyObject *s_on_frame, *s_on_timer, *s_next_wakeup, *s_next_event, *s_finish, *s_try_start, *s_submit,
@@ -248,7 +250,7 @@ static int submit(Loop *L, PyObject *media_by_name, PyObject *node, PyObject *fr
         return -1;
     PyObject *frame;
     while ((frame = PyIter_Next(it)) != NULL) {
-        PyObject *channel = PyObject_GetAttr(frame, s_channel);
+        PyObject *channel = message_get(&message_fields, frame, M_CHANNEL, s_channel);
         int named = channel == NULL ? -1 : PyObject_IsTrue(channel);
         if (named == 0) {
             Py_DECREF(channel);
@@ -398,12 +400,12 @@ static int deliver(Loop *L, Py_ssize_t medium, PyObject *sim, PyObject *media_by
             return -1;
         Py_DECREF(r);
     }
-    PyObject *ext = PyObject_GetAttr(frame, s_is_extended_id);
+    PyObject *ext = message_get(&message_fields, frame, M_IS_EXTENDED_ID, s_is_extended_id);
     int is_ext = ext == NULL ? -1 : PyObject_IsTrue(ext);
     Py_XDECREF(ext);
     if (is_ext < 0)
         return -1;
-    PyObject *fid = is_ext ? PyLong_FromLong(-1) : PyObject_GetAttr(frame, s_arbitration_id);
+    PyObject *fid = is_ext ? PyLong_FromLong(-1) : message_get(&message_fields, frame, M_ARBITRATION_ID, s_arbitration_id);
     if (fid == NULL)
         return -1;
     long id = PyLong_Check(fid) ? PyLong_AsLong(fid) : -1;
@@ -752,6 +754,11 @@ PyMODINIT_FUNC PyInit__cengine(void)
         if ((*names[k].slot = PyUnicode_InternFromString(names[k].name)) == NULL)
             return NULL;
     if ((medium_api = hil_capi_import(HIL_MEDIUM_CAPI)) == NULL || PyType_Ready(&ClockType) < 0)
+        return NULL;
+    PyObject *can_message = PyImport_ImportModule("can.message"); /* (its Message outlives the module) */
+    PyObject *message_type = can_message == NULL ? NULL : PyObject_GetAttrString(can_message, "Message");
+    Py_XDECREF(can_message);
+    if (message_type == NULL || message_layout(message_type, &message_fields) < 0)
         return NULL;
     PyObject *m = PyModule_Create(&module_def);
     if (m != NULL && PyModule_AddObjectRef(m, "Clock", (PyObject *)&ClockType) < 0)
