@@ -198,7 +198,7 @@ static int Fast_init(Fast *self, PyObject *args, PyObject *kwds)
 /* an int attribute of the frame; -1 with *ok = 0 where it is not an int */
 static long frame_long(PyObject *frame, PyObject *name, int *ok)
 {
-    PyObject *o = PyObject_GetAttr(frame, name);
+    PyObject *o = frame_attr(frame, name);
     if (o == NULL) {
         *ok = -1;
         return 0;
@@ -468,7 +468,7 @@ static PyObject *sync_frame(Fast *self, PyObject *node, PyObject *now_obj, PyObj
     Py_XDECREF(key);
     if (is_rpdo < 0)
         FAIL(d);
-    int ok, ext = attr_flag(frame, s_is_extended_id), remote = attr_flag(frame, s_is_remote_frame);
+    int ok, ext = frame_flag(frame, s_is_extended_id), remote = frame_flag(frame, s_is_remote_frame);
     long dlc = frame_long(frame, s_dlc, &ok);
     if (ext < 0 || remote < 0 || ok < 0)
         FAIL(d);
@@ -554,14 +554,14 @@ static PyObject *master_hb_frame(Fast *self, PyObject *node, PyObject *now_obj, 
         FAIL(d);
     if (fid != own_id || fid == nmt || fid == sync || is_rpdo || (fid & ~0x7FL) == 0x600) /* (0x600: an SDO's) */
         FALLBACK(d);
-    int ok, ext = attr_flag(frame, s_is_extended_id), remote = attr_flag(frame, s_is_remote_frame);
-    int error = attr_flag(frame, s_is_error_frame);
+    int ok, ext = frame_flag(frame, s_is_extended_id), remote = frame_flag(frame, s_is_remote_frame);
+    int error = frame_flag(frame, s_is_error_frame);
     long dlc = frame_long(frame, s_dlc, &ok);
     if (ext < 0 || remote < 0 || error < 0 || ok < 0)
         FAIL(d);
     if (ext || remote || error || !ok || dlc != self->master_hb_len)
         FALLBACK(d);
-    PyObject *data = PyObject_GetAttr(frame, s_data);
+    PyObject *data = frame_attr(frame, s_data);
     PyObject *bytes = data == NULL ? NULL : PyBytes_FromObject(data);
     Py_XDECREF(data);
     if (bytes == NULL)
@@ -617,7 +617,7 @@ static PyObject *Fast_command(Fast *self, PyObject *const *args, Py_ssize_t narg
         return master_hb_frame(self, node, now_obj, frame, fid);
     if (fid != self->rpdo_id)
         return sync_frame(self, node, now_obj, frame, fid);
-    int ext = attr_flag(frame, s_is_extended_id), remote = attr_flag(frame, s_is_remote_frame);
+    int ext = frame_flag(frame, s_is_extended_id), remote = frame_flag(frame, s_is_remote_frame);
     if (ext < 0 || remote < 0)
         return NULL;
     long dlc = frame_long(frame, s_dlc, &ok);
@@ -648,7 +648,7 @@ static PyObject *Fast_command(Fast *self, PyObject *const *args, Py_ssize_t narg
         FALLBACK(d);
 
     /* the frame's values, as the layout decodes them */
-    PyObject *data = PyObject_GetAttr(frame, s_data);
+    PyObject *data = frame_attr(frame, s_data);
     if (data == NULL)
         FAIL(d);
     Py_ssize_t length = PyObject_Length(data);
@@ -1145,7 +1145,8 @@ PyMODINIT_FUNC PyInit__cjoint(void)
     if (intern_all(names, sizeof(names) / sizeof(names[0])) < 0)
         return NULL;
     empty_tuple = PyTuple_New(0);
-    if (empty_tuple == NULL || PyType_Ready(&FastType) < 0 || (codec_api = hil_capi_import(HIL_CODEC_CAPI)) == NULL)
+    if (empty_tuple == NULL || PyType_Ready(&FastType) < 0 || (codec_api = hil_capi_import(HIL_CODEC_CAPI)) == NULL
+        || message_fields_init() < 0)
         return NULL;
     static SteadyCAPI steady_capi = {
         NULL, (PyObject * (*)(PyObject *, PyObject *const *, Py_ssize_t)) Fast_command,

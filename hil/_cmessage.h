@@ -76,17 +76,54 @@ static inline void message_set(PyObject *msg, Py_ssize_t offset, PyObject *value
     Py_XSETREF(*slot, Py_NewRef(value));
 }
 
-/* frame.<field> (`name`), a new reference: read from its slot where frame is exactly the layout's
- * type (python-can's Message: generic attribute access, plain slots) and the slot is set, else by
- * name (an AttributeError for an unset slot, as getattr gives it) */
-static inline PyObject *message_get(const MessageLayout *layout, PyObject *frame, int field, PyObject *name)
+/* python-can's Message (message_fields_init), whose slots frame_attr reads directly, and its fields'
+ * names (interned: the callers' interned names are these very objects) */
+static MessageLayout message_fields;
+static PyObject *message_field_names[M_COUNT];
+
+/* at a module's init: 0, or -1 with an exception (the type stays held: it outlives the module) */
+static inline int message_fields_init(void)
 {
-    if (layout->type != NULL && Py_IS_TYPE(frame, layout->type) && layout->type->tp_getattro == PyObject_GenericGetAttr) {
-        PyObject *v = *(PyObject **)((char *)frame + layout->offset[field]);
-        if (v != NULL)
-            return Py_NewRef(v);
+    static const char *names[M_COUNT] = {
+        "timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel", "is_fd",
+        "is_rx", "bitrate_switch", "error_state_indicator", "data", "dlc"};
+    for (int k = 0; k < M_COUNT; k++)
+        if (message_field_names[k] == NULL && (message_field_names[k] = PyUnicode_InternFromString(names[k])) == NULL)
+            return -1;
+    PyObject *module = PyImport_ImportModule("can.message");
+    PyObject *type = module == NULL ? NULL : PyObject_GetAttrString(module, "Message");
+    Py_XDECREF(module);
+    return type == NULL ? -1 : message_layout(type, &message_fields);
+}
+
+/* getattr(frame, name), a new reference: read from its slot where frame is exactly python-can's
+ * Message (generic attribute access, plain slots: message_layout), name one of its fields (an
+ * interned name) and the slot set; else by name (an unset slot's AttributeError, as getattr gives it) */
+static inline PyObject *frame_attr(PyObject *frame, PyObject *name)
+{
+    if (message_fields.type != NULL && Py_IS_TYPE(frame, message_fields.type)
+        && message_fields.type->tp_getattro == PyObject_GenericGetAttr) {
+        for (int k = 0; k < M_COUNT; k++) {
+            if (message_field_names[k] != name)
+                continue;
+            PyObject *v = *(PyObject **)((char *)frame + message_fields.offset[k]);
+            if (v != NULL)
+                return Py_NewRef(v);
+            break;
+        }
     }
     return PyObject_GetAttr(frame, name);
+}
+
+/* the truth of frame.name (a flag); -1 on error */
+static inline int frame_flag(PyObject *frame, PyObject *name)
+{
+    PyObject *o = frame_attr(frame, name);
+    if (o == NULL)
+        return -1;
+    int value = PyObject_IsTrue(o);
+    Py_DECREF(o);
+    return value;
 }
 
 /* `type(arbitration_id=id, data=data, is_extended_id=extended, channel=channel)`: data a bytes-like

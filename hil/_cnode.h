@@ -85,17 +85,6 @@ static inline PyObject *slot_of(PyObject *obj, Py_ssize_t offset)
     return *(PyObject **)((char *)obj + offset);
 }
 
-/* the truth of obj.name (a frame's flag); -1 on error */
-static inline int attr_flag(PyObject *obj, PyObject *name)
-{
-    PyObject *o = PyObject_GetAttr(obj, name);
-    if (o == NULL)
-        return -1;
-    int value = PyObject_IsTrue(o);
-    Py_DECREF(o);
-    return value;
-}
-
 /* obj.name += by (an int attribute, a node's statistics); -1 on error. Where name is a plain
  * __slots__ member of obj's class (hil.core.node.NodeStats) holding an int, and obj's attribute
  * access is the generic one, the slot is read and written directly: what getattr and setattr do there. */

@@ -271,13 +271,13 @@ static int mine(Fast *self, PyObject *d)
  * nor error: 1, 0, or -1 on error */
 static int data_frame_of(PyObject *frame, Py_ssize_t length)
 {
-    int ext = attr_flag(frame, s_is_extended_id), remote = attr_flag(frame, s_is_remote_frame);
-    int error = attr_flag(frame, s_is_error_frame);
+    int ext = frame_flag(frame, s_is_extended_id), remote = frame_flag(frame, s_is_remote_frame);
+    int error = frame_flag(frame, s_is_error_frame);
     if (ext < 0 || remote < 0 || error < 0)
         return -1;
     if (ext || remote || error)
         return 0;
-    PyObject *dlc = PyObject_GetAttr(frame, s_dlc);
+    PyObject *dlc = frame_attr(frame, s_dlc);
     if (dlc == NULL)
         return -1;
     Py_ssize_t n = PyLong_Check(dlc) ? PyLong_AsSsize_t(dlc) : -1;
@@ -294,7 +294,7 @@ static PyObject *values_of(PyObject *frame, PyObject *layout, Py_ssize_t length)
     int is = data_frame_of(frame, length);
     if (is <= 0)
         return is < 0 ? NULL : Py_NewRef(Py_None);
-    PyObject *data = PyObject_GetAttr(frame, s_data);
+    PyObject *data = frame_attr(frame, s_data);
     if (data == NULL)
         return NULL;
     PyObject *bytes = PyBytes_FromObject(data);
@@ -361,7 +361,7 @@ static int decode_frame(PyObject *frame, PyObject *layout, Py_ssize_t length, De
     int is = data_frame_of(frame, length);
     if (is <= 0)
         return is;
-    PyObject *data = PyObject_GetAttr(frame, s_data);
+    PyObject *data = frame_attr(frame, s_data);
     if (data == NULL)
         return -1;
     int rc = 2;
@@ -754,7 +754,7 @@ static PyObject *Fast_frame(Fast *self, PyObject *const *args, Py_ssize_t nargs)
     PyObject *frame = args[2];
     if (!PyFloat_CheckExact(args[1]))
         Py_RETURN_NONE;
-    PyObject *channel = PyObject_GetAttr(frame, s_channel);
+    PyObject *channel = frame_attr(frame, s_channel);
     if (channel == NULL)
         return NULL;
     View v = {frame, NULL};
@@ -1351,7 +1351,7 @@ PyMODINIT_FUNC PyInit__cmaster(void)
     if ((plant_api = hil_capi_import(HIL_PLANT_CAPI)) == NULL || (chain_api = hil_capi_import(HIL_CHAIN_CAPI)) == NULL
         || (law_api = hil_capi_import(HIL_LAW_CAPI)) == NULL || (codec_api = hil_capi_import(HIL_CODEC_CAPI)) == NULL)
         return NULL;
-    if (PyType_Ready(&FastType) < 0)
+    if (PyType_Ready(&FastType) < 0 || message_fields_init() < 0)
         return NULL;
     static SteadyCAPI steady_capi = {
         NULL, (PyObject * (*)(PyObject *, PyObject *const *, Py_ssize_t)) Fast_frame,

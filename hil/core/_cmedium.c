@@ -483,9 +483,6 @@ fail:
 
 /* the can.Message attributes read at every submit (interned once: a name made from a C string at
  * every call was a measurable share of a simulated run) */
-/* python-can's Message, whose slots submit reads directly (hil/_cmessage.h; type NULL: by name) */
-static MessageLayout message_fields;
-
 static PyObject *attr_is_fd, *attr_dlc, *attr_is_extended_id, *attr_arbitration_id, *attr_is_remote_frame, *attr_data,
     *attr_timestamp;
 
@@ -499,34 +496,34 @@ submit_frame(MediumObject *self, double now, PyObject *frame, PyObject *sender)
     long long ident;
     int extended, remote, fd;
     long dlc;
-    if ((v = message_get(&message_fields, frame, M_IS_FD, attr_is_fd)) == NULL) return NULL;
+    if ((v = frame_attr(frame, attr_is_fd)) == NULL) return NULL;
     fd = PyObject_IsTrue(v);
     Py_DECREF(v);
     if (fd) {
         if (fd > 0) PyErr_SetString(PyExc_ValueError, "CAN FD frames are not modelled");
         return NULL;
     }
-    if ((v = message_get(&message_fields, frame, M_DLC, attr_dlc)) == NULL) return NULL;
+    if ((v = frame_attr(frame, attr_dlc)) == NULL) return NULL;
     dlc = PyLong_AsLong(v);
     Py_DECREF(v);
     if (dlc == -1 && PyErr_Occurred()) return NULL;
     if (dlc < 0 || dlc > 8) return PyErr_Format(PyExc_ValueError, "classical CAN DLC must be 0..8, got %ld", dlc);
-    if ((v = message_get(&message_fields, frame, M_IS_EXTENDED_ID, attr_is_extended_id)) == NULL) return NULL;
+    if ((v = frame_attr(frame, attr_is_extended_id)) == NULL) return NULL;
     extended = PyObject_IsTrue(v);
     Py_DECREF(v);
     if (extended < 0) return NULL;
-    if ((v = message_get(&message_fields, frame, M_ARBITRATION_ID, attr_arbitration_id)) == NULL) return NULL;
+    if ((v = frame_attr(frame, attr_arbitration_id)) == NULL) return NULL;
     ident = PyLong_AsLongLong(v);
     Py_DECREF(v);
     if (ident == -1 && PyErr_Occurred()) return NULL;
     if (ident < 0 || ident >= (extended ? (1ll << 29) : (1ll << 11)))
         return PyErr_Format(PyExc_ValueError, "identifier 0x%llX does not fit %s bits", ident,
                             extended ? "29" : "11");
-    if ((v = message_get(&message_fields, frame, M_IS_REMOTE_FRAME, attr_is_remote_frame)) == NULL) return NULL;
+    if ((v = frame_attr(frame, attr_is_remote_frame)) == NULL) return NULL;
     remote = PyObject_IsTrue(v);
     Py_DECREF(v);
     if (remote < 0) return NULL;
-    if ((v = message_get(&message_fields, frame, M_DATA, attr_data)) == NULL) return NULL;
+    if ((v = frame_attr(frame, attr_data)) == NULL) return NULL;
     if (v != Py_None) {
         Py_buffer buf;
         if (PyObject_GetBuffer(v, &buf, PyBUF_SIMPLE) < 0) {
@@ -1989,12 +1986,7 @@ PyInit__cmedium(void)
 {
     fill_tables();
     if (PyType_Ready(&MediumType) < 0 || PyType_Ready(&RingType) < 0) return NULL;
-    /* python-can's Message, held for message_fields (which borrows it) */
-    PyObject *can_message = PyImport_ImportModule("can.message");
-    PyObject *message_type = can_message == NULL ? NULL : PyObject_GetAttrString(can_message, "Message");
-    Py_XDECREF(can_message);
-    if (message_type == NULL || message_layout(message_type, &message_fields) < 0) return NULL;
-    /* (message_type's reference stays: the type outlives the module) */
+    if (message_fields_init() < 0) return NULL; /* (submit reads python-can's Message slots directly) */
     if (!(str_ring = PyUnicode_InternFromString("ring")) ||
         !(str_record_many = PyUnicode_InternFromString("record_many")) || !(str_outbox = PyUnicode_InternFromString("outbox")) || !(str_fd = PyUnicode_InternFromString("fd")) ||
         !(str_dropped = PyUnicode_InternFromString("dropped")) ||

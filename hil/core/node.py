@@ -46,8 +46,9 @@ class Node:
     # would, or None (having changed nothing) where the node's method must answer. A runtime may
     # call them first, without the Python method in between; the node's methods call them too.
     # A frame the steady state answers leaves the node's acceptance filters as they were (a runtime
-    # need not ask for them again). Read it afresh at each call: a node may replace it (a joint's
-    # new PDO mapping).
+    # need not ask for them again), and a frame or timer it answers leaves `steady` itself as it was
+    # (a runtime may ask the same object for the wake-up that follows). Read it afresh at every other
+    # call: a node may replace it from its own methods (a joint's new PDO mapping).
     steady: Any = None
 
     def __init__(self) -> None:

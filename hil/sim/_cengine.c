@@ -35,7 +35,6 @@
 #include "../_cmessage.h"
 
 static MediumCAPI *medium_api; /* a plain medium's steps called in C (hil/core/_cmedium.c) */
-static MessageLayout message_fields; /* python-can's Message, whose slots are read directly (hil/_cmessage.h) */
 
 static PyObject *s_steady, *s_steady_capi, *s_frame, *s_timer, *s_wakeup, *s_entries, *s_acceptance_filters, *s_given;
 static PyObject *s_on_frame, *s_on_timer, *s_next_wakeup, *s_next_event, *s_finish, *s_try_start, *s_submit,
@@ -176,9 +175,10 @@ static int steady_api_of(Loop *L, Py_ssize_t i, PyObject *steady, SteadyCAPI **a
 /* node i's steady `frame` (args: now, frame) or `timer` (now), then the node's own method where that
  * answers None (node.steady: hil.core.node.Node); a new reference, NULL on error */
 static PyObject *handle(Loop *L, Py_ssize_t i, PyObject *node, int timer, PyObject *method, PyObject *const *args,
-                        Py_ssize_t nargs, int *by_steady)
+                        Py_ssize_t nargs, int *by_steady, PyObject **answered)
 {
     *by_steady = 0;
+    *answered = NULL;
     PyObject *steady = L->own[i] ? steady_of(node) : Py_NewRef(Py_None);
     if (steady == NULL)
         return NULL;
@@ -193,11 +193,15 @@ static PyObject *handle(Loop *L, Py_ssize_t i, PyObject *node, int timer, PyObje
                 out = PyObject_VectorcallMethod(timer ? s_timer : s_frame, full,
                                                 (size_t)(nargs + 2) | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
         }
-        Py_DECREF(steady);
         if (out != Py_None) {
             *by_steady = out != NULL;
+            if (out != NULL)
+                *answered = steady; /* (the reference handed over) */
+            else
+                Py_DECREF(steady);
             return out; /* the frames, or NULL on error */
         }
+        Py_DECREF(steady);
         Py_DECREF(out);
     } else {
         Py_DECREF(steady);
@@ -205,10 +209,12 @@ static PyObject *handle(Loop *L, Py_ssize_t i, PyObject *node, int timer, PyObje
     return PyObject_Vectorcall(method, args, (size_t)nargs, NULL);
 }
 
-/* node i's next_wakeup() into *out, from node.steady's `wakeup` where it answers */
-static int wakeup(Loop *L, Py_ssize_t i, PyObject *node, PyObject *method, double *out)
+/* node i's next_wakeup() into *out, from node.steady's `wakeup` where it answers; `answered`: the
+ * steady state that has just answered the node's frame or timer (a reference, taken), which is
+ * node.steady still (hil.core.node.Node.steady), or NULL (node.steady read afresh) */
+static int wakeup(Loop *L, Py_ssize_t i, PyObject *node, PyObject *method, double *out, PyObject *answered)
 {
-    PyObject *steady = L->own[i] ? steady_of(node) : Py_NewRef(Py_None);
+    PyObject *steady = answered != NULL ? answered : L->own[i] ? steady_of(node) : Py_NewRef(Py_None);
     if (steady == NULL)
         return -1;
     if (steady != Py_None) {
@@ -250,7 +256,7 @@ static int submit(Loop *L, PyObject *media_by_name, PyObject *node, PyObject *fr
         return -1;
     PyObject *frame;
     while ((frame = PyIter_Next(it)) != NULL) {
-        PyObject *channel = message_get(&message_fields, frame, M_CHANNEL, s_channel);
+        PyObject *channel = frame_attr(frame, s_channel);
         int named = channel == NULL ? -1 : PyObject_IsTrue(channel);
         if (named == 0) {
             Py_DECREF(channel);
@@ -400,12 +406,12 @@ static int deliver(Loop *L, Py_ssize_t medium, PyObject *sim, PyObject *media_by
             return -1;
         Py_DECREF(r);
     }
-    PyObject *ext = message_get(&message_fields, frame, M_IS_EXTENDED_ID, s_is_extended_id);
+    PyObject *ext = frame_attr(frame, s_is_extended_id);
     int is_ext = ext == NULL ? -1 : PyObject_IsTrue(ext);
     Py_XDECREF(ext);
     if (is_ext < 0)
         return -1;
-    PyObject *fid = is_ext ? PyLong_FromLong(-1) : message_get(&message_fields, frame, M_ARBITRATION_ID, s_arbitration_id);
+    PyObject *fid = is_ext ? PyLong_FromLong(-1) : frame_attr(frame, s_arbitration_id);
     if (fid == NULL)
         return -1;
     long id = PyLong_Check(fid) ? PyLong_AsLong(fid) : -1;
@@ -441,9 +447,13 @@ static int deliver(Loop *L, Py_ssize_t medium, PyObject *sim, PyObject *media_by
         if (ok > 0) {
             PyObject *args[2] = {tobj, frame};
             int by_steady;
-            rc = hand_over(L, media_by_name, node, handle(L, i, node, 0, L->on_frame[i], args, 2, &by_steady), tobj);
+            PyObject *answered;
+            rc = hand_over(L, media_by_name, node, handle(L, i, node, 0, L->on_frame[i], args, 2, &by_steady, &answered),
+                           tobj);
             if (rc == 0)
-                rc = wakeup(L, i, node, L->next_wakeup[i], &L->wake[i]);
+                rc = wakeup(L, i, node, L->next_wakeup[i], &L->wake[i], answered);
+            else
+                Py_XDECREF(answered);
             *changed = 1;
             /* its filters may have changed: sim._refilter(i) (not after its steady state's frame, which
              * leaves them: hil.core.node.Node.steady) */
@@ -696,10 +706,13 @@ static PyObject *engine_loop(PyObject *module, PyObject *const *args, Py_ssize_t
                     PyObject *node = PyList_GET_ITEM(nodes, i);
                     Py_INCREF(node);
                     int by_steady;
-                    rc = hand_over(&L, media_by_name, node, handle(&L, i, node, 1, L.on_timer[i], &tobj, 1, &by_steady),
-                                   tobj);
+                    PyObject *answered;
+                    rc = hand_over(&L, media_by_name, node,
+                                   handle(&L, i, node, 1, L.on_timer[i], &tobj, 1, &by_steady, &answered), tobj);
                     if (rc == 0)
-                        rc = wakeup(&L, i, node, L.next_wakeup[i], &L.wake[i]);
+                        rc = wakeup(&L, i, node, L.next_wakeup[i], &L.wake[i], answered);
+                    else
+                        Py_XDECREF(answered);
                     Py_DECREF(node);
                 }
             }
@@ -755,10 +768,7 @@ PyMODINIT_FUNC PyInit__cengine(void)
             return NULL;
     if ((medium_api = hil_capi_import(HIL_MEDIUM_CAPI)) == NULL || PyType_Ready(&ClockType) < 0)
         return NULL;
-    PyObject *can_message = PyImport_ImportModule("can.message"); /* (its Message outlives the module) */
-    PyObject *message_type = can_message == NULL ? NULL : PyObject_GetAttrString(can_message, "Message");
-    Py_XDECREF(can_message);
-    if (message_type == NULL || message_layout(message_type, &message_fields) < 0)
+    if (message_fields_init() < 0)
         return NULL;
     PyObject *m = PyModule_Create(&module_def);
     if (m != NULL && PyModule_AddObjectRef(m, "Clock", (PyObject *)&ClockType) < 0)
