@@ -68,6 +68,9 @@ typedef struct {
     PyObject *claw, *chain, *terms; /* the law's, arm's and plant's compiled parts (terms: Py_None to ask the estimator) */
     PyObject *parts; /* ((object, attribute name, the object it was made for), ...) */
     PyObject *empty; /* numpy.empty: scheme A's kept command */
+    /* schemes C and D's SYNC slot: the frame's id, data and extended flag (codec.sync()'s) and the
+     * value its Choice logs (master.schedulers.SYNC's); sync_id NULL: the slot is Python's */
+    PyObject *sync_id, *sync_data, *sync_extended, *sync_value, *sync_joint;
 } Fast;
 
 static int Fast_traverse(Fast *self, visitproc visit, void *arg)
@@ -87,6 +90,7 @@ static int Fast_traverse(Fast *self, visitproc visit, void *arg)
     Py_VISIT(self->terms);
     Py_VISIT(self->parts);
     Py_VISIT(self->empty);
+    Py_VISIT(self->sync_data);
     return 0;
 }
 
@@ -116,6 +120,11 @@ static int Fast_clear(Fast *self)
     Py_CLEAR(self->terms);
     Py_CLEAR(self->parts);
     Py_CLEAR(self->empty);
+    Py_CLEAR(self->sync_id);
+    Py_CLEAR(self->sync_data);
+    Py_CLEAR(self->sync_extended);
+    Py_CLEAR(self->sync_value);
+    Py_CLEAR(self->sync_joint);
     self->scheme = 0;
     return 0;
 }
@@ -134,19 +143,24 @@ static int Fast_init(Fast *self, PyObject *args, PyObject *kwds)
                              "tell_estimator", "integrate", "integral_limit", "force_target", "commands", "cw_name",
                              "tv_name", "controlword", "choice_type", "message_type", "arm_channel",
                              "answer_timeout", "synchronized", "made_for", "slot", "heartbeats",
-                             "heartbeat_timeout", NULL};
+                             "heartbeat_timeout", "sync", NULL};
     PyObject *sensor_channel, *states, *status_name, *pos_name, *vel_name, *by_4f, *by_6f, *faults;
     PyObject *force_layout, *force_name, *commands, *cw_name, *tv_name, *controlword, *choice_type, *message_type;
-    PyObject *arm_channel, *made_for, *slot = Py_None, *heartbeats = NULL;
+    PyObject *arm_channel, *made_for, *slot = Py_None, *heartbeats = NULL, *sync = Py_None;
     double heartbeat_timeout = 0.0;
-    if (!PyArg_ParseTupleAndKeywords(args, kwds, "OO!OOOO!O!O!lnOOppddO!OOOOOOdpO!|OO!d", kwlist, &sensor_channel,
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "OO!OOOO!O!O!lnOOppddO!OOOOOOdpO!|OO!dO", kwlist, &sensor_channel,
                                      &PyDict_Type, &states, &status_name, &pos_name, &vel_name, &PyDict_Type, &by_4f,
                                      &PyDict_Type, &by_6f, &PyTuple_Type, &faults, &self->force_id, &self->force_len,
                                      &force_layout, &force_name, &self->tell_estimator, &self->integrate,
                                      &self->integral_limit, &self->force_target, &PyList_Type, &commands, &cw_name,
                                      &tv_name, &controlword, &choice_type, &message_type, &arm_channel,
                                      &self->answer_timeout, &self->synchronized, &PyTuple_Type, &made_for, &slot,
-                                     &PyDict_Type, &heartbeats, &heartbeat_timeout))
+                                     &PyDict_Type, &heartbeats, &heartbeat_timeout, &sync))
+        return -1;
+    PyObject *sync_id = NULL, *sync_data = NULL, *sync_extended = NULL, *sync_value = NULL;
+    if (sync != Py_None && !PyArg_ParseTuple(sync, "O!O!O!O!;sync: (frame id, data, extended, the Choice's value)",
+                                             &PyLong_Type, &sync_id, &PyBytes_Type, &sync_data, &PyBool_Type,
+                                             &sync_extended, &PyFloat_Type, &sync_value))
         return -1;
     if (heartbeats != NULL) {
         PyObject *hk, *he;
@@ -249,6 +263,15 @@ static int Fast_init(Fast *self, PyObject *args, PyObject *kwds)
         self->stiffness = stiffness;
         self->force_task = force_task;
         self->scheme = scheme;
+    }
+    if (sync_id != NULL) {
+        self->sync_joint = PyLong_FromLong(-1);
+        if (self->sync_joint == NULL)
+            return -1;
+        self->sync_id = Py_NewRef(sync_id);
+        self->sync_data = Py_NewRef(sync_data);
+        self->sync_extended = Py_NewRef(sync_extended);
+        self->sync_value = Py_NewRef(sync_value);
     }
     return message_layout(message_type, &self->message);
 }
@@ -1092,6 +1115,56 @@ static int parts_same(Fast *self)
  * Jacobian, the compiled law, E's choice; A's command kept for its cycle; D's at the SYNC's time
  * and state), its slot counter, the law's last error, the slot (see `slot`), the node's slot count
  * and next slot time, and its sent frames counted. */
+/* MasterNode._run_slot for schemes C and D's SYNC slot (the scheduler's slot n): the scheduler's slot
+ * back to 0, the Choice logged, the estimator told of every latched command, codec.sync()'s frame.
+ * The frame (new reference) with *ok 1; NULL with *ok 0 where something is not as this path needs
+ * it (nothing changed: Python's), NULL with *ok -1 on error */
+static PyObject *sync_slot(Fast *self, PyObject *d, PyObject *sd, PyObject *t, PyObject *estimator, int *ok)
+{
+    SlotParts sp = {0};
+    PyObject *last_error = NULL, *fields = NULL, *pack = NULL, *choice = NULL, *zero = NULL, *frame = NULL;
+    *ok = slot_parts(d, 0, &sp);
+    if (*ok <= 0)
+        return NULL;
+    *ok = -1;
+    if (self->tell_estimator && !PySequence_Check(sp.latched)) {
+        *ok = 0;
+        goto end;
+    }
+    /* (made before anything changes: a failure leaves the node as it was) */
+    frame = new_message(&self->message, self->message_type, self->sync_id, self->sync_data, self->sync_extended,
+                        self->arm_channel);
+    last_error = frame == NULL ? NULL : PyObject_GetAttr(sp.law, s_last_error);
+    fields = last_error == NULL ? NULL : PyTuple_Pack(5, t, self->sync_joint, self->sync_value, sp.force, last_error);
+    pack = fields == NULL ? NULL : PyTuple_Pack(1, fields);
+    choice = pack == NULL ? NULL : PyTuple_Type.tp_new((PyTypeObject *)self->choice_type, pack, NULL);
+    zero = choice == NULL ? NULL : PyLong_FromLong(0);
+    if (zero == NULL || PyDict_SetItem(sd, s_slot, zero) < 0 || PyList_Append(sp.choices, choice) < 0)
+        goto end;
+    for (Py_ssize_t i = 0; self->tell_estimator && i < self->n; i++) {
+        PyObject *latched = PySequence_GetItem(sp.latched, i), *index = PyLong_FromSsize_t(i);
+        PyObject *ecall[] = {estimator, t, index, latched};
+        PyObject *r = latched == NULL || index == NULL ? NULL
+            : PyObject_VectorcallMethod(s_on_applied, ecall, 4 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+        Py_XDECREF(latched);
+        Py_XDECREF(index);
+        if (r == NULL)
+            goto end;
+        Py_DECREF(r);
+    }
+    *ok = 1;
+end:
+    Py_XDECREF(sp.choices);
+    Py_XDECREF(last_error);
+    Py_XDECREF(fields);
+    Py_XDECREF(pack);
+    Py_XDECREF(choice);
+    Py_XDECREF(zero);
+    if (*ok <= 0)
+        Py_CLEAR(frame);
+    return frame;
+}
+
 static PyObject *Fast_timer(Fast *self, PyObject *const *args, Py_ssize_t nargs)
 {
     if (nargs != 2) {
@@ -1185,8 +1258,19 @@ static PyObject *Fast_timer(Fast *self, PyObject *const *args, Py_ssize_t nargs)
         break;
     case 'C':
     case 'D':
-        if (kslot == n)
-            PYTHONS(); /* the SYNC slot */
+        if (kslot == n) { /* the SYNC slot */
+            stats = self->sync_id == NULL ? NULL : Py_XNewRef(PyDict_GetItemWithError(d, s_stats));
+            if (stats == NULL)
+                PYTHONS();
+            frame = sync_slot(self, d, sd, t, st.estimator, &ok);
+            if (frame == NULL || ok <= 0) {
+                Py_CLEAR(frame);
+                if (ok < 0)
+                    goto end;
+                PYTHONS();
+            }
+            goto counted;
+        }
         ok = self->scheme == 'C' ? control_at(self, &st, tt, jac)
                                  : predicted_at(self, &st, tt + (double)(n - kslot) * st.slot_period, jac);
         next_kslot = (kslot + 1) % (n + 1);
@@ -1250,6 +1334,8 @@ static PyObject *Fast_timer(Fast *self, PyObject *const *args, Py_ssize_t nargs)
     frame = slot_commit(self, &sp, t, joint, k, value, last_error, data);
     if (frame == NULL)
         goto end;
+counted: /* (stats: the node's, held) */
+    ;
     PyObject *index = PyLong_FromLong(st.slot_index + 1);
     PyObject *next_time = PyFloat_FromDouble((double)(st.slot_index + 1) * st.slot_period);
     int bad = index == NULL || next_time == NULL || PyDict_SetItem(d, s_slot_index, index) < 0

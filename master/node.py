@@ -196,7 +196,7 @@ class MasterNode(Node):
             slot=self._compiled_slot(commands),
             heartbeats={msg.frame_id: (i, msg._compiled, msg.length) for i, msg in enumerate(codec._heartbeat)
                         if getattr(msg, "_compiled", None) is not None and not msg.is_extended_frame},
-            heartbeat_timeout=float(self.config.heartbeat_timeout))
+            heartbeat_timeout=float(self.config.heartbeat_timeout), sync=self._compiled_sync())
 
     # the schedulers whose choice the compiled slot makes (their own classes, not subclasses)
     _COMPILED_SCHEMES = {schedulers.SequentialSameControl: "A", schedulers.SequentialUpdatedControl: "B",
@@ -227,6 +227,22 @@ class MasterNode(Node):
         config = self.config
         return (scheme, law._compiled, arm._compiled, terms, parts, np.empty, float(config.duration),
                 float(config.max_catch_up), float(config.stiffness_model), law.task.is_force)
+
+    def _compiled_sync(self) -> tuple | None:
+        """What the compiled slot needs to make schemes C and D's SYNC slot: codec.sync()'s frame (made
+        once here: its data carries no values) and the value its Choice logs; None (the SYNC slot stays
+        Python's) where the codec's sync is not ArmCodec's own as this module found it (replaced on the
+        class or the object, or a subclass's), or cannot make the frame (Python's path then fails where
+        it did, at the slot)."""
+        codec = self.codec
+        if not self.scheduler.synchronized or type(codec).sync is not _ARM_SYNC \
+                or "sync" in getattr(codec, "__dict__", {}):
+            return None
+        try:
+            frame = codec.sync()
+        except Exception:  # noqa: BLE001 - left to the Python path, which raises it at the slot
+            return None
+        return (frame.arbitration_id, bytes(frame.data), bool(frame.is_extended_id), float(schedulers.SYNC.value))
 
     # -- context for the schedulers ------------------------------------------------------------
     def control(self, t: float):
@@ -480,6 +496,9 @@ class MasterNode(Node):
         if self.scheduler.synchronized:
             self._queue.append(self.codec.sync())
         self._next_queued = now
+
+
+_ARM_SYNC = ArmCodec.sync  # (the compiled SYNC slot stands for it: MasterNode._compiled_sync)
 
 
 def _methods(*where: tuple[type, str]) -> tuple[tuple[type, str, object], ...]:

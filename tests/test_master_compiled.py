@@ -17,6 +17,7 @@ from hil.arm.kinematics import ArmModel
 from hil.config import scenario
 from hil.config.assemble import build_nodes
 from hil.core.plant import PlantState, Segment
+from hil.core.protocol import ArmCodec
 from master import node as node_module
 from master.control import ControlLaw
 from master.estimator import FrameEstimator, IdealEstimator
@@ -391,14 +392,24 @@ def test_the_compiled_slot_makes_the_python_schedulers_choice(task, scheme, esti
     _timer_run(task, scheme, estimator, steps)
 
 
+@pytest.mark.parametrize("estimator", ["ideal", "frames"])
 @pytest.mark.parametrize("scheme", ["A", "B", "C", "D", "E"])
-def test_command_slots_take_the_compiled_path(scheme):
-    """16 slots 1/450 s apart: each a command (C and D: every eighth a SYNC, Python's) compiled, except
-    the first, where the heartbeat is due."""
+def test_command_slots_take_the_compiled_path(scheme, estimator):
+    """16 slots 1/450 s apart: each compiled (C and D: every eighth a SYNC, the estimator told of
+    every latched command), except the first, where the heartbeat is due; the whole state after each
+    the Python path's."""
     steps = [("timer", 0, 0.0)] + [("timer", 0, 1 / 450)] * 15
-    hits = _timer_run("force", scheme, "ideal", steps)
-    syncs = 2 if scheme in "CD" else 0
-    assert hits == 15 - syncs
+    assert _timer_run("force", scheme, estimator, steps) == 15
+
+
+def test_a_sync_slot_is_python_s_where_the_codec_s_sync_is_not_its_own():
+    steps = [("timer", 0, 0.0)] + [("timer", 0, 1 / 450)] * 15
+    original = ArmCodec.sync
+    try:
+        ArmCodec.sync = lambda self: original(self)  # (taken when the master is made)
+        assert _timer_run("force", "C", "ideal", steps) == 13
+    finally:
+        ArmCodec.sync = original
 
 
 @pytest.mark.parametrize("force", [-30.0, 0.5, 25.0])
