@@ -859,41 +859,12 @@ static PyObject *answer_data(Fast *self, PyObject *d, double now)
     pos = self->pos_hi < pos ? self->pos_hi : pos;
     vel = self->vel_hi < vel ? self->vel_hi : vel;
     PyObject *sw = PyLong_FromLong(status), *po = PyFloat_FromDouble(pos), *vo = PyFloat_FromDouble(vel);
-    if (sw != NULL && po != NULL && vo != NULL && Py_IS_TYPE(self->tpdo_layout, codec_api->layout_type)) {
-        /* the compiled layout's encode, without the dict */
-        PyObject *names[] = {self->status_name, self->pos_name, self->vel_name}, *given[] = {sw, po, vo};
-        PyObject *encoded = codec_api->encode(self->tpdo_layout, names, given, 3, 0);
-        Py_DECREF(sw);
-        Py_DECREF(po);
-        Py_DECREF(vo);
-        if (encoded != NULL && !PyBytes_Check(encoded)) { /* left to cantools: the Python path */
-            Py_DECREF(encoded);
-            Py_RETURN_NONE;
-        }
-        return encoded;
-    }
-    PyObject *values = PyDict_New();
-    int rc = (values == NULL || sw == NULL || po == NULL || vo == NULL) ? -1 : 0;
-    if (rc == 0)
-        rc = PyDict_SetItem(values, self->status_name, sw);
-    if (rc == 0)
-        rc = PyDict_SetItem(values, self->pos_name, po);
-    if (rc == 0)
-        rc = PyDict_SetItem(values, self->vel_name, vo);
+    PyObject *names[] = {self->status_name, self->pos_name, self->vel_name}, *given[] = {sw, po, vo};
+    PyObject *encoded = sw == NULL || po == NULL || vo == NULL ? NULL
+        : layout_encode(codec_api, self->tpdo_layout, s_encode, names, given, 3, 0);
     Py_XDECREF(sw);
     Py_XDECREF(po);
     Py_XDECREF(vo);
-    if (rc < 0) {
-        Py_XDECREF(values);
-        return NULL;
-    }
-    PyObject *call[] = {self->tpdo_layout, values, Py_False};
-    PyObject *encoded = PyObject_VectorcallMethod(s_encode, call, 3 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
-    Py_DECREF(values);
-    if (encoded != NULL && !PyBytes_Check(encoded)) { /* left to cantools: the Python path */
-        Py_DECREF(encoded);
-        Py_RETURN_NONE;
-    }
     return encoded;
 }
 
@@ -915,27 +886,7 @@ static PyObject *heartbeat_data(Fast *self, PyObject *d, double now, double *nex
     if (!(fabs(k) < 9007199254740992.0)) /* (Python's int: exact; a double only below 2^53) */
         Py_RETURN_NONE;
     *next = nh + period * (k > 1.0 ? k : 1.0);
-    if (Py_IS_TYPE(self->hb_layout, codec_api->layout_type)) { /* the compiled layout's encode, without the dict */
-        PyObject *encoded = codec_api->encode(self->hb_layout, &self->hb_name, &nmt, 1, 1);
-        if (encoded != NULL && !PyBytes_Check(encoded)) {
-            Py_DECREF(encoded);
-            Py_RETURN_NONE;
-        }
-        return encoded;
-    }
-    PyObject *values = PyDict_New();
-    if (values == NULL || PyDict_SetItem(values, self->hb_name, nmt) < 0) {
-        Py_XDECREF(values);
-        return NULL;
-    }
-    PyObject *call[] = {self->hb_layout, values, Py_True};
-    PyObject *encoded = PyObject_VectorcallMethod(s_encode, call, 3 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
-    Py_DECREF(values);
-    if (encoded != NULL && !PyBytes_Check(encoded)) {
-        Py_DECREF(encoded);
-        Py_RETURN_NONE;
-    }
-    return encoded;
+    return layout_encode(codec_api, self->hb_layout, s_encode, &self->hb_name, &nmt, 1, 1);
 }
 
 /* answer(node, now) -> the frames on_timer sends where the answers due (the event-driven TPDO, one

@@ -43,6 +43,34 @@ typedef struct {
 } CodecCAPI;
 #define HIL_CODEC_CAPI "hil.core._ccodec.CAPI"
 
+/* layout.encode({names[j]: values[j] for j < n}, strict) as the nodes' compiled paths call it: the
+ * compiled layout's C function where layout is one, else its `encode` method (`encode_name`, an
+ * interned "encode") with the dict. The data (bytes), Py_None where it is not bytes (the layout
+ * leaves the values to cantools: the Python path), NULL with an exception. */
+static inline PyObject *layout_encode(const CodecCAPI *api, PyObject *layout, PyObject *encode_name,
+                                      PyObject *const *names, PyObject *const *values, int n, int strict)
+{
+    PyObject *data = NULL;
+    if (Py_IS_TYPE(layout, api->layout_type)) {
+        data = api->encode(layout, names, values, n, strict);
+    } else {
+        PyObject *dict = PyDict_New();
+        for (int j = 0; dict != NULL && j < n; j++)
+            if (PyDict_SetItem(dict, names[j], values[j]) < 0)
+                Py_CLEAR(dict);
+        if (dict == NULL)
+            return NULL;
+        PyObject *call[] = {layout, dict, strict ? Py_True : Py_False};
+        data = PyObject_VectorcallMethod(encode_name, call, 3 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+        Py_DECREF(dict);
+    }
+    if (data != NULL && !PyBytes_Check(data)) {
+        Py_DECREF(data);
+        Py_RETURN_NONE;
+    }
+    return data;
+}
+
 /* hil.core._cplant.CAPI */
 typedef struct {
     PyTypeObject *terms_type;

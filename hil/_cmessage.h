@@ -22,13 +22,15 @@ typedef struct {
 
 static PyObject *message_zero_timestamp;
 
+/* the slots' names, in the enum's order */
+static const char *const message_field_cnames[M_COUNT] = {
+    "timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel", "is_fd",
+    "is_rx", "bitrate_switch", "error_state_indicator", "data", "dlc"};
+
 /* Fill `layout` for `type`: the slots' offsets where `type` is can.message.Message with exactly
  * python-can 4's slots and its own __init__, else layout->type = NULL (the type is called). -1 on error. */
 static inline int message_layout(PyObject *type, MessageLayout *layout)
 {
-    static const char *names[M_COUNT] = {
-        "timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel", "is_fd",
-        "is_rx", "bitrate_switch", "error_state_indicator", "data", "dlc"};
     layout->type = NULL;
     if (!PyType_Check(type))
         return 0;
@@ -58,7 +60,7 @@ static inline int message_layout(PyObject *type, MessageLayout *layout)
     if (!PyUnicode_Check(init_name) || PyUnicode_CompareWithASCIIString(init_name, "Message.__init__") != 0)
         return 0;
     for (int k = 0; k < M_COUNT; k++) {
-        PyObject *descr = PyDict_GetItemString(dict, names[k]);
+        PyObject *descr = PyDict_GetItemString(dict, message_field_cnames[k]);
         if (descr == NULL || Py_TYPE(descr) != &PyMemberDescr_Type)
             return 0;
         PyMemberDef *member = ((PyMemberDescrObject *)descr)->d_member;
@@ -84,11 +86,8 @@ static PyObject *message_field_names[M_COUNT];
 /* at a module's init: 0, or -1 with an exception (the type stays held: it outlives the module) */
 static inline int message_fields_init(void)
 {
-    static const char *names[M_COUNT] = {
-        "timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel", "is_fd",
-        "is_rx", "bitrate_switch", "error_state_indicator", "data", "dlc"};
     for (int k = 0; k < M_COUNT; k++)
-        if (message_field_names[k] == NULL && (message_field_names[k] = PyUnicode_InternFromString(names[k])) == NULL)
+        if (message_field_names[k] == NULL && (message_field_names[k] = PyUnicode_InternFromString(message_field_cnames[k])) == NULL)
             return -1;
     PyObject *module = PyImport_ImportModule("can.message");
     PyObject *type = module == NULL ? NULL : PyObject_GetAttrString(module, "Message");

@@ -808,31 +808,9 @@ static PyObject *s_choices, *s_law, *s_last_error, *s_u_sent, *s_latched, *s_on_
  * reference) where the layout leaves it to cantools, NULL on error */
 static PyObject *command_data(Fast *self, Py_ssize_t k, PyObject *value)
 {
-    PyObject *command = PyList_GET_ITEM(self->commands, k);
-    PyObject *layout = PyTuple_GET_ITEM(command, 1);
-    if (Py_IS_TYPE(layout, codec_api->layout_type)) { /* the compiled layout's encode, without the dict */
-        PyObject *names[] = {self->cw_name, self->tv_name}, *values[] = {self->controlword, value};
-        PyObject *data = codec_api->encode(layout, names, values, 2, 1);
-        if (data != NULL && !PyBytes_Check(data)) {
-            Py_DECREF(data);
-            Py_RETURN_NONE;
-        }
-        return data;
-    }
-    PyObject *values = PyDict_New();
-    if (values == NULL || PyDict_SetItem(values, self->cw_name, self->controlword) < 0
-        || PyDict_SetItem(values, self->tv_name, value) < 0) {
-        Py_XDECREF(values);
-        return NULL;
-    }
-    PyObject *call[] = {layout, values, Py_True};
-    PyObject *data = PyObject_VectorcallMethod(s_encode, call, 3 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
-    Py_DECREF(values);
-    if (data != NULL && !PyBytes_Check(data)) {
-        Py_DECREF(data);
-        Py_RETURN_NONE;
-    }
-    return data;
+    PyObject *names[] = {self->cw_name, self->tv_name}, *values[] = {self->controlword, value};
+    return layout_encode(codec_api, PyTuple_GET_ITEM(PyList_GET_ITEM(self->commands, k), 1), s_encode, names, values,
+                         2, 1);
 }
 
 /* what a command slot changes in the node (borrowed from its dict, but `choices`: a new reference) */
